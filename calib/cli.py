@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import shlex
 import sys
@@ -13,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import CalibError, InputError
-from calib.units import ANGLE, LENGTH
+from calib.units import LENGTH
 
 USAGE = """Robot kinematic calibration with a laser tracker.
 
@@ -57,7 +55,7 @@ def cmd_info(args) -> None:
 
 
 def cmd_simulate(args) -> None:
-    from calib.simulate import simulate_set
+    from calib.virtual_cell import simulate_set
 
     out = Path(args.out)
     if out.exists() and not args.force:
@@ -77,133 +75,67 @@ def cmd_simulate(args) -> None:
           + (", compensated re-run in iso_compensated/)" if controller else ")"))
 
 
-def _print_summary(result: dict) -> None:
-    rows = [("calibration", result["calibration"]), ("validation", result["validation"])]
-    print(f"level {result['level']}: {result['identifiability']['rank']} parameters estimated "
-          f"(condition number {result['identifiability']['condition_number']:.3g})")
+def _print_summary(result) -> None:
+    """The end of ``calib identify`` on the terminal: rank, error table, outliers, notes."""
+    ident = result.identifiability
+    print(f"level {result.level}: {ident.rank} parameters estimated (condition number {ident.condition_number:.3g})")
     print(f"{'position error, mm':<20}{'':>6}{'RMS':>9}{'mean':>9}{'p95':>9}{'max':>9}{'n':>7}")
-    for label, block in rows:
+    for label, block in (("calibration", result.calibration), ("validation", result.validation)):
         if block is None:
             continue
-        for when in ("before", "after"):
-            b = block[when]
-            print(f"{label:<20}{when:>6}{b['rms_mm']:9.4f}{b['mean_mm']:9.4f}{b['p95_mm']:9.4f}{b['max_mm']:9.4f}{b['n']:7d}")
-    if result["outliers"]:
-        print(f"outliers excluded: {len(result['outliers'])} rows, e.g. pose "
-              + ", ".join(sorted({o['pose'] for o in result['outliers']})[:10]))
-    if result.get("validation_outliers"):
-        print(f"validation outliers (not in the validation figures): {len(result['validation_outliers'])} rows, pose "
-              + ", ".join(sorted({o['pose'] for o in result['validation_outliers']})[:10]))
-    for note in result.get("notes", []):
+        for when, b in (("before", block.before), ("after", block.after)):
+            print(f"{label:<20}{when:>6}{b.rms_mm:9.4f}{b.mean_mm:9.4f}{b.p95_mm:9.4f}{b.max_mm:9.4f}{b.n:7d}")
+    if result.outliers:
+        print(f"outliers excluded: {len(result.outliers)} rows, e.g. pose "
+              + ", ".join(sorted({o.pose for o in result.outliers})[:10]))
+    if result.validation_outliers:
+        print(f"validation outliers (not in the validation figures): {len(result.validation_outliers)} rows, pose "
+              + ", ".join(sorted({o.pose for o in result.validation_outliers})[:10]))
+    for note in result.notes:
         print(f"note: {note}")
 
 
-def _iso_results(set_dir: Path, model) -> dict | None:
-    """iso.json content for a set's ISO 9283 recordings: measured (iso/), predicted with the calibrated model
-    ("after"), and the measured re-run with compensated commands ("compensated", from iso_compensated/) when
-    present; None without recordings. A problem in the recordings is reported on stderr and leaves the ISO
-    section out rather than failing the identification."""
-    if not (set_dir / "iso").is_dir():
-        return None
-    from calib.iso_data import load_iso
-    from calib.iso_tables import evaluate
-    from calib.simulate import COMPENSATED
-
-    try:
-        iso = load_iso(set_dir)
-        results = evaluate(iso, model=model if iso.poses is not None and iso.poses.q is not None else None,
-                           model_label="calibrated model")
-        if (set_dir / COMPENSATED).is_dir():
-            results["compensated"] = evaluate(load_iso(set_dir, COMPENSATED))
-    except CalibError as exc:
-        print(f"calib identify: warning: ISO 9283 section left out of the report: {exc}", file=sys.stderr)
-        return None
-    return results
-
-
 def cmd_identify(args) -> None:
-    from calib.calibrate import calibrate
     from calib.fileio import write_folder
     from calib.measurements import load_set
-    from calib.report.page import build as report_files, iso_block
-    from calib.report.residuals import read_residuals_text, residuals_text
-    from calib.robots.model_file import model_to_toml
+    from calib.workflows.identify import calibrate, identification_files
 
     s = load_set(args.set)
     out = Path(args.out) if args.out else s.path / "calibration"
     if out.exists() and not args.force:
         raise InputError(f"{out}: output folder exists; use --force to replace it")
-    cal = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
-                    command=_command_line(args), verbose=not args.quiet)
-    files = {"model.toml": "# Calibrated by calib identify; see result.json\n" + model_to_toml(cal.model),
-             "result.json": json.dumps(cal.result, indent=2) + "\n", "residuals.csv": residuals_text(cal)}
-    iso_results = _iso_results(s.path, cal.model)
-    iso = None
-    if iso_results is not None:
-        files["iso.json"] = json.dumps(iso_results, indent=2) + "\n"
-        iso = iso_block(iso_results)
-    files.update(report_files(cal.result, read_residuals_text(files["residuals.csv"]), iso=iso,
-                              observability=cal.result["observability"]))
+    result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
+                       command=_command_line(args), verbose=not args.quiet)
+    files, warnings = identification_files(s, result)
+    for w in warnings:
+        print(f"calib identify: warning: {w}", file=sys.stderr)
     write_folder(out, files, force=args.force)
-    _print_summary(cal.result)
-    print(f"wrote {out}/: model.toml, result.json, residuals.csv, report.html, report.md, figures/")
+    _print_summary(result)
+    print(f"wrote {out}/: {', '.join(n for n in files if not n.startswith('figures/'))}, figures/")
 
 
 def cmd_report(args) -> None:
-    from calib.report.page import build, iso_block
-    from calib.report.residuals import read_residuals
+    from calib.fileio import write_files
+    from calib.report.page import build, read_iso_json
+    from calib.result import read_result
 
     out = Path(args.out)
-    path = out / "result.json"
-    if not path.is_file():
-        raise InputError(f"{path}: missing file (run calib identify first)")
-    try:
-        result = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON: {exc}") from None
-    iso_path = out / "iso.json"
-    iso = iso_block(json.loads(iso_path.read_text())) if iso_path.is_file() else None
-    files = build(result, read_residuals(out / "residuals.csv"), iso=iso, observability=result.get("observability"))
-    for name, content in files.items():
-        target = out / name
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(target.name + ".partial")
-        tmp.write_bytes(content) if isinstance(content, bytes) else tmp.write_text(content)
-        tmp.replace(target)
+    files = build(read_result(out), iso=read_iso_json(out / "iso.json"))
+    write_files(out, files)
     print(f"wrote {out}/report.html, report.md and {sum(n.startswith('figures/') for n in files)} figures")
 
 
 def cmd_predict(args) -> None:
-    from calib.measurements import joint_columns, joint_factors, numeric_column, read_table, require_columns
+    from calib.pose_lists import predictions_csv, read_joint_list
     from calib.robots.model_file import load_model
     from calib.robots.predict import predict_positions
 
     model = load_model(args.model)
-    path = Path(args.joints)
-    header, rows = read_table(path)
-    require_columns(path, header, ["pose"])
-    if "target" not in header and not args.target:
-        raise InputError(f"{path}: no 'target' column; give --target NAME")
-    qcols = joint_columns(path, header, model.chain.dof)
-    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    q = np.column_stack([numeric_column(path, header, rows, c) for c in qcols]) * joint_factors(model, L, A)
-    kp = header.index("pose")
-    poses = [r[kp] for r in rows]
-    targets = [r[header.index("target")] for r in rows] if "target" in header else [args.target] * len(rows)
-    for i, t in enumerate(targets):
-        if t not in model.targets:
-            raise InputError(f"{path}: row {i + 2}: target {t!r} is not in {args.model} "
-                             f"[targets] ({', '.join(model.targets) or 'none'})")
-    xyz = predict_positions(model, q, targets) / L
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["pose", "target", "x", "y", "z"])
-    for p, t, v in zip(poses, targets, xyz):
-        w.writerow([p, t] + [f"{c:.6f}" for c in v])
+    poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
     out = Path(args.out)
-    out.write_text(buf.getvalue())
+    out.write_text(predictions_csv(poses, targets, predict_positions(model, q, targets), model))
     frame = "measurement" if model.measurement_to_base is not None else "base (the model has no [frames])"
-    print(f"wrote {out}: {len(rows)} predicted positions in the {frame} frame, {model.length_unit}")
+    print(f"wrote {out}: {len(poses)} predicted positions in the {frame} frame, {model.length_unit}")
 
 
 def cmd_register(args) -> None:
@@ -245,14 +177,19 @@ def _workspace_options(args) -> dict:
 
 
 def cmd_design(args) -> None:
-    from calib.design_cli import run_design
+    from calib.fileio import write_folder
+    from calib.workflows.design import design, design_files
 
-    r = run_design(args.source, args.n, Path(args.out), criterion=args.criterion, method=args.method,
-                   n_candidates=args.candidates, cell_path=args.cell, seed=args.seed, level=args.level,
-                   task_poses=args.task_poses, acceptance_deg=args.acceptance_angle, force=args.force,
-                   workspace=_workspace_options(args),
-                   command=_command_line(args), collision=args.collision,
-                   collision_margin_mm=args.collision_margin, collision_packages=args.collision_packages)
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise InputError(f"{out}: output folder exists; use --force to replace it")
+    d = design(args.source, args.n, criterion=args.criterion, method=args.method, n_candidates=args.candidates,
+               cell_path=args.cell, seed=args.seed, level=args.level, task_poses=args.task_poses,
+               acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
+               collision=args.collision, collision_margin_mm=args.collision_margin,
+               collision_packages=args.collision_packages)
+    write_folder(out, design_files(d), force=args.force)
+    r = d.result
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
           f"({len(r['parameters']['of_interest'])} kinematic parameters of interest)")
     print(f"{'':<10}" + "".join(f"{k:>11}" for k in ("O1", "O3", "D", "A", "E", "RMS mm")))
@@ -266,16 +203,16 @@ def cmd_design(args) -> None:
 
 def cmd_iso(args) -> None:
     from calib.fileio import write_folder
-    from calib.iso_data import load_iso
-    from calib.iso_tables import evaluate, format_markdown, format_text
+    from calib.iso.tables import format_markdown, format_text
     from calib.robots.model_file import load_model
+    from calib.workflows.iso import iso_results
 
-    iso = load_iso(args.set, args.recordings)
-    out = Path(args.out) if args.out else iso.path / ("iso_results" if args.recordings == "iso" else f"{args.recordings}_results")
+    out = Path(args.out) if args.out else Path(args.set) / ("iso_results" if args.recordings == "iso"
+                                                            else f"{args.recordings}_results")
     if out.exists() and not args.force:
         raise InputError(f"{out}: output folder exists; use --force to replace it")
     model = load_model(args.model) if args.model else None
-    results = evaluate(iso, model=model, model_label=args.model)
+    results = iso_results(args.set, args.recordings, model, args.model)
     write_folder(out, {"iso.json": json.dumps(results, indent=2) + "\n", "iso.md": format_markdown(results)},
                  force=args.force)
     print(format_text(results), end="")
@@ -296,10 +233,9 @@ def _numbers(text: str, n: int, option: str) -> np.ndarray:
 
 def cmd_iso_program(args) -> None:
     from calib.fileio import write_folder
-    from calib.iso_program import make_program, program_files
-    from calib.measurements import joint_factors
+    from calib.iso.program import make_program, program_files
     from calib.robots.model_file import load_model
-    from calib.units import angle_factor, length_factor
+    from calib.units import angle_factor, joint_factors, length_factor
 
     model = load_model(args.model)
     L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
@@ -310,7 +246,7 @@ def cmd_iso_program(args) -> None:
     size = _numbers(args.cube_size, 1, "--cube-size")[0] * L
     orientation = _numbers(args.orientation, 3, "--orientation") * A
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
-    qf = joint_factors(model, L, A)
+    qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle)
@@ -324,15 +260,15 @@ def cmd_iso_program(args) -> None:
 
 
 def cmd_compensate(args) -> None:
-    from calib.compensate import compensate, compensation_csv, nominal_for, read_cartesian_targets, summary
-    from calib.measurements import joint_factors
+    from calib.pose_lists import compensation_csv, read_cartesian_targets
     from calib.robots.model_file import load_model
-    from calib.units import angle_factor, length_factor
+    from calib.units import angle_factor, joint_factors, length_factor
+    from calib.workflows.compensate import compensate, nominal_for, summary
 
     model = load_model(args.model)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
-    qf = joint_factors(model, length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units"))
+    qf = joint_factors(model.chain, length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units"))
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref)
     Path(args.out).write_text(compensation_csv(result, model))
@@ -342,7 +278,7 @@ def cmd_compensate(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from calib.export import write_exports
+    from calib.workflows.export import write_exports
     from calib.robots.model_file import load_model
 
     if not (args.urdf or args.table or args.changes):

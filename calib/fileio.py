@@ -39,3 +39,15 @@ def write_folder(out, files: dict[str, str | bytes], force: bool = False) -> Non
         shutil.rmtree(old)
     else:
         tmp.rename(out)
+
+
+def write_files(folder, files: dict[str, str | bytes]) -> None:
+    """Write files (relative name -> text or bytes) into an existing folder, each replaced whole (written
+    beside it, then renamed over it)."""
+    folder = Path(folder)
+    for name, content in files.items():
+        target = folder / name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(target.name + ".partial")
+        tmp.write_bytes(content) if isinstance(content, bytes) else tmp.write_text(content)
+        tmp.replace(target)

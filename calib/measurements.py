@@ -7,9 +7,7 @@ file, the row (1-based, header = row 1) or key, and the problem.
 
 from __future__ import annotations
 
-import csv
 import math
-import re
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -17,15 +15,17 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.robots.chain import PRISMATIC
-from calib.robots.model_file import (RobotModel, chain_from_urdf_spec, load_model, read_targets, read_units,
-                                     resolve_model_path)
-from calib.frames import transform_from_xyz_rpy
+from calib.frames import quat_to_matrix, transform_from_xyz_rpy
+from calib.robots.model import RobotModel
+from calib.robots.model_file import chain_from_urdf_spec, load_model, read_targets, read_units, resolve_model_path
+from calib.tables import check_limits, numeric_column, read_joints, read_table, require_columns
 from calib.units import ANGLE, LENGTH
+from identification.parameters import parameter_set
+from identification.problem import Data
 
 REQUIRED = ("pose", "target", "x", "y", "z")
 QUATERNION = ("qw", "qx", "qy", "qz")
-_JOINT_COLUMN = re.compile(r"q(\d+)$")
+DEFAULT_ANGLE_SIGMA = 1e-4  # rad, 6-DoF probe orientation when [instrument] angle_sigma is absent
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,11 +50,17 @@ class Measurements:
     def __len__(self) -> int:
         return len(self.pose)
 
-    def subset(self, mask) -> "Measurements":
+    def subset(self, mask) -> Measurements:
         """The rows selected by a boolean mask or an index array."""
         pick = lambda a: None if a is None else a[mask]
         return Measurements(self.source, self.pose[mask], self.target[mask], self.q[mask], self.xyz[mask],
                             self.sigma[mask], self.row[mask], pick(self.quat), pick(self.t))
+
+    def data(self, targets, angle_sigma: float = DEFAULT_ANGLE_SIGMA, tau: np.ndarray | None = None) -> Data:
+        """The rows as identification data: targets indexed in the order ``targets`` (names), orientations
+        from the quaternions, angle sigma (rad), gravity torques tau (m, dof) N m or None."""
+        R = None if self.quat is None else quat_to_matrix(self.quat)
+        return Data.from_rows(self.q, self.xyz, self.sigma, self.target, list(targets), tau, R, angle_sigma)
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,9 +77,19 @@ class Instrument:
         return self.sigma + self.sigma_per_m * np.linalg.norm(np.asarray(xyz), axis=-1)
 
 
+@dataclass(frozen=True)
+class Prior:
+    """A Gaussian prior on one parameter (SI): mean None for the nominal value."""
+
+    name: str
+    mean: float | None
+    sigma: float
+
+
 @dataclass(frozen=True, eq=False)
 class MeasurementSet:
-    """A loaded set: nominal model (with the cell's targets and frames), instrument, rows, raw cell table."""
+    """A loaded set: nominal model (with the cell's targets and frames), instrument, rows, raw cell table,
+    the priors and bounds of cell.toml (SI, by parameter name; bounds: name -> (lower, upper))."""
 
     path: Path
     model: RobotModel
@@ -84,6 +100,19 @@ class MeasurementSet:
     length_unit: str
     angle_unit: str
     warnings: list[str] = field(default_factory=list)
+    priors: tuple[Prior, ...] = ()
+    bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+    @property
+    def targets(self) -> list[str]:
+        """The targets the calibration rows measure, in cell.toml's order."""
+        seen = set(self.calibration.target) if self.calibration is not None else set()
+        return [t for t in self.model.targets if t in seen]
+
+    @property
+    def angle_sigma(self) -> float:
+        """Orientation sigma (rad) of 6-DoF rows: [instrument] angle_sigma, else the default 1e-4 rad."""
+        return self.instrument.angle_sigma or DEFAULT_ANGLE_SIGMA
 
     @property
     def L(self) -> float:
@@ -103,92 +132,11 @@ def _read_toml(path: Path) -> dict:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
 
 
-def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
-    """Header and rows (strings) of a CSV file, or of the first sheet of an .xlsx file."""
-    if not path.is_file():
-        raise InputError(f"{path}: missing file")
-    if path.suffix == ".xlsx":
-        import openpyxl
-
-        sheet = openpyxl.load_workbook(path, read_only=True, data_only=True).worksheets[0]
-        rows = [["" if v is None else str(v) for v in r] for r in sheet.iter_rows(values_only=True)]
-    else:
-        with path.open(newline="") as fh:
-            rows = [r for r in csv.reader(fh)]
-    while rows and not any(c.strip() for c in rows[-1]):
-        rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
-    if not rows:
-        raise InputError(f"{path}: empty file")
-    for i, r in enumerate(rows):
-        if not any(c.strip() for c in r):
-            raise InputError(f"{path}: row {i + 1}: empty row (delete it or fill it in)")
-    header = [h.strip() for h in rows[0]]
-    seen = set()
-    for h in header:
-        if h in seen:
-            raise InputError(f"{path}: duplicated column {h!r}")
-        seen.add(h)
-    return header, rows[1:]
-
-
-def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
-    """A column as floats; a non-numeric, NaN or infinite value is an error naming row and column."""
-    k = header.index(name)
-    out = np.empty(len(rows))
-    for i, r in enumerate(rows):
-        text = r[k].strip() if k < len(r) else ""
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: not a number: {text!r}") from None
-        if not math.isfinite(v):
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: value is {text!r}")
-        out[i] = v
-    return out
-
-
-def require_columns(path: Path, header: list[str], names) -> None:
-    """Error naming the first of ``names`` missing from ``header``."""
-    for name in names:
-        if name not in header:
-            raise InputError(f"{path}: missing column {name!r} (columns: {', '.join(header)})")
-
-
-def joint_columns(path: Path, header: list[str], dof: int) -> list[str]:
-    """The joint columns q1..qN, checked against the model's number of joints."""
-    found = sorted((int(m.group(1)) for h in header if (m := _JOINT_COLUMN.match(h))))
-    expected = list(range(1, dof + 1))
-    if found != expected:
-        raise InputError(f"{path}: the model has {dof} joints, expected columns q1..q{dof}, "
-                         f"found {', '.join(f'q{k}' for k in found) or 'none'}")
-    return [f"q{k}" for k in expected]
-
-
-def joint_factors(model: RobotModel, L: float, A: float) -> np.ndarray:
-    """(dof,) SI factor of each joint column: length unit for prismatic joints, angle unit otherwise."""
-    return np.array([L if j.kind == PRISMATIC else A for j in model.chain.joints])
-
-
-def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, model: RobotModel, L: float, A: float,
-                 margin: float = 0.0) -> None:
-    """Joint values (SI) outside the model's limits widened by ``margin`` (file units): error naming the row,
-    the joint and the limit."""
-    lo, hi = model.chain.lower, model.chain.upper
-    tol = 1e-9 + margin * joint_factors(model, L, A)
-    bad = (q < lo - tol) | (q > hi + tol)
-    if bad.any():
-        i, k = map(int, np.argwhere(bad)[0])
-        f = joint_factors(model, L, A)[k]
-        raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f:.6g} is outside the joint "
-                         f"limits [{lo[k] / f:.6g}, {hi[k] / f:.6g}] of {model.chain.joints[k].name}")
-
-
 def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrument: Instrument,
                       limit_margin: float = 0.0) -> Measurements:
     """Read and validate one poses/validation file against the model (SI result)."""
     header, rows = read_table(path)
     require_columns(path, header, REQUIRED)
-    qcols = joint_columns(path, header, model.chain.dof)
     if not rows:
         raise InputError(f"{path}: no data rows")
     k_pose, k_target = header.index("pose"), header.index("target")
@@ -201,14 +149,14 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
         if t not in model.targets:
             raise InputError(f"{path}: row {i + 2}, column 'target': {str(t)!r} is not a key of [targets] in cell.toml "
                              f"({', '.join(model.targets) or 'none defined'})")
-    q = np.column_stack([numeric_column(path, header, rows, c) for c in qcols]) * joint_factors(model, L, A)
+    q = read_joints(path, header, rows, model.chain, L, A, margin=None)
     xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
     first = {}
     for i, p in enumerate(pose):
         j = first.setdefault(p, i)
         if j != i and not np.allclose(q[i], q[j], rtol=0, atol=1e-12):
             raise InputError(f"{path}: row {i + 2}: pose {str(p)!r} has joint values that disagree with row {j + 2}")
-    check_limits(path, q, rownum, model, L, A, limit_margin)
+    check_limits(path, q, rownum, model.chain, L, A, limit_margin)
     quat = None
     if any(c in header for c in QUATERNION):
         require_columns(path, header, QUATERNION)
@@ -244,7 +192,7 @@ def check_length_unit(meas: Measurements, model: RobotModel, unit: str) -> None:
                          f"{reach * 1e3:.4g} mm: the length unit in cell.toml [units] looks wrong; try length = \"m\"")
 
 
-def _robot_model(cell: dict, cell_path: Path, L: float, A: float) -> RobotModel:
+def _robot_model(cell: dict, cell_path: Path) -> RobotModel:
     robot = cell.get("robot")
     where = f"{cell_path} [robot]"
     if not isinstance(robot, dict) or "model" not in robot:
@@ -284,7 +232,7 @@ def load_cell(path) -> tuple[dict, RobotModel, Instrument, str, str]:
     cell_path = set_dir / "cell.toml"
     cell = _read_toml(cell_path)
     lu, au, L, A = read_units(cell, str(cell_path))
-    model = _robot_model(cell, cell_path, L, A)
+    model = _robot_model(cell, cell_path)
     targets = read_targets(cell.get("targets", {}), L, A, str(cell_path)) or model.targets
     frames = cell.get("frames", {})
     mtb = frames.get("measurement_to_base", "estimate")
@@ -325,11 +273,49 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     if (set_dir / "validation.csv").exists():
         validation = read_measurements(set_dir / "validation.csv", model, L, A, instrument, margin)
     warnings = []
+    priors, bounds = (), {}
     if calibration is not None:
         unused = sorted(set(model.targets) - set(calibration.target))
         if unused:
             warnings.append(f"targets defined in cell.toml but never measured: {', '.join(unused)}")
-    return MeasurementSet(set_dir, model, instrument, calibration, validation, cell, lu, au, warnings)
+        measured = [t for t in model.targets if t in set(calibration.target)]
+        ps = parameter_set(model.chain, {t: model.targets[t] for t in measured}, 3 if calibration.quat is None else 6)
+        where = str(set_dir / "cell.toml")
+        priors = _priors(ps, cell.get("priors"), L, A, where)
+        bounds = _bounds(ps, cell.get("bounds"), L, A, where)
+    return MeasurementSet(set_dir, model, instrument, calibration, validation, cell, lu, au, warnings, priors,
+                          bounds)
+
+
+def _factor(unit: str, L: float, A: float) -> float:
+    return L if unit == "m" else A if unit == "rad" else 1.0
+
+
+def _priors(ps, table, L: float, A: float, where: str) -> tuple[Prior, ...]:
+    """``[priors] "j2.a" = { sigma = ...[, mean = ...] }`` (file units) -> priors in SI."""
+    out = []
+    for name, spec in (table or {}).items():
+        if name not in ps.names:
+            raise InputError(f"{where} [priors] {name}: not a parameter (e.g. j2.a, j3.theta, base.tx, T1.x)")
+        if not isinstance(spec, dict) or "sigma" not in spec:
+            raise InputError(f"{where} [priors] {name}: expected {{sigma = ...[, mean = ...]}} in file units")
+        f = _factor(ps.units[ps.index(name)], L, A)
+        out.append(Prior(name, float(spec["mean"]) * f if "mean" in spec else None, float(spec["sigma"]) * f))
+    return tuple(out)
+
+
+def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float, float]]:
+    """``[bounds] "j2.a" = [lower, upper]`` (absolute values, file units) -> name -> (lower, upper) in SI."""
+    out = {}
+    for name, spec in (table or {}).items():
+        if name not in ps.names:
+            raise InputError(f"{where} [bounds] {name}: not a parameter (e.g. j2.a, j3.theta, T1.x)")
+        if not (isinstance(spec, list) and len(spec) == 2 and all(isinstance(v, (int, float)) for v in spec)
+                and spec[0] < spec[1]):
+            raise InputError(f"{where} [bounds] {name}: expected [lower, upper] with lower < upper, got {spec!r}")
+        f = _factor(ps.units[ps.index(name)], L, A)
+        out[name] = (spec[0] * f, spec[1] * f)
+    return out
 
 
 def check_enough_data(meas: Measurements, n_parameters: int) -> None:

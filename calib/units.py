@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from calib.errors import InputError
 
 LENGTH = {"mm": 1e-3, "m": 1.0}
@@ -22,3 +24,9 @@ def angle_factor(unit: str, where: str) -> float:
     if unit not in ANGLE:
         raise InputError(f"{where}: unknown angle unit {unit!r} (use 'deg' or 'rad')")
     return ANGLE[unit]
+
+
+def joint_factors(chain, L: float, A: float):
+    """(dof,) SI factor of each joint value of a chain: ``L`` (m per unit) for prismatic joints, ``A`` (rad
+    per unit) otherwise."""
+    return np.array([A if revolute else L for revolute in chain.is_revolute])

@@ -20,7 +20,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from calib.design_cli import design_space, load_design_cell  # noqa: E402
+from calib.workflows.design import design_space, load_design_cell  # noqa: E402
 from identification import candidates as cz  # noqa: E402
 from identification import design as dz  # noqa: E402
 

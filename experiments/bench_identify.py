@@ -44,22 +44,16 @@ from calib.frames import rpy_to_matrix
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 from calib.robots.predict import predict_positions
-from calib.simulate import PRESETS, make_cell, measure
+from calib.virtual_cell import PRESETS, make_cell, measure
 from identification.identifiability import analyse
-from identification.problem import (
-    Data,
-    Problem,
-    RowFunctions,
-    State,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from identification.flange import FlangeFunctions
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
 from identification.solver import identify, initial_state, levenberg_marquardt
 
 
 def fast_poses(cell, n, rng, floor=0.05):
-    """Vectorized version of calib.simulate.random_poses (same acceptance rule)."""
+    """Vectorized version of calib.virtual_cell.random_poses (same acceptance rule)."""
     chain = cell.nominal.chain
     lo = np.where(np.isfinite(chain.lower), chain.lower, -np.pi)
     hi = np.where(np.isfinite(chain.upper), chain.upper, np.pi)
@@ -81,11 +75,10 @@ def make_problem(n_poses, seed, fun, model):
     cell = make_cell(model, rng, PRESETS["default"])
     q = fast_poses(cell, n_poses, rng)
     pose, tn, xyz = measure(cell, q, rng)
-    tnames = list(cell.nominal.targets)
     chain = cell.nominal.chain
     ps = parameter_set(chain, cell.nominal.targets, 3)
     sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz, axis=1)
-    data = Data(q[pose], xyz, sigma, np.array([tnames.index(t) for t in tn]))
+    data = Data.from_rows(q[pose], xyz, sigma, tn, list(cell.nominal.targets))
     t0 = time.perf_counter()
     pb = Problem(chain, ps, data, fun)
     return pb, time.perf_counter() - t0
@@ -150,12 +143,10 @@ def bench(n_poses, fun, model, method, seed=1, fun_vm=None):
     repeat = 20 if n_poses <= 100 else 5 if n_poses <= 1000 else 2
 
     def ours_lm():
-        pb.weights = np.ones(pb.m)
         pb._cache = None  # a cold start: no evaluation kept from the previous run
         return levenberg_marquardt(pb, start, est)
 
     def ours_identify():
-        pb.weights = np.ones(pb.m)
         pb._cache = None
         return identify(pb, start, mask, start=False)
 
@@ -198,8 +189,8 @@ def main(argv=None):
 
     def build():
         t = time.perf_counter()
-        f = build_row_functions(model.chain)
-        for name in RowFunctions.NAMES:
+        f = FlangeFunctions(model.chain)  # a new instance, not the process's cached one
+        for name in FlangeFunctions.NAMES:
             f.function(name)
         return f, time.perf_counter() - t
 
@@ -212,7 +203,7 @@ def main(argv=None):
     else:
         os.environ["CALIB_JIT_CACHE"] = saved
     fun, t_fun = build()  # warm: the compiled code comes from the cache
-    fun_vm = build_row_functions(model.chain, compile=False)
+    fun_vm = FlangeFunctions(model.chain, compile=False)
     rows = []
     for n in a.sizes:
         r = bench(n, fun, model, a.method, fun_vm=fun_vm)

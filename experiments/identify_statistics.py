@@ -1,6 +1,6 @@
 """Monte Carlo check of the identification statistics on virtual cells (geometric errors + Gaussian noise).
 
-For every built-in robot (aubo_i5, ur5, abb_irb120) and many seeds: draw a true robot (calib.simulate,
+For every built-in robot (aubo_i5, ur5, abb_irb120) and many seeds: draw a true robot (calib.virtual_cell,
 repeatability 0), measure calibration poses with tracker noise, identify at level ``geometric`` and compare
 
 - the normalised errors ``(estimate - truth) / std`` of the estimated kinematic parameters (those the true
@@ -23,17 +23,15 @@ from pathlib import Path
 
 import numpy as np
 
-from calib import consistency
+import consistency
 from calib.robots.model_file import load_model
-from identification.problem import (
-    build_row_functions,
-)
+from identification.flange import flange_functions
 
 ROBOTS = ("aubo_i5", "ur5", "abb_irb120")
 
 
 def virtual_fit(model, seed: int, n_cal: int = 60, n_val: int = 30, fun=None) -> dict:
-    """One virtual calibration (:func:`calib.consistency.virtual_fit`); returns a dict of statistics."""
+    """One virtual calibration (:func:`consistency.virtual_fit`); returns a dict of statistics."""
     v = consistency.virtual_fit(model, seed, n_cal, n_val, fun)
     fit = v.fit
     return {"z2": float(np.mean(v.z ** 2)), "z": v.z, "names": v.names, "nees": v.nees, "k": len(v.z),
@@ -53,7 +51,7 @@ def main(argv=None):
     t_start = time.time()
     for name in ROBOTS:
         model = load_model(name)
-        fun = build_row_functions(model.chain)
+        fun = flange_functions(model.chain)
         res = []
         t0 = time.time()
         for seed in range(a.seeds):

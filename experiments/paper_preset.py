@@ -18,16 +18,17 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.calibrate import calibrate
-from calib.iso_data import load_iso
-from calib.iso_program import PAPER_PAIRS
-from calib.iso_simulate import IsoSettings, _program, default_cube
-from calib.iso_tables import evaluate
+from calib.iso.recordings import load_iso
+from calib.iso.program import PAPER_PAIRS
+from calib.iso.virtual import IsoSettings, _program, default_cube
+from calib.iso.tables import evaluate
 from calib.measurements import load_set
 from calib.robots.model_file import load_model
-from calib.simulate import PRESETS, make_cell, random_poses, simulate_set
+from calib.virtual_cell import PRESETS, make_cell, random_poses, simulate_set
 from identification.design import pose_rows
-from identification.problem import State, parameter_set
+from calib.workflows.identify import calibrate
+from identification.parameters import parameter_set
+from identification.problem import State
 
 PRESET = "aubo_i5_paper"
 
@@ -68,7 +69,7 @@ def seed_sweep(seeds: int) -> np.ndarray:
         for seed in range(seeds):
             folder = Path(tmp) / str(seed)
             simulate_set(PRESETS[PRESET].model, folder, 40, 0, seed, preset=PRESET, iso=True)
-            reg = calibrate(load_set(folder), level="registration").result["calibration"]["after"]["rms_mm"]
+            reg = calibrate(load_set(folder), level="registration").calibration.after.rms_mm
             r = evaluate(load_iso(folder))
             ad = [abs(v["AD_p"]) for key, v in r["distance"].items() if key != "Avg"]
             rows.append((seed, reg, r["pose"]["Avg"]["AP_p"], np.mean(ad), max(ad), r["path"]["Avg"]["AT_p"]))

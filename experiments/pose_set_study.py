@@ -4,13 +4,13 @@ how much an optimal design gains over a random one.
 For one built-in robot (default the virtual AUBO-i5), every pose count N and every strategy (random; greedy +
 exchange on O1, O3, O4, O5 or I; the convex relaxation of D with rounding and exchanges), a design is chosen
 ONCE from the candidates on the NOMINAL model (the design cannot know the true robot), with a fixed seed. Then
-every Monte Carlo trial draws a fresh true robot (:func:`calib.simulate.make_cell`, trial seed; the same true
+every Monte Carlo trial draws a fresh true robot (:func:`calib.virtual_cell.make_cell`, trial seed; the same true
 robot for every design of a trial, so that designs are compared on paired trials), measures the chosen poses
-with fresh noise (:func:`calib.simulate.measure`), identifies at level ``geometric`` and measures the true
+with fresh noise (:func:`calib.virtual_cell.measure`), identifies at level ``geometric`` and measures the true
 position error of the calibrated model on held-out task poses: noiseless, every target at every task pose, in
 the measurement frame (so that the frame's and the targets' estimates count, as in a validation), RMS in mm.
 
-The measurement frame. :func:`calib.simulate.make_cell` draws the frame anywhere around the robot, and a design
+The measurement frame. :func:`calib.virtual_cell.make_cell` draws the frame anywhere around the robot, and a design
 made in one frame is not measurable in another (the SMR must face the tracker). The study fixes the frame: the
 design is made in the default frame of ``calib design`` (robot base 3 m along the tracker's x axis, facing it),
 and each trial's true frame is that frame moved by a small random rigid motion (``frame_sigma_m`` per axis,
@@ -54,14 +54,16 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.design_cli import DEFAULT_FRAME, Cell, design_criteria, design_space
+from calib.workflows.design import DEFAULT_FRAME, Cell, design_criteria, design_space
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.model_file import load_model
 from calib.robots.predict import predict_positions
-from calib.simulate import PRESETS, make_cell, measure
+from calib.virtual_cell import PRESETS, make_cell, measure
 from identification import candidates as cz
 from identification import design as dz
-from identification.problem import Data, Problem, State, build_row_functions, free_mask
+from identification.flange import flange_functions
+from identification.parameters import free_mask
+from identification.problem import Data, Problem, State
 from identification.solver import identify, initial_state
 
 HERE = Path(__file__).resolve().parent
@@ -155,7 +157,7 @@ def context(study: Study) -> Context:
         ws = workspace(study)
         task_design = task_poses(cell.model, ws, study.n_task, [study.seed, 1])
         space = design_space(cell, "geometric", ws, study.candidates, study.seed, task_design)
-        fun = build_row_functions(model.chain)
+        fun = flange_functions(model.chain)
         eval_pose = task_poses(cell.model, ws, study.n_task, [study.seed, 2])
         names = list(targets)
         eval_q = np.repeat(eval_pose, len(names), axis=0)
@@ -209,8 +211,7 @@ def one_trial(study: Study, ctx: Context, n: int, strategy: str, q: np.ndarray, 
     sigma = vc.tracker.a + vc.tracker.b * np.linalg.norm(xyz, axis=1)
     order = list(vc.nominal.targets)
     ps = ctx.space.ps
-    problem = Problem(ctx.model.chain, ps, Data(q[pose], xyz, sigma, np.array([order.index(t) for t in names])),
-                      ctx.fun)
+    problem = Problem(ctx.model.chain, ps, Data.from_rows(q[pose], xyz, sigma, names, order), ctx.fun)
     truth = predict_positions(vc.truth, ctx.eval_q, ctx.eval_targets)
 
     def errors(state: State) -> np.ndarray:
@@ -433,7 +434,7 @@ def summary_markdown(study: Study, designs: list[dict], rows: list[dict], info: 
         (f"`{command}`: {len(designs)} designs, {len(rows)} identifications, wall time {info['wall_s']:.0f} s "
         f"({workers}{info['backend']}; designs {info['design_s']:.0f} s)."), "",
         "## Set-up", "",
-        (f"- True robot per trial: `calib.simulate.make_cell` with preset `{study.preset_name}` (1 sigma: lengths "
+        (f"- True robot per trial: `calib.virtual_cell.make_cell` with preset `{study.preset_name}` (1 sigma: lengths "
         f"{e.length * 1e3:.3g} mm, angles {math.degrees(e.angle):.3g} deg, joint zeros {math.degrees(e.joint_zero):.3g} "
         f"deg, Hayati twists {math.degrees(e.beta):.3g} deg, targets {e.target * 1e3:.3g} mm); tracker noise "
         f"{p.tracker.a * 1e6:.1f} um + {p.tracker.b * 1e6:.2f} um/m per coordinate; joint jitter "
@@ -792,7 +793,7 @@ def _ints(text: str) -> tuple:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="aubo_i5", help="built-in robot model (aubo_i5, ur5, abb_irb120) or a file")
-    ap.add_argument("--preset", default="", help="calib.simulate preset (default: aubo_i5_paper for aubo_i5)")
+    ap.add_argument("--preset", default="", help="calib.virtual_cell preset (default: aubo_i5_paper for aubo_i5)")
     ap.add_argument("--n", default="10,15,20,30,50,100", help="pose counts, comma-separated")
     ap.add_argument("--strategies", default=",".join(STRATEGIES), help=f"of {', '.join(STRATEGIES)}")
     ap.add_argument("--trials", type=int, default=100)

@@ -4,7 +4,7 @@ Candidates are quasi-random joint vectors (scrambled Sobol) within the joint lim
 measure: every target inside a workspace box (measurement frame) and above the robot's mounting plane,
 within the instrument's range, facing the instrument (the angle between the SMR's axis and the line of sight
 to the instrument at the measurement-frame origin within the acceptance cone), the flange away from
-singularities, and, given a URDF with collision geometry, no self-collision (:mod:`identification.collision`).
+singularities, and, given a URDF with collision geometry, no self-collision (:mod:`calib.robots.collision`).
 Occlusion of the line of sight by the robot is not checked.
 """
 
@@ -21,9 +21,9 @@ from scipy.stats import qmc
 from calib.errors import InputError
 from calib.robots.chain import Chain, parameter_values
 from calib.robots.kinematics import fk, fk_symbolic
-from calib.robots.model_file import RobotModel
+from calib.robots.model import RobotModel
 from calib.robots.predict import effective_joints, target_transforms
-from identification.collision import SelfCollision
+from calib.robots.collision import SelfCollision
 
 
 @dataclass(frozen=True)
@@ -35,7 +35,7 @@ class Workspace:
     acceptance: half-angle of the SMR's acceptance cone; axis: the SMR's axis in the target frame (the flange
     frame for position-only targets); min_singular: smallest singular value of the flange's geometric
     Jacobian with its linear rows divided by the robot's reach (dimensionless; 0 at a singularity);
-    collision: the robot's self-collision model (:mod:`identification.collision`), or None for no test.
+    collision: the robot's self-collision model (:mod:`calib.robots.collision`), or None for no test.
     """
 
     box_min: tuple[float, float, float] = (-math.inf, -math.inf, -math.inf)

@@ -47,7 +47,8 @@ import numpy as np
 from calib.errors import InputError
 from calib.robots.chain import Chain
 from identification.observability import CRITERIA, eigenvalues, marginal_information
-from identification.problem import Data, ParameterSet, Problem, RowFunctions, State
+from identification.parameters import ParameterSet
+from identification.problem import Data, Problem, State
 
 METHODS = ("greedy", "exchange", "relaxation", "random")
 RIDGE = 1e-6  # start of a sequential design, relative to the mean per-pose information
@@ -68,7 +69,7 @@ _TRACE = ("A", "O5", "I")
 
 # ----------------------------------------------------------------------------------------------- information
 
-def pose_rows(chain: Chain, ps: ParameterSet, state: State, q: np.ndarray, fun: RowFunctions | None = None,
+def pose_rows(chain: Chain, ps: ParameterSet, state: State, q: np.ndarray,
               tau: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every target of ``ps`` at every pose q (n, dof), at ``state``: predicted positions (n, k, 3) (m) and
     the unweighted position Jacobian (n, 3k, p) (m per SI unit of each parameter). tau: (n, dof) gravity
@@ -76,7 +77,7 @@ def pose_rows(chain: Chain, ps: ParameterSet, state: State, q: np.ndarray, fun: 
     k, n = len(ps.targets), len(q)
     data = Data(np.repeat(q, k, axis=0), np.zeros((n * k, 3)), np.ones(n * k), np.tile(np.arange(k), n),
                 None if tau is None else np.repeat(tau, k, axis=0))
-    r, J = Problem(chain, ps, data, fun).residuals_and_jacobian(state)
+    r, J = Problem(chain, ps, data).residuals_and_jacobian(state)
     return r.reshape(n, k, 3), J.reshape(n, 3 * k, ps.size)
 
 
@@ -356,20 +357,20 @@ class Selection:
 def check_choice(criterion: str, method: str) -> None:
     """InputError for an unknown criterion or method, or a relaxation of a criterion that is not concave."""
     if criterion not in CRITERIA:
-        raise InputError(f"--criterion: unknown criterion {criterion!r}; one of {', '.join(CRITERIA)}")
+        raise InputError(f"unknown design criterion {criterion!r}; one of {', '.join(CRITERIA)}")
     if method not in METHODS:
-        raise InputError(f"--method: unknown method {method!r}; one of {', '.join(METHODS)}")
+        raise InputError(f"unknown design method {method!r}; one of {', '.join(METHODS)}")
     if method == "relaxation" and criterion in ("O2", "O4"):
-        raise InputError(f"--method relaxation: criterion {criterion} is not concave (no convex relaxation); "
-                         f"use D, A, E, I, O1, O3 or O5, or --method greedy/exchange")
+        raise InputError(f"criterion {criterion} is not concave: it has no convex relaxation; use D, A, E, I, O1, "
+                         f"O3 or O5, or the greedy or exchange method")
 
 
 def _check(criterion: str, n: int, blocks: Blocks) -> None:
     check_choice(criterion, "greedy")
     if criterion == "I" and blocks.task is None:
-        raise InputError("--criterion I: no task poses given")
+        raise InputError("criterion I: no task poses given")
     if not 0 < n <= blocks.n:
-        raise InputError(f"--n: {n} poses asked for from {blocks.n} candidates")
+        raise InputError(f"{n} poses asked for from {blocks.n} candidates")
 
 
 def _selection(blocks: Blocks, order, criterion: str, method: str) -> Selection:
@@ -586,14 +587,14 @@ def relax(blocks: Blocks, n: int, criterion: str, subset=None, solver: str = "CL
             problem.solve(solver=solver)
         except cp.error.SolverError:  # e.g. Clarabel's InsufficientProgress: the first-order SCS still gives weights
             if solver == "SCS":
-                raise InputError("--method relaxation: the solver SCS failed") from None
+                raise InputError("relaxation: the solver SCS failed") from None
             solver = f"{solver}, then SCS,"
             try:
                 problem.solve(solver="SCS")
             except cp.error.SolverError:
-                raise InputError(f"--method relaxation: the solvers {solver} failed") from None
+                raise InputError(f"relaxation: the solvers {solver} failed") from None
     if w.value is None:
-        raise InputError(f"--method relaxation: the solver {solver} found no solution")
+        raise InputError(f"relaxation: the solver {solver} found no solution")
     out = np.zeros(blocks.n)
     out[idx] = np.clip(w.value, 0.0, 1.0)
     return out

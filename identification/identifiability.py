@@ -102,7 +102,7 @@ def analyse(J: np.ndarray, scale: np.ndarray, names, free: np.ndarray, always: n
     # cannot determine them all: the same pivoted QR keeps their independent subset
     kept_f, dropped_f = _pivoted_qr_order(Js[:, forced_all], np.linalg.norm(Js[:, forced_all], axis=0), tol)
     forced = np.sort(forced_all[np.array(kept_f, dtype=int)])
-    Qf, _ = np.linalg.qr(Js[:, forced]) if len(forced) else (np.zeros((len(J), 0)), None)
+    Qf = np.linalg.qr(Js[:, forced])[0] if len(forced) else np.zeros((Js.shape[0], 0))
     proj = Js[:, cand] - Qf @ (Qf.T @ Js[:, cand])
     kept_local, dropped_local = _pivoted_qr_order(proj, np.linalg.norm(Js[:, cand], axis=0), tol)
     kept = [int(cand[k]) for k in kept_local]

@@ -1,10 +1,13 @@
-"""Least-squares identification: closed-form start, Levenberg-Marquardt, outliers, statistics.
+"""Least-squares identification: closed-form start, identifiability, Levenberg-Marquardt, outliers, statistics.
 
 The solver works on the weighted residuals of :class:`identification.problem.Problem` (each coordinate
 divided by its sigma), in scaled variables (parameter / scale), with Marquardt's diagonal damping. Priors
 add rows ``(x - mean) / sigma``; bounds clip the steps. After convergence, rows whose normalised residual
 exceeds a threshold are excluded and the fit repeated. The covariance of the estimates is
 ``sigma_hat^2 (J^T J)^-1`` with ``sigma_hat^2 = weighted RSS / (m - p)``.
+
+Every function is a pure function of its arguments: row weights (m,) (0 excludes a row) are passed in and
+returned in the :class:`Fit`, never stored on the problem.
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ class Fit:
     sigma_hat: float  # a posteriori standard deviation of unit weight
     identifiability: Identifiability
     outliers: np.ndarray  # row indices excluded from the fit
+    weights: np.ndarray  # (m,) row weights of the final round (0 for the outliers)
     iterations: int
     status: str
     message: str
@@ -70,16 +74,17 @@ class Fit:
         return np.sqrt(np.diag(self.cov))
 
 
-def initial_state(problem: Problem, state: State, rounds: int = 5) -> State:
+def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5) -> State:
     """Closed-form start for the base frame and the target positions from the current kinematics.
 
     Alternates a Kabsch registration of the predicted base-frame target positions onto the measured ones with a
-    linear least-squares update of each target in the flange frame; the kinematic parameters are untouched.
+    linear least-squares update of each target in the flange frame, over the rows of nonzero weight (weights
+    (m,), None for all); the kinematic parameters are untouched.
     """
     ps, d = problem.ps, problem.data
     x = state.x.copy()
     flange = fk(problem.chain, d.q + x[ps.compliance] * problem.tau, x[ps.kin])
-    active = problem.weights > 0
+    active = problem.row_weights(weights) > 0
     for _ in range(rounds):
         tg = np.stack([x[ps.target(i)][:3] for i in range(len(ps.targets))])[d.target]
         p_base = flange[:, :3, 3] + np.einsum("nij,nj->ni", flange[:, :3, :3], tg)
@@ -113,17 +118,18 @@ def _prior_rows(x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> tuple
     return pr, (priors.index[:, None] == cols[None, :]) / priors.sigma[:, None]
 
 
-def _cost(r: np.ndarray, x: np.ndarray, free: np.ndarray, priors: Priors | None) -> float:
+def _cost(r: np.ndarray, x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> float:
     """0.5 |r|^2 of the data rows r and the prior rows at x."""
-    pr = _prior_rows(x, free, priors)[0]
+    pr = _prior_rows(x, cols, priors)[0]
     return 0.5 * (float(r @ r) + float(pr @ pr))
 
 
-def levenberg_marquardt(problem: Problem, state: State, free: np.ndarray, priors: Priors | None = None,
-                        bounds: tuple[np.ndarray, np.ndarray] | None = None, max_iter: int = 100,
-                        ftol: float = 1e-12, xtol: float = 1e-10,
+def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weights=None,
+                        priors: Priors | None = None, bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                        max_iter: int = 100, ftol: float = 1e-12, xtol: float = 1e-10,
                         progress: Callable[[int, float, float], None] | None = None) -> LMResult:
-    """Minimise 0.5 |r|^2 over the parameters ``free`` (indices), from ``state``.
+    """Minimise 0.5 |r|^2 over the parameters ``cols`` (an index array), from ``state``, with row ``weights``
+    (m,) (None: ones).
 
     Converged when the relative cost decrease of an accepted step is below ``ftol``, when the undamped
     Gauss-Newton model predicts a relative decrease below ``ftol`` (no trial step is evaluated then: near the
@@ -131,19 +137,20 @@ def levenberg_marquardt(problem: Problem, state: State, free: np.ndarray, priors
     ``progress(iteration, cost, lambda)`` is called after each accepted step.
     """
     ps = problem.ps
-    free = np.asarray(free, dtype=int)
-    scale = ps.scale[free]
+    cols = np.asarray(cols, dtype=int)
+    scale = ps.scale[cols]
     scale2 = np.outer(scale, scale)
     state = state.folded(ps)
-    ev = problem.evaluate(state)
-    cost0 = cost = _cost(ev.r, state.x, free, priors)
+    weights = problem.row_weights(weights)
+    ev = problem.evaluate(state, weights)
+    cost0 = cost = _cost(ev.r, state.x, cols, priors)
     lam = LAMBDA_INITIAL
     D = None
     status, message, it = "max_iterations", f"stopped after {max_iter} iterations", 0
     for it in range(1, max_iter + 1):
-        A, g = ev.normal_equations(free)  # J^T J, J^T r of the data rows
+        A, g = ev.normal_equations(cols)  # J^T J, J^T r of the data rows
         if priors is not None:
-            pr, Jp = _prior_rows(state.x, free, priors)
+            pr, Jp = _prior_rows(state.x, cols, priors)
             A, g = A + Jp.T @ Jp, g + Jp.T @ pr
         A, g = A * scale2, g * scale  # scaled variables: A = S J^T J S, g = S J^T r
         D = np.maximum(np.diag(A), D if D is not None else 0.0)
@@ -163,14 +170,14 @@ def levenberg_marquardt(problem: Problem, state: State, free: np.ndarray, priors
                 lam *= 10
                 continue
             x = state.x.copy()
-            x[free] += step * scale
+            x[cols] += step * scale
             if bounds is not None:
-                x[free] = np.clip(x[free], bounds[0][free], bounds[1][free])
+                x[cols] = np.clip(x[cols], bounds[0][cols], bounds[1][cols])
             # the first trial of an iteration is evaluated with its Jacobian: steps are mostly accepted, and an
             # accepted one then needs no second evaluation; after a rejection, the residuals first
             trial = replace(state, x=x).folded(ps)
-            ev_t = problem.evaluate(trial, jacobian=first)
-            cost_t = _cost(ev_t.r, x, free, priors)
+            ev_t = problem.evaluate(trial, weights, jacobian=first)
+            cost_t = _cost(ev_t.r, x, cols, priors)
             if cost_t <= cost:
                 improved = True
                 break
@@ -180,7 +187,7 @@ def levenberg_marquardt(problem: Problem, state: State, free: np.ndarray, priors
             status, message = "stalled", "no step reduces the cost (damping exhausted); at a minimum to precision"
             break
         decrease = (cost - cost_t) / max(cost, 1e-300)
-        small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(state.x[free] / scale) + xtol)
+        small_step = np.linalg.norm(step) <= xtol * (np.linalg.norm(state.x[cols] / scale) + xtol)
         state, ev, cost = trial, ev_t, cost_t
         lam = max(lam / LAMBDA_DOWN, 1e-12)
         if progress:
@@ -191,17 +198,12 @@ def levenberg_marquardt(problem: Problem, state: State, free: np.ndarray, priors
     return LMResult(state, it, status, message, cost0, cost)
 
 
-def normalised_residuals(problem: Problem, state: State) -> np.ndarray:
+def normalised_residuals(problem: Problem, state: State, weights=None) -> np.ndarray:
     """(m,) largest |coordinate residual| / sigma of each row, each channel (position; orientation for 6-DoF
-    rows) divided by its robust scale over the active rows (1.4826 x median absolute normalised residual),
-    so that 5 means "5 robust sigmas"."""
-    w = problem.weights
-    problem.weights = np.ones(problem.m)
-    try:
-        r = np.abs(problem.residuals(state).reshape(problem.m, problem.n_res))
-    finally:
-        problem.weights = w
-    active = w > 0
+    rows) divided by its robust scale over the active rows (nonzero ``weights``; None: every row) (1.4826 x
+    median absolute normalised residual), so that 5 means "5 robust sigmas"."""
+    r = np.abs(problem.residuals(state).reshape(problem.m, problem.n_res))
+    active = problem.row_weights(weights) > 0
     out = np.zeros(problem.m)
     for cols in (slice(0, 3), slice(3, problem.n_res)):
         block = r[:, cols]
@@ -212,15 +214,17 @@ def normalised_residuals(problem: Problem, state: State) -> np.ndarray:
     return out
 
 
-def covariance(problem: Problem, state: State, estimated: np.ndarray, priors: Priors | None = None):
-    """(cov (k, k), sigma_hat, dof) of the estimated parameters at ``state``.
+def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=None,
+               priors: Priors | None = None):
+    """(cov (k, k), sigma_hat, dof) of the estimated parameters at ``state`` with row ``weights``.
 
     ``sigma_hat^2 = RSS / (m - p)`` over the data rows scales the data's information; prior rows keep their
     stated sigmas: ``cov = (J_d^T J_d / sigma_hat^2 + J_p^T J_p)^-1``.
     """
-    ev = problem.evaluate(state)
+    weights = problem.row_weights(weights)
+    ev = problem.evaluate(state, weights)
     info, _ = ev.normal_equations(estimated)
-    m = int(np.count_nonzero(problem.weights)) * problem.n_res
+    m = int(np.count_nonzero(weights)) * problem.n_res
     dof = m - len(estimated)
     sigma_hat = float(np.sqrt(ev.r @ ev.r / dof)) if dof > 0 else float("nan")
     info = info / (sigma_hat ** 2 if dof > 0 else 1.0)
@@ -234,30 +238,42 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, priors: Pr
     return cov, sigma_hat, dof
 
 
-def identify(problem: Problem, state: State, free_mask: np.ndarray, priors: Priors | None = None,
+def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:
+    """Which of the ``free`` (p,) mask's parameters the rows of nonzero weight identify at ``state``
+    (:func:`identification.identifiability.analyse`; frames and targets always kept)."""
+    _, J = problem.residuals_and_jacobian(state, weights)
+    return analyse(J, problem.ps.scale, problem.ps.names, free, problem.ps.is_frame())
+
+
+def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
-             progress=None, start: bool = True, ident: Identifiability | None = None) -> Fit:
-    """Identify the parameters a level frees: closed-form start, identifiability, LM, outlier rounds, statistics."""
+             progress=None, start: bool = True) -> Fit:
+    """Identify the parameters of the ``free`` (p,) mask: closed-form start (``start``), identifiability at
+    the start, LM, outlier rounds, statistics. weights: (m,) initial row weights (None: ones; rows of weight
+    0 stay excluded). FitError when the identifiable parameters outnumber the measured coordinates."""
     ps = problem.ps
+    weights = problem.row_weights(weights)
     if start:
-        state = initial_state(problem, state)
-    if ident is None:
-        _, J = problem.residuals_and_jacobian(state)
-        ident = analyse(J, ps.scale, ps.names, free_mask, ps.is_frame())
+        state = initial_state(problem, state, weights)
+    ident = identifiability(problem, state, free, weights)
     est = ident.estimated
-    outliers = problem.weights == 0
+    outliers = weights == 0
+    m = int(np.count_nonzero(~outliers)) * problem.n_res
+    if m <= len(est):
+        raise FitError(f"{m} measured coordinates for {len(est)} identifiable parameters: the problem is "
+                       f"underdetermined (at least {len(est) + 1} are needed, to estimate the noise too)")
     total_it = 0
     history = []
     notes = []
     first_cost = None
     for _ in range(max_rounds):
-        res = levenberg_marquardt(problem, state, est, priors=priors, bounds=bounds, progress=progress)
+        res = levenberg_marquardt(problem, state, est, weights, priors=priors, bounds=bounds, progress=progress)
         state, total_it = res.state, total_it + res.iterations
         first_cost = res.cost_initial if first_cost is None else first_cost
         history.append(res)
         if outlier_threshold is None:
             break
-        new = (normalised_residuals(problem, state) > outlier_threshold) & ~outliers
+        new = (normalised_residuals(problem, state, weights) > outlier_threshold) & ~outliers
         if not new.any():
             break
         if new.sum() > MAX_OUTLIER_SHARE * np.count_nonzero(~outliers):
@@ -265,9 +281,8 @@ def identify(problem: Problem, state: State, free_mask: np.ndarray, priors: Prio
                          f"a model or data problem, not outliers; none excluded in this round")
             break
         outliers |= new
-        problem.weights = (~outliers).astype(float)
-        state = initial_state(problem, state, rounds=1) if new.sum() > 0.2 * problem.m else state
-    cov, sigma_hat, dof = covariance(problem, state, est, priors)
+        weights = problem.row_weights(~outliers)
+    cov, sigma_hat, dof = covariance(problem, state, est, weights, priors)
     last = history[-1]
-    return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), total_it, last.status, last.message,
-               first_cost, last.cost_final, dof, history, notes)
+    return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,
+               last.message, first_cost, last.cost_final, dof, history, notes)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from calib.errors import InputError
-from identification.collision import load_self_collision
+from calib.robots.urdf import load_self_collision
 
 R = 0.1  # sphere radius of every body, m
 ARM = f"""<?xml version="1.0"?>

@@ -13,9 +13,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from calib.calibrate import calibrate
+from calib.workflows.identify import calibrate
 from calib.cli import main
-from calib.compensate import CartesianTargets, compensate, nominal_for, read_cartesian_targets, tool_transform
+from calib.pose_lists import CartesianTargets, read_cartesian_targets
+from calib.workflows.compensate import compensate, nominal_for, tool_transform
 from calib.errors import InputError, ReachError
 from calib.frames import apply_transform, invert_transform, make_transform, rpy_to_matrix, so3_log
 from calib.measurements import load_set
@@ -23,7 +24,7 @@ from calib.robots.chain import parameter_values, with_parameters
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model, save_model
 from calib.robots.predict import effective_joints, predict_positions, target_transforms
-from calib.simulate import random_poses, simulate_set
+from calib.virtual_cell import random_poses, simulate_set
 
 N_TARGETS = 25
 DEG = np.pi / 180

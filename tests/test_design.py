@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from calib.design_cli import design_space, load_design_cell
+from calib.workflows.design import design_space, load_design_cell
 from calib.robots.kinematics import fk
 from identification import candidates as cz
 from identification import design as dz

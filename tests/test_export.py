@@ -10,19 +10,22 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from calib.calibrate import calibrate
+from calib.workflows.identify import calibrate
 from calib.cli import main
 from calib.errors import ModelError
-from calib.export import changes_table, model_to_urdf, parameter_table, table_paths
+from calib.robots.tables import changes_table, parameter_table
+from calib.robots.urdf import model_to_urdf
+from calib.workflows.export import table_paths
 from calib.frames import matrix_to_rpy
 from calib.frames import rpy_to_matrix
 from calib.measurements import load_set
 from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint, parameter_values, with_parameters
 from calib.robots.kinematics import fk
-from calib.robots.model_file import RobotModel, load_model, save_model
+from calib.robots.model import RobotModel
+from calib.robots.model_file import load_model, save_model
 from calib.robots.predict import target_transforms
 from calib.robots.urdf import load_urdf_chain
-from calib.simulate import random_frame, simulate_set
+from calib.virtual_cell import random_frame, simulate_set
 
 DEG = math.pi / 180
 TOL = 1e-9

@@ -6,19 +6,11 @@ import numpy as np
 import pytest
 
 from calib.robots.model_file import load_model
-from calib.simulate import PRESETS, make_cell, measure, random_poses
+from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
 from identification.identifiability import TOLERANCE, analyse, correlated_pairs
-from identification.problem import (
-    Data,
-    Problem,
-    State,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
 from identification.solver import identify, initial_state
-
-_FUN = {}
 
 
 def _virtual(name="aubo_i5", n_poses=30, seed=0, one_configuration=False):
@@ -34,9 +26,7 @@ def _virtual(name="aubo_i5", n_poses=30, seed=0, one_configuration=False):
     tnames = list(cell.nominal.targets)
     ps = parameter_set(chain, cell.nominal.targets, 3)
     sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz, axis=1)
-    if name not in _FUN:
-        _FUN[name] = build_row_functions(chain)
-    pb = Problem(chain, ps, Data(q[pose], xyz, sigma, np.array([tnames.index(t) for t in tn])), _FUN[name])
+    pb = Problem(chain, ps, Data.from_rows(q[pose], xyz, sigma, tn, tnames))
     return pb, initial_state(pb, State(ps.nominal.copy()))
 
 
@@ -188,3 +178,14 @@ def test_correlated_pairs():
     assert [(a, b) for a, b, _ in pairs] == [("c", "d"), ("a", "b")]  # strongest first, 0.9 not listed
     assert pairs[0][2] == pytest.approx(-0.99) and pairs[1][2] == pytest.approx(0.97)
     assert correlated_pairs(cov, list("abcd"), limit=0.98) == [("c", "d", pytest.approx(-0.99))]
+
+
+def test_no_forced_parameter():
+    """Without frames or targets among the candidates (none forced) the analysis still works, on a tall J
+    (reduced to its triangular factor) as on a short one."""
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(50, 4))
+    J[:, 3] = J[:, 0] + J[:, 1]  # one redundant column
+    for A in (J, J[:3]):
+        ident = analyse(A, np.ones(4), ["a", "b", "c", "d"], np.ones(4, bool), np.zeros(4, bool))
+        assert len(ident.estimated) == 3 if len(A) > 3 else len(ident.estimated) <= 3

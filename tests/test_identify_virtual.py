@@ -1,4 +1,4 @@
-"""Identification on virtual cells (calib.simulate): the statistics are honest and compliance removes its floor.
+"""Identification on virtual cells (calib.virtual_cell): the statistics are honest and compliance removes its floor.
 
 - Geometric errors + Gaussian tracker noise only (repeatability 0), every built-in robot, a few seeds: the
   normalised errors (estimate - truth) / std of the estimated kinematic parameters have mean square ~1, and
@@ -6,7 +6,7 @@
   sqrt(mean_rows trace(J_v Cov J_v^T)) says (the full Monte Carlo: experiments/identify_statistics.py).
 - A virtual AUBO-i5 with joint compliance: level ``geometric`` leaves a floor far above the noise, level
   ``compliance`` (gravity torques from the mass model) brings the validation error down to it; in memory and
-  end to end through calib.calibrate on a simulated set.
+  end to end through calib.workflows.identify on a simulated set.
 """
 
 from dataclasses import replace
@@ -14,35 +14,25 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from calib.calibrate import calibrate
-from calib.consistency import cell_data, validation_errors, virtual_fit
+from consistency import cell_data, validation_errors, virtual_fit
+
 from calib.measurements import load_set
 from calib.robots.compliance import gravity_torques
 from calib.robots.model_file import load_model
-from calib.simulate import PRESETS, make_cell, measure, random_poses, simulate_set
-from identification.problem import (
-    Problem,
-    State,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from calib.virtual_cell import PRESETS, make_cell, measure, random_poses, simulate_set
+from calib.workflows.identify import calibrate
+from identification.flange import flange_functions
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Problem, State
 from identification.solver import identify
 
 ROBOTS = ("aubo_i5", "ur5", "abb_irb120")
 SEEDS = range(12)
 N_CAL, N_VAL = 60, 30
-_FUN = {}
-
-
-def _fun(model):
-    if model.chain.name not in _FUN:
-        _FUN[model.chain.name] = build_row_functions(model.chain)
-    return _FUN[model.chain.name]
 
 
 def _virtual_fit(name, seed):
-    v = virtual_fit(load_model(name), seed, N_CAL, N_VAL, _fun(load_model(name)))
+    v = virtual_fit(load_model(name), seed, N_CAL, N_VAL)
     return v.fit, v.z, v.nees, v.act_ms, v.pred_ms
 
 
@@ -82,7 +72,7 @@ def test_validation_error_matches_cramer_rao(runs, name):
 def test_compliance_removes_the_floor_geometric_leaves():
     model = load_model("aubo_i5")
     assert model.masses  # the built-in AUBO-i5 has a mass model
-    fun = _fun(model)
+    fun = flange_functions(model.chain)
     rng = np.random.default_rng(0)
     cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=0.0), compliance=True)
     assert np.median(list(cell.truth.compliance.values())) == pytest.approx(2e-5, rel=0.5)  # the simulator's size
@@ -112,14 +102,14 @@ def test_compliance_removes_the_floor_geometric_leaves():
 
 
 def test_compliance_level_end_to_end(tmp_path):
-    """The same through files and calib.calibrate (preset default, with the robot's repeatability jitter)."""
+    """The same through files and calib.workflows.identify (preset default, with the robot's repeatability jitter)."""
     simulate_set("aubo_i5", tmp_path / "set", 60, 40, seed=3, compliance=True)
     mset = load_set(tmp_path / "set")
-    geo = calibrate(mset, "geometric").result
-    comp = calibrate(mset, "compliance").result
-    floor = np.sqrt(3) * comp["statistics"]["instrument_sigma_mm"]  # tracker noise of one point, mm
-    g, c = geo["validation"]["after"]["rms_mm"], comp["validation"]["after"]["rms_mm"]
+    geo = calibrate(mset, "geometric")
+    comp = calibrate(mset, "compliance")
+    floor = np.sqrt(3) * comp.statistics["instrument_sigma_mm"]  # tracker noise of one point, mm
+    g, c = geo.validation.after.rms_mm, comp.validation.after.rms_mm
     assert g > 2 * floor  # the floor geometric leaves
     assert c < 1.5 * floor and g > 5 * c
-    assert comp["statistics"]["sigma_hat"] < 1.3 < geo["statistics"]["sigma_hat"]
-    assert not comp["outliers"]
+    assert comp.statistics["sigma_hat"] < 1.3 < geo.statistics["sigma_hat"]
+    assert not comp.outliers

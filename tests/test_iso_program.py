@@ -9,7 +9,7 @@ import pytest
 from calib.cli import main
 from calib.errors import InputError, ReachError
 from calib.frames import rpy_to_matrix, so3_log
-from calib.iso_program import PAPER_PAIRS, cube_corners, cube_poses, make_program, tool_transform
+from calib.iso.program import PAPER_PAIRS, cube_corners, cube_poses, make_program, tool_transform
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 

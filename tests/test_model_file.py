@@ -11,9 +11,8 @@ import pytest
 from calib.errors import CalibError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC, Chain, Joint, parameter_values, with_parameters
+from calib.robots.model import LinkMass, RobotModel
 from calib.robots.model_file import (
-    LinkMass,
-    RobotModel,
     builtin_names,
     load_model,
     model_from_table,

@@ -20,17 +20,9 @@ from calib.robots.chain import parameter_names
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 from calib.robots.urdf import load_urdf_chain
-from identification.problem import (
-    LEVELS,
-    Data,
-    Evaluation,
-    Problem,
-    State,
-    _Mapped,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from identification.flange import Mapped, flange_functions
+from identification.parameters import LEVELS, free_mask, parameter_set
+from identification.problem import Data, Evaluation, Problem, State
 
 DATASETS = Path(__file__).resolve().parents[2] / "shared" / "datasets"
 TIAGO_URDF = DATASETS / "tiago_qualisys_figaroh" / "tiago_48_schunk.urdf"
@@ -45,16 +37,6 @@ def _chain(name):
             pytest.skip(f"TIAGo URDF not available at {TIAGO_URDF}")
         return load_urdf_chain(TIAGO_URDF, "base_link", "wrist_ft_tool_link", TIAGO_JOINTS)
     return load_model(name).chain
-
-
-_FUN_CACHE = {}
-
-
-def _functions(chain, target_dim):
-    key = (chain.name, chain.convention, target_dim)
-    if key not in _FUN_CACHE:
-        _FUN_CACHE[key] = build_row_functions(chain)
-    return _FUN_CACHE[key]
 
 
 def _joints(chain, rng, n):
@@ -89,7 +71,7 @@ def _problem(name, target_dim, seed=0, consistent=True):
     tau = rng.normal(0, 30.0, q.shape)
     target = np.arange(N_ROWS) % len(TARGETS)
     sigma = rng.uniform(5e-6, 2e-5, N_ROWS)
-    fun = _functions(chain, target_dim)
+    fun = flange_functions(chain)
     tmp = Problem(chain, ps, Data(q, np.zeros((N_ROWS, 3)), sigma, target, tau), fun)
     p, R = tmp.predict(st)
     if not consistent:
@@ -190,11 +172,11 @@ def test_residual_weighting_and_layout():
     r2 = pb.residuals(st).reshape(problem.m, 6)
     np.testing.assert_allclose(r2[3, 3:], -w / d.angle_sigma, rtol=1e-6)
     # row weights multiply whole rows
-    pb.weights = np.ones(pb.m)
-    pb.weights[2] = 0.0
-    r3 = pb.residuals(st).reshape(problem.m, 6)
+    w = np.ones(pb.m)
+    w[2] = 0.0
+    r3 = pb.residuals(st, w).reshape(problem.m, 6)
     assert np.all(r3[2] == 0) and np.allclose(r3[3], r2[3])
-    _, J3 = pb.residuals_and_jacobian(st)
+    _, J3 = pb.residuals_and_jacobian(st, w)
     assert np.all(J3.reshape(pb.m, 6, -1)[2] == 0)
 
 
@@ -228,12 +210,12 @@ def test_compiled_and_virtual_machine_agree_across_chunks():
     chain = _chain("ur5")
     ps = parameter_set(chain, TARGETS, 3)
     st = _true_state(ps, rng, 3)
-    m = 2 * _Mapped.CHUNK + 37
+    m = 2 * Mapped.CHUNK + 37
     q = _joints(chain, rng, m)
     data = Data(q, rng.normal(0, 1, (m, 3)), rng.uniform(5e-6, 2e-5, m), rng.integers(0, len(TARGETS), m),
                 rng.normal(0, 30.0, q.shape))
-    pb = Problem(chain, ps, data, _functions(chain, 3))
-    vm = Problem(chain, ps, data, build_row_functions(chain, compile=False))
+    pb = Problem(chain, ps, data, flange_functions(chain))
+    vm = Problem(chain, ps, data, flange_functions(chain, compile=False))
     r, J = pb.residuals_and_jacobian(st)
     r_vm, J_vm = vm.residuals_and_jacobian(st)
     np.testing.assert_allclose(r, r_vm, rtol=1e-12, atol=1e-9)
@@ -249,9 +231,9 @@ def test_compiled_and_virtual_machine_agree_across_chunks():
     np.testing.assert_allclose(J.reshape(m, 3, -1)[tail].reshape(-1, ps.size), J_sub, rtol=1e-14, atol=0)
     # the Jacobian is kept for the same state and weights, read-only, and recomputed when they change
     assert pb.residuals_and_jacobian(st)[1] is J and not J.flags.writeable
-    pb.weights = np.ones(m)
-    pb.weights[3] = 0.0
-    _, J2 = pb.residuals_and_jacobian(st)
+    w = np.ones(m)
+    w[3] = 0.0
+    _, J2 = pb.residuals_and_jacobian(st, w)
     assert J2 is not J and np.all(J2.reshape(m, 3, -1)[3] == 0)
 
 
@@ -267,12 +249,12 @@ def test_normal_equations_match_the_jacobian(name, target_dim):
     pb = Problem(problem.chain, problem.ps, Data(d.q[rep], d.xyz[rep] + 1e-4, d.sigma[rep], target, d.tau[rep],
                                                  None if d.R is None else d.R[rep], d.angle_sigma), problem.fun)
     assert pb.n_poses == N_ROWS
-    pb.weights = rng.uniform(0.5, 2.0, pb.m)
-    pb.weights[4] = 0.0
+    w = rng.uniform(0.5, 2.0, pb.m)
+    w[4] = 0.0
     x = st.x + rng.normal(0, 1.0, st.x.size) * problem.ps.scale  # increments away from zero
     st2 = State(x, st.R0, st.R0t)
-    r, J = pb.residuals_and_jacobian(st2)
-    ev = pb.evaluate(st2)
+    r, J = pb.residuals_and_jacobian(st2, w)
+    ev = pb.evaluate(st2, w)
     assert ev.r is r
     ps = pb.ps
     targets = np.arange(ps.n_kin + 6, ps.compliance.start)
@@ -291,7 +273,7 @@ def test_evaluation_without_jacobian_gets_it_on_demand():
     Jacobian are asked for: the same numbers as an evaluation with them; the last evaluation is kept."""
     problem, st, _ = _problem("aubo_i5", 6, seed=3, consistent=False)
     cols = np.flatnonzero(free_mask(problem.chain, problem.ps, "compliance"))
-    eager = Evaluation(problem, st)
+    eager = Evaluation(problem, st, problem.row_weights())
     lazy = problem.evaluate(st, jacobian=False)
     assert problem.evaluate(st) is lazy
     np.testing.assert_array_equal(lazy.r, eager.r)
@@ -299,3 +281,30 @@ def test_evaluation_without_jacobian_gets_it_on_demand():
     for a, b in zip(lazy.normal_equations(cols), eager.normal_equations(cols)):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(lazy.jacobian(), eager.jacobian())
+
+
+def test_data_is_a_read_only_copy():
+    """Data copies its arrays and freezes them: the caller's later changes do not reach a problem."""
+    q = np.zeros((3, 6))
+    xyz = np.ones((3, 3))
+    d = Data(q, xyz, np.full(3, 1e-5), np.zeros(3, int))
+    q[0, 0] = 1.0
+    assert d.q[0, 0] == 0.0
+    for a in (d.q, d.xyz, d.sigma, d.target):
+        assert not a.flags.writeable
+    with pytest.raises(ValueError):
+        d.xyz[0, 0] = 2.0
+    with pytest.raises(ValueError, match="rows"):
+        Data(q, xyz[:2], np.full(3, 1e-5), np.zeros(3, int))
+
+
+def test_weights_are_arguments_not_state():
+    """Evaluations with other weights leave no trace: the same call gives the same numbers afterwards."""
+    problem, st, rng = _problem("ur5", 3, seed=7, consistent=False)
+    r0 = problem.residuals(st).copy()
+    w = rng.uniform(0, 2, problem.m)
+    problem.residuals_and_jacobian(st, w)
+    np.testing.assert_array_equal(problem.residuals(st), r0)
+    np.testing.assert_array_equal(problem.evaluate(st).weights, np.ones(problem.m))
+    with pytest.raises(ValueError, match="shape"):
+        problem.evaluate(st, np.ones(problem.m + 1))

@@ -7,7 +7,7 @@ published reference, so that a change in the model or the solver shows up as a c
 import numpy as np
 import pytest
 
-from calib.calibrate import calibrate
+from calib.workflows.identify import calibrate
 from calib.measurements import load_set
 from calib.robots.predict import predict_positions
 from real_sets import irb120_set, tiago_set, ur5_set
@@ -27,45 +27,45 @@ def irb120(tmp_path_factory):
 
 
 def test_irb120_registration_matches_published_nominal_error(irb120):
-    r = calibrate(irb120, level="registration", keep_outliers=True).result
+    r = calibrate(irb120, level="registration", keep_outliers=True)
     # published: nominal + best rigid registration, RMS 5.33 mm, max 11.85 mm on the 108 points
-    assert r["calibration"]["after"]["rms_mm"] == pytest.approx(5.330, abs=SLACK)
-    assert r["calibration"]["after"]["max_mm"] == pytest.approx(11.845, abs=SLACK)
+    assert r.calibration.after.rms_mm == pytest.approx(5.330, abs=SLACK)
+    assert r.calibration.after.max_mm == pytest.approx(11.845, abs=SLACK)
 
 
 def test_irb120_geometric_beats_published_kinematic_fit_on_test_set_1(irb120):
     cal = calibrate(irb120, level="geometric")
-    r = cal.result
+    r = cal
     # published: a redundant kinematic fit on 26 configurations, 0.36 mm RMS on the other 10
-    assert r["validation"]["after"]["rms_mm"] == pytest.approx(0.239, abs=SLACK)
-    assert r["validation"]["before"]["rms_mm"] == pytest.approx(3.927, abs=SLACK)
-    assert r["calibration"]["after"]["rms_mm"] == pytest.approx(0.213, abs=SLACK)
-    assert any("P4" in n for n in r["notes"])  # test set 1's own point, fitted alone
-    assert r["identifiability"]["rank"] == 33
-    reasons = {u["name"]: u["reason"] for u in r["identifiability"]["unidentifiable"]}
+    assert r.validation.after.rms_mm == pytest.approx(0.239, abs=SLACK)
+    assert r.validation.before.rms_mm == pytest.approx(3.927, abs=SLACK)
+    assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)
+    assert any("P4" in n for n in r.notes)  # test set 1's own point, fitted alone
+    assert r.identifiability.rank == 33
+    reasons = dict(r.identifiability.unidentifiable)
     assert reasons["j1.theta"] == "not separable from base.rz"
 
 
 def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):
     # all 27 poses (no hold-out), positions and 6-DoF orientations
     s = load_set(ur5_set(tmp_path / "all", every=None))
-    r = calibrate(s, level="geometric").result
-    assert {o["pose"] for o in r["outliers"]} == {"18"}
-    assert len(r["outliers"]) == int(np.sum(s.calibration.pose == "18"))
+    r = calibrate(s, level="geometric")
+    assert {o.pose for o in r.outliers} == {"18"}
+    assert len(r.outliers) == int(np.sum(s.calibration.pose == "18"))
     # published: nominal DH + 9-parameter registration, RMS 1.40 mm, mean 1.28 mm over 26 poses
-    assert r["calibration"]["before"]["rms_mm"] == pytest.approx(1.404, abs=SLACK)
-    assert r["calibration"]["before"]["mean_mm"] == pytest.approx(1.281, abs=SLACK)
-    assert r["calibration"]["after"]["rms_mm"] == pytest.approx(0.193, abs=SLACK)
-    assert r["identifiability"]["rank"] == 30  # the orientations make 30 parameters identifiable (27 with positions)
+    assert r.calibration.before.rms_mm == pytest.approx(1.404, abs=SLACK)
+    assert r.calibration.before.mean_mm == pytest.approx(1.281, abs=SLACK)
+    assert r.calibration.after.rms_mm == pytest.approx(0.193, abs=SLACK)
+    assert r.identifiability.rank == 30  # the orientations make 30 parameters identifiable (27 with positions)
 
 
 def test_ur5_held_out_poses(tmp_path):
     # every third pose held out; pose 18 falls in the validation file and is flagged there
     s = load_set(ur5_set(tmp_path / "split"))
-    r = calibrate(s, level="geometric").result
-    assert {o["pose"] for o in r["validation_outliers"]} == {"18"}
-    assert r["validation"]["before"]["rms_mm"] == pytest.approx(1.448, abs=SLACK)
-    assert r["validation"]["after"]["rms_mm"] == pytest.approx(0.359, abs=SLACK)
+    r = calibrate(s, level="geometric")
+    assert {o.pose for o in r.validation_outliers} == {"18"}
+    assert r.validation.before.rms_mm == pytest.approx(1.448, abs=SLACK)
+    assert r.validation.after.rms_mm == pytest.approx(0.359, abs=SLACK)
 
 
 @pytest.fixture(scope="module")
@@ -83,7 +83,7 @@ def test_tiago_other_day_validation(tiago, level, cal_m1, val_m1, val_all):
     cal = calibrate(tiago, level=level)
     assert _rms_of(cal.model, tiago.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)
     assert _rms_of(cal.model, tiago.validation, "M1") == pytest.approx(val_m1, abs=SLACK)
-    assert cal.result["validation"]["after"]["rms_mm"] == pytest.approx(val_all, abs=SLACK)
+    assert cal.validation.after.rms_mm == pytest.approx(val_all, abs=SLACK)
 
 
 @pytest.mark.parametrize("level, cal_m1, val_m1", [
@@ -101,7 +101,7 @@ def test_tiago_point_1_alone_reproduces_the_published_protocol(tmp_path, level, 
     assert _rms_of(cal.model, s.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)
     assert _rms_of(cal.model, s.validation, "M1") == pytest.approx(val_m1, abs=SLACK)
     if level == "geometric":
-        assert cal.result["identifiability"]["rank"] == 33
+        assert cal.identifiability.rank == 33
 
 
 def test_tiago_point_1_with_arm_7_axis_tilt_held_gives_the_published_figure(tmp_path):

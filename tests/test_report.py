@@ -10,8 +10,8 @@ import pytest
 
 from calib.cli import main
 from calib.report.page import verdict
-from calib.report.residuals import read_residuals
-from calib.simulate import simulate_set
+from calib.result import BeforeAfter, ErrorStats, read_residuals
+from calib.virtual_cell import simulate_set
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -38,10 +38,10 @@ def test_residuals_csv_matches_result_json(out):
     r = json.loads((out / "result.json").read_text())
     res = read_residuals(out / "residuals.csv")
     for name in ("calibration", "validation"):
-        part = res.part(name)
+        part = res[name]
         for when, err in (("before", part.before), ("after", part.after)):
-            keep = ~part.outlier if when == "after" else np.ones(len(part.set), bool)
-            rms = np.sqrt(np.mean(np.sum(err[keep] ** 2, axis=1)))
+            keep = ~part.outlier if when == "after" else np.ones(len(part), bool)
+            rms = np.sqrt(np.mean(np.sum(err[keep] ** 2, axis=1))) * 1e3
             assert rms == pytest.approx(r[name][when]["rms_mm"], rel=1e-5)
 
 
@@ -57,10 +57,8 @@ def test_markdown_digest_carries_the_summary_numbers(out):
 
 
 def test_verdict_compares_with_repeatability_and_noise_floor():
-    result = {"calibration": {"before": {"rms_mm": 1.0}, "after": {"rms_mm": 0.05}},
-              "validation": {"before": {"rms_mm": 1.2}, "after": {"rms_mm": 0.06}},
-              "instrument": {"sigma_mm": 0.01}}
-    factor, line = verdict(result, repeatability_mm=0.03)
+    stats = lambda rms: ErrorStats(rms, rms, rms, rms, 10)
+    factor, line = verdict(BeforeAfter(stats(1.2), stats(0.06)), "validation", 0.01, repeatability_mm=0.03)
     assert factor == pytest.approx(20.0)
     assert "2.0x the measured repeatability" in line
     assert f"{0.06 / (np.sqrt(3) * 0.01):.1f}x the instrument's noise floor" in line

@@ -10,15 +10,10 @@ from scipy.optimize import least_squares
 from calib.frames import rpy_to_matrix, so3_exp
 from calib.robots.chain import parameter_values
 from calib.robots.model_file import load_model
-from calib.simulate import PRESETS, make_cell, measure, random_poses
-from identification.problem import (
-    Data,
-    Problem,
-    State,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
+from identification.flange import flange_functions
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
 from identification.solver import (
     OUTLIER_THRESHOLD,
     Priors,
@@ -27,9 +22,6 @@ from identification.solver import (
     levenberg_marquardt,
     normalised_residuals,
 )
-
-_FUN = {}
-
 
 def _virtual(name="aubo_i5", n_poses=40, seed=0, nominal_is_truth=False, noise=True):
     model = load_model(name)
@@ -43,9 +35,7 @@ def _virtual(name="aubo_i5", n_poses=40, seed=0, nominal_is_truth=False, noise=T
     tnames = list(cell.nominal.targets)
     ps = parameter_set(chain, cell.nominal.targets, 3)
     sigma = 8e-6 + 0.4e-6 * np.linalg.norm(xyz, axis=1)
-    if name not in _FUN:
-        _FUN[name] = build_row_functions(chain)
-    pb = Problem(chain, ps, Data(q[pose], xyz, sigma, np.array([tnames.index(t) for t in tn])), _FUN[name])
+    pb = Problem(chain, ps, Data.from_rows(q[pose], xyz, sigma, tn, tnames))
     return pb, cell
 
 
@@ -140,7 +130,6 @@ def corrupted(clean):
 def test_outliers_flagged_and_fit_recovers(clean, corrupted):
     pb, _, ref = clean
     pb2, bad = corrupted
-    pb2.weights = np.ones(pb2.m)
     fit = identify(pb2, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"))
     assert list(fit.outliers) == list(bad)
     assert len(fit.history) >= 2  # a refit after the rejection
@@ -155,12 +144,11 @@ def test_outliers_flagged_and_fit_recovers(clean, corrupted):
 
 def test_outliers_kept_on_request(corrupted):
     pb2, _ = corrupted
-    pb2.weights = np.ones(pb2.m)
     fit = identify(pb2, State(pb2.ps.nominal.copy()), free_mask(pb2.chain, pb2.ps, "geometric"),
                    outlier_threshold=None)
     assert len(fit.outliers) == 0 and len(fit.history) == 1
     assert fit.sigma_hat > 20  # the corrupted rows stay in and inflate the fit's scatter
-    assert np.all(pb2.weights == 1)
+    assert np.all(fit.weights == 1)
 
 
 def test_tight_prior_pins_a_parameter(clean):
@@ -171,7 +159,6 @@ def test_tight_prior_pins_a_parameter(clean):
     assert ref.std[i_ref] > 1e-6  # the data alone know it to a few um
     mean = ref.state.x[j] + 20 * ref.std[i_ref]  # far from what the data say
     sig = 1e-8
-    pb.weights = np.ones(pb.m)
     fit = identify(pb, State(ps.nominal.copy()), free_mask(pb.chain, ps, "geometric"),
                    priors=Priors(np.array([j]), np.array([mean]), np.array([sig])))
     i = list(fit.estimated).index(j)
@@ -195,7 +182,6 @@ def test_bounds_clip(clean):
     lo[j] = hi[j] = ps.nominal[j]
     lo[j] -= 1e-9
     hi[j] += 1e-9
-    pb.weights = np.ones(pb.m)
     fit = identify(pb, State(ps.nominal.copy()), free_mask(pb.chain, ps, "geometric"), bounds=(lo, hi))
     assert lo[j] <= fit.state.x[j] <= hi[j]
     assert fit.cost_final > ref.cost_final
@@ -206,7 +192,7 @@ def test_six_dof_identification():
     pb3, cell = _virtual(n_poses=25, seed=4)
     chain = pb3.chain
     ps = parameter_set(chain, cell.nominal.targets, 6)
-    fun = build_row_functions(chain)
+    fun = flange_functions(chain)
     rng = np.random.default_rng(1)
     truth = ps.nominal.copy()
     truth[ps.kin] = parameter_values(cell.truth.chain)
@@ -234,3 +220,31 @@ def test_six_dof_identification():
     for i in range(len(ps.targets)):
         Rt = fit.state.R0t[i] @ rpy_to_matrix(fit.state.x[ps.target(i)][3:])
         assert np.linalg.norm(Rt - rpy_to_matrix(truth[ps.target(i)][3:])) < 1e-3
+
+
+def test_identify_is_a_pure_function_of_its_arguments(corrupted):
+    """Two identical calls on one problem give identical fits, whatever was run on it in between (row
+    weights are arguments and results, never state of the problem)."""
+    pb2, bad = corrupted
+    start, free = State(pb2.ps.nominal.copy()), free_mask(pb2.chain, pb2.ps, "geometric")
+    first = identify(pb2, start, free)
+    identify(pb2, start, free, outlier_threshold=None)  # another fit, other weights, on the same problem
+    levenberg_marquardt(pb2, first.state, first.estimated, weights=np.zeros(pb2.m) + 0.5)
+    second = identify(pb2, start, free)
+    np.testing.assert_array_equal(first.outliers, bad)
+    np.testing.assert_array_equal(second.outliers, first.outliers)
+    np.testing.assert_array_equal(second.state.x, first.state.x)
+    assert second.sigma_hat == first.sigma_hat
+    np.testing.assert_array_equal(second.weights, first.weights)
+    assert not second.weights.flags.writeable
+
+
+def test_underdetermined_fit_is_refused(clean):
+    """Fewer measured coordinates than identifiable parameters (+1 for the noise) is an error, not a fit."""
+    from calib.errors import FitError
+
+    pb = clean[0]
+    d = pb.data
+    few = Problem(pb.chain, pb.ps, Data(d.q[:3], d.xyz[:3], d.sigma[:3], d.target[:3]), pb.fun)  # one pose
+    with pytest.raises(FitError, match="underdetermined"):
+        identify(few, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"))

@@ -1,37 +1,41 @@
-"""Report figures (matplotlib, Agg backend), each returned as PNG bytes. Errors in mm."""
+"""Report figures, each returned as PNG bytes; errors shown in mm. Matplotlib's object-oriented API
+(:class:`matplotlib.figure.Figure`): no pyplot, no global backend, nothing left open."""
 
 from __future__ import annotations
 
 import io
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from calib.report.residuals import Residuals  # noqa: E402
+from calib.result import RowErrors
 
 BEFORE, AFTER, OUTLIER = "#c0504d", "#1f77b4", "#ff7f0e"
 
 
-def _png(fig) -> bytes:
+def _png(fig: Figure) -> bytes:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
     return buf.getvalue()
 
 
-def per_pose_errors(res: Residuals, title: str) -> bytes:
+def _mm(res: RowErrors):
+    """(before, after, base) of the rows in mm."""
+    return res.before * 1e3, res.after * 1e3, res.base * 1e3
+
+
+def per_pose_errors(res: RowErrors, title: str) -> bytes:
     """Bars of the largest target error per pose, before and after; outlier poses marked and labelled."""
     poses = list(dict.fromkeys(res.pose))
-    nb = np.linalg.norm(res.before, axis=1)
-    na = np.linalg.norm(res.after, axis=1)
+    before, after, _ = _mm(res)
+    nb = np.linalg.norm(before, axis=1)
+    na = np.linalg.norm(after, axis=1)
     b = np.array([nb[res.pose == p].max() for p in poses])
     a = np.array([na[res.pose == p].max() for p in poses])
     out = np.array([res.outlier[res.pose == p].any() for p in poses])
     x = np.arange(len(poses))
-    fig, ax = plt.subplots(figsize=(10, 3.2))
+    fig = Figure(figsize=(10, 3.2))
+    ax = fig.subplots()
     ax.bar(x - 0.2, b, 0.4, color=BEFORE, label="before (registration only)")
     ax.bar(x + 0.2, a, 0.4, color=AFTER, label="after")
     for k in np.flatnonzero(out):
@@ -47,11 +51,13 @@ def per_pose_errors(res: Residuals, title: str) -> bytes:
     return _png(fig)
 
 
-def histograms(res: Residuals, title: str) -> bytes:
+def histograms(res: RowErrors, title: str) -> bytes:
     """Histograms of the error norms before and after (outliers excluded from 'after')."""
-    nb = np.linalg.norm(res.before, axis=1)
-    na = np.linalg.norm(res.after[~res.outlier], axis=1)
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3))
+    before, after, _ = _mm(res)
+    nb = np.linalg.norm(before, axis=1)
+    na = np.linalg.norm(after[~res.outlier], axis=1)
+    fig = Figure(figsize=(9, 3))
+    axes = fig.subplots(1, 2)
     for ax, v, c, lab in ((axes[0], nb, BEFORE, "before"), (axes[1], na, AFTER, "after")):
         ax.hist(v, bins=30, color=c)
         ax.set_xlabel(f"{lab}: position error, mm")
@@ -62,16 +68,17 @@ def histograms(res: Residuals, title: str) -> bytes:
     return _png(fig)
 
 
-def error_vectors_3d(res: Residuals, title: str) -> bytes:
+def error_vectors_3d(res: RowErrors, title: str) -> bytes:
     """After-calibration error vectors at the measured positions (base frame), scaled for visibility."""
-    fig = plt.figure(figsize=(6, 5))
+    fig = Figure(figsize=(6, 5))
     ax = fig.add_subplot(projection="3d")
     keep = ~res.outlier
-    p, e = res.base[keep], res.after[keep]
+    _, after, base = _mm(res)
+    p, e = base[keep], after[keep]
     scale = 0.1 * np.ptp(p, axis=0).max() / max(np.linalg.norm(e, axis=1).max(), 1e-12)
     ax.quiver(p[:, 0], p[:, 1], p[:, 2], e[:, 0] * scale, e[:, 1] * scale, e[:, 2] * scale, color=AFTER, lw=0.8)
     if res.outlier.any():
-        q = res.base[res.outlier]
+        q = base[res.outlier]
         ax.scatter(q[:, 0], q[:, 1], q[:, 2], color=OUTLIER, s=30, label="outliers")
         ax.legend(fontsize=8)
     ax.set_xlabel("x, mm")
@@ -81,15 +88,17 @@ def error_vectors_3d(res: Residuals, title: str) -> bytes:
     return _png(fig)
 
 
-def error_vs_distance(res: Residuals, title: str) -> bytes:
+def error_vs_distance(res: RowErrors, title: str) -> bytes:
     """Error norms against the distance of the target from the base origin."""
-    r = np.linalg.norm(res.base, axis=1)
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    ax.scatter(r, np.linalg.norm(res.before, axis=1), s=8, color=BEFORE, label="before")
+    before, after, base = _mm(res)
+    r = np.linalg.norm(base, axis=1)
+    fig = Figure(figsize=(6, 3.2))
+    ax = fig.subplots()
+    ax.scatter(r, np.linalg.norm(before, axis=1), s=8, color=BEFORE, label="before")
     keep = ~res.outlier
-    ax.scatter(r[keep], np.linalg.norm(res.after[keep], axis=1), s=8, color=AFTER, label="after")
+    ax.scatter(r[keep], np.linalg.norm(after[keep], axis=1), s=8, color=AFTER, label="after")
     if res.outlier.any():
-        ax.scatter(r[~keep], np.linalg.norm(res.after[~keep], axis=1), s=20, color=OUTLIER, label="outliers")
+        ax.scatter(r[~keep], np.linalg.norm(after[~keep], axis=1), s=20, color=OUTLIER, label="outliers")
     ax.set_yscale("log")
     ax.set_xlabel("distance from the base origin, mm")
     ax.set_ylabel("position error, mm")
@@ -103,7 +112,8 @@ def correlation_heatmap(names: list[str], matrix) -> bytes:
     C = np.asarray(matrix, float)
     n = len(names)
     size = min(12, 3 + 0.22 * n)
-    fig, ax = plt.subplots(figsize=(size, size))
+    fig = Figure(figsize=(size, size))
+    ax = fig.subplots()
     im = ax.imshow(C, cmap="RdBu_r", vmin=-1, vmax=1)
     ax.set_xticks(range(n), names, rotation=90, fontsize=6)
     ax.set_yticks(range(n), names, fontsize=6)

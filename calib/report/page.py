@@ -1,19 +1,23 @@
 """The report pages: ``report.html`` (self-contained: figures embedded, no network) and ``report.md``.
 
-Everything shown comes from the output folder's ``result.json``, ``residuals.csv`` and, when the set has ISO
-9283 recordings, the ISO characteristics before and after (the ``iso.json`` layout of ``calib iso``).
+Everything shown comes from a :class:`~calib.result.CalibrationResult` (what ``result.json`` and
+``residuals.csv`` hold) and, when the set has ISO 9283 recordings, the ISO characteristics before and after
+(the ``iso.json`` layout of ``calib iso``).
 """
 
 from __future__ import annotations
 
 import base64
 import html
+import json
 import math
 from importlib import resources
+from pathlib import Path
 from string import Template
 
+from calib.errors import InputError
 from calib.report import figures
-from calib.report.residuals import Residuals
+from calib.result import BeforeAfter, CalibrationResult
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
                 ("distance", "Distance accuracy and repeatability (paper Table 4)", ""),
@@ -45,27 +49,24 @@ def _md_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-def summary_rows(result: dict) -> list[list]:
+def summary_rows(result: CalibrationResult) -> list[list]:
     """Rows (set, when, RMS, mean, p95, max, n) of the before/after error summary, mm."""
     rows = []
-    for name in ("calibration", "validation"):
-        block = result.get(name)
-        if not block:
+    for name, block in (("calibration", result.calibration), ("validation", result.validation)):
+        if block is None:
             continue
-        for when in ("before", "after"):
-            b = block[when]
-            rows.append([name, when, b["rms_mm"], b["mean_mm"], b["p95_mm"], b["max_mm"], b["n"]])
+        for when, b in (("before", block.before), ("after", block.after)):
+            rows.append([name, when, b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm, b.n])
     return rows
 
 
-def verdict(result: dict, repeatability_mm: float | None) -> tuple[float, str]:
-    """(improvement factor, one-line verdict) comparing the accuracy after calibration with the measured
-    repeatability (ISO RP_l, when recorded) and the instrument's noise floor (sqrt(3) sigma per point)."""
-    block = result["validation"] or result["calibration"]
-    which = "validation" if result["validation"] else "calibration"
-    before, after = block["before"]["rms_mm"], block["after"]["rms_mm"]
+def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm: float | None) -> tuple[float, str]:
+    """(improvement factor, one-line verdict) comparing the accuracy after calibration (``headline``, the
+    ``which`` rows) with the measured repeatability (ISO RP_l, when recorded) and the instrument's noise floor
+    (sqrt(3) sigma per point, ``sigma_mm`` per coordinate)."""
+    before, after = headline.before.rms_mm, headline.after.rms_mm
     factor = before / after if after else math.inf
-    floor = math.sqrt(3) * result["instrument"]["sigma_mm"]
+    floor = math.sqrt(3) * sigma_mm
     parts = [f"{which} RMS error {before:.3f} mm -> {after:.3f} mm ({factor:.1f}x better)"]
     if repeatability_mm:
         parts.append(f"accuracy after calibration is {after / repeatability_mm:.1f}x the measured repeatability "
@@ -124,23 +125,37 @@ def iso_block(results: dict) -> dict:
     return {"before": before, "after": results.get("after"), "after_kind": "predicted"}
 
 
+def read_iso_json(path) -> dict | None:
+    """The report's ISO input (:func:`iso_block`) from an ``iso.json`` file, or None when there is none."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        results = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from None
+    if not isinstance(results, dict):
+        raise InputError(f"{path}: not an iso.json written by calib (expected an object)")
+    return iso_block(results)
+
+
 def _img(name: str, png: bytes, alt: str) -> str:
     data = base64.b64encode(png).decode()
     return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(alt)}" data-name="{name}"><figcaption>{html.escape(alt)}</figcaption></figure>'
 
 
-def build(result: dict, residuals: Residuals, iso: dict | None = None, observability: dict | None = None) -> dict:
+def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     """The report files: {"report.html": str, "report.md": str, "figures/NAME.png": bytes, ...}.
 
     iso: {"before": iso.json layout, "after": same layout or None, "after_kind": "predicted"|"measured"}.
     """
     figs = {}
-    cal = residuals.part("calibration")
+    cal = result.rows["calibration"]
     figs["per_pose_calibration"] = (figures.per_pose_errors(cal, "calibration poses"),
                                     "Largest target error per calibration pose, before and after (log scale)")
     figs["histogram_calibration"] = (figures.histograms(cal, "calibration rows"), "Error histograms, calibration rows")
-    val = residuals.part("validation")
-    if len(val.set):
+    val = result.rows.get("validation")
+    if val is not None and len(val):
         figs["per_pose_validation"] = (figures.per_pose_errors(val, "validation poses"),
                                        "Largest target error per validation pose, before and after (log scale)")
         figs["histogram_validation"] = (figures.histograms(val, "validation rows"), "Error histograms, validation rows")
@@ -148,17 +163,17 @@ def build(result: dict, residuals: Residuals, iso: dict | None = None, observabi
                           "After-calibration error vectors over the workspace (base frame)")
     figs["error_vs_distance"] = (figures.error_vs_distance(cal, "error vs distance from the base"),
                                  "Position error against the distance from the base origin")
-    corr = result["correlation"]
-    figs["correlation"] = (figures.correlation_heatmap(corr["names"], corr["matrix"]),
+    figs["correlation"] = (figures.correlation_heatmap(list(result.correlation_names), result.correlation),
                            "Correlation matrix of the estimated parameters")
 
     rep = None
     if iso and iso.get("before", {}).get("pose"):
         rp = [v["RP_l"] for k, v in iso["before"]["pose"].items() if k != "Avg"]
         rep = sum(rp) / len(rp) if rp else None
-    factor, line = verdict(result, rep)
-    robot, inst, counts = result["robot"], result["instrument"], result["counts"]
-    ident = result["identifiability"]
+    factor, line = verdict(result.headline, "validation" if result.validation else "calibration",
+                           result.instrument["sigma_mm"], rep)
+    robot, inst, counts = result.robot, result.instrument, result.counts
+    ident = result.identifiability
 
     h, md = [], []
     h.append("<h2>1. Summary</h2>")
@@ -166,7 +181,7 @@ def build(result: dict, residuals: Residuals, iso: dict | None = None, observabi
              ["instrument", f"{inst['kind']}, sigma {inst['sigma_mm']:.4g} mm per coordinate"],
              ["calibration", f"{counts['calibration_poses']} poses, {counts['calibration_rows']} target measurements"],
              ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"],
-             ["level", result["level"]], ["improvement factor", f"{factor:.1f}"]]
+             ["level", result.level], ["improvement factor", f"{factor:.1f}"]]
     h.append(_table(["", ""], facts, "facts"))
     header = ["set", "", "RMS mm", "mean mm", "p95 mm", "max mm", "n"]
     h.append(_table(header, summary_rows(result), "summary"))
@@ -199,27 +214,27 @@ def build(result: dict, residuals: Residuals, iso: dict | None = None, observabi
     h.append("<h2>3. Parameters</h2>")
     md += ["## 3. Parameters", ""]
     prow = []
-    for p in result["parameters"]:
-        change = None if p["nominal"] is None else p["estimate"] - p["nominal"]
-        prow.append([p["name"], p["unit"], p["nominal"], p["estimate"], change, p["std"], p["status"]])
+    for p in result.parameters:
+        change = None if p.nominal is None else p.estimate - p.nominal
+        prow.append([p.name, p.unit, p.nominal, p.estimate, change, p.std, p.status])
     ph = ["parameter", "unit", "nominal", "estimate", "change", "std", "status"]
     h.append(_table(ph, prow, "params"))
     md += [_md_table(ph, prow), ""]
-    if result["robot"]["convention"] == "urdf":
+    if robot["convention"] == "urdf":
         note = ("URDF placements: roll, pitch, yaw are turns about the placement's own axes after its origin "
                 "rotation (0 at the nominal origin); model.toml holds the resulting origin rpy.")
         h.append(f"<p>{html.escape(note)}</p>")
         md += [note, ""]
-    obs = [["rank (estimated)", ident["rank"]], ["free candidates", ident["n_parameters"]],
-           ["condition number (scaled)", ident["condition_number"]]]
-    obs += [[k, v] for k, v in (observability or {}).items()]
+    obs = [["rank (estimated)", ident.rank], ["free candidates", ident.n_parameters],
+           ["condition number (scaled)", ident.condition_number]]
+    obs += [[k, v] for k, v in result.observability.items()]
     h.append(_table(["identifiability", ""], obs, "facts"))
     md += [_md_table(["identifiability", ""], obs), ""]
-    un = [[u["name"], u["reason"]] for u in ident["unidentifiable"]]
+    un = [list(u) for u in ident.unidentifiable]
     if un:
         h += ["<h3>Unidentifiable parameters (fixed at nominal)</h3>", _table(["parameter", "reason"], un)]
         md += ["### Unidentifiable parameters (fixed at nominal)", "", _md_table(["parameter", "reason"], un), ""]
-    cc = [[c["a"], c["b"], c["rho"]] for c in ident["correlated"]]
+    cc = [list(c) for c in ident.correlated]
     if cc:
         h += ["<h3>Strongly correlated estimates (|rho| > 0.95)</h3>", _table(["a", "b", "rho"], cc)]
         md += ["### Strongly correlated estimates (|rho| > 0.95)", "", _md_table(["a", "b", "rho"], cc), ""]
@@ -227,8 +242,8 @@ def build(result: dict, residuals: Residuals, iso: dict | None = None, observabi
 
     h.append("<h2>4. Residuals</h2>")
     md += ["## 4. Residuals", ""]
-    if result["outliers"]:
-        orow = [[o["pose"], o["target"], o.get("row"), o["residual_mm"]] for o in result["outliers"]]
+    if result.outliers:
+        orow = [[o.pose, o.target, o.row, o.residual_mm] for o in result.outliers]
         h += ["<h3>Outliers (excluded from the fit)</h3>", _table(["pose", "target", "row", "residual mm"], orow)]
         md += ["### Outliers (excluded from the fit)", "", _md_table(["pose", "target", "row", "residual mm"], orow), ""]
     for name in figs:
@@ -236,14 +251,14 @@ def build(result: dict, residuals: Residuals, iso: dict | None = None, observabi
             h.append(_img(name, *figs[name]))
             md.append(f"![{figs[name][1]}](figures/{name}.png)")
     md.append("")
-    for note in result.get("notes", []):
+    for note in result.notes:
         h.append(f"<p class='note'>Note: {html.escape(note)}</p>")
         md.append(f"Note: {note}")
 
-    prov = result["provenance"]
+    prov = result.provenance
     h.append("<h2>5. Provenance</h2>")
     pv = [["command", prov["command"]], ["calib version", prov["version"]], ["date", prov.get("date", "")],
-          ["set", result.get("set", "")]] + [[f"sha256 {k}", v] for k, v in prov["inputs"].items()]
+          ["set", result.set]] + [[f"sha256 {k}", v] for k, v in prov["inputs"].items()]
     h.append(_table(["", ""], pv, "facts"))
     md += ["", "## 5. Provenance", "", _md_table(["", ""], pv), ""]
 

@@ -139,6 +139,36 @@ def with_parameters(chain: Chain, values) -> Chain:
     return replace(chain, joints=tuple(joints), flange=flange)
 
 
+#: Roles of the kinematic parameters in the error model (:func:`parameter_roles`).
+ZERO, GEOMETRIC, HELD = "zero", "geometric", "held"
+
+
+def parameter_roles(chain: Chain) -> list[str]:
+    """The error model of the chain: per kinematic parameter (:func:`parameter_names` order), its role.
+
+    ``"zero"``: a joint zero (``theta`` of a revolute DH/MDH joint, ``d`` of a prismatic one, a URDF joint's
+    ``offset``); ``"geometric"``: any other parameter with a geometric error (every DH/MDH parameter, with the
+    Hayati twist ``beta`` instead of ``d`` on nominally parallel axes; the 6 placement parameters of a URDF
+    joint); ``"held"``: never in error (``beta`` on non-parallel axes, ``d`` on parallel ones, the flange,
+    which the targets absorb). The identification frees the zeros at level ``offsets`` and both at level
+    ``geometric``; the virtual cell perturbs the same parameters.
+    """
+    parallel = hayati_joints(chain)
+    roles = []
+    for i, j in enumerate(chain.joints):
+        prismatic = j.kind == PRISMATIC
+        for par in JOINT_PARAMETERS[chain.convention]:
+            if par == "offset" or (par == "theta" and not prismatic) or (par == "d" and prismatic):
+                roles.append(ZERO)
+            elif par == "beta":
+                roles.append(GEOMETRIC if parallel[i] else HELD)
+            elif par == "d" and parallel[i]:
+                roles.append(HELD)
+            else:
+                roles.append(GEOMETRIC)
+    return roles + [HELD] * len(FLANGE_PARAMETERS)
+
+
 def hayati_joints(chain: Chain, tol: float = 1e-6) -> list[bool]:
     """For each joint, whether its twist ``beta`` is the Hayati parameter of a nominally parallel axis pair.
 

@@ -2,7 +2,8 @@
 
 The deflection model is ``q_eff = q + k * tau``, ``tau`` the torque gravity exerts on each joint (N m, the
 negative of Pinocchio's generalized gravity, which is the torque that holds the arm), ``k`` in rad/(N m)
-(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis.
+(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis. The Pinocchio model is built from
+the chain's placements (:func:`calib.robots.kinematics.joint_placements`), the same kinematics the fit uses.
 """
 
 from __future__ import annotations
@@ -13,47 +14,28 @@ import numpy as np
 import pinocchio as pin
 
 from calib.errors import ModelError
-from calib.frames import rot_x, rot_y, rot_z, rpy_to_matrix
 from calib.robots.chain import PRISMATIC, Chain
-from calib.robots.model_file import RobotModel
+from calib.robots.kinematics import joint_placements
+from calib.robots.model import RobotModel
 
 
-def _se3(R=np.eye(3), p=np.zeros(3)) -> pin.SE3:
-    return pin.SE3(np.asarray(R, float), np.asarray(p, float))
-
-
-def _split(chain: Chain, j) -> tuple[pin.SE3, np.ndarray, pin.SE3]:
-    """(pre, axis, post) with T(i-1,i) = pre * Motion(axis, q) * post."""
-    prismatic = j.kind == PRISMATIC
-    if chain.convention == "urdf":
-        axis = np.array(j.axis)
-        pre = _se3(rpy_to_matrix(j.origin[3:]), j.origin[:3])
-        rest = _se3(p=axis * j.offset) if prismatic else _se3(R=pin.exp3(axis * j.offset))
-        return pre * rest, j.sign * axis, _se3()
-    z = np.array([0.0, 0.0, 1.0])
-    theta = _se3(R=rot_z(j.theta))
-    d = _se3(p=[0.0, 0.0, j.d])
-    if chain.convention == "mdh":
-        pre = _se3(rot_x(j.alpha)) * _se3(p=[j.a, 0.0, 0.0]) * _se3(rot_y(j.beta)) * theta
-        return pre, j.sign * z, d
-    post = _se3(p=[j.a, 0.0, 0.0]) * _se3(rot_x(j.alpha)) * _se3(rot_y(j.beta))
-    return theta, j.sign * z, d * post
+def _se3(T: np.ndarray) -> pin.SE3:
+    return pin.SE3(np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]))
 
 
 @lru_cache(maxsize=16)
 def _pinocchio_model(chain: Chain, masses: tuple) -> pin.Model:
     model = pin.Model()
-    parent, tail = 0, _se3()
+    parent = 0
     mass_of = dict(masses)
-    for j in chain.joints:
-        pre, axis, post = _split(chain, j)
+    pl = joint_placements(chain)
+    for j, origin, axis, link in zip(chain.joints, pl.origins, pl.axes, pl.links):
         joint = pin.JointModelPrismaticUnaligned(axis) if j.kind == PRISMATIC else pin.JointModelRevoluteUnaligned(axis)
-        parent = model.addJoint(parent, joint, tail * pre, j.name)
+        parent = model.addJoint(parent, joint, _se3(origin), j.name)
         if j.name in mass_of:
             mass, com = mass_of[j.name]
-            c = post.act(np.array(com))
-            model.appendBodyToJoint(parent, pin.Inertia(mass, c, np.eye(3) * 1e-6 * max(mass, 1e-9)), _se3())
-        tail = post
+            c = link[:3, :3] @ np.array(com) + link[:3, 3]  # link frame -> the joint's motion frame
+            model.appendBodyToJoint(parent, pin.Inertia(mass, c, np.eye(3) * 1e-6 * max(mass, 1e-9)), pin.SE3.Identity())
     return model
 
 

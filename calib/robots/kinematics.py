@@ -1,20 +1,26 @@
 """Forward kinematics from one definition, evaluated with numpy (batched) or as CasADi expressions.
 
-The chain's transforms are written once, in :func:`_chain_transform`, against a tiny set of operations
-(``sin``, ``cos``, ``mat``, ``mul``). :class:`_NumpyOps` evaluates them on arrays of poses,
-:class:`_CasadiOps` builds SX/MX expressions of the joint values and of every kinematic parameter, so the
-model that is fitted is the model that is reported.
+The chain's transforms are written once, in :func:`joint_transform`, against a tiny set of operations
+(``sin``, ``cos``, ``mat``, ``mul``). :class:`NumpyOps` evaluates them on arrays of poses, :class:`CasadiOps`
+builds SX/MX expressions of the joint values and of every kinematic parameter, so the model that is fitted is
+the model that is reported. :func:`joint_placements` splits the same transforms into fixed placements and
+joint motions, the form URDF, Pinocchio and the compliance model need.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import casadi as ca
 import numpy as np
 
+from calib.frames import make_transform, rot_x, rot_y, rot_z, rpy_to_matrix, so3_exp
 from calib.robots.chain import JOINT_PARAMETERS, PRISMATIC, Chain, parameter_values
 
 
-class _NumpyOps:
+class NumpyOps:
+    """The operations on numpy arrays (batched over leading axes)."""
+
     sin = staticmethod(np.sin)
     cos = staticmethod(np.cos)
 
@@ -32,7 +38,9 @@ class _NumpyOps:
         return A @ B
 
 
-class _CasadiOps:
+class CasadiOps:
+    """The operations on CasADi SX/MX expressions."""
+
     sin = staticmethod(ca.sin)
     cos = staticmethod(ca.cos)
 
@@ -93,7 +101,7 @@ def _axis_motion(o, axis, value, prismatic):
     ])
 
 
-def _joint_transform(o, convention, joint, p, q):
+def joint_transform(o, convention, joint, p, q):
     """T(i-1, i) of one joint; ``p`` its parameters (JOINT_PARAMETERS order), ``q`` its controller value."""
     prismatic = joint.kind == PRISMATIC
     if convention == "urdf":
@@ -115,7 +123,7 @@ def _chain_transform(o, chain: Chain, q, p):
     k = len(JOINT_PARAMETERS[chain.convention])
     T = None
     for i, joint in enumerate(chain.joints):
-        Ti = _joint_transform(o, chain.convention, joint, [p[i * k + m] for m in range(k)], q[i])
+        Ti = joint_transform(o, chain.convention, joint, [p[i * k + m] for m in range(k)], q[i])
         T = Ti if T is None else o.mul(T, Ti)
     f0 = chain.dof * k
     return o.mul(T, _xyz_rpy(o, *[p[f0 + m] for m in range(6)]))
@@ -131,9 +139,63 @@ def fk(chain: Chain, q, params=None) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
     cols = [q[..., i] for i in range(chain.dof)]
-    return _chain_transform(_NumpyOps, chain, cols, list(p))
+    return _chain_transform(NumpyOps, chain, cols, list(p))
 
 
 def fk_symbolic(chain: Chain, q, params):
     """Flange pose as a CasADi 4x4 expression of ``q`` (dof,) and ``params`` (full parameter vector), SX or MX."""
-    return _chain_transform(_CasadiOps, chain, [q[i] for i in range(chain.dof)], [params[i] for i in range(params.shape[0])])
+    return _chain_transform(CasadiOps, chain, [q[i] for i in range(chain.dof)], [params[i] for i in range(params.shape[0])])
+
+
+@dataclass(frozen=True, eq=False)
+class Placements:
+    """A chain as fixed placements and joint motions (SI):
+    ``fk(q) = prod_i origins[i] Motion(axes[i], q_i) @ flange``.
+
+    origins: (dof, 4, 4) from the previous joint's motion frame (the base for the first) to this joint's,
+    before its motion, the joint zero folded in; axes: (dof, 3) unit motion axes in the joint's frame, the
+    joint's sign included (``Motion`` turns about / slides along it by the controller value ``q``); links:
+    (dof, 4, 4) from each motion frame to the joint's own link frame (DH/MDH frame i; identity except for
+    standard DH, whose ``Tx(a) Rx(alpha) Ry(beta)`` follows the motion); flange: (4, 4) from the last motion
+    frame to the flange.
+    """
+
+    origins: np.ndarray
+    axes: np.ndarray
+    links: np.ndarray
+    flange: np.ndarray
+
+
+def _T(R=None, p=None) -> np.ndarray:
+    return make_transform(np.eye(3) if R is None else R, np.zeros(3) if p is None else p)
+
+
+def motion(axis, value: float, prismatic: bool) -> np.ndarray:
+    """(4, 4) motion along (prismatic) or about a unit axis by ``value`` (m or rad)."""
+    axis = np.asarray(axis, dtype=float)
+    return _T(p=axis * value) if prismatic else _T(R=so3_exp(axis * value))
+
+
+def joint_placements(chain: Chain) -> Placements:
+    """The chain's joints split into fixed placements and motions (see :class:`Placements`)."""
+    origins, axes, links = [], [], []
+    tail = np.eye(4)  # standard DH: the fixed part after the previous joint's motion
+    for j in chain.joints:
+        prismatic = j.kind == PRISMATIC
+        link = np.eye(4)
+        if chain.convention == "urdf":
+            origin = _T(rpy_to_matrix(j.origin[3:]), j.origin[:3]) @ motion(j.axis, j.offset, prismatic)
+            axis = j.sign * np.asarray(j.axis, dtype=float)
+        else:
+            zero = _T(R=rot_z(j.theta)) @ _T(p=[0, 0, j.d])  # Rz(theta) Tz(d) commutes with the motion
+            axis = np.array([0.0, 0.0, float(j.sign)])
+            if chain.convention == "mdh":
+                origin = _T(R=rot_x(j.alpha)) @ _T(p=[j.a, 0, 0]) @ _T(R=rot_y(j.beta)) @ zero
+            else:
+                origin = tail @ zero
+                link = tail = _T(p=[j.a, 0, 0]) @ _T(R=rot_x(j.alpha)) @ _T(R=rot_y(j.beta))
+        origins.append(origin)
+        axes.append(axis)
+        links.append(link)
+    flange = tail @ _T(rpy_to_matrix(chain.flange[3:]), chain.flange[:3])
+    return Placements(np.array(origins), np.array(axes), np.array(links), flange)

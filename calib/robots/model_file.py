@@ -13,7 +13,6 @@ import json
 import math
 import re
 import tomllib
-from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 
@@ -22,35 +21,11 @@ import numpy as np
 from calib.errors import InputError, ModelError
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from calib.robots.chain import CONVENTIONS, PRISMATIC, REVOLUTE, Chain, Joint
+from calib.robots.model import LinkMass, RobotModel
 from calib.robots.urdf import load_urdf_chain
 from calib.units import angle_factor, length_factor
 
 BUILTIN_DIR = "models"
-
-
-@dataclass(frozen=True)
-class LinkMass:
-    """Mass (kg) and centre of mass (m, in the joint's frame) of the link a joint moves."""
-
-    mass: float
-    com: tuple[float, float, float]
-
-
-@dataclass(frozen=True, eq=False)
-class RobotModel:
-    """A chain plus what calibration attaches to it; SI values, file units remembered for writing."""
-
-    chain: Chain
-    length_unit: str = "mm"
-    angle_unit: str = "deg"
-    measurement_to_base: np.ndarray | None = None
-    targets: dict[str, np.ndarray] = field(default_factory=dict)
-    compliance: dict[str, float] = field(default_factory=dict)
-    masses: dict[str, LinkMass] = field(default_factory=dict)
-    urdf: dict | None = None  # {"path", "base_link", "tip_link", "joints"} when built from a URDF
-
-    def with_chain(self, chain: Chain) -> "RobotModel":
-        return replace(self, chain=chain)
 
 
 def builtin_names() -> list[str]:

@@ -7,7 +7,7 @@ import numpy as np
 from calib.errors import InputError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.kinematics import fk
-from calib.robots.model_file import RobotModel
+from calib.robots.model import RobotModel
 
 
 def effective_joints(model: RobotModel, q) -> np.ndarray:

@@ -1,8 +1,34 @@
-"""URDF chains: the joints between two links, each placement kept as 6 parameters plus an axis.
+"""URDF files: robot chains read from them, models written to them, and their collision geometry.
 
-The URDF is read with the standard library's XML parser; Pinocchio is kept as the independent reference
-the result is tested against. Joints on the path that are fixed, or not in the calibrated list, are held at
-zero and folded into the placement of the next calibrated joint (or into the flange after the last one).
+Reading. A chain runs between two links, each placement kept as 6 parameters plus an axis. The URDF is read
+with the standard library's XML parser; Pinocchio is kept as the independent reference the result is tested
+against. Joints on the path that are fixed, or not in the calibrated list, are held at zero and folded into
+the placement of the next calibrated joint (or into the flange after the last one).
+
+Writing (:func:`model_to_urdf`). Each calibrated joint becomes one URDF joint named as in the model (j1..jN),
+so that the controller's joint values are the URDF joint positions (Pinocchio's ``q``) unchanged. A joint
+transform is split as ``T(i-1, i) = origin * Motion(axis, q)`` with the joint zero folded into the origin
+(:func:`calib.robots.kinematics.joint_placements`):
+
+- MDH: ``Rx(alpha) Tx(a) Ry(beta) Rz(theta) Tz(d)`` then ``Rz(sign q)`` (revolute) or ``Tz(sign q)``
+  (prismatic): origin = the whole fixed part, axis ``(0, 0, sign)``. Link ``jI_link`` is MDH frame i.
+- DH: ``Rz(theta) Tz(d)`` then the motion, then ``Tx(a) Rx(alpha) Ry(beta)``: that tail is carried into the
+  next joint's origin (or the flange's). Link ``jI_link`` is DH frame i-1 moved by ``Rz(theta_i) Tz(d_i)``,
+  not DH frame i.
+- URDF-convention chains: origin = placement * Motion(axis, offset), axis = sign * axis.
+
+Then a fixed joint ``flange_joint`` to link ``flange`` (the flange frame of :func:`calib.robots.kinematics.fk`),
+a fixed joint ``<T>_joint`` from ``flange`` to a link ``<T>`` per target (its position, and orientation for
+6-vectors). The chain starts at link ``base_link`` (the robot base frame); when the model has a
+``measurement_to_base`` and ``measurement_frame`` is set (the default), the root is a link ``measurement``
+(the instrument frame) joined to ``base_link`` by the fixed joint ``measurement_to_base``. Joints without
+limits: revolute ones are written ``continuous`` (Pinocchio then represents them by (cos, sin): their q
+is no longer the joint value), prismatic ones get +-1000 m. ``effort``/``velocity`` are placeholders (0):
+not part of the kinematic model. Links carry no inertia or geometry. Numbers are written at full precision,
+RPY angles from a decomposition that is exact at the pitch = +-90 deg singularity.
+
+Collision geometry (:func:`load_self_collision`): Pinocchio and its coal backend read the URDF's collision
+bodies and meshes into a :class:`calib.robots.collision.SelfCollision`.
 """
 
 from __future__ import annotations
@@ -13,9 +39,14 @@ from pathlib import Path
 
 import numpy as np
 
-from calib.errors import ModelError
+from calib.errors import InputError, ModelError
 from calib.frames import make_transform, matrix_to_rpy, rpy_to_matrix
 from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint
+from calib.robots.kinematics import joint_placements
+from calib.robots.model import RobotModel
+
+#: Limits written for a prismatic joint without limits (m).
+_PRISMATIC_UNBOUNDED = 1000.0
 
 
 def _floats(text: str | None, default: str, n: int, where: str) -> np.ndarray:
@@ -100,3 +131,130 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
         pending = np.eye(4)
     return Chain(name=name or root.get("name", path.stem), convention="urdf", joints=tuple(chain_joints),
                  flange=_placement(pending), source=str(path))
+
+
+# ---------------------------------------------------------------------------------------------- writing
+
+
+def _num(v: float) -> str:
+    v = float(v)
+    return "0" if v == 0 else repr(v)
+
+
+def _origin_element(parent: ET.Element, T: np.ndarray) -> None:
+    rpy = matrix_to_rpy(T[:3, :3])
+    ET.SubElement(parent, "origin", xyz=" ".join(_num(v) for v in T[:3, 3]), rpy=" ".join(_num(v) for v in rpy))
+
+
+def _fixed_joint(robot: ET.Element, name: str, parent: str, child: str, T: np.ndarray) -> None:
+    el = ET.SubElement(robot, "joint", name=name, type="fixed")
+    _origin_element(el, T)
+    ET.SubElement(el, "parent", link=parent)
+    ET.SubElement(el, "child", link=child)
+
+
+def _moving_joint(robot: ET.Element, j: Joint, parent: str, child: str, T: np.ndarray, axis) -> None:
+    prismatic = j.kind == PRISMATIC
+    bounded = math.isfinite(j.lower) and math.isfinite(j.upper)
+    kind = "prismatic" if prismatic else ("revolute" if bounded else "continuous")
+    el = ET.SubElement(robot, "joint", name=j.name, type=kind)
+    _origin_element(el, T)
+    ET.SubElement(el, "parent", link=parent)
+    ET.SubElement(el, "child", link=child)
+    ET.SubElement(el, "axis", xyz=" ".join(_num(v) for v in axis))
+    if kind != "continuous":
+        lo = j.lower if math.isfinite(j.lower) else -_PRISMATIC_UNBOUNDED
+        hi = j.upper if math.isfinite(j.upper) else _PRISMATIC_UNBOUNDED
+        ET.SubElement(el, "limit", lower=_num(lo), upper=_num(hi), effort="0", velocity="0")
+
+
+def model_to_urdf(model: RobotModel, measurement_frame: bool = True) -> str:
+    """The URDF text of a model's chain, flange, targets and (optionally) measurement frame (see the module
+    docstring)."""
+    chain = model.chain
+    pl = joint_placements(chain)
+    origins, axes, flange = pl.origins, pl.axes, pl.flange
+    links = ["base_link"] + [f"{j.name}_link" for j in chain.joints] + ["flange"] + list(model.targets)
+    with_meas = measurement_frame and model.measurement_to_base is not None
+    if with_meas:
+        links.insert(0, "measurement")
+    joints = chain.joint_names + ["flange_joint"] + [f"{t}_joint" for t in model.targets]
+    if with_meas:
+        joints.append("measurement_to_base")
+    for kind, names in (("link", links), ("joint", joints)):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ModelError(f"{chain.name}: URDF export: {kind} name(s) {', '.join(dup)} used twice (rename the "
+                             f"joint or target)")
+    robot = ET.Element("robot", name=chain.name)
+    robot.append(ET.Comment(f" {chain.name}: kinematics exported by calib from a {chain.convention} chain; joint "
+                            f"positions are the controller's joint values (rad / m) "))
+    for link in links:
+        ET.SubElement(robot, "link", name=link)
+    if with_meas:
+        _fixed_joint(robot, "measurement_to_base", "measurement", "base_link", model.measurement_to_base)
+    parent = "base_link"
+    for j, T, axis in zip(chain.joints, origins, axes):
+        child = f"{j.name}_link"
+        _moving_joint(robot, j, parent, child, T, axis)
+        parent = child
+    _fixed_joint(robot, "flange_joint", parent, "flange", flange)
+    for name, v in model.targets.items():
+        T = make_transform(rpy_to_matrix(v[3:6]) if len(v) == 6 else np.eye(3), v[:3])
+        _fixed_joint(robot, f"{name}_joint", "flange", name, T)
+    ET.indent(robot)
+    return '<?xml version="1.0"?>\n' + ET.tostring(robot, encoding="unicode") + "\n"
+
+
+# ---------------------------------------------------------------------------------------------- collision
+
+
+def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()):
+    """The collision model of ``urdf`` for a chain whose joints are ``joint_names`` (in order).
+
+    Joints are matched by name when every name is in the URDF, else by order when the URDF has exactly that
+    many one-degree-of-freedom joints; other URDF joints stay at their neutral value. margin: m.
+    package_dirs: folders holding the ``package://`` meshes. InputError for a missing file or mesh, no
+    collision geometry, or joints that cannot be matched. Returns a :class:`calib.robots.collision.SelfCollision`.
+    """
+    import pinocchio as pin
+
+    from calib.robots.collision import SelfCollision
+
+    path = Path(urdf)
+    if not path.is_file():
+        raise InputError(f"{path}: missing file (the collision URDF)")
+    if not np.isfinite(margin) or margin < 0:
+        raise InputError(f"{path}: collision margin must be a finite number >= 0, got {margin!r}")
+    try:
+        model = pin.buildModelFromUrdf(str(path))
+        geometry = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.COLLISION,
+                                         package_dirs=[str(d) for d in package_dirs])
+    except (ValueError, RuntimeError, OSError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path}: cannot load its collision geometry ({first}); give the folder holding its "
+                         f"meshes (--collision-packages) or a URDF with primitive shapes") from None
+    if geometry.ngeoms < 2:
+        raise InputError(f"{path}: fewer than two collision bodies: nothing to check")
+    index = _joint_index(model, list(joint_names), path)
+    geometry.addAllCollisionPairs()
+    for k in reversed(range(len(geometry.collisionPairs))):
+        pair = geometry.collisionPairs[k]
+        a = geometry.geometryObjects[pair.first].parentJoint
+        b = geometry.geometryObjects[pair.second].parentJoint
+        if a == b or model.parents[a] == b or model.parents[b] == a:
+            geometry.removeCollisionPair(pair)
+    return SelfCollision(model, geometry, index, float(margin), path)
+
+
+def _joint_index(model, names: list[str], path: Path) -> np.ndarray:
+    """Positions in q of the chain's joints (see :func:`load_self_collision`)."""
+    one_dof = [j for j in range(1, model.njoints) if model.joints[j].nq == 1]
+    by_name = {model.names[j]: model.joints[j].idx_q for j in one_dof}
+    if all(n in by_name for n in names):
+        return np.array([by_name[n] for n in names])
+    if len(one_dof) == len(names):
+        return np.array([model.joints[j].idx_q for j in one_dof])
+    missing = [n for n in names if n not in by_name]
+    raise InputError(f"{path}: its joints ({', '.join(by_name)}) do not match the model's: "
+                     f"{', '.join(missing)} not found, and it has {len(one_dof)} one-axis joints, not {len(names)}")

@@ -1,4 +1,5 @@
-"""Compensation: joint commands that make the calibrated robot reach Cartesian targets, and "filtered" targets.
+"""``calib compensate``: joint commands that make the calibrated robot reach Cartesian targets, and "filtered"
+targets (the files: :mod:`calib.pose_lists`).
 
 A target is a TCP position (and optionally an orientation) in the robot BASE frame of the calibrated model
 (or in the measurement frame, mapped through the calibrated ``measurement_to_base``). For each target:
@@ -23,41 +24,27 @@ Angles a, b, c are the ISO 9283 convention of :mod:`calib.frames`: ``R = Rz(c) R
 
 from __future__ import annotations
 
-import csv
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError, ReachError
-from calib.frames import matrix_to_rpy
-from calib.frames import invert_transform, so3_log, transform_from_xyz_rpy
-from calib.measurements import joint_columns, joint_factors, numeric_column, read_table, require_columns
+from calib.frames import so3_log
+from calib.pose_lists import CartesianTargets
 from calib.robots.ik import solve_ik
 from calib.robots.kinematics import fk
-from calib.robots.model_file import RobotModel, builtin_names, load_model
+from calib.robots.model import RobotModel
+from calib.robots.model_file import builtin_names, load_model
 from calib.robots.predict import effective_joints, target_transforms
-from calib.units import angle_factor, length_factor
+from calib.units import angle_factor, joint_factors, length_factor
 
 FLANGE = "flange"
-ORIENTATION = ("a", "b", "c")
 #: Fixed-point iterations of the compliance correction, and its stop (rad / m).
 _COMPLIANCE_ITERATIONS = 50
 _COMPLIANCE_TOL = 1e-14
 #: Largest remaining error (m, rad) accepted after the compliance correction.
 _COMPLIANCE_ACCEPT = 1e-6
-
-
-@dataclass(frozen=True, eq=False)
-class CartesianTargets:
-    """Targets read from a file, SI: names (n,), poses (n, 4, 4) in the base frame, position_only, and the
-    optional per-target reference joints q_ref (n, dof) (rad / m) that choose the IK branch."""
-
-    names: list[str]
-    poses: np.ndarray
-    position_only: bool
-    q_ref: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -111,41 +98,6 @@ def tool_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.n
     return tcp, target_transforms(model, [tcp])[0]
 
 
-def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
-    """Read ``name,x,y,z[,a,b,c][,q1..qN]`` in the model's units; ``frame`` "base" or "measurement" (mapped to
-    the base frame through the model's ``measurement_to_base``). q1..qN, when present, are reference joints."""
-    path = Path(path)
-    header, rows = read_table(path)
-    require_columns(path, header, ["name", "x", "y", "z"])
-    if not rows:
-        raise InputError(f"{path}: no data rows")
-    L = length_factor(model.length_unit, "model units")
-    A = angle_factor(model.angle_unit, "model units")
-    present = [c for c in ORIENTATION if c in header]
-    if present and len(present) != 3:
-        raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
-    k = header.index("name")
-    names = [r[k].strip() if k < len(r) else "" for r in rows]
-    for i, n in enumerate(names):
-        if not n:
-            raise InputError(f"{path}: row {i + 2}, column 'name': empty label")
-    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
-    abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A
-           if present else np.zeros_like(xyz))
-    poses = np.array([transform_from_xyz_rpy(p, r) for p, r in zip(xyz, abc)])
-    if frame == "measurement":
-        if model.measurement_to_base is None:
-            raise InputError(f"{path}: targets in the measurement frame need the model's [frames] measurement_to_base")
-        poses = invert_transform(model.measurement_to_base) @ poses
-    elif frame != "base":
-        raise InputError(f"--frame {frame!r}: use 'base' or 'measurement'")
-    q_ref = None
-    if any(h.startswith("q") and h[1:].isdigit() for h in header):
-        cols = joint_columns(path, header, model.chain.dof)
-        q_ref = np.column_stack([numeric_column(path, header, rows, c) for c in cols]) * joint_factors(model, L, A)
-    return CartesianTargets(names, poses, not present, q_ref)
-
-
 def _tcp_errors(T: np.ndarray, target: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(T[:3, 3] - target[:3, 3])), float(np.linalg.norm(so3_log(target[:3, :3].T @ T[:3, :3])))
 
@@ -173,7 +125,7 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
                q_ref=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10) -> Compensation:
     """Joint commands for the calibrated robot and filtered targets for the nominal controller (module docstring).
 
-    calibrated, nominal: the models (same joints); targets: see :func:`read_cartesian_targets`; tcp: the TCP
+    calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`; tcp: the TCP
     (see :func:`tool_transform`); q_ref: (dof,) reference of the first target when ``targets.q_ref`` is None
     (default zeros clipped into the limits), later targets start from the previous nominal solution.
     Raises :class:`ReachError` naming the first target the calibrated model cannot reach within its limits.
@@ -207,37 +159,12 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
                         np.array(res_r), tcp, tool, position_only)
 
 
-def compensation_csv(result: Compensation, model: RobotModel) -> str:
-    """``name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm[,residual_deg]`` in the model's units."""
-    L = length_factor(model.length_unit, "model units")
-    A = angle_factor(model.angle_unit, "model units")
-    qf = joint_factors(model, L, A)
-    dof = result.q.shape[1]
-    header = ["name"] + [f"q{k + 1}" for k in range(dof)] + ["x_f", "y_f", "z_f"]
-    if not result.position_only:
-        header += ["a_f", "b_f", "c_f"]
-    header += ["residual_mm"] + ([] if result.position_only else ["residual_deg"])
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    for k, name in enumerate(result.names):
-        T = result.filtered[k]
-        row = [name] + [f"{v:.10f}" for v in result.q[k] / qf] + [f"{v:.9f}" for v in T[:3, 3] / L]
-        if not result.position_only:
-            row += [f"{v:.10f}" for v in matrix_to_rpy(T[:3, :3]) / A]
-        row.append(f"{result.residual_m[k] * 1e3:.3e}")
-        if not result.position_only:
-            row.append(f"{np.degrees(result.residual_rad[k]):.3e}")
-        w.writerow(row)
-    return buf.getvalue()
-
-
 def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) -> list[str]:
     """Lines for the console: TCP, count, largest joint correction, Cartesian shift of the filtered targets,
     largest residual."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
-    dq = np.abs(result.q - result.q_nominal) / joint_factors(model, L, A)
+    dq = np.abs(result.q - result.q_nominal) / joint_factors(model.chain, L, A)
     shift = np.linalg.norm(result.filtered[:, :3, 3] - targets.poses[:, :3, 3], axis=1)
     return [f"TCP {result.tcp}; {len(result.names)} targets"
             + (" (position only)" if result.position_only else " (position and orientation)"),

@@ -1,9 +1,9 @@
-"""The ``calib design`` command: the poses of the next measurement campaign, chosen for observability.
+"""``calib design``: the poses of the next measurement campaign, chosen for observability.
 
 Glue between the files and :mod:`identification.design`. The cell comes from a measurement set (its
 cell.toml; the frame registered on its measured poses when cell.toml says "estimate"), from a MODEL with
 ``--cell`` (the model's robot with that cell's instrument, targets and frame), or from a MODEL alone (the
-virtual tracker of :mod:`calib.simulate`: the robot 3 m from the instrument, facing it, targets T1..T3,
+virtual tracker of :mod:`calib.virtual_cell`: the robot 3 m from the instrument, facing it, targets T1..T3,
 sigma 8 um + 0.4 um/m). A cell without a known frame gets that default frame.
 
 Writes ``poses.csv`` (pose,q1..qN in the model's units, in travel order), ``design.json`` (the criteria of
@@ -24,19 +24,18 @@ import numpy as np
 
 from calib import __version__
 from calib.errors import InputError
-from calib.fileio import write_folder
 from calib.frames import apply_transform, invert_transform, transform_from_xyz_rpy
-from calib.measurements import (Measurements, check_limits, joint_columns, joint_factors, load_cell, load_set,
-                                numeric_column, read_table, require_columns)
-from calib.robots.model_file import RobotModel, load_model
-from calib.simulate import DEFAULT_TARGETS, Tracker
-from calib.units import ANGLE, LENGTH
+from calib.measurements import Measurements, load_cell, load_set
+from calib.pose_lists import poses_csv, read_task_poses
+from calib.robots.model import RobotModel
+from calib.robots.model_file import load_model
+from calib.virtual_cell import DEFAULT_TARGETS, Tracker
 from identification import candidates as cz
 from identification import design as dz
 from identification.identifiability import Identifiability, analyse
 from identification.observability import criteria
-from identification.problem import (Data, ParameterSet, Problem, State, build_row_functions, free_mask,
-                                    parameter_set)
+from identification.parameters import ParameterSet, free_mask, parameter_set
+from identification.problem import Problem, State
 from identification.solver import initial_state
 
 #: Pose of the robot base in the default measurement frame: 3 m along the instrument's x axis, facing it.
@@ -83,12 +82,10 @@ def _cell_toml(path: Path) -> Path:
 
 def _register(model: RobotModel, meas: Measurements) -> RobotModel:
     """The frame and targets registered on measured rows with the nominal kinematics (the solver's start)."""
-    targets = list(model.targets)
     ps = parameter_set(model.chain, model.targets, 3)
-    data = Data(meas.q, meas.xyz, meas.sigma, np.array([targets.index(t) for t in meas.target]))
-    st = initial_state(Problem(model.chain, ps, data), State(ps.nominal.copy()))
+    st = initial_state(Problem(model.chain, ps, meas.data(list(model.targets))), State(ps.nominal.copy()))
     return replace(model, measurement_to_base=st.base_transform(ps),
-                   targets={t: st.target_vector(ps, i) for i, t in enumerate(targets)})
+                   targets={t: st.target_vector(ps, i) for i, t in enumerate(ps.targets)})
 
 
 def load_design_cell(source: str, cell: str | None = None) -> Cell:
@@ -117,17 +114,6 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
                 "default (3 m from the instrument)")
 
 
-def read_task_poses(path: Path, model: RobotModel) -> np.ndarray:
-    """Joint values (n, dof) (SI) of a CSV ``pose,q1..qN`` in the model's units."""
-    header, rows = read_table(path)
-    require_columns(path, header, ["pose"])
-    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    q = np.column_stack([numeric_column(path, header, rows, c) for c in joint_columns(path, header, model.chain.dof)])
-    q = q * joint_factors(model, L, A)
-    check_limits(path, q, np.arange(2, len(rows) + 2), model, L, A)
-    return q
-
-
 def _tau(model: RobotModel, q: np.ndarray, level: str) -> np.ndarray | None:
     if level != "compliance":
         return None
@@ -147,8 +133,7 @@ def design_space(cell: Cell, level: str, ws: cz.Workspace, n_candidates: int, se
     x = ps.nominal.copy()
     x[ps.base] = np.concatenate([model.measurement_to_base[:3, 3], np.zeros(3)])
     state = State(x, model.measurement_to_base[:3, :3].copy())
-    fun = build_row_functions(model.chain)
-    xyz, J = dz.pose_rows(model.chain, ps, state, q, fun, _tau(model, q, level))
+    xyz, J = dz.pose_rows(model.chain, ps, state, q, _tau(model, q, level))
     sigma = cell.sigma + cell.sigma_per_m * np.linalg.norm(xyz, axis=2)  # (n, k)
     Jw = J / np.repeat(sigma, 3, axis=1)[:, :, None]
     # the analysis sees J only through J^T J: the triangular factor R (p, p) of J = QR is an equivalent, smaller J
@@ -160,7 +145,7 @@ def design_space(cell: Cell, level: str, ws: cz.Workspace, n_candidates: int, se
         keep = np.ones(len(est), bool)
     J_task = None
     if task_q is not None:
-        _, Jt = dz.pose_rows(model.chain, ps, state, task_q, fun, _tau(model, task_q, level))
+        _, Jt = dz.pose_rows(model.chain, ps, state, task_q, _tau(model, task_q, level))
         J_task = (Jt * ps.scale)[:, :, est].reshape(-1, len(est))
     blocks = dz.Blocks((Jw * ps.scale)[:, :, est], keep, None if J_task is None else dz.task_factor(J_task))
     return Space(q, xyz, blocks, ps, ident, state, report, J_task)
@@ -193,33 +178,20 @@ def design_criteria(space: Space, M: np.ndarray, m: int) -> dict:
 def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
     """(M (p, p), rows) of the rows already measured, on the design's parameters."""
     meas, model, ps = cell.measured, cell.model, space.ps
-    targets = list(model.targets)
-    data = Data(meas.q, meas.xyz, meas.sigma, np.array([targets.index(t) for t in meas.target]))
-    _, J = Problem(model.chain, ps, data).residuals_and_jacobian(space.state)
+    _, J = Problem(model.chain, ps, meas.data(list(model.targets))).residuals_and_jacobian(space.state)
     Js = (J * ps.scale)[:, space.ident.estimated]
     return Js.T @ Js, len(Js)
 
 
-def poses_csv(q: np.ndarray, model: RobotModel) -> str:
-    """``pose,q1..qN`` rows (D001, ...) in the model's joint units."""
-    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    qf = q / joint_factors(model, L, A)
-    lines = ["pose," + ",".join(f"q{k + 1}" for k in range(q.shape[1]))]
-    lines += [f"D{i + 1:03d}," + ",".join(f"{v:.6f}" for v in row) for i, row in enumerate(qf)]
-    return "\n".join(lines) + "\n"
-
-
 def figure_png(space: Space, chosen: np.ndarray, model: RobotModel) -> bytes:
     """Top and side views (base frame, m) of the candidates' and the chosen poses' target positions."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     T_bm = invert_transform(model.measurement_to_base)
     pts = apply_transform(T_bm, space.xyz.reshape(-1, 3)).reshape(space.xyz.shape)
     tracker = apply_transform(T_bm, np.zeros((1, 3)))[0]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
+    fig = Figure(figsize=(11, 5))
+    axes = fig.subplots(1, 2)
     for ax, (i, j), label in zip(axes, ((0, 1), (0, 2)), ("top view", "side view")):
         cloud = pts[:: max(1, len(pts) // 2000), 0]
         ax.scatter(cloud[:, i], cloud[:, j], s=2, c="0.82", label="candidates (first target)")
@@ -240,20 +212,34 @@ def figure_png(space: Space, chosen: np.ndarray, model: RobotModel) -> bytes:
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
-    plt.close(fig)
     return buf.getvalue()
 
 
-def run_design(source: str, n: int, out: Path, criterion: str = "D", method: str = "exchange",
-               n_candidates: int = 10000, cell_path: str | None = None, seed: int = 0, level: str = "geometric",
-               task_poses: str | None = None, acceptance_deg: float = 30.0, force: bool = False,
-               command: str = "", collision: str | None = None, collision_margin_mm: float = 10.0,
-               collision_packages=(), workspace: dict | None = None) -> dict:
-    """Design n poses and write the folder ``out``; returns design.json's content. collision: a URDF whose
-    collision geometry rejects self-colliding candidates (clearance ``collision_margin_mm``); workspace:
-    other fields of :class:`identification.candidates.Workspace` (SI)."""
-    if out.exists() and not force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
+@dataclass(frozen=True, eq=False)
+class Design:
+    """A designed pose set: ``result`` (the design.json content), the chosen poses ``q`` (n, dof) (rad / m,
+    in travel order), their indices ``order`` among the candidates of ``space``, and the cell's model."""
+
+    result: dict
+    q: np.ndarray
+    order: np.ndarray
+    space: Space
+    model: RobotModel
+
+
+def design(source: str, n: int, criterion: str = "D", method: str = "exchange", n_candidates: int = 10000,
+           cell_path: str | None = None, seed: int = 0, level: str = "geometric", task_poses: str | None = None,
+           acceptance_deg: float = 30.0, command: str = "", collision: str | None = None,
+           collision_margin_mm: float = 10.0, collision_packages=(), workspace: dict | None = None) -> Design:
+    """Design n poses for ``source`` (a model name or file, or a measurement set; see :func:`load_design_cell`).
+
+    criterion, method: :mod:`identification.design`; n_candidates: measurable candidates drawn; seed:
+    candidates, task poses and the random baseline; level: the error model to identify; task_poses: CSV
+    ``pose,q1..qN`` for the I criterion (default 1000 random poses within the limits); acceptance_deg: the
+    SMR's cone half-angle (deg); collision: a URDF whose collision geometry rejects self-colliding candidates
+    (clearance ``collision_margin_mm``, mm); workspace: other fields of
+    :class:`identification.candidates.Workspace` (SI).
+    """
     dz.check_choice(criterion, method)
     if n_candidates < n:
         raise InputError(f"--candidates {n_candidates}: fewer than the {n} poses asked for")
@@ -262,7 +248,7 @@ def run_design(source: str, n: int, out: Path, criterion: str = "D", method: str
     model = cell.model
     self_collision = None
     if collision:
-        from identification.collision import load_self_collision
+        from calib.robots.urdf import load_self_collision
 
         names = [j.name for j in model.chain.joints]
         self_collision = load_self_collision(collision, names, collision_margin_mm * 1e-3, collision_packages)
@@ -307,7 +293,10 @@ def run_design(source: str, n: int, out: Path, criterion: str = "D", method: str
                        "I": "mm^2", "predicted_rms_mm": "mm: RMS position error from the parameter uncertainty "
                                                       "(instrument noise and unmodelled errors not included)"}
     result["provenance"] = {"version": __version__, "command": command, "seconds": round(time.perf_counter() - t0, 3)}
-    files = {"poses.csv": poses_csv(space.q[order], model), "design.json": json.dumps(result, indent=2) + "\n",
-             "design.png": figure_png(space, order, model)}
-    write_folder(out, files, force=force)
-    return result
+    return Design(result, space.q[order], order, space, model)
+
+
+def design_files(d: Design) -> dict:
+    """The design folder's files: poses.csv, design.json, design.png."""
+    return {"poses.csv": poses_csv(d.q, d.model), "design.json": json.dumps(d.result, indent=2) + "\n",
+            "design.png": figure_png(d.space, d.order, d.model)}

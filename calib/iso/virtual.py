@@ -3,7 +3,7 @@
 What the virtual cell does (all randomness from ``np.random.default_rng([seed, 9283])``, drawn after and apart
 from the set's own draws, so adding ``--iso`` leaves poses.csv and validation.csv unchanged):
 
-- **Program.** The ISO cube (:mod:`calib.iso_program`; for the AUBO-i5 centre (400, 0, 400) mm, edge 300 mm,
+- **Program.** The ISO cube (:mod:`calib.iso.program`; for the AUBO-i5 centre (400, 0, 400) mm, edge 300 mm,
   scaled by reach for other arms), tool pointing down, TCP = the first target (``T1``) at its *nominal* offset.
   The controller knows only the nominal model: the joint commands are its inverse kinematics, so the attained
   poses carry the true robot's real geometric and target-offset errors.
@@ -44,7 +44,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from calib.frames import matrix_to_rpy, register_points, transform_from_xyz_rpy
-from calib.iso_program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program, tool_transform
+from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program, tool_transform
 from calib.robots.chain import PRISMATIC
 from calib.robots.ik import solve_ik
 from calib.robots.predict import predict_positions
@@ -284,7 +284,7 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
             f"bands = [{', '.join(f'{b:g}' for b in settings.bands_mm)}]\nsettle_window = {settings.settle_window:g}\n"
             f"path_speed = {settings.path_speed / L:g}\n")
     cx = ", ".join(f"{v / L:.6g}" for v in program.center)
-    readme = (f"- `iso/`: an ISO 9283 test (calib.iso_simulate; its own random generator, seed [{seed}, 9283]): cube "
+    readme = (f"- `iso/`: an ISO 9283 test (calib.iso.virtual; its own random generator, seed [{seed}, 9283]): cube "
               f"centre ({cx}) mm, edge {program.size / L:.6g} mm, tool down, TCP {tcp_name} at its nominal offset; "
               f"{settings.cycles} cycles P1..P5 run with the nominal model's joint solutions; paths "
               f"{', '.join(program.paths)} ({settings.traces} traces at {settings.path_speed / L:g} mm/s); "

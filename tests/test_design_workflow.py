@@ -69,7 +69,7 @@ def test_task_poses_file_and_relaxation_bound(tmp_path):
 
 
 def test_workspace_box_range_and_floor_are_honoured(tmp_path):
-    from calib.design_cli import load_design_cell
+    from calib.workflows.design import load_design_cell
     from calib.robots.predict import predict_positions
 
     out = tmp_path / "box"

@@ -6,12 +6,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib.calibrate import calibrate
+from calib.workflows.identify import calibrate
 from calib.errors import InputError
 from calib.measurements import load_set
 from calib.robots.model_file import load_model
 from calib.robots.predict import predict_positions
-from calib.simulate import PRESETS, Tracker, make_cell, measure, random_poses, simulate_set
+from calib.virtual_cell import PRESETS, Tracker, make_cell, measure, random_poses, simulate_set
 
 N_POSES, N_VAL = 30, 10
 
@@ -128,8 +128,8 @@ def test_paper_preset_geometric_error_after_registration(tmp_path):
     # is the ISO test's pose accuracy (tests/test_iso_simulate.py); what a registration (frame and targets) leaves
     # over the whole workspace is the geometric part, about 0.3 mm, which calibration removes
     simulate_set("aubo_i5", tmp_path / "paper", 30, 0, seed=0, preset="aubo_i5_paper")
-    r = calibrate(load_set(tmp_path / "paper"), level="registration").result
-    assert 0.2 <= r["calibration"]["after"]["rms_mm"] <= 0.5
+    r = calibrate(load_set(tmp_path / "paper"), level="registration")
+    assert 0.2 <= r.calibration.after.rms_mm <= 0.5
 
 
 def test_existing_output_folder_needs_force(tmp_path):

@@ -4,7 +4,7 @@ One virtual calibration (:func:`virtual_fit`): a fresh true robot (geometric err
 random calibration poses, a geometric fit; then the normalised errors of the estimated kinematic parameters,
 the whitened error (NEES), and the noiseless validation error against its Cramer-Rao prediction
 ``mean over rows of trace(J_v Cov J_v^T)``. The acceptance tests and ``experiments/identify_statistics.py``
-share it.
+share it (the tests load it by path, as they load the pose-set study).
 """
 
 from __future__ import annotations
@@ -16,15 +16,10 @@ import numpy as np
 from calib.robots.chain import parameter_values
 from calib.robots.compliance import gravity_torques
 from calib.robots.predict import predict_positions
-from calib.simulate import PRESETS, VirtualCell, make_cell, measure, random_poses
-from identification.problem import (
-    Data,
-    Problem,
-    State,
-    build_row_functions,
-    free_mask,
-    parameter_set,
-)
+from calib.virtual_cell import PRESETS, VirtualCell, make_cell, measure, random_poses
+from identification.flange import flange_functions
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
 from identification.solver import Fit, identify
 
 
@@ -42,10 +37,9 @@ class VirtualFit:
 
 def cell_data(cell: VirtualCell, q, xyz, target_names, tau=None, sigma=None) -> Data:
     """Rows of a virtual cell as identification data; sigma defaults to the tracker's a + b * distance."""
-    tnames = list(cell.nominal.targets)
     if sigma is None:
         sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz, axis=1)
-    return Data(q, xyz, sigma, np.array([tnames.index(t) for t in target_names]), tau)
+    return Data.from_rows(q, xyz, sigma, target_names, list(cell.nominal.targets), tau)
 
 
 def validation_errors(cell: VirtualCell, fit: Fit, ps, fun, n: int, rng, compliance: bool = False):
@@ -64,7 +58,7 @@ def validation_errors(cell: VirtualCell, fit: Fit, ps, fun, n: int, rng, complia
 
 def virtual_fit(model, seed: int, n_cal: int = 60, n_val: int = 30, fun=None) -> VirtualFit:
     """One virtual calibration of ``model`` (geometric level, preset "default" without joint jitter)."""
-    fun = fun or build_row_functions(model.chain)
+    fun = fun or flange_functions(model.chain)
     rng = np.random.default_rng(seed)
     cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=0.0))
     q = random_poses(cell, n_cal, rng)

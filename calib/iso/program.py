@@ -25,7 +25,7 @@ model's first target, else the flange origin.
 A sensible cube for the AUBO-i5 (about 0.9 m reach from the shoulder): centre (400, 0, 400) mm, edge 300 mm, tool
 down, ``calib iso-program aubo_i5 --cube-center 400,0,400 --cube-size 300 --tcp 0,0,60 --out DIR``; every pose
 is reachable within the joint limits on one arm branch (tests/test_iso_program.py), and the virtual cell uses it
-(:mod:`calib.iso_simulate`).
+(:mod:`calib.iso.virtual`).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from calib.errors import InputError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
 from calib.robots.ik import solve_ik
-from calib.robots.model_file import RobotModel
+from calib.robots.model import RobotModel
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.

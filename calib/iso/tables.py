@@ -1,6 +1,6 @@
 """ISO 9283 results of a set's recordings: the characteristics (mm, deg), the paper's tables, text and Markdown.
 
-:func:`evaluate` turns an :class:`~calib.iso_data.IsoSet` into the JSON-ready result (lengths in mm, angles in
+:func:`evaluate` turns an :class:`~calib.iso.recordings.IsoSet` into the JSON-ready result (lengths in mm, angles in
 degrees whatever the input units; each table with an ``Avg`` row, the plain mean of each column over the rows)::
 
     {"info": {...}, "pose": {"P1": {"AP_p", "AP_a", ..., "RP_l", ..., "n"}, ..., "Avg": {...}},
@@ -32,10 +32,10 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform
-from calib.iso9283 import (average_row, distance_characteristics, multidirectional_variation, path_characteristics,
+from calib.iso.characteristics import (average_row, distance_characteristics, multidirectional_variation, path_characteristics,
                            pose_characteristics, stabilization, stabilization_summary)
-from calib.iso_data import IsoSet
-from calib.robots.model_file import RobotModel
+from calib.iso.recordings import IsoSet
+from calib.robots.model import RobotModel
 from calib.robots.predict import predict_positions
 
 MM = 1e3

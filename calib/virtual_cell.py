@@ -17,8 +17,10 @@ import numpy as np
 
 from calib.fileio import write_folder
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
-from calib.robots.chain import PRISMATIC, is_length, hayati_joints, parameter_names, parameter_values, with_parameters
-from calib.robots.model_file import RobotModel, load_model, model_to_toml
+from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, is_length, parameter_names, parameter_roles, parameter_values,
+                                with_parameters)
+from calib.robots.model import RobotModel
+from calib.robots.model_file import load_model, model_to_toml
 from calib.robots.predict import predict_positions
 
 DEG = math.pi / 180
@@ -84,27 +86,22 @@ class VirtualCell:
 
 
 def perturbed_parameters(model: RobotModel, sizes: ErrorSizes, rng: np.random.Generator) -> np.ndarray:
-    """Kinematic parameter vector of a true robot: nominal + Gaussian errors of the given sizes."""
+    """Kinematic parameter vector of a true robot: nominal + Gaussian errors of the given sizes on the
+    parameters the error model has (:func:`calib.robots.chain.parameter_roles`, the ones the identification
+    frees): joint zeros, and every other geometric parameter (Hayati twists on parallel axes)."""
     chain = model.chain
-    names = parameter_names(chain)
-    values = parameter_values(chain)
-    parallel = hayati_joints(chain)
-    joint_index = {j.name: i for i, j in enumerate(chain.joints)}
-    out = values.copy()
-    for k, name in enumerate(names):
-        owner, par = name.rsplit(".", 1)
+    kinds = {j.name: j.kind for j in chain.joints}
+    out = parameter_values(chain)
+    for k, (name, role) in enumerate(zip(parameter_names(chain), parameter_roles(chain))):
+        owner = name.rsplit(".", 1)[0]
         if owner == "flange":
             continue
-        joint = chain.joints[joint_index[owner]]
-        zero = (par == "theta" and joint.kind != PRISMATIC) or (par == "d" and joint.kind == PRISMATIC) or par == "offset"
-        if par == "beta":
-            size = sizes.beta if parallel[joint_index[owner]] else 0.0
-        elif par == "d" and parallel[joint_index[owner]] and joint.kind != PRISMATIC:
-            size = 0.0  # Hayati: on parallel axes the twist beta carries the error, d stays nominal
-        elif zero:
-            size = sizes.joint_zero if joint.kind != PRISMATIC else sizes.length
+        if role == ZERO:
+            size = sizes.length if kinds[owner] == PRISMATIC else sizes.joint_zero
+        elif role == GEOMETRIC:
+            size = sizes.beta if name.endswith(".beta") else sizes.length if is_length(name) else sizes.angle
         else:
-            size = sizes.length if is_length(name) else sizes.angle
+            size = 0.0  # held, drawn all the same: one draw per joint parameter keeps the cells of a seed
         out[k] += size * rng.standard_normal()
     return out
 
@@ -179,7 +176,7 @@ def _poses_csv(prefix: str, pose_idx, tnames, q, xyz, L: float, qf: np.ndarray) 
 def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
     tr = cell.tracker
     targets = "\n".join(f"{k} = [{', '.join(f'{x / L:.3f}' for x in v)}]" for k, v in cell.nominal.targets.items())
-    return (f"# Virtual cell made by calib.simulate (see README.md for the command)\n"
+    return (f"# Virtual cell made by calib.virtual_cell (see README.md for the command)\n"
             f"[robot]\nmodel = \"{model_spec}\"\n\n[units]\nlength = \"mm\"\nangle = \"deg\"\n\n"
             f"[instrument]\nkind = \"{tr.kind}\"\nsigma = {tr.a / L:.6f}\nsigma_per_m = {tr.b / L:.7f}\n\n"
             f"[targets]\n{targets}\n\n[frames]\nmeasurement_to_base = \"estimate\"\n")
@@ -191,7 +188,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
     """Write a measurement set (cell.toml, poses.csv, validation.csv, truth.toml, README.md) into ``out``.
 
     Lengths are written in mm and angles in degrees. With ``iso``, also the ISO 9283 recordings ``iso/``
-    (:func:`calib.iso_simulate.simulate_iso`, from a generator of its own). Returns the virtual cell (the truth).
+    (:func:`calib.iso.virtual.simulate_iso`, from a generator of its own). Returns the virtual cell (the truth).
     """
     rng = np.random.default_rng(seed)
     p = PRESETS[preset]
@@ -210,7 +207,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
     files["truth.toml"] = "# The true robot of this virtual cell: never give it to the identification.\n" + model_to_toml(truth)
     files["README.md"] = _readme(model_spec, n_poses, n_validation, seed, preset, compliance, command, cell)
     if iso:
-        from calib.iso_simulate import simulate_iso
+        from calib.iso.virtual import simulate_iso
 
         for name, text in simulate_iso(cell, seed).items():
             files[name] = files.get(name, "") + text

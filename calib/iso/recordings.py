@@ -36,9 +36,9 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix
-from calib.measurements import (joint_columns, joint_factors, load_cell, numeric_column, read_registration, read_table,
-                                require_columns)
-from calib.robots.model_file import RobotModel
+from calib.measurements import load_cell, read_registration
+from calib.robots.model import RobotModel
+from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
 from calib.units import ANGLE, LENGTH
 
 ISO_DIR = "iso"
@@ -92,18 +92,6 @@ class IsoSet:
     path_speed: float | None  # m/s
     tcp: str | None
     files: dict = field(default_factory=dict)  # kind -> Path
-
-
-def _labels(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
-    """A text column; an empty cell is an error naming row and column."""
-    k = header.index(name)
-    out = []
-    for i, r in enumerate(rows):
-        text = r[k].strip() if k < len(r) else ""
-        if not text:
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: empty label")
-        out.append(text)
-    return np.array(out, dtype=object)
 
 
 def _xyz(path: Path, header, rows, L: float, names=("x", "y", "z")) -> np.ndarray:
@@ -188,7 +176,7 @@ def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str =
 
 def _commanded(path: Path, L: float, A: float) -> dict:
     header, rows = _table(path, ["pose", "x", "y", "z"])
-    labels = _labels(path, header, rows, "pose")
+    labels = text_column(path, header, rows, "pose")
     xyz = _xyz(path, header, rows, L)
     abc = _angles(path, header, rows, A)
     out = {}
@@ -201,15 +189,14 @@ def _commanded(path: Path, L: float, A: float) -> dict:
 
 def _poses(path: Path, commanded: dict, model: RobotModel, L: float, A: float, to_base: np.ndarray) -> PoseRecords:
     header, rows = _table(path, ["cycle", "pose", "x", "y", "z"])
-    cycle = _labels(path, header, rows, "cycle")
-    pose = _labels(path, header, rows, "pose")
-    direction = _labels(path, header, rows, "direction") if "direction" in header else None
+    cycle = text_column(path, header, rows, "cycle")
+    pose = text_column(path, header, rows, "pose")
+    direction = text_column(path, header, rows, "direction") if "direction" in header else None
     xyz_rec = _xyz(path, header, rows, L)
     abc = _angles(path, header, rows, A)
     q = None
-    if any(h.startswith("q") and h[1:].isdigit() for h in header):
-        qcols = joint_columns(path, header, model.chain.dof)
-        q = np.column_stack([numeric_column(path, header, rows, c) for c in qcols]) * joint_factors(model, L, A)
+    if has_joint_columns(header):
+        q = read_joints(path, header, rows, model.chain, L, A, margin=None)
     seen = {}
     for i, name in enumerate(pose):
         if name not in commanded:
@@ -234,8 +221,8 @@ def _poses(path: Path, commanded: dict, model: RobotModel, L: float, A: float, t
 def _grouped(path: Path, group: str, member: str, L: float, to_base: np.ndarray) -> dict:
     """``{group label: [Trace]}`` from a file with columns group, member, t, x, y, z (first-appearance order)."""
     header, rows = _table(path, [group, member, "t", "x", "y", "z"])
-    g = _labels(path, header, rows, group)
-    k = _labels(path, header, rows, member)
+    g = text_column(path, header, rows, group)
+    k = text_column(path, header, rows, member)
     t = numeric_column(path, header, rows, "t")
     xyz = apply_transform(to_base, _xyz(path, header, rows, L))
     index: dict = {}
@@ -257,7 +244,7 @@ def _grouped(path: Path, group: str, member: str, L: float, to_base: np.ndarray)
 
 def _path_commanded(path: Path, L: float) -> dict:
     header, rows = _table(path, ["path", "x", "y", "z"])
-    names = _labels(path, header, rows, "path")
+    names = text_column(path, header, rows, "path")
     xyz = _xyz(path, header, rows, L)
     out: dict = {}
     for i, name in enumerate(names):

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from calib.fileio import write_folder
-from calib.iso_data import load_iso
-from calib.iso_simulate import IsoSettings, simulate_iso
-from calib.iso_tables import evaluate
+from calib.iso.recordings import load_iso
+from calib.iso.virtual import IsoSettings, simulate_iso
+from calib.iso.tables import evaluate
 from calib.robots.model_file import load_model
-from calib.simulate import PRESETS, _cell_toml, make_cell, simulate_set
+from calib.virtual_cell import PRESETS, _cell_toml, make_cell, simulate_set
 
 SEED = 0  # the bundled data/aubo_i5 cell
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from calib.errors import InputError
-from calib.iso9283 import (
+from calib.iso.characteristics import (
     average_row,
     calculation_points,
     corner_deviations,

@@ -1,0 +1,145 @@
+"""Pose lists: the CSV files the commands exchange, read and written in a model's units.
+
+- joint lists ``pose[,target],q1..qN``: the input of ``calib predict`` (:func:`read_joint_list`), the task poses
+  of ``calib design`` (:func:`read_task_poses`) and its chosen poses (:func:`poses_csv`);
+- predicted positions ``pose,target,x,y,z`` (:func:`predictions_csv`);
+- Cartesian targets ``name,x,y,z[,a,b,c][,q1..qN]`` of ``calib compensate`` (:func:`read_cartesian_targets`)
+  and its joint commands (:func:`compensation_csv`).
+
+Angles a, b, c are the ISO 9283 convention of :mod:`calib.frames`: ``R = Rz(c) Ry(b) Rx(a)`` of the tool.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import InputError
+from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
+from calib.robots.model import RobotModel
+from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns
+from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
+
+ORIENTATION = ("a", "b", "c")
+
+
+def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple[list[str], list[str], np.ndarray]:
+    """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row) in the model's units:
+    (poses, target names, joints (n, dof) SI); targets checked against the model's."""
+    path = Path(path)
+    header, rows = read_table(path)
+    require_columns(path, header, ["pose"])
+    if "target" not in header and not target:
+        raise InputError(f"{path}: no 'target' column; give --target NAME")
+    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
+    q = read_joints(path, header, rows, model.chain, L, A, margin=None)
+    kp = header.index("pose")
+    poses = [r[kp] for r in rows]
+    targets = [r[header.index("target")] for r in rows] if "target" in header else [target] * len(rows)
+    for i, t in enumerate(targets):
+        if t not in model.targets:
+            raise InputError(f"{path}: row {i + 2}: target {t!r} is not in the model's "
+                             f"[targets] ({', '.join(model.targets) or 'none'})")
+    return poses, targets, q
+
+
+def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel) -> str:
+    """``pose,target,x,y,z`` of predicted positions xyz (n, 3) m, in the model's length unit."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["pose", "target", "x", "y", "z"])
+    for p, t, v in zip(poses, targets, xyz / LENGTH[model.length_unit]):
+        w.writerow([p, t] + [f"{c:.6f}" for c in v])
+    return buf.getvalue()
+
+
+def read_task_poses(path: Path, model: RobotModel) -> np.ndarray:
+    """Joint values (n, dof) (SI) of a CSV ``pose,q1..qN`` in the model's units."""
+    header, rows = read_table(path)
+    require_columns(path, header, ["pose"])
+    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
+    return read_joints(path, header, rows, model.chain, L, A)
+
+
+def poses_csv(q: np.ndarray, model: RobotModel) -> str:
+    """``pose,q1..qN`` rows (D001, ...) in the model's joint units."""
+    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
+    qf = q / joint_factors(model.chain, L, A)
+    lines = ["pose," + ",".join(f"q{k + 1}" for k in range(q.shape[1]))]
+    lines += [f"D{i + 1:03d}," + ",".join(f"{v:.6f}" for v in row) for i, row in enumerate(qf)]
+    return "\n".join(lines) + "\n"
+
+
+@dataclass(frozen=True, eq=False)
+class CartesianTargets:
+    """Targets read from a file, SI: names (n,), poses (n, 4, 4) in the base frame, position_only, and the
+    optional per-target reference joints q_ref (n, dof) (rad / m) that choose the IK branch."""
+
+    names: list[str]
+    poses: np.ndarray
+    position_only: bool
+    q_ref: np.ndarray | None = None
+
+
+def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
+    """Read ``name,x,y,z[,a,b,c][,q1..qN]`` in the model's units; ``frame`` "base" or "measurement" (mapped to
+    the base frame through the model's ``measurement_to_base``). q1..qN, when present, are reference joints."""
+    path = Path(path)
+    header, rows = read_table(path)
+    require_columns(path, header, ["name", "x", "y", "z"])
+    if not rows:
+        raise InputError(f"{path}: no data rows")
+    L = length_factor(model.length_unit, "model units")
+    A = angle_factor(model.angle_unit, "model units")
+    present = [c for c in ORIENTATION if c in header]
+    if present and len(present) != 3:
+        raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
+    k = header.index("name")
+    names = [r[k].strip() if k < len(r) else "" for r in rows]
+    for i, n in enumerate(names):
+        if not n:
+            raise InputError(f"{path}: row {i + 2}, column 'name': empty label")
+    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
+    abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A
+           if present else np.zeros_like(xyz))
+    poses = np.array([transform_from_xyz_rpy(p, r) for p, r in zip(xyz, abc)])
+    if frame == "measurement":
+        if model.measurement_to_base is None:
+            raise InputError(f"{path}: targets in the measurement frame need the model's [frames] measurement_to_base")
+        poses = invert_transform(model.measurement_to_base) @ poses
+    elif frame != "base":
+        raise InputError(f"--frame {frame!r}: use 'base' or 'measurement'")
+    q_ref = None
+    if has_joint_columns(header):
+        q_ref = read_joints(path, header, rows, model.chain, L, A, margin=None)
+    return CartesianTargets(names, poses, not present, q_ref)
+
+
+def compensation_csv(result, model: RobotModel) -> str:
+    """``name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm[,residual_deg]`` in the model's units, of a
+    :class:`calib.workflows.compensate.Compensation`."""
+    L = length_factor(model.length_unit, "model units")
+    A = angle_factor(model.angle_unit, "model units")
+    qf = joint_factors(model.chain, L, A)
+    dof = result.q.shape[1]
+    header = ["name"] + [f"q{k + 1}" for k in range(dof)] + ["x_f", "y_f", "z_f"]
+    if not result.position_only:
+        header += ["a_f", "b_f", "c_f"]
+    header += ["residual_mm"] + ([] if result.position_only else ["residual_deg"])
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for k, name in enumerate(result.names):
+        T = result.filtered[k]
+        row = [name] + [f"{v:.10f}" for v in result.q[k] / qf] + [f"{v:.9f}" for v in T[:3, 3] / L]
+        if not result.position_only:
+            row += [f"{v:.10f}" for v in matrix_to_rpy(T[:3, :3]) / A]
+        row.append(f"{result.residual_m[k] * 1e3:.3e}")
+        if not result.position_only:
+            row.append(f"{np.degrees(result.residual_rad[k]):.3e}")
+        w.writerow(row)
+    return buf.getvalue()

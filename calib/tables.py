@@ -1,0 +1,122 @@
+"""CSV and XLSX tables as every reader of the toolkit reads them: header and rows of text, numeric columns,
+joint columns in a model's units. Errors name the file, the row (1-based, header = row 1) and the column.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import InputError
+from calib.robots.chain import Chain
+from calib.units import joint_factors
+
+_JOINT_COLUMN = re.compile(r"q(\d+)$")
+
+
+def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
+    """Header and rows (strings) of a CSV file, or of the first sheet of an .xlsx file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: missing file")
+    if path.suffix == ".xlsx":
+        import openpyxl
+
+        sheet = openpyxl.load_workbook(path, read_only=True, data_only=True).worksheets[0]
+        rows = [["" if v is None else str(v) for v in r] for r in sheet.iter_rows(values_only=True)]
+    else:
+        with path.open(newline="") as fh:
+            rows = [r for r in csv.reader(fh)]
+    while rows and not any(c.strip() for c in rows[-1]):
+        rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
+    if not rows:
+        raise InputError(f"{path}: empty file")
+    for i, r in enumerate(rows):
+        if not any(c.strip() for c in r):
+            raise InputError(f"{path}: row {i + 1}: empty row (delete it or fill it in)")
+    header = [h.strip() for h in rows[0]]
+    seen = set()
+    for h in header:
+        if h in seen:
+            raise InputError(f"{path}: duplicated column {h!r}")
+        seen.add(h)
+    return header, rows[1:]
+
+
+def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
+    """A column as floats; a non-numeric, NaN or infinite value is an error naming row and column."""
+    k = header.index(name)
+    out = np.empty(len(rows))
+    for i, r in enumerate(rows):
+        text = r[k].strip() if k < len(r) else ""
+        try:
+            v = float(text)
+        except ValueError:
+            raise InputError(f"{path}: row {i + 2}, column {name!r}: not a number: {text!r}") from None
+        if not math.isfinite(v):
+            raise InputError(f"{path}: row {i + 2}, column {name!r}: value is {text!r}")
+        out[i] = v
+    return out
+
+
+def text_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
+    """A column of labels (stripped); an empty cell is an error naming row and column."""
+    k = header.index(name)
+    out = []
+    for i, r in enumerate(rows):
+        text = r[k].strip() if k < len(r) else ""
+        if not text:
+            raise InputError(f"{path}: row {i + 2}, column {name!r}: empty label")
+        out.append(text)
+    return np.array(out, dtype=object)
+
+
+def require_columns(path: Path, header: list[str], names) -> None:
+    """Error naming the first of ``names`` missing from ``header``."""
+    for name in names:
+        if name not in header:
+            raise InputError(f"{path}: missing column {name!r} (columns: {', '.join(header)})")
+
+
+def has_joint_columns(header: list[str]) -> bool:
+    """Whether the header has joint columns q1, q2, ..."""
+    return any(_JOINT_COLUMN.match(h) for h in header)
+
+
+def joint_columns(path: Path, header: list[str], dof: int) -> list[str]:
+    """The joint columns q1..qN, checked against the model's number of joints."""
+    found = sorted((int(m.group(1)) for h in header if (m := _JOINT_COLUMN.match(h))))
+    expected = list(range(1, dof + 1))
+    if found != expected:
+        raise InputError(f"{path}: the model has {dof} joints, expected columns q1..q{dof}, "
+                         f"found {', '.join(f'q{k}' for k in found) or 'none'}")
+    return [f"q{k}" for k in expected]
+
+
+def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, chain: Chain, L: float, A: float,
+                 margin: float = 0.0) -> None:
+    """Joint values (SI) outside the chain's limits widened by ``margin`` (file units): error naming the row,
+    the joint and the limit."""
+    lo, hi = chain.lower, chain.upper
+    f = joint_factors(chain, L, A)
+    bad = (q < lo - (1e-9 + margin * f)) | (q > hi + (1e-9 + margin * f))
+    if bad.any():
+        i, k = map(int, np.argwhere(bad)[0])
+        raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f[k]:.6g} is outside the joint "
+                         f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}")
+
+
+def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Chain, L: float, A: float,
+                margin: float | None = 0.0) -> np.ndarray:
+    """(n, dof) joint values (SI) of the columns q1..qN, given in the file's units (L m and A rad per unit
+    of length and angle); checked against the chain's limits widened by ``margin`` (file units; None: not
+    checked)."""
+    cols = joint_columns(path, header, chain.dof)
+    q = np.column_stack([numeric_column(path, header, rows, c) for c in cols]) * joint_factors(chain, L, A)
+    if margin is not None:
+        check_limits(path, q, np.arange(2, len(rows) + 2), chain, L, A, margin)
+    return q

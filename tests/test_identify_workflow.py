@@ -1,0 +1,92 @@
+"""calib.workflows.identify: priors and bounds from cell.toml, before/after models, the typed result."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from calib.workflows.identify import calibrate
+from calib.errors import InputError
+from calib.measurements import load_set
+from calib.robots.predict import predict_positions
+from calib.virtual_cell import simulate_set
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cal") / "set"
+    simulate_set("aubo_i5", path, 30, 10, seed=11)
+    return path
+
+
+def _with_cell(base, tmp_path, extra: str):
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    with open(d / "cell.toml", "a") as fh:
+        fh.write(extra)
+    return load_set(d)
+
+
+def _param(result, name):
+    return result.parameter(name)
+
+
+def test_tight_prior_pins_a_parameter(base, tmp_path):
+    free = calibrate(load_set(base))
+    pinned = calibrate(_with_cell(base, tmp_path, '\n[priors]\n"j3.a" = { mean = -408.0, sigma = 1e-5 }\n'))
+    assert abs(_param(free, "j3.a").estimate + 408.0) > 0.01  # the data move it ...
+    assert _param(pinned, "j3.a").estimate == pytest.approx(-408.0, abs=1e-4)  # ... the prior holds it
+    assert _param(pinned, "j3.a").std < 1.1e-5
+
+
+def test_bounds_are_respected(base, tmp_path):
+    r = calibrate(_with_cell(base, tmp_path, '\n[bounds]\n"j2.a" = [-0.01, 0.01]\n'))
+    assert -0.01 - 1e-12 <= _param(r, "j2.a").estimate <= 0.01 + 1e-12
+
+
+@pytest.mark.parametrize("extra, words", [
+    ('\n[priors]\n"j9.a" = { sigma = 0.1 }\n', ["[priors] j9.a", "not a parameter"]),
+    ('\n[priors]\n"j2.a" = 0.1\n', ["[priors] j2.a", "sigma"]),
+    ('\n[bounds]\n"j2.a" = [1.0, -1.0]\n', ["[bounds] j2.a", "lower < upper"]),
+])
+def test_bad_priors_and_bounds_name_the_key(base, tmp_path, extra, words):
+    with pytest.raises(InputError) as info:
+        _with_cell(base, tmp_path, extra)  # the reader checks them
+    assert all(w in str(info.value) for w in words) and "cell.toml" in str(info.value)
+
+
+def test_before_model_is_the_registration_fit(base):
+    s = load_set(base)
+    cal = calibrate(s)
+    v = s.validation
+    for model, when in ((cal.before_model, "before"), (cal.model, "after")):
+        e = np.linalg.norm(predict_positions(model, v.q, v.target) - v.xyz, axis=1)
+        assert np.sqrt(np.mean(e ** 2)) * 1e3 == pytest.approx(getattr(cal.validation, when).rms_mm, rel=1e-9)
+
+
+def test_result_files_round_trip(base, tmp_path):
+    """result.json and residuals.csv, written and read back, give the same result (the report's input)."""
+    from calib.result import read_result, residuals_csv, result_json
+
+    cal = calibrate(load_set(base))
+    (tmp_path / "result.json").write_text(result_json(cal))
+    (tmp_path / "residuals.csv").write_text(residuals_csv(cal))
+    back = read_result(tmp_path)
+    assert back.to_json() == cal.to_json()
+    for name in ("calibration", "validation"):
+        a, b = cal.rows[name], back.rows[name]
+        np.testing.assert_array_equal(a.pose, b.pose)
+        np.testing.assert_array_equal(a.outlier, b.outlier)
+        np.testing.assert_allclose(b.after, a.after, atol=1e-9)  # mm to 6 decimals in the file
+        np.testing.assert_allclose(b.base, a.base, atol=1e-9)
+    assert back.model is None and cal.model is not None
+
+
+def test_the_same_call_twice_gives_the_same_result(base):
+    s = load_set(base)
+    a, b = calibrate(s), calibrate(s)
+    ja, jb = a.to_json(), b.to_json()
+    for j in (ja, jb):
+        j.pop("timing")
+        j["provenance"].pop("date")
+    assert ja == jb
