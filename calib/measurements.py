@@ -8,18 +8,19 @@ file, the row (1-based, header = row 1) or key, and the problem.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import quat_to_matrix, transform_from_xyz_rpy
+from calib.frames import quat_to_matrix
+from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
-from calib.robots.model_file import chain_from_urdf_spec, load_model, read_targets, read_units, resolve_model_path
-from calib.tables import check_limits, numeric_column, read_joints, read_table, require_columns
-from calib.units import ANGLE, LENGTH
+from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
+                                     resolve_model_path)
+from calib.tables import check_limits, numeric_column, read_joints, read_table, require_columns, text_column
+from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
 
@@ -123,13 +124,22 @@ class MeasurementSet:
         return ANGLE[self.angle_unit]
 
 
-def _read_toml(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError(f"{path}: missing file")
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML: {exc}") from None
+#: The sections of cell.toml and their keys.
+CELL_SECTIONS = {
+    "robot": ("model", "base_link", "tip_link", "joints", "name", "limit_margin"),
+    "units": ("length", "angle"),
+    "instrument": ("kind", "sigma", "sigma_per_m", "angle_sigma"),
+    "targets": None,  # target names
+    "frames": ("measurement_to_base",),
+    "priors": None,  # parameter names
+    "bounds": None,
+    "iso": None,  # checked by calib.iso.recordings
+}
+MAX_DISTANCE = 1000.0  # m: no instrument of the kind measures beyond this
+MAX_SIGMA = 0.1  # m: a coordinate uncertainty beyond 10 cm is not a calibration instrument
+MAX_SIGMA_PER_M = 0.01  # m/m
+MAX_ANGLE_SIGMA = 0.1  # rad
+MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
 
 
 def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrument: Instrument,
@@ -139,18 +149,22 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     require_columns(path, header, REQUIRED)
     if not rows:
         raise InputError(f"{path}: no data rows")
-    k_pose, k_target = header.index("pose"), header.index("target")
-    pose = np.array([r[k_pose].strip() if k_pose < len(r) else "" for r in rows])
-    target = np.array([r[k_target].strip() if k_target < len(r) else "" for r in rows])
+    pose = text_column(path, header, rows, "pose").astype(str)
+    target = text_column(path, header, rows, "target").astype(str)
     rownum = np.arange(2, len(rows) + 2)
-    for i, (p, t) in enumerate(zip(pose, target)):
-        if not p:
-            raise InputError(f"{path}: row {i + 2}, column 'pose': empty label")
+    for i, t in enumerate(target):
         if t not in model.targets:
             raise InputError(f"{path}: row {i + 2}, column 'target': {str(t)!r} is not a key of [targets] in cell.toml "
                              f"({', '.join(model.targets) or 'none defined'})")
     q = read_joints(path, header, rows, model.chain, L, A, margin=None)
+    if (bad := np.argwhere(np.abs(q) > MAX_JOINT)).size:
+        i, k = bad[0]
+        raise InputError(f"{path}: row {i + 2}, column 'q{k + 1}': {q[i, k] / joint_factors(model.chain, L, A)[k]:.6g} "
+                         f"is not a joint reading (beyond {MAX_JOINT:g} rad / m)")
     xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
+    if (bad := np.flatnonzero(np.linalg.norm(xyz, axis=1) > MAX_DISTANCE)).size:
+        raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
+                         f"more than {MAX_DISTANCE:g} m from the instrument: not a measurement in [units] length")
     first = {}
     for i, p in enumerate(pose):
         j = first.setdefault(p, i)
@@ -168,8 +182,9 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     t = numeric_column(path, header, rows, "t") if "t" in header else None
     if "sigma" in header:
         sigma = numeric_column(path, header, rows, "sigma") * L
-        if (bad := np.nonzero(sigma <= 0)[0]).size:
-            raise InputError(f"{path}: row {bad[0] + 2}, column 'sigma': must be positive")
+        if (bad := np.nonzero((sigma <= 0) | (sigma > MAX_SIGMA))[0]).size:
+            raise InputError(f"{path}: row {bad[0] + 2}, column 'sigma': expected a number > 0 and <= "
+                             f"{MAX_SIGMA / L:g} ({MAX_SIGMA * 1e3:g} mm), got {sigma[bad[0]] / L:g}")
     else:
         sigma = instrument.coordinate_sigma(xyz)
     return Measurements(path, pose, target, q, xyz, sigma, rownum, quat, t)
@@ -192,63 +207,65 @@ def check_length_unit(meas: Measurements, model: RobotModel, unit: str) -> None:
                          f"{reach * 1e3:.4g} mm: the length unit in cell.toml [units] looks wrong; try length = \"m\"")
 
 
-def _robot_model(cell: dict, cell_path: Path) -> RobotModel:
-    robot = cell.get("robot")
-    where = f"{cell_path} [robot]"
-    if not isinstance(robot, dict) or "model" not in robot:
-        raise InputError(f"{where}: missing key 'model'")
-    spec = str(robot["model"])
-    path = resolve_model_path(spec, cell_path.parent, where=f"{where} model")
+def _robot_model(robot: Table, cell_path: Path) -> RobotModel:
+    spec = robot.string("model")
+    path = resolve_model_path(spec, cell_path.parent, where=robot.key("model"))
     if path.suffix == ".urdf":
-        chain, info = chain_from_urdf_spec({**robot, "path": str(path)}, cell_path.parent, where)
+        chain, info = chain_from_urdf_spec({**robot.d, "path": str(path)}, cell_path.parent, robot.where)
         return RobotModel(chain=chain, urdf=info)
+    for key in ("base_link", "tip_link", "joints"):
+        if key in robot:
+            raise InputError(f"{robot.key(key)}: only for a URDF model ({spec!r} is a .toml model file)")
     return load_model(path)
 
 
-def _instrument(cell: dict, cell_path: Path, L: float, A: float) -> Instrument:
-    inst = cell.get("instrument")
-    where = f"{cell_path} [instrument]"
-    if not isinstance(inst, dict) or "sigma" not in inst:
-        raise InputError(f"{where}: missing key 'sigma' (1-sigma coordinate uncertainty in [units].length)")
-    vals = {}
-    for key in ("sigma", "sigma_per_m", "angle_sigma"):
-        if key in inst:
-            v = inst[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                raise InputError(f"{where}: key {key!r} must be a non-negative number, got {v!r}")
-            vals[key] = float(v)
-    if vals["sigma"] <= 0:
-        raise InputError(f"{where}: key 'sigma' must be positive")
-    return Instrument(kind=str(inst.get("kind", "unknown")), sigma=vals["sigma"] * L,
-                      sigma_per_m=vals.get("sigma_per_m", 0.0) * L,
-                      angle_sigma=vals["angle_sigma"] * A if "angle_sigma" in vals else None)
+def _instrument(inst: Table, L: float, A: float) -> Instrument:
+    if "sigma" not in inst:
+        raise InputError(f"{inst.where}: missing key 'sigma' (1-sigma coordinate uncertainty in [units].length)")
+    angle = inst.number("angle_sigma", 0.0, 0.0, MAX_ANGLE_SIGMA / A, low_open=True) if "angle_sigma" in inst else None
+    return Instrument(kind=inst.string("kind", "unknown"), sigma=inst.number("sigma", None, 0.0, MAX_SIGMA / L,
+                                                                          low_open=True) * L,
+                      sigma_per_m=inst.number("sigma_per_m", 0.0, 0.0, MAX_SIGMA_PER_M / L) * L,
+                      angle_sigma=None if angle is None else angle * A)
+
+
+def _frame(frames: Table, L: float, A: float) -> np.ndarray | None:
+    mtb = frames.get("measurement_to_base", "estimate")
+    if mtb == "estimate":
+        return None
+    if not isinstance(mtb, dict):
+        raise InputError(f"{frames.key('measurement_to_base')}: expected \"estimate\" or "
+                         f"{{xyz = [...], rpy = [...]}}, got {mtb!r}")
+    T = read_pose(mtb, L, A, frames.key("measurement_to_base"))
+    if np.linalg.norm(T[:3, 3]) > MAX_DISTANCE:
+        raise InputError(f"{frames.key('measurement_to_base')}: the base is more than {MAX_DISTANCE:g} m from the "
+                         f"instrument")
+    return T
 
 
 def load_cell(path) -> tuple[dict, RobotModel, Instrument, str, str]:
-    """Read ``cell.toml`` of a set: (raw table, nominal model with the cell's targets/frames, instrument, units)."""
+    """Read ``cell.toml`` of a set: (raw table, nominal model with the cell's targets/frames, instrument, units).
+
+    Strict: an unknown section or key is an error naming the closest valid one; [robot], [units] (length and
+    angle) and [instrument] (sigma) are required; [frames] defaults to ``measurement_to_base = "estimate"``.
+    """
     set_dir = Path(path)
     if not set_dir.is_dir():
         raise InputError(f"{set_dir}: not a measurement-set folder")
     cell_path = set_dir / "cell.toml"
-    cell = _read_toml(cell_path)
-    lu, au, L, A = read_units(cell, str(cell_path))
-    model = _robot_model(cell, cell_path)
-    targets = read_targets(cell.get("targets", {}), L, A, str(cell_path)) or model.targets
-    frames = cell.get("frames", {})
-    mtb = frames.get("measurement_to_base", "estimate")
-    T = None
-    if mtb != "estimate":
-        if not isinstance(mtb, dict):
-            raise InputError(f"{cell_path} [frames] measurement_to_base: expected \"estimate\" or "
-                             f"{{xyz = [...], rpy = [...]}}, got {mtb!r}")
-        try:
-            T = transform_from_xyz_rpy(np.array(mtb.get("xyz", [0, 0, 0]), float) * L,
-                                       np.array(mtb.get("rpy", [0, 0, 0]), float) * A)
-        except (TypeError, ValueError):
-            raise InputError(f"{cell_path} [frames] measurement_to_base: xyz and rpy must be 3 numbers each") from None
+    cell = read_toml(cell_path)
+    top = Table(cell, str(cell_path), tuple(CELL_SECTIONS))
+    sections = {name: top.table(name, known) for name, known in CELL_SECTIONS.items()}
+    for name in ("robot", "instrument"):
+        if name not in cell:
+            raise InputError(f"{cell_path}: missing table [{name}]")
+    lu, au, L, A = read_units(cell, str(cell_path), required=True)
+    model = _robot_model(sections["robot"], cell_path)
+    targets = read_targets(sections["targets"].d, L, A, str(cell_path)) or model.targets
+    T = _frame(sections["frames"], L, A)
     model = replace(model, targets=targets, measurement_to_base=T if T is not None else model.measurement_to_base,
                     length_unit=lu, angle_unit=au)
-    return cell, model, _instrument(cell, cell_path, L, A), lu, au
+    return cell, model, _instrument(sections["instrument"], L, A), lu, au
 
 
 def load_set(path, require_poses: bool = True) -> MeasurementSet:
@@ -259,10 +276,8 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     poses_path = set_dir / "poses.csv"
     if not poses_path.exists() and (set_dir / "poses.xlsx").exists():
         poses_path = set_dir / "poses.xlsx"
-    margin = cell.get("robot", {}).get("limit_margin", 0.0)
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or margin < 0:
-        raise InputError(f"{set_dir / 'cell.toml'} [robot] limit_margin: must be a non-negative number "
-                         f"(joint units), got {margin!r}")
+    robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
+    margin = robot.number("limit_margin", 0.0, 0.0, 1e3)
     calibration = None
     if poses_path.exists() or require_poses:
         if not model.targets:
@@ -296,11 +311,14 @@ def _priors(ps, table, L: float, A: float, where: str) -> tuple[Prior, ...]:
     out = []
     for name, spec in (table or {}).items():
         if name not in ps.names:
-            raise InputError(f"{where} [priors] {name}: not a parameter (e.g. j2.a, j3.theta, base.tx, T1.x)")
+            raise InputError(f"{where} [priors] {name}: not a parameter{closest(name, ps.names)} (e.g. j2.a, j3.theta, "
+                             f"base.tx, T1.x)")
         if not isinstance(spec, dict) or "sigma" not in spec:
             raise InputError(f"{where} [priors] {name}: expected {{sigma = ...[, mean = ...]}} in file units")
+        t = Table(spec, f"{where} [priors] {name}", ("sigma", "mean"))
         f = _factor(ps.units[ps.index(name)], L, A)
-        out.append(Prior(name, float(spec["mean"]) * f if "mean" in spec else None, float(spec["sigma"]) * f))
+        mean = t.number("mean", None, -1e6, 1e6) * f if "mean" in t else None
+        out.append(Prior(name, mean, t.number("sigma", None, 0.0, 1e6, low_open=True) * f))
     return tuple(out)
 
 
@@ -309,12 +327,13 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
     out = {}
     for name, spec in (table or {}).items():
         if name not in ps.names:
-            raise InputError(f"{where} [bounds] {name}: not a parameter (e.g. j2.a, j3.theta, T1.x)")
-        if not (isinstance(spec, list) and len(spec) == 2 and all(isinstance(v, (int, float)) for v in spec)
-                and spec[0] < spec[1]):
+            raise InputError(f"{where} [bounds] {name}: not a parameter{closest(name, ps.names)} (e.g. j2.a, j3.theta, "
+                             f"T1.x)")
+        lo, hi = vector(spec, (2,), f"{where} [bounds] {name}")
+        if not lo < hi:
             raise InputError(f"{where} [bounds] {name}: expected [lower, upper] with lower < upper, got {spec!r}")
         f = _factor(ps.units[ps.index(name)], L, A)
-        out[name] = (spec[0] * f, spec[1] * f)
+        out[name] = (lo * f, hi * f)
     return out
 
 

@@ -5,6 +5,7 @@ joint columns in a model's units. Errors name the file, the row (1-based, header
 from __future__ import annotations
 
 import csv
+import io
 import math
 import re
 from pathlib import Path
@@ -12,25 +13,36 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.inputs import read_text
 from calib.robots.chain import Chain
 from calib.units import joint_factors
 
 _JOINT_COLUMN = re.compile(r"q(\d+)$")
 
 
+MAX_FIELD = 1 << 16  # characters in one field: a joint value or a label is far shorter
+
+
 def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
-    """Header and rows (strings) of a CSV file, or of the first sheet of an .xlsx file."""
+    """Header and rows (strings) of a CSV file (UTF-8, with or without a byte-order mark), or of the first
+    sheet of an .xlsx file. A row with more fields than the header, an empty interior row, a duplicated or
+    empty column name, or a field over 64 K characters is an error naming the row."""
     path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a table file")
     if not path.is_file():
         raise InputError(f"{path}: missing file")
     if path.suffix == ".xlsx":
-        import openpyxl
-
-        sheet = openpyxl.load_workbook(path, read_only=True, data_only=True).worksheets[0]
-        rows = [["" if v is None else str(v) for v in r] for r in sheet.iter_rows(values_only=True)]
+        rows = _xlsx_rows(path)
     else:
-        with path.open(newline="") as fh:
-            rows = [r for r in csv.reader(fh)]
+        text = read_text(path, "CSV file")
+        if any(len(line) > MAX_FIELD for line in text.splitlines()):
+            big = next(i for i, line in enumerate(text.splitlines()) if len(line) > MAX_FIELD)
+            raise InputError(f"{path}: line {big + 1}: over {MAX_FIELD} characters: not a table of measurements")
+        try:
+            rows = list(csv.reader(io.StringIO(text, newline="")))
+        except csv.Error as exc:
+            raise InputError(f"{path}: not a valid CSV file: {exc}") from None
     while rows and not any(c.strip() for c in rows[-1]):
         rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
     if not rows:
@@ -40,11 +52,35 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
             raise InputError(f"{path}: row {i + 1}: empty row (delete it or fill it in)")
     header = [h.strip() for h in rows[0]]
     seen = set()
-    for h in header:
+    for k, h in enumerate(header):
+        if not h:
+            raise InputError(f"{path}: column {k + 1} of the header has no name")
         if h in seen:
             raise InputError(f"{path}: duplicated column {h!r}")
         seen.add(h)
+    for i, r in enumerate(rows[1:]):
+        if len(r) > len(header) and any(c.strip() for c in r[len(header):]):
+            raise InputError(f"{path}: row {i + 2}: {len(r)} fields, the header has {len(header)} (a comma too many, "
+                             f"or a decimal comma?)")
     return header, rows[1:]
+
+
+def _xlsx_rows(path: Path) -> list[list[str]]:
+    import zipfile
+
+    import openpyxl
+
+    try:
+        book = openpyxl.load_workbook(path, read_only=True, data_only=True)
+        try:
+            sheet = book.worksheets[0]
+            return [["" if v is None else str(v) for v in r] for r in sheet.iter_rows(values_only=True)]
+        finally:
+            book.close()
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError, IndexError, TypeError) as exc:
+        raise InputError(f"{path}: not a readable .xlsx workbook ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # noqa: BLE001 - openpyxl raises many kinds on a damaged file; all mean the same here
+        raise InputError(f"{path}: not a readable .xlsx workbook ({type(exc).__name__})") from None
 
 
 def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:

@@ -251,7 +251,6 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
     """Identify the parameters of the ``free`` (p,) mask: closed-form start (``start``), identifiability at
     the start, LM, outlier rounds, statistics. weights: (m,) initial row weights (None: ones; rows of weight
     0 stay excluded). FitError when the identifiable parameters outnumber the measured coordinates."""
-    ps = problem.ps
     weights = problem.row_weights(weights)
     if start:
         state = initial_state(problem, state, weights)

@@ -92,7 +92,7 @@ def test_a_folder_others_can_write_is_refused(cache):
         jit.secure_folder(cache)
 
 
-def test_a_symlinked_folder_is_refused(tmp_path, monkeypatch):
+def test_a_symlinked_folder_is_refused(tmp_path):
     real = tmp_path / "real"
     real.mkdir(mode=0o700)
     link = tmp_path / "link"

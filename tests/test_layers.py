@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Each layer may import itself and the layers listed before it.
 LAYERS = [
-    ("base", ("calib.errors", "calib.units", "calib.frames")),
+    ("base", ("calib.errors", "calib.units", "calib.frames", "calib.inputs")),
     ("robots", ("calib.robots",)),
     ("engine", ("identification",)),
     ("data", ("calib.tables", "calib.measurements", "calib.result", "calib.pose_lists", "calib.fileio",

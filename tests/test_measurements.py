@@ -139,7 +139,7 @@ def test_unknown_unit(tmp_path, key, old, new):
     d = make_set(tmp_path)
     edit_cell(d, old, new)
     bad = new.split('"')[1]
-    expect_error(d, str(d / "cell.toml"), f"[units] {key}", f"unknown {key} unit {bad!r}")
+    expect_error(d, str(d / "cell.toml"), f"[units] {key}", f"got {bad!r}")
 
 
 def test_unknown_model(tmp_path):
@@ -174,7 +174,7 @@ def test_length_unit_does_not_fit_data(tmp_path):
     # mm data declared in m: the measured spread is ~1000 "m" for a robot reaching ~1 m
     d = make_set(tmp_path, name="mm_as_m")
     edit_cell(d, 'length = "mm"', 'length = "m"')
-    expect_error(d, str(d / "poses.csv"), "[units]", "looks wrong", 'try length = "mm"')
+    expect_error(d, str(d / "cell.toml"), "[targets] T1", "[units]", "looks wrong", 'try length = "mm"')  # 60 "m" tool
 
     # m data (positions and targets) declared in mm: the spread is ~1 mm
     d = make_set(tmp_path, files=("cell.toml", "poses.csv"), name="m_as_mm")

@@ -305,8 +305,8 @@ def test_error_missing_joint_name(tmp_path):
 
 
 def test_error_non_numeric_value(tmp_path):
-    _expect_error(tmp_path, SI_TEXT.replace("d = 0.25", 'd = "0.25"'), "'d'")
-    _expect_error(tmp_path, SI_TEXT.replace("theta = -1.2", "theta = true"), "'theta'")
+    _expect_error(tmp_path, SI_TEXT.replace("d = 0.25", 'd = "0.25"'), "#1 d: expected a number")
+    _expect_error(tmp_path, SI_TEXT.replace("theta = -1.2", "theta = true"), "theta: expected a number")
     _expect_error(tmp_path, SI_TEXT.replace("xyz = [0.01, 0.02, 0.3]", 'xyz = [0.01, "x", 0.3]'), "xyz")
 
 
@@ -335,7 +335,7 @@ def test_error_unknown_compliance_joint(tmp_path):
 
 
 def test_error_unparsable_toml(tmp_path):
-    _expect_error(tmp_path, SI_TEXT + "\nthis is not toml\n", "cannot read")
+    _expect_error(tmp_path, SI_TEXT + "\nthis is not toml\n", "not valid TOML")
 
 
 def test_error_unknown_model_name():

@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import tomllib
 from importlib import resources
 from pathlib import Path
 
@@ -20,10 +19,11 @@ import numpy as np
 
 from calib.errors import InputError, ModelError
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
+from calib.inputs import Table, check_keys, closest, finite, read_toml, vector
 from calib.robots.chain import CONVENTIONS, PRISMATIC, REVOLUTE, Chain, Joint
 from calib.robots.model import LinkMass, RobotModel
 from calib.robots.urdf import load_urdf_chain
-from calib.units import angle_factor, length_factor
+from calib.units import ANGLE, LENGTH, angle_factor, length_factor
 
 BUILTIN_DIR = "models"
 
@@ -47,146 +47,154 @@ def resolve_model_path(spec: str, base_dir: Path | None = None, where: str = "mo
     return path
 
 
+#: Plausibility bounds (SI) of a model's numbers: lengths (m), angles and joint limits (rad or m), masses (kg).
+MAX_LENGTH = 100.0
+MAX_ANGLE = 100.0
+MAX_MASS = 1e4
+MAX_COMPLIANCE = 1.0  # rad/(N m) or m/N
+TOP_KEYS = ("name", "convention", "units", "joints", "flange", "frames", "targets", "compliance", "urdf",
+            "base_link", "tip_link")
+JOINT_KEYS = {"mdh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign", "lower", "upper", "mass", "com"),
+              "dh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign", "lower", "upper", "mass", "com"),
+              "urdf": ("name", "type", "origin", "axis", "offset", "sign", "lower", "upper")}
+
+
 def load_model(spec: str | Path, base_dir: Path | None = None) -> RobotModel:
     """Read a model by built-in name or path (.toml model file)."""
     path = resolve_model_path(str(spec), base_dir)
-    try:
-        table = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"{path}: cannot read model file: {exc}") from None
-    return model_from_table(table, path)
-
-
-def _number(table: dict, key: str, where: str, default=None) -> float:
-    if key not in table:
-        if default is None:
-            raise ModelError(f"{where}: missing key {key!r}")
-        return default
-    v = table[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ModelError(f"{where}: key {key!r} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def _vector(v, n: tuple[int, ...], where: str) -> np.ndarray:
-    if not isinstance(v, list) or len(v) not in n or not all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-        raise ModelError(f"{where}: expected a list of {' or '.join(map(str, n))} finite numbers, got {v!r}")
-    return np.array(v, dtype=float)
+    return model_from_table(read_toml(path), path)
 
 
 def _xyz_rpy(v, L: float, A: float, where: str) -> tuple[float, ...]:
     """(x, y, z, roll, pitch, yaw) in SI from ``{xyz, rpy}``, kept as written (no trip through a matrix)."""
-    if not isinstance(v, dict) or set(v) - {"xyz", "rpy"}:
-        raise ModelError(f"{where}: expected {{xyz = [...], rpy = [...]}}, got {v!r}")
-    xyz = _vector(v.get("xyz", [0.0, 0.0, 0.0]), (3,), where + ".xyz") * L
-    rpy = _vector(v.get("rpy", [0.0, 0.0, 0.0]), (3,), where + ".rpy") * A
+    t = Table(v, where, ("xyz", "rpy"))
+    xyz = np.array(t.vector("xyz", (3,), [0.0, 0.0, 0.0], MAX_LENGTH / L)) * L
+    rpy = np.array(t.vector("rpy", (3,), [0.0, 0.0, 0.0], MAX_ANGLE / A)) * A
     return tuple(map(float, xyz)) + tuple(map(float, rpy))
 
 
-def _pose(v, L: float, A: float, where: str) -> np.ndarray:
+def read_pose(v, L: float, A: float, where: str) -> np.ndarray:
+    """(4, 4) transform of ``{xyz = [...], rpy = [...]}`` in file units (L m, A rad per unit)."""
     p = _xyz_rpy(v, L, A, where)
     return transform_from_xyz_rpy(p[:3], p[3:])
 
 
-def read_targets(table: dict, L: float, A: float, where: str) -> dict[str, np.ndarray]:
-    """``[targets]``: name -> (3,) position (m) or (6,) position + rpy (rad) in the flange frame."""
+def read_targets(table, L: float, A: float, where: str) -> dict[str, np.ndarray]:
+    """``[targets]``: name -> (3,) position (m) or (6,) position + rpy (rad) in the flange frame; positions
+    within 10 m of the flange."""
     out = {}
-    for name, v in table.items():
-        vec = _vector(v, (3, 6), f"{where} [targets] {name}")
+    for name, v in Table(table, f"{where} [targets]").d.items():
+        vec = np.array(vector(v, (3, 6), f"{where} [targets] {name}"))
         vec[:3] *= L
         vec[3:] *= A
+        if np.linalg.norm(vec[:3]) > 10.0 or np.any(np.abs(vec[3:]) > MAX_ANGLE):
+            hint = ('; the length unit in [units] looks wrong, try length = "mm"' if L == 1.0 and
+                    np.linalg.norm(vec[:3]) < 1e4 else "")
+            raise InputError(f"{where} [targets] {name}: {v!r} is not a target on a tool (more than 10 m from the "
+                             f"flange){hint}")
         out[name] = vec
     return out
 
 
-def read_units(table: dict, where: str) -> tuple[str, str, float, float]:
-    """``[units]`` of a file: (length unit, angle unit, m per unit, rad per unit); defaults mm, deg."""
-    units = table.get("units", {})
-    lu, au = units.get("length", "mm"), units.get("angle", "deg")
-    return lu, au, length_factor(lu, f"{where} [units] length"), angle_factor(au, f"{where} [units] angle")
+def read_units(table: dict, where: str, required: bool = False) -> tuple[str, str, float, float]:
+    """``[units]`` of a file: (length unit, angle unit, m per unit, rad per unit); ``required`` or the defaults
+    mm, deg."""
+    if required and "units" not in table:
+        raise InputError(f'{where}: missing table [units] (length = "mm" or "m", angle = "deg" or "rad")')
+    units = Table(table.get("units", {}), f"{where} [units]", ("length", "angle"))
+    if required:
+        for key in ("length", "angle"):
+            if key not in units:
+                raise InputError(f"{where} [units]: missing key {key!r}")
+    lu, au = units.string("length", "mm", tuple(LENGTH)), units.string("angle", "deg", tuple(ANGLE))
+    return lu, au, LENGTH[lu], ANGLE[au]
 
 
 def chain_from_urdf_spec(spec: dict, base_dir: Path, where: str) -> tuple[Chain, dict]:
     """Chain from ``urdf``/``model`` = path with ``base_link``, ``tip_link``, ``joints`` keys."""
+    t = Table(spec, where)
     for key in ("base_link", "tip_link", "joints"):
         if key not in spec:
             raise ModelError(f"{where}: a URDF model needs key {key!r}")
-    urdf_path = Path(spec["path"])
+    base_link, tip_link = t.string("base_link"), t.string("tip_link")
+    joints = spec["joints"]
+    if not isinstance(joints, list) or not joints or not all(isinstance(j, str) for j in joints):
+        raise ModelError(f"{where} joints: expected a list of joint names, got {joints!r}")
+    urdf_path = Path(t.string("path"))
     if not urdf_path.is_absolute():
         urdf_path = base_dir / urdf_path
     if not urdf_path.is_file():
         raise InputError(f"{where}: URDF file {str(urdf_path)!r} not found")
-    chain = load_urdf_chain(urdf_path, spec["base_link"], spec["tip_link"], list(spec["joints"]),
-                            name=spec.get("name"))
-    info = {"path": str(urdf_path.resolve()), "base_link": spec["base_link"], "tip_link": spec["tip_link"],
-            "joints": list(spec["joints"])}
+    name = spec.get("name")
+    chain = load_urdf_chain(urdf_path, base_link, tip_link, list(joints), name=None if name is None else str(name))
+    info = {"path": str(urdf_path.resolve()), "base_link": base_link, "tip_link": tip_link, "joints": list(joints)}
     return chain, info
 
 
-def _joint(jt: dict, convention: str, L: float, A: float, where: str) -> Joint:
-    if "name" not in jt or not isinstance(jt["name"], str):
-        raise ModelError(f"{where}: missing key 'name'")
-    kind = jt.get("type", REVOLUTE)
-    if kind not in (REVOLUTE, PRISMATIC):
-        raise ModelError(f"{where}: type {kind!r} must be 'revolute' or 'prismatic'")
+def _joint(jt, convention: str, L: float, A: float, where: str) -> Joint:
+    t = Table(jt, where, JOINT_KEYS[convention])
+    name = t.string("name")
+    kind = t.string("type", REVOLUTE, (REVOLUTE, PRISMATIC))
     sign = jt.get("sign", 1)
-    if sign not in (1, -1):
+    if isinstance(sign, bool) or sign not in (1, -1):
         raise ModelError(f"{where}: sign must be 1 or -1, got {sign!r}")
     qf = L if kind == PRISMATIC else A
-    lower = _number(jt, "lower", where, -math.inf) * qf
-    upper = _number(jt, "upper", where, math.inf) * qf
+    limit = (MAX_LENGTH if kind == PRISMATIC else MAX_ANGLE) / qf  # file units
+    lower = t.number("lower", None, -limit, limit) * qf if "lower" in t else -math.inf
+    upper = t.number("upper", None, -limit, limit) * qf if "upper" in t else math.inf
     if lower >= upper:
         raise ModelError(f"{where}: lower limit must be below upper limit")
-    common = dict(name=jt["name"], kind=kind, sign=int(sign), lower=lower, upper=upper)
+    common = dict(name=name, kind=kind, sign=int(sign), lower=lower, upper=upper)
+    lmax, amax = MAX_LENGTH / L, MAX_ANGLE / A
     if convention == "urdf":
         origin = _xyz_rpy(jt.get("origin", {}), L, A, where + ".origin")
-        axis = _vector(jt.get("axis", [0.0, 0.0, 1.0]), (3,), where + ".axis")
-        axis = axis / np.linalg.norm(axis)
-        return Joint(**common, origin=origin, axis=tuple(axis),
-                     offset=_number(jt, "offset", where, 0.0) * qf)
-    return Joint(**common, alpha=_number(jt, "alpha", where) * A, a=_number(jt, "a", where) * L,
-                 d=_number(jt, "d", where) * L, theta=_number(jt, "theta", where) * A,
-                 beta=_number(jt, "beta", where, 0.0) * A)
+        axis = np.array(t.vector("axis", (3,), [0.0, 0.0, 1.0]))
+        if np.linalg.norm(axis) < 1e-9:
+            raise ModelError(f"{where} axis: zero axis")
+        return Joint(**common, origin=origin, axis=tuple(axis / np.linalg.norm(axis)),
+                     offset=t.number("offset", 0.0, -limit, limit) * qf)
+    return Joint(**common, alpha=t.number("alpha", None, -amax, amax) * A, a=t.number("a", None, -lmax, lmax) * L,
+                 d=t.number("d", None, -lmax, lmax) * L, theta=t.number("theta", None, -amax, amax) * A,
+                 beta=t.number("beta", 0.0, -amax, amax) * A)
 
 
 def model_from_table(table: dict, path: Path) -> RobotModel:
     """Validate a parsed model file; ``path`` names it in errors and anchors relative paths."""
     where = str(path)
+    check_keys(table, TOP_KEYS, where)
     lu, au, L, A = read_units(table, where)
     urdf_info = None
     if "urdf" in table:
         chain, urdf_info = chain_from_urdf_spec({**table, "path": table["urdf"]}, path.parent, where)
-        if "joints" in table and table["joints"] and isinstance(table["joints"][0], dict):
-            raise ModelError(f"{where}: a URDF model lists joint names, not joint tables")
     else:
         convention = table.get("convention")
         if convention not in CONVENTIONS:
-            raise ModelError(f"{where}: key 'convention' must be one of {CONVENTIONS}, got {convention!r}")
+            raise ModelError(f"{where}: key 'convention' must be one of {CONVENTIONS}, got {convention!r}"
+                             f"{closest(convention, CONVENTIONS) if isinstance(convention, str) else ''}")
         jts = table.get("joints")
-        if not isinstance(jts, list) or not jts:
+        if not isinstance(jts, list) or not jts or not all(isinstance(jt, dict) for jt in jts):
             raise ModelError(f"{where}: no [[joints]] tables")
         joints = tuple(_joint(jt, convention, L, A, f"{where} [[joints]] #{i + 1}") for i, jt in enumerate(jts))
         names = [j.name for j in joints]
         if len(set(names)) != len(names):
             raise ModelError(f"{where}: duplicated joint names in {names}")
         flange = _xyz_rpy(table.get("flange", {}), L, A, f"{where} [flange]")
-        chain = Chain(name=str(table.get("name", path.stem)), convention=convention, joints=joints,
-                      flange=flange, source=where)
-    frames = table.get("frames", {})
+        name = table.get("name", path.stem)
+        if not isinstance(name, str):
+            raise ModelError(f"{where} name: expected a string, got {name!r}")
+        chain = Chain(name=name, convention=convention, joints=joints, flange=flange, source=where)
+    frames = Table(table.get("frames", {}), f"{where} [frames]", ("measurement_to_base",))
     mtb = frames.get("measurement_to_base")
-    T = None if mtb is None or mtb == "estimate" else _pose(mtb, L, A, f"{where} [frames] measurement_to_base")
+    T = None if mtb is None or mtb == "estimate" else read_pose(mtb, L, A, f"{where} [frames] measurement_to_base")
     targets = read_targets(table.get("targets", {}), L, A, where)
-    compliance = {}
-    for jn, k in table.get("compliance", {}).items():
-        if jn not in chain.joint_names:
-            raise ModelError(f"{where} [compliance] {jn}: not a joint of the chain")
-        compliance[jn] = _number(table["compliance"], jn, f"{where} [compliance]")
+    comp = Table(table.get("compliance", {}), f"{where} [compliance]", chain.joint_names)
+    compliance = {jn: comp.number(jn, None, -MAX_COMPLIANCE, MAX_COMPLIANCE) for jn in comp.d}
     masses = {}
     for jt in table.get("joints", []) if urdf_info is None else []:
         if "mass" in jt:
-            com = _vector(jt.get("com", [0.0, 0.0, 0.0]), (3,), f"{where} joint {jt['name']} com") * L
-            masses[jt["name"]] = LinkMass(_number(jt, "mass", where), tuple(com))
+            jw = f"{where} joint {jt['name']}"
+            com = np.array(vector(jt.get("com", [0.0, 0.0, 0.0]), (3,), f"{jw} com", MAX_LENGTH / L)) * L
+            masses[jt["name"]] = LinkMass(finite(jt["mass"], f"{jw} mass", 0.0, MAX_MASS), tuple(com))
     return RobotModel(chain=chain, length_unit=lu, angle_unit=au, measurement_to_base=T, targets=targets,
                       compliance=compliance, masses=masses, urdf=urdf_info)
 

@@ -41,6 +41,7 @@ import numpy as np
 
 from calib.errors import InputError, ModelError
 from calib.frames import make_transform, matrix_to_rpy, rpy_to_matrix
+from calib.inputs import decode
 from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint
 from calib.robots.kinematics import joint_placements
 from calib.robots.model import RobotModel
@@ -56,7 +57,22 @@ def _floats(text: str | None, default: str, n: int, where: str) -> np.ndarray:
         raise ModelError(f"{where}: not {n} numbers: {text!r}") from None
     if vals.shape != (n,):
         raise ModelError(f"{where}: expected {n} numbers, got {text!r}")
+    if not np.all(np.isfinite(vals)) or np.any(np.abs(vals) > 1e3):
+        raise ModelError(f"{where}: expected {n} finite numbers of at most 1000 (m, rad), got {text!r}")
     return vals
+
+
+def _limit(el, key: str, default: float, where: str) -> float:
+    text = el.get(key)
+    if text is None:
+        return default
+    try:
+        v = float(text)
+    except ValueError:
+        raise ModelError(f"{where} limit {key}: not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise ModelError(f"{where} limit {key}: expected a finite number, got {text!r}")
+    return v
 
 
 def _origin(el, where: str) -> np.ndarray:
@@ -74,26 +90,39 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
     """Chain from ``base_link`` to ``tip_link`` of a URDF file, calibrating the listed ``joints`` in order."""
     path = Path(path)
     try:
-        root = ET.parse(path).getroot()
-    except (OSError, ET.ParseError) as exc:
-        raise ModelError(f"{path}: cannot read URDF: {exc}") from None
+        root = ET.fromstring(decode(path.read_bytes(), str(path)))
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read URDF: {exc.strerror or exc}") from None
+    except ET.ParseError as exc:
+        raise ModelError(f"{path}: not a valid URDF (XML): {exc}") from None
+    if root.tag != "robot":
+        raise ModelError(f"{path}: not a URDF: the root element is <{root.tag}>, not <robot>")
     by_child = {}
     for el in root.findall("joint"):
-        child = el.find("child")
-        if child is not None:
-            by_child[child.get("link")] = el
+        name = el.get("name")
+        parent, child = el.find("parent"), el.find("child")
+        for tag, node in (("parent", parent), ("child", child)):
+            if node is None or not node.get("link"):
+                raise ModelError(f"{path}: joint {name!r} has no <{tag} link=...>")
+        if child.get("link") in by_child:
+            raise ModelError(f"{path}: link {child.get('link')!r} is the child of two joints "
+                             f"({by_child[child.get('link')].get('name')!r} and {name!r})")
+        by_child[child.get("link")] = el
     links = {el.get("name") for el in root.findall("link")}
     for key, link in (("base_link", base_link), ("tip_link", tip_link)):
         if link not in links:
             raise ModelError(f"{path}: {key} {link!r} is not a link of the URDF")
     path_joints = []
-    link = tip_link
+    link, seen = tip_link, {tip_link}
     while link != base_link:
         el = by_child.get(link)
         if el is None:
             raise ModelError(f"{path}: tip_link {tip_link!r} does not descend from base_link {base_link!r}")
         path_joints.append(el)
         link = el.find("parent").get("link")
+        if link in seen:
+            raise ModelError(f"{path}: the links form a cycle through {link!r}: not a tree")
+        seen.add(link)
     path_joints.reverse()
     names_on_path = [el.get("name") for el in path_joints]
     for jn in joints:
@@ -101,7 +130,7 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
             raise ModelError(f"{path}: joint {jn!r} is not on the path {base_link} -> {tip_link}")
     order = [jn for jn in names_on_path if jn in joints]
     if order != list(joints):
-        raise ModelError(f"{path}: joints must be listed base to tip: {order}")
+        raise ModelError(f"{path}: joints must be listed base to tip, once each: {order}")
 
     chain_joints = []
     pending = np.eye(4)
@@ -124,8 +153,11 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
             raise ModelError(f"{where}: zero axis")
         axis = axis / np.linalg.norm(axis)
         lim = el.find("limit")
-        lower = float(lim.get("lower", -math.inf)) if lim is not None and jtype != "continuous" else -math.inf
-        upper = float(lim.get("upper", math.inf)) if lim is not None and jtype != "continuous" else math.inf
+        bounded = lim is not None and jtype != "continuous"
+        lower = _limit(lim, "lower", -math.inf, where) if bounded else -math.inf
+        upper = _limit(lim, "upper", math.inf, where) if bounded else math.inf
+        if lower >= upper:
+            raise ModelError(f"{where}: limit lower {lower:g} is not below upper {upper:g}")
         chain_joints.append(Joint(name=jname, kind=kind, lower=lower, upper=upper,
                                   origin=_placement(pending), axis=tuple(map(float, axis))))
         pending = np.eye(4)

@@ -1,0 +1,180 @@
+"""Reading input files strictly: text encodings, TOML, and typed access to TOML tables.
+
+Text files are read as UTF-8, with or without a byte-order mark; anything else (UTF-16, Latin-1, binary) is an
+error that names the encoding problem, never a traceback or a silent misreading. TOML tables are read through
+:class:`Table`: every key is checked against the keys the format knows (an unknown one is an error naming the
+closest valid key, "did you mean 'length'?"), every value against its type and range (booleans are not
+numbers, numbers are finite, integers fit a float). Errors are :class:`~calib.errors.InputError` naming the file
+and the key.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import tomllib
+from pathlib import Path
+
+from calib.errors import InputError
+
+_BOMS = ((b"\xff\xfe\x00\x00", "UTF-32"), (b"\x00\x00\xfe\xff", "UTF-32"), (b"\xff\xfe", "UTF-16"),
+         (b"\xfe\xff", "UTF-16"))
+
+
+def decode(data: bytes, where: str) -> str:
+    """The text of a file's bytes: UTF-8 with or without a byte-order mark; InputError naming the encoding
+    otherwise (and for binary content)."""
+    for bom, name in _BOMS:
+        if data.startswith(bom):
+            raise InputError(f"{where}: the file is {name} text; save it as UTF-8")
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    if b"\x00" in data:
+        raise InputError(f"{where}: not a text file (it holds NUL bytes; UTF-16 or binary?); save it as UTF-8 text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        hint = " (it looks like Latin-1 / Windows-1252)" if _latin1(data) else ""
+        raise InputError(f"{where}: line {line}: not UTF-8 text{hint}; save it as UTF-8") from None
+
+
+def _latin1(data: bytes) -> bool:
+    try:
+        data.decode("cp1252")
+        return True
+    except UnicodeDecodeError:
+        return False
+
+
+def read_text(path, what: str = "file") -> str:
+    """The text of a file (see :func:`decode`); InputError when it is missing, a folder or unreadable."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, expected a {what}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: missing file") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    return decode(data, str(path))
+
+
+def read_toml(path) -> dict:
+    """A TOML file as a dict; InputError naming the file and the line of a syntax error."""
+    path = Path(path)
+    text = read_text(path, "TOML file")
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
+    except (OverflowError, ValueError, RecursionError) as exc:
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
+
+
+def closest(name: str, known) -> str:
+    """`` (did you mean 'x'?)`` for the closest known name, or ``''``."""
+    match = difflib.get_close_matches(str(name), list(known), n=1, cutoff=0.6)
+    return f" (did you mean {match[0]!r}?)" if match else ""
+
+
+def check_keys(d: dict, known, where: str, what: str = "key") -> None:
+    """InputError for the first key of ``d`` not in ``known``, naming the closest valid one."""
+    for key in d:
+        if key not in known:
+            raise InputError(f"{where}: unknown {what} {key!r}{closest(key, known)}; known: {', '.join(known)}")
+
+
+def is_number(v) -> bool:
+    """A TOML int or float, not a boolean."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def finite(v, where: str, lo: float = -math.inf, hi: float = math.inf, *, low_open: bool = False) -> float:
+    """``v`` as a finite float within [lo, hi] (``low_open``: > lo); InputError naming ``where`` otherwise."""
+    if not is_number(v):
+        raise InputError(f"{where}: expected a number, got {v!r}")
+    try:
+        x = float(v)
+    except OverflowError:
+        raise InputError(f"{where}: number out of range: {v}") from None
+    if not math.isfinite(x):
+        raise InputError(f"{where}: expected a finite number, got {v!r}")
+    if x < lo or x > hi or (low_open and x == lo):
+        low = f"> {lo:g}" if low_open else f">= {lo:g}"
+        bounds = (f"{low} and <= {hi:g}" if math.isfinite(hi) else low) if math.isfinite(lo) else f"<= {hi:g}"
+        raise InputError(f"{where}: expected a number {bounds}, got {v!r}")
+    return x
+
+
+class Table:
+    """A TOML table read strictly: ``Table(d, where, known)`` checks the keys; accessors check the values.
+
+    ``where`` names the file and the table (``"cell.toml [instrument]"``); ``known`` the keys the format
+    has (None: any).
+    """
+
+    def __init__(self, d, where: str, known=None):
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected a table, got {d!r}")
+        self.d, self.where = d, where
+        if known is not None:
+            check_keys(d, known, where)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.d
+
+    def key(self, key: str) -> str:
+        """How an error names a key of this table: ``cell.toml [units] length``."""
+        return f"{self.where} {key}"
+
+    def get(self, key: str, default=None):
+        return self.d.get(key, default)
+
+    def table(self, key: str, known=None, required: bool = False) -> Table:
+        """A sub-table (empty when absent and not required)."""
+        where = f"{self.where} [{key}]" if not self.where.endswith("]") else f"{self.where}.{key}"
+        if key not in self.d:
+            if required:
+                raise InputError(f"{self.where}: missing table [{key}]")
+            return Table({}, where, known)
+        return Table(self.d[key], where, known)
+
+    def number(self, key: str, default=None, lo: float = -math.inf, hi: float = math.inf, *,
+               low_open: bool = False) -> float | None:
+        """A finite number within [lo, hi] (``low_open``: > lo); ``default`` when absent (None: required)."""
+        if key not in self.d:
+            if default is None:
+                raise InputError(f"{self.where}: missing key {key!r}")
+            return default
+        return finite(self.d[key], self.key(key), lo, hi, low_open=low_open)
+
+    def string(self, key: str, default: str | None = None, choices=None) -> str:
+        """A string, one of ``choices`` when given; ``default`` when absent (None: required)."""
+        if key not in self.d:
+            if default is None:
+                raise InputError(f"{self.where}: missing key {key!r}")
+            return default
+        v = self.d[key]
+        if not isinstance(v, str):
+            raise InputError(f"{self.key(key)}: expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise InputError(f"{self.key(key)}: expected one of {', '.join(map(repr, choices))}, got {v!r}"
+                             f"{closest(v, choices)}")
+        return v
+
+    def vector(self, key: str, sizes: tuple[int, ...], default=None, bound: float = math.inf) -> list[float] | None:
+        """A list of finite numbers (|x| <= bound) of one of the ``sizes``; ``default`` when absent."""
+        if key not in self.d:
+            if default is None:
+                raise InputError(f"{self.where}: missing key {key!r}")
+            return default
+        return vector(self.d[key], sizes, self.key(key), bound)
+
+
+def vector(v, sizes: tuple[int, ...], where: str, bound: float = math.inf) -> list[float]:
+    """``v`` as a list of finite numbers (|x| <= bound) of one of the ``sizes``."""
+    if not isinstance(v, list) or len(v) not in sizes:
+        raise InputError(f"{where}: expected a list of {' or '.join(map(str, sizes))} numbers, got {v!r}")
+    return [finite(x, f"{where}[{i}]", -bound, bound) for i, x in enumerate(v)]
