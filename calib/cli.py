@@ -1,27 +1,97 @@
-"""The ``calib`` command: parse, call one function per sub-command, map user errors to exit status 2."""
+"""The ``calib`` command: parse options, call one workflow per sub-command, print, map errors to exit statuses.
+
+Exit statuses: 0 done (status ok or warning); 2 an error in the input or the options, one line on stderr
+naming the file, the row or key and the problem, nothing written; 3 ``calib identify`` ran but the fit failed
+(its verdict names why; its files are written so that they can be looked at); 130 interrupted (Ctrl-C),
+nothing left behind. Each command imports what it needs when it runs, so that ``calib --help`` answers at once.
+"""
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
 import shlex
 import sys
 from pathlib import Path
 
-import numpy as np
-
+from calib import __version__
 from calib.errors import CalibError, InputError
-from calib.units import LENGTH
 
 USAGE = """Robot kinematic calibration with a laser tracker.
 
 Lengths and angles in files are in the units the file declares ([units] in cell.toml or the model file);
-reports give mm and degrees."""
+reports give mm and degrees. Exit status: 0 done, 2 input error, 3 identification failed (files written),
+130 interrupted."""
+LEVELS = ("registration", "offsets", "geometric", "compliance")
+CRITERIA = ("O1", "O2", "O3", "O4", "O5", "D", "A", "E", "I")
+EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 2, 3, 130
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr and exit status 2, like every other error."""
+
+    def error(self, message: str):
+        self.exit(EXIT_INPUT, f"{self.prog}: error: {message}\n")
+
+
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Help with the description as written and every option's default."""
+
+
+def _int(lo: int):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {lo}, got {text!r}")
+        return v
+    return parse
+
+
+def _float(lo: float = -math.inf, hi: float = math.inf, above: bool = False):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not math.isfinite(v) or v < lo or v > hi or (above and v == lo):
+            low = f"> {lo:g}" if above else f">= {lo:g}"
+            bounds = f"{low} and <= {hi:g}" if math.isfinite(hi) else low
+            raise argparse.ArgumentTypeError(f"expected a finite number {bounds}, got {text!r}")
+        return v
+    return parse
+
+
+def _numbers(text: str, n: int, option: str):
+    """``n`` comma-separated finite numbers of an option (e.g. ``--cube-center 400,0,400``), an array."""
+    import numpy as np
+
+    what = "a finite number" if n == 1 else f"{n} comma-separated finite numbers"
+    try:
+        values = np.array([float(v) for v in text.split(",")])
+    except ValueError:
+        raise InputError(f"{option}: expected {what}, got {text!r}") from None
+    if values.shape != (n,) or not np.all(np.isfinite(values)):
+        raise InputError(f"{option}: expected {what}, got {text!r}")
+    return values
 
 
 def _command_line(args) -> str:
     """The command as typed (the argv given to :func:`main`), for provenance."""
     return "calib " + " ".join(shlex.quote(a) for a in args.argv)
+
+
+def _model_file(spec: str | None) -> Path | None:
+    """The file behind a model given by name or path (None for a built-in), an input of the command."""
+    if spec is None:
+        return None
+    path = Path(spec)
+    return path if path.exists() else None
+
+
+# ---------------------------------------------------------------------------------------------- commands
 
 
 def cmd_info(args) -> None:
@@ -55,11 +125,12 @@ def cmd_info(args) -> None:
 
 
 def cmd_simulate(args) -> None:
+    from calib.fileio import check_output
     from calib.virtual_cell import simulate_set
 
+    inputs = [_model_file(args.model), _model_file(args.iso_controller)]
+    check_output(args.out, inputs, args.force)
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
     controller = None
     if args.iso_controller:
         from calib.robots.model_file import load_model
@@ -69,22 +140,28 @@ def cmd_simulate(args) -> None:
         controller = load_model(args.iso_controller)
     simulate_set(args.model, out, args.poses, args.validation, args.seed, preset=args.preset,
                  compliance=args.compliance, command=_command_line(args), force=args.force, iso=args.iso,
-                 iso_controller=controller)
+                 iso_controller=controller, inputs=inputs)
     print(f"wrote {out} ({args.poses} calibration poses, {args.validation} validation poses, seed {args.seed}"
           + (", ISO 9283 recordings in iso/" if args.iso else "")
           + (", compensated re-run in iso_compensated/)" if controller else ")"))
 
 
+def _mm(v: float) -> str:
+    """A millimetre figure in a 10-wide column, at a precision that fits."""
+    return f"{v:10.4f}" if abs(v) < 1e3 else f"{v:10.1f}" if abs(v) < 1e7 else f"{v:10.3g}"
+
+
 def _print_summary(result) -> None:
-    """The end of ``calib identify`` on the terminal: rank, error table, outliers, notes."""
+    """The end of ``calib identify`` on the terminal: rank, error table, outliers, notes, verdict."""
     ident = result.identifiability
     print(f"level {result.level}: {ident.rank} parameters estimated (condition number {ident.condition_number:.3g})")
-    print(f"{'position error, mm':<20}{'':>6}{'RMS':>9}{'mean':>9}{'p95':>9}{'max':>9}{'n':>7}")
+    print(f"{'position error, mm':<20}{'':>6}{'RMS':>10}{'mean':>10}{'p95':>10}{'max':>10}{'n':>7}")
     for label, block in (("calibration", result.calibration), ("validation", result.validation)):
         if block is None:
             continue
         for when, b in (("before", block.before), ("after", block.after)):
-            print(f"{label:<20}{when:>6}{b.rms_mm:9.4f}{b.mean_mm:9.4f}{b.p95_mm:9.4f}{b.max_mm:9.4f}{b.n:7d}")
+            print(f"{label:<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm))
+                  + f"{b.n:7d}")
     if result.outliers:
         print(f"outliers excluded: {len(result.outliers)} rows, e.g. pose "
               + ", ".join(sorted({o.pose for o in result.outliers})[:10]))
@@ -93,25 +170,32 @@ def _print_summary(result) -> None:
               + ", ".join(sorted({o.pose for o in result.validation_outliers})[:10]))
     for note in result.notes:
         print(f"note: {note}")
+    print(f"status: {result.status.upper()}" + ("" if result.reasons else " (the fit explains the data)"))
+    for reason in result.reasons:
+        print(f"  - {reason}")
 
 
-def cmd_identify(args) -> None:
-    from calib.fileio import write_folder
+def cmd_identify(args) -> int:
+    from calib.fileio import check_output, write_folder
     from calib.measurements import load_set
     from calib.workflows.identify import calibrate, identification_files
 
     s = load_set(args.set)
     out = Path(args.out) if args.out else s.path / "calibration"
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
+    check_output(out, s.inputs, args.force)
     result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
                        command=_command_line(args), verbose=not args.quiet)
     files, warnings = identification_files(s, result)
     for w in warnings:
         print(f"calib identify: warning: {w}", file=sys.stderr)
-    write_folder(out, files, force=args.force)
+    write_folder(out, files, force=args.force, inputs=s.inputs)
     _print_summary(result)
     print(f"wrote {out}/: {', '.join(n for n in files if not n.startswith('figures/'))}, figures/")
+    print(f"report: {out / 'report.html'}")
+    if result.status == "failed":
+        print(f"calib identify: the fit failed: {result.reasons[0]}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
 
 
 def cmd_report(args) -> None:
@@ -126,21 +210,28 @@ def cmd_report(args) -> None:
 
 
 def cmd_predict(args) -> None:
+    from calib.fileio import check_output_file, write_file
     from calib.pose_lists import predictions_csv, read_joint_list
     from calib.robots.model_file import load_model
     from calib.robots.predict import predict_positions
 
+    inputs = [_model_file(args.model), args.joints]
+    check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
+    write_file(args.out, predictions_csv(poses, targets, predict_positions(model, q, targets), model), args.force,
+               inputs)
     out = Path(args.out)
-    out.write_text(predictions_csv(poses, targets, predict_positions(model, q, targets), model))
     frame = "measurement" if model.measurement_to_base is not None else "base (the model has no [frames])"
     print(f"wrote {out}: {len(poses)} predicted positions in the {frame} frame, {model.length_unit}")
 
 
 def cmd_register(args) -> None:
+    import numpy as np
+
     from calib.frames import apply_transform, register_points, xyz_rpy_from_transform
     from calib.measurements import read_registration
+    from calib.units import LENGTH
 
     f = LENGTH[args.unit]
     labels, base, meas = read_registration(Path(args.points), f)
@@ -159,36 +250,36 @@ def cmd_register(args) -> None:
 def _workspace_options(args) -> dict:
     """The candidate tests given on the command line, in SI (see identification.candidates.Workspace)."""
     out = {}
-    if args.box:
-        box = _numbers(args.box, 6, "--box") * 1e-3
-        if np.any(box[:3] >= box[3:]):
-            raise InputError(f"--box: each minimum must be below its maximum, got {args.box!r}")
+    if args.box_mm:
+        box = _numbers(args.box_mm, 6, "--box-mm") * 1e-3
+        if any(box[:3] >= box[3:]):
+            raise InputError(f"--box-mm: each minimum must be below its maximum, got {args.box_mm!r}")
         out |= {"box_min": tuple(box[:3]), "box_max": tuple(box[3:])}
-    if args.range:
-        lo, hi = _numbers(args.range, 2, "--range")
+    if args.range_m:
+        lo, hi = _numbers(args.range_m, 2, "--range-m")
         if not 0 <= lo < hi:
-            raise InputError(f"--range: expected 0 <= MIN < MAX (m), got {args.range!r}")
+            raise InputError(f"--range-m: expected 0 <= MIN < MAX (m), got {args.range_m!r}")
         out |= {"min_distance": float(lo), "max_distance": float(hi)}
-    if args.floor is not None:
-        out["floor"] = float(_numbers(args.floor, 1, "--floor")[0]) * 1e-3
+    if args.floor_mm is not None:
+        out["floor"] = args.floor_mm * 1e-3
     if args.min_singular is not None:
-        out["min_singular"] = float(_numbers(args.min_singular, 1, "--min-singular")[0])
+        out["min_singular"] = args.min_singular
     return out
 
 
 def cmd_design(args) -> None:
-    from calib.fileio import write_folder
+    from calib.fileio import check_output, write_folder
     from calib.workflows.design import design, design_files
 
+    inputs = [_model_file(args.source), args.cell, args.task_poses, args.collision]
     out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
-    d = design(args.source, args.n, criterion=args.criterion, method=args.method, n_candidates=args.candidates,
+    check_output(out, inputs, args.force)
+    d = design(args.source, args.poses, criterion=args.criterion, method=args.method, n_candidates=args.candidates,
                cell_path=args.cell, seed=args.seed, level=args.level, task_poses=args.task_poses,
                acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
-               collision=args.collision, collision_margin_mm=args.collision_margin,
+               collision=args.collision, collision_margin_mm=args.collision_margin_mm,
                collision_packages=args.collision_packages)
-    write_folder(out, design_files(d), force=args.force)
+    write_folder(out, design_files(d), force=args.force, inputs=inputs)
     r = d.result
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
           f"({len(r['parameters']['of_interest'])} kinematic parameters of interest)")
@@ -198,50 +289,40 @@ def cmd_design(args) -> None:
             c = r[label]
             vals = [c["O1"], c["O3"], c["D"], c["A"], c["E"], c.get("predicted_rms_mm")]
             print(f"{label:<10}" + "".join(f"{v:11.4g}" if v is not None else f"{'-':>11}" for v in vals))
-    print(f"wrote {args.out}/poses.csv, design.json, design.png")
+    print(f"wrote {out}/poses.csv, design.json, design.png")
 
 
 def cmd_iso(args) -> None:
-    from calib.fileio import write_folder
+    from calib.fileio import check_output, write_folder
     from calib.iso.tables import format_markdown, format_text
+    from calib.result import json_text
     from calib.robots.model_file import load_model
     from calib.workflows.iso import iso_results
 
-    out = Path(args.out) if args.out else Path(args.set) / ("iso_results" if args.recordings == "iso"
-                                                            else f"{args.recordings}_results")
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
+    set_dir = Path(args.set)
+    inputs = [set_dir / "cell.toml", set_dir / args.recordings, _model_file(args.model)]
+    default = "iso_results" if args.recordings == "iso" else f"{args.recordings}_results"
+    out = Path(args.out) if args.out else set_dir / default
+    check_output(out, inputs, args.force)
     model = load_model(args.model) if args.model else None
-    results = iso_results(args.set, args.recordings, model, args.model)
-    write_folder(out, {"iso.json": json.dumps(results, indent=2) + "\n", "iso.md": format_markdown(results)},
-                 force=args.force)
+    results = iso_results(set_dir, args.recordings, model, args.model)
+    write_folder(out, {"iso.json": json_text(results), "iso.md": format_markdown(results)}, force=args.force,
+                 inputs=inputs)
     print(format_text(results), end="")
     print(f"wrote {out}/iso.json, iso.md")
 
 
-def _numbers(text: str, n: int, option: str) -> np.ndarray:
-    """``n`` comma-separated numbers of an option (e.g. ``--cube-center 400,0,400``)."""
-    what = "a finite number" if n == 1 else f"{n} comma-separated finite numbers"
-    try:
-        values = np.array([float(v) for v in text.split(",")])
-    except ValueError:
-        raise InputError(f"{option}: expected {what}, got {text!r}") from None
-    if values.shape != (n,) or not np.all(np.isfinite(values)):
-        raise InputError(f"{option}: expected {what}, got {text!r}")
-    return values
-
-
 def cmd_iso_program(args) -> None:
-    from calib.fileio import write_folder
+    from calib.fileio import check_output, write_folder
     from calib.iso.program import make_program, program_files
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
 
+    inputs = [_model_file(args.model)]
+    out = Path(args.out)
+    check_output(out, inputs, args.force)
     model = load_model(args.model)
     L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise InputError(f"{out}: output folder exists; use --force to replace it")
     center = _numbers(args.cube_center, 3, "--cube-center") * L
     size = _numbers(args.cube_size, 1, "--cube-size")[0] * L
     orientation = _numbers(args.orientation, 3, "--orientation") * A
@@ -250,7 +331,7 @@ def cmd_iso_program(args) -> None:
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle)
-    write_folder(out, program_files(program, model, command=_command_line(args)), force=args.force)
+    write_folder(out, program_files(program, model, command=_command_line(args)), force=args.force, inputs=inputs)
     print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); TCP "
           f"({', '.join(f'{v / L:.6g}' for v in program.tcp)}) {model.length_unit} in the flange frame")
     for name, p, q in zip(program.labels, program.xyz, program.q):
@@ -260,55 +341,70 @@ def cmd_iso_program(args) -> None:
 
 
 def cmd_compensate(args) -> None:
+    from calib.fileio import check_output_file, write_file
     from calib.pose_lists import compensation_csv, read_cartesian_targets
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
     from calib.workflows.compensate import compensate, nominal_for, summary
 
+    inputs = [_model_file(args.model), args.targets, _model_file(args.nominal)]
+    check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
     qf = joint_factors(model.chain, length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units"))
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref)
-    Path(args.out).write_text(compensation_csv(result, model))
+    write_file(args.out, compensation_csv(result, model), args.force, inputs)
+    out = Path(args.out)
     for line in summary(result, model, targets):
         print(line)
-    print(f"wrote {args.out}: joint commands and filtered targets (nominal {nominal.chain.name}), model units")
+    print(f"wrote {out}: joint commands and filtered targets (nominal {nominal.chain.name}), model units")
 
 
 def cmd_export(args) -> None:
-    from calib.workflows.export import write_exports
     from calib.robots.model_file import load_model
+    from calib.workflows.export import write_exports
 
     if not (args.urdf or args.table or args.changes):
-        raise InputError("export: nothing to do; give --urdf OUT.urdf, --table OUT and/or --changes NOMINAL --out OUT")
+        raise InputError("nothing to do; give --urdf OUT.urdf, --table OUT and/or --changes NOMINAL --out OUT")
     if bool(args.changes) != bool(args.out):
-        raise InputError("export: --changes NOMINAL and --out CHANGES go together")
+        raise InputError("--changes NOMINAL and --out CHANGES go together")
     model = load_model(args.model)
     nominal = load_model(args.changes) if args.changes else None
+    inputs = [_model_file(args.model), _model_file(args.changes)]
     for path in write_exports(model, urdf=args.urdf, table=args.table, changes_nominal=nominal, changes=args.out,
-                              measurement_frame=not args.no_measurement_frame):
+                              measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):
         print(f"wrote {path}")
 
 
+# ---------------------------------------------------------------------------------------------- parser
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="calib", description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    p = _Parser(prog="calib", description=USAGE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"calib {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=_Parser)
 
-    s = sub.add_parser("info", help="load and validate a measurement set, print what it holds")
+    def command(name: str, help: str, func):
+        s = sub.add_parser(name, help=help, description=help, formatter_class=_Help)
+        s.set_defaults(func=func)
+        return s
+
+    force = "replace an existing output (a folder only when calib wrote it)"
+
+    s = command("info", "load and validate a measurement set, print what it holds", cmd_info)
     s.add_argument("set", help="measurement-set folder (cell.toml, poses.csv, ...)")
-    s.set_defaults(func=cmd_info)
 
-    s = sub.add_parser("simulate", help="write a virtual measurement set (a true robot with known errors)")
+    s = command("simulate", "write a virtual measurement set (a true robot with known errors)", cmd_simulate)
     s.add_argument("model", help="built-in model name (aubo_i5, ur5, abb_irb120, ...) or model file")
     s.add_argument("--out", required=True, help="output set folder (must not exist unless --force)")
-    s.add_argument("--poses", type=int, default=100, help="calibration poses (default 100)")
-    s.add_argument("--validation", type=int, default=50, help="validation poses (default 50)")
-    s.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives byte-identical files")
+    s.add_argument("--poses", type=_int(1), default=100, help="calibration poses")
+    s.add_argument("--validation", type=_int(0), default=50, help="validation poses")
+    s.add_argument("--seed", type=_int(0), default=0, help="random seed; the same seed gives byte-identical files")
     s.add_argument("--preset", default="default", help="error sizes: 'default' (lengths 0.3 mm, angles 0.05 deg "
-                   "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP "
-                   "offset, over 0.3 mm of geometric error; as in the reference paper)")
+                   "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP offset, over 0.3 mm of "
+                   "geometric error; as in the reference paper)")
     s.add_argument("--compliance", action="store_true", help="give the true robot joint compliance "
                    "(gravity deflection, about 2e-5 rad/(N m) per joint)")
     s.add_argument("--iso", action="store_true", help="add ISO 9283 recordings (iso/: poses, paths, stabilization, "
@@ -316,106 +412,104 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--iso-controller", metavar="MODEL.toml", help="with --iso: also re-run the ISO test with the "
                    "joint commands, TCP and base frame of this model (e.g. a calibrated model.toml: compensated "
                    "commands), into iso_compensated/")
-    s.add_argument("--force", action="store_true", help="replace an existing output folder")
-    s.set_defaults(func=cmd_simulate)
+    s.add_argument("--force", action="store_true", help=force)
 
-    s = sub.add_parser("identify", help="identify the kinematic errors of a set; write model.toml and result.json")
+    s = command("identify", "identify the kinematic errors of a set; write model.toml, result.json and the report",
+                cmd_identify)
     s.add_argument("set", help="measurement-set folder")
     s.add_argument("--out", help="output folder (default SET/calibration/)")
-    s.add_argument("--level", default="geometric", choices=["registration", "offsets", "geometric", "compliance"],
+    s.add_argument("--level", default="geometric", choices=LEVELS,
                    help="error model: registration (frames and targets only), offsets (+ joint zeros), geometric "
-                        "(+ every DH/MDH parameter; default), compliance (+ one joint compliance per joint)")
+                        "(+ every DH/MDH parameter), compliance (+ one joint compliance per joint)")
     s.add_argument("--keep-outliers", action="store_true", help="do not exclude outliers")
-    s.add_argument("--outlier-threshold", type=float, default=5.0,
-                   help="normalised residual (robust sigmas) above which a row is an outlier (default 5)")
-    s.add_argument("--force", action="store_true", help="replace an existing output folder")
+    s.add_argument("--outlier-threshold", type=_float(0.0, above=True), default=5.0,
+                   help="normalised residual (robust sigmas, > 0) above which a row is an outlier")
+    s.add_argument("--force", action="store_true", help=force)
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
-    s.set_defaults(func=cmd_identify)
 
-    s = sub.add_parser("report", help="(re)write report.html, report.md and figures of an identification folder")
+    s = command("report", "(re)write report.html, report.md and figures of an identification folder", cmd_report)
     s.add_argument("out", help="output folder of calib identify (holds result.json and residuals.csv)")
-    s.set_defaults(func=cmd_report)
 
-    s = sub.add_parser("predict", help="predict target positions (measurement frame) for joint values")
+    s = command("predict", "predict target positions (measurement frame) for joint values", cmd_predict)
     s.add_argument("model", help="model file (a calibrated model.toml stores frames and targets)")
     s.add_argument("joints", help="CSV with pose,target,q1..qN (or pose,q1..qN with --target), model units")
     s.add_argument("--target", help="target name when JOINTS has no target column")
     s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z in the model's length unit")
-    s.set_defaults(func=cmd_predict)
+    s.add_argument("--force", action="store_true", help="replace an existing output file")
 
-    s = sub.add_parser("register", help="rigid transform between robot base and instrument from paired points")
+    s = command("register", "rigid transform between robot base and instrument from paired points", cmd_register)
     s.add_argument("points", help="CSV with point,x_base,y_base,z_base,x,y,z (e.g. 4 points taught on the pendant)")
-    s.add_argument("--unit", default="mm", choices=["mm", "m"], help="length unit of the CSV (default mm)")
-    s.set_defaults(func=cmd_register)
+    s.add_argument("--unit", default="mm", choices=["mm", "m"], help="length unit of the CSV")
 
-    s = sub.add_parser("design", help="choose the poses of the next measurement campaign (observability)")
+    s = command("design", "choose the poses of the next measurement campaign (observability)", cmd_design)
     s.add_argument("source", metavar="MODEL|SET", help="built-in model name or model file, or a measurement set "
                    "(its cell.toml; the observability of its measured poses is reported too)")
-    s.add_argument("--n", type=int, required=True, help="number of poses to choose")
-    s.add_argument("--criterion", default="D", choices=["O1", "O2", "O3", "O4", "O5", "D", "A", "E", "I"],
-                   help="criterion on the kinematic parameters, frames and targets marginalised (default D); I: "
-                        "predicted position error over the task poses")
+    s.add_argument("--poses", type=_int(1), required=True, help="number of poses to choose")
+    s.add_argument("--criterion", default="D", choices=CRITERIA,
+                   help="criterion on the kinematic parameters, frames and targets marginalised; I: predicted "
+                        "position error over the task poses")
     s.add_argument("--method", default="exchange", choices=["greedy", "exchange", "relaxation", "random"],
                    help="greedy, exchange (exchanges from the multiplicative algorithm's rounded weights for D "
-                        "and O1, from the greedy design otherwise; default), relaxation (cvxpy, rounded, then "
-                        "exchanges; reports an upper bound) or random")
-    s.add_argument("--candidates", type=int, default=10000, help="measurable candidate poses (default 10000)")
+                        "and O1, from the greedy design otherwise), relaxation (cvxpy, rounded, then exchanges; "
+                        "reports an upper bound) or random")
+    s.add_argument("--candidates", type=_int(1), default=10000, help="measurable candidate poses")
     s.add_argument("--cell", help="cell.toml (or its folder) for a MODEL: instrument, targets and frame")
-    s.add_argument("--seed", type=int, default=0, help="random seed (candidates, task poses, random baseline)")
-    s.add_argument("--level", default="geometric", choices=["registration", "offsets", "geometric", "compliance"],
-                   help="error model whose parameters are to be identified (default geometric)")
+    s.add_argument("--seed", type=_int(0), default=0, help="random seed (candidates, task poses, random baseline)")
+    s.add_argument("--level", default="geometric", choices=LEVELS, help="error model whose parameters are to be "
+                   "identified")
     s.add_argument("--task-poses", help="CSV pose,q1..qN (model units) for the I criterion (default 1000 random "
                    "poses within the joint limits)")
-    s.add_argument("--acceptance-angle", type=float, default=30.0,
-                   help="half-angle (deg) of the SMR's acceptance cone about the flange z axis (default 30)")
-    s.add_argument("--box", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
+    s.add_argument("--acceptance-angle", type=_float(0.0, 90.0, above=True), default=30.0,
+                   help="half-angle (deg) of the SMR's acceptance cone about the flange z axis")
+    s.add_argument("--box-mm", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="keep candidates whose targets are inside this box of the measurement frame (mm; default "
-                   "unbounded; write --box=-500,... when it starts with '-')")
-    s.add_argument("--range", metavar="MIN,MAX", help="instrument range (m) from the measurement-frame origin "
+                   "unbounded; write --box-mm=-500,... when it starts with '-')")
+    s.add_argument("--range-m", metavar="MIN,MAX", help="instrument range (m) from the measurement-frame origin "
                    "(default 1,30)")
-    s.add_argument("--floor", help="every target this far above the robot's mounting plane (mm, default 50)")
-    s.add_argument("--min-singular", help="smallest singular value of the flange Jacobian, linear rows divided "
-                   "by the reach (dimensionless, default 0.05; 0 at a singularity)")
+    s.add_argument("--floor-mm", type=_float(), help="every target this far above the robot's mounting plane (mm, "
+                   "default 50)")
+    s.add_argument("--min-singular", type=_float(0.0), help="smallest singular value of the flange Jacobian, linear "
+                   "rows divided by the reach (dimensionless, default 0.05; 0 at a singularity)")
     s.add_argument("--collision", help="URDF with collision geometry: reject self-colliding candidates "
                    "(Pinocchio; joints matched by name, else in order)")
-    s.add_argument("--collision-margin", type=float, default=10.0,
-                   help="clearance (mm) below which two bodies count as colliding (default 10)")
+    s.add_argument("--collision-margin-mm", type=_float(0.0), default=10.0,
+                   help="clearance (mm) below which two bodies count as colliding")
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
     s.add_argument("--out", required=True, help="output folder: poses.csv, design.json, design.png")
-    s.add_argument("--force", action="store_true", help="replace an existing output folder")
-    s.set_defaults(func=cmd_design)
+    s.add_argument("--force", action="store_true", help=force)
 
-    s = sub.add_parser("iso", help="ISO 9283 performance characteristics of a set's iso/ recordings (paper's Tables 2-7)")
+    s = command("iso", "ISO 9283 performance characteristics of a set's iso/ recordings (paper's Tables 2-7)",
+                cmd_iso)
     s.add_argument("set", help="measurement-set folder with cell.toml and iso/ (poses.csv is not needed)")
     s.add_argument("--out", help="output folder for iso.json and iso.md (default SET/iso_results/)")
     s.add_argument("--model", help="calibrated model.toml: also the characteristics predicted after calibration "
                    "(needs joint columns q1..qN in iso/pose.csv; TCP = [iso] tcp or the model's first target)")
-    s.add_argument("--recordings", default="iso", help="folder of the recordings inside SET (default iso; "
-                   "iso_compensated for a re-run with compensated commands)")
-    s.add_argument("--force", action="store_true", help="replace an existing output folder")
-    s.set_defaults(func=cmd_iso)
+    s.add_argument("--recordings", default="iso", help="folder of the recordings inside SET (iso_compensated for a "
+                   "re-run with compensated commands)")
+    s.add_argument("--force", action="store_true", help=force)
 
-    s = sub.add_parser("iso-program", help="ISO 9283 test program: cube poses P1..P5, cycles, path lines, joints by IK")
+    s = command("iso-program", "ISO 9283 test program: cube poses P1..P5, cycles, path lines, joints by IK",
+                cmd_iso_program)
     s.add_argument("model", help="built-in model name or model file (lengths and angles in its units)")
     s.add_argument("--cube-center", required=True, metavar="X,Y,Z",
-                   help="cube centre in the base frame (write --cube-center=-100,0,400 when it starts with '-')")
-    s.add_argument("--cube-size", required=True, metavar="L", help="cube edge length")
+                   help="cube centre in the base frame, in the model's length unit (mm for the built-ins; write "
+                        "--cube-center=-100,0,400 when it starts with '-')")
+    s.add_argument("--cube-size", required=True, metavar="L", help="cube edge length, in the model's length unit")
     s.add_argument("--orientation", default="180,0,0", metavar="A,B,C",
-                   help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a) (default 180,0,0: tool pointing down; in degrees "
-                        "when the model's angle unit is deg)")
-    s.add_argument("--cycles", type=int, default=30, help="cycles P1->P2->P3->P4->P5 (default 30)")
-    s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame (default: the model's first target, "
-                   "else the flange origin)")
-    s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference configuration: P1's joint solution is the one "
-                   "nearest to it (default zeros), the other poses nearest to P1's")
+                   help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a), in the model's angle unit (180,0,0: tool "
+                        "pointing down in degrees)")
+    s.add_argument("--cycles", type=_int(2), default=30, help="cycles P1->P2->P3->P4->P5")
+    s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame, in the model's length unit (default: "
+                   "the model's first target, else the flange origin)")
+    s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference configuration, in the model's joint units: P1's "
+                   "joint solution is the one nearest to it (default zeros), the other poses nearest to P1's")
     s.add_argument("--rectangle", action="store_true", help="add the rectangle path R1 = P2-P3-P4-P5-P2 (corners)")
     s.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
-    s.add_argument("--force", action="store_true", help="replace an existing output folder")
-    s.set_defaults(func=cmd_iso_program)
+    s.add_argument("--force", action="store_true", help=force)
 
-    s = sub.add_parser("compensate", help="joint commands reaching Cartesian targets on the calibrated model, and "
-                       "filtered targets for the nominal controller")
+    s = command("compensate", "joint commands reaching Cartesian targets on the calibrated model, and filtered "
+                "targets for the nominal controller", cmd_compensate)
     s.add_argument("model", help="calibrated model.toml (its first target is the TCP unless --tcp)")
     s.add_argument("targets", help="CSV name,x,y,z[,a,b,c][,q1..qN] in the model's units, robot base frame; "
                    "a,b,c: R = Rz(c) Ry(b) Rx(a) (absent: position only); q1..qN: reference joints (IK branch)")
@@ -424,12 +518,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--nominal", help="the controller's nominal model, built-in name or file (default: the "
                    "built-in named like the calibrated model); it gets the calibrated TCP offset")
     s.add_argument("--frame", default="base", choices=["base", "measurement"],
-                   help="frame of the targets: robot base (default) or measurement (via the model's measurement_to_base)")
-    s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference joints of the first target without q columns "
-                   "(default zeros); later ones start from the previous solution")
-    s.set_defaults(func=cmd_compensate)
+                   help="frame of the targets: robot base or measurement (via the model's measurement_to_base)")
+    s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference joints of the first target without q columns, in "
+                   "the model's joint units (default zeros); later ones start from the previous solution")
+    s.add_argument("--force", action="store_true", help="replace an existing output file")
 
-    s = sub.add_parser("export", help="export a model as URDF, as a DH/MDH table, or as a table of changes")
+    s = command("export", "export a model as URDF, as a DH/MDH table, or as a table of changes", cmd_export)
     s.add_argument("model", help="model file (e.g. a calibrated model.toml)")
     s.add_argument("--urdf", metavar="OUT.urdf", help="URDF with joints j1..jN (controller values), links "
                    "base_link, flange and one per target, rooted at 'measurement' when the model has [frames]")
@@ -437,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--table", metavar="OUT", help="parameter table OUT.csv and OUT.md (mm, deg)")
     s.add_argument("--changes", metavar="NOMINAL", help="nominal model (built-in name or file) for a changes table")
     s.add_argument("--out", metavar="CHANGES", help="changes table CHANGES.csv and CHANGES.md (with --changes)")
-    s.set_defaults(func=cmd_export)
+    s.add_argument("--force", action="store_true", help="replace existing output files")
     return p
 
 
@@ -447,14 +541,20 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.argv = argv
     try:
-        args.func(args)
+        return args.func(args) or 0
     except CalibError as exc:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print(f"calib {args.command}: interrupted; nothing written", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # output piped into a reader that stopped (e.g. head): not an error of ours
         sys.stderr.close()
         return 0
-    return 0
+    except OSError as exc:  # the machine's, not the input's: a full disk, a permission
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"calib {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":

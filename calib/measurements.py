@@ -111,6 +111,18 @@ class MeasurementSet:
         return [t for t in self.model.targets if t in seen]
 
     @property
+    def inputs(self) -> tuple[Path, ...]:
+        """The files and folders the set is read from (what no output may replace): cell.toml, the rows, the
+        ISO recordings, the robot model file."""
+        out = [self.path / "cell.toml"]
+        out += [m.source for m in (self.calibration, self.validation) if m is not None]
+        out += [self.path / d for d in ("iso", "iso_compensated") if (self.path / d).is_dir()]
+        model = self.model.urdf["path"] if self.model.urdf else self.model.chain.source
+        if model and Path(model).is_file():
+            out.append(Path(model))
+        return tuple(out)
+
+    @property
     def angle_sigma(self) -> float:
         """Orientation sigma (rad) of 6-DoF rows: [instrument] angle_sigma, else the default 1e-4 rad."""
         return self.instrument.angle_sigma or DEFAULT_ANGLE_SIGMA

@@ -3,8 +3,8 @@
 
 ``result.json`` (lengths in mm, angles in the set's units where a parameter is listed, SI otherwise as named)::
 
-    {"level", "robot": {"name", "convention", "dof", "joints"}, "instrument": {"kind", "sigma_mm",
-     "sigma_per_m_mm"}, "counts": {"calibration_poses", "calibration_rows", "validation_poses",
+    {"level", "status": "ok" | "warning" | "failed", "reasons": [...], "robot": {"name", "convention", "dof",
+     "joints"}, "instrument": {"kind", "sigma_mm", "sigma_per_m_mm"}, "counts": {"calibration_poses", "calibration_rows", "validation_poses",
      "validation_rows", "targets"}, "set", "calibration": {"before", "after"}, "validation": null or the same,
      "notes", "parameters": [{"name", "unit", "nominal", "estimate", "std", "status"}], "identifiability":
      {"rank", "n_parameters", "condition_number", "tolerance", "unidentifiable": [{"name", "reason"}],
@@ -14,7 +14,9 @@
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},
      "provenance": {"inputs", "version", "command", "date"}, "observability": {...}}
 
-each error block ``{"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}`` over position error norms.
+each error block ``{"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}`` over position error norms. No value is
+NaN or infinite: a number that is not finite (an infinite condition number, the correlation of a parameter
+without uncertainty) is written as null.
 
 ``residuals.csv``: every measured row with its position error before and after calibration, ``set,pose,target,
 row,outlier`` then the errors (model minus measured) in the measurement frame ``ex_before,ey_before,ez_before,
@@ -134,6 +136,8 @@ class CalibrationResult:
     """
 
     level: str
+    status: str  # "ok" | "warning" | "failed" (calib.workflows.verdict)
+    reasons: tuple[str, ...]  # plain language, why the status is not ok
     robot: dict  # name, convention, dof, joints
     instrument: dict  # kind, sigma_mm, sigma_per_m_mm
     counts: dict  # calibration_poses, calibration_rows, validation_poses, validation_rows, targets
@@ -177,7 +181,7 @@ class CalibrationResult:
                                 for r in rows]
         ident = self.identifiability
         return {
-            "level": self.level, "robot": self.robot, "instrument": self.instrument, "counts": self.counts,
+            "level": self.level, "status": self.status, "reasons": list(self.reasons), "robot": self.robot, "instrument": self.instrument, "counts": self.counts,
             "set": self.set, "calibration": pair(self.calibration), "validation": pair(self.validation),
             "notes": list(self.notes),
             "parameters": [{"name": p.name, "unit": p.unit, "nominal": p.nominal, "estimate": p.estimate,
@@ -195,9 +199,27 @@ class CalibrationResult:
         }
 
 
+def finite_json(value):
+    """``value`` (nested dicts, lists, numbers) with every non-finite float replaced by None."""
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_json(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+def json_text(value) -> str:
+    """JSON text of ``value`` with no NaN or infinity (:func:`finite_json`)."""
+    return json.dumps(finite_json(value), indent=2, allow_nan=False) + "\n"
+
+
 def result_json(result: CalibrationResult) -> str:
     """The text of ``result.json``."""
-    return json.dumps(result.to_json(), indent=2) + "\n"
+    return json_text(result.to_json())
 
 
 def residuals_csv(result: CalibrationResult) -> str:
@@ -231,6 +253,11 @@ def _pair(d, where: str) -> BeforeAfter | None:
     return BeforeAfter(_stats(d.get("before"), f"{where}.before"), _stats(d.get("after"), f"{where}.after"))
 
 
+def _float(v, default=np.nan) -> float:
+    """A number of result.json (null: ``default``, for what was not finite)."""
+    return default if v is None else float(v)
+
+
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
     """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
     if not isinstance(d, dict):
@@ -240,8 +267,11 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
         corr = d["correlation"]
         flagged = lambda rows: tuple(FlaggedRow(str(r["pose"]), str(r["target"]), int(r["row"]),
                                                 float(r["residual_mm"])) for r in rows)
+        status = d.get("status", "ok")
+        if status not in ("ok", "warning", "failed"):
+            raise InputError(f"{path}: status {status!r} is not ok, warning or failed")
         return CalibrationResult(
-            level=str(d["level"]), robot=dict(d["robot"]), instrument=dict(d["instrument"]),
+            level=str(d["level"]), status=status, reasons=tuple(map(str, d.get("reasons", []))), robot=dict(d["robot"]), instrument=dict(d["instrument"]),
             counts=dict(d["counts"]), set=str(d.get("set", "")),
             calibration=_pair(d["calibration"], f"{path}: calibration"),
             validation=_pair(d.get("validation"), f"{path}: validation"),
@@ -249,11 +279,12 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
             parameters=tuple(ParameterRow(str(p["name"]), str(p["unit"]), p["nominal"], float(p["estimate"]),
                                           p["std"], str(p["status"])) for p in d["parameters"]),
             identifiability=IdentifiabilitySummary(
-                int(ident["rank"]), int(ident["n_parameters"]), float(ident["condition_number"]),
+                int(ident["rank"]), int(ident["n_parameters"]), _float(ident["condition_number"], np.inf),
                 float(ident["tolerance"]), tuple((str(u["name"]), str(u["reason"])) for u in ident["unidentifiable"]),
                 tuple((str(c["a"]), str(c["b"]), float(c["rho"])) for c in ident["correlated"])),
             correlation_names=tuple(map(str, corr["names"])),
-            correlation=np.array(corr["matrix"], dtype=float).reshape(len(corr["names"]), len(corr["names"])),
+            correlation=np.array([[_float(v) for v in row] for row in corr["matrix"]], dtype=float).reshape(
+                len(corr["names"]), len(corr["names"])),
             outliers=flagged(d["outliers"]), validation_outliers=flagged(d.get("validation_outliers", [])),
             statistics=dict(d["statistics"]), solver=dict(d["solver"]), timing=dict(d.get("timing", {})),
             provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}))

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from calib.errors import InputError
 from calib.fileio import write_folder
+from calib.inputs import closest
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, is_length, parameter_names, parameter_roles, parameter_values,
                                 with_parameters)
@@ -184,12 +186,20 @@ def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
 
 def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, seed: int,
                  preset: str = "default", compliance: bool = False, command: str = "",
-                 force: bool = False, iso: bool = False, iso_controller: RobotModel | None = None) -> VirtualCell:
+                 force: bool = False, iso: bool = False, iso_controller: RobotModel | None = None,
+                 inputs=()) -> VirtualCell:
     """Write a measurement set (cell.toml, poses.csv, validation.csv, truth.toml, README.md) into ``out``.
 
     Lengths are written in mm and angles in degrees. With ``iso``, also the ISO 9283 recordings ``iso/``
     (:func:`calib.iso.virtual.simulate_iso`, from a generator of its own). Returns the virtual cell (the truth).
     """
+    if preset not in PRESETS:
+        raise InputError(f"--preset {preset!r}: unknown; one of {', '.join(PRESETS)}{closest(preset, PRESETS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"--seed {seed!r}: expected a whole number >= 0")
+    if n_poses < 1 or n_validation < 0:
+        raise InputError(f"expected at least 1 calibration pose and 0 or more validation poses, got {n_poses}, "
+                         f"{n_validation}")
     rng = np.random.default_rng(seed)
     p = PRESETS[preset]
     model = load_model(model_spec)
@@ -215,7 +225,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
             for name, text in simulate_iso(cell, seed, controller=iso_controller, folder=COMPENSATED).items():
                 files[name] = files.get(name, "") + text
             files[f"{COMPENSATED}/controller.toml"] = model_to_toml(iso_controller)
-    write_folder(out, files, force=force)
+    write_folder(out, files, force=force, inputs=inputs)
     return cell
 
 

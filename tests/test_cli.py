@@ -79,7 +79,7 @@ HELP_WORDS = {
     ("simulate",): ["--poses", "--seed", "byte-identical", "0.3 mm", "0.05 deg", "rad/(N m)"],
     ("identify",): ["--level", "registration", "geometric", "--outlier-threshold", "robust sigmas", "--force"],
     ("predict",): ["--target", "model units", "length unit"],
-    ("register",): ["--unit", "{mm,m}", "length unit", "default mm"],
+    ("register",): ["--unit", "{mm,m}", "length unit", "default: mm"],
 }
 
 
@@ -117,6 +117,7 @@ def test_info(capsys):
 
 def test_simulate_writes_a_set(sim, capsys):
     assert sorted(p.name for p in sim.iterdir() if p.name != "cal") == [
+        ".calib",
         "README.md", "cell.toml", "poses.csv", "truth.toml", "validation.csv"]
     assert len(read_csv(sim / "poses.csv")) == 90 and len(read_csv(sim / "validation.csv")) == 30
 
@@ -137,7 +138,7 @@ STATS_KEYS = {"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}
 
 def test_identify_writes_model_and_result(sim, cal):
     out, _ = cal
-    assert sorted(p.name for p in out.iterdir()) == ["figures", "model.toml", "report.html", "report.md",
+    assert sorted(p.name for p in out.iterdir()) == [".calib", "figures", "model.toml", "report.html", "report.md",
                                                      "residuals.csv", "result.json"]
     r = json.loads((out / "result.json").read_text())
     assert r["level"] == "geometric"

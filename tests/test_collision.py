@@ -104,8 +104,8 @@ def test_design_rejects_self_colliding_candidates_of_the_aubo_i5(tmp_path):
     with pytest.raises(InputError, match="cannot load its collision geometry"):
         load_self_collision(AUBO_URDF, [f"j{k}" for k in range(1, 7)])
     out = tmp_path / "design"
-    assert main(["design", "aubo_i5", "--n", "8", "--candidates", "300", "--collision", str(urdf),
-                 "--collision-margin", "20", "--out", str(out)]) == 0
+    assert main(["design", "aubo_i5", "--poses", "8", "--candidates", "300", "--collision", str(urdf),
+                 "--collision-margin-mm", "20", "--out", str(out)]) == 0
     d = json.loads((out / "design.json").read_text())
     assert d["candidates"]["rejected"]["collision"] > 0
     assert d["candidates"]["workspace"]["collision"]["margin_m"] == pytest.approx(0.02)

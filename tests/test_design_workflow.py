@@ -23,7 +23,7 @@ def read_csv(path: Path) -> list[dict]:
 
 
 def check_folder(out: Path, n: int, model) -> dict:
-    assert sorted(p.name for p in out.iterdir()) == ["design.json", "design.png", "poses.csv"]
+    assert sorted(p.name for p in out.iterdir()) == [".calib", "design.json", "design.png", "poses.csv"]
     rows = read_csv(out / "poses.csv")
     assert list(rows[0]) == ["pose"] + [f"q{k + 1}" for k in range(model.chain.dof)] and len(rows) == n
     q = np.radians([[float(r[f"q{k + 1}"]) for k in range(model.chain.dof)] for r in rows])
@@ -35,7 +35,7 @@ def check_folder(out: Path, n: int, model) -> dict:
 
 def test_design_for_a_model_alone(tmp_path):
     out = tmp_path / "tmp"
-    p = subprocess.run([sys.executable, "-m", "calib.cli", "design", "aubo_i5", "--n", "30", "--candidates", "3000",
+    p = subprocess.run([sys.executable, "-m", "calib.cli", "design", "aubo_i5", "--poses", "30", "--candidates", "3000",
                         "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "chosen" in p.stdout and "random" in p.stdout
@@ -49,7 +49,7 @@ def test_design_for_a_model_alone(tmp_path):
 
 def test_design_for_a_set_reports_the_measured_poses(tmp_path):
     out = tmp_path / "next"
-    assert main(["design", str(SET), "--n", "20", "--candidates", "1500", "--method", "greedy", "--criterion", "A",
+    assert main(["design", str(SET), "--poses", "20", "--candidates", "1500", "--method", "greedy", "--criterion", "A",
                  "--out", str(out)]) == 0
     d = check_folder(out, 20, load_model("aubo_i5"))
     assert d["measured"]["n_poses"] == 100 and d["measured"]["n_rows"] == 300
@@ -61,7 +61,7 @@ def test_task_poses_file_and_relaxation_bound(tmp_path):
     task = tmp_path / "task.csv"
     task.write_text("pose,q1,q2,q3,q4,q5,q6\nT1,0,10,20,30,40,50\nT2,10,-20,30,-40,50,-60\n")
     out = tmp_path / "rel"
-    assert main(["design", "aubo_i5", "--n", "12", "--candidates", "150", "--method", "relaxation",
+    assert main(["design", "aubo_i5", "--poses", "12", "--candidates", "150", "--method", "relaxation",
                  "--task-poses", str(task), "--out", str(out)]) == 0
     d = json.loads((out / "design.json").read_text())
     assert d["task_poses"] == str(task)
@@ -73,8 +73,8 @@ def test_workspace_box_range_and_floor_are_honoured(tmp_path):
     from calib.robots.predict import predict_positions
 
     out = tmp_path / "box"
-    assert main(["design", "aubo_i5", "--n", "10", "--candidates", "400", "--box=-10000,-10000,-10000,3000,10000,10000",
-                 "--range", "2.2,3.4", "--floor", "200", "--out", str(out)]) == 0
+    assert main(["design", "aubo_i5", "--poses", "10", "--candidates", "400", "--box-mm=-10000,-10000,-10000,3000,10000,10000",
+                 "--range-m", "2.2,3.4", "--floor-mm", "200", "--out", str(out)]) == 0
     d = json.loads((out / "design.json").read_text())
     ws = d["candidates"]["workspace"]
     assert ws["box_max"] == pytest.approx([3.0, 10.0, 10.0]) and ws["floor"] == pytest.approx(0.2)
@@ -90,16 +90,16 @@ def test_workspace_box_range_and_floor_are_honoured(tmp_path):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["--box", "0,0,0,1,1"], "--box: expected 6 comma-separated finite numbers"),
-    (["--box", "0,0,0,1,-1,1"], "--box: each minimum must be below its maximum"),
-    (["--range", "5,1"], "--range: expected 0 <= MIN < MAX (m)"),
+    (["--box-mm", "0,0,0,1,1"], "--box-mm: expected 6 comma-separated finite numbers"),
+    (["--box-mm", "0,0,0,1,-1,1"], "--box-mm: each minimum must be below its maximum"),
+    (["--range-m", "5,1"], "--range-m: expected 0 <= MIN < MAX (m)"),
     (["--cell", str(SET / "cell.toml")], "give --cell only with a MODEL"),
     (["--method", "relaxation", "--criterion", "O2"], "not concave"),
     (["--candidates", "5"], "fewer than"),
 ])
 def test_user_errors_exit_2_with_one_line(tmp_path, capsys, args, message):
     source = str(SET) if "--cell" in args else "aubo_i5"
-    assert main(["design", source, "--n", "10", "--out", str(tmp_path / "o"), *args]) == 2
+    assert main(["design", source, "--poses", "10", "--out", str(tmp_path / "o"), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("calib design: error: ") and message in err[0]
 
@@ -107,5 +107,5 @@ def test_user_errors_exit_2_with_one_line(tmp_path, capsys, args, message):
 def test_existing_output_needs_force(tmp_path, capsys):
     out = tmp_path / "o"
     out.mkdir()
-    assert main(["design", "aubo_i5", "--n", "10", "--out", str(out)]) == 2
+    assert main(["design", "aubo_i5", "--poses", "10", "--out", str(out)]) == 2
     assert "--force" in capsys.readouterr().err

@@ -88,7 +88,7 @@ def test_cli_writes_program_files_in_model_units(tmp_path, aubo, capsys):
             "--cycles", "4", "--out", str(out)]
     assert main(argv) == 0
     assert "wrote" in capsys.readouterr().out
-    assert sorted(p.name for p in out.iterdir()) == ["README.md", "commanded.csv", "path_commanded.csv",
+    assert sorted(p.name for p in out.iterdir()) == [".calib", "README.md", "commanded.csv", "path_commanded.csv",
                                                      "path_program.csv", "program.csv"]
     commanded = read_csv(out / "commanded.csv")
     assert [r["pose"] for r in commanded] == ["P1", "P2", "P3", "P4", "P5"]

@@ -33,7 +33,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path, sim):
     again = tmp_path / "again"
     simulate_set("aubo_i5", again, N_POSES, N_VAL, seed=7)
     a, b = files_of(out), files_of(again)
-    assert sorted(a) == ["README.md", "cell.toml", "poses.csv", "truth.toml", "validation.csv"]
+    assert sorted(a) == [".calib", "README.md", "cell.toml", "poses.csv", "truth.toml", "validation.csv"]
     assert a.keys() == b.keys()
     for name in a:
         assert a[name] == b[name], name
@@ -140,9 +140,14 @@ def test_existing_output_folder_needs_force(tmp_path):
         simulate_set("aubo_i5", out, 5, 0, seed=1)
     assert str(out) in str(info.value) and "force" in str(info.value)
     assert files_of(out) == {"keep.txt": b"mine\n"}
-    simulate_set("aubo_i5", out, 5, 0, seed=1, force=True)
-    assert sorted(files_of(out)) == ["README.md", "cell.toml", "poses.csv", "truth.toml"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]  # no .partial / .old left over
+    with pytest.raises(InputError, match="not written by calib"):  # --force never replaces the user's own folder
+        simulate_set("aubo_i5", out, 5, 0, seed=1, force=True)
+    assert files_of(out) == {"keep.txt": b"mine\n"}
+    own = tmp_path / "own"
+    simulate_set("aubo_i5", own, 5, 0, seed=1)
+    simulate_set("aubo_i5", own, 5, 0, seed=2, force=True)  # a folder calib wrote: replaced
+    assert sorted(files_of(own)) == [".calib", "README.md", "cell.toml", "poses.csv", "truth.toml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["own", "set"]  # no .partial / .old / .lock left over
 
 
 def test_output_written_all_or_nothing(tmp_path, monkeypatch):
@@ -156,7 +161,7 @@ def test_output_written_all_or_nothing(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Path, "write_text", failing)
     out = tmp_path / "set"
-    with pytest.raises(OSError):
+    with pytest.raises(InputError, match="cannot write: disk full"):
         simulate_set("aubo_i5", out, 5, 2, seed=1)
     assert list(tmp_path.iterdir()) == []
 
@@ -164,7 +169,7 @@ def test_output_written_all_or_nothing(tmp_path, monkeypatch):
     simulate_set("aubo_i5", out, 5, 2, seed=1)
     old = files_of(out)
     monkeypatch.setattr(Path, "write_text", failing)
-    with pytest.raises(OSError):
+    with pytest.raises(InputError, match="cannot write: disk full"):
         simulate_set("aubo_i5", out, 6, 2, seed=2, force=True)
     assert files_of(out) == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]

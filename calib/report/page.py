@@ -175,7 +175,13 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     robot, inst, counts = result.robot, result.instrument, result.counts
     ident = result.identifiability
 
-    h, md = [], []
+    h, md = [], ["# Calibration report", ""]
+    title = {"ok": "Status: ok (the fit explains the data)", "warning": "Status: warning",
+             "failed": "Status: FAILED - the figures below do not describe the robot"}[result.status]
+    items = "".join(f"<li>{html.escape(r)}</li>" for r in result.reasons)
+    h.append(f'<div class="status {result.status}"><strong>{html.escape(title)}</strong>'
+             + (f"<ul>{items}</ul>" if items else "") + "</div>")
+    md += [f"**{title}**", ""] + [f"- {r}" for r in result.reasons] + ([""] if result.reasons else [])
     h.append("<h2>1. Summary</h2>")
     facts = [["robot", f"{robot['name']} ({robot['convention']}, {robot['dof']} joints)"],
              ["instrument", f"{inst['kind']}, sigma {inst['sigma_mm']:.4g} mm per coordinate"],
@@ -186,7 +192,7 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     header = ["set", "", "RMS mm", "mean mm", "p95 mm", "max mm", "n"]
     h.append(_table(header, summary_rows(result), "summary"))
     h.append(f'<p class="verdict">{html.escape(line)}</p>')
-    md += ["# Calibration report", "", "## 1. Summary", "", _md_table(["", ""], facts), "",
+    md += ["## 1. Summary", "", _md_table(["", ""], facts), "",
            _md_table(header, summary_rows(result)), "", f"**Verdict:** {line}", ""]
 
     h.append("<h2>2. ISO 9283 characteristics</h2>")

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from calib.errors import InputError
+from calib.fileio import check_output_file, write_file
 from calib.robots.model import RobotModel
 from calib.robots.tables import changes_table, parameter_table
 from calib.robots.urdf import model_to_urdf
@@ -20,19 +22,18 @@ def table_paths(out) -> tuple[Path, Path]:
 
 
 def write_exports(model: RobotModel, *, urdf=None, table=None, changes_nominal: RobotModel | None = None,
-                  changes=None, measurement_frame: bool = True) -> list[Path]:
-    """Write the requested exports (URDF file, OUT.csv/OUT.md table, CHANGES.csv/CHANGES.md); the paths written."""
-    written = []
+                  changes=None, measurement_frame: bool = True, force: bool = False, inputs=()) -> list[Path]:
+    """Write the requested exports (URDF file, OUT.csv/OUT.md table, CHANGES.csv/CHANGES.md), each file whole;
+    every output is checked before any is written (none may be an input, or exist without ``force``).
+    Returns the paths written."""
+    texts = {}
     if urdf is not None:
-        Path(urdf).write_text(model_to_urdf(model, measurement_frame=measurement_frame))
-        written.append(Path(urdf))
-    for stem, texts in ((table, lambda: parameter_table(model)),
-                        (changes, lambda: changes_table(model, changes_nominal))):
-        if stem is None:
-            continue
-        csv_text, md_text = texts()
-        csv_path, md_path = table_paths(stem)
-        csv_path.write_text(csv_text)
-        md_path.write_text(md_text)
-        written += [csv_path, md_path]
-    return written
+        texts[Path(urdf)] = model_to_urdf(model, measurement_frame=measurement_frame)
+    for stem, make in ((table, lambda: parameter_table(model)), (changes, lambda: changes_table(model, changes_nominal))):
+        if stem is not None:
+            texts.update(zip(table_paths(stem), make()))
+    if len(set(map(str, texts))) < len(texts):
+        raise InputError("two exports would write the same file; give them different names")
+    for path in texts:
+        check_output_file(path, inputs, force)
+    return [write_file(path, text, force, inputs) for path, text in texts.items()]

@@ -8,7 +8,6 @@ solver data, the two fits, the position errors of the calibration and validation
 from __future__ import annotations
 
 import hashlib
-import json
 import sys
 import time
 from dataclasses import replace
@@ -21,10 +20,11 @@ from calib.frames import apply_transform, invert_transform, matrix_to_rpy
 from calib.measurements import MeasurementSet, Measurements, check_enough_data
 from calib.report import page as report
 from calib.result import (BeforeAfter, CalibrationResult, ErrorStats, FlaggedRow, IdentifiabilitySummary,
-                          ParameterRow, RowErrors, residuals_csv, result_json)
+                          ParameterRow, RowErrors, json_text, residuals_csv, result_json)
 from calib.robots.chain import with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
+from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs
@@ -221,9 +221,13 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         va, notes = _validation_errors(mset, after.state, ps, compliance)
         rows["validation"] = _row_errors(mset.validation, vb, va,
                                          validation_outliers(mset.validation, va, threshold), calibrated)
-    return _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
-                   command, _observability(problem, after), calibrated,
-                   _model_from_state(model, ps, before.state))
+    result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
+                     command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state))
+    status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
+                                     free, _bounds(mset, ps))
+    if status == verdict.FAILED:
+        reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
+    return replace(result, status=status, reasons=tuple(reasons))
 
 
 def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, compiled: bool, build_s, solve_s,
@@ -240,7 +244,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
     model, meas = mset.model, mset.calibration
     ident = after.identifiability
     return CalibrationResult(
-        level=level,
+        level=level, status="ok", reasons=(),
         robot={"name": model.chain.name, "convention": model.chain.convention, "dof": model.chain.dof,
                "joints": model.chain.joint_names},
         instrument={"kind": mset.instrument.kind, "sigma_mm": mset.instrument.sigma * 1e3,
@@ -281,7 +285,7 @@ def identification_files(mset: MeasurementSet, result: CalibrationResult) -> tup
              "result.json": result_json(result), "residuals.csv": residuals_csv(result)}
     iso, warning = identification_iso(mset.path, result.model)
     if iso is not None:
-        files["iso.json"] = json.dumps(iso, indent=2) + "\n"
+        files["iso.json"] = json_text(iso)
     files.update(report.build(result, iso=None if iso is None else report.iso_block(iso)))
     return files, [warning] if warning else []
 

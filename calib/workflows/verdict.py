@@ -1,0 +1,258 @@
+"""The verdict on an identification: ``ok``, ``warning`` or ``failed``, with reasons in plain language, and the
+diagnosis of the usual mistakes when a fit does not explain its data.
+
+Thresholds, and why (sigma_hat is the RMS of the residuals in units of the declared instrument sigma):
+
+- **failed** when the calibration rows' RMS error after the fit exceeds 2 % of the robot's reach (10-30 mm for
+  arms of 0.5-1.5 m; uncalibrated robots are 0.5-10 mm off their models, the IRB 120's 5.3 mm the worst of the
+  datasets): at every level, the registration-only one included, whose residual is otherwise the robot's
+  inaccuracy and no failure.
+- **failed** when sigma_hat > 30 (levels above registration): the fit does not explain the data. Virtual cells give 0.9-1.2; the real
+  datasets 2-7 (their declared sigmas leave out the robot's repeatability: UR5 4.8, IRB 120 2.6, TIAGo 2.2-2.7,
+  IRB 120 at level offsets 7.0); joint values in the wrong unit, swapped joint columns, shuffled rows or another
+  robot's data give hundreds to tens of thousands. 30 sits a factor 4 above the worst valid case and far below
+  the broken ones.
+- **warning** when 3 < sigma_hat <= 30: the residuals are larger than the instrument's declared noise (the
+  robot's repeatability, unmodelled errors, or too small a sigma): the figures hold, the uncertainties are
+  scaled by sigma_hat.
+- **warning** when sigma_hat < 0.3: the declared sigma is too pessimistic, or the lengths are in another unit
+  (positions read in inches as mm fit a scaled-down robot at sigma_hat 0.06).
+- **failed** when the validation error after calibration is above the error before and above twice the noise
+  floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
+  more than 10 times the calibration rows' error (and the noise floor): the model does not predict the robot
+  away from its training rows (the real datasets: 1.0-2.6 times, TIAGo on another day included; a validation
+  file in other units: hundreds).
+- **failed** when an estimated length moves more than 10 % of the robot's reach from nominal (the real datasets:
+  at most 1 %, TIAGo's URDF placements 14 mm): the fit absorbed a unit or model mistake into the links;
+  **warning** when an angle moves more than 10 deg (real data: at most 6.3 deg): a joint zero or direction
+  convention that differs from the model's.
+- **failed** when the level frees kinematic parameters and the data identify none of them (every pose at one
+  configuration, all joints at zero); **warning** when they identify fewer than random poses of the same robot
+  would (the generic rank), naming the parameters lost.
+- **warning** when an estimated kinematic parameter's standard deviation exceeds 1 mm or 1 mrad (the data
+  determine it worse than the errors a calibration corrects), when the scaled condition number exceeds 1000
+  (columns of 1 mm / 1 mrad, rows / sigma: the weakest combination is known 1000x worse than the strongest),
+  when a compliance's standard deviation is as large as its estimate (it is not determined), when an estimate
+  sits at a bound of [bounds], and when the solver stopped before converging.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from calib.measurements import MeasurementSet
+from identification.candidates import joint_box
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
+from identification.solver import Fit, identifiability, identify
+
+SIGMA_HAT_WARN = 3.0
+SIGMA_HAT_FAIL = 30.0
+SIGMA_HAT_LOW = 0.3
+RMS_FAIL = 0.02  # of the robot's reach
+VALIDATION_FAIL = 10.0
+LENGTH_CHANGE_FAIL = 0.1  # of the robot's reach
+ANGLE_CHANGE_WARN = np.radians(10.0)
+CONDITION_WARN = 1000.0
+STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
+OK, WARNING, FAILED = "ok", "warning", "failed"
+#: Exit status of ``calib identify`` for a failed fit (its files are written all the same).
+EXIT_FAILED = 3
+
+
+def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_poses: int, seed: int = 0):
+    """(rank, identifiable names) that ``n_poses`` random poses within the joint limits give at ``state`` for
+    the ``free`` mask: what the chain can identify at all, to compare the data's rank with. model: the robot
+    model (its mass model gives the gravity torques of compliance data)."""
+    chain, ps, d = problem.chain, problem.ps, problem.data
+    lo, hi = joint_box(chain)
+    q = np.repeat(np.random.default_rng(seed).uniform(lo, hi, size=(n_poses, chain.dof)), len(ps.targets), axis=0)
+    tau = None
+    if d.tau is not None:
+        from calib.robots.compliance import gravity_torques
+
+        tau = gravity_torques(model, q)
+    R = None if d.R is None else np.broadcast_to(np.eye(3), (len(q), 3, 3))
+    data = Data(q, np.zeros((len(q), 3)), np.full(len(q), float(np.median(d.sigma))),
+                np.tile(np.arange(len(ps.targets)), n_poses), tau, R, d.angle_sigma)
+    ident = identifiability(Problem(chain, ps, data, problem.fun), state, free)
+    return len(ident.estimated), [ps.names[i] for i in ident.estimated]
+
+
+def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
+           free: np.ndarray, bounds) -> tuple[str, list[str]]:
+    """(status, reasons) of an identification (see the module docstring). calibration, validation: the
+    :class:`~calib.result.BeforeAfter` error statistics (validation None without validation rows)."""
+    ps = problem.ps
+    failed, warn = [], []
+    s = after.sigma_hat
+    reach_mm = problem.chain.reach * 1e3
+    if calibration.after.rms_mm is not None and calibration.after.rms_mm > RMS_FAIL * reach_mm:
+        failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
+                      f"{RMS_FAIL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot against its "
+                      f"model")
+    if level == "registration":
+        pass  # the nominal model's residual is the robot's inaccuracy: that is the answer, not a failure
+    elif not np.isfinite(s) or s > SIGMA_HAT_FAIL:
+        failed.append(f"the fit does not explain the data: the residuals are {s:.3g} times the instrument's "
+                      f"declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or column, not "
+                      f"noise)")
+    elif s > SIGMA_HAT_WARN:
+        warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the "
+                    f"robot's repeatability, unmodelled errors, or too small a sigma); uncertainties are scaled "
+                    f"by it")
+    elif s < SIGMA_HAT_LOW:
+        warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
+                    f"too large, or the positions are not in the declared length unit")
+    floor = float(np.sqrt(3) * mset.instrument.sigma * 1e3)
+    if validation is not None and validation.after.n:
+        va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
+        if va > vb and va > 2 * floor:
+            failed.append(f"the validation error does not improve: {vb:.4g} mm RMS before, {va:.4g} mm after")
+        elif va > VALIDATION_FAIL * max(ca, floor):
+            failed.append(f"the calibrated model does not predict the validation rows: {va:.4g} mm RMS there, "
+                          f"{ca:.4g} mm on the calibration rows")
+    reach = problem.chain.reach
+    kin = [i for i in after.estimated if i < ps.n_kin]
+    change = {ps.names[i]: after.state.x[i] - ps.nominal[i] for i in kin}
+    far = [n for i, n in zip(kin, change) if ps.units[i] == "m" and abs(change[n]) > LENGTH_CHANGE_FAIL * reach]
+    turned = [n for i, n in zip(kin, change) if ps.units[i] == "rad" and abs(change[n]) > ANGLE_CHANGE_WARN]
+    if far:
+        failed.append(f"link lengths moved more than {LENGTH_CHANGE_FAIL:.0%} of the robot's reach from nominal ("
+                      + _listed([f"{n} {change[n] * 1e3:+.4g} mm" for n in far])
+                      + "): no robot is built that far from its model: a unit, model or data mistake")
+    if turned:
+        warn.append(f"angles moved more than {np.degrees(ANGLE_CHANGE_WARN):.0f} deg from nominal ("
+                    + _listed([f"{n} {np.degrees(change[n]):+.3g} deg" for n in turned])
+                    + "): more than calibration errors; do the controller's joint zeros or directions differ from "
+                      "the model's?")
+    kin_free = free[:ps.n_kin].any()
+    kin_est = after.estimated[after.estimated < ps.n_kin]
+    if kin_free:
+        if len(kin_est) == 0:
+            failed.append(f"these poses identify none of the {level} level's kinematic parameters (every pose at "
+                          f"one configuration, or the joints do not move)")
+        else:
+            n_generic, names = generic_rank(problem, after.state, free, mset.model, max(30, ps.size))
+            if len(after.estimated) < n_generic:
+                lost = sorted(set(names) - {ps.names[i] for i in after.estimated})
+                warn.append(f"these poses identify {len(after.estimated)} parameters where varied poses of this "
+                            f"robot identify {n_generic}; not identified: {_listed(lost)}")
+    std = after.std
+    poor = [(ps.names[i], std[k]) for k, i in enumerate(after.estimated)
+            if i < ps.n_kin and std[k] > STD_WARN]
+    if poor:
+        unit = lambda n: "mm" if ps.units[ps.index(n)] == "m" else "mrad"
+        warn.append("poorly determined (1 sigma above 1 mm / 1 mrad): "
+                    + _listed([f"{n} +- {v * 1e3:.3g} {unit(n)}" for n, v in poor]))
+    cond = after.identifiability.condition_number
+    if cond > CONDITION_WARN:
+        warn.append(f"poorly conditioned: scaled condition number {cond:.3g} (above {CONDITION_WARN:g}); more "
+                    f"varied poses, or fewer parameters, would determine the estimates better")
+    for k, i in enumerate(after.estimated):
+        if ps.compliance.start <= i < ps.compliance.stop and std[k] >= abs(after.state.x[i]):
+            warn.append(f"{ps.names[i]} = {after.state.x[i]:.3g} +- {std[k]:.2g} {ps.units[i]}: not determined by "
+                        f"these poses (its uncertainty is as large as the estimate)")
+    if bounds is not None:
+        lo, hi = bounds
+        for i in after.estimated:
+            x = after.state.x[i]
+            if np.isfinite(lo[i]) and abs(x - lo[i]) <= 1e-9 * max(1.0, abs(lo[i])) or \
+                    np.isfinite(hi[i]) and abs(x - hi[i]) <= 1e-9 * max(1.0, abs(hi[i])):
+                warn.append(f"{ps.names[i]} sits at a bound of [bounds]: the data want it beyond")
+    if after.status != "converged" and after.status != "stalled":
+        warn.append(f"the solver stopped before converging ({after.message})")
+    if failed:
+        return FAILED, failed
+    return (WARNING, warn) if warn else (OK, [])
+
+
+def _listed(items: list[str], most: int = 6) -> str:
+    return ", ".join(items[:most]) + (f" and {len(items) - most} more" if len(items) > most else "")
+
+
+# ---------------------------------------------------------------------------------------------- diagnosis
+
+
+def _registration_rms(mset: MeasurementSet, q: np.ndarray, xyz: np.ndarray) -> float:
+    """RMS position error (m) of a registration-only fit (frame and targets) of the nominal model to the
+    calibration rows read with joints q and positions xyz."""
+    meas = replace(mset.calibration, q=q, xyz=xyz, quat=None)
+    model = mset.model
+    ps = parameter_set(model.chain, {t: model.targets[t] for t in mset.targets}, 3)
+    problem = Problem(model.chain, ps, meas.data(mset.targets))
+    try:
+        fit = identify(problem, State(ps.nominal.copy()), free_mask(model.chain, ps, "registration"),
+                       outlier_threshold=None)
+    except Exception:  # noqa: BLE001 - a reading that cannot even be registered explains nothing
+        return np.inf
+    return _rms(problem.predict(fit.state)[0] - xyz)
+
+
+def _rms(e: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """The usual misreadings of rows ``meas`` of a set, as (what it would mean, joints, positions) in SI."""
+    chain = mset.model.chain
+    rev = chain.is_revolute
+    deg = np.pi / 180
+    name = meas.source.name
+    if mset.angle_unit == "deg":
+        out = [(f"{name}: the joint values look like radians, cell.toml [units] angle says deg",
+                np.where(rev, meas.q / deg, meas.q), meas.xyz)]
+    else:
+        out = [(f"{name}: the joint values look like degrees, cell.toml [units] angle says rad",
+                np.where(rev, meas.q * deg, meas.q), meas.xyz)]
+    for factor, unit in ((1e-3, "mm"), (1e3, "m"), (25.4, "inches"), (1 / 25.4, "mm, not inches")):
+        if unit == mset.length_unit:
+            continue
+        out.append((f"{name}: the positions look like {unit}, cell.toml [units] length says {mset.length_unit}",
+                    meas.q, meas.xyz * factor))
+    for k in range(chain.dof - 1):
+        q = meas.q.copy()
+        q[:, [k, k + 1]] = q[:, [k + 1, k]]
+        out.append((f"{name}: the joint columns q{k + 1} and q{k + 2} look swapped", q, meas.xyz))
+    return out
+
+
+def _explained(found: list, given: float, what: str) -> list[str]:
+    if found:
+        return [f"{t} (read that way, {what} {rms * 1e3:.3g} mm RMS; as given, {given * 1e3:.3g} mm)"
+                for rms, t in sorted(found)]
+    return []
+
+
+def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
+    return rms < 0.1 * given and rms < max(1e-3, 20 * mset.instrument.sigma)
+
+
+def diagnose(mset: MeasurementSet, model) -> list[str]:
+    """Plain-language causes of a failed fit: each usual misreading (:func:`readings`) of the calibration rows
+    whose registration-only fit leaves less than a tenth of the error of the rows as given (and below 1 mm, or
+    20 instrument sigmas), best first; the same for the validation rows with the calibrated ``model``; or a
+    line saying none explains it."""
+    cal = mset.calibration
+    given = _registration_rms(mset, cal.q, cal.xyz)
+    found = [(rms, t) for t, q, xyz in readings(mset, cal)
+             if _better(rms := _registration_rms(mset, q, xyz), given, mset)]
+    out = _explained(found, given, "the nominal model registers to")
+    val = mset.validation
+    if val is not None and not out:
+        from calib.robots.predict import predict_positions
+
+        keep = np.array([t in model.targets for t in val.target])
+        if keep.any():
+            predict = lambda q: predict_positions(model, q[keep], val.target[keep])
+            v_given = _rms(predict(val.q) - val.xyz[keep])
+            found = [(rms, t) for t, q, xyz in readings(mset, val)
+                     if _better(rms := _rms(predict(q) - xyz[keep]), v_given, mset)]
+            out = _explained(found, v_given, "the calibrated model predicts them to")
+    if out:
+        return out
+    return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns) explains the "
+            f"data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): are the rows in "
+            f"order, and is this the robot's data and model?"]
