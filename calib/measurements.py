@@ -19,7 +19,8 @@ from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import check_limits, numeric_column, read_joints, read_table, require_columns, text_column
+from calib.tables import (check_limits, degrees_hint, numeric_column, read_joints, read_table, require_columns,
+                          text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
@@ -145,7 +146,7 @@ CELL_SECTIONS = {
     "frames": ("measurement_to_base",),
     "priors": None,  # parameter names
     "bounds": None,
-    "iso": None,  # checked by calib.iso.recordings
+    "iso": ("frame", "distance_pairs", "path_points", "bands", "settle_window", "path_speed", "tcp"),
 }
 MAX_DISTANCE = 1000.0  # m: no instrument of the kind measures beyond this
 MAX_SIGMA = 0.1  # m: a coordinate uncertainty beyond 10 cm is not a calibration instrument
@@ -172,9 +173,12 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     if (bad := np.argwhere(np.abs(q) > MAX_JOINT)).size:
         i, k = bad[0]
         raise InputError(f"{path}: row {i + 2}, column 'q{k + 1}': {q[i, k] / joint_factors(model.chain, L, A)[k]:.6g} "
-                         f"is not a joint reading (beyond {MAX_JOINT:g} rad / m)")
+                         f"is far outside the joint limits: not a joint reading (beyond {MAX_JOINT:g} rad / m)"
+                         f"{degrees_hint(q, model.chain, A)}")
     xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
-    if (bad := np.flatnonzero(np.linalg.norm(xyz, axis=1) > MAX_DISTANCE)).size:
+    far = np.abs(xyz).max(axis=1) > MAX_DISTANCE  # before any square can overflow
+    far[~far] = np.linalg.norm(xyz[~far], axis=1) > MAX_DISTANCE
+    if (bad := np.flatnonzero(far)).size:
         raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
                          f"more than {MAX_DISTANCE:g} m from the instrument: not a measurement in [units] length")
     first = {}

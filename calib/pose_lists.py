@@ -36,7 +36,7 @@ def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple
     if "target" not in header and not target:
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    q = read_joints(path, header, rows, model.chain, L, A, margin=None)
+    q = read_joints(path, header, rows, model.chain, L, A)  # within the joint limits: the model says nothing beyond
     kp = header.index("pose")
     poses = [r[kp] for r in rows]
     targets = [r[header.index("target")] for r in rows] if "target" in header else [target] * len(rows)

@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.inputs import read_text
 from calib.robots.model import RobotModel
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
@@ -299,8 +300,11 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing file (written by calib identify)")
-    rows = list(csv.DictReader(io.StringIO(path.read_text())))
-    if not rows or set(RESIDUAL_COLUMNS) - set(rows[0]):
+    try:
+        rows = list(csv.DictReader(io.StringIO(read_text(path, "residuals.csv"), newline="")))
+    except csv.Error as exc:
+        raise InputError(f"{path}: not a residuals.csv written by calib identify ({exc})") from None
+    if not rows or set(RESIDUAL_COLUMNS) - set(rows[0]) or any(None in r.values() for r in rows):
         raise InputError(f"{path}: not a residuals.csv written by calib identify (columns "
                          f"{', '.join(RESIDUAL_COLUMNS)})")
     out = {}
@@ -326,7 +330,7 @@ def read_result(folder) -> CalibrationResult:
     if not path.is_file():
         raise InputError(f"{path}: missing file (run calib identify first)")
     try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        d = json.loads(read_text(path, "result.json"))
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
     return replace(result_from_json(d, str(path)), rows=read_residuals(folder / "residuals.csv"))

@@ -143,7 +143,16 @@ def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, chain: Chain, L: f
     if bad.any():
         i, k = map(int, np.argwhere(bad)[0])
         raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f[k]:.6g} is outside the joint "
-                         f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}")
+                         f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}"
+                         f"{degrees_hint(q, chain, A)}")
+
+
+def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
+    """A hint for joint values (SI) outside the limits: ``"; ... look like degrees ..."`` when the file's angle
+    unit is rad and every revolute value read as degrees is within the limits, else ``""``."""
+    rev = chain.is_revolute
+    inside = (q[:, rev] * np.pi / 180 >= chain.lower[rev] - 1e-9) & (q[:, rev] * np.pi / 180 <= chain.upper[rev] + 1e-9)
+    return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
 
 
 def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Chain, L: float, A: float,

@@ -7,6 +7,8 @@ published reference, so that a change in the model or the solver shows up as a c
 import numpy as np
 import pytest
 
+from calib.errors import InputError
+
 from calib.workflows.identify import calibrate
 from calib.measurements import load_set
 from calib.robots.predict import predict_positions
@@ -114,3 +116,39 @@ def test_tiago_point_1_with_arm_7_axis_tilt_held_gives_the_published_figure(tmp_
     cal = calibrate(s, level="geometric")
     assert _rms_of(cal.model, s.calibration, "M1") == pytest.approx(1.640, abs=SLACK)
     assert _rms_of(cal.model, s.validation, "M1") == pytest.approx(3.079, abs=SLACK)
+
+
+# ---------------------------------------------------------------- verdicts on real data, valid and broken
+
+import catalogue  # noqa: E402
+
+
+@pytest.mark.parametrize("build, status, words", [
+    (irb120_set, "warning", "poorly determined"),  # j5's twist and zero: +-1.4 mrad from 36 poses
+    (lambda out: ur5_set(out, every=None), "warning", "times the instrument's declared sigma"),  # 4.8: repeatability
+    (lambda out: tiago_set(out, points=(1,)), "warning", "poorly determined"),  # arm 7's tilt, barely seen
+])
+def test_valid_real_sets_are_not_failed(tmp_path, build, status, words):
+    r = calibrate(load_set(build(tmp_path / "set")), level="geometric")
+    assert r.status == status and any(words in reason for reason in r.reasons), r.reasons
+
+
+@pytest.mark.parametrize("name, edit, diagnosis", [
+    ("radians under deg", catalogue._map_q(lambda q: [np.radians(v) for v in q]), "look like radians"),
+    ("inches under mm", catalogue._map_xyz(lambda x: x / 25.4), "look like inches"),
+    ("q2 and q3 swapped", catalogue._swap_q(2, 3), "q2 and q3 look swapped"),
+    ("shuffled", catalogue._shuffle_poses, "none of the usual mistakes"),
+])
+def test_broken_irb120_sets_fail_with_the_right_diagnosis(tmp_path, name, edit, diagnosis):
+    folder = irb120_set(tmp_path / "set")
+    catalogue._rows("poses.csv", edit)(folder, tmp_path)
+    r = calibrate(load_set(folder), level="geometric")
+    assert r.status == "failed" and diagnosis in r.reasons[0], r.reasons
+
+
+def test_ur5_joints_in_degrees_under_rad_are_named_by_the_reader(tmp_path):
+    # 90 "rad" is beyond the UR5's +-2 turns: the reader stops there, and says what the values look like
+    folder = ur5_set(tmp_path / "set", six_dof=False, every=None)
+    catalogue._rows("poses.csv", catalogue._map_q(lambda q: [np.degrees(v) for v in q]))(folder, tmp_path)
+    with pytest.raises(InputError, match="look like degrees"):
+        load_set(folder)

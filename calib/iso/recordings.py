@@ -36,7 +36,8 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix
-from calib.measurements import load_cell, read_registration
+from calib.inputs import check_keys
+from calib.measurements import CELL_SECTIONS, load_cell, read_registration
 from calib.robots.model import RobotModel
 from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
 from calib.units import ANGLE, LENGTH
@@ -119,10 +120,7 @@ def _options(cell: dict, cell_path: Path, L: float) -> dict:
     where = f"{cell_path} [iso]"
     if not isinstance(iso, dict):
         raise InputError(f"{where}: expected a table")
-    known = {"frame", "distance_pairs", "path_points", "bands", "settle_window", "path_speed", "tcp"}
-    for key in iso:
-        if key not in known:
-            raise InputError(f"{where}: unknown key {key!r} (known: {', '.join(sorted(known))})")
+    check_keys(iso, CELL_SECTIONS["iso"], where)
     frame = iso.get("frame", "base")
     if frame not in ("base", "measurement"):
         raise InputError(f"{where} frame: expected \"base\" or \"measurement\", got {frame!r}")

@@ -16,6 +16,7 @@ from pathlib import Path
 from string import Template
 
 from calib.errors import InputError
+from calib.inputs import read_text
 from calib.report import figures
 from calib.result import BeforeAfter, CalibrationResult
 
@@ -131,8 +132,8 @@ def read_iso_json(path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        results = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        results = json.loads(read_text(path, "iso.json"))
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
     if not isinstance(results, dict):
         raise InputError(f"{path}: not an iso.json written by calib (expected an object)")

@@ -87,9 +87,9 @@ def read_targets(table, L: float, A: float, where: str) -> dict[str, np.ndarray]
         vec = np.array(vector(v, (3, 6), f"{where} [targets] {name}"))
         vec[:3] *= L
         vec[3:] *= A
-        if np.linalg.norm(vec[:3]) > 10.0 or np.any(np.abs(vec[3:]) > MAX_ANGLE):
+        if np.abs(vec[:3]).max() > 10.0 or np.linalg.norm(vec[:3]) > 10.0 or np.any(np.abs(vec[3:]) > MAX_ANGLE):
             hint = ('; the length unit in [units] looks wrong, try length = "mm"' if L == 1.0 and
-                    np.linalg.norm(vec[:3]) < 1e4 else "")
+                    np.abs(vec[:3]).max() < 1e4 else "")
             raise InputError(f"{where} [targets] {name}: {v!r} is not a target on a tool (more than 10 m from the "
                              f"flange){hint}")
         out[name] = vec

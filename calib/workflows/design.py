@@ -14,7 +14,6 @@ the chosen poses, of a random set of the same size and, for a set, of the poses 
 from __future__ import annotations
 
 import io
-import json
 import math
 import time
 from dataclasses import dataclass, fields, replace
@@ -27,6 +26,7 @@ from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, transform_from_xyz_rpy
 from calib.measurements import Measurements, load_cell, load_set
 from calib.pose_lists import poses_csv, read_task_poses
+from calib.result import json_text
 from calib.robots.model import RobotModel
 from calib.robots.model_file import load_model
 from calib.virtual_cell import DEFAULT_TARGETS, Tracker
@@ -260,6 +260,12 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         task_q = np.random.default_rng([seed, 1]).uniform(lo, hi, size=(N_TASK, model.chain.dof))
         task_src = f"{N_TASK} random poses within the joint limits (seed {seed})"
     space = design_space(cell, level, ws, n_candidates, seed, task_q)
+    rows_per_pose, rank = space.blocks.J.shape[1], len(space.ident.estimated)
+    if n * rows_per_pose <= rank:
+        need = rank // rows_per_pose + 1
+        raise InputError(f"--poses {n}: {n} pose{'s' if n > 1 else ''} measure{'' if n > 1 else 's'} "
+                         f"{n * rows_per_pose} coordinates for {rank} identifiable parameters: at least {need} poses "
+                         f"are needed")
     sel = dz.select(space.blocks, n, criterion, method, seed)
     rand = dz.random_design(space.blocks, n, criterion, seed)
     order = sel.index[dz.travel_order(space.q[sel.index])]
@@ -298,5 +304,5 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
 
 def design_files(d: Design) -> dict:
     """The design folder's files: poses.csv, design.json, design.png."""
-    return {"poses.csv": poses_csv(d.q, d.model), "design.json": json.dumps(d.result, indent=2) + "\n",
+    return {"poses.csv": poses_csv(d.q, d.model), "design.json": json_text(d.result),
             "design.png": figure_png(d.space, d.order, d.model)}

@@ -227,13 +227,15 @@ def _explained(found: list, given: float, what: str) -> list[str]:
 
 
 def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
-    return rms < 0.1 * given and rms < max(1e-3, 20 * mset.instrument.sigma)
+    """Whether a reading explains the rows: a tenth of the error as given, and within what a robot can be off
+    its model (:data:`RMS_FAIL` of its reach)."""
+    return rms < 0.1 * given and rms < RMS_FAIL * mset.model.chain.reach
 
 
 def diagnose(mset: MeasurementSet, model) -> list[str]:
     """Plain-language causes of a failed fit: each usual misreading (:func:`readings`) of the calibration rows
-    whose registration-only fit leaves less than a tenth of the error of the rows as given (and below 1 mm, or
-    20 instrument sigmas), best first; the same for the validation rows with the calibrated ``model``; or a
+    whose registration-only fit leaves less than a tenth of the error of the rows as given (and less than a robot
+    can be off its model), best first; the same for the validation rows with the calibrated ``model``; or a
     line saying none explains it."""
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)

@@ -1,0 +1,169 @@
+"""Outputs written whole or not at all (calib/fileio.py): a failure after any file, a run killed at any moment,
+two concurrent runs, leftovers of a killed run, and Ctrl-C; the previous output always survives whole."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from calib import fileio
+from calib.cli import main
+from calib.errors import InputError
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+FILES = {f"f{k}.txt": f"new {k}\n" for k in range(6)} | {"sub/g.bin": b"\x00\x01"}
+
+
+def tree(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def previous(tmp_path):
+    out = tmp_path / "out"
+    fileio.write_folder(out, {"old.txt": "old\n", "f0.txt": "old 0\n"})
+    return out, tree(out)
+
+
+@pytest.mark.parametrize("k", range(len(FILES) + 1))
+def test_a_failure_after_any_file_keeps_the_previous_output(previous, monkeypatch, k):
+    out, before = previous
+    real = fileio._write_tree
+
+    def failing(folder, files):
+        items = list(files.items())
+        real(folder, dict(items[:k]))
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(fileio, "_write_tree", failing)
+    with pytest.raises(RuntimeError):
+        fileio.write_folder(out, FILES, force=True)
+    assert tree(out) == before
+    assert sorted(p.name for p in out.parent.iterdir()) == ["out"]  # no .partial, .old, .lock
+
+
+def test_a_full_disk_keeps_the_previous_output(previous, monkeypatch):
+    out, before = previous
+    real = Path.write_text
+
+    def full(self, *a, **k):
+        if self.name == "f3.txt":
+            raise OSError(28, "No space left on device")
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(Path, "write_text", full)
+    with pytest.raises(InputError, match="No space left on device"):
+        fileio.write_folder(out, FILES, force=True)
+    assert tree(out) == before
+
+
+KILLER = """
+import sys, time
+from calib import fileio
+real = fileio._write_tree
+def slow(folder, files):
+    for name, content in files.items():
+        real(folder, {name: content})
+        time.sleep(0.02)
+fileio._write_tree = slow
+fileio.write_folder(sys.argv[1], {f"f{k}.txt": f"new {k}\\n" for k in range(20)}, force=True)
+"""
+
+
+@pytest.mark.parametrize("delay", [0.05, 0.15, 0.25, 0.35, 0.45, 0.6, 1.0])
+def test_a_run_killed_at_any_moment_leaves_one_output_whole(previous, delay):
+    out, before = previous
+    p = subprocess.Popen([sys.executable, "-c", KILLER, str(out)], env=ENV)
+    time.sleep(delay)
+    p.kill()
+    p.wait()
+    new = {".calib": fileio.MARKER_TEXT.encode()} | {f"f{k}.txt": f"new {k}\n".encode() for k in range(20)}
+    old, partial = out.with_name("out.old"), out.with_name("out.partial")
+    if out.exists():
+        assert tree(out) in (before, new)
+    else:
+        assert old.exists() and tree(old) == before  # killed between the two renames
+    notices = []
+    fileio.write_folder(out, {"x.txt": "x\n"}, force=True, notice=notices.append)  # the next run recovers
+    assert tree(out) == {".calib": fileio.MARKER_TEXT.encode(), "x.txt": b"x\n"}
+    assert not old.exists() and not partial.exists()
+    if not (out.exists() and not notices):
+        assert all("interrupted run" in n for n in notices)
+
+
+def test_leftovers_are_restored_or_removed_with_a_line(previous):
+    out, before = previous
+    old = out.with_name("out.old")
+    out.rename(old)  # as if killed between the renames: only out.old is left
+    out.with_name("out.partial").mkdir()
+    notices = []
+    with pytest.raises(InputError, match="exists; use --force"):
+        fileio.write_folder(out, FILES, notice=notices.append)
+    assert tree(out) == before  # restored, and not replaced without --force
+    assert any("restored" in n for n in notices) and any("removed" in n for n in notices)
+
+
+def test_a_leftover_that_is_not_ours_is_not_touched(previous):
+    out, before = previous
+    theirs = out.with_name("out.old")
+    theirs.mkdir()
+    (theirs / "thesis.tex").write_text("mine\n")
+    with pytest.raises(InputError, match="not written by calib"):
+        fileio.write_folder(out, FILES, force=True)
+    assert (theirs / "thesis.tex").read_text() == "mine\n" and tree(out) == before
+
+
+def test_two_runs_into_one_output_cannot_interleave(previous):
+    out, before = previous
+    with fileio._lock(fileio._absolute(out)):
+        with pytest.raises(InputError, match="another calib run is writing it"):
+            fileio.write_folder(out, FILES, force=True)
+    assert tree(out) == before
+
+
+def test_force_never_replaces_user_data_or_goes_through_a_symlink(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "data.csv").write_text("1,2\n")
+    with pytest.raises(InputError, match="not written by calib"):
+        fileio.write_folder(mine, FILES, force=True)
+    link = tmp_path / "link"
+    target = tmp_path / "target"
+    fileio.write_folder(target, {"a.txt": "a\n"})
+    link.symlink_to(target)
+    with pytest.raises(InputError, match="symbolic link"):
+        fileio.write_folder(link, FILES, force=True)
+    assert (mine / "data.csv").read_text() == "1,2\n" and tree(target)["a.txt"] == b"a\n"
+
+
+def test_single_files_are_written_whole_and_not_over_inputs(tmp_path):
+    f = tmp_path / "in.csv"
+    f.write_text("x\n")
+    with pytest.raises(InputError, match="is an input"):
+        fileio.write_file(f, "y\n", force=True, inputs=[f])
+    with pytest.raises(InputError, match="exists; use --force"):
+        fileio.write_file(f, "y\n")
+    fileio.write_file(f, "y\n", force=True)
+    assert f.read_text() == "y\n" and sorted(p.name for p in tmp_path.iterdir()) == ["in.csv"]
+
+
+def test_ctrl_c_during_identify_exits_130_and_leaves_nothing(tmp_path):
+    assert main(["simulate", "aubo_i5", "--out", str(tmp_path / "set"), "--poses", "400", "--validation", "20",
+                 "--seed", "5"]) == 0
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "calib.cli", "identify", str(tmp_path / "set"), "--out", str(out)],
+                         env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in p.stderr:  # progress lines: the fit has started
+        if line.startswith("after:"):
+            break
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "calib identify: interrupted; nothing written"
+    assert "Traceback" not in err
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["set"]
