@@ -36,7 +36,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix
-from calib.inputs import check_keys
+from calib.inputs import Table, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
 from calib.robots.model import RobotModel
 from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
@@ -116,44 +116,25 @@ def _table(path: Path, required) -> tuple[list[str], list[list[str]]]:
 
 
 def _options(cell: dict, cell_path: Path, L: float) -> dict:
-    iso = cell.get("iso", {})
-    where = f"{cell_path} [iso]"
-    if not isinstance(iso, dict):
-        raise InputError(f"{where}: expected a table")
-    check_keys(iso, CELL_SECTIONS["iso"], where)
-    frame = iso.get("frame", "base")
-    if frame not in ("base", "measurement"):
-        raise InputError(f"{where} frame: expected \"base\" or \"measurement\", got {frame!r}")
-
-    def number(key, default, positive=True):
-        v = iso.get(key, default)
-        if v is None:
-            return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or (positive and v <= 0):
-            raise InputError(f"{where} {key}: expected a finite number > 0, got {v!r}")
-        return float(v)
-
-    m = iso.get("path_points", 100)
-    if isinstance(m, bool) or not isinstance(m, int) or m < 1:
-        raise InputError(f"{where} path_points: expected an integer >= 1, got {m!r}")
-    bands = iso.get("bands", list(DEFAULT_BANDS_MM))
-    if not isinstance(bands, list) or not bands or not all(
-            isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) and b > 0 for b in bands):
-        raise InputError(f"{where} bands: expected a list of numbers > 0 (mm), got {bands!r}")
-    pairs = iso.get("distance_pairs")
+    t = Table(cell.get("iso", {}), f"{cell_path} [iso]", CELL_SECTIONS["iso"])
+    m = cell.get("iso", {}).get("path_points", 100)
+    if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= 100000:
+        raise InputError(f"{t.key('path_points')}: expected a whole number from 1 to 100000, got {m!r}")
+    bands = vector(t.get("bands", list(DEFAULT_BANDS_MM)), tuple(range(1, 33)), t.key("bands"), 1e6)
+    if not all(b > 0 for b in bands):
+        raise InputError(f"{t.key('bands')}: expected a list of numbers > 0 (mm), got {t.get('bands')!r}")
+    pairs = t.get("distance_pairs")
     if pairs is not None:
         if not isinstance(pairs, list) or not all(
                 isinstance(p, list) and len(p) == 2 and all(isinstance(x, str) for x in p) for p in pairs):
-            raise InputError(f"{where} distance_pairs: expected a list of pose-name pairs like [[\"P1\", \"P2\"]], "
+            raise InputError(f"{t.key('distance_pairs')}: expected a list of pose-name pairs like [[\"P1\", \"P2\"]], "
                              f"got {pairs!r}")
         pairs = [tuple(p) for p in pairs]
-    tcp = iso.get("tcp")
-    if tcp is not None and not isinstance(tcp, str):
-        raise InputError(f"{where} tcp: expected a target name, got {tcp!r}")
-    speed = number("path_speed", None)
-    return {"frame": frame, "path_points": m, "bands_mm": [float(b) for b in bands], "distance_pairs": pairs,
-            "settle_window": number("settle_window", 0.1), "path_speed": None if speed is None else speed * L,
-            "tcp": tcp}
+    speed = t.number("path_speed", 0.0, 0.0, 10.0 / L, low_open=True) if "path_speed" in t else None  # <= 10 m/s
+    return {"frame": t.string("frame", "base", ("base", "measurement")), "path_points": m, "bands_mm": bands,
+            "distance_pairs": pairs, "settle_window": t.number("settle_window", 0.1, 0.0, 1e4, low_open=True),
+            "path_speed": None if speed is None else speed * L,
+            "tcp": t.string("tcp") if "tcp" in t else None}
 
 
 def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str = ISO_DIR) -> tuple[np.ndarray, str]:
