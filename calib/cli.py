@@ -315,6 +315,7 @@ def cmd_iso(args) -> None:
 def cmd_iso_program(args) -> None:
     from calib.fileio import check_output, write_folder
     from calib.iso.program import make_program, program_files
+    from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
 
@@ -329,8 +330,9 @@ def cmd_iso_program(args) -> None:
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
+    branch = None if args.config is None else parse_flags(args.config, "--config")
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
-                           rectangle=args.rectangle)
+                           rectangle=args.rectangle, branch=branch)
     write_folder(out, program_files(program, model, command=_command_line(args)), force=args.force, inputs=inputs)
     print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); TCP "
           f"({', '.join(f'{v / L:.6g}' for v in program.tcp)}) {model.length_unit} in the flange frame")
@@ -343,6 +345,7 @@ def cmd_iso_program(args) -> None:
 def cmd_compensate(args) -> None:
     from calib.fileio import check_output_file, write_file
     from calib.pose_lists import compensation_csv, read_cartesian_targets
+    from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
     from calib.workflows.compensate import compensate, nominal_for, summary
@@ -354,7 +357,8 @@ def cmd_compensate(args) -> None:
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
     qf = joint_factors(model.chain, length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units"))
     q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
-    result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref)
+    branch = None if args.config is None else parse_flags(args.config, "--config")
+    result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
     write_file(args.out, compensation_csv(result, model), args.force, inputs)
     out = Path(args.out)
     for line in summary(result, model, targets):
@@ -504,6 +508,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the model's first target, else the flange origin)")
     s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference configuration, in the model's joint units: P1's "
                    "joint solution is the one nearest to it (default zeros), the other poses nearest to P1's")
+    s.add_argument("--config", metavar="S,E,W", help="the branch of every pose: shoulder, elbow, wrist flags, +1 or "
+                   "-1 each (calib.robots.branches; default: P1's solution nearest to --q-ref, on a branch that "
+                   "reaches every pose)")
     s.add_argument("--rectangle", action="store_true", help="add the rectangle path R1 = P2-P3-P4-P5-P2 (corners)")
     s.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     s.add_argument("--force", action="store_true", help=force)
@@ -511,9 +518,11 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("compensate", "joint commands reaching Cartesian targets on the calibrated model, and filtered "
                 "targets for the nominal controller", cmd_compensate)
     s.add_argument("model", help="calibrated model.toml (its first target is the TCP unless --tcp)")
-    s.add_argument("targets", help="CSV name,x,y,z[,a,b,c][,q1..qN] in the model's units, robot base frame; "
-                   "a,b,c: R = Rz(c) Ry(b) Rx(a) (absent: position only); q1..qN: reference joints (IK branch)")
-    s.add_argument("--out", required=True, help="output CSV: name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm")
+    s.add_argument("targets", help="CSV name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist] in the model's units, "
+                   "robot base frame; a,b,c: R = Rz(c) Ry(b) Rx(a) (absent: position only); q1..qN: reference joints; "
+                   "shoulder,elbow,wrist: the branch (+1/-1)")
+    s.add_argument("--out", required=True, help="output CSV: name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm,dq_max,"
+                   "shoulder,elbow,wrist")
     s.add_argument("--tcp", help="TCP: a target of the model, or 'flange' (default: the model's first target)")
     s.add_argument("--nominal", help="the controller's nominal model, built-in name or file (default: the "
                    "built-in named like the calibrated model); it gets the calibrated TCP offset")
@@ -521,6 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame of the targets: robot base or measurement (via the model's measurement_to_base)")
     s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference joints of the first target without q columns, in "
                    "the model's joint units (default zeros); later ones start from the previous solution")
+    s.add_argument("--config", metavar="S,E,W", help="the branch of every target: shoulder, elbow, wrist flags, +1 "
+                   "or -1 each (default: columns shoulder,elbow,wrist of TARGETS, else the first target's branch)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
 
     s = command("export", "export a model as URDF, as a DH/MDH table, or as a table of changes", cmd_export)

@@ -20,6 +20,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
+from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
 from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
@@ -83,11 +84,14 @@ class CartesianTargets:
     poses: np.ndarray
     position_only: bool
     q_ref: np.ndarray | None = None
+    config: np.ndarray | None = None  # (n, 3) branch flags shoulder, elbow, wrist (+1 / -1), when given
 
 
 def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
-    """Read ``name,x,y,z[,a,b,c][,q1..qN]`` in the model's units; ``frame`` "base" or "measurement" (mapped to
-    the base frame through the model's ``measurement_to_base``). q1..qN, when present, are reference joints."""
+    """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist]`` in the model's units; ``frame`` "base" or
+    "measurement" (mapped to the base frame through the model's ``measurement_to_base``). q1..qN, when present,
+    are reference joints; shoulder, elbow, wrist (+1 or -1 each) the branch of each target
+    (:mod:`calib.robots.branches`)."""
     path = Path(path)
     header, rows = read_table(path)
     require_columns(path, header, ["name", "x", "y", "z"])
@@ -116,12 +120,21 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     q_ref = None
     if has_joint_columns(header):
         q_ref = read_joints(path, header, rows, model.chain, L, A, margin=None)
-    return CartesianTargets(names, poses, not present, q_ref)
+    config = None
+    if any(c in header for c in FLAG_NAMES):
+        require_columns(path, header, FLAG_NAMES)
+        config = np.column_stack([numeric_column(path, header, rows, c) for c in FLAG_NAMES])
+        if (bad := np.argwhere((config != 1) & (config != -1))).size:
+            i, k = bad[0]
+            raise InputError(f"{path}: row {i + 2}, column {FLAG_NAMES[k]!r}: expected +1 or -1, got {config[i, k]:g}")
+        config = config.astype(int)
+    return CartesianTargets(names, poses, not present, q_ref, config)
 
 
 def compensation_csv(result, model: RobotModel) -> str:
-    """``name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm[,residual_deg]`` in the model's units, of a
-    :class:`calib.workflows.compensate.Compensation`."""
+    """``name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm[,residual_deg],dq_max[,shoulder,elbow,wrist]`` in the
+    model's units, of a :class:`calib.workflows.compensate.Compensation`: dq_max is the largest joint change from
+    the nominal controller's solution (joint units), the flags the command's branch."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
     qf = joint_factors(model.chain, L, A)
@@ -129,10 +142,10 @@ def compensation_csv(result, model: RobotModel) -> str:
     header = ["name"] + [f"q{k + 1}" for k in range(dof)] + ["x_f", "y_f", "z_f"]
     if not result.position_only:
         header += ["a_f", "b_f", "c_f"]
-    header += ["residual_mm"] + ([] if result.position_only else ["residual_deg"])
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
+    header += ["residual_mm"] + ([] if result.position_only else ["residual_deg"]) + ["dq_max"]
+    config = flag_columns(model.chain, result.q)
+    dq = np.max(np.abs(result.q - result.q_nominal) / qf, axis=1)  # joint units
+    lines = [",".join(header) + config[0]]
     for k, name in enumerate(result.names):
         T = result.filtered[k]
         row = [name] + [f"{v:.10f}" for v in result.q[k] / qf] + [f"{v:.9f}" for v in T[:3, 3] / L]
@@ -141,5 +154,8 @@ def compensation_csv(result, model: RobotModel) -> str:
         row.append(f"{result.residual_m[k] * 1e3:.3e}")
         if not result.position_only:
             row.append(f"{np.degrees(result.residual_rad[k]):.3e}")
-        w.writerow(row)
-    return buf.getvalue()
+        row.append(f"{dq[k]:.6f}")
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="").writerow(row)
+        lines.append(buf.getvalue() + config[k + 1])
+    return "\n".join(lines) + "\n"

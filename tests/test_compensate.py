@@ -232,7 +232,9 @@ def test_cli_end_to_end(virtual, tmp_path, capsys):
     assert main(["compensate", str(model_path), str(tmp_path / "targets.csv"), "--out", str(out)]) == 0
     assert "TCP T1; 25 targets" in capsys.readouterr().out
     rows = _read_csv(out)
-    assert list(rows[0]) == ["name"] + [f"q{k}" for k in range(1, 7)] + ["x_f", "y_f", "z_f", "residual_mm"]
+    assert list(rows[0]) == ["name"] + [f"q{k}" for k in range(1, 7)] + ["x_f", "y_f", "z_f", "residual_mm", "dq_max",
+                                                                      "shoulder", "elbow", "wrist"]
+    assert len({(r["shoulder"], r["elbow"], r["wrist"]) for r in rows}) == 1  # one branch for the whole list
     assert [r["name"] for r in rows] == names
     q = np.array([[float(r[f"q{k}"]) for k in range(1, 7)] for r in rows]) * DEG
     e = true_errors_mm(cell, q, p_meas)
@@ -253,7 +255,8 @@ def test_cli_end_to_end(virtual, tmp_path, capsys):
     assert main(["compensate", str(model_path), str(tmp_path / "t6.csv"), "--out", str(out6), "--frame",
                  "measurement", "--tcp", "T2", "--nominal", "aubo_i5"]) == 0
     rows = _read_csv(out6)
-    assert list(rows[0])[-8:] == ["x_f", "y_f", "z_f", "a_f", "b_f", "c_f", "residual_mm", "residual_deg"]
+    assert list(rows[0])[7:] == ["x_f", "y_f", "z_f", "a_f", "b_f", "c_f", "residual_mm", "residual_deg", "dq_max",
+                                 "shoulder", "elbow", "wrist"]
     q6 = np.array([[float(r[f"q{k}"]) for k in range(1, 7)] for r in rows]) * DEG
     reached = model.measurement_to_base @ fk(model.chain, q6) @ tool
     np.testing.assert_allclose(reached[:, :3, 3], T[:, :3, 3], atol=1e-9)

@@ -447,6 +447,61 @@ def path_characteristics(
 
 
 # ----------------------------------------------------------------------------------------------
+# plausibility of a recorded trace
+
+#: A trace is implausible when, over windows of at least TRACE_WINDOW s, it moves faster than TRACE_SPEED times the
+#: reference speed (the commanded path speed, else the trace's own 90th percentile), accelerates beyond
+#: TRACE_ACCEL, leaves a time gap longer than TRACE_GAP times its median sampling interval, or strays farther than
+#: TRACE_DISTANCE from the commanded path: a branch flip, a lost tracker lock, a mislabelled trace, not a robot's
+#: path error (robots track ISO paths within a few mm; their servos within tens of % of the commanded speed).
+TRACE_WINDOW = 0.01  # s
+TRACE_SPEED = 3.0
+TRACE_ACCEL = 100.0  # m/s^2, 10 g
+TRACE_GAP = 5.0
+TRACE_DISTANCE = 10.0  # mm
+
+
+def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: float = 1e3) -> list[str]:
+    """Why a recorded trace cannot be a robot following its path (see TRACE_*): [] when it can.
+
+    t: (k,) s, sorted; xyz: (k, 3) attained positions and vertices: (v, 3) the commanded polyline, in a length
+    unit of ``unit_per_m`` per metre (mm by default); speed: the commanded path speed (that unit / s) or None.
+    """
+    t = np.asarray(t, dtype=float)
+    xyz = np.asarray(xyz, dtype=float)
+    out = []
+    dt = np.diff(t)
+    if len(dt) and np.median(dt) > 0:
+        big = np.flatnonzero(dt > TRACE_GAP * np.median(dt))
+        if big.size:
+            k = int(big[np.argmax(dt[big])])
+            out.append(f"a gap of {dt[k]:.3g} s in the samples at t = {t[k]:.3f} s (median interval "
+                       f"{np.median(dt):.3g} s)")
+        step = max(1, int(np.ceil(TRACE_WINDOW / np.median(dt))))
+        if len(t) > 2 * step:
+            d = np.linalg.norm(xyz[step:] - xyz[:-step], axis=1)
+            v = d / (t[step:] - t[:-step])
+            reference = speed if speed else np.percentile(v, 90)
+            if reference > 0 and v.max() > TRACE_SPEED * reference:
+                k = int(np.argmax(v))
+                out.append(f"moves at {v[k] / unit_per_m:.3g} m/s at t = {t[k]:.3f} s, "
+                           f"{v[k] / reference:.0f} times the {'commanded' if speed else 'usual'} speed "
+                           f"(a jump of {d[k]:.4g} in {t[k + step] - t[k]:.3g} s)")
+            vel = (xyz[step:] - xyz[:-step]) / (t[step:] - t[:-step])[:, None]
+            if len(vel) > step:
+                acc = np.linalg.norm(vel[step:] - vel[:-step], axis=1) / (t[2 * step:] - t[:-2 * step]) * 2
+                if acc.max() / unit_per_m > TRACE_ACCEL:
+                    k = int(np.argmax(acc))
+                    out.append(f"accelerates at {acc[k] / unit_per_m:.3g} m/s^2 at t = {t[k + step]:.3f} s "
+                               f"(over {TRACE_ACCEL:g})")
+    far = max(_distance_to_polyline(p, np.asarray(vertices, dtype=float)) for p in xyz)
+    limit = TRACE_DISTANCE * unit_per_m / 1e3
+    if far > limit:
+        out.append(f"strays {far:.4g} from the commanded path (over {limit:g})")
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
 # pose stabilization
 
 

@@ -15,9 +15,12 @@ The ISO 9283 (GB/T 12642) cube, axis-aligned in the robot base frame, centre ``c
   TCP orientation held), plus optionally the rectangle ``R1 = P2 -> P3 -> P4 -> P5 -> P2`` (four corners).
 
 Joint solutions come from the model's numerical inverse kinematics (:func:`calib.robots.ik.solve_ik`), within
-the joint limits: ``P1`` nearest to the reference configuration ``q_ref`` (default: zeros, clipped into the
-limits), every other pose and path vertex seeded from, and so nearest to, ``P1``'s solution (one arm branch for
-the whole test). A pose the robot cannot reach raises :class:`calib.errors.ReachError` naming it.
+the joint limits, on one branch for the whole test (:mod:`calib.robots.branches`): ``P1`` nearest to the reference
+configuration ``q_ref`` (default: zeros, clipped into the limits; on the given ``branch`` flags when there are),
+every other pose on P1's branch, seeded from the pose before it so that the moves between consecutive poses are
+the shortest on that branch. A pose the robot cannot reach on that branch raises
+:class:`calib.errors.ReachError` naming it and the branches it is reachable on. ``program.csv`` and
+``path_program.csv`` give the branch flags beside the joints.
 
 The TCP is a point in the flange frame (the orientation of the TCP frame is the flange's): by default the
 model's first target, else the flange origin.
@@ -34,10 +37,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calib.errors import InputError
+from calib.errors import InputError, ReachError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
-from calib.robots.ik import solve_ik
+from calib.robots.branches import flag_columns, flags
+from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.units import angle_factor, length_factor
 
@@ -107,14 +111,46 @@ def tool_transform(tcp) -> np.ndarray:
     return transform_from_xyz_rpy(np.asarray(tcp, dtype=float), np.zeros(3))
 
 
-def _solve(model: RobotModel, position, abc, tool, seed, label: str, unit: str, L: float):
+def _solve(model: RobotModel, position, abc, tool, seed, label: str, unit: str, L: float, branch=None):
     target = transform_from_xyz_rpy(position, abc)
     where = ", ".join(f"{v / L:.6g}" for v in position)
-    return solve_ik(model.chain, target, seed, tool=tool, label=f"{label} at ({where}) {unit}").q
+    return solve_ik(model.chain, target, seed, tool=tool, label=f"{label} at ({where}) {unit}", branch=branch).q
+
+
+def _on_one_branch(model: RobotModel, xyz, abc, tool, q_ref, labels, unit: str, L: float, branch) -> np.ndarray:
+    """(p, dof) joints of the poses on one branch: P1 from q_ref, each pose seeded from the one before. On
+    ``branch`` when given; else on the branch of P1's solution from q_ref, or, when a later pose cannot be reached
+    on it (a UR reaches some poses on half of its branches only), on P1's other branches nearest to q_ref first;
+    the first ReachError when none reaches every pose."""
+    chain = model.chain
+
+    def follow(q1) -> np.ndarray:
+        f = flags(chain, q1)
+        ref = None if f is None else tuple(int(v) for v in f[0])
+        q = [q1]
+        for k in range(1, len(labels)):
+            q.append(_solve(model, xyz[k], abc[k], tool, q[-1], labels[k], unit, L, ref))
+        return np.vstack(q)
+
+    q1 = _solve(model, xyz[0], abc[0], tool, q_ref, labels[0], unit, L, branch)
+    try:
+        return follow(q1)
+    except ReachError as exc:
+        if branch is not None or flags(chain, q1) is None:
+            raise
+        first_error, tried = exc, flags(chain, q1)[0].tolist()
+    for r in solve_ik_branches(chain, transform_from_xyz_rpy(xyz[0], abc[0]), q_ref, tool=tool):
+        if flags(chain, r.q)[0].tolist() == tried:
+            continue
+        try:
+            return follow(r.q)
+        except ReachError:
+            continue
+    raise first_error
 
 
 def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, cycles: int = 30, tcp=None,
-                 q_ref=None, pairs=PAPER_PAIRS, rectangle: bool = False, seeds=None) -> IsoProgram:
+                 q_ref=None, pairs=PAPER_PAIRS, rectangle: bool = False, seeds=None, branch=None) -> IsoProgram:
     """The ISO 9283 test program of ``model`` for a cube (``center`` (3,) m, ``size`` m; see module docstring).
 
     orientation: (3,) commanded angles a, b, c (rad); cycles: >= 2; tcp: (3,) TCP in the flange frame (m), default
@@ -137,9 +173,12 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     if q_ref.shape != (chain.dof,):
         raise InputError(f"the reference configuration needs {chain.dof} joint values, got {q_ref.size}")
     if seeds is None:
-        q1 = _solve(model, xyz[0], abc[0], tool, q_ref, labels[0], unit, L)
-        seeds = [q1] * len(labels)
-    q = np.vstack([_solve(model, xyz[k], abc[k], tool, seeds[k], labels[k], unit, L) for k in range(len(labels))])
+        q = _on_one_branch(model, xyz, abc, tool, q_ref, labels, unit, L, branch)
+    else:  # each pose on its seed's branch (e.g. the nominal program's, for a calibrated controller)
+        seed_flags = flags(chain, np.asarray(seeds, dtype=float))
+        q = np.vstack([_solve(model, xyz[k], abc[k], tool, seeds[k], labels[k], unit, L,
+                              None if seed_flags is None else tuple(int(v) for v in seed_flags[k]))
+                       for k in range(len(labels))])
     index = {name: k for k, name in enumerate(labels)}
     paths, path_q = {}, {}
     for a, b in pairs:
@@ -181,19 +220,21 @@ def program_files(program: IsoProgram, model: RobotModel, command: str = "") -> 
     commanded = ["pose,x,y,z,a,b,c"]
     for name, p, o in zip(program.labels, program.xyz, program.abc):
         commanded.append(f"{name},{fl(p)}," + ",".join(f"{x / A:.{da}f}" for x in o))
-    steps = [f"step,cycle,pose,{qcols}"]
+    config = flag_columns(model.chain, program.q)
+    steps = [f"step,cycle,pose,{qcols}{config[0]}"]
     step = 0
     for cycle in range(1, program.cycles + 1):
         for k, name in enumerate(program.labels):
             step += 1
-            steps.append(f"{step},{cycle},{name},{fq(program.q[k])}")
+            steps.append(f"{step},{cycle},{name},{fq(program.q[k])}{config[k + 1]}")
     path_cmd = ["path,x,y,z"]
-    path_prog = [f"path,vertex,{qcols}"]
+    path_prog = [f"path,vertex,{qcols}{config[0]}"]
     for name, vertices in program.paths.items():
         for v in vertices:
             path_cmd.append(f"{name},{fl(v)}")
+        vertex_config = flag_columns(model.chain, program.path_q[name])
         for k, qv in enumerate(program.path_q[name]):
-            path_prog.append(f"{name},{k + 1},{fq(qv)}")
+            path_prog.append(f"{name},{k + 1},{fq(qv)}{vertex_config[k + 1]}")
     lines = lambda rows: "\n".join(rows) + "\n"
     return {
         "commanded.csv": lines(commanded),
@@ -226,5 +267,6 @@ def _readme(program: IsoProgram, model: RobotModel, command: str, L: float, A: f
         f"(cycle,pose,x,y,z[,a,b,c][,q1..qN]), the traces as `iso/path.csv` (path,trace,t,x,y,z) and the "
         f"settling as `iso/stabilization.csv` (trial,pose,t,x,y,z), then run `calib iso SET`.\n"
         f"- Joint solutions: numerical inverse kinematics of the model within its joint limits, P1 nearest to the "
-        f"reference configuration, every other pose nearest to P1's solution.\n"
+        f"reference configuration, every other pose on P1's branch (the columns shoulder, elbow, wrist: "
+        f"calib.robots.branches), each seeded from the pose before it.\n"
     )

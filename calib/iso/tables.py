@@ -9,7 +9,10 @@ degrees whatever the input units; each table with an ``Avg`` row, the plain mean
      "stabilization": {"P1": {"0.1": {"t_s", "t_max_s", "OV"}, ...}},
      "after": {"pose": ..., "vAP": ..., "distance": ...}}
 
-Keys are absent where there is no recording. With a ``direction`` column, a pose's AP and RP use all its rows
+Keys are absent where there is no recording. When a recorded path trace cannot be a robot following its path
+(a jump, a gap, a stray: :func:`calib.iso.characteristics.trace_problems`) it is left out of the path table and
+the result also holds ``"status": "warning"`` (``"failed"`` when no path is left to score), ``"reasons"`` and
+``"flagged_traces": [{"path", "trace", "problems"}]``. With a ``direction`` column, a pose's AP and RP use all its rows
 (every direction), vAP compares the direction groups, and a distance pair matches rows of the same cycle and
 direction. ``after`` (with a calibrated model and joint columns in
 ``iso/pose.csv``) holds the characteristics predicted after calibration: each attained position is replaced by
@@ -32,9 +35,11 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform
-from calib.iso.characteristics import (average_row, distance_characteristics, multidirectional_variation, path_characteristics,
-                           pose_characteristics, stabilization, stabilization_summary)
+from calib.iso.characteristics import (average_row, distance_characteristics, multidirectional_variation,
+                                       path_characteristics, pose_characteristics, stabilization,
+                                       stabilization_summary, trace_problems)
 from calib.iso.recordings import IsoSet
+from calib.robots.branches import branch_changes
 from calib.robots.model import RobotModel
 from calib.robots.predict import predict_positions
 
@@ -104,18 +109,33 @@ def _rename_traces(exc: InputError, traces, m: int) -> InputError:
     return InputError(text)
 
 
-def _path_table(iso: IsoSet) -> dict:
+def _path_table(iso: IsoSet) -> tuple[dict, list, list]:
+    """(path table, flagged traces [{path, trace, problems}], reasons) of the recorded paths: traces that cannot
+    be a robot following its path (:func:`calib.iso.characteristics.trace_problems`) are left out of AT_p, RT_p
+    and the velocity characteristics and listed; a path with fewer than 2 plausible traces is not scored."""
     src = iso.files.get("path")
-    rows = {}
+    rows, flagged, reasons = {}, [], []
+    speed = None if iso.path_speed is None else iso.path_speed * MM
     for name, traces in iso.paths.items():
-        times = [tr.t for tr in traces] if iso.path_speed is not None else None
-        speed = None if iso.path_speed is None else iso.path_speed * MM
+        commanded = iso.path_commanded[name] * MM
+        good = []
+        for tr in traces:
+            problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed)
+            if problems:
+                flagged.append({"path": name, "trace": tr.label, "problems": problems})
+                reasons.append(f"path {name}, trace {tr.label} left out: {problems[0]}")
+            else:
+                good.append(tr)
+        if len(good) < 2:
+            reasons.append(f"path {name} not scored: {len(good)} plausible trace(s) of {len(traces)}")
+            continue
+        times = [tr.t for tr in good] if speed is not None else None
         try:
-            rows[name] = path_characteristics(iso.path_commanded[name] * MM, [tr.xyz * MM for tr in traces],
-                                              iso.path_points, times, speed, label=f"{src}: path {name}")
+            rows[name] = path_characteristics(commanded, [tr.xyz * MM for tr in good], iso.path_points, times, speed,
+                                              label=f"{src}: path {name}")
         except InputError as exc:
-            raise _rename_traces(exc, traces, iso.path_points) from None
-    return _with_avg(rows)
+            raise _rename_traces(exc, good, iso.path_points) from None
+    return _with_avg(rows), flagged, reasons
 
 
 def _stabilization_table(iso: IsoSet) -> dict:
@@ -167,8 +187,24 @@ def evaluate(iso: IsoSet, model: RobotModel | None = None, model_label: str | No
     out: dict = {"info": info}
     if iso.poses is not None:
         out.update(_pose_tables(iso, iso.poses.xyz, iso.poses.abc))
+        if iso.poses.q is not None:  # the program's joints: one branch for the whole test
+            first = {}
+            for i, name in enumerate(iso.poses.pose):
+                first.setdefault(name, i)
+            names = list(first)
+            changes = branch_changes(iso.model.chain, iso.poses.q[list(first.values())])
+            for k, before, now in changes:
+                out.setdefault("reasons", []).append(
+                    f"{iso.poses.source.name}: pose {names[k]} is on another branch than pose {names[k - 1]} "
+                    f"(shoulder, elbow, wrist {now} against {before}): the robot flips between them")
+            if changes:
+                out["status"] = "warning"
     if iso.paths:
-        out["path"] = _path_table(iso)
+        out["path"], flagged, reasons = _path_table(iso)
+        if flagged or reasons:
+            out["status"] = "failed" if len(out["path"]) == 0 else "warning"
+            out["reasons"] = out.get("reasons", []) + reasons
+            out["flagged_traces"] = flagged
         info["path_points"] = iso.path_points
         if iso.path_speed is not None:
             info["path_speed_mm_s"] = iso.path_speed * MM
@@ -245,7 +281,7 @@ def tables(results: dict) -> list[tuple[str, list, list | None, list]]:
     if "distance" in results:
         out.append(("Table 4: distance accuracy and repeatability",
                     *_grid(results["distance"], DISTANCE, after.get("distance"), "pair")))
-    if "path" in results:
+    if results.get("path"):
         out.append(("Table 5: path accuracy and repeatability", *_grid(results["path"], PATH, None, "path")))
     if "stabilization" in results:
         body = []
@@ -264,6 +300,9 @@ def format_text(results: dict) -> str:
     lines.append(f"ISO 9283 results of {info['set']} (lengths mm, angles deg; frame: {info['frame_source']})")
     if "after" in results:
         lines.append(f"after = {info['after']}; model {info['model']}, TCP {info['tcp']}")
+    if results.get("status"):
+        lines.append(f"status: {results['status'].upper()}")
+        lines += [f"  - {r}" for r in results["reasons"]]
     for title, headers, sub, body in tables(results):
         grid = [headers] + ([sub] if sub else []) + body
         widths = [max(len(r[k]) for r in grid) for k in range(len(headers))]
@@ -281,6 +320,8 @@ def format_markdown(results: dict) -> str:
              f"frame: {info['frame_source']}."]
     if "after" in results:
         lines += ["", f"*after*: {info['after']} (model `{info['model']}`, TCP {info['tcp']})."]
+    if results.get("status"):
+        lines += ["", f"**Status: {results['status']}**", ""] + [f"- {r}" for r in results["reasons"]]
     for title, headers, sub, body in tables(results):
         head = headers if not sub else [f"{h} ({s})" if s else h for h, s in zip(headers, sub)]
         lines += ["", f"## {title}", "", "| " + " | ".join(head) + " |",

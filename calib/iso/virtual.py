@@ -46,6 +46,7 @@ from scipy.interpolate import CubicSpline
 from calib.frames import matrix_to_rpy, register_points, transform_from_xyz_rpy
 from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program, tool_transform
 from calib.robots.chain import PRISMATIC
+from calib.robots.branches import flags
 from calib.robots.ik import solve_ik
 from calib.robots.predict import predict_positions
 
@@ -133,12 +134,12 @@ def _registration(cell, program: IsoProgram, rng, tcp_name: str):
     corners = program.center + 0.5 * program.size * np.array([[1, 1, -1], [1, -1, 1], [-1, 1, 1], [-1, -1, -1]])
     headings = np.array([-90.0, -45.0, 0.0, 45.0]) * DEG
     tool = tool_transform(program.tcp)
-    q = []
-    seed = program.q[0]
-    for k, (p, yaw) in enumerate(zip(corners, headings)):
+    q = [program.q[0]]
+    for k, (p, yaw) in enumerate(zip(corners, headings)):  # on the program's branch, each from the one before
         target = transform_from_xyz_rpy(p, [TOOL_DOWN[0], TOOL_DOWN[1], yaw])
-        q.append(solve_ik(cell.nominal.chain, target, seed, tool=tool, label=f"registration point R{k + 1}").q)
-    q = np.array(q)
+        q.append(solve_ik(cell.nominal.chain, target, q[-1], tool=tool, label=f"registration point R{k + 1}",
+                          branch=_branch(cell.nominal.chain, program.q[0])).q)
+    q = np.array(q[1:])
     base = predict_positions(replace(cell.nominal, measurement_to_base=None), q, [tcp_name] * len(q))
     measured = _observe(cell, q, [tcp_name], rng)[:, 0]
     return base, measured
@@ -153,11 +154,18 @@ def _path_joints(cell, program: IsoProgram, name: str, settings: IsoSettings):
     tool = tool_transform(program.tcp)
     abc = program.abc[0]
     q = [program.path_q[name][0]]
+    branch = _branch(cell.nominal.chain, q[0])
     for s in knots[1:]:
         p = start + (end - start) * s / length
         q.append(solve_ik(cell.nominal.chain, transform_from_xyz_rpy(p, abc), q[-1], tool=tool,
-                          label=f"path {name} at s = {s * 1e3:.1f} mm").q)
+                          label=f"path {name} at s = {s * 1e3:.1f} mm", branch=branch).q)
     return CubicSpline(knots, np.array(q), axis=0), length
+
+
+def _branch(chain, q) -> tuple | None:
+    """The flags of one joint vector (None for a chain that is not 6R): the branch a motion stays on."""
+    f = flags(chain, q)
+    return None if f is None else tuple(int(v) for v in f[0])
 
 
 def _traces(cell, program: IsoProgram, name: str, settings: IsoSettings, lags: np.ndarray, rng, tcp_name: str):

@@ -119,11 +119,14 @@ def stabilization_rows(before: dict, after: dict | None) -> tuple[list[str], lis
 def iso_block(results: dict) -> dict:
     """The report's ISO input from iso.json content: measured before; after = the measured compensated re-run
     when there is one, else the prediction of the calibrated model."""
-    before = {k: v for k, v in results.items() if k not in ("after", "info", "compensated")}
+    meta = ("after", "info", "compensated", "status", "reasons", "flagged_traces")
+    before = {k: v for k, v in results.items() if k not in meta}
     measured = results.get("compensated")
+    reasons = list(results.get("reasons", [])) + [f"re-run: {r}" for r in (measured or {}).get("reasons", [])]
+    block = {"before": before, "after": results.get("after"), "after_kind": "predicted", "reasons": reasons}
     if measured:
-        return {"before": before, "after": {k: v for k, v in measured.items() if k != "info"}, "after_kind": "measured"}
-    return {"before": before, "after": results.get("after"), "after_kind": "predicted"}
+        block |= {"after": {k: v for k, v in measured.items() if k not in meta}, "after_kind": "measured"}
+    return block
 
 
 def read_iso_json(path) -> dict | None:
@@ -205,6 +208,10 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
                    if kind == "predicted" else " on a re-run of the test with compensated commands."))
         h.append(f"<p>{html.escape(note)}</p>")
         md += [note, ""]
+        if iso.get("reasons"):
+            items = "".join(f"<li>{html.escape(r)}</li>" for r in iso["reasons"])
+            h.append(f'<div class="status warning"><strong>ISO recordings: warning</strong><ul>{items}</ul></div>')
+            md += ["**ISO recordings: warning**", ""] + [f"- {r}" for r in iso["reasons"]] + [""]
         for key, title, prefix in ISO_SECTIONS:
             if key in iso["before"]:
                 hd, rows = iso_rows(key, iso["before"][key], (iso.get("after") or {}).get(key), prefix)

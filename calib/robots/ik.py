@@ -21,7 +21,7 @@ nearest to ``q_ref`` (Euclidean norm in joint space) is returned.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import casadi as ca
@@ -29,13 +29,18 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from calib.errors import ReachError
+from calib.robots.branches import Branch, flags, same_flags, unwrap
 from calib.robots.chain import Chain, parameter_values
-from calib.robots.kinematics import fk_symbolic
+from calib.robots.kinematics import fk, fk_symbolic
 
 #: Below this sin^2 of the angle error (angles < pi/2), the log uses theta / sin(theta) ~ 1 + sin^2 / 6.
 _SMALL_SIN2 = 1e-8
 #: Half-width (rad, or m for a prismatic joint) of the restart window around q_ref where a limit is infinite.
 _UNBOUNDED_HALF_WIDTH = np.pi
+#: Seeds tried before a pose is declared unreachable on a required branch.
+BRANCH_RESTARTS = 64
+#: Restart seeds are the best of this many uniform draws per seed.
+_POOL = 32
 
 
 @dataclass(frozen=True)
@@ -126,16 +131,32 @@ def _solve_from(fns: _PoseFunctions, seed, bounds, args, rows: int, tol_pos: flo
     return sol.x, sol.nfev
 
 
-def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int) -> np.ndarray:
-    """(n, dof) seeds uniform within the limits (q_ref +- pi where a limit is infinite), reproducible."""
+def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int, branch=None, target=None, tool=None,
+                   params=None) -> np.ndarray:
+    """(n, dof) seeds within the limits (q_ref +- pi where a limit is infinite), reproducible: from a uniform pool,
+    those on ``branch`` (when given: a seed on the branch seldom leaves it, crossing to another needs a
+    singularity) whose tool pose is nearest to ``target`` (when given; position error plus 0.1 m per rad of
+    rotation), else uniform draws."""
     lo = np.where(np.isfinite(chain.lower), chain.lower, q_ref - _UNBOUNDED_HALF_WIDTH)
     hi = np.where(np.isfinite(chain.upper), chain.upper, q_ref + _UNBOUNDED_HALF_WIDTH)
-    return np.random.default_rng(0).uniform(lo, hi, size=(n, chain.dof))
+    rng = np.random.default_rng(0)
+    if target is None and (branch is None or flags(chain, q_ref) is None):
+        return rng.uniform(lo, hi, size=(n, chain.dof))
+    pool = rng.uniform(lo, hi, size=(_POOL * n, chain.dof))
+    if branch is not None and flags(chain, q_ref) is not None:
+        pool = pool[(flags(chain, pool) == np.asarray(branch)).all(axis=1)]
+    if target is not None and len(pool):
+        T = fk(chain, pool, params) @ (np.eye(4) if tool is None else tool)
+        target = np.asarray(target, dtype=float)
+        cos = np.clip((np.einsum("nij,ij->n", T[:, :3, :3], target[:3, :3]) - 1) / 2, -1, 1)
+        distance = np.linalg.norm(T[:, :3, 3] - target[:3, 3], axis=1) + 0.1 * np.arccos(cos)
+        pool = pool[np.argsort(distance, kind="stable")]
+    return np.vstack([pool[:n], rng.uniform(lo, hi, size=(max(0, n - len(pool)), chain.dof))])
 
 
 def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = False, params=None,
              tol_pos: float = 1e-10, tol_rot: float = 1e-10, max_iter: int = 100, restarts: int = 8,
-             label: str = "target", raise_on_failure: bool = True) -> IKResult:
+             label: str = "target", raise_on_failure: bool = True, branch=None) -> IKResult:
     """Joint values placing the TCP at ``target``, within the joint limits, nearest to ``q_ref``.
 
     chain: the robot; target: (4, 4) TCP pose in the base frame (m); q_ref: (dof,) reference and first seed
@@ -143,7 +164,11 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     position_only: reach the TCP position only (orientation free); params: full kinematic parameter vector
     (:func:`calib.robots.chain.parameter_names`), default the chain's own; tol_pos (m), tol_rot (rad): success
     tolerances on the position error norm and on the rotation angle; max_iter: residual evaluations per seed;
-    restarts: extra seeds tried when ``q_ref`` fails (see module docstring); label: names the pose in errors.
+    restarts: extra seeds tried when ``q_ref`` fails (see module docstring); label: names the pose in errors;
+    branch: the flags (shoulder, elbow, wrist) the solution must have (:mod:`calib.robots.branches`; None: any):
+    a solution on another branch counts as a failure, and at least ``BRANCH_RESTARTS`` seeds are tried before
+    the error names the branches the pose is reachable on. Joints of more than one turn of travel come back at
+    the value nearest to ``q_ref`` (the shortest move on the branch).
 
     Raises :class:`ReachError` naming ``label`` when no seed reaches the tolerance, unless
     ``raise_on_failure`` is False: the best attempt (smallest sum of position and rotation errors) is then
@@ -166,23 +191,64 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
         success = pos_err <= tol_pos and (position_only or rot_err <= tol_rot)
         return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
 
+    def flags_of(q) -> tuple | None:
+        f = flags(chain, q)
+        return None if f is None else tuple(int(v) for v in f[0])
+
+    def on_branch(r: IKResult | None) -> bool:
+        return r is not None and r.success and (branch is None or same_flags(flags_of(r.q), branch))
+
+    def unwrapped(r: IKResult) -> IKResult:
+        return replace(r, q=unwrap(chain, r.q, q_ref))
+
     first = attempt(np.clip(q_ref, chain.lower, chain.upper))
-    if first is not None and first.success:
-        return first
-    tried = [r for r in [first] + [attempt(s) for s in _restart_seeds(chain, q_ref, restarts)] if r is not None]
-    solved = [r for r in tried if r.success]
+    if on_branch(first):
+        return unwrapped(first)
+    n = restarts if branch is None else max(restarts, BRANCH_RESTARTS)
+    seeds = _restart_seeds(chain, q_ref, n, branch, target, None if tool is None else np.asarray(tool, float), p)
+    tried = [first] if first is not None else []
+    for seed in seeds:
+        r = attempt(seed)
+        if r is not None:
+            tried.append(r)
+            if branch is not None and on_branch(r):
+                break  # a 6R arm's solution on a branch is unique up to whole turns: no need to look further
+    solved = [unwrapped(r) for r in tried if on_branch(r)]
     if solved:
         return min(solved, key=lambda r: np.linalg.norm(r.q - q_ref))
+    elsewhere = sorted({Branch(flags_of(r.q), ()).label() for r in tried if r.success})
+    if elsewhere and branch is not None:
+        raise ReachError(f"{label}: {chain.name} reaches it within its joint limits only on other branches "
+                         f"(shoulder, elbow, wrist {', '.join(elsewhere)}), not on {Branch(tuple(branch), ()).label()}")
     if not tried:
-        raise ReachError(f"{label}: the pose residual of {chain.name} is not finite at any of {1 + restarts} seeds")
+        raise ReachError(f"{label}: the pose residual of {chain.name} is not finite at any of {1 + n} seeds")
     best = min(tried, key=lambda r: r.position_error_m + (0.0 if position_only else r.rotation_error_rad))
     if raise_on_failure:
         what = "position" if position_only else "pose"
         raise ReachError(
             f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
             f"{best.position_error_m * 1e3:.4g} mm, rotation error {np.degrees(best.rotation_error_rad):.4g} deg "
-            f"(tolerances {tol_pos:.3g} m, {tol_rot:.3g} rad; {1 + restarts} seeds)")
+            f"(tolerances {tol_pos:.3g} m, {tol_rot:.3g} rad; {1 + n} seeds)")
     return best
+
+
+def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
+    """One solution of ``target`` per branch reachable within the limits (:func:`solve_ik` options), each the
+    nearest to ``q_ref`` of its branch, nearest first; [] when none is found in ``BRANCH_RESTARTS`` seeds."""
+    options = {k: v for k, v in options.items() if k not in ("branch", "raise_on_failure", "restarts")}
+    first = solve_ik(chain, target, q_ref, raise_on_failure=False, restarts=0, **options)
+    found = [first] if first.success else []
+    for seed in _restart_seeds(chain, np.asarray(q_ref, dtype=float), BRANCH_RESTARTS):
+        r = solve_ik(chain, target, seed, raise_on_failure=False, restarts=0, **options)
+        if r.success:
+            found.append(replace(r, q=unwrap(chain, r.q, np.asarray(q_ref, dtype=float))))
+    best = {}
+    for r in found:
+        f = flags(chain, r.q)
+        key = None if f is None else tuple(int(v) for v in f[0])
+        if key not in best or np.linalg.norm(r.q - q_ref) < np.linalg.norm(best[key].q - q_ref):
+            best[key] = r
+    return sorted(best.values(), key=lambda r: np.linalg.norm(r.q - q_ref))
 
 
 def solve_ik_many(chain: Chain, targets, q_ref, *, labels=None, **options) -> list[IKResult]:

@@ -32,6 +32,7 @@ import numpy as np
 from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
+from calib.robots.branches import flags
 from calib.robots.ik import solve_ik
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -45,6 +46,9 @@ _COMPLIANCE_ITERATIONS = 50
 _COMPLIANCE_TOL = 1e-14
 #: Largest remaining error (m, rad) accepted after the compliance correction.
 _COMPLIANCE_ACCEPT = 1e-6
+#: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
+#: correct tenths of a degree; more means a singularity is near, where a small error turns a joint far.
+MAX_CORRECTION = np.radians(5.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,13 +126,18 @@ def _undeflect(model: RobotModel, q_eff: np.ndarray, label: str) -> np.ndarray:
 
 
 def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTargets, *, tcp: str | None = None,
-               q_ref=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10) -> Compensation:
+               q_ref=None, branch=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10,
+               max_correction: float = MAX_CORRECTION) -> Compensation:
     """Joint commands for the calibrated robot and filtered targets for the nominal controller (module docstring).
 
-    calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`; tcp: the TCP
-    (see :func:`tool_transform`); q_ref: (dof,) reference of the first target when ``targets.q_ref`` is None
-    (default zeros clipped into the limits), later targets start from the previous nominal solution.
-    Raises :class:`ReachError` naming the first target the calibrated model cannot reach within its limits.
+    calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`;
+    tcp: the TCP (see :func:`tool_transform`); q_ref: (dof,) reference of the first target when ``targets.q_ref``
+    is None (default zeros clipped into the limits); branch: the flags (shoulder, elbow, wrist) of every target
+    (:mod:`calib.robots.branches`; default: the branch of the first target's nominal solution, or each target's
+    own ``targets.config`` or the branch of its ``targets.q_ref``). Every target is solved on its branch, from the
+    previous nominal solution (the shortest move there); the command stays on the nominal solution's branch and
+    within ``max_correction`` (rad, or m for a prismatic joint) of it. Raises :class:`ReachError` naming the first
+    target that cannot be reached so, and why.
     """
     tcp, tool = tool_transform(calibrated, tcp)
     cal_chain, nom_chain = calibrated.chain, nominal.chain
@@ -136,14 +145,32 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
         raise InputError(f"nominal model {nom_chain.name}: {nom_chain.dof} joints, the calibrated model has {cal_chain.dof}")
     position_only = targets.position_only
     ref = np.zeros(cal_chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
+    fixed = None if branch is None else tuple(branch)
     q_out, q_nom, filtered, res_p, res_r = [], [], [], [], []
     for i, (name, target) in enumerate(zip(targets.names, targets.poses)):
         label = f"target {name!r}"
         seed = targets.q_ref[i] if targets.q_ref is not None else ref
+        want = fixed
+        if targets.config is not None:
+            want = tuple(int(v) for v in targets.config[i])
+        elif targets.q_ref is not None:
+            want = _flags_of(nom_chain, targets.q_ref[i])
         options = dict(tool=tool, position_only=position_only, tol_pos=tol_pos, tol_rot=tol_rot, label=label)
-        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, **options)
-        q_eff = solve_ik(cal_chain, target, nominal_solution.q, **options).q
+        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want, **options)
+        if fixed is None and want is None and i == 0 and nominal_solution.success:
+            fixed = _flags_of(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
+        if want is None:
+            want = fixed
+        start = nominal_solution.q if nominal_solution.success else seed
+        q_eff = solve_ik(cal_chain, target, start, branch=want, **options).q
         q = _undeflect(calibrated, q_eff, label)
+        if nominal_solution.success:
+            change = np.max(np.abs(q - nominal_solution.q))
+            if change > max_correction:
+                k = int(np.argmax(np.abs(q - nominal_solution.q)))
+                raise ReachError(f"{label}: the calibrated command moves {cal_chain.joints[k].name} by "
+                                 f"{np.degrees(change):.3g} deg from the nominal controller's solution, more than the "
+                                 f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
         T_cal = fk(cal_chain, effective_joints(calibrated, q)[0]) @ tool
         pos, rot = _tcp_errors(T_cal, target)
         if calibrated.compliance and (pos > _COMPLIANCE_ACCEPT or (not position_only and rot > _COMPLIANCE_ACCEPT)):
@@ -154,9 +181,14 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
         filtered.append(fk(nom_chain, q) @ tool)
         res_p.append(pos)
         res_r.append(0.0 if position_only else rot)
-        ref = nominal_solution.q
+        ref = nominal_solution.q if nominal_solution.success else q
     return Compensation(list(targets.names), np.array(q_out), np.array(q_nom), np.array(filtered), np.array(res_p),
                         np.array(res_r), tcp, tool, position_only)
+
+
+def _flags_of(chain, q) -> tuple | None:
+    f = flags(chain, q)
+    return None if f is None else tuple(int(v) for v in f[0])
 
 
 def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) -> list[str]:

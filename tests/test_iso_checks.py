@@ -1,0 +1,90 @@
+"""calib iso checks the recordings before it scores them: a path trace with a jump, a gap or a stray is flagged
+and left out of AT_p / RT_p, a test program whose poses change branch is named; both in iso.json, on the
+terminal and in the report."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.cli import main
+from calib.iso.characteristics import trace_problems
+
+SET = Path(__file__).resolve().parents[1] / "data" / "aubo_i5"
+
+
+@pytest.fixture
+def recordings(tmp_path):
+    d = tmp_path / "set"
+    shutil.copytree(SET, d, ignore=shutil.ignore_patterns("calibration", ".calib"))
+    return d
+
+
+def _edit_path_csv(folder: Path, path: str, trace: str, edit):
+    lines = (folder / "iso" / "path.csv").read_text().splitlines()
+    rows = [i for i, line in enumerate(lines) if line.startswith(f"{path},{trace},")]
+    edit(lines, rows)
+    (folder / "iso" / "path.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_a_trace_with_a_100_mm_jump_is_flagged_and_left_out(recordings, capsys):
+    def jump(lines, rows):
+        k = rows[len(rows) // 2]
+        f = lines[k].split(",")
+        f[3] = f"{float(f[3]) + 100.0:.6f}"
+        lines[k] = ",".join(f)
+
+    _edit_path_csv(recordings, "P2-P4", "3", jump)
+    assert main(["iso", str(recordings), "--out", str(recordings.parent / "out")]) == 0
+    out = capsys.readouterr().out
+    r = json.loads((recordings.parent / "out" / "iso.json").read_text())
+    assert r["status"] == "warning"
+    assert [(f["path"], f["trace"]) for f in r["flagged_traces"]] == [("P2-P4", "3")]
+    assert r["path"]["P2-P4"]["n"] == 9 and r["path"]["P1-P2"]["n"] == 10
+    assert "path P2-P4, trace 3 left out" in out and "m/s" in out
+    assert r["path"]["P2-P4"]["AT_p"] < 2.0  # the jump is not averaged in
+
+
+def test_a_gap_and_a_stray_are_flagged(recordings):
+    def gap(lines, rows):
+        del lines[rows[10]:rows[40]]
+
+    _edit_path_csv(recordings, "P1-P2", "1", gap)
+    assert main(["iso", str(recordings), "--out", str(recordings.parent / "out")]) == 0
+    r = json.loads((recordings.parent / "out" / "iso.json").read_text())
+    assert any("gap" in p for f in r["flagged_traces"] for p in f["problems"])
+    t = np.linspace(0, 1, 101)
+    xyz = np.column_stack([t * 200.0, 0 * t, 0 * t])
+    xyz[60:65, 1] = 25.0  # 25 mm off the line for 50 ms
+    problems = trace_problems(t, xyz, np.array([[0.0, 0, 0], [200.0, 0, 0]]), speed=200.0)
+    assert any("strays" in p for p in problems)
+    assert trace_problems(t, np.column_stack([t * 200.0, 0 * t, 0 * t]), np.array([[0.0, 0, 0], [200.0, 0, 0]]),
+                          speed=200.0) == []
+
+
+def test_a_program_whose_poses_change_branch_is_named(recordings, capsys):
+    lines = (recordings / "iso" / "pose.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    q4, q5, q6 = head.index("q4"), head.index("q5"), head.index("q6")
+    for i, line in enumerate(lines[1:], start=1):  # P4 recorded with the wrist on its other side (q5 negated)
+        f = line.split(",")
+        if f[1] == "P4":
+            f[q4] = f"{float(f[q4]) - 180.0:.8f}"
+            f[q5], f[q6] = f"{-float(f[q5]):.8f}", f"{float(f[q6]) - 180.0:.8f}"
+            lines[i] = ",".join(f)
+    (recordings / "iso" / "pose.csv").write_text("\n".join(lines) + "\n")
+    assert main(["iso", str(recordings), "--out", str(recordings.parent / "out")]) == 0
+    r = json.loads((recordings.parent / "out" / "iso.json").read_text())
+    assert r["status"] == "warning" and any("pose P4 is on another branch than pose P3" in x for x in r["reasons"])
+    assert "flips" in capsys.readouterr().out
+
+
+def test_the_identification_report_shows_the_iso_warning(recordings):
+    _edit_path_csv(recordings, "P2-P4", "3", lambda lines, rows: lines.__setitem__(
+        rows[20], ",".join(lines[rows[20]].split(",")[:3] + [f"{float(lines[rows[20]].split(',')[3]) + 100:.6f}"]
+                           + lines[rows[20]].split(",")[4:])))
+    assert main(["identify", str(recordings), "--out", str(recordings.parent / "cal"), "--quiet"]) == 0
+    page = (recordings.parent / "cal" / "report.html").read_text()
+    assert "ISO recordings: warning" in page and "trace 3 left out" in page
