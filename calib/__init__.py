@@ -59,12 +59,13 @@ def predict(model, q, targets):
     return predict_positions(model, q, names)
 
 
-def identify(mset, level: str = "geometric", *, keep_outliers: bool = False, outlier_threshold: float = 5.0,
-             verbose: bool = False):
+def identify(mset, level: str = "geometric", *, select: str = "auto", keep_outliers: bool = False,
+             outlier_threshold: float = 5.0, verbose: bool = False):
     """Calibrate a measurement set (a loaded set or its folder) at ``level`` ("registration", "offsets",
     "geometric", "compliance"): the registration-only fit of the nominal model (before), then the level's fit
-    with identifiability analysis, outlier rounds (rows beyond ``outlier_threshold`` robust sigmas, unless
-    ``keep_outliers``) and statistics. Returns a :class:`CalibrationResult` (errors in mm, the calibrated
+    with identifiability analysis, model selection (``select="auto"``: the kinematic parameters whose set predicts
+    held-out poses best, at the geometric and compliance levels; ``"none"``: every identifiable one), outlier
+    rounds (rows beyond ``outlier_threshold`` robust sigmas, unless ``keep_outliers``) and statistics. Returns a :class:`CalibrationResult` (errors in mm, the calibrated
     model in ``.model``)."""
     from calib.measurements import MeasurementSet
     from calib.workflows.identify import calibrate
@@ -72,7 +73,7 @@ def identify(mset, level: str = "geometric", *, keep_outliers: bool = False, out
     if not isinstance(mset, MeasurementSet):
         mset = load_set(mset)
     return calibrate(mset, level=level, keep_outliers=keep_outliers, outlier_threshold=outlier_threshold,
-                     verbose=verbose)
+                     verbose=verbose, select=select)
 
 
 def read_result(folder):

@@ -156,18 +156,23 @@ def _print_summary(result) -> None:
     ident = result.identifiability
     print(f"level {result.level}: {ident.rank} parameters estimated (condition number {ident.condition_number:.3g})")
     print(f"{'position error, mm':<20}{'':>6}{'RMS':>10}{'mean':>10}{'p95':>10}{'max':>10}{'n':>7}")
-    for label, block in (("calibration", result.calibration), ("validation", result.validation)):
+    for label, block in (("calibration", result.calibration), ("validation", result.validation),
+                         ("  without flagged", result.validation_without_flagged)):
         if block is None:
             continue
         for when, b in (("before", block.before), ("after", block.after)):
             print(f"{label:<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm))
                   + f"{b.n:7d}")
-    if result.outliers:
-        print(f"outliers excluded: {len(result.outliers)} rows, e.g. pose "
-              + ", ".join(sorted({o.pose for o in result.outliers})[:10]))
-    if result.validation_outliers:
-        print(f"validation outliers (not in the validation figures): {len(result.validation_outliers)} rows, pose "
-              + ", ".join(sorted({o.pose for o in result.validation_outliers})[:10]))
+    for label, block in (result.orientation or {}).items():
+        for when, b in (("before", block.before), ("after", block.after)):
+            print(f"{label + ' deg':<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_deg, b.mean_deg, b.p95_deg,
+                                                                               b.max_deg)) + f"{b.n:7d}")
+    for label, rows in (("calibration rows excluded", result.outliers),
+                        ("validation rows flagged (counted in the validation figures)", result.validation_outliers)):
+        if rows:
+            kinds = {k: sum(r.kind == k for r in rows) for k in dict.fromkeys(r.kind for r in rows)}
+            print(f"{label}: {len(rows)} ({', '.join(f'{n} {k}' for k, n in kinds.items())}), e.g. pose "
+                  + ", ".join(sorted({o.pose for o in rows})[:10]))
     for note in result.notes:
         print(f"note: {note}")
     print(f"status: {result.status.upper()}" + ("" if result.reasons else " (the fit explains the data)"))
@@ -184,7 +189,7 @@ def cmd_identify(args) -> int:
     out = Path(args.out) if args.out else s.path / "calibration"
     check_output(out, s.inputs, args.force)
     result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
-                       command=_command_line(args), verbose=not args.quiet)
+                       command=_command_line(args), verbose=not args.quiet, select=args.select)
     files, warnings = identification_files(s, result)
     for w in warnings:
         print(f"calib identify: warning: {w}", file=sys.stderr)
@@ -211,19 +216,32 @@ def cmd_report(args) -> None:
 
 def cmd_predict(args) -> None:
     from calib.fileio import check_output_file, write_file
+    import numpy as np
+
     from calib.pose_lists import predictions_csv, read_joint_list
     from calib.robots.model_file import load_model
     from calib.robots.predict import predict_positions
+    from calib.units import LENGTH
+    from calib.workflows.predict import prediction_covariances, read_covariance
+    from identification.uncertainty import sigma_of
 
-    inputs = [_model_file(args.model), args.joints]
+    model_file = _model_file(args.model)
+    result = Path(args.result) if args.result else (model_file.parent / "result.json" if model_file else None)
+    inputs = [p for p in (model_file, args.joints, result) if p is not None]
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
-    write_file(args.out, predictions_csv(poses, targets, predict_positions(model, q, targets), model), args.force,
-               inputs)
+    cov = None if result is None else read_covariance(result)
+    if args.result and cov is None:
+        raise InputError(f"{result}: no covariance (missing file, or written by an older calib identify)")
+    sigma = None if cov is None else sigma_of(prediction_covariances(model, cov, q, targets))
+    write_file(args.out, predictions_csv(poses, targets, predict_positions(model, q, targets), model, sigma),
+               args.force, inputs)
     out = Path(args.out)
     frame = "measurement" if model.measurement_to_base is not None else "base (the model has no [frames])"
-    print(f"wrote {out}: {len(poses)} predicted positions in the {frame} frame, {model.length_unit}")
+    print(f"wrote {out}: {len(poses)} predicted positions in the {frame} frame, {model.length_unit}"
+          + ("" if sigma is None else f", with their predicted 1-sigma uncertainty (from {result}; median "
+             f"{np.median(sigma) / LENGTH[model.length_unit]:.4g} {model.length_unit})"))
 
 
 def cmd_register(args) -> None:
@@ -425,6 +443,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--level", default="geometric", choices=LEVELS,
                    help="error model: registration (frames and targets only), offsets (+ joint zeros), geometric "
                         "(+ every DH/MDH parameter), compliance (+ one joint compliance per joint)")
+    s.add_argument("--select", default="auto", choices=["auto", "none"],
+                   help="model selection at the geometric and compliance levels: auto estimates the kinematic "
+                        "parameters whose set predicts held-out poses best (cross-validation by pose), none every "
+                        "identifiable one")
     s.add_argument("--keep-outliers", action="store_true", help="do not exclude outliers")
     s.add_argument("--outlier-threshold", type=_float(0.0, above=True), default=5.0,
                    help="normalised residual (robust sigmas, > 0) above which a row is an outlier")
@@ -438,7 +460,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("model", help="model file (a calibrated model.toml stores frames and targets)")
     s.add_argument("joints", help="CSV with pose,target,q1..qN (or pose,q1..qN with --target), model units")
     s.add_argument("--target", help="target name when JOINTS has no target column")
-    s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z in the model's length unit")
+    s.add_argument("--result", help="result.json whose covariance gives each position's predicted 1-sigma "
+                   "uncertainty (default: result.json beside MODEL, when there is one)")
+    s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z[,sigma] in the model's length unit "
+                   "(sigma: the calibrated model's predicted 1-sigma uncertainty, RMS of the 3-D error)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
 
     s = command("register", "rigid transform between robot base and instrument from paired points", cmd_register)

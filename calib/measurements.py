@@ -7,7 +7,6 @@ file, the row (1-based, header = row 1) or key, and the problem.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -104,6 +103,8 @@ class MeasurementSet:
     warnings: list[str] = field(default_factory=list)
     priors: tuple[Prior, ...] = ()
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
+    validation_frame: str = "same"  # [validation] frame: "same" instrument frame, or "refit" on the rows
+    validation_targets: str = "same"  # [validation] targets: "same" offsets, or "refit" on the rows
 
     @property
     def targets(self) -> list[str]:
@@ -137,6 +138,10 @@ class MeasurementSet:
         return ANGLE[self.angle_unit]
 
 
+#: [validation] frame / targets: "same" as the calibration (a same-session hold-out) or "refit" on the
+#: validation rows with the calibrated kinematics held fixed (another day, another world frame or instrument).
+VALIDATION_CHOICES = ("same", "refit")
+
 #: The sections of cell.toml and their keys.
 CELL_SECTIONS = {
     "robot": ("model", "base_link", "tip_link", "joints", "name", "limit_margin"),
@@ -144,6 +149,7 @@ CELL_SECTIONS = {
     "instrument": ("kind", "sigma", "sigma_per_m", "angle_sigma"),
     "targets": None,  # target names
     "frames": ("measurement_to_base",),
+    "validation": ("frame", "targets"),
     "priors": None,  # parameter names
     "bounds": None,
     "iso": ("frame", "distance_pairs", "path_points", "bands", "settle_window", "path_speed", "tcp"),
@@ -314,8 +320,10 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
         where = str(set_dir / "cell.toml")
         priors = _priors(ps, cell.get("priors"), L, A, where)
         bounds = _bounds(ps, cell.get("bounds"), L, A, where)
+    vt = Table(cell.get("validation", {}), f"{set_dir / 'cell.toml'} [validation]")
     return MeasurementSet(set_dir, model, instrument, calibration, validation, cell, lu, au, warnings, priors,
-                          bounds)
+                          bounds, vt.string("frame", "same", VALIDATION_CHOICES),
+                          vt.string("targets", "same", VALIDATION_CHOICES))
 
 
 def _factor(unit: str, L: float, A: float) -> float:
@@ -351,17 +359,6 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
         f = _factor(ps.units[ps.index(name)], L, A)
         out[name] = (lo * f, hi * f)
     return out
-
-
-def check_enough_data(meas: Measurements, n_parameters: int) -> None:
-    """At least 3 measured coordinates per estimated parameter, else an error saying how many are needed."""
-    per_row = 6 if meas.quat is not None else 3
-    m = per_row * len(meas)
-    if m < 3 * n_parameters:
-        rows = math.ceil(3 * n_parameters / per_row)
-        raise InputError(f"{meas.source}: {m} measured coordinates for {n_parameters} parameters: at least "
-                         f"{3 * n_parameters} are needed (3 per parameter), i.e. {rows} measurement rows, "
-                         f"{rows - len(meas)} more")
 
 
 REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")

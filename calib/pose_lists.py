@@ -48,12 +48,16 @@ def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple
     return poses, targets, q
 
 
-def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel) -> str:
-    """``pose,target,x,y,z`` of predicted positions xyz (n, 3) m, in the model's length unit."""
+def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel, sigma: np.ndarray | None = None) -> str:
+    """``pose,target,x,y,z`` of predicted positions xyz (n, 3) m, in the model's length unit, and ``sigma`` when
+    given: the predicted 1-sigma uncertainty of each position (n,) m, the RMS of its 3-D error, the model's own
+    (without the instrument's noise)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["pose", "target", "x", "y", "z"])
-    for p, t, v in zip(poses, targets, xyz / LENGTH[model.length_unit]):
+    w.writerow(["pose", "target", "x", "y", "z"] + ([] if sigma is None else ["sigma"]))
+    f = LENGTH[model.length_unit]
+    extra = np.zeros((len(xyz), 0)) if sigma is None else np.asarray(sigma)[:, None]
+    for p, t, v in zip(poses, targets, np.hstack([xyz, extra]) / f):
         w.writerow([p, t] + [f"{c:.6f}" for c in v])
     return buf.getvalue()
 

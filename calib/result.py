@@ -5,14 +5,22 @@
 
     {"level", "status": "ok" | "warning" | "failed", "reasons": [...], "robot": {"name", "convention", "dof",
      "joints"}, "instrument": {"kind", "sigma_mm", "sigma_per_m_mm"}, "counts": {"calibration_poses", "calibration_rows", "validation_poses",
-     "validation_rows", "targets"}, "set", "calibration": {"before", "after"}, "validation": null or the same,
-     "notes", "parameters": [{"name", "unit", "nominal", "estimate", "std", "status"}], "identifiability":
+     "validation_rows", "targets"}, "set", "calibration": {"before", "after"}, "validation": null or the same
+     (every row), "validation_without_flagged": null or the same without the flagged validation rows, "validation_registration": null or {"frame",
+     "targets"} ("same" or "refit": re-registered on the validation rows, kinematics fixed), "notes", "parameters": [{"name", "unit", "nominal", "estimate", "std", "status"}], "identifiability":
      {"rank", "n_parameters", "condition_number", "tolerance", "unidentifiable": [{"name", "reason"}],
      "correlated": [{"a", "b", "rho"}]}, "correlation": {"names", "matrix"}, "outliers": [{"pose", "target",
-     "row", "residual_mm"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",
+     "row", "residual_mm", "kind"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",
      "instrument_sigma_mm"}, "solver": {"iterations", "status", "message", "cost_initial", "cost_final",
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},
-     "provenance": {"inputs", "version", "command", "date"}, "observability": {...}}
+     "provenance": {"inputs", "version", "command", "date"}, "observability": {...}, "covariance": {"names",
+     "matrix"} (the estimates' covariance, SI: m, rad, rad/(N m)), "prediction": null or {"noise_sigma_mm",
+     "validation_within_95", "validation_rows", "validation_predicted_rms_mm" (model and noise),
+     "validation_model_sigma_rms_mm" (the model's alone), "validation_actual_rms_mm"},
+     "orientation": null or
+     {"calibration": {"before", "after"}, "validation": null or the same} (6-DoF sets; blocks {"rms_deg",
+     "mean_deg", "max_deg", "p95_deg", "n"}), "selection": null or
+     {"method", "folds", "chosen", "kept", "fixed", "path": [{"k", "added", "cv_rms_mm", "cv_se_mm"}]}}
 
 each error block ``{"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}`` over position error norms. No value is
 NaN or infinite: a number that is not finite (an infinite condition number, the correlation of a parameter
@@ -21,7 +29,8 @@ without uncertainty) is written as null.
 ``residuals.csv``: every measured row with its position error before and after calibration, ``set,pose,target,
 row,outlier`` then the errors (model minus measured) in the measurement frame ``ex_before,ey_before,ez_before,
 ex_after,ey_after,ez_after`` and the measured target position in the calibrated base frame ``x_base,y_base,
-z_base``, all in mm.
+z_base``, all in mm; for 6-DoF sets then the orientation errors ``angle_before_deg,angle_after_deg`` (the
+rotation angle between the modelled and the measured probe orientation, degrees).
 """
 
 from __future__ import annotations
@@ -40,7 +49,16 @@ from calib.robots.model import RobotModel
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
+ANGLE_COLUMNS = ("angle_before_deg", "angle_after_deg")  # appended for 6-DoF sets
 SETS = ("calibration", "validation")
+
+
+def _summary(values) -> tuple:
+    """(RMS, mean, max, 95th percentile, n) of values (n,), None for each figure when n = 0."""
+    e = np.asarray(values, dtype=float)
+    if e.size == 0:
+        return None, None, None, None, 0
+    return float(np.sqrt(np.mean(e ** 2))), float(e.mean()), float(e.max()), float(np.percentile(e, 95)), int(e.size)
 
 
 @dataclass(frozen=True)
@@ -56,19 +74,32 @@ class ErrorStats:
     @classmethod
     def of(cls, err_m) -> ErrorStats:
         """Statistics of error norms (m,) given in metres."""
-        e = np.asarray(err_m, dtype=float) * 1e3
-        if e.size == 0:
-            return cls(None, None, None, None, 0)
-        return cls(float(np.sqrt(np.mean(e ** 2))), float(e.mean()), float(e.max()), float(np.percentile(e, 95)),
-                   int(e.size))
+        return cls(*_summary(np.asarray(err_m, dtype=float) * 1e3))
+
+
+@dataclass(frozen=True)
+class AngleStats:
+    """RMS, mean, max, 95th percentile (deg) and count of orientation errors (the rotation angle between the
+    modelled and the measured probe orientation); None fields when n = 0."""
+
+    rms_deg: float | None
+    mean_deg: float | None
+    max_deg: float | None
+    p95_deg: float | None
+    n: int
+
+    @classmethod
+    def of(cls, err_rad) -> AngleStats:
+        """Statistics of rotation angles (m,) given in radians."""
+        return cls(*_summary(np.degrees(np.asarray(err_rad, dtype=float))))
 
 
 @dataclass(frozen=True)
 class BeforeAfter:
     """Error statistics before (registration only) and after calibration."""
 
-    before: ErrorStats
-    after: ErrorStats
+    before: ErrorStats | AngleStats
+    after: ErrorStats | AngleStats
 
 
 @dataclass(frozen=True)
@@ -80,17 +111,25 @@ class ParameterRow:
     nominal: float | None
     estimate: float
     std: float | None
-    status: str  # "estimated" | "unidentifiable" | "fixed"
+    status: str  # "estimated" | "unidentifiable" | "not selected" | "fixed"
+
+
+INCONSISTENT = "measurement inconsistent"  # a model-free test (calib.rigid_body) condemns the row too
+MODEL_ERRS = "the model errs here"  # the model-free test finds the measurement consistent
+MODEL_WORD = "the model's word only"  # no model-free test possible (one target per pose)
+FLAG_KINDS = (INCONSISTENT, MODEL_ERRS, MODEL_WORD)
 
 
 @dataclass(frozen=True)
 class FlaggedRow:
-    """A row flagged by the outlier rule: labels, 1-based row of its file, error norm (mm)."""
+    """A row flagged by the outlier rule: labels, 1-based row of its file, error norm after calibration (mm),
+    and what a model-free check says of it (one of ``FLAG_KINDS``)."""
 
     pose: str
     target: str
     row: int
     residual_mm: float
+    kind: str = MODEL_WORD
 
 
 @dataclass(frozen=True)
@@ -108,9 +147,10 @@ class IdentifiabilitySummary:
 
 @dataclass(frozen=True, eq=False)
 class RowErrors:
-    """Position errors of every row of one file (SI, m): labels (n,), 1-based file rows (n,), outlier flags (n,),
-    errors model minus measured before and after (n, 3) in the measurement frame, and the measured position
-    in the calibrated base frame (n, 3)."""
+    """Errors of every row of one file (SI): labels (n,), 1-based file rows (n,), outlier flags (n,), position
+    errors model minus measured before and after (n, 3) m in the measurement frame, the measured position in
+    the calibrated base frame (n, 3) m, and for 6-DoF rows the orientation errors before and after (n,) rad
+    (None otherwise)."""
 
     pose: np.ndarray
     target: np.ndarray
@@ -119,13 +159,16 @@ class RowErrors:
     before: np.ndarray
     after: np.ndarray
     base: np.ndarray
+    angle_before: np.ndarray | None = None
+    angle_after: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.pose)
 
     def subset(self, keep) -> RowErrors:
-        return RowErrors(*(getattr(self, f)[keep] for f in ("pose", "target", "row", "outlier", "before", "after",
-                                                              "base")))
+        pick = lambda a: None if a is None else a[keep]
+        return RowErrors(*(pick(getattr(self, f)) for f in ("pose", "target", "row", "outlier", "before", "after",
+                                                              "base", "angle_before", "angle_after")))
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,7 +187,7 @@ class CalibrationResult:
     counts: dict  # calibration_poses, calibration_rows, validation_poses, validation_rows, targets
     set: str
     calibration: BeforeAfter
-    validation: BeforeAfter | None
+    validation: BeforeAfter | None  # every validation row
     notes: tuple[str, ...]
     parameters: tuple[ParameterRow, ...]
     identifiability: IdentifiabilitySummary
@@ -157,7 +200,14 @@ class CalibrationResult:
     timing: dict  # build_s, solve_s
     provenance: dict  # inputs {file: sha256}, version, command, date
     observability: dict  # O1..O5, D, A, E of the calibration poses ({} at level registration)
+    validation_without_flagged: BeforeAfter | None = None  # secondary: without the flagged validation rows
+    covariance: dict | None = None  # {"names", "matrix"}: the estimates' covariance, SI (m, rad, rad/(N m))
+    prediction: dict | None = None  # the predicted uncertainty checked on the validation rows (see identify)
+    orientation: dict | None = None  # 6-DoF sets: "calibration" / "validation" -> BeforeAfter of AngleStats
+    validation_registration: dict | None = None  # {"frame", "targets"}: "same" or "refit" on the validation rows
+    selection: dict | None = None  # method, folds, path [{k, added, cv_rms_mm, cv_se_mm}], chosen, kept, fixed
     rows: dict = field(default_factory=dict)  # "calibration" / "validation" -> RowErrors
+    accuracy_map: dict | None = None  # calib.workflows.predict.accuracy_map, for the report (not in the files)
     model: RobotModel | None = None
     before_model: RobotModel | None = None
 
@@ -175,15 +225,17 @@ class CalibrationResult:
 
     def to_json(self) -> dict:
         """The ``result.json`` content (see the module docstring)."""
-        stats = lambda s: {"rms_mm": s.rms_mm, "mean_mm": s.mean_mm, "max_mm": s.max_mm, "p95_mm": s.p95_mm,
-                           "n": s.n}
-        pair = lambda b: None if b is None else {"before": stats(b.before), "after": stats(b.after)}
-        flagged = lambda rows: [{"pose": r.pose, "target": r.target, "row": r.row, "residual_mm": r.residual_mm}
-                                for r in rows]
+        pair = lambda b: None if b is None else {"before": vars(b.before), "after": vars(b.after)}
+        flagged = lambda rows: [{"pose": r.pose, "target": r.target, "row": r.row, "residual_mm": r.residual_mm,
+                                 "kind": r.kind} for r in rows]
         ident = self.identifiability
         return {
             "level": self.level, "status": self.status, "reasons": list(self.reasons), "robot": self.robot, "instrument": self.instrument, "counts": self.counts,
             "set": self.set, "calibration": pair(self.calibration), "validation": pair(self.validation),
+            "validation_without_flagged": pair(self.validation_without_flagged),
+            "validation_registration": self.validation_registration,
+            "covariance": self.covariance, "prediction": self.prediction,
+            "orientation": None if self.orientation is None else {k: pair(v) for k, v in self.orientation.items()},
             "notes": list(self.notes),
             "parameters": [{"name": p.name, "unit": p.unit, "nominal": p.nominal, "estimate": p.estimate,
                             "std": p.std, "status": p.status} for p in self.parameters],
@@ -196,7 +248,7 @@ class CalibrationResult:
                             "matrix": np.round(self.correlation, 6).tolist()},
             "outliers": flagged(self.outliers), "validation_outliers": flagged(self.validation_outliers),
             "statistics": self.statistics, "solver": self.solver, "timing": self.timing,
-            "provenance": self.provenance, "observability": self.observability,
+            "provenance": self.provenance, "observability": self.observability, "selection": self.selection,
         }
 
 
@@ -227,31 +279,35 @@ def residuals_csv(result: CalibrationResult) -> str:
     """The text of ``residuals.csv`` (see the module docstring)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(RESIDUAL_COLUMNS)
+    six = any(r.angle_after is not None for r in result.rows.values())
+    w.writerow(RESIDUAL_COLUMNS + (ANGLE_COLUMNS if six else ()))
     for name in SETS:
         r = result.rows.get(name)
         if r is None:
             continue
         values = np.hstack([r.before, r.after, r.base]) * 1e3
+        if six:
+            values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
         for i in range(len(r)):
             w.writerow([name, r.pose[i], r.target[i], int(r.row[i]), int(r.outlier[i])]
                        + [f"{v:.6f}" for v in values[i]])
     return buf.getvalue()
 
 
-def _stats(d, where: str) -> ErrorStats:
+def _stats(d, where: str, unit: str = "mm") -> ErrorStats | AngleStats:
+    keys = [f"{k}_{unit}" for k in ("rms", "mean", "max", "p95")] + ["n"]
     try:
-        return ErrorStats(d["rms_mm"], d["mean_mm"], d["max_mm"], d["p95_mm"], int(d["n"]))
+        return (ErrorStats if unit == "mm" else AngleStats)(*(d[k] for k in keys[:4]), int(d["n"]))
     except (KeyError, TypeError, ValueError):
-        raise InputError(f"{where}: expected {{rms_mm, mean_mm, max_mm, p95_mm, n}}") from None
+        raise InputError(f"{where}: expected {{{', '.join(keys)}}}") from None
 
 
-def _pair(d, where: str) -> BeforeAfter | None:
+def _pair(d, where: str, unit: str = "mm") -> BeforeAfter | None:
     if d is None:
         return None
     if not isinstance(d, dict):
         raise InputError(f"{where}: expected {{before, after}}")
-    return BeforeAfter(_stats(d.get("before"), f"{where}.before"), _stats(d.get("after"), f"{where}.after"))
+    return BeforeAfter(_stats(d.get("before"), f"{where}.before", unit), _stats(d.get("after"), f"{where}.after", unit))
 
 
 def _float(v, default=np.nan) -> float:
@@ -267,7 +323,8 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
         ident = d["identifiability"]
         corr = d["correlation"]
         flagged = lambda rows: tuple(FlaggedRow(str(r["pose"]), str(r["target"]), int(r["row"]),
-                                                float(r["residual_mm"])) for r in rows)
+                                                float(r["residual_mm"]), str(r.get("kind", MODEL_WORD)))
+                                     for r in rows)
         status = d.get("status", "ok")
         if status not in ("ok", "warning", "failed"):
             raise InputError(f"{path}: status {status!r} is not ok, warning or failed")
@@ -276,6 +333,12 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
             counts=dict(d["counts"]), set=str(d.get("set", "")),
             calibration=_pair(d["calibration"], f"{path}: calibration"),
             validation=_pair(d.get("validation"), f"{path}: validation"),
+            validation_without_flagged=_pair(d.get("validation_without_flagged"),
+                                             f"{path}: validation_without_flagged"),
+            validation_registration=d.get("validation_registration"),
+            covariance=d.get("covariance"), prediction=d.get("prediction"),
+            orientation=None if d.get("orientation") is None else {
+                k: _pair(v, f"{path}: orientation.{k}", "deg") for k, v in d["orientation"].items() if v is not None},
             notes=tuple(map(str, d.get("notes", []))),
             parameters=tuple(ParameterRow(str(p["name"]), str(p["unit"]), p["nominal"], float(p["estimate"]),
                                           p["std"], str(p["status"])) for p in d["parameters"]),
@@ -288,7 +351,8 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
                 len(corr["names"]), len(corr["names"])),
             outliers=flagged(d["outliers"]), validation_outliers=flagged(d.get("validation_outliers", [])),
             statistics=dict(d["statistics"]), solver=dict(d["solver"]), timing=dict(d.get("timing", {})),
-            provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}))
+            provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}),
+            selection=d.get("selection"))
     except InputError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -314,10 +378,11 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
             continue
         try:
             col = lambda *names: np.array([[float(r[n]) for n in names] for r in part]) * 1e-3
+            angle = lambda n: np.radians([float(r[n]) for r in part]) if n in part[0] else None
             out[name] = RowErrors(np.array([r["pose"] for r in part]), np.array([r["target"] for r in part]),
                                   np.array([int(r["row"]) for r in part]), np.array([r["outlier"] == "1" for r in part]),
                                   col("ex_before", "ey_before", "ez_before"), col("ex_after", "ey_after", "ez_after"),
-                                  col("x_base", "y_base", "z_base"))
+                                  col("x_base", "y_base", "z_base"), *map(angle, ANGLE_COLUMNS))
         except (TypeError, ValueError) as exc:
             raise InputError(f"{path}: a {name} row is not a residuals.csv row ({exc})") from None
     return out

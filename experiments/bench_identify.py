@@ -49,7 +49,8 @@ from identification.identifiability import analyse
 from identification.flange import FlangeFunctions
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import identify, initial_state, levenberg_marquardt
+from identification.solver import identify, levenberg_marquardt
+from identification.start import initial_state
 
 
 def fast_poses(cell, n, rng, floor=0.05):

@@ -64,7 +64,8 @@ from identification import design as dz
 from identification.flange import flange_functions
 from identification.parameters import free_mask
 from identification.problem import Data, Problem, State
-from identification.solver import identify, initial_state
+from identification.solver import identify
+from identification.start import initial_state
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_OUT = HERE / "results" / "pose_set_study"

@@ -1,4 +1,4 @@
-"""Least-squares identification: closed-form start, identifiability, Levenberg-Marquardt, outliers, statistics.
+"""Least-squares identification: robust start, identifiability, Levenberg-Marquardt, outliers, statistics.
 
 The solver works on the weighted residuals of :class:`identification.problem.Problem` (each coordinate
 divided by its sigma), in scaled variables (parameter / scale), with Marquardt's diagonal damping. Priors
@@ -18,10 +18,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from calib.errors import FitError
-from calib.frames import apply_transform, invert_transform, register_points
-from calib.robots.kinematics import fk
 from identification.identifiability import Identifiability, analyse
 from identification.problem import Problem, State
+from identification.robust import robust_start
+from identification.start import initial_state
 
 OUTLIER_THRESHOLD = 5.0
 MAX_OUTLIER_SHARE = 0.2  # more rows than this over the threshold in one round means the model is wrong
@@ -72,42 +72,6 @@ class Fit:
     @property
     def std(self) -> np.ndarray:
         return np.sqrt(np.diag(self.cov))
-
-
-def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5) -> State:
-    """Closed-form start for the base frame and the target positions from the current kinematics.
-
-    Alternates a Kabsch registration of the predicted base-frame target positions onto the measured ones with a
-    linear least-squares update of each target in the flange frame, over the rows of nonzero weight (weights
-    (m,), None for all); the kinematic parameters are untouched.
-    """
-    ps, d = problem.ps, problem.data
-    x = state.x.copy()
-    flange = fk(problem.chain, d.q + x[ps.compliance] * problem.tau, x[ps.kin])
-    active = problem.row_weights(weights) > 0
-    for _ in range(rounds):
-        tg = np.stack([x[ps.target(i)][:3] for i in range(len(ps.targets))])[d.target]
-        p_base = flange[:, :3, 3] + np.einsum("nij,nj->ni", flange[:, :3, :3], tg)
-        T = register_points(p_base[active], d.xyz[active])
-        y_base = apply_transform(invert_transform(T), d.xyz)
-        local = np.einsum("nji,nj->ni", flange[:, :3, :3], y_base - flange[:, :3, 3])
-        for i in range(len(ps.targets)):
-            rows = (d.target == i) & active
-            if rows.any():
-                x[ps.target(i).start:ps.target(i).start + 3] = local[rows].mean(axis=0)
-    x[ps.base] = np.concatenate([T[:3, 3], np.zeros(3)])
-    R0t = state.R0t
-    if ps.target_dim == 6:
-        R_base = T[:3, :3].T @ d.R  # measured probe orientation in the base frame
-        R_loc = np.einsum("nji,njk->nik", flange[:, :3, :3], R_base)
-        R0t = []
-        for i in range(len(ps.targets)):
-            rows = (d.target == i) & active
-            U, _, Vt = np.linalg.svd(R_loc[rows].sum(axis=0))  # chordal mean of rotations
-            R0t.append(U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt)
-            x[ps.target(i).start + 3:ps.target(i).stop] = 0.0
-        R0t = tuple(R0t)
-    return State(x, T[:3, :3], R0t)
 
 
 def _prior_rows(x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> tuple[np.ndarray, np.ndarray]:
@@ -248,19 +212,22 @@ def identifiability(problem: Problem, state: State, free: np.ndarray, weights=No
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True) -> Fit:
-    """Identify the parameters of the ``free`` (p,) mask: closed-form start (``start``), identifiability at
-    the start, LM, outlier rounds, statistics. weights: (m,) initial row weights (None: ones; rows of weight
-    0 stay excluded). FitError when the identifiable parameters outnumber the measured coordinates."""
+    """Identify the parameters of the ``free`` (p,) mask: start (``start``: robust when there are outlier rounds,
+    :mod:`identification.robust`), identifiability at the start, LM, outlier rounds, statistics. weights: (m,)
+    initial row weights (None: ones; rows of weight 0 start excluded; with outlier rounds every row is judged
+    again after each fit). FitError when the identifiable parameters outnumber the measured coordinates."""
     weights = problem.row_weights(weights)
-    if start:
+    m = int(np.count_nonzero(weights)) * problem.n_res
+    if start and outlier_threshold is not None:
+        state, weights = robust_start(problem, state, weights, outlier_threshold)
+    elif start:
         state = initial_state(problem, state, weights)
     ident = identifiability(problem, state, free, weights)
     est = ident.estimated
-    outliers = weights == 0
-    m = int(np.count_nonzero(~outliers)) * problem.n_res
     if m <= len(est):
         raise FitError(f"{m} measured coordinates for {len(est)} identifiable parameters: the problem is "
                        f"underdetermined (at least {len(est) + 1} are needed, to estimate the noise too)")
+    outliers = weights == 0
     total_it = 0
     history = []
     notes = []
@@ -272,14 +239,16 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         history.append(res)
         if outlier_threshold is None:
             break
-        new = (normalised_residuals(problem, state, weights) > outlier_threshold) & ~outliers
-        if not new.any():
-            break
+        # every row is judged again: one the fitted model now explains is re-admitted
+        flagged = normalised_residuals(problem, state, weights) > outlier_threshold
+        new = flagged & ~outliers
         if new.sum() > MAX_OUTLIER_SHARE * np.count_nonzero(~outliers):
             notes.append(f"{new.sum()} of {np.count_nonzero(~outliers)} rows exceed the outlier threshold: that is "
                          f"a model or data problem, not outliers; none excluded in this round")
             break
-        outliers |= new
+        if np.array_equal(flagged, outliers):
+            break
+        outliers = flagged
         weights = problem.row_weights(~outliers)
     cov, sigma_hat, dof = covariance(problem, state, est, weights, priors)
     last = history[-1]

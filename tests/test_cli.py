@@ -204,13 +204,25 @@ def test_identify_never_touches_inputs(sim, cal):
     assert sorted(p.name for p in sim.iterdir()) == sorted(["cal", *before])  # no .partial or other debris
 
 
-def test_identify_not_enough_data(tmp_path, capsys):
+def test_identify_few_poses_warns(tmp_path, capsys):
+    """Fewer than 3 coordinates per parameter is a warning in the verdict, not a refusal."""
     small = tmp_path / "small"
     assert main(["simulate", "aubo_i5", "--out", str(small), "--poses", "3", "--validation", "0"]) == 0
     capsys.readouterr()
+    assert main(["identify", str(small), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
+    result = json.loads((tmp_path / "cal" / "result.json").read_text())
+    assert result["status"] == "warning"
+    assert any("fewer than 3 per parameter" in r for r in result["reasons"])
+
+
+def test_identify_underdetermined(tmp_path, capsys):
+    """One pose of three targets (9 coordinates) cannot fix a frame and three targets (15 parameters)."""
+    small = tmp_path / "small"
+    assert main(["simulate", "aubo_i5", "--out", str(small), "--poses", "1", "--validation", "0"]) == 0
+    capsys.readouterr()
     assert main(["identify", str(small), "--out", str(tmp_path / "cal"), "--quiet"]) == 2
     line = one_error_line(capsys.readouterr().err, "identify")
-    assert str(small / "poses.csv") in line and "27 measured coordinates" in line and "needed" in line
+    assert "9 measured coordinates" in line and "underdetermined" in line
     assert not (tmp_path / "cal").exists()
 
 

@@ -10,7 +10,8 @@ from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
 from identification.identifiability import TOLERANCE, analyse, correlated_pairs
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import identify, initial_state
+from identification.solver import identify
+from identification.start import initial_state
 
 
 def _virtual(name="aubo_i5", n_poses=30, seed=0, one_configuration=False):

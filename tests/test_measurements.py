@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from calib.errors import CalibError, InputError
-from calib.measurements import check_enough_data, load_set, read_registration
+from calib.measurements import load_set, read_registration
 
 SRC = Path(__file__).resolve().parents[1] / "data" / "aubo_i5"
 SET_FILES = ("cell.toml", "poses.csv", "validation.csv")
@@ -157,17 +157,6 @@ def test_joint_outside_limits(tmp_path):
     write_rows(d / "poses.csv", rows)
     expect_error(d, str(d / "poses.csv"), "row 8", "column 'q1'", "200", "outside the joint limits",
                  "[-174.18, 174.18]", "j1")
-
-
-def test_not_enough_data():
-    meas = load_set(SRC).calibration.subset(np.arange(10))  # 10 rows = 30 coordinates
-    with pytest.raises(InputError) as info:
-        check_enough_data(meas, 33)
-    msg = str(info.value)
-    assert str(SRC / "poses.csv") in msg
-    assert "30 measured coordinates for 33 parameters" in msg
-    assert "at least 99 are needed" in msg and "33 measurement rows" in msg and "23 more" in msg
-    check_enough_data(meas, 10)  # exactly 3 per parameter is enough
 
 
 def test_length_unit_does_not_fit_data(tmp_path):

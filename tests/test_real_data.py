@@ -1,20 +1,23 @@
 """Identification on real robots measured by others (../shared/datasets); skipped when absent.
 
-Each test asserts the figure the toolkit reaches (to a few micrometres of numerical slack), next to the
-published reference, so that a change in the model or the solver shows up as a changed number.
+Every asserted figure is labelled: **published** (the source's own figure, with where it is stated; asserted to
+the precision it was published with) or **regression pin** (our own number, to a few micrometres of numerical
+slack, so that a change in the model or the solver shows up as a changed number). Figures are over every row
+of the file (validation included) unless the test says otherwise; the defaults (model selection on) are used
+unless ``select="none"`` is named.
 """
 
 import numpy as np
 import pytest
 
 from calib.errors import InputError
-
-from calib.workflows.identify import calibrate
 from calib.measurements import load_set
+from calib.result import INCONSISTENT
 from calib.robots.predict import predict_positions
+from calib.workflows.identify import calibrate
 from real_sets import irb120_set, tiago_set, ur5_set
 
-SLACK = 0.005  # mm
+SLACK = 0.005  # mm, for regression pins
 
 
 def _rms_of(model, meas, target=None):
@@ -30,44 +33,50 @@ def irb120(tmp_path_factory):
 
 def test_irb120_registration_matches_published_nominal_error(irb120):
     r = calibrate(irb120, level="registration", keep_outliers=True)
-    # published: nominal + best rigid registration, RMS 5.33 mm, max 11.85 mm on the 108 points
-    assert r.calibration.after.rms_mm == pytest.approx(5.330, abs=SLACK)
-    assert r.calibration.after.max_mm == pytest.approx(11.845, abs=SLACK)
+    # published (Wu 2015's repository): nominal + best rigid registration, RMS 5.33 mm, max 11.85 mm, 108 points
+    assert r.calibration.after.rms_mm == pytest.approx(5.33, abs=0.005)  # published
+    assert r.calibration.after.max_mm == pytest.approx(11.85, abs=0.005)  # published
 
 
-def test_irb120_geometric_beats_published_kinematic_fit_on_test_set_1(irb120):
-    cal = calibrate(irb120, level="geometric")
-    r = cal
-    # published: a redundant kinematic fit on 26 configurations, 0.36 mm RMS on the other 10
-    assert r.validation.after.rms_mm == pytest.approx(0.239, abs=SLACK)
-    assert r.validation.before.rms_mm == pytest.approx(3.927, abs=SLACK)
-    assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)
+@pytest.mark.parametrize("select, val_after, rank", [("auto", 0.2405, 32), ("none", 0.2394, 33)])
+def test_irb120_geometric_on_test_set_1(irb120, select, val_after, rank):
+    # the source's redundant kinematic fit: 0.36 mm RMS on test set 1 (published, Wu 2015's repository)
+    r = calibrate(irb120, level="geometric", select=select)
+    assert r.validation.after.rms_mm < 0.36  # published figure, beaten
+    assert r.validation.after.rms_mm == pytest.approx(val_after, abs=SLACK)  # regression pin
+    assert r.validation.before.rms_mm == pytest.approx(3.927, abs=SLACK)  # regression pin
+    assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)  # regression pin
     assert any("P4" in n for n in r.notes)  # test set 1's own point, fitted alone
-    assert r.identifiability.rank == 33
-    reasons = dict(r.identifiability.unidentifiable)
-    assert reasons["j1.theta"] == "not separable from base.rz"
+    assert r.identifiability.rank == rank  # regression pin (33 identifiable; selection fixes one)
+    if select == "none":
+        assert dict(r.identifiability.unidentifiable)["j1.theta"] == "not separable from base.rz"
 
 
 def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):
-    # all 27 poses (no hold-out), positions and 6-DoF orientations
+    # all 27 poses (no hold-out), positions and 6-DoF orientations; SOURCE.md: pose 18 is a gross outlier
     s = load_set(ur5_set(tmp_path / "all", every=None))
     r = calibrate(s, level="geometric")
     assert {o.pose for o in r.outliers} == {"18"}
     assert len(r.outliers) == int(np.sum(s.calibration.pose == "18"))
-    # published: nominal DH + 9-parameter registration, RMS 1.40 mm, mean 1.28 mm over 26 poses
-    assert r.calibration.before.rms_mm == pytest.approx(1.404, abs=SLACK)
-    assert r.calibration.before.mean_mm == pytest.approx(1.281, abs=SLACK)
-    assert r.calibration.after.rms_mm == pytest.approx(0.193, abs=SLACK)
-    assert r.identifiability.rank == 30  # the orientations make 30 parameters identifiable (27 with positions)
+    assert {o.kind for o in r.outliers} == {INCONSISTENT}  # 590 mm and 76 deg: no robot model errs so far
+    # published (the course's repository): nominal DH + 9-parameter registration, RMS 1.40, mean 1.28 mm, 26 poses
+    assert r.calibration.before.rms_mm == pytest.approx(1.40, abs=0.005)  # published
+    assert r.calibration.before.mean_mm == pytest.approx(1.28, abs=0.005)  # published
+    assert r.calibration.after.rms_mm == pytest.approx(0.193, abs=SLACK)  # regression pin
+    assert r.identifiability.rank == 30  # regression pin: the orientations make 30 identifiable (27 with positions)
+    assert r.orientation["calibration"].after.rms_deg < r.orientation["calibration"].before.rms_deg
 
 
 def test_ur5_held_out_poses(tmp_path):
-    # every third pose held out; pose 18 falls in the validation file and is flagged there
+    # every third pose held out; pose 18 falls in the validation file: flagged there, and counted
     s = load_set(ur5_set(tmp_path / "split"))
     r = calibrate(s, level="geometric")
     assert {o.pose for o in r.validation_outliers} == {"18"}
-    assert r.validation.before.rms_mm == pytest.approx(1.448, abs=SLACK)
-    assert r.validation.after.rms_mm == pytest.approx(0.359, abs=SLACK)
+    assert {o.kind for o in r.validation_outliers} == {INCONSISTENT}
+    assert r.validation.after.rms_mm == pytest.approx(226.211, abs=SLACK)  # regression pin: every row
+    assert r.validation_without_flagged.before.rms_mm == pytest.approx(1.448, abs=SLACK)  # regression pin
+    assert r.validation_without_flagged.after.rms_mm == pytest.approx(0.359, abs=SLACK)  # regression pin
+    assert r.status == "warning" and any("inconsistent measurements" in x for x in r.reasons)
 
 
 @pytest.fixture(scope="module")
@@ -75,47 +84,71 @@ def tiago(tmp_path_factory):
     return load_set(tiago_set(tmp_path_factory.mktemp("tiago") / "set"))
 
 
-@pytest.mark.parametrize("level, cal_m1, val_m1, val_all", [
-    ("registration", 3.528, 4.970, 6.239),   # published (point 1): 3.37 / 4.87
-    ("offsets", 2.916, 4.116, 4.613),        # published: 2.88 / 4.23
-    ("geometric", 1.842, 3.609, 3.767),      # published (31 parameters): 1.64 / 3.07
+@pytest.mark.parametrize("level, select, cal_m1, val_m1, val_all", [
+    ("registration", "auto", 3.528, 4.970, 6.388),
+    ("offsets", "auto", 2.916, 4.116, 4.845),
+    ("geometric", "auto", 2.383, 5.178, 6.301),
+    ("geometric", "none", 1.842, 3.609, 4.201),
+    ("compliance", "auto", 1.367, 3.196, 3.550),
 ])
-def test_tiago_other_day_validation(tiago, level, cal_m1, val_m1, val_all):
-    # val_m1: every validation row of point 1; val_all: the result.json figure (all points, outliers excluded)
-    cal = calibrate(tiago, level=level)
-    assert _rms_of(cal.model, tiago.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)
-    assert _rms_of(cal.model, tiago.validation, "M1") == pytest.approx(val_m1, abs=SLACK)
-    assert cal.validation.after.rms_mm == pytest.approx(val_all, abs=SLACK)
+def test_tiago_four_markers_other_day(tiago, level, select, cal_m1, val_m1, val_all):
+    # all four markers as four targets; FIGAROH runs this configuration too (4.35 mm on all points, issue 13)
+    cal = calibrate(tiago, level=level, select=select)
+    assert _rms_of(cal.model, tiago.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)  # regression pin
+    assert _rms_of(cal.model, tiago.validation, "M1") == pytest.approx(val_m1, abs=SLACK)  # regression pin
+    assert cal.validation.after.rms_mm == pytest.approx(val_all, abs=SLACK)  # regression pin: every row
 
 
-@pytest.mark.parametrize("level, cal_m1, val_m1", [
-    ("registration", 3.368, 4.875),  # published: 3.37 / 4.87 (base + marker, 9 parameters)
-    ("offsets", 2.876, 4.229),       # published: 2.88 / 4.23 (joint offsets + base + marker, 14)
-    ("geometric", 1.591, 4.172),     # published: 1.64 / 3.07 with 31 of the 33 identifiable parameters
+@pytest.mark.parametrize("level, select, cal_m1, val_m1, published", [
+    ("registration", "auto", 3.368, 4.875, (3.37, 4.87)),  # base + marker, 9 parameters
+    ("offsets", "auto", 2.876, 4.229, (2.88, 4.23)),  # joint offsets + base + marker, 14
+    ("geometric", "auto", 1.974, 4.677, None),  # the source: 1.64 / 3.07 with 31 parameters
+    ("geometric", "none", 1.591, 4.172, None),
+    ("compliance", "none", 1.184, 3.623, None),
 ])
-def test_tiago_point_1_alone_reproduces_the_published_protocol(tmp_path, level, cal_m1, val_m1):
-    # the source fits point 1 alone: its registration and offsets figures are matched to 0.01 mm. At the
-    # geometric level point 1 identifies 33 parameters (with the placements' rotations as local turns; as
-    # increments of the URDF rpy, three placements at pitch = -90 deg lost 2 of them); the source keeps 31,
-    # leaving out the tilt of arm 7's axis that 37 poses barely see, which happens to validate better
+def test_tiago_point_1_alone_the_published_protocol(tmp_path, level, select, cal_m1, val_m1, published):
+    # the source fits point 1 alone (train 2021-11-30, validate 2021-11-26, every row of point 1)
     s = load_set(tiago_set(tmp_path / "m1", points=(1,)))
-    cal = calibrate(s, level=level)
-    assert _rms_of(cal.model, s.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)
-    assert _rms_of(cal.model, s.validation, "M1") == pytest.approx(val_m1, abs=SLACK)
-    if level == "geometric":
-        assert cal.identifiability.rank == 33
+    cal = calibrate(s, level=level, select=select)
+    train, val = _rms_of(cal.model, s.calibration, "M1"), _rms_of(cal.model, s.validation, "M1")
+    assert train == pytest.approx(cal_m1, abs=SLACK)  # regression pin
+    assert val == pytest.approx(val_m1, abs=SLACK)  # regression pin
+    assert cal.validation.after.rms_mm == pytest.approx(val, abs=1e-6)  # point 1 only: the headline is every row
+    if published:
+        assert (train, val) == pytest.approx(published, abs=0.01)  # published: TIAGo SOURCE.md (FIGAROH)
+    if level == "geometric" and select == "none":
+        assert cal.identifiability.rank == 33  # regression pin
 
 
 def test_tiago_point_1_with_arm_7_axis_tilt_held_gives_the_published_figure(tmp_path):
     # the source's 31-parameter model leaves out arm 7's axis tilt (here arm_7_joint.roll, the turn of its
-    # placement about its own x axis): held at nominal by a tight [priors] entry, the fit gives its 1.64 / 3.07
+    # placement about its own x axis): held at nominal by a tight [priors] entry, without model selection, the
+    # fit gives its 1.64 / 3.07. (A choice made by looking at the validation rows: a check of the model, no default.)
     folder = tiago_set(tmp_path / "m1", points=(1,))
     with open(folder / "cell.toml", "a") as f:
         f.write('[priors]\n"arm_7_joint.roll" = { sigma = 1e-9 }\n')
     s = load_set(folder)
-    cal = calibrate(s, level="geometric")
-    assert _rms_of(cal.model, s.calibration, "M1") == pytest.approx(1.640, abs=SLACK)
-    assert _rms_of(cal.model, s.validation, "M1") == pytest.approx(3.079, abs=SLACK)
+    cal = calibrate(s, level="geometric", select="none")
+    assert _rms_of(cal.model, s.calibration, "M1") == pytest.approx(1.64, abs=0.005)  # published: TIAGo SOURCE.md (FIGAROH)
+    assert _rms_of(cal.model, s.validation, "M1") == pytest.approx(3.079, abs=SLACK)  # regression pin (3.07 published)
+
+
+def test_tiago_validation_refit_frame_and_targets(tmp_path):
+    # [validation] frame / targets = "refit": another day's world frame and marker placement re-registered on
+    # the validation rows, kinematics held fixed (FIGAROH's re-registered metric)
+    folder = tiago_set(tmp_path / "m1", points=(1,))
+    figures = {}
+    for frame, targets in (("same", "same"), ("refit", "same"), ("refit", "refit")):
+        text = (folder / "cell.toml").read_text().split("[validation]")[0]
+        (folder / "cell.toml").write_text(text + f'[validation]\nframe = "{frame}"\ntargets = "{targets}"\n')
+        r = calibrate(load_set(folder), level="geometric", select="none")
+        assert r.validation_registration == {"frame": frame, "targets": targets}
+        figures[frame, targets] = r.validation.after.rms_mm
+    # re-registering can only lower the validation rows' error (more parameters fitted to them)
+    assert figures["refit", "refit"] <= figures["refit", "same"] <= figures["same", "same"] + 1e-9
+    assert figures["same", "same"] == pytest.approx(4.172, abs=SLACK)  # regression pin
+    assert figures["refit", "same"] == pytest.approx(3.813, abs=SLACK)  # regression pin
+    assert figures["refit", "refit"] == pytest.approx(3.515, abs=SLACK)  # regression pin
 
 
 # ---------------------------------------------------------------- verdicts on real data, valid and broken

@@ -18,10 +18,11 @@ from identification.solver import (
     OUTLIER_THRESHOLD,
     Priors,
     identify,
-    initial_state,
     levenberg_marquardt,
     normalised_residuals,
 )
+from identification.start import initial_state
+
 
 def _virtual(name="aubo_i5", n_poses=40, seed=0, nominal_is_truth=False, noise=True):
     model = load_model(name)
@@ -132,7 +133,6 @@ def test_outliers_flagged_and_fit_recovers(clean, corrupted):
     pb2, bad = corrupted
     fit = identify(pb2, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"))
     assert list(fit.outliers) == list(bad)
-    assert len(fit.history) >= 2  # a refit after the rejection
     assert 0.8 < fit.sigma_hat < 1.2
     assert fit.dof == ref.dof - 2 * 3
     np.testing.assert_array_equal(fit.estimated, ref.estimated)
@@ -140,6 +140,16 @@ def test_outliers_flagged_and_fit_recovers(clean, corrupted):
     assert np.max(np.abs(fit.state.x[fit.estimated] - ref.state.x[ref.estimated]) / ref.std) < 0.5
     nr = normalised_residuals(pb2, fit.state)
     assert np.all(nr[bad] > 50 * OUTLIER_THRESHOLD) and np.all(np.delete(nr, bad) < OUTLIER_THRESHOLD)
+
+
+def test_rows_excluded_at_the_start_are_readmitted(clean):
+    """A row given weight 0 that the fitted model explains is judged again and re-admitted."""
+    pb, _, ref = clean
+    w = np.ones(pb.m)
+    w[[3, 4, 5]] = 0.0
+    fit = identify(pb, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"), w)
+    assert len(fit.outliers) == 0 and np.all(fit.weights > 0)
+    assert fit.dof == ref.dof
 
 
 def test_outliers_kept_on_request(corrupted):

@@ -24,30 +24,60 @@ def _mm(res: RowErrors):
     return res.before * 1e3, res.after * 1e3, res.base * 1e3
 
 
-def per_pose_errors(res: RowErrors, title: str) -> bytes:
-    """Bars of the largest target error per pose, before and after; outlier poses marked and labelled."""
-    poses = list(dict.fromkeys(res.pose))
+PER_POSE_MAX = 150  # poses drawn one bar each; beyond, per-bin quantiles and the worst poses named
+BINS = 60
+WORST = 5
+ARROWS_MAX = 400  # error vectors drawn in the 3-D figure (the largest, then evenly spread ones)
+POINTS_MAX = 2000  # rows drawn as points; beyond, a 2-D histogram
+
+
+def _per_pose_max(res: RowErrors):
+    """(pose labels in measurement order, largest error before, after (mm), outlier flag) per pose."""
+    poses, first, inverse = np.unique(res.pose, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # measurement order
     before, after, _ = _mm(res)
-    nb = np.linalg.norm(before, axis=1)
-    na = np.linalg.norm(after, axis=1)
-    b = np.array([nb[res.pose == p].max() for p in poses])
-    a = np.array([na[res.pose == p].max() for p in poses])
-    out = np.array([res.outlier[res.pose == p].any() for p in poses])
-    x = np.arange(len(poses))
+    n = len(poses)
+    b, a, out = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    np.maximum.at(b, inverse, np.linalg.norm(before, axis=1))
+    np.maximum.at(a, inverse, np.linalg.norm(after, axis=1))
+    np.logical_or.at(out, inverse, res.outlier)
+    return poses[order], b[order], a[order], out[order]
+
+
+def per_pose_errors(res: RowErrors, title: str) -> bytes:
+    """The largest target error per pose, before and after: one bar per pose up to ``PER_POSE_MAX`` poses
+    (outlier poses marked and labelled); beyond, the median, 95th percentile and maximum per bin of poses in
+    measurement order, and the ``WORST`` poses after calibration named."""
+    poses, b, a, out = _per_pose_max(res)
     fig = Figure(figsize=(10, 3.2))
     ax = fig.subplots()
-    ax.bar(x - 0.2, b, 0.4, color=BEFORE, label="before (registration only)")
-    ax.bar(x + 0.2, a, 0.4, color=AFTER, label="after")
-    for k in np.flatnonzero(out):
-        ax.bar(x[k] + 0.2, a[k], 0.4, color=OUTLIER)
-        ax.annotate(f"outlier {poses[k]}", (x[k], max(a[k], b[k])), rotation=90, fontsize=7, va="bottom", ha="center")
+    x = np.arange(len(poses))
+    if len(poses) <= PER_POSE_MAX:
+        ax.bar(x - 0.2, b, 0.4, color=BEFORE, label="before (registration only)")
+        ax.bar(x + 0.2, a, 0.4, color=AFTER, label="after")
+        for k in np.flatnonzero(out):
+            ax.bar(x[k] + 0.2, a[k], 0.4, color=OUTLIER)
+            ax.annotate(f"outlier {poses[k]}", (x[k], max(a[k], b[k])), rotation=90, fontsize=7, va="bottom",
+                        ha="center")
+        step = max(1, len(poses) // 25)
+        ax.set_xticks(x[::step], [poses[k] for k in x[::step]], rotation=90, fontsize=7)
+        ax.set_xlabel("pose (measurement order)")
+    else:
+        edges = np.linspace(0, len(poses), BINS + 1).astype(int)
+        mid = (edges[:-1] + edges[1:]) / 2
+        for v, color, label in ((b, BEFORE, "before"), (a, AFTER, "after")):
+            q = np.array([np.percentile(v[i:j], [50, 95, 100]) for i, j in zip(edges[:-1], edges[1:])])
+            ax.fill_between(mid, q[:, 0], q[:, 2], color=color, alpha=0.2, lw=0)
+            ax.plot(mid, q[:, 1], color=color, lw=1.2, label=f"{label}: p95 (band: median to max)")
+        for k in np.argsort(a)[-WORST:]:
+            ax.plot([x[k]], [a[k]], "v", color=OUTLIER if out[k] else AFTER, ms=5)
+            ax.annotate(str(poses[k]), (x[k], a[k]), fontsize=7, xytext=(0, 4), textcoords="offset points",
+                        ha="center")
+        ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
     ax.set_yscale("log")
-    ax.set_xlabel("pose (measurement order)")
     ax.set_ylabel("largest target error, mm")
     ax.set_title(title)
-    step = max(1, len(poses) // 25)
-    ax.set_xticks(x[::step], [poses[k] for k in x[::step]], rotation=90, fontsize=7)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper right")
     return _png(fig)
 
 
@@ -63,47 +93,66 @@ def histograms(res: RowErrors, title: str) -> bytes:
         ax.set_xlabel(f"{lab}: position error, mm")
         ax.set_ylabel("rows")
         ax.axvline(np.sqrt(np.mean(v ** 2)), color="k", lw=1, ls="--", label=f"RMS {np.sqrt(np.mean(v ** 2)):.3f}")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper right")
     fig.suptitle(title)
     return _png(fig)
 
 
 def error_vectors_3d(res: RowErrors, title: str) -> bytes:
-    """After-calibration error vectors at the measured positions (base frame), scaled for visibility."""
-    fig = Figure(figsize=(6, 5))
+    """After-calibration error vectors at the measured positions (base frame), scaled for visibility: every row
+    up to ``ARROWS_MAX``, beyond the largest quarter of that number and evenly spread others (the title says)."""
+    fig = Figure(figsize=(7, 6))
     ax = fig.add_subplot(projection="3d")
-    keep = ~res.outlier
+    keep = np.flatnonzero(~res.outlier)
     _, after, base = _mm(res)
+    shown = ""
+    if len(keep) > ARROWS_MAX:
+        norm = np.linalg.norm(after[keep], axis=1)
+        worst = keep[np.argsort(norm)[-ARROWS_MAX // 4:]]
+        spread = keep[np.linspace(0, len(keep) - 1, ARROWS_MAX - len(worst)).astype(int)]
+        shown = f", {ARROWS_MAX} of {len(keep)} rows: the largest and evenly spread"
+        keep = np.union1d(worst, spread)
     p, e = base[keep], after[keep]
     scale = 0.1 * np.ptp(p, axis=0).max() / max(np.linalg.norm(e, axis=1).max(), 1e-12)
     ax.quiver(p[:, 0], p[:, 1], p[:, 2], e[:, 0] * scale, e[:, 1] * scale, e[:, 2] * scale, color=AFTER, lw=0.8)
     if res.outlier.any():
         q = base[res.outlier]
         ax.scatter(q[:, 0], q[:, 1], q[:, 2], color=OUTLIER, s=30, label="outliers")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left")
     ax.set_xlabel("x, mm")
     ax.set_ylabel("y, mm")
     ax.set_zlabel("z, mm")
-    ax.set_title(f"{title}\n(arrows x{scale:.0f})", fontsize=10)
+    ax.set_title(f"{title}\n(arrows x{scale:.0f}{shown})", fontsize=10)
     return _png(fig)
 
 
 def error_vs_distance(res: RowErrors, title: str) -> bytes:
-    """Error norms against the distance of the target from the base origin."""
+    """Error norms against the distance of the target from the base origin: points up to ``POINTS_MAX`` rows,
+    a 2-D histogram (log counts) of each beyond."""
     before, after, base = _mm(res)
     r = np.linalg.norm(base, axis=1)
-    fig = Figure(figsize=(6, 3.2))
-    ax = fig.subplots()
-    ax.scatter(r, np.linalg.norm(before, axis=1), s=8, color=BEFORE, label="before")
+    nb, na = np.linalg.norm(before, axis=1), np.linalg.norm(after, axis=1)
     keep = ~res.outlier
-    ax.scatter(r[keep], np.linalg.norm(after[keep], axis=1), s=8, color=AFTER, label="after")
+    fig = Figure(figsize=(7, 3.4))
+    ax = fig.subplots()
+    if len(r) <= POINTS_MAX:
+        ax.scatter(r, nb, s=8, color=BEFORE, label="before")
+        ax.scatter(r[keep], na[keep], s=8, color=AFTER, label="after")
+    else:
+        for v, cmap, label in ((nb, "Reds", "before"), (na[keep], "Blues", "after")):
+            rr = r if label == "before" else r[keep]
+            ax.hexbin(rr, np.log10(np.maximum(v, 1e-6)), gridsize=60, bins="log", cmap=cmap, mincnt=1, alpha=0.8)
+            ax.plot([], [], "s", color="tab:red" if label == "before" else "tab:blue", label=f"{label} (density)")
+        ax.yaxis.set_major_formatter(lambda y, _: f"{10 ** y:g}")
     if res.outlier.any():
-        ax.scatter(r[~keep], np.linalg.norm(after[~keep], axis=1), s=20, color=OUTLIER, label="outliers")
-    ax.set_yscale("log")
+        y = na[~keep] if len(r) <= POINTS_MAX else np.log10(np.maximum(na[~keep], 1e-6))
+        ax.scatter(r[~keep], y, s=20, color=OUTLIER, label="outliers")
+    if len(r) <= POINTS_MAX:
+        ax.set_yscale("log")
     ax.set_xlabel("distance from the base origin, mm")
-    ax.set_ylabel("position error, mm")
+    ax.set_ylabel("position error, mm (log)")
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left")
     return _png(fig)
 
 
@@ -119,4 +168,45 @@ def correlation_heatmap(names: list[str], matrix) -> bytes:
     ax.set_yticks(range(n), names, fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.7, label="correlation")
     ax.set_title("correlation of the estimates")
+    return _png(fig)
+
+
+def selection_curve(selection: dict) -> bytes:
+    """The model selection's criterion: cross-validated RMS error (mm) against the number of candidate
+    parameters estimated, with its standard error, the chosen point marked."""
+    path = selection["path"]
+    k = np.array([p["k"] for p in path])
+    cv = np.array([p["cv_rms_mm"] for p in path])
+    se = np.array([p["cv_se_mm"] for p in path])
+    fig = Figure(figsize=(7, 3.2))
+    ax = fig.subplots()
+    ax.fill_between(k, cv - se, cv + se, color=AFTER, alpha=0.2, label="+- 1 standard error over the folds")
+    ax.plot(k, cv, "o-", color=AFTER, ms=3, label="held-out error")
+    c = selection["chosen"]
+    ax.plot([k[c]], [cv[c]], "s", color=BEFORE, ms=8, label=f"chosen: {k[c]} of {k[-1]}")
+    ax.set_xlabel("kinematic parameters estimated (in the order of the pivoted QR)")
+    ax.set_ylabel("cross-validated RMS, mm")
+    ax.set_title(f"model selection ({selection['folds']} folds by pose)")
+    ax.legend(fontsize=8, loc="upper right")
+    return _png(fig)
+
+
+def accuracy_map(amap: dict) -> bytes:
+    """Predicted 1-sigma accuracy of the calibrated model (mm, log scale) against the joint-space distance to the
+    nearest calibration pose: configurations drawn over the joint limits, the calibration and validation poses;
+    the dashed line is where the calibration poses' own spacing ends and extrapolation begins."""
+    fig = Figure(figsize=(7, 3.4))
+    ax = fig.subplots()
+    ax.scatter(amap["distance_deg"], amap["sigma_mm"], s=6, color="0.6", label="configurations over the joint limits")
+    ax.scatter(np.zeros(len(amap["calibration_sigma_mm"])), amap["calibration_sigma_mm"], s=12, color=AFTER,
+               label="calibration poses")
+    if "validation_sigma_mm" in amap:
+        ax.scatter(amap["validation_distance_deg"], amap["validation_sigma_mm"], s=14, color=OUTLIER, marker="^",
+                   label="validation poses")
+    ax.axvline(amap["edge_deg"], color=BEFORE, ls="--", lw=1, label="extrapolation begins")
+    ax.set_yscale("log")
+    ax.set_xlabel("RMS joint distance to the nearest calibration pose, deg")
+    ax.set_ylabel(f"predicted 1-sigma at {amap['target']}, mm")
+    ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)")
+    ax.legend(fontsize=7, loc="upper left")
     return _png(fig)

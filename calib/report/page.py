@@ -50,10 +50,42 @@ def _md_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
+FLAG_TEXT = ("Rows beyond 5 robust sigmas of the calibrated model's residuals. Where a pose measured several "
+             "targets, their mutual distances (fixed on a rigid body) test each row without the model: "
+             "\u201cmeasurement inconsistent\u201d rows fail that test, \u201cthe model errs here\u201d rows pass it; "
+             "\u201cthe model's word only\u201d rows could not be tested (one target per pose) and were flagged on the "
+             "model's word.")
+
+
+def prediction_text(result: CalibrationResult) -> str:
+    """One paragraph on the predicted accuracy and how it held on the validation rows ("" without them)."""
+    p = result.prediction
+    if not p:
+        return ""
+    return (f"Predicted accuracy: the calibrated model's own 1-sigma uncertainty over the validation rows is "
+            f"{p['validation_model_sigma_rms_mm']:.4g} mm RMS ({p['validation_predicted_rms_mm']:.4g} mm with the "
+            f"instrument noise, {p['noise_sigma_mm']:.3g} mm per coordinate); the actual error is "
+            f"{p['validation_actual_rms_mm']:.4g} mm RMS, and {p['validation_within_95']:.0%} of the "
+            f"{p['validation_rows']} validation errors lie inside the predicted 95 % bound (95 % expected: fewer "
+            f"means errors the model's statistics do not describe, such as systematic errors away from the "
+            f"calibration poses).")
+
+
+def _registration_text(reg: dict | None) -> str:
+    """How the validation rows were registered, for the summary table."""
+    if not reg:
+        return ""
+    if reg["frame"] == "same" and reg["targets"] == "same":
+        return "; the calibration's instrument frame and targets"
+    refit = " and ".join(w for w, k in (("instrument frame", "frame"), ("targets", "targets")) if reg[k] == "refit")
+    return f"; {refit} re-registered on the validation rows, kinematics held fixed"
+
+
 def summary_rows(result: CalibrationResult) -> list[list]:
     """Rows (set, when, RMS, mean, p95, max, n) of the before/after error summary, mm."""
     rows = []
-    for name, block in (("calibration", result.calibration), ("validation", result.validation)):
+    for name, block in (("calibration", result.calibration), ("validation (every row)", result.validation),
+                        ("validation without the flagged rows", result.validation_without_flagged)):
         if block is None:
             continue
         for when, b in (("before", block.before), ("after", block.after)):
@@ -153,7 +185,7 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
 
     iso: {"before": iso.json layout, "after": same layout or None, "after_kind": "predicted"|"measured"}.
     """
-    figs = {}
+    figs, figs_extra = {}, {}
     cal = result.rows["calibration"]
     figs["per_pose_calibration"] = (figures.per_pose_errors(cal, "calibration poses"),
                                     "Largest target error per calibration pose, before and after (log scale)")
@@ -190,14 +222,31 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     facts = [["robot", f"{robot['name']} ({robot['convention']}, {robot['dof']} joints)"],
              ["instrument", f"{inst['kind']}, sigma {inst['sigma_mm']:.4g} mm per coordinate"],
              ["calibration", f"{counts['calibration_poses']} poses, {counts['calibration_rows']} target measurements"],
-             ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"],
+             ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"
+              + _registration_text(result.validation_registration)],
              ["level", result.level], ["improvement factor", f"{factor:.1f}"]]
     h.append(_table(["", ""], facts, "facts"))
     header = ["set", "", "RMS mm", "mean mm", "p95 mm", "max mm", "n"]
     h.append(_table(header, summary_rows(result), "summary"))
+    md += ["## 1. Summary", "", _md_table(["", ""], facts), "", _md_table(header, summary_rows(result)), ""]
+    if result.orientation:
+        oh = ["6-DoF probe orientation", "", "RMS deg", "mean deg", "p95 deg", "max deg", "n"]
+        orows = [[name, when, b.rms_deg, b.mean_deg, b.p95_deg, b.max_deg, b.n]
+                 for name, block in result.orientation.items() for when, b in (("before", block.before),
+                                                                               ("after", block.after))]
+        h.append(_table(oh, orows, "summary"))
+        md += [_md_table(oh, orows), ""]
     h.append(f'<p class="verdict">{html.escape(line)}</p>')
-    md += ["## 1. Summary", "", _md_table(["", ""], facts), "",
-           _md_table(header, summary_rows(result)), "", f"**Verdict:** {line}", ""]
+    md += [f"**Verdict:** {line}", ""]
+    text = prediction_text(result)
+    if text:
+        h.append(f"<p>{html.escape(text)}</p>")
+        md += [text, ""]
+    if result.accuracy_map is not None:
+        alt = "Predicted accuracy of the calibrated model over the joint space, and where extrapolation begins"
+        figs_extra["accuracy_map"] = figures.accuracy_map(result.accuracy_map)
+        h.append(_img("accuracy_map", figs_extra["accuracy_map"], alt))
+        md += [f"![{alt}](figures/accuracy_map.png)", ""]
 
     h.append("<h2>2. ISO 9283 characteristics</h2>")
     md += ["## 2. ISO 9283 characteristics", ""]
@@ -244,6 +293,15 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     obs += [[k, v] for k, v in result.observability.items()]
     h.append(_table(["identifiability", ""], obs, "facts"))
     md += [_md_table(["identifiability", ""], obs), ""]
+    if result.selection:
+        sel = result.selection
+        text = (f"Model selection: {len(sel['kept'])} of {len(sel['kept']) + len(sel['fixed'])} kinematic parameters "
+                f"estimated, chosen by {sel['method']}; held at nominal: {', '.join(sel['fixed']) or 'none'}.")
+        h.append(f"<p>{html.escape(text)}</p>")
+        h.append(_img("selection", figures.selection_curve(sel),
+                      "Model selection: held-out error against the number of parameters estimated"))
+        md += [text, "", "![Model selection](figures/selection.png)", ""]
+        figs_extra["selection"] = figures.selection_curve(sel)
     un = [list(u) for u in ident.unidentifiable]
     if un:
         h += ["<h3>Unidentifiable parameters (fixed at nominal)</h3>", _table(["parameter", "reason"], un)]
@@ -256,10 +314,14 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
 
     h.append("<h2>4. Residuals</h2>")
     md += ["## 4. Residuals", ""]
-    if result.outliers:
-        orow = [[o.pose, o.target, o.row, o.residual_mm] for o in result.outliers]
-        h += ["<h3>Outliers (excluded from the fit)</h3>", _table(["pose", "target", "row", "residual mm"], orow)]
-        md += ["### Outliers (excluded from the fit)", "", _md_table(["pose", "target", "row", "residual mm"], orow), ""]
+    flag_header = ["pose", "target", "row", "error after mm", "model-free check"]
+    for title, rows in (("Calibration rows excluded from the fit", result.outliers),
+                        ("Validation rows flagged (counted in the validation figures)", result.validation_outliers)):
+        if not rows:
+            continue
+        frow = [[o.pose, o.target, o.row, o.residual_mm, o.kind] for o in rows]
+        h += [f"<h3>{title}</h3>", f"<p>{FLAG_TEXT}</p>", _table(flag_header, frow)]
+        md += [f"### {title}", "", FLAG_TEXT, "", _md_table(flag_header, frow), ""]
     for name in figs:
         if name != "correlation":
             h.append(_img(name, *figs[name]))
@@ -280,4 +342,5 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     page = template.substitute(title=html.escape(f"Calibration report: {robot['name']}"), body="\n".join(h))
     files = {"report.html": page, "report.md": "\n".join(md) + "\n"}
     files.update({f"figures/{k}.png": v[0] for k, v in figs.items()})
+    files.update({f"figures/{k}.png": v for k, v in figs_extra.items()})
     return files

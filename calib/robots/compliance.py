@@ -2,8 +2,13 @@
 
 The deflection model is ``q_eff = q + k * tau``, ``tau`` the torque gravity exerts on each joint (N m, the
 negative of Pinocchio's generalized gravity, which is the torque that holds the arm), ``k`` in rad/(N m)
-(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis. The Pinocchio model is built from
-the chain's placements (:func:`calib.robots.kinematics.joint_placements`), the same kinematics the fit uses.
+(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis.
+
+Two mass models: a model file's ``mass``, ``com`` per joint (the Pinocchio model is then built from the chain's
+placements, :func:`calib.robots.kinematics.joint_placements`, the kinematics the fit uses), or, for a chain read
+from a URDF, the URDF's own inertials: Pinocchio's model of the whole URDF, every other joint at its neutral
+value, so that each calibrated joint carries the whole subtree beyond it (a torso lift carries the arm, the head
+and the grippers).
 """
 
 from __future__ import annotations
@@ -39,12 +44,46 @@ def _pinocchio_model(chain: Chain, masses: tuple) -> pin.Model:
     return model
 
 
+@lru_cache(maxsize=8)
+def _urdf_model(path: str, joints: tuple[str, ...]):
+    """(Pinocchio model of a URDF, neutral q, positions in q, number of q entries (2 for a continuous joint:
+    cos, sin) and positions in v of the chain's joints)."""
+    model = pin.buildModelFromUrdf(path)
+    ids = [model.getJointId(name) for name in joints]
+    missing = [name for name, i in zip(joints, ids) if i >= model.njoints]
+    if missing:
+        raise ModelError(f"{path}: joint(s) {', '.join(missing)} not in the URDF's Pinocchio model")
+    return (model, pin.neutral(model), np.array([model.joints[i].idx_q for i in ids]),
+            np.array([model.joints[i].nq for i in ids]), np.array([model.joints[i].idx_v for i in ids]))
+
+
+def has_mass_model(model: RobotModel) -> bool:
+    """Whether gravity torques can be computed: link masses in the model file, or a URDF with inertials."""
+    if model.masses:
+        return True
+    if model.urdf is None:
+        return False
+    pm = _urdf_model(model.urdf["path"], tuple(model.urdf["joints"]))[0]
+    return sum(inertia.mass for inertia in pm.inertias) > 0
+
+
 def gravity_torques(model: RobotModel, q) -> np.ndarray:
     """(n, dof) torques (N m) that gravity exerts on each joint at joint values q (n, dof)."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if not model.masses and model.urdf is not None and has_mass_model(model):
+        pm, neutral, iq, nq, iv = _urdf_model(model.urdf["path"], tuple(model.urdf["joints"]))
+        data = pm.createData()
+        full = np.tile(neutral, (len(q), 1))
+        for k, (i, n) in enumerate(zip(iq, nq)):  # the URDF's joint values are the controller's
+            if n == 2:
+                full[:, i], full[:, i + 1] = np.cos(q[:, k]), np.sin(q[:, k])
+            else:
+                full[:, i] = q[:, k]
+        return -np.array([pin.computeGeneralizedGravity(pm, data, x)[iv] for x in full])
     if not model.masses:
-        raise ModelError(f"{model.chain.name}: joint compliance needs a mass model (mass, com per joint)")
+        raise ModelError(f"{model.chain.name}: joint compliance needs a mass model (mass, com per joint, or a URDF "
+                         f"with inertials)")
     masses = tuple(sorted((k, (v.mass, tuple(v.com))) for k, v in model.masses.items()))
     pm = _pinocchio_model(model.chain, masses)
     data = pm.createData()
-    q = np.atleast_2d(np.asarray(q, dtype=float))
     return -np.array([pin.computeGeneralizedGravity(pm, data, qi).copy() for qi in q])

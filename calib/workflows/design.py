@@ -36,7 +36,8 @@ from identification.identifiability import Identifiability, analyse
 from identification.observability import criteria
 from identification.parameters import ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
-from identification.solver import initial_state
+from identification.start import initial_state
+from identification.threads import one_blas_thread
 
 #: Pose of the robot base in the default measurement frame: 3 m along the instrument's x axis, facing it.
 DEFAULT_FRAME = transform_from_xyz_rpy(np.array([3.0, 0.0, 0.0]), np.array([0.0, 0.0, math.pi]))
@@ -117,8 +118,10 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
 def _tau(model: RobotModel, q: np.ndarray, level: str) -> np.ndarray | None:
     if level != "compliance":
         return None
-    if not model.masses:
-        raise InputError("--level compliance needs a mass model (mass, com per joint in the robot model file)")
+    from calib.robots.compliance import has_mass_model
+
+    if not has_mass_model(model):
+        raise InputError("--level compliance needs a mass model (mass, com per joint in the robot model file, or a URDF with inertials)")
     from calib.robots.compliance import gravity_torques
 
     return gravity_torques(model, q)
@@ -227,6 +230,7 @@ class Design:
     model: RobotModel
 
 
+@one_blas_thread
 def design(source: str, n: int, criterion: str = "D", method: str = "exchange", n_candidates: int = 10000,
            cell_path: str | None = None, seed: int = 0, level: str = "geometric", task_poses: str | None = None,
            acceptance_deg: float = 30.0, command: str = "", collision: str | None = None,

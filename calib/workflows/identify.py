@@ -17,21 +17,36 @@ import numpy as np
 from calib import __version__
 from calib.errors import FitError, InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy
-from calib.measurements import MeasurementSet, Measurements, check_enough_data
+from calib.measurements import MeasurementSet, Measurements
+from calib import rigid_body
 from calib.report import page as report
-from calib.result import (BeforeAfter, CalibrationResult, ErrorStats, FlaggedRow, IdentifiabilitySummary,
+from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
+                          FlaggedRow, IdentifiabilitySummary,
                           ParameterRow, RowErrors, json_text, residuals_csv, result_json)
 from calib.robots.chain import with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
+from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs
 from identification.observability import jacobian_criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
+from identification.selection import select_parameters
 from identification.solver import MAX_OUTLIER_SHARE, OUTLIER_THRESHOLD, Fit, Priors, identify, levenberg_marquardt
+from identification.start import initial_state
+from identification.threads import one_blas_thread
+from identification.uncertainty import within_bound
+
+SELECTED_LEVELS = ("geometric", "compliance")
+
+
+def _has_masses(model: RobotModel) -> bool:
+    from calib.robots.compliance import has_mass_model
+
+    return has_mass_model(model)
 
 
 def _tau(mset: MeasurementSet, meas: Measurements, compliance: bool) -> np.ndarray | None:
@@ -68,8 +83,12 @@ def _model_from_state(nominal: RobotModel, ps: ParameterSet, state: State) -> Ro
 
 
 def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet, compliance: bool):
-    """Validation errors (m, 3) with the fitted state, and notes; a target not in the calibration set gets its
-    own offset fitted alone (everything else held fixed)."""
+    """Validation errors (m, 3) with the fitted kinematics, and notes.
+
+    The instrument frame and the targets are the calibration's unless the set's [validation] section says
+    "refit": then they are re-registered on the validation rows (closed-form start, then least squares) with the
+    kinematics held fixed. A target not in the calibration set always gets its own offset fitted that way.
+    """
     val = mset.validation
     targets = list(ps.targets)
     new = sorted(set(val.target) - set(targets))
@@ -80,14 +99,34 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     R0t = fit_state.R0t + tuple(np.eye(3) for _ in new) if ps.target_dim == 6 else ()
     state = State(x, fit_state.R0, R0t)
     problem = Problem(mset.model.chain, vps, val.data(all_targets, mset.angle_sigma, _tau(mset, val, compliance)))
+    refit = [i for i, t in enumerate(all_targets) if t in new or mset.validation_targets == "refit"]
+    cols = [np.arange(vps.target(i).start, vps.target(i).stop) for i in refit]
+    if mset.validation_frame == "refit":
+        start = initial_state(problem, state)  # a frame hundreds of mm away needs a closed-form start
+        keep = np.ones(vps.size, bool)
+        keep[vps.base] = False
+        for c in cols:
+            keep[c] = False
+        x = np.where(keep, state.x, start.x)
+        state = State(x, start.R0, tuple(start.R0t[i] if i in refit else r for i, r in enumerate(state.R0t)))
+        cols.append(np.arange(vps.base.start, vps.base.stop))
     notes = []
+    if cols:
+        state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
-        cols = np.concatenate([np.arange(vps.target(i).start, vps.target(i).stop)
-                               for i in range(len(targets), len(all_targets))])
-        state = levenberg_marquardt(problem, state, cols).state
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "
                      f"fitted alone on the validation rows, everything else held fixed")
-    return problem.predict(state)[0] - val.xyz, notes
+    return row_errors(problem, state), notes
+
+
+def row_errors(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray | None]:
+    """(position errors model minus measured (m, 3) m, orientation errors (m,) rad or None) of every row."""
+    p, R = problem.predict(state)
+    d = problem.data
+    if d.R is None:
+        return p - d.xyz, None
+    chord = np.linalg.norm(R - d.R, axis=(1, 2))  # = 2 sqrt(2) sin(angle / 2), accurate at small angles
+    return p - d.xyz, 2 * np.arcsin(np.minimum(chord / (2 * np.sqrt(2)), 1.0))
 
 
 def validation_outliers(meas: Measurements, err: np.ndarray, threshold: float | None) -> np.ndarray:
@@ -113,8 +152,10 @@ def _observability(problem: Problem, fit: Fit) -> dict:
     return {k: float(v) for k, v in jacobian_criteria(Js, keep=est < problem.ps.n_kin).items()}
 
 
-def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.ndarray) -> tuple[ParameterRow, ...]:
-    """Parameters in the set's units: nominal, estimate, std, status."""
+def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.ndarray,
+                     not_selected: set = frozenset()) -> tuple[ParameterRow, ...]:
+    """Parameters in the set's units: nominal, estimate, std, status (estimated, unidentifiable, not selected,
+    fixed)."""
     L, A = mset.L, mset.A
     std = np.full(ps.size, np.nan)
     std[fit.estimated] = fit.std
@@ -132,21 +173,32 @@ def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.
             est, nominal = rpy["xyz".index(name[-1])], None
         if name.startswith("base.t"):
             nominal = None
-        status = "estimated" if i in estimated else "unidentifiable" if i in unident else "fixed"
+        status = ("estimated" if i in estimated else "unidentifiable" if i in unident else
+                  "not selected" if name in not_selected else "fixed")
         rows.append(ParameterRow(name, label, None if nominal is None else float(nominal / f), float(est / f),
                                  None if not np.isfinite(std[i]) else float(std[i] / f), status))
     return tuple(rows)
 
 
-def _row_errors(meas: Measurements, before: np.ndarray, after: np.ndarray, outlier: np.ndarray,
+def _row_errors(meas: Measurements, before: tuple, after: tuple, outlier: np.ndarray,
                 model: RobotModel) -> RowErrors:
+    """The :class:`RowErrors` of a file from the :func:`row_errors` before and after calibration."""
     base = apply_transform(invert_transform(model.measurement_to_base), meas.xyz)
-    return RowErrors(meas.pose, meas.target, meas.row, outlier, before, after, base)
+    return RowErrors(meas.pose, meas.target, meas.row, outlier, before[0], after[0], base, before[1], after[1])
 
 
-def _flagged(rows: RowErrors, index) -> tuple[FlaggedRow, ...]:
+def _flagged(rows: RowErrors, meas: Measurements, index, reach: float) -> tuple[FlaggedRow, ...]:
+    """The flagged rows ``index`` of a file with their errors after calibration and what the model-free tests
+    say of each: the rigid-body check (:mod:`calib.rigid_body`), and an error no robot model could make (more
+    than 2 % of the ``reach`` (m) or 10 deg, the verdict's limits, from a model that fits the other rows)."""
+    rb = rigid_body.check(meas.pose, meas.target, meas.xyz, meas.sigma)
+    impossible = np.linalg.norm(rows.after, axis=1) > verdict.RMS_FAIL * reach
+    if rows.angle_after is not None:
+        impossible |= rows.angle_after > verdict.ANGLE_CHANGE_WARN
+    inconsistent = rb.inconsistent | impossible
+    kind = lambda i: INCONSISTENT if inconsistent[i] else MODEL_ERRS if rb.checked[i] else MODEL_WORD
     return tuple(FlaggedRow(str(rows.pose[i]), str(rows.target[i]), int(rows.row[i]),
-                            float(np.linalg.norm(rows.after[i]) * 1e3)) for i in index)
+                            float(np.linalg.norm(rows.after[i]) * 1e3), kind(i)) for i in index)
 
 
 def _inputs(mset: MeasurementSet) -> dict:
@@ -158,14 +210,19 @@ def _inputs(mset: MeasurementSet) -> dict:
     return out
 
 
+@one_blas_thread
 def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: bool = False,
-              outlier_threshold: float = OUTLIER_THRESHOLD, command: str = "", verbose: bool = False) -> CalibrationResult:
+              outlier_threshold: float = OUTLIER_THRESHOLD, command: str = "", verbose: bool = False,
+              select: str = "auto") -> CalibrationResult:
     """Identify a set at a level; 'before' is the registration-only fit of the nominal model.
 
     mset: a loaded set (:func:`calib.measurements.load_set`); level: one of ``LEVELS``; keep_outliers: no
     outlier rounds; outlier_threshold: robust sigmas above which a row is an outlier; command: provenance;
-    verbose: solver progress on stderr.
+    verbose: solver progress on stderr; select: "auto" (model selection by cross-validation at the geometric
+    and compliance levels, :mod:`identification.selection`) or "none" (every identifiable parameter).
     """
+    if select not in ("auto", "none"):
+        raise InputError(f"--select: expected auto or none, got {select!r}")
     if level not in LEVELS:
         raise InputError(f"--level: unknown level {level!r}; one of {', '.join(LEVELS)}")
     meas = mset.calibration
@@ -173,7 +230,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         raise InputError(f"{mset.path}: no poses.csv: nothing to identify")
     model = mset.model
     compliance = level == "compliance"
-    if compliance and not model.masses:
+    if compliance and not _has_masses(model):
         raise InputError(f"{mset.path / 'cell.toml'}: --level compliance needs a mass model (mass, com per joint "
                          f"in the robot model file)")
     targets = mset.targets
@@ -204,41 +261,105 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     # kinematic fit into a wrong minimum); further outliers may be found
     if verbose:
         print(f"after: level {level}", file=sys.stderr)
-    after = identify(problem, before.state, free, before.weights, priors=_priors(mset, ps), bounds=_bounds(mset, ps),
+    priors, bounds = _priors(mset, ps), _bounds(mset, ps)
+    after = identify(problem, before.state, free, before.weights, priors=priors, bounds=bounds,
                      outlier_threshold=threshold, progress=progress, start=False)
-    check_enough_data(meas, len(after.estimated))
+    selection, full = None, after
+    if select == "auto" and level in SELECTED_LEVELS:
+        candidates = np.zeros(ps.size, bool)
+        candidates[:ps.n_kin] = True
+        candidates[ps.compliance] = True
+        selection = select_parameters(problem, after, ps.nominal, candidates, priors)
+        if selection.fixed:
+            if verbose:
+                print(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
+                      f"parameters kept by cross-validation", file=sys.stderr)
+            after = identify(problem, before.state, free & selection.keep, before.weights, priors=priors,
+                             bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
     solve_s = time.perf_counter() - t1
     if not np.isfinite(after.cost_final):
         raise FitError(f"{mset.path}: the fit diverged (non-finite cost)")
     calibrated = _model_from_state(model, ps, after.state)
     outlier = np.zeros(problem.m, bool)
     outlier[after.outliers] = True
-    position_errors = lambda fit: problem.predict(fit.state)[0] - meas.xyz
-    rows = {"calibration": _row_errors(meas, position_errors(before), position_errors(after), outlier, calibrated)}
+    rows = {"calibration": _row_errors(meas, row_errors(problem, before.state), row_errors(problem, after.state),
+                                       outlier, calibrated)}
     notes = []
     if mset.validation is not None:
         vb, _ = _validation_errors(mset, before.state, ps, compliance)
         va, notes = _validation_errors(mset, after.state, ps, compliance)
         rows["validation"] = _row_errors(mset.validation, vb, va,
-                                         validation_outliers(mset.validation, va, threshold), calibrated)
+                                         validation_outliers(mset.validation, va[0], threshold), calibrated)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
-                     command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state))
+                     command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state),
+                     _selection_json(selection))
+    cov = Covariance(tuple(result.correlation_names), after.cov)
+    if mset.validation is not None:
+        result = replace(result, prediction=_prediction_check(mset, result, cov, after.sigma_hat))
+    first = targets[0]
+    result = replace(result, accuracy_map=accuracy_map(
+        calibrated, cov, np.unique(meas.q[meas.target == first], axis=0), first,
+        None if mset.validation is None else np.unique(mset.validation.q, axis=0)))
+    bad = {o.row for o in result.validation_outliers if o.kind == INCONSISTENT}
+    consistent = None
+    if bad:
+        keep = ~np.isin(rows["validation"].row, list(bad))
+        v = rows["validation"]
+        consistent = BeforeAfter(ErrorStats.of(np.linalg.norm(v.before[keep], axis=1)),
+                                 ErrorStats.of(np.linalg.norm(v.after[keep], axis=1)))
     status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
-                                     free, _bounds(mset, ps))
+                                     free, bounds, identified=full.estimated, consistent=consistent,
+                                     n_inconsistent=len(bad))
     if status == verdict.FAILED:
         reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
 
+def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, sigma_hat: float) -> dict:
+    """The predicted uncertainty checked on the validation rows: the share of their errors inside the 95 %
+    ellipsoid of the model's covariance plus the instrument noise (the declared sigma, times sigma_hat where the
+    fit says it is too small), and the predicted against the actual RMS error."""
+    val = mset.validation
+    model = replace(result.model, targets={**mset.model.targets, **result.model.targets})
+    C = prediction_covariances(model, cov, val.q, val.target)
+    noise = val.sigma * max(1.0, sigma_hat if np.isfinite(sigma_hat) else 1.0)
+    err = result.rows["validation"].after
+    inside = within_bound(err, C, noise)
+    return {"noise_sigma_mm": float(np.median(noise) * 1e3), "validation_within_95": float(inside.mean()),
+            "validation_rows": int(len(err)),
+            "validation_predicted_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C) + 3 * noise ** 2)) * 1e3),
+            "validation_model_sigma_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C))) * 1e3),
+            "validation_actual_rms_mm": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))) * 1e3)}
+
+
+def _selection_json(sel) -> dict | None:
+    """The ``selection`` block of result.json (None when no selection ran)."""
+    if sel is None:
+        return None
+    return {"method": "cross-validation by pose along the parameters in the order a pivoted QR takes them; the "
+                      "set of least held-out error (identification.selection)",
+            "folds": sel.folds, "chosen": sel.chosen, "kept": list(sel.kept), "fixed": list(sel.fixed),
+            "path": [{"k": st.k, "added": st.added, "cv_rms_mm": st.cv_rms * 1e3, "cv_se_mm": st.cv_se * 1e3}
+                     for st in sel.path]}
+
+
 def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, compiled: bool, build_s, solve_s,
-            command, observability, calibrated, before_model) -> CalibrationResult:
+            command, observability, calibrated, before_model, selection) -> CalibrationResult:
     cal = rows["calibration"]
     norm = lambda e: np.linalg.norm(e, axis=1)
     act_b = np.ones(len(cal), bool)
     act_b[before.outliers] = False
     val = rows.get("validation")
-    validation = None if val is None else BeforeAfter(ErrorStats.of(norm(val.before[~val.outlier])),
-                                                      ErrorStats.of(norm(val.after[~val.outlier])))
+    # the validation headline counts every row; the figure without the flagged rows is secondary and labelled
+    validation = None if val is None else BeforeAfter(ErrorStats.of(norm(val.before)), ErrorStats.of(norm(val.after)))
+    without = None if val is None or not val.outlier.any() else BeforeAfter(
+        ErrorStats.of(norm(val.before[~val.outlier])), ErrorStats.of(norm(val.after[~val.outlier])))
+    orientation = None
+    if cal.angle_after is not None:
+        orientation = {"calibration": BeforeAfter(AngleStats.of(cal.angle_before[act_b]),
+                                                  AngleStats.of(cal.angle_after[~cal.outlier]))}
+        if val is not None:
+            orientation["validation"] = BeforeAfter(AngleStats.of(val.angle_before), AngleStats.of(val.angle_after))
     est_names = [ps.names[i] for i in after.estimated]
     std = after.std
     model, meas = mset.model, mset.calibration
@@ -254,17 +375,22 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
                 "validation_rows": 0 if val is None else int(len(val)), "targets": list(model.targets)},
         set=str(mset.path),
         calibration=BeforeAfter(ErrorStats.of(norm(cal.before[act_b])), ErrorStats.of(norm(cal.after[~cal.outlier]))),
-        validation=validation,
+        validation=validation, validation_without_flagged=without,
+        orientation=orientation,
+        validation_registration=None if val is None else {"frame": mset.validation_frame,
+                                                          "targets": mset.validation_targets},
         notes=tuple(notes + before.notes + after.notes),
-        parameters=_parameter_table(mset, ps, after, free),
+        parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set()),
         identifiability=IdentifiabilitySummary(
             int(len(after.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,
             tuple((ps.names[i], r) for i, r in ident.unidentifiable),
             tuple(correlated_pairs(after.cov, est_names))),
         correlation_names=tuple(est_names),
         correlation=after.cov / np.outer(std, std),
-        outliers=_flagged(cal, after.outliers),
-        validation_outliers=() if val is None else _flagged(val, np.flatnonzero(val.outlier)),
+        covariance={"names": est_names, "matrix": after.cov.tolist()},
+        outliers=_flagged(cal, meas, after.outliers, model.chain.reach),
+        validation_outliers=() if val is None else _flagged(val, mset.validation, np.flatnonzero(val.outlier),
+                                                            model.chain.reach),
         statistics={"sigma_hat": after.sigma_hat, "dof": after.dof,
                     "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3)},
         solver={"iterations": after.iterations, "status": after.status, "message": after.message,
@@ -274,7 +400,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         timing={"build_s": build_s, "solve_s": solve_s},
         provenance={"inputs": _inputs(mset), "version": __version__, "command": command,
                     "date": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
-        observability=observability,
+        observability=observability, selection=selection,
         rows=rows, model=calibrated, before_model=before_model)
 
 

@@ -17,6 +17,9 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   scaled by sigma_hat.
 - **warning** when sigma_hat < 0.3: the declared sigma is too pessimistic, or the lengths are in another unit
   (positions read in inches as mm fit a scaled-down robot at sigma_hat 0.06).
+- Validation rows that a model-free test shows to be wrong measurements (:mod:`calib.rigid_body`, or errors no
+  robot model could make: beyond 2 % of the reach or 10 deg) give a **warning** naming them; the validation
+  tests below then judge the other rows (the headline still counts every row).
 - **failed** when the validation error after calibration is above the error before and above twice the noise
   floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
   more than 10 times the calibration rows' error (and the noise floor): the model does not predict the robot
@@ -33,7 +36,11 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   determine it worse than the errors a calibration corrects), when the scaled condition number exceeds 1000
   (columns of 1 mm / 1 mrad, rows / sigma: the weakest combination is known 1000x worse than the strongest),
   when a compliance's standard deviation is as large as its estimate (it is not determined), when an estimate
-  sits at a bound of [bounds], and when the solver stopped before converging.
+  sits at a bound of [bounds], when there are fewer than 3 measured coordinates per estimated parameter (a fit
+  with fewer measurements than parameters, and one more to estimate the noise, is refused by the solver), when
+  more than 10 % of the calibration rows were excluded as gross errors (the robust start finds up to just under
+  half; a recording with that many is suspect even when the rest fits), and when the solver stopped before
+  converging.
 """
 
 from __future__ import annotations
@@ -55,6 +62,8 @@ RMS_FAIL = 0.02  # of the robot's reach
 VALIDATION_FAIL = 10.0
 LENGTH_CHANGE_FAIL = 0.1  # of the robot's reach
 ANGLE_CHANGE_WARN = np.radians(10.0)
+EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
+REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit is warned about
 CONDITION_WARN = 1000.0
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 OK, WARNING, FAILED = "ok", "warning", "failed"
@@ -82,9 +91,13 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
 
 
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
-           free: np.ndarray, bounds) -> tuple[str, list[str]]:
+           free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
-    :class:`~calib.result.BeforeAfter` error statistics (validation None without validation rows)."""
+    :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
+    rows); identified: the parameters the data identify (before a model selection left some out; default
+    ``after.estimated``); consistent: the validation statistics without its ``n_inconsistent`` rows that a
+    model-free test shows to be wrong measurements (those judge the model; the others are reported)."""
+    identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
     s = after.sigma_hat
@@ -106,7 +119,17 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
+    excluded = len(after.outliers)
+    if excluded > EXCLUDED_WARN * problem.m:
+        warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
+                    f"errors: the fit rests on the rest; check the recording (mis-tracked markers, a swapped "
+                    f"reflector, wrong rows) before trusting it")
     floor = float(np.sqrt(3) * mset.instrument.sigma * 1e3)
+    if validation is not None and n_inconsistent:
+        warn.append(f"{n_inconsistent} validation rows are inconsistent measurements (see the flagged rows): the "
+                    f"every-row figure, {validation.after.rms_mm:.4g} mm RMS, counts them; without them "
+                    f"{consistent.after.rms_mm:.4g} mm, the figure the verdict judges")
+        validation = consistent
     if validation is not None and validation.after.n:
         va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
         if va > vb and va > 2 * floor:
@@ -129,16 +152,16 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     + "): more than calibration errors; do the controller's joint zeros or directions differ from "
                       "the model's?")
     kin_free = free[:ps.n_kin].any()
-    kin_est = after.estimated[after.estimated < ps.n_kin]
+    kin_est = identified[identified < ps.n_kin]
     if kin_free:
         if len(kin_est) == 0:
             failed.append(f"these poses identify none of the {level} level's kinematic parameters (every pose at "
                           f"one configuration, or the joints do not move)")
         else:
             n_generic, names = generic_rank(problem, after.state, free, mset.model, max(30, ps.size))
-            if len(after.estimated) < n_generic:
-                lost = sorted(set(names) - {ps.names[i] for i in after.estimated})
-                warn.append(f"these poses identify {len(after.estimated)} parameters where varied poses of this "
+            if len(identified) < n_generic:
+                lost = sorted(set(names) - {ps.names[i] for i in identified})
+                warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
                             f"robot identify {n_generic}; not identified: {_listed(lost)}")
     std = after.std
     poor = [(ps.names[i], std[k]) for k, i in enumerate(after.estimated)
@@ -162,6 +185,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             if np.isfinite(lo[i]) and abs(x - lo[i]) <= 1e-9 * max(1.0, abs(lo[i])) or \
                     np.isfinite(hi[i]) and abs(x - hi[i]) <= 1e-9 * max(1.0, abs(hi[i])):
                 warn.append(f"{ps.names[i]} sits at a bound of [bounds]: the data want it beyond")
+    m = int(np.count_nonzero(after.weights)) * problem.n_res
+    if m < REDUNDANCY * len(after.estimated):
+        warn.append(f"{m} measured coordinates for {len(after.estimated)} estimated parameters, fewer than "
+                    f"{REDUNDANCY} per parameter: the estimates and their uncertainties rest on little redundancy")
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:

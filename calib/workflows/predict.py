@@ -1,0 +1,116 @@
+"""What a calibrated model predicts, and how sure it is: target positions with their 1-sigma uncertainty from
+the covariance of the identification (:mod:`identification.uncertainty`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from calib.errors import InputError
+from calib.inputs import read_text
+from calib.robots.model import RobotModel
+from identification.flange import flange_functions
+from identification.parameters import parameter_set
+from identification.problem import Data, Problem, State
+from identification.uncertainty import position_covariances
+
+
+@dataclass(frozen=True, eq=False)
+class Covariance:
+    """The covariance of an identification's estimates: parameter names (k,) and matrix (k, k), SI."""
+
+    names: tuple[str, ...]
+    matrix: np.ndarray
+
+
+def _problem(model: RobotModel, q, targets) -> tuple[Problem, State]:
+    """The calibrated model as a problem over rows (joints q (n, dof) rad/m, target names (n,)) and its state:
+    the model's parameters as the reference values, every increment zero."""
+    names = sorted(set(np.asarray(targets).tolist()), key=list(model.targets).index)
+    ps = parameter_set(model.chain, {t: np.asarray(model.targets[t])[:3] for t in names}, 3)
+    x = ps.nominal.copy()
+    T = np.eye(4) if model.measurement_to_base is None else model.measurement_to_base
+    x[ps.base] = np.concatenate([T[:3, 3], np.zeros(3)])
+    for j in model.chain.joints:
+        x[ps.index(f"{j.name}.k")] = model.compliance.get(j.name, 0.0)
+    tau = None
+    if model.compliance:
+        from calib.robots.compliance import gravity_torques
+
+        tau = gravity_torques(model, q)
+    data = Data.from_rows(q, np.zeros((len(q), 3)), 1.0, targets, names, tau)
+    return Problem(model.chain, ps, data, flange_functions(model.chain)), State(x, T[:3, :3].copy())
+
+
+def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np.ndarray:
+    """(n, 3, 3) covariances (m^2) of the target positions the calibrated ``model`` predicts at joints q (n, dof)
+    for target names (n,), in the model's measurement frame, from the identification's covariance (parameters
+    that do not move a position, such as a 6-DoF probe's orientation, drop out)."""
+    problem, state = _problem(model, np.atleast_2d(np.asarray(q, dtype=float)), targets)
+    keep = [i for i, n in enumerate(cov.names) if n in problem.ps.names]
+    idx = [problem.ps.index(cov.names[i]) for i in keep]
+    return position_covariances(problem, state, idx, cov.matrix[np.ix_(keep, keep)])
+
+
+def read_covariance(path) -> Covariance | None:
+    """The ``covariance`` block of a result.json (None when the file or the block is absent)."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        block = json.loads(read_text(path, "result.json")).get("covariance")
+    except (json.JSONDecodeError, AttributeError) as exc:
+        raise InputError(f"{path}: not a result.json written by calib identify ({exc})") from None
+    if block is None:
+        return None
+    try:
+        names = tuple(map(str, block["names"]))
+        matrix = np.array(block["matrix"], dtype=float).reshape(len(names), len(names))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: covariance: expected {{names, matrix}} ({exc})") from None
+    if not np.all(np.isfinite(matrix)):
+        raise InputError(f"{path}: covariance: not finite")
+    return Covariance(names, matrix)
+
+
+
+MAP_POSES = 500  # joint configurations drawn over the joint limits for the accuracy map
+MAP_SEED = 0
+
+
+def _nearest(q: np.ndarray, ref: np.ndarray, skip_self: bool = False) -> np.ndarray:
+    """(n,) RMS joint distance (rad) of each row of q (n, dof) to its nearest row of ref (k, dof)."""
+    out = np.empty(len(q))
+    for start in range(0, len(q), 1024):
+        d = np.sqrt(np.mean((q[start:start + 1024, None, :] - ref[None, :, :]) ** 2, axis=2))
+        if skip_self:
+            d[np.arange(d.shape[0]), np.arange(start, start + d.shape[0])] = np.inf
+        out[start:start + 1024] = d.min(axis=1)
+    return out
+
+
+def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: str,
+                 q_val: np.ndarray | None = None) -> dict:
+    """The predicted accuracy over the joint space, for the report: for ``MAP_POSES`` configurations drawn
+    uniformly within the joint limits (seeded) and for the validation poses ``q_val``, the RMS joint distance to
+    the nearest calibration pose (deg) and the model's predicted 1-sigma (mm) at ``target``; ``edge_deg``: the
+    95th percentile of the calibration poses' distances to their nearest neighbour, where extrapolation begins."""
+    from identification.uncertainty import sigma_of
+
+    chain = model.chain
+    lo = np.where(np.isfinite(chain.lower), chain.lower, -np.pi)
+    hi = np.where(np.isfinite(chain.upper), chain.upper, np.pi)
+    q = np.random.default_rng(MAP_SEED).uniform(lo, hi, (MAP_POSES, chain.dof))
+    sig = lambda qq: sigma_of(prediction_covariances(model, cov, qq, [target] * len(qq))) * 1e3
+    out = {"target": target, "distance_deg": np.degrees(_nearest(q, q_cal)), "sigma_mm": sig(q),
+           "calibration_sigma_mm": sig(q_cal),
+           "edge_deg": float(np.percentile(np.degrees(_nearest(q_cal, q_cal, skip_self=True)), 95))
+           if len(q_cal) > 1 else 0.0}
+    if q_val is not None and len(q_val):
+        out["validation_distance_deg"] = np.degrees(_nearest(q_val, q_cal))
+        out["validation_sigma_mm"] = sig(q_val)
+    return out

@@ -1,0 +1,105 @@
+"""Gross errors in a large share of the rows: does the robust start find them, and what does a plain
+least-squares start do with the same rows?
+
+For each built-in robot, a virtual set (60 calibration poses, 50 validation poses, three targets) is corrupted
+three ways, at 10, 25 and 40 % of the rows: ``rows`` (random rows displaced 5-50 mm in random directions),
+``poses`` (whole poses displaced so) and ``shift`` (whole poses displaced by one common 27 mm vector, as a
+swapped marker body does). Each is identified twice in this process: with the least-trimmed-squares start of
+:mod:`identification.robust` (the default) and with the plain least-squares start (the baseline). Printed per
+case: corrupted rows, rows flagged, corrupted rows missed, good rows flagged, the validation RMS (every row) and
+the status.
+
+    python experiments/robust_start.py [--robots aubo_i5,ur5,abb_irb120] [--out experiments/results/robust_start.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import identification.solver as solver  # noqa: E402
+from calib.measurements import MeasurementSet, load_set  # noqa: E402
+from calib.virtual_cell import simulate_set  # noqa: E402
+from calib.workflows.identify import calibrate  # noqa: E402
+from identification.start import initial_state  # noqa: E402
+
+MODES = ("rows", "poses", "shift")
+FRACTIONS = (0.10, 0.25, 0.40)
+SHIFT = np.array([0.02, -0.01, 0.015])  # m
+
+
+def corrupt(mset: MeasurementSet, mode: str, fraction: float, seed: int) -> tuple[MeasurementSet, set]:
+    """A copy of the set with ``fraction`` of its calibration rows corrupted the ``mode`` way, and the file
+    rows corrupted."""
+    rng = np.random.default_rng(seed)
+    meas = mset.calibration
+    xyz = meas.xyz.copy()
+    if mode == "rows":
+        bad = np.zeros(len(meas), bool)
+        bad[rng.choice(len(meas), int(round(fraction * len(meas))), replace=False)] = True
+    else:
+        poses = np.unique(meas.pose)
+        bad = np.isin(meas.pose, rng.choice(poses, int(round(fraction * len(poses))), replace=False))
+    if mode == "shift":
+        xyz[bad] += SHIFT + 0.002 * rng.standard_normal((bad.sum(), 3))
+    else:
+        v = rng.standard_normal((bad.sum(), 3))
+        xyz[bad] += v / np.linalg.norm(v, axis=1)[:, None] * rng.uniform(0.005, 0.05, bad.sum())[:, None]
+    return replace(mset, calibration=replace(meas, xyz=xyz)), set(meas.row[bad].tolist())
+
+
+def plain_start(problem, state, weights, threshold):
+    """The baseline: the least-squares start on every row."""
+    return initial_state(problem, state, weights), problem.row_weights(weights)
+
+
+def case(mset: MeasurementSet, bad: set) -> dict:
+    r = calibrate(mset, select="none")
+    flagged = {o.row for o in r.outliers}
+    return {"flagged": len(flagged), "missed": len(bad - flagged), "good_flagged": len(flagged - bad),
+            "validation_mm": r.validation.after.rms_mm, "status": r.status}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", default="aubo_i5,ur5,abb_irb120")
+    ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
+    args = ap.parse_args(argv)
+    lines = ["| robot | corruption | share | rows bad | start | flagged | missed | good flagged | "
+             "validation RMS mm | status |", "|---|---|---|---|---|---|---|---|---|---|"]
+    robust = solver.robust_start
+    with tempfile.TemporaryDirectory() as tmp:
+        for robot in args.robots.split(","):
+            simulate_set(robot, Path(tmp) / robot, 60, 50, 3)
+            mset = load_set(Path(tmp) / robot)
+            clean = calibrate(mset, select="none").validation.after.rms_mm
+            print(f"{robot}: clean validation RMS {clean:.4f} mm")
+            for mode in MODES:
+                for k, fraction in enumerate(FRACTIONS):
+                    bad_set, bad = corrupt(mset, mode, fraction, seed=k)
+                    for name, start in (("robust", robust), ("plain", plain_start)):
+                        solver.robust_start = start
+                        try:
+                            c = case(bad_set, bad)
+                        finally:
+                            solver.robust_start = robust
+                        line = (f"| {robot} | {mode} | {fraction:.0%} | {len(bad)} | {name} | {c['flagged']} | "
+                                f"{c['missed']} | {c['good_flagged']} | {c['validation_mm']:.4f} | {c['status']} |")
+                        print(line)
+                        lines.append(line)
+    if args.out:
+        args.out.write_text("# Robust start against gross errors\n\n`python experiments/robust_start.py`\n\n"
+                            + "\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

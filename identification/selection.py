@@ -1,0 +1,176 @@
+"""Model selection: which of the identifiable kinematic parameters the data can estimate without overfitting,
+chosen by cross-validation by pose along a nested path, from the training data alone.
+
+Every identifiable parameter can be estimated, yet with few poses the estimates of the weakly seen ones follow
+the noise and the robot's unmodelled errors, and the calibrated model predicts other poses worse than a
+smaller one. The selection:
+
+1. the **path**: the frames and targets always estimated, the kinematic (and compliance) candidates added one
+   at a time in the order a pivoted QR of the scaled Jacobian takes them (each next the one the data see best
+   once the ones before are estimated), the others held at nominal;
+2. the **criterion**: the held-out error of cross-validation by pose (leave-one-pose-out up to
+   ``LOPO_MAX`` poses, else ``FOLDS``-fold with poses assigned by a seeded shuffle): every row of a pose is held
+   out together. Each step is fitted (Levenberg-Marquardt from the step before) and its folds are re-solved
+   from that solution by one Gauss-Newton step, a small solve of the normal equations (the per-fold sums
+   ``A_f = J_f^T J_f``, ``g_f = J_f^T r_f``, ``c_f = r_f^T r_f``; one evaluation of the model and its
+   Jacobian per step);
+3. the **choice**: the set of least cross-validated error. On virtual cells (three robots, six seeds each,
+   noiseless hidden poses) it predicts better than the full set with few poses and a few parameters in error
+   (12 poses: 0.0154 -> 0.0125 mm on the AUBO-i5, 0.0163 -> 0.0140 on the UR5, 0.0129 -> 0.0110 on the IRB 120)
+   and as well with many (100 poses: 0.0033, 0.0030, 0.0035 mm either way); the one-standard-error rule (the
+   smallest set within one standard error of the least) gained a little more with 12 poses but lost 6-17 % with
+   100, dropping small real errors.
+
+Why this method: it measures the quantity the user takes away (the error away from the training poses) on the
+training data alone, it costs one fit and one model evaluation per step, and it needs no prior width to be
+chosen. A Gaussian prior on the candidates with one width chosen by the marginal likelihood was tried on the
+same virtual cells and gained nothing there (it was removed). Its limit: held-out poses of the training session
+measure interpolation; on TIAGo (README, "Model selection") the smaller model it picks interpolates better but
+predicts another day's postures, outside the training range, worse than the full set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from identification.problem import Problem
+from identification.solver import Fit, Priors, levenberg_marquardt
+
+LOPO_MAX = 100  # poses: leave-one-pose-out up to this, k-fold beyond
+FOLDS = 10
+
+
+def _visibility_order(A: np.ndarray, scale: np.ndarray, cand: np.ndarray) -> list[int]:
+    """The candidates (indices into A's columns) in the order a pivoted QR of the scaled Jacobian takes them,
+    after the always-kept columns: each next the one whose column keeps the most norm once projected off the
+    columns before it (from the information matrix A = J^T J: the Schur complement's diagonal)."""
+    M = A * np.outer(scale, scale)
+    chosen = list(np.flatnonzero(~cand))
+    order = []
+    rest = list(np.flatnonzero(cand))
+    while rest:
+        if chosen:
+            C = M[np.ix_(chosen, chosen)]
+            B = M[np.ix_(chosen, rest)]
+            resid = M[rest, rest] - np.einsum("ij,ij->j", B, np.linalg.lstsq(C, B, rcond=None)[0])
+        else:
+            resid = M[rest, rest]
+        k = rest[int(np.argmax(resid))]
+        order.append(int(k))
+        chosen.append(k)
+        rest.remove(k)
+    return order
+
+
+@dataclass(frozen=True)
+class Step:
+    """One point of the path: the parameters estimated (k candidates added so far, the last one named), the
+    cross-validated RMS position error (m, per 3-D point) and its standard error over the folds."""
+
+    k: int
+    added: str | None
+    cv_rms: float
+    cv_se: float
+
+
+@dataclass(frozen=True, eq=False)
+class ModelSelection:
+    """The outcome: ``keep`` (p,) mask of the parameters to estimate, the ``path``, the chosen step, the folds."""
+
+    keep: np.ndarray
+    path: tuple[Step, ...]
+    chosen: int
+    folds: int
+    kept: tuple[str, ...]
+    fixed: tuple[str, ...]
+
+
+def _folds(problem: Problem, active: np.ndarray) -> list[np.ndarray]:
+    """Row masks of the folds: the active rows of each pose together (a pose per fold up to LOPO_MAX poses)."""
+    poses = np.unique(problem.pose[active])
+    if len(poses) <= LOPO_MAX:
+        groups = [np.array([p]) for p in poses]
+    else:
+        order = np.random.default_rng(0).permutation(poses)
+        groups = [order[f::FOLDS] for f in range(FOLDS)]
+    return [np.isin(problem.pose, g) & active for g in groups]
+
+
+def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> list[tuple]:
+    """Per fold (A_f, g_f, c_f, n_f): the normal equations of the fold's rows on ``cols``, their squared
+    residual and coordinate count, from one evaluation of the model and its Jacobian."""
+    ev = problem.evaluate(state, weights)
+    J, r = ev.jacobian()[:, cols], ev.r
+    out = []
+    for mask in folds:
+        idx = np.flatnonzero(np.repeat(mask, problem.n_res))
+        Jf, rf = J[idx], r[idx]
+        out.append((Jf.T @ Jf, Jf.T @ rf, float(rf @ rf), len(idx)))
+    return out
+
+
+def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float]:
+    """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a fit at its
+    solution: each fold's parameters re-solved without it (one Gauss-Newton step, exact for the linearised
+    model), its rows predicted with them."""
+    A_all, g_all = sum(s[0] for s in sums), sum(s[1] for s in sums)
+    ss, n = [], []
+    for A_f, g_f, c_f, n_f in sums:
+        A_tr = (A_all - A_f + prior_info) * np.outer(scale, scale)
+        g_tr = (g_all - g_f) * scale
+        try:
+            d = -np.linalg.solve(A_tr, g_tr) * scale
+        except np.linalg.LinAlgError:
+            d = -np.linalg.lstsq(A_tr, g_tr, rcond=None)[0] * scale
+        ss.append(max(c_f + 2 * d @ g_f + d @ A_f @ d, 0.0))
+        n.append(n_f)
+    ss, n = np.array(ss), np.array(n)
+    per = ss / np.maximum(n, 1)
+    return float(ss.sum() / n.sum()), float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
+
+
+def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,
+                      priors: Priors | None = None, bounds=None) -> ModelSelection:
+    """The parameters to estimate (see the module docstring).
+
+    problem, fit: the full fit (every identifiable parameter) and its problem; nominal: (p,) the values the
+    candidates are held at when left out; candidates: (p,) mask of the estimated parameters the selection may
+    leave out (the kinematic and compliance ones; frames and targets are always kept); priors, bounds: the
+    fit's. Each step of the path is fitted (Levenberg-Marquardt, from the step before) and cross-validated at
+    its own solution.
+    """
+    ps, est = problem.ps, fit.estimated
+    weights = fit.weights
+    active = weights > 0
+    folds = _folds(problem, active)
+    cand = candidates[est]
+    sums = _fold_sums(problem, fit.state, weights, est, folds)
+    order = _visibility_order(sum(s[0] for s in sums), ps.scale[est], cand)
+    sigma = float(np.median(problem.data.sigma[active])) if active.any() else 1.0
+    to_m = lambda v: float(np.sqrt(max(v, 0.0) * problem.n_res) * sigma)  # noqa: E731 - per 3-D point, m
+    steps, state = [], fit.state
+    x0 = fit.state.x.copy()
+    x0[est[cand]] = nominal[est[cand]]
+    state = replace(fit.state, x=x0)
+    for k in range(len(order) + 1):
+        keep = ~cand.copy()
+        keep[order[:k]] = True
+        cols = est[keep]
+        state = levenberg_marquardt(problem, state, cols, weights, priors=priors, bounds=bounds).state
+        prior_info = np.zeros((len(cols), len(cols)))
+        if priors is not None:
+            for idx, sig in zip(priors.index, priors.sigma):
+                if idx in cols:
+                    j = int(np.flatnonzero(cols == idx)[0])
+                    prior_info[j, j] += 1.0 / sig ** 2
+        mean, se = _cross_validation(_fold_sums(problem, state, weights, cols, folds), ps.scale[cols], prior_info)
+        steps.append(Step(k, None if k == 0 else ps.names[est[order[k - 1]]], to_m(mean), to_m(mean + se) - to_m(mean)))
+    chosen = int(np.argmin([s.cv_rms for s in steps]))
+    keep = np.zeros(ps.size, bool)
+    keep[est] = ~cand
+    keep[est[order[:chosen]]] = True
+    kept = tuple(ps.names[i] for i in est if keep[i] and candidates[i])
+    fixed = tuple(ps.names[i] for i in est if not keep[i])
+    return ModelSelection(keep, tuple(steps), chosen, len(folds), kept, fixed)

@@ -1,0 +1,100 @@
+"""Predicted accuracy: the covariance of the estimates propagated to the predicted positions
+(identification.uncertainty, calib.workflows.predict), against the actual error of virtual cells' noiseless
+hidden poses, against a finite-difference propagation, and through `calib predict`."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from calib.cli import main
+from calib.measurements import load_set
+from calib.robots.model_file import load_model
+from calib.robots.predict import predict_positions
+from calib.virtual_cell import random_poses, simulate_set
+from calib.workflows.identify import calibrate
+from calib.workflows.predict import Covariance, prediction_covariances
+from identification.uncertainty import sigma_of, within_bound
+
+
+@pytest.fixture(scope="module", params=["aubo_i5", "ur5", "abb_irb120"])
+def calibrated(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp(request.param) / "set"
+    cell = simulate_set(request.param, out, 60, 20, seed=8)
+    return cell, calibrate(load_set(out), select="none")
+
+
+def _cov(result):
+    return Covariance(tuple(result.correlation_names), np.array(result.covariance["matrix"]))
+
+
+def test_predicted_uncertainty_matches_the_actual_error_of_hidden_poses(calibrated):
+    cell, r = calibrated
+    rng = np.random.default_rng(1)
+    q = random_poses(cell, 400, rng)
+    names = list(cell.truth.targets)
+    rows, tv = np.repeat(q, len(names), axis=0), np.tile(names, len(q))
+    actual = predict_positions(r.model, rows, tv) - predict_positions(cell.truth, rows, tv)  # noiseless
+    sigma = sigma_of(prediction_covariances(r.model, _cov(r), rows, tv))
+    ratio = np.sqrt(np.mean(np.sum(actual ** 2, axis=1))) / np.sqrt(np.mean(sigma ** 2))
+    assert 0.8 <= ratio <= 1.25, ratio
+
+
+def test_covariance_propagation_matches_finite_differences(calibrated):
+    """J Cov J^T of a few rows against the covariance of positions predicted by models drawn from N(x, Cov)."""
+    cell, r = calibrated
+    q = random_poses(cell, 3, np.random.default_rng(2))
+    tv = np.array(["T1"] * 3)
+    C = prediction_covariances(r.model, _cov(r), q, tv)
+    # linear propagation by central differences along the eigenvectors of Cov
+    from calib.workflows.predict import _problem
+
+    pb, st = _problem(r.model, q, tv)
+    cov = _cov(r)
+    keep = [i for i, n in enumerate(cov.names) if n in pb.ps.names]  # T2, T3 do not move T1
+    idx = [pb.ps.index(cov.names[i]) for i in keep]
+    w, V = np.linalg.eigh(cov.matrix[np.ix_(keep, keep)])
+    C_fd = np.zeros((3, 3, 3))
+    for lam, v in zip(w, V.T):
+        h = np.sqrt(max(lam, 0.0))
+        if h == 0:
+            continue
+        x_plus, x_minus = st.x.copy(), st.x.copy()
+        x_plus[idx] += h * v
+        x_minus[idx] -= h * v
+        d = (pb.predict(type(st)(x_plus, st.R0))[0] - pb.predict(type(st)(x_minus, st.R0))[0]) / 2
+        C_fd += np.einsum("mi,mj->mij", d, d)
+    np.testing.assert_allclose(C, C_fd, rtol=1e-3, atol=1e-15)
+
+
+def test_bound_counts_inside_and_outside():
+    C = np.tile(np.eye(3) * 1e-8, (2, 1, 1))  # 0.1 mm per coordinate
+    e = np.array([[1e-4, 0, 0], [1e-3, 0, 0]])
+    assert within_bound(e, C, 0.0).tolist() == [True, False]
+
+
+def test_identify_checks_its_prediction_on_the_validation_rows(calibrated):
+    _, r = calibrated
+    p = r.prediction
+    assert p["validation_rows"] == r.validation.after.n and 0.8 <= p["validation_within_95"] <= 1.0
+    assert p["validation_actual_rms_mm"] == pytest.approx(r.validation.after.rms_mm)
+
+
+def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
+    s = tmp_path / "set"
+    assert main(["simulate", "ur5", "--out", str(s), "--poses", "30", "--validation", "5"]) == 0
+    assert main(["identify", str(s), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
+    joints = tmp_path / "q.csv"
+    joints.write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-30,60,0,45,0\nB,10,-60,90,10,-45,20\n")
+    capsys.readouterr()
+    out = tmp_path / "pred.csv"
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(out)]) == 0
+    assert "predicted 1-sigma" in capsys.readouterr().out
+    rows = list(csv.DictReader(out.open()))
+    assert list(rows[0]) == ["pose", "target", "x", "y", "z", "sigma"]
+    assert all(0 < float(r["sigma"]) < 0.1 for r in rows)  # mm: tens of micrometres
+    # --result naming a file without covariance: an error
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(tmp_path / "p3.csv"), "--result", str(tmp_path / "none.json")]) == 2
+    assert "no covariance" in capsys.readouterr().err

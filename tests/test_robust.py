@@ -1,0 +1,54 @@
+"""The robust start (identification.robust) against gross errors in 10, 25 and 40 % of the calibration rows of
+virtual cells: every corrupted row found, no good row flagged, the calibration as good as on clean data; the
+plain least-squares start is captured by the 'shift' corruption (the case the robust start exists for)."""
+
+import numpy as np
+import pytest
+from robust_start import FRACTIONS, MODES, corrupt, plain_start
+
+import identification.solver as solver
+from calib.measurements import load_set
+from calib.virtual_cell import simulate_set
+from calib.workflows.identify import calibrate
+
+
+@pytest.fixture(scope="module", params=["aubo_i5", "ur5", "abb_irb120"])
+def cell(request, tmp_path_factory):
+    out = tmp_path_factory.mktemp(request.param) / "set"
+    simulate_set(request.param, out, 60, 50, 3)
+    mset = load_set(out)
+    return mset, calibrate(mset, select="none").validation.after.rms_mm
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gross_errors_found(cell, mode):
+    mset, clean_mm = cell
+    for k, fraction in enumerate(FRACTIONS):
+        bad_set, bad = corrupt(mset, mode, fraction, seed=k)
+        r = calibrate(bad_set, select="none")
+        flagged = {o.row for o in r.outliers}
+        assert flagged == bad, f"{mode} {fraction:.0%}: missed {sorted(bad - flagged)}, good flagged {sorted(flagged - bad)}"
+        assert r.validation.after.rms_mm < 1.2 * clean_mm
+        if fraction > 0.1:  # so many excluded rows are worth a warning
+            assert r.status == "warning" and any("excluded as gross errors" in x for x in r.reasons)
+
+
+def test_plain_start_is_captured(cell, monkeypatch):
+    mset, clean_mm = cell
+    bad_set, bad = corrupt(mset, "shift", 0.4, seed=2)
+    monkeypatch.setattr(solver, "robust_start", plain_start)
+    r = calibrate(bad_set, select="none")
+    assert not {o.row for o in r.outliers} & bad
+    assert r.validation.after.rms_mm > 100 * clean_mm and r.status == "failed"
+
+
+def test_many_rows_rank_the_trials_on_a_subsample(tmp_path):
+    """900 rows (beyond robust.SUBSET): the trials are ranked on a subsample; still every corrupted row found."""
+    from identification.robust import SUBSET
+
+    simulate_set("ur5", tmp_path / "set", 300, 20, 4)
+    mset = load_set(tmp_path / "set")
+    assert len(mset.calibration) > SUBSET
+    bad_set, bad = corrupt(mset, "shift", 0.4, seed=1)
+    r = calibrate(bad_set, select="none")
+    assert {o.row for o in r.outliers} == bad

@@ -1,0 +1,164 @@
+"""Honest validation figures: every row counted, flagged rows classified by a model-free test
+(calib.rigid_body), the [validation] section of cell.toml, orientation errors of 6-DoF rows."""
+
+import shutil
+
+import numpy as np
+import pytest
+
+from calib import rigid_body
+from calib.errors import InputError
+from calib.measurements import load_set
+from calib.result import INCONSISTENT, MODEL_ERRS, MODEL_WORD, read_result, residuals_csv, result_json
+from calib.virtual_cell import simulate_set
+from calib.workflows.identify import calibrate
+
+
+def _rigid_rows(n_poses=12, targets=3, seed=0):
+    rng = np.random.default_rng(seed)
+    local = rng.normal(0, 0.05, (targets, 3))
+    pose, target, xyz = [], [], []
+    for k in range(n_poses):
+        R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        t = rng.normal(0, 1, 3)
+        for j in range(targets):
+            pose.append(str(k))
+            target.append(f"T{j}")
+            xyz.append(R @ local[j] + t + rng.normal(0, 1e-5, 3))
+    return np.array(pose), np.array(target), np.array(xyz), np.full(len(pose), 1e-5)
+
+
+def test_rigid_body_check_condemns_the_moved_row_only():
+    pose, target, xyz, sigma = _rigid_rows()
+    xyz[7] += [0.004, 0, 0]  # pose 2, T1: 4 mm off its body
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert rb.checked.all() and list(np.flatnonzero(rb.inconsistent)) == [7]
+    assert rb.pairs == (("T0", "T1"), ("T0", "T2"), ("T1", "T2"))
+
+
+def test_rigid_body_check_with_two_targets_condemns_both_and_one_target_none():
+    pose, target, xyz, sigma = _rigid_rows(targets=2)
+    xyz[5] += [0, 0.003, 0]  # pose 2, T1
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert list(np.flatnonzero(rb.inconsistent)) == [4, 5]  # nothing tells which of the two moved
+    pose, target, xyz, sigma = _rigid_rows(targets=1)
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert not rb.checked.any() and not rb.inconsistent.any() and rb.pairs == ()
+
+
+def test_rigid_body_check_keeps_a_rigidly_moved_pose():
+    pose, target, xyz, sigma = _rigid_rows()
+    xyz[pose == "4"] += [0.01, -0.02, 0.005]  # the whole body elsewhere: the robot's error, not the instrument's
+    assert not rigid_body.check(pose, target, xyz, sigma).inconsistent.any()
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    path = tmp_path_factory.mktemp("val") / "set"
+    simulate_set("aubo_i5", path, 30, 10, seed=5)
+    return path
+
+
+def _edited(base, tmp_path, edit_rows=None, cell_extra=""):
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    if edit_rows:
+        lines = (d / "validation.csv").read_text().splitlines()
+        header = lines[0].split(",")
+        for i, delta in edit_rows.items():
+            cells = lines[i - 1].split(",")
+            for c, dv in zip("xyz", delta):
+                k = header.index(c)
+                cells[k] = f"{float(cells[k]) + dv:.6f}"
+            lines[i - 1] = ",".join(cells)
+        (d / "validation.csv").write_text("\n".join(lines) + "\n")
+    if cell_extra:
+        with open(d / "cell.toml", "a") as f:
+            f.write(cell_extra)
+    return load_set(d)
+
+
+def test_validation_counts_every_row_and_classifies_the_flagged(base, tmp_path):
+    # validation.csv rows 2-4 are pose 1's three targets (mm): one of them 30 mm off its body
+    r = calibrate(_edited(base, tmp_path, {2: (30.0, 0, 0)}))
+    assert [(o.row, o.kind) for o in r.validation_outliers] == [(2, INCONSISTENT)]
+    v = r.rows["validation"]
+    every = np.sqrt(np.mean(np.sum(v.after ** 2, axis=1))) * 1e3
+    assert r.validation.after.rms_mm == pytest.approx(every) and r.validation.after.n == len(v)
+    wo = r.validation_without_flagged
+    assert wo.after.n == len(v) - 1 and wo.after.rms_mm < r.validation.after.rms_mm / 10
+    # the verdict judges the model on the consistent rows, and says why
+    assert r.status == "warning" and any("inconsistent measurements" in x for x in r.reasons)
+
+
+def test_a_pose_off_as_a_rigid_body_is_the_models_error(base, tmp_path):
+    # pose 2 (rows 5-7) moved 11 mm as a whole: the instrument saw a rigid body; the model errs there
+    r = calibrate(_edited(base, tmp_path, {i: (8.0, 8.0, 0) for i in (5, 6, 7)}))
+    assert {(o.row, o.kind) for o in r.validation_outliers} == {(i, MODEL_ERRS) for i in (5, 6, 7)}
+    assert r.status == "failed"  # the every-row validation error is 10x the calibration's: not predicted
+
+
+def test_flagged_rows_of_one_target_sets_rest_on_the_models_word(tmp_path):
+    simulate_set("ur5", tmp_path / "s", 30, 10, seed=2)
+    toml = (tmp_path / "s" / "cell.toml").read_text()
+    rows = (tmp_path / "s" / "validation.csv").read_text().splitlines()
+    keep = [rows[0]] + [r for r in rows[1:] if ",T1," in r]
+    (tmp_path / "s" / "validation.csv").write_text("\n".join(keep) + "\n")
+    cells = keep[1].split(",")
+    k = keep[0].split(",").index("x")
+    cells[k] = f"{float(cells[k]) + 20:.6f}"
+    keep[1] = ",".join(cells)
+    (tmp_path / "s" / "validation.csv").write_text("\n".join(keep) + "\n")
+    assert "[targets]" in toml
+    r = calibrate(load_set(tmp_path / "s"))
+    assert [o.kind for o in r.validation_outliers] == [MODEL_WORD]
+
+
+@pytest.mark.parametrize("extra, words", [
+    ('\n[validation]\nframe = "refitted"\n', ["[validation] frame", "'same', 'refit'"]),
+    ('\n[validation]\nframes = "refit"\n', ["[validation]", "frames", "frame"]),
+])
+def test_validation_section_is_strict(base, tmp_path, extra, words):
+    with pytest.raises(InputError) as info:
+        _edited(base, tmp_path, cell_extra=extra)
+    assert all(w in str(info.value) for w in words) and "cell.toml" in str(info.value)
+
+
+def test_validation_in_another_frame_is_refitted(base, tmp_path):
+    """A validation file recorded in another instrument frame (0.5 m, 30 deg away): with frame = "refit" the
+    figure measures the robot, as a same-frame validation does."""
+    same = calibrate(load_set(base))
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    lines = (d / "validation.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    ix = [header.index(c) for c in "xyz"]
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    for i in range(1, len(lines)):
+        cells = lines[i].split(",")
+        p = R @ np.array([float(cells[k]) for k in ix]) + [500.0, -200.0, 50.0]
+        for k, v in zip(ix, p):
+            cells[k] = f"{v:.6f}"
+        lines[i] = ",".join(cells)
+    (d / "validation.csv").write_text("\n".join(lines) + "\n")
+    moved = calibrate(load_set(d))
+    assert moved.validation.after.rms_mm > 100
+    with open(d / "cell.toml", "a") as f:
+        f.write('\n[validation]\nframe = "refit"\n')
+    refit = calibrate(load_set(d))
+    assert refit.validation_registration == {"frame": "refit", "targets": "same"}
+    assert refit.validation.after.rms_mm == pytest.approx(same.validation.after.rms_mm, rel=0.25)
+    assert refit.validation.before.rms_mm < 10 * same.validation.before.rms_mm
+
+
+def test_new_fields_round_trip(base, tmp_path):
+    mset = _edited(base, tmp_path, {2: (30.0, 0, 0)}, '\n[validation]\nframe = "same"\ntargets = "same"\n')
+    cal = calibrate(mset)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "result.json").write_text(result_json(cal))
+    (out / "residuals.csv").write_text(residuals_csv(cal))
+    back = read_result(out)
+    assert back.to_json() == cal.to_json()
+    assert back.validation_outliers[0].kind == INCONSISTENT and back.validation_without_flagged is not None
