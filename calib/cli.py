@@ -146,6 +146,35 @@ def cmd_simulate(args) -> None:
           + (", compensated re-run in iso_compensated/)" if controller else ")"))
 
 
+def cmd_import(args) -> None:
+    from calib.fileio import check_output, write_folder
+    from calib.workflows.importing import ImportOptions, check_set, import_files
+
+    inputs = [Path(p) for p in args.input]
+    extra = [Path(p) for p in (args.validation or [])] + ([Path(args.joints)] if args.joints else [])
+    check_output(args.out, inputs + extra + [p for p in [_model_file(args.model)] if p], args.force)
+    names = lambda text: tuple(v.strip() for v in text.split(",") if v.strip()) if text else ()  # noqa: E731
+    try:
+        markers = tuple(int(m) for m in names(args.markers))
+    except ValueError:
+        raise InputError(f"--markers: expected whole numbers separated by commas, got {args.markers!r}") from None
+    options = ImportOptions(
+        model=args.model, validation=tuple(Path(p) for p in (args.validation or [])),
+        joints=Path(args.joints) if args.joints else None, sigma=args.sigma, kind=args.kind,
+        probe_angles=args.probe_angles, probe_turn_deg=args.probe_turn_deg, hold_out_every=args.hold_out_every,
+        markers=markers or (1,), joint_columns=names(args.joint_columns),
+        validation_target=args.validation_target, base_link=args.base_link, tip_link=args.tip_link,
+        urdf_joints=names(args.urdf_joints), limit_margin=args.limit_margin)
+    files = import_files(args.format, inputs, options)
+    out = Path(args.out)
+    check_set(files, out)
+    files["README.md"] = (f"# Measurement set imported by calib\n\n`{_command_line(args)}`\n\nFrom: "
+                          + ", ".join(str(p) for p in inputs + extra) + "\n")
+    write_folder(out, files, args.force, inputs + extra)
+    counts = {name: text.count("\n") - 1 for name, text in files.items() if name.endswith(".csv")}
+    print(f"wrote {out}: " + ", ".join(f"{name} ({n} rows)" for name, n in counts.items()) + ", cell.toml")
+
+
 def _mm(v: float) -> str:
     """A millimetre figure in a 10-wide column, at a precision that fits."""
     return f"{v:10.4f}" if abs(v) < 1e3 else f"{v:10.1f}" if abs(v) < 1e7 else f"{v:10.3g}"
@@ -465,6 +494,35 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z[,sigma] in the model's length unit "
                    "(sigma: the calibrated model's predicted 1-sigma uncertainty, RMS of the 3-D error)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")
+
+    s = command("import", "a measurement set from instrument and robot files (formats: leica-tscan, "
+                "qualisys-static, points-csv; README, 'Importing')", cmd_import)
+    s.add_argument("format", choices=["leica-tscan", "qualisys-static", "points-csv"], help="the files' format")
+    s.add_argument("input", nargs="+", help="the calibration recording (leica-tscan: the Pos N export)")
+    s.add_argument("--model", required=True, help="the nominal model: built-in name, model file or URDF")
+    s.add_argument("--out", required=True, help="the measurement set folder to write")
+    s.add_argument("--validation", action="append", help="a recording that validates (qualisys-static, "
+                   "points-csv; another day's or another point's)")
+    s.add_argument("--joints", help="leica-tscan: the robot's joints file N,q1..q6 (rad)")
+    s.add_argument("--sigma", type=_float(0.0, above=True), help="instrument 1-sigma per coordinate in the set's "
+                   "length unit (default: leica-tscan 0.015 mm, qualisys-static 0.0005 m; points-csv: required)")
+    s.add_argument("--kind", help="instrument description written to cell.toml")
+    s.add_argument("--probe-angles", choices=["rad", "deg"], help="leica-tscan: unit of the probe's RotX/RotY/RotZ; "
+                   "without it only positions are imported")
+    s.add_argument("--probe-turn-deg", type=_float(-360.0, 360.0), default=0.0, help="leica-tscan: the probe's "
+                   "orientation frame turned this much (deg) about the tracker's z axis from the X/Y/Z frame")
+    s.add_argument("--hold-out-every", type=_int(2), help="leica-tscan: every N-th pose (by number) to "
+                   "validation.csv")
+    s.add_argument("--markers", default="1", help="qualisys-static: the marker points k (columns xk,yk,zk) used "
+                   "as targets Mk, comma-separated")
+    s.add_argument("--joint-columns", help="qualisys-static: the joint columns, comma-separated, in the model's "
+                   "joint order (default: the model's joint names)")
+    s.add_argument("--validation-target", help="points-csv: target name of a validation file's single point px,py,pz")
+    s.add_argument("--base-link", help="URDF model: the base link")
+    s.add_argument("--tip-link", help="URDF model: the tip link")
+    s.add_argument("--urdf-joints", help="URDF model: the calibrated joints, comma-separated")
+    s.add_argument("--limit-margin", type=_float(0.0, 1e3), help="tolerance beyond the joint limits (joint units)")
+    s.add_argument("--force", action="store_true", help="replace an existing set written by calib")
 
     s = command("register", "rigid transform between robot base and instrument from paired points", cmd_register)
     s.add_argument("points", help="CSV with point,x_base,y_base,z_base,x,y,z (e.g. 4 points taught on the pendant)")

@@ -187,11 +187,12 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     if (bad := np.flatnonzero(far)).size:
         raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
                          f"more than {MAX_DISTANCE:g} m from the instrument: not a measurement in [units] length")
-    first = {}
-    for i, p in enumerate(pose):
-        j = first.setdefault(p, i)
-        if j != i and not np.allclose(q[i], q[j], rtol=0, atol=1e-12):
-            raise InputError(f"{path}: row {i + 2}: pose {str(p)!r} has joint values that disagree with row {j + 2}")
+    _, first, which = np.unique(pose, return_index=True, return_inverse=True)
+    differ = np.abs(q - q[first[which.ravel()]]).max(axis=1) > 1e-12  # each row against its pose's first row
+    if (bad := np.flatnonzero(differ)).size:
+        i, j = bad[0], first[which.ravel()[bad[0]]]
+        raise InputError(f"{path}: row {i + 2}: pose {str(pose[i])!r} has joint values that disagree with row "
+                         f"{j + 2}")
     check_limits(path, q, rownum, model.chain, L, A, limit_margin)
     quat = None
     if any(c in header for c in QUATERNION):

@@ -86,16 +86,20 @@ def _xlsx_rows(path: Path) -> list[list[str]]:
 def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
     """A column as floats; a non-numeric, NaN or infinite value is an error naming row and column."""
     k = header.index(name)
-    out = np.empty(len(rows))
-    for i, r in enumerate(rows):
-        text = r[k].strip() if k < len(r) else ""
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: not a number: {text!r}") from None
-        if not math.isfinite(v):
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: value is {text!r}")
-        out[i] = v
+    texts = [r[k] if k < len(r) else "" for r in rows]
+    try:
+        out = np.array(texts, dtype=float)  # numpy parses the whole column at once; Python's float() names the row
+    except ValueError:
+        out = None
+    if out is None or not np.isfinite(out).all():
+        for i, raw in enumerate(texts):
+            text = raw.strip()
+            try:
+                v = float(text)
+            except ValueError:
+                raise InputError(f"{path}: row {i + 2}, column {name!r}: not a number: {text!r}") from None
+            if not math.isfinite(v):
+                raise InputError(f"{path}: row {i + 2}, column {name!r}: value is {text!r}")
     return out
 
 

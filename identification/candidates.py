@@ -16,7 +16,6 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-from scipy.stats import qmc
 
 from calib.errors import InputError
 from calib.robots.chain import Chain, parameter_values
@@ -123,6 +122,8 @@ def candidate_poses(model: RobotModel, ws: Workspace, n: int, seed: int, batch: 
     several). Raises InputError when fewer than n pass within ``max_draws`` points.
     """
     lo, hi = joint_box(model.chain)
+    from scipy.stats import qmc  # scipy.stats takes a second to import: only where candidates are drawn
+
     sobol = qmc.Sobol(model.chain.dof, scramble=True, rng=np.random.default_rng(seed))
     kept, drawn, rejected = [], 0, {}
     while sum(map(len, kept)) < n:

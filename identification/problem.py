@@ -209,14 +209,15 @@ class Evaluation:
             self._sums = S
         return self._sums
 
-    def normal_equations(self, cols) -> tuple[np.ndarray, np.ndarray]:
+    def normal_equations(self, cols, poses=None) -> tuple[np.ndarray, np.ndarray]:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
-        ``L_j^T r_i`` over the pose's rows, ``sum_k F_k^T L_j^T T_j`` by target, ``sum_i T_j^T [T_j | r_i]``."""
+        ``L_j^T r_i`` over the pose's rows, ``sum_k F_k^T L_j^T T_j`` by target, ``sum_i T_j^T [T_j | r_i]``.
+        poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all."""
         ps = self.problem.ps
         nt, td = len(ps.targets), ps.target_dim
         plan = self.problem._columns(cols)
-        S = self._cell_sums()
+        S = self._cell_sums() if poses is None else self._cell_sums()[poses]
         n_p, n = len(S), len(plan.twist)
         G = np.zeros((nt, 6, 3))  # Gamma_j = [I; [t_j]x]: L_j = ws Gamma_j^T on the position rows
         G[:, [0, 1, 2], [0, 1, 2]] = 1.0
@@ -227,7 +228,7 @@ class Evaluation:
         if td == 6:
             N[:, [3, 4, 5], [3, 4, 5]] += S[:, :, 4].sum(axis=1)[:, None]
             b[:, 3:] += S[:, :, 5:8].sum(axis=1)
-        F = np.take(self.F, plan.twist_source, axis=2)
+        F = np.take(self.F if poses is None else self.F[poses], plan.twist_source, axis=2)
         Y = np.empty((n_p, 6, n + 1))  # [N_k F_k | b_k]
         np.matmul(N, F, out=Y[:, :, :n])
         Y[:, :, n] = b
@@ -254,29 +255,49 @@ class Evaluation:
         return 0.5 * (A + A.T), g
 
     def jacobian(self) -> np.ndarray:
-        """(m * n_res, p) Jacobian of the weighted residuals w.r.t. the full parameter vector (read-only):
-        position rows ``ws R_b R_k [Gamma_j^T F_k | I]``, orientation rows ``wa [Rt_j^T (w rows of F_k) | Wt_j]``
-        (body frame of the row's target); computed per pose for each target, then taken for its rows."""
+        """(m * n_res, p) Jacobian of the weighted residuals w.r.t. the full parameter vector (read-only; kept
+        with the evaluation), :meth:`jacobian_rows` of every row."""
         if self._J is None:
-            pb, ps = self.problem, self.problem.ps
-            kb, kc, nkb = slice(0, ps.base.stop), ps.compliance, ps.base.stop  # where F's columns go
-            F, M = self.F, self.R_b @ self.R_f
-            J = np.zeros((pb.m, pb.n_res, ps.size))
-            for j, rows in enumerate(pb.target_rows):
-                k, s = pb.pose[rows], ps.target(j).start
-                ws = self.ws[rows, None, None]
-                P = np.take(M @ (F[:, :3] - _skew(self.targets[j]) @ F[:, 3:]), k, axis=0) * ws
-                J[rows, :3, kb], J[rows, :3, kc] = P[:, :, :nkb], P[:, :, nkb:]
-                J[rows, :3, s:s + 3] = np.take(M, k, axis=0) * ws
-                if pb.six_dof:
-                    wa = self.wa[rows, None, None]
-                    O = np.take(self.Rt[j].T @ F[:, 3:], k, axis=0) * wa
-                    J[rows, 3:, kb], J[rows, 3:, kc] = O[:, :, :nkb], O[:, :, nkb:]
-                    J[rows, 3:, s + 3:s + 6] = wa * self.Wt[j]
-            J = J.reshape(pb.m * pb.n_res, ps.size)
-            J.flags.writeable = False
-            self._J = J
+            self._J = self.jacobian_rows(np.arange(self.problem.m))
+            self._J.flags.writeable = False
         return self._J
+
+    def jacobian_rows(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows) * n_res, p) Jacobian of the weighted residuals of the rows ``rows`` (indices): position
+        rows ``ws R_b R_k [Gamma_j^T F_k | I]``, orientation rows ``wa [Rt_j^T (w rows of F_k) | Wt_j]`` (body
+        frame of the row's target). Memory grows with the rows asked for, not with the set."""
+        pb, ps = self.problem, self.problem.ps
+        rows = np.asarray(rows, dtype=int)
+        kb, kc, nkb = slice(0, ps.base.stop), ps.compliance, ps.base.stop  # where F's columns go
+        F = self.F
+        J = np.zeros((len(rows), pb.n_res, ps.size))
+        target = pb.target[rows]
+        for j in range(len(ps.targets)):
+            mine = np.flatnonzero(target == j)
+            if not len(mine):
+                continue
+            r = rows[mine]
+            k, s = pb.pose[r], ps.target(j).start
+            M, Fk = self.R_b @ self.R_f[k], F[k]
+            ws = self.ws[r, None, None]
+            P = M @ (Fk[:, :3] - _skew(self.targets[j]) @ Fk[:, 3:]) * ws
+            J[mine, :3, kb], J[mine, :3, kc] = P[:, :, :nkb], P[:, :, nkb:]
+            J[mine, :3, s:s + 3] = M * ws
+            if pb.six_dof:
+                wa = self.wa[r, None, None]
+                O = self.Rt[j].T @ Fk[:, 3:] * wa
+                J[mine, 3:, kb], J[mine, 3:, kc] = O[:, :, :nkb], O[:, :, nkb:]
+                J[mine, 3:, s + 3:s + 6] = wa * self.Wt[j]
+        return J.reshape(len(rows) * pb.n_res, ps.size)
+
+    def triangular_factor(self, scale: np.ndarray, chunk: int = 2048) -> np.ndarray:
+        """R (p, p) with R^T R = (J diag(scale))^T (J diag(scale)), by QRs of blocks of rows of the Jacobian
+        (computed a block at a time) and of their stacked factors: what the identifiability analysis needs of
+        J, in bounded memory."""
+        m = self.problem.m
+        blocks = [np.linalg.qr(self.jacobian_rows(np.arange(a, min(a + chunk, m))) * scale, mode="r")
+                  for a in range(0, m, chunk)]
+        return np.linalg.qr(np.vstack(blocks), mode="r")
 
 
 class Problem:

@@ -24,9 +24,9 @@ from identification.problem import Problem, State
 from identification.start import flange_poses, initial_state, predicted_base_points
 
 TRIALS = 40  # random triples of rows
-KEEP = 4  # best candidates carried to convergence
-STEPS = 2  # concentration steps per trial before ranking
-MAX_STEPS = 30
+KEEP = 3  # best candidates carried to convergence
+STEPS = 1  # concentration steps per trial before ranking
+MAX_STEPS = 20
 SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
 NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
 SEED = 0  # the trials are reproducible

@@ -10,10 +10,13 @@ smaller one. The selection:
    once the ones before are estimated), the others held at nominal;
 2. the **criterion**: the held-out error of cross-validation by pose (leave-one-pose-out up to
    ``LOPO_MAX`` poses, else ``FOLDS``-fold with poses assigned by a seeded shuffle): every row of a pose is held
-   out together. Each step is fitted (Levenberg-Marquardt from the step before) and its folds are re-solved
-   from that solution by one Gauss-Newton step, a small solve of the normal equations (the per-fold sums
-   ``A_f = J_f^T J_f``, ``g_f = J_f^T r_f``, ``c_f = r_f^T r_f``; one evaluation of the model and its
-   Jacobian per step);
+   out together. Up to ``LOPO_MAX`` poses the model of each step is linearised at the solution of the step
+   before (one parameter fewer); beyond, where every parameter is well determined and the path stays near the
+   full fit, once at the full fit (the cost then does not grow with the path). One evaluation of the model
+   gives the per-fold sums (summed per pose, no Jacobian formed) ``A_f = J_f^T J_f``,
+   ``g_f = J_f^T r_f``, ``c_f = r_f^T r_f``; each fold is re-solved without its rows and the whole set with
+   them by one Gauss-Newton step (small solves of the normal equations), and the latter is where the next
+   step starts;
 3. the **choice**: the set of least cross-validated error. On virtual cells (three robots, six seeds each,
    noiseless hidden poses) it predicts better than the full set with few poses and a few parameters in error
    (12 poses: 0.0154 -> 0.0125 mm on the AUBO-i5, 0.0163 -> 0.0140 on the UR5, 0.0129 -> 0.0110 on the IRB 120)
@@ -87,48 +90,63 @@ class ModelSelection:
     fixed: tuple[str, ...]
 
 
-def _folds(problem: Problem, active: np.ndarray) -> list[np.ndarray]:
-    """Row masks of the folds: the active rows of each pose together (a pose per fold up to LOPO_MAX poses)."""
+def _folds(problem: Problem, active: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The folds: (distinct poses of ``problem.pose``, row mask of their active rows), every row of a pose in
+    one fold (a pose per fold up to LOPO_MAX poses)."""
     poses = np.unique(problem.pose[active])
     if len(poses) <= LOPO_MAX:
         groups = [np.array([p]) for p in poses]
     else:
         order = np.random.default_rng(0).permutation(poses)
-        groups = [order[f::FOLDS] for f in range(FOLDS)]
-    return [np.isin(problem.pose, g) & active for g in groups]
+        groups = [np.sort(order[f::FOLDS]) for f in range(FOLDS)]
+    return [(g, np.isin(problem.pose, g) & active) for g in groups]
 
 
 def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> list[tuple]:
     """Per fold (A_f, g_f, c_f, n_f): the normal equations of the fold's rows on ``cols``, their squared
-    residual and coordinate count, from one evaluation of the model and its Jacobian."""
+    residual and coordinate count, from one evaluation of the model (sums per pose, no Jacobian formed)."""
     ev = problem.evaluate(state, weights)
-    J, r = ev.jacobian()[:, cols], ev.r
+    r = ev.r.reshape(problem.m, problem.n_res)
     out = []
-    for mask in folds:
-        idx = np.flatnonzero(np.repeat(mask, problem.n_res))
-        Jf, rf = J[idx], r[idx]
-        out.append((Jf.T @ Jf, Jf.T @ rf, float(rf @ rf), len(idx)))
+    for poses, mask in folds:
+        A, g = ev.normal_equations(cols, poses)
+        rf = r[mask]
+        out.append((A, g, float(np.sum(rf * rf)), int(mask.sum()) * problem.n_res))
     return out
 
 
-def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float]:
-    """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a fit at its
-    solution: each fold's parameters re-solved without it (one Gauss-Newton step, exact for the linearised
-    model), its rows predicted with them."""
+def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a model, and its
+    Gauss-Newton step on all the rows (SI), from the fold sums at a state near its solution: each fold's
+    parameters re-solved without it (one Gauss-Newton step, exact for the linearised model), its rows predicted
+    with them."""
     A_all, g_all = sum(s[0] for s in sums), sum(s[1] for s in sums)
+
+    def solve(A, g):
+        A_s, g_s = (A + prior_info) * np.outer(scale, scale), g * scale
+        try:
+            return -np.linalg.solve(A_s, g_s) * scale
+        except np.linalg.LinAlgError:
+            return -np.linalg.lstsq(A_s, g_s, rcond=None)[0] * scale
+
     ss, n = [], []
     for A_f, g_f, c_f, n_f in sums:
-        A_tr = (A_all - A_f + prior_info) * np.outer(scale, scale)
-        g_tr = (g_all - g_f) * scale
-        try:
-            d = -np.linalg.solve(A_tr, g_tr) * scale
-        except np.linalg.LinAlgError:
-            d = -np.linalg.lstsq(A_tr, g_tr, rcond=None)[0] * scale
+        d = solve(A_all - A_f, g_all - g_f)
         ss.append(max(c_f + 2 * d @ g_f + d @ A_f @ d, 0.0))
         n.append(n_f)
     ss, n = np.array(ss), np.array(n)
     per = ss / np.maximum(n, 1)
-    return float(ss.sum() / n.sum()), float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
+    se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
+    return float(ss.sum() / n.sum()), se, solve(A_all, g_all)
+
+
+def _held_at_nominal(A, g, c, n, keep: np.ndarray, delta: np.ndarray) -> tuple:
+    """A fold's sums (A, g, c, n) over the full fit's columns, linearised there, turned into those of a model
+    estimating the columns ``keep`` with the others moved by ``delta`` (to their nominal values): exact for
+    the linearised model, r = r* + J_keep d + J_fixed delta."""
+    fixed = ~keep
+    Ad = A[:, fixed] @ delta[fixed]
+    return (A[np.ix_(keep, keep)], g[keep] + Ad[keep], c + 2 * g[fixed] @ delta[fixed] + delta[fixed] @ Ad[fixed], n)
 
 
 def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,
@@ -138,8 +156,7 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
     problem, fit: the full fit (every identifiable parameter) and its problem; nominal: (p,) the values the
     candidates are held at when left out; candidates: (p,) mask of the estimated parameters the selection may
     leave out (the kinematic and compliance ones; frames and targets are always kept); priors, bounds: the
-    fit's. Each step of the path is fitted (Levenberg-Marquardt, from the step before) and cross-validated at
-    its own solution.
+    fit's (bounds hold in the final fit, not along the path).
     """
     ps, est = problem.ps, fit.estimated
     weights = fit.weights
@@ -150,23 +167,34 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
     order = _visibility_order(sum(s[0] for s in sums), ps.scale[est], cand)
     sigma = float(np.median(problem.data.sigma[active])) if active.any() else 1.0
     to_m = lambda v: float(np.sqrt(max(v, 0.0) * problem.n_res) * sigma)  # noqa: E731 - per 3-D point, m
-    steps, state = [], fit.state
-    x0 = fit.state.x.copy()
-    x0[est[cand]] = nominal[est[cand]]
-    state = replace(fit.state, x=x0)
+    once = len(folds) < len(np.unique(problem.pose[active]))  # k-fold: many poses, one linearisation
+    if not once:
+        x0 = fit.state.x.copy()
+        x0[est[cand]] = nominal[est[cand]]
+        state = levenberg_marquardt(problem, replace(fit.state, x=x0), est[~cand], weights, priors=priors,
+                                    bounds=bounds).state  # frames and targets alone: the path's first point
+    shift = nominal[est] - fit.state.x[est]  # from the full fit to a left-out candidate's nominal value
+    steps = []
     for k in range(len(order) + 1):
         keep = ~cand.copy()
         keep[order[:k]] = True
         cols = est[keep]
-        state = levenberg_marquardt(problem, state, cols, weights, priors=priors, bounds=bounds).state
         prior_info = np.zeros((len(cols), len(cols)))
         if priors is not None:
             for idx, sig in zip(priors.index, priors.sigma):
                 if idx in cols:
                     j = int(np.flatnonzero(cols == idx)[0])
                     prior_info[j, j] += 1.0 / sig ** 2
-        mean, se = _cross_validation(_fold_sums(problem, state, weights, cols, folds), ps.scale[cols], prior_info)
+        if once:
+            path_sums = [_held_at_nominal(A, g, c, n, keep, np.where(keep, 0.0, shift)) for A, g, c, n in sums]
+        else:
+            path_sums = _fold_sums(problem, state, weights, cols, folds)
+        mean, se, step = _cross_validation(path_sums, ps.scale[cols], prior_info)
         steps.append(Step(k, None if k == 0 else ps.names[est[order[k - 1]]], to_m(mean), to_m(mean + se) - to_m(mean)))
+        if not once:
+            x = state.x.copy()
+            x[cols] += step  # the Gauss-Newton step to this model's solution: the next one starts there
+            state = replace(state, x=x)
     chosen = int(np.argmin([s.cv_rms for s in steps]))
     keep = np.zeros(ps.size, bool)
     keep[est] = ~cand

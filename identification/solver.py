@@ -205,8 +205,8 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
 def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:
     """Which of the ``free`` (p,) mask's parameters the rows of nonzero weight identify at ``state``
     (:func:`identification.identifiability.analyse`; frames and targets always kept)."""
-    _, J = problem.residuals_and_jacobian(state, weights)
-    return analyse(J, problem.ps.scale, problem.ps.names, free, problem.ps.is_frame())
+    R = problem.evaluate(state, weights).triangular_factor(problem.ps.scale)  # of the scaled Jacobian
+    return analyse(R, np.ones(problem.ps.size), problem.ps.names, free, problem.ps.is_frame())
 
 
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,

@@ -266,6 +266,13 @@ def test_normal_equations_match_the_jacobian(name, target_dim):
         np.testing.assert_allclose(A, Jc.T @ Jc, rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ Jc).max())
         np.testing.assert_allclose(g, Jc.T @ r, rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ r).max())
         assert np.array_equal(A, A.T)
+        # summed over some poses only: the rows of those poses
+        poses = np.array([0, 3, 5])
+        rows = np.flatnonzero(np.repeat(np.isin(pb.pose, poses), pb.n_res))
+        A, g = ev.normal_equations(cols, poses)
+        Jp = Jc[rows]
+        np.testing.assert_allclose(A, Jp.T @ Jp, rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ Jc).max())
+        np.testing.assert_allclose(g, Jp.T @ r[rows], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ r).max())
 
 
 def test_evaluation_without_jacobian_gets_it_on_demand():

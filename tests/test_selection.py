@@ -48,10 +48,10 @@ def test_leave_one_pose_out_matches_refitting_without_the_pose():
     fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "geometric"))
     folds = _folds(pb, fit.weights > 0)
     assert len(folds) == 15  # leave-one-pose-out
-    cv, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds), ps.scale[fit.estimated],
+    cv, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds), ps.scale[fit.estimated],
                               np.zeros((len(fit.estimated),) * 2))
     ss, n = 0.0, 0
-    for mask in folds:
+    for _, mask in folds:
         st = levenberg_marquardt(pb, fit.state, fit.estimated, fit.weights * ~mask).state
         r = pb.residuals(st, fit.weights * mask)
         ss, n = ss + r @ r, n + int(mask.sum()) * 3

@@ -185,22 +185,34 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
 
     iso: {"before": iso.json layout, "after": same layout or None, "after_kind": "predicted"|"measured"}.
     """
-    figs, figs_extra = {}, {}
     cal = result.rows["calibration"]
-    figs["per_pose_calibration"] = (figures.per_pose_errors(cal, "calibration poses"),
-                                    "Largest target error per calibration pose, before and after (log scale)")
-    figs["histogram_calibration"] = (figures.histograms(cal, "calibration rows"), "Error histograms, calibration rows")
     val = result.rows.get("validation")
+    jobs = {"per_pose_calibration": (figures.per_pose_errors, (cal, "calibration poses"),
+                                     "Largest target error per calibration pose, before and after (log scale)"),
+            "histogram_calibration": (figures.histograms, (cal, "calibration rows"),
+                                      "Error histograms, calibration rows")}
     if val is not None and len(val):
-        figs["per_pose_validation"] = (figures.per_pose_errors(val, "validation poses"),
+        jobs["per_pose_validation"] = (figures.per_pose_errors, (val, "validation poses"),
                                        "Largest target error per validation pose, before and after (log scale)")
-        figs["histogram_validation"] = (figures.histograms(val, "validation rows"), "Error histograms, validation rows")
-    figs["vectors_3d"] = (figures.error_vectors_3d(cal, "error vectors after calibration, base frame"),
+        jobs["histogram_validation"] = (figures.histograms, (val, "validation rows"),
+                                        "Error histograms, validation rows")
+    jobs["vectors_3d"] = (figures.error_vectors_3d, (cal, "error vectors after calibration, base frame"),
                           "After-calibration error vectors over the workspace (base frame)")
-    figs["error_vs_distance"] = (figures.error_vs_distance(cal, "error vs distance from the base"),
+    jobs["error_vs_distance"] = (figures.error_vs_distance, (cal, "error vs distance from the base"),
                                  "Position error against the distance from the base origin")
-    figs["correlation"] = (figures.correlation_heatmap(list(result.correlation_names), result.correlation),
+    residual_figures = list(jobs)
+    jobs["correlation"] = (figures.correlation_heatmap, (list(result.correlation_names), result.correlation),
                            "Correlation matrix of the estimated parameters")
+    if result.accuracy_map is not None:
+        jobs["accuracy_map"] = (figures.accuracy_map, (result.accuracy_map,),
+                                "Predicted accuracy of the calibrated model over the joint space, and where "
+                                "extrapolation begins")
+    if result.selection:
+        jobs["selection"] = (figures.selection_curve, (result.selection,),
+                             "Model selection: held-out error against the number of parameters estimated")
+    png = figures.render({k: (f, a) for k, (f, a, _) in jobs.items()})
+    alt = {k: v[2] for k, v in jobs.items()}
+    figure = lambda name: _img(name, png[name], alt[name])  # noqa: E731
 
     rep = None
     if iso and iso.get("before", {}).get("pose"):
@@ -242,11 +254,9 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     if text:
         h.append(f"<p>{html.escape(text)}</p>")
         md += [text, ""]
-    if result.accuracy_map is not None:
-        alt = "Predicted accuracy of the calibrated model over the joint space, and where extrapolation begins"
-        figs_extra["accuracy_map"] = figures.accuracy_map(result.accuracy_map)
-        h.append(_img("accuracy_map", figs_extra["accuracy_map"], alt))
-        md += [f"![{alt}](figures/accuracy_map.png)", ""]
+    if "accuracy_map" in png:
+        h.append(figure("accuracy_map"))
+        md += [f"![{alt['accuracy_map']}](figures/accuracy_map.png)", ""]
 
     h.append("<h2>2. ISO 9283 characteristics</h2>")
     md += ["## 2. ISO 9283 characteristics", ""]
@@ -298,10 +308,8 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
         text = (f"Model selection: {len(sel['kept'])} of {len(sel['kept']) + len(sel['fixed'])} kinematic parameters "
                 f"estimated, chosen by {sel['method']}; held at nominal: {', '.join(sel['fixed']) or 'none'}.")
         h.append(f"<p>{html.escape(text)}</p>")
-        h.append(_img("selection", figures.selection_curve(sel),
-                      "Model selection: held-out error against the number of parameters estimated"))
-        md += [text, "", "![Model selection](figures/selection.png)", ""]
-        figs_extra["selection"] = figures.selection_curve(sel)
+        h.append(figure("selection"))
+        md += [text, "", f"![{alt['selection']}](figures/selection.png)", ""]
     un = [list(u) for u in ident.unidentifiable]
     if un:
         h += ["<h3>Unidentifiable parameters (fixed at nominal)</h3>", _table(["parameter", "reason"], un)]
@@ -310,7 +318,7 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     if cc:
         h += ["<h3>Strongly correlated estimates (|rho| > 0.95)</h3>", _table(["a", "b", "rho"], cc)]
         md += ["### Strongly correlated estimates (|rho| > 0.95)", "", _md_table(["a", "b", "rho"], cc), ""]
-    h.append(_img("correlation", *figs["correlation"]))
+    h.append(figure("correlation"))
 
     h.append("<h2>4. Residuals</h2>")
     md += ["## 4. Residuals", ""]
@@ -322,10 +330,9 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
         frow = [[o.pose, o.target, o.row, o.residual_mm, o.kind] for o in rows]
         h += [f"<h3>{title}</h3>", f"<p>{FLAG_TEXT}</p>", _table(flag_header, frow)]
         md += [f"### {title}", "", FLAG_TEXT, "", _md_table(flag_header, frow), ""]
-    for name in figs:
-        if name != "correlation":
-            h.append(_img(name, *figs[name]))
-            md.append(f"![{figs[name][1]}](figures/{name}.png)")
+    for name in residual_figures:
+        h.append(figure(name))
+        md.append(f"![{alt[name]}](figures/{name}.png)")
     md.append("")
     for note in result.notes:
         h.append(f"<p class='note'>Note: {html.escape(note)}</p>")
@@ -341,6 +348,5 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     template = Template((resources.files("calib.report") / "template.html").read_text())
     page = template.substitute(title=html.escape(f"Calibration report: {robot['name']}"), body="\n".join(h))
     files = {"report.html": page, "report.md": "\n".join(md) + "\n"}
-    files.update({f"figures/{k}.png": v[0] for k, v in figs.items()})
-    files.update({f"figures/{k}.png": v for k, v in figs_extra.items()})
+    files.update({f"figures/{k}.png": v for k, v in png.items()})
     return files

@@ -31,7 +31,7 @@ from calib.workflows.iso import identification_iso
 from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs
-from identification.observability import jacobian_criteria
+from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
 from identification.selection import select_parameters
@@ -143,13 +143,14 @@ def validation_outliers(meas: Measurements, err: np.ndarray, threshold: float | 
 def _observability(problem: Problem, fit: Fit) -> dict:
     """O1..O5 and the D, A, E criteria of the calibration poses: scaled Jacobian of the estimated parameters at
     the solution, kinematic parameters after marginalising the base frame and targets (see
-    :mod:`identification.observability`)."""
+    :mod:`identification.observability`), from the normal equations (the Jacobian is not formed)."""
     est = fit.estimated
     if not np.any(est < problem.ps.n_kin):
         return {}  # registration only: no kinematic parameter to observe
-    _, J = problem.residuals_and_jacobian(fit.state, fit.weights)
-    Js = J[:, est] * problem.ps.scale[est]
-    return {k: float(v) for k, v in jacobian_criteria(Js, keep=est < problem.ps.n_kin).items()}
+    M = problem.evaluate(fit.state, fit.weights).normal_equations(est)[0] * np.outer(problem.ps.scale[est],
+                                                                                    problem.ps.scale[est])
+    m = int(np.count_nonzero(fit.weights)) * problem.n_res
+    return {k: float(v) for k, v in criteria(M, est < problem.ps.n_kin, m).items()}
 
 
 def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.ndarray,

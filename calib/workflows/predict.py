@@ -78,27 +78,36 @@ def read_covariance(path) -> Covariance | None:
 
 
 
-MAP_POSES = 500  # joint configurations drawn over the joint limits for the accuracy map
+MAP_POSES = 300  # joint configurations drawn over the joint limits for the accuracy map
 MAP_SEED = 0
 
 
-def _nearest(q: np.ndarray, ref: np.ndarray, skip_self: bool = False) -> np.ndarray:
-    """(n,) RMS joint distance (rad) of each row of q (n, dof) to its nearest row of ref (k, dof)."""
+EDGE_SAMPLE = 2000  # calibration poses whose nearest-neighbour distance estimates the edge
+
+
+def _nearest(q: np.ndarray, ref: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
+    """(n,) RMS joint distance (rad) of each row of q (n, dof) to its nearest row of ref (k, dof); ``skip``
+    (n,): for each row of q, a row of ref not to count (itself, when q is drawn from ref). In blocks of rows, by
+    |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: memory stays bounded for any k."""
     out = np.empty(len(q))
-    for start in range(0, len(q), 1024):
-        d = np.sqrt(np.mean((q[start:start + 1024, None, :] - ref[None, :, :]) ** 2, axis=2))
-        if skip_self:
-            d[np.arange(d.shape[0]), np.arange(start, start + d.shape[0])] = np.inf
-        out[start:start + 1024] = d.min(axis=1)
-    return out
+    rr = np.einsum("ij,ij->i", ref, ref)
+    block = max(1, 2 ** 22 // max(len(ref), 1))
+    for start in range(0, len(q), block):
+        a = q[start:start + block]
+        d2 = np.einsum("ij,ij->i", a, a)[:, None] + rr[None, :] - 2 * a @ ref.T
+        if skip is not None:
+            d2[np.arange(len(a)), skip[start:start + block]] = np.inf
+        out[start:start + block] = np.sqrt(np.maximum(d2.min(axis=1), 0.0))
+    return out / np.sqrt(q.shape[1])
 
 
 def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: str,
                  q_val: np.ndarray | None = None) -> dict:
     """The predicted accuracy over the joint space, for the report: for ``MAP_POSES`` configurations drawn
     uniformly within the joint limits (seeded) and for the validation poses ``q_val``, the RMS joint distance to
-    the nearest calibration pose (deg) and the model's predicted 1-sigma (mm) at ``target``; ``edge_deg``: the
-    95th percentile of the calibration poses' distances to their nearest neighbour, where extrapolation begins."""
+    the nearest calibration pose (deg) and the model's predicted 1-sigma (mm) at ``target``; the same 1-sigma at
+    up to ``EDGE_SAMPLE`` calibration poses; ``edge_deg``: the 95th percentile of their distances to their
+    nearest neighbour among the calibration poses, where extrapolation begins."""
     from identification.uncertainty import sigma_of
 
     chain = model.chain
@@ -106,10 +115,11 @@ def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: 
     hi = np.where(np.isfinite(chain.upper), chain.upper, np.pi)
     q = np.random.default_rng(MAP_SEED).uniform(lo, hi, (MAP_POSES, chain.dof))
     sig = lambda qq: sigma_of(prediction_covariances(model, cov, qq, [target] * len(qq))) * 1e3
+    pick = np.random.default_rng(MAP_SEED).permutation(len(q_cal))[:EDGE_SAMPLE]
     out = {"target": target, "distance_deg": np.degrees(_nearest(q, q_cal)), "sigma_mm": sig(q),
-           "calibration_sigma_mm": sig(q_cal),
-           "edge_deg": float(np.percentile(np.degrees(_nearest(q_cal, q_cal, skip_self=True)), 95))
-           if len(q_cal) > 1 else 0.0}
+           "calibration_sigma_mm": sig(q_cal[pick]), "edge_deg": 0.0}
+    if len(q_cal) > 1:
+        out["edge_deg"] = float(np.percentile(np.degrees(_nearest(q_cal[pick], q_cal, skip=pick)), 95))
     if q_val is not None and len(q_val):
         out["validation_distance_deg"] = np.degrees(_nearest(q_val, q_cal))
         out["validation_sigma_mm"] = sig(q_val)

@@ -1,0 +1,160 @@
+"""`calib import FORMAT`: sets from instrument files (calib.importers, calib.workflows.importing), on small
+files written here; the real datasets go through the same command in tests/real_sets.py."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from calib.cli import main
+from calib.frames import quat_to_matrix, rot_x, rot_y, rot_z
+from calib.measurements import load_set
+from test_cli import one_error_line
+
+Q = [[0.1 * k, -0.5 - 0.1 * k, 0.8, 0.2 * k, 0.5, -0.3 * k] for k in range(1, 7)]  # rad, ur5
+
+
+def _leica(tmp_path, remark=" (a remark)", extra_line=""):
+    export, joints = tmp_path / "scan.txt", tmp_path / "joints.txt"
+    lines = []
+    for k in range(1, 7):
+        lines.append(f"Pos {k}{remark if k == 2 else ''}\r")
+        for s in range(2):
+            lines.append(f"Cnt=1  X={-5000 - 10 * k + s * 0.01:.3f} Y= -4000.000 Z= {100 * k:.3f} "
+                         f"RotX=    0.100 RotY=   -0.200 RotZ=   {0.3 * k:.3f}\r")
+        lines.append("\r")
+    export.write_text("\n".join(lines) + extra_line)
+    joints.write_text("\n".join(f"{k},{','.join(str(v) for v in Q[k - 1])}" for k in range(1, 7)) + "\n")
+    return export, joints
+
+
+def test_leica_tscan_every_sample_a_row_with_its_orientation(tmp_path):
+    export, joints = _leica(tmp_path)
+    out = tmp_path / "set"
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out", str(out),
+                 "--probe-angles", "rad", "--probe-turn-deg", "90", "--hold-out-every", "3"]) == 0
+    s = load_set(out)
+    assert len(s.calibration) == 8 and len(s.validation) == 4  # poses 3 and 6 held out, 2 samples each
+    assert set(s.validation.pose) == {"3", "6"}
+    np.testing.assert_allclose(s.calibration.q[0], Q[0])
+    np.testing.assert_allclose(s.calibration.xyz[0], [-5.010, -4.0, 0.1])  # mm -> m
+    R = quat_to_matrix(s.calibration.quat[0])
+    np.testing.assert_allclose(R, rot_z(math.pi / 2) @ rot_z(0.3) @ rot_y(-0.2) @ rot_x(0.1), atol=1e-12)
+    rows = list(csv.DictReader((out / "poses.csv").open()))
+    assert rows[0]["x"] == "-5010.000" and rows[1]["sample"] == "2"  # the numbers as written
+
+
+@pytest.mark.parametrize("edit, words", [
+    (dict(extra_line="\nthe operator's note\n"), ["scan.txt: line 25", "neither a 'Pos N' line nor a sample"]),
+    (dict(remark="\nCnt=1 X=1 Y=2 RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6", "sample without Z"]),
+])
+def test_leica_tscan_lines_that_do_not_match_are_named(tmp_path, capsys, edit, words):
+    export, joints = _leica(tmp_path, **edit)
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert all(w in line for w in words), line
+    assert not (tmp_path / "set").exists()
+
+
+def test_leica_tscan_pose_without_joints(tmp_path, capsys):
+    export, joints = _leica(tmp_path)
+    joints.write_text("\n".join(joints.read_text().splitlines()[:-1]) + "\n")  # pose 6 dropped
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set")]) == 2
+    assert "no joints for pose 6" in one_error_line(capsys.readouterr().err, "import")
+
+
+def _qualisys(path, n=8, seed=0):
+    rng = np.random.default_rng(seed)
+    names = [f"j{k}" for k in range(1, 7)]
+    with path.open("w") as f:
+        f.write(",".join([f"{a}{m}" for m in (1, 2) for a in "xyz"] + names + ["marker_std_mm"]) + "\n")
+        for _ in range(n):
+            f.write(",".join(f"{v:.6f}" for v in [*rng.uniform(0.2, 0.6, 6), *rng.uniform(-1, 1, 6), 0.1]) + "\n")
+
+
+def test_qualisys_static_markers_as_targets(tmp_path):
+    _qualisys(tmp_path / "a.csv")
+    _qualisys(tmp_path / "b.csv", n=5, seed=1)
+    out = tmp_path / "set"
+    # the ur5 model is in mm/deg: the set is in m/rad, so its joints are read as radians
+    assert main(["import", "qualisys-static", str(tmp_path / "a.csv"), "--validation", str(tmp_path / "b.csv"),
+                 "--model", "ur5", "--markers", "1,2", "--out", str(out)]) == 0
+    s = load_set(out)
+    assert len(s.calibration) == 16 and len(s.validation) == 10 and set(s.calibration.target) == {"M1", "M2"}
+    assert s.length_unit == "m" and s.instrument.sigma == pytest.approx(0.0005)
+    assert s.calibration.pose[0] == "A001" and s.validation.pose[-1] == "B005"
+
+
+def test_qualisys_static_missing_marker_is_named(tmp_path, capsys):
+    _qualisys(tmp_path / "a.csv")
+    assert main(["import", "qualisys-static", str(tmp_path / "a.csv"), "--model", "ur5", "--markers", "3",
+                 "--out", str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert "a.csv" in line and "no column 'x3' (marker 3)" in line
+
+
+def _points(path, points=(1, 2), unit="mm", angle="deg", n=6, single=False):
+    cols = ["pose"] + [f"q{k}_{angle}" for k in range(1, 7)]
+    cols += [f"p{a}_{unit}" for a in "xyz"] if single else [f"p{p}{a}_{unit}" for p in points for a in "xyz"]
+    rng = np.random.default_rng(2)
+    with path.open("w") as f:
+        f.write(",".join(cols) + "\n")
+        for i in range(n):
+            f.write(",".join([str(i + 1)] + [f"{v:.4f}" for v in rng.uniform(-40, 40, 6)]
+                             + [f"{v:.4f}" for v in rng.uniform(100, 600, len(cols) - 7)]) + "\n")
+
+
+def test_points_csv_calibration_and_a_validation_point(tmp_path):
+    _points(tmp_path / "cal.csv")
+    _points(tmp_path / "test.csv", single=True)
+    out = tmp_path / "set"
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--validation", str(tmp_path / "test.csv"),
+                 "--validation-target", "P9", "--model", "abb_irb120", "--sigma", "0.05", "--out", str(out)]) == 0
+    s = load_set(out)
+    assert list(s.model.targets) == ["P1", "P2", "P9"] and len(s.calibration) == 12 and len(s.validation) == 6
+    assert s.length_unit == "mm" and s.angle_unit == "deg"
+
+
+@pytest.mark.parametrize("make, args, words", [
+    (lambda p: _points(p, unit="mm", angle="rad") or p.write_text(p.read_text().replace("p2z_mm", "p2z_m")), [],
+     ["mixed units"]),
+    (lambda p: _points(p), ["--sigma", "0.05", "--validation-target", "X"], None),  # valid: control case
+    (lambda p: _points(p, single=True), ["--sigma", "0.05"], ["single point", "--validation-target"]),
+    (lambda p: _points(p), [], ["give --sigma"]),
+])
+def test_points_csv_errors(tmp_path, capsys, make, args, words):
+    make(tmp_path / "cal.csv")
+    code = main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--out",
+                 str(tmp_path / "set"), *args])
+    if words is None:
+        assert code == 0
+        return
+    assert code == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert all(w in line for w in words), line
+
+
+def test_import_refuses_to_overwrite_without_force(tmp_path, capsys):
+    _points(tmp_path / "cal.csv")
+    args = ["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--sigma", "0.05",
+            "--out", str(tmp_path / "set")]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main(args) == 2 and "--force" in one_error_line(capsys.readouterr().err, "import")
+    assert main(args + ["--force"]) == 0
+
+
+def test_an_imported_set_that_does_not_load_is_not_written(tmp_path, capsys):
+    """Joint values beyond the model's limits: the check after import refuses the set, naming its file."""
+    _points(tmp_path / "cal.csv")
+    text = (tmp_path / "cal.csv").read_text().splitlines()
+    cells = text[1].split(",")
+    cells[1] = "999"  # q1 = 999 deg
+    (tmp_path / "cal.csv").write_text("\n".join([text[0], ",".join(cells), *text[2:]]) + "\n")
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--sigma", "0.05",
+                 "--out", str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert str(tmp_path / "set" / "poses.csv") in line and not (tmp_path / "set").exists()
