@@ -9,6 +9,7 @@ nothing left behind. Each command imports what it needs when it runs, so that ``
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shlex
 import sys
@@ -224,12 +225,30 @@ def cmd_identify(args) -> int:
         print(f"calib identify: warning: {w}", file=sys.stderr)
     write_folder(out, files, force=args.force, inputs=s.inputs)
     _print_summary(result)
+    if "iso.json" in files:
+        _print_iso_summary(json.loads(files["iso.json"]))
     print(f"wrote {out}/: {', '.join(n for n in files if not n.startswith('figures/'))}, figures/")
     print(f"report: {out / 'report.html'}")
     if result.status == "failed":
         print(f"calib identify: the fit failed: {result.reasons[0]}", file=sys.stderr)
         return EXIT_FAILED
     return 0
+
+
+def _print_iso_summary(iso: dict) -> None:
+    """ISO 9283 before / after in one or two lines: pose accuracy and repeatability, distance accuracy (mm)."""
+    pose, dist = iso["pose"]["Avg"], iso.get("distance", {}).get("Avg", {})
+    after, comp = iso.get("after") or {}, iso.get("compensated") or {}
+    parts = [f"AP_p {pose['AP_p']:.4g} mm measured before"]
+    if after.get("pose"):
+        parts.append(f"{after['pose']['Avg']['AP_p']:.4g} mm predicted after")
+    if comp.get("pose"):
+        parts.append(f"{comp['pose']['Avg']['AP_p']:.4g} mm measured on the compensated re-run")
+    line = f"ISO 9283 (iso/, Avg of P1-P5): {' -> '.join(parts)}; repeatability RP_l {pose['RP_l']:.4g} mm"
+    if dist.get("AD_p") is not None:
+        line += f"; distance accuracy AD_p {dist['AD_p']:.4g} mm" + (
+            f" -> {after['distance']['Avg']['AD_p']:.4g} mm predicted" if after.get("distance") else "")
+    print(line)
 
 
 def cmd_report(args) -> None:
@@ -326,7 +345,14 @@ def cmd_design(args) -> None:
                acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
                collision=args.collision, collision_margin_mm=args.collision_margin_mm,
                collision_packages=args.collision_packages)
-    write_folder(out, design_files(d), force=args.force, inputs=inputs)
+    files = design_files(d)
+    if args.program:
+        from calib.programs import program, program_name
+
+        names = [f"D{k + 1:03d}" for k in range(len(d.q))]  # as in poses.csv
+        files[program_name(args.program)] = program(args.program, names, d.q, d.model,
+                                                    title=f"calib design: {_command_line(args)}")
+    write_folder(out, files, force=args.force, inputs=inputs)
     r = d.result
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
           f"({len(r['parameters']['of_interest'])} kinematic parameters of interest)")
@@ -336,7 +362,7 @@ def cmd_design(args) -> None:
             c = r[label]
             vals = [c["O1"], c["O3"], c["D"], c["A"], c["E"], c.get("predicted_rms_mm")]
             print(f"{label:<10}" + "".join(f"{v:11.4g}" if v is not None else f"{'-':>11}" for v in vals))
-    print(f"wrote {out}/poses.csv, design.json, design.png")
+    print(f"wrote {out}/: " + ", ".join(sorted(files)))
 
 
 def cmd_iso(args) -> None:
@@ -380,13 +406,21 @@ def cmd_iso_program(args) -> None:
     branch = None if args.config is None else parse_flags(args.config, "--config")
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle, branch=branch)
-    write_folder(out, program_files(program, model, command=_command_line(args)), force=args.force, inputs=inputs)
+    files = program_files(program, model, command=_command_line(args))
+    if args.program:
+        from calib.programs import program as robot_program, program_name
+
+        files[program_name(args.program, "program")] = robot_program(
+            args.program, program.labels, program.q, model, cycles=args.cycles,
+            title=f"ISO 9283 pose cycles (program.csv): {_command_line(args)}")
+    write_folder(out, files, force=args.force, inputs=inputs)
     print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); TCP "
           f"({', '.join(f'{v / L:.6g}' for v in program.tcp)}) {model.length_unit} in the flange frame")
     for name, p, q in zip(program.labels, program.xyz, program.q):
         print(f"  {name}  xyz ({', '.join(f'{v / L:9.3f}' for v in p)})   q ({', '.join(f'{v:8.3f}' for v in q / qf)})")
     print(f"wrote {out}: commanded.csv, program.csv ({args.cycles} cycles), path_commanded.csv "
-          f"({', '.join(program.paths)}), path_program.csv, README.md")
+          f"({', '.join(program.paths)}), path_program.csv, README.md"
+          + (f", {program_name(args.program, 'program')}" if args.program else ""))
 
 
 def cmd_compensate(args) -> None:
@@ -399,6 +433,12 @@ def cmd_compensate(args) -> None:
 
     inputs = [_model_file(args.model), args.targets, _model_file(args.nominal)]
     check_output_file(args.out, inputs, args.force)
+    program_out = None
+    if args.program:
+        from calib.programs import program, program_name
+
+        program_out = Path(args.out).with_name(program_name(args.program, Path(args.out).stem))
+        check_output_file(program_out, inputs, args.force)
     model = load_model(args.model)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
@@ -407,10 +447,14 @@ def cmd_compensate(args) -> None:
     branch = None if args.config is None else parse_flags(args.config, "--config")
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
     write_file(args.out, compensation_csv(result, model), args.force, inputs)
+    if program_out is not None:
+        write_file(program_out, program(args.program, result.names, result.q, model,
+                                        title=f"calib compensate: {_command_line(args)}"), args.force, inputs)
     out = Path(args.out)
     for line in summary(result, model, targets):
         print(line)
-    print(f"wrote {out}: joint commands and filtered targets (nominal {nominal.chain.name}), model units")
+    print(f"wrote {out}: joint commands and filtered targets (nominal {nominal.chain.name}), model units"
+          + (f"; {program_out}: the joint commands as a {args.program} program" if program_out else ""))
 
 
 def cmd_export(args) -> None:
@@ -563,6 +607,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clearance (mm) below which two bodies count as colliding")
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
+    s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
+                   "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
     s.add_argument("--out", required=True, help="output folder: poses.csv, design.json, design.png")
     s.add_argument("--force", action="store_true", help=force)
 
@@ -595,6 +641,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "-1 each (calib.robots.branches; default: P1's solution nearest to --q-ref, on a branch that "
                    "reaches every pose)")
     s.add_argument("--rectangle", action="store_true", help="add the rectangle path R1 = P2-P3-P4-P5-P2 (corners)")
+    s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
+                   "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
     s.add_argument("--out", required=True, help="output folder (must not exist unless --force)")
     s.add_argument("--force", action="store_true", help=force)
 
@@ -604,6 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("targets", help="CSV name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist] in the model's units, "
                    "robot base frame; a,b,c: R = Rz(c) Ry(b) Rx(a) (absent: position only); q1..qN: reference joints; "
                    "shoulder,elbow,wrist: the branch (+1/-1)")
+    s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
+                   "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
     s.add_argument("--out", required=True, help="output CSV: name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm,dq_max,"
                    "shoulder,elbow,wrist")
     s.add_argument("--tcp", help="TCP: a target of the model, or 'flange' (default: the model's first target)")

@@ -92,13 +92,15 @@ class CartesianTargets:
 
 
 def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
-    """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist]`` in the model's units; ``frame`` "base" or
-    "measurement" (mapped to the base frame through the model's ``measurement_to_base``). q1..qN, when present,
-    are reference joints; shoulder, elbow, wrist (+1 or -1 each) the branch of each target
+    """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist]`` in the model's units (the label column may
+    be ``pose`` instead of ``name``, as ``calib iso-program``'s commanded.csv and ``calib design`` write it);
+    ``frame`` "base" or "measurement" (mapped to the base frame through the model's ``measurement_to_base``).
+    q1..qN, when present, are reference joints; shoulder, elbow, wrist (+1 or -1 each) the branch of each target
     (:mod:`calib.robots.branches`)."""
     path = Path(path)
     header, rows = read_table(path)
-    require_columns(path, header, ["name", "x", "y", "z"])
+    label = "pose" if "pose" in header and "name" not in header else "name"
+    require_columns(path, header, [label, "x", "y", "z"])
     if not rows:
         raise InputError(f"{path}: no data rows")
     L = length_factor(model.length_unit, "model units")
@@ -106,11 +108,11 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     present = [c for c in ORIENTATION if c in header]
     if present and len(present) != 3:
         raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
-    k = header.index("name")
+    k = header.index(label)
     names = [r[k].strip() if k < len(r) else "" for r in rows]
     for i, n in enumerate(names):
         if not n:
-            raise InputError(f"{path}: row {i + 2}, column 'name': empty label")
+            raise InputError(f"{path}: row {i + 2}, column {label!r}: empty label")
     xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
     abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A
            if present else np.zeros_like(xyz))

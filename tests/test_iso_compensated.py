@@ -32,9 +32,12 @@ def test_compensated_rerun_brings_pose_accuracy_below_0_1_mm(rerun):
     assert iso["compensated"]["path"]["Avg"]["AT_p"] < 0.5 * iso["path"]["Avg"]["AT_p"]
 
 
-def test_report_shows_the_measured_after(rerun):
+def test_report_shows_the_measured_and_the_predicted_after_side_by_side(rerun):
     _, cal = rerun
     md = (cal / "report.md").read_text()
-    assert "After: measured on a re-run of the test with compensated commands." in md
+    assert "After (measured): a re-run of the test with compensated commands." in md
+    assert "After (predicted): from the calibrated model" in md
+    assert "| AP_p mm before | AP_p mm after (predicted) | AP_p mm after (measured) |" in md
     iso = json.loads((cal / "iso.json").read_text())
-    assert f"| Avg | {iso['pose']['Avg']['AP_p']:.4f} | {iso['compensated']['pose']['Avg']['AP_p']:.4f} |" in md
+    assert (f"| Avg | {iso['pose']['Avg']['AP_p']:.4f} | {iso['after']['pose']['Avg']['AP_p']:.4f} | "
+            f"{iso['compensated']['pose']['Avg']['AP_p']:.4f} |") in md

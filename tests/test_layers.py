@@ -13,7 +13,7 @@ LAYERS = [
     ("base", ("calib.errors", "calib.units", "calib.frames", "calib.inputs")),
     ("robots", ("calib.robots",)),
     ("engine", ("identification",)),
-    ("data", ("calib.tables", "calib.measurements", "calib.importers", "calib.rigid_body", "calib.result", "calib.pose_lists", "calib.fileio",
+    ("data", ("calib.tables", "calib.measurements", "calib.importers", "calib.programs", "calib.rigid_body", "calib.result", "calib.pose_lists", "calib.fileio",
               "calib.iso", "calib.virtual_cell")),
     ("report", ("calib.report",)),
     ("workflows", ("calib.workflows",)),

@@ -97,3 +97,32 @@ def test_report_renders_in_headless_chromium(out, tmp_path):
     subprocess.run([CHROMIUM, *flags, "--window-size=1200,3000", f"--screenshot={shot}", page.as_uri()],
                    capture_output=True, timeout=120)
     assert shot.stat().st_size > 50_000  # a rendered page, not a blank one
+
+
+def test_report_layout_for_narrow_screens_and_paper(out):
+    """Wide tables scroll inside their own box, no table has an empty header row, and a print style sheet
+    keeps tables and figures whole on A4 pages."""
+    page = (out / "report.html").read_text()
+    assert page.count('<div class="table"><table') == page.count("<table")
+    assert "<thead><tr><th></th><th></th></tr></thead>" not in page
+    css = page[page.index("<style>"):page.index("</style>")]
+    assert "@media print" in css and "size: A4" in css and "break-inside: avoid" in css
+    assert "overflow-x: auto" in css
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium package is not installed")
+def test_report_prints_to_pdf_and_fits_600_px(out, tmp_path):
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--disable-background-networking",
+             f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=5000"]
+    probe = ("<script>window.addEventListener('load', () => { document.body.dataset.wide = "
+             "document.documentElement.scrollWidth; });</script></body>")
+    page = tmp_path / "report.html"
+    page.write_text((out / "report.html").read_text().replace("</body>", probe))
+    dom = subprocess.run([CHROMIUM, *flags, "--window-size=600,2000", "--dump-dom", page.as_uri()],
+                         capture_output=True, text=True, timeout=120).stdout
+    assert int(re.search(r'data-wide="(\d+)"', dom).group(1)) <= 600  # nothing wider than the window
+    pdf = tmp_path / "report.pdf"
+    subprocess.run([CHROMIUM, *flags, "--no-pdf-header-footer", f"--print-to-pdf={pdf}", (out / "report.html").as_uri()],
+                   capture_output=True, timeout=120)
+    data = pdf.read_bytes()
+    assert data[:5] == b"%PDF-" and data.count(b"/Type /Page") - data.count(b"/Type /Pages") >= 3

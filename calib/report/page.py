@@ -39,9 +39,12 @@ def _f(v, digits=4) -> str:
 
 
 def _table(header: list[str], rows: list[list], cls: str = "") -> str:
+    """An HTML table in a box that scrolls sideways when it is wider than the page; no header row when every
+    header cell is empty."""
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    thead = f"<thead><tr>{head}</tr></thead>" if any(header) else ""
     body = "".join("<tr>" + "".join(f"<td>{html.escape(_f(c))}</td>" for c in r) + "</tr>" for r in rows)
-    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+    return f'<div class="table"><table class="{cls}">{thead}<tbody>{body}</tbody></table></div>'
 
 
 def _md_table(header: list[str], rows: list[list]) -> str:
@@ -108,23 +111,22 @@ def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm
     return factor, "; ".join(parts) + "."
 
 
-def iso_rows(section: str, before: dict, after: dict | None, prefix: str = "") -> tuple[list[str], list[list]]:
-    """Header and rows of one ISO table, before and after side by side (the paper's layout, with Avg);
-    ``prefix`` keeps only the characteristics whose names start with it (e.g. "AP")."""
+def iso_rows(section: str, before: dict, afters: list[tuple[str, dict]], prefix: str = "") -> tuple[list[str], list[list]]:
+    """Header and rows of one ISO table, before and each "after" (label, results) side by side (the paper's
+    layout, with Avg); ``prefix`` keeps only the characteristics whose names start with it (e.g. "AP")."""
     labels = list(before)
     keys = [k for k in next(iter(before.values())) if k not in ("n", "m") and k.startswith(prefix)]
-    after_keys = set(next(iter(after.values()))) if after else set()
+    after_keys = [(label, a, set(next(iter(a.values())))) for label, a in afters if a]
     header = [section]
     for k in keys:
         unit = ISO_UNITS.get(k, "")
-        header += [f"{k} {unit} before"] + ([f"{k} {unit} after"] if k in after_keys else [])
+        header += [f"{k} {unit} before"] + [f"{k} {unit} after ({label})" for label, _, ks in after_keys if k in ks]
     rows = []
     for lab in labels:
         row = [lab]
         for k in keys:
             row.append(_round(before[lab].get(k)))
-            if k in after_keys:
-                row.append(_round(after.get(lab, {}).get(k)))
+            row += [_round(a.get(lab, {}).get(k)) for _, a, ks in after_keys if k in ks]
         rows.append(row)
     return header, rows
 
@@ -133,32 +135,35 @@ def _round(v, digits: int = 4):
     return round(v, digits) if isinstance(v, float) else v
 
 
-def stabilization_rows(before: dict, after: dict | None) -> tuple[list[str], list[list]]:
+def stabilization_rows(before: dict, afters: list[tuple[str, dict]]) -> tuple[list[str], list[list]]:
+    """Header and rows of the stabilization table, before and each "after" (label, results) side by side."""
+    afters = [(label, a) for label, a in afters if a]
     header = ["pose", "band mm", "time s before", "max time s before", "overshoot mm before"]
-    if after:
-        header += ["time s after", "overshoot mm after"]
+    for label, _ in afters:
+        header += [f"time s after ({label})", f"overshoot mm after ({label})"]
     rows = []
     for pose, bands in before.items():
         for band, v in bands.items():
             row = [pose, band, v.get("t_s"), v.get("t_max_s"), v.get("OV")]
-            if after:
-                a = after.get(pose, {}).get(band, {})
-                row += [a.get("t_s"), a.get("OV")]
+            for _, a in afters:
+                x = a.get(pose, {}).get(band, {})
+                row += [x.get("t_s"), x.get("OV")]
             rows.append(row)
     return header, rows
 
 
 def iso_block(results: dict) -> dict:
-    """The report's ISO input from iso.json content: measured before; after = the measured compensated re-run
-    when there is one, else the prediction of the calibrated model."""
+    """The report's ISO input from iso.json content: "before" measured; "afters" [(label, results)]: the
+    calibrated model's prediction and the measured re-run with compensated commands, whichever exist."""
     meta = ("after", "info", "compensated", "status", "reasons", "flagged_traces")
-    before = {k: v for k, v in results.items() if k not in meta}
     measured = results.get("compensated")
     reasons = list(results.get("reasons", [])) + [f"re-run: {r}" for r in (measured or {}).get("reasons", [])]
-    block = {"before": before, "after": results.get("after"), "after_kind": "predicted", "reasons": reasons}
+    afters = []
+    if results.get("after"):
+        afters.append(("predicted", results["after"]))
     if measured:
-        block |= {"after": {k: v for k, v in measured.items() if k not in meta}, "after_kind": "measured"}
-    return block
+        afters.append(("measured", {k: v for k, v in measured.items() if k not in meta}))
+    return {"before": {k: v for k, v in results.items() if k not in meta}, "afters": afters, "reasons": reasons}
 
 
 def read_iso_json(path) -> dict | None:
@@ -183,7 +188,7 @@ def _img(name: str, png: bytes, alt: str) -> str:
 def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     """The report files: {"report.html": str, "report.md": str, "figures/NAME.png": bytes, ...}.
 
-    iso: {"before": iso.json layout, "after": same layout or None, "after_kind": "predicted"|"measured"}.
+    iso: :func:`iso_block` of an iso.json.
     """
     cal = result.rows["calibration"]
     val = result.rows.get("validation")
@@ -261,10 +266,11 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
     h.append("<h2>2. ISO 9283 characteristics</h2>")
     md += ["## 2. ISO 9283 characteristics", ""]
     if iso and iso.get("before"):
-        kind = iso.get("after_kind", "predicted")
-        note = (f"Before: measured. After: {kind}"
-                + (" from the calibrated model (attained = commanded + measured - calibrated prediction)."
-                   if kind == "predicted" else " on a re-run of the test with compensated commands."))
+        kinds = [label for label, _ in iso["afters"]]
+        note = "Before: measured." + (
+            " After (predicted): from the calibrated model (attained = commanded + measured - calibrated "
+            "prediction)." if "predicted" in kinds else "") + (
+            " After (measured): a re-run of the test with compensated commands." if "measured" in kinds else "")
         h.append(f"<p>{html.escape(note)}</p>")
         md += [note, ""]
         if iso.get("reasons"):
@@ -273,11 +279,13 @@ def build(result: CalibrationResult, iso: dict | None = None) -> dict:
             md += ["**ISO recordings: warning**", ""] + [f"- {r}" for r in iso["reasons"]] + [""]
         for key, title, prefix in ISO_SECTIONS:
             if key in iso["before"]:
-                hd, rows = iso_rows(key, iso["before"][key], (iso.get("after") or {}).get(key), prefix)
+                hd, rows = iso_rows(key, iso["before"][key], [(lab, a.get(key)) for lab, a in iso["afters"]],
+                                    prefix)
                 h += [f"<h3>{html.escape(title)}</h3>", _table(hd, rows, "iso")]
                 md += [f"### {title}", "", _md_table(hd, rows), ""]
         if "stabilization" in iso["before"]:
-            hd, rows = stabilization_rows(iso["before"]["stabilization"], (iso.get("after") or {}).get("stabilization"))
+            hd, rows = stabilization_rows(iso["before"]["stabilization"],
+                                          [(lab, a.get("stabilization")) for lab, a in iso["afters"]])
             h += ["<h3>Stabilization time and overshoot (paper Tables 6-7)</h3>", _table(hd, rows, "iso")]
             md += ["### Stabilization time and overshoot (paper Tables 6-7)", "", _md_table(hd, rows), ""]
     else:
