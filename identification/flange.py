@@ -147,9 +147,13 @@ class FlangeFunctions:
         return jit.JitStatus(self.compiled, reasons[0] if reasons else None)
 
     def function(self, name: str) -> ca.Function:
-        """Flange function ``name`` (flange, flange_jacobian), built once."""
+        """Flange function ``name`` (flange, flange_jacobian), built once; the first call builds both (their
+        compilations run side by side: a fit needs both)."""
         if name not in self._built:
-            self._built[name], self._status[name] = jit.compiled(self._symbolic(name), self._compile)
+            names = [n for n in self.NAMES if n not in self._built]
+            built = jit.compiled_all([self._symbolic(n) for n in names], self._compile)
+            for n, (f, status) in zip(names, built):
+                self._built[n], self._status[n] = f, status
         return self._built[name]
 
     def mapped(self, name: str, n: int) -> ca.Function:

@@ -29,6 +29,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,11 +170,23 @@ def build(f: ca.Function) -> tuple[ca.Function, Path]:
                     return _load(f.name(), target), target
                 except ValueError:  # truncated or corrupt: compile it again over it
                     target.unlink(missing_ok=True)
+            if sys.stderr.isatty():  # a person waits: say why (once per function and process)
+                print(f"calib: compiling {f.name()} for this machine, once (cached in {folder}) ...",
+                      file=sys.stderr, flush=True)
             _compile(cc, source, folder, target)
             return _load(f.name(), target), target
         except (JitUnavailable, ValueError, OSError) as exc:
             reasons.append(str(exc))
     raise JitUnavailable("; ".join(reasons))
+
+
+def compiled_all(functions: list[ca.Function], compile: bool | None = None) -> list[tuple[ca.Function, JitStatus]]:
+    """:func:`compiled` of several functions at once: the compilers of the ones not in the cache run side by
+    side (a first run on a new machine waits for the longest, not for their sum)."""
+    if len(functions) < 2:
+        return [compiled(f, compile) for f in functions]
+    with ThreadPoolExecutor(max_workers=len(functions)) as pool:
+        return list(pool.map(lambda f: compiled(f, compile), functions))
 
 
 def compiled(f: ca.Function, compile: bool | None = None) -> tuple[ca.Function, JitStatus]:

@@ -30,7 +30,7 @@ def position_covariances(problem: Problem, state: State, estimated, cov: np.ndar
         pb = Problem(problem.chain, problem.ps, part, problem.fun)
         _, J = pb.residuals_and_jacobian(state)
         Jr = J[:, est].reshape(pb.m, 3, len(est))
-        out[rows] = np.einsum("mik,kl,mjl->mij", Jr, cov, Jr)
+        out[rows] = (Jr @ cov) @ Jr.transpose(0, 2, 1)
     return out
 
 
