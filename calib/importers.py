@@ -30,7 +30,7 @@ from pathlib import Path
 
 from calib.errors import InputError
 from calib.frames import matrix_to_quat, rot_x, rot_y, rot_z
-from calib.inputs import read_text
+from calib.inputs import number_text, read_text
 
 FORMATS = ("leica-tscan", "qualisys-static", "points-csv")
 
@@ -50,19 +50,9 @@ class Rows:
         return buf.getvalue()
 
 
-def _number(text: str, where: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise InputError(f"{where}: not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise InputError(f"{where}: value is {text!r}")
-    return v
-
-
 def _checked(text: str, where: str) -> str:
     """A number's text as written (no digit lost), once it is checked to be a finite number."""
-    _number(text.strip(), where)
+    number_text(text.strip(), where)
     return text.strip()
 
 

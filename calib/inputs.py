@@ -91,6 +91,17 @@ def is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def number_text(text: str, where: str, error=InputError) -> float:
+    """The finite number a text field holds; ``error`` (InputError by default) naming ``where`` otherwise."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise error(f"{where}: not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise error(f"{where}: expected a finite number, got {text!r}")
+    return v
+
+
 def finite(v, where: str, lo: float = -math.inf, hi: float = math.inf, *, low_open: bool = False) -> float:
     """``v`` as a finite float within [lo, hi] (``low_open``: > lo); InputError naming ``where`` otherwise."""
     if not is_number(v):

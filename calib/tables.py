@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 import re
 from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import read_text
+from calib.inputs import number_text, read_text
 from calib.robots.chain import Chain
 from calib.units import joint_factors
 
@@ -93,13 +92,7 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
         out = None
     if out is None or not np.isfinite(out).all():
         for i, raw in enumerate(texts):
-            text = raw.strip()
-            try:
-                v = float(text)
-            except ValueError:
-                raise InputError(f"{path}: row {i + 2}, column {name!r}: not a number: {text!r}") from None
-            if not math.isfinite(v):
-                raise InputError(f"{path}: row {i + 2}, column {name!r}: value is {text!r}")
+            number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
     return out
 
 

@@ -9,7 +9,6 @@ import pytest
 
 from calib.cli import main
 from calib.measurements import load_set
-from calib.robots.model_file import load_model
 from calib.robots.predict import predict_positions
 from calib.virtual_cell import random_poses, simulate_set
 from calib.workflows.identify import calibrate

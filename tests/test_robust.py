@@ -2,7 +2,6 @@
 virtual cells: every corrupted row found, no good row flagged, the calibration as good as on clean data; the
 plain least-squares start is captured by the 'shift' corruption (the case the robust start exists for)."""
 
-import numpy as np
 import pytest
 from robust_start import FRACTIONS, MODES, corrupt, plain_start
 

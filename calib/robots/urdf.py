@@ -41,7 +41,7 @@ import numpy as np
 
 from calib.errors import InputError, ModelError
 from calib.frames import make_transform, matrix_to_rpy, rpy_to_matrix
-from calib.inputs import decode
+from calib.inputs import decode, number_text
 from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint
 from calib.robots.kinematics import joint_placements
 from calib.robots.model import RobotModel
@@ -64,15 +64,7 @@ def _floats(text: str | None, default: str, n: int, where: str) -> np.ndarray:
 
 def _limit(el, key: str, default: float, where: str) -> float:
     text = el.get(key)
-    if text is None:
-        return default
-    try:
-        v = float(text)
-    except ValueError:
-        raise ModelError(f"{where} limit {key}: not a number: {text!r}") from None
-    if not math.isfinite(v):
-        raise ModelError(f"{where} limit {key}: expected a finite number, got {text!r}")
-    return v
+    return default if text is None else number_text(text, f"{where} limit {key}", ModelError)
 
 
 def _origin(el, where: str) -> np.ndarray:
