@@ -74,10 +74,10 @@ def test_compensated_joints_reach_targets_on_the_true_robot(virtual):
     # the filtered targets are the nominal FK of the commands, with the calibrated TCP offset
     tool = target_transforms(model, ["T1"])[0]
     np.testing.assert_allclose(res.filtered, fk(nominal.chain, res.q) @ tool, atol=1e-12)
-    # ... and a nominal controller's IK of the filtered targets gives back the commands
+    # ... and a nominal controller's IK of the filtered targets reaches them (within the IK's 1e-10 m tolerance)
     back = compensate(replace(nominal, targets=model.targets), nominal,
                       CartesianTargets(res.names, res.filtered, True))
-    assert np.abs(fk(nominal.chain, back.q) @ tool - res.filtered)[:, :3, 3].max() < 1e-12
+    assert np.abs(fk(nominal.chain, back.q) @ tool - res.filtered)[:, :3, 3].max() < 1e-10
 
 
 def test_reference_joints_choose_the_branch(virtual):

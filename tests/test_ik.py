@@ -9,7 +9,8 @@ from calib.errors import ReachError
 from calib.frames import so3_log, transform_from_xyz_rpy
 from calib.robots import ik
 from calib.robots.chain import parameter_values
-from calib.robots.ik import solve_ik, solve_ik_many
+from calib.robots.branches import flags
+from calib.robots.ik import solve_ik, solve_ik_batch, solve_ik_many
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 
@@ -134,6 +135,33 @@ def test_many_follows_a_smooth_path_and_labels_failures():
     targets[1, :3, 3] += [3.0, 0.0, 0.0]
     with pytest.raises(ReachError, match="P2"):
         solve_ik_many(chain, targets, path[0], labels=["P1", "P2"], restarts=1)
+
+
+@pytest.mark.parametrize("position_only", [False, True])
+def test_batch_gives_what_one_by_one_gives(position_only):
+    """The batched local solves (one mapped evaluation per step) against solve_ik target by target: the same
+    joints, near seeds and far ones (those go the one-by-one way), each on its required branch, with a tool and
+    perturbed parameters; an unreachable target is named as solve_ik names it."""
+    chain = chain_of("ur5")
+    q = random_configurations(chain, 12, seed=4)
+    params = parameter_values(chain) + np.random.default_rng(5).normal(0, 1e-3, len(parameter_values(chain)))
+    targets = fk(chain, q, params) @ TOOL
+    seeds = q + np.random.default_rng(6).normal(0, 0.01, q.shape)
+    seeds[[2, 7]] = q[[2, 7]] + 1.5  # far: not solved locally
+    branches = [tuple(int(v) for v in f) for f in flags(chain, q)]
+    options = dict(tool=TOOL, params=params, position_only=position_only)
+    batch = solve_ik_batch(chain, targets, seeds, branches=branches, **options)
+    alone = [solve_ik(chain, targets[k], seeds[k], branch=branches[k], **options) for k in range(len(q))]
+    assert all(r.success for r in batch)
+    np.testing.assert_allclose([r.q for r in batch], [r.q for r in alone], atol=1e-12)
+    np.testing.assert_allclose([r.position_error_m for r in batch], [r.position_error_m for r in alone], atol=1e-12)
+    if not position_only:
+        np.testing.assert_allclose([r.q for r in batch], q, atol=1e-8)
+    assert solve_ik_batch(chain, targets[:0], seeds[:0]) == []
+    targets[3, :3, 3] += [3.0, 0.0, 0.0]
+    with pytest.raises(ReachError, match="far one"):
+        solve_ik_batch(chain, targets, seeds, labels=[f"target {k}" if k != 3 else "far one" for k in range(12)],
+                       restarts=1, **options)
 
 
 def test_pose_functions_built_once_per_chain(monkeypatch):

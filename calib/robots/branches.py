@@ -59,20 +59,15 @@ def _axes(chain: Chain, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(points (n, dof, 3), directions (n, dof, 3)) of the joint axes at q (n, dof), base frame."""
     pl = joint_placements(chain)
     n = len(q)
-    T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    R, p = np.broadcast_to(np.eye(3), (n, 3, 3)), np.zeros((n, 3))  # the motion frame of the previous joint
     points, dirs = np.empty((n, chain.dof, 3)), np.empty((n, chain.dof, 3))
-    for i in range(chain.dof):
-        T = T @ pl.origins[i]
-        points[:, i] = T[:, :3, 3]
-        dirs[:, i] = T[:, :3, :3] @ pl.axes[i]
-        angle = q[:, i]
-        axis = pl.axes[i]
+    for i, axis in enumerate(pl.axes):
+        p = p + R @ pl.origins[i, :3, 3]
+        R = R @ pl.origins[i, :3, :3]
+        points[:, i], dirs[:, i] = p, R @ axis
         K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-        R = np.eye(3) + s * K + (1 - c) * (K @ K)
-        M = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-        M[:, :3, :3] = R
-        T = T @ M
+        s, c = np.sin(q[:, i])[:, None, None], np.cos(q[:, i])[:, None, None]
+        R = R @ (np.eye(3) + s * K + (1 - c) * (K @ K))  # Rodrigues: the joint's motion
     return points, dirs
 
 
@@ -84,6 +79,12 @@ def _closest_point(p1, d1, p2, d2) -> np.ndarray:
     den = a * c - b * b
     t = np.where(den > 1e-12, (b * e - c * d) / np.where(den > 1e-12, den, 1.0), 0.0)
     return p1 + t[:, None] * d1
+
+
+def _triple(a, b, c) -> np.ndarray:
+    """(n,) triple products (a x b) . c of (n, 3) rows (np.cross costs ten times more on short arrays)."""
+    return ((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) * c[:, 0] + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) * c[:, 1]
+            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * c[:, 2])
 
 
 def _sign(v: np.ndarray) -> np.ndarray:
@@ -99,9 +100,9 @@ def flags(chain: Chain, q) -> np.ndarray | None:
     o, z = _axes(chain, q)
     c = _closest_point(o[:, 4], z[:, 4], o[:, 5], z[:, 5])
     e = _closest_point(o[:, 3], z[:, 3], o[:, 4], z[:, 4])
-    shoulder = ((c - o[:, 0]) * np.cross(z[:, 0], z[:, 1])).sum(-1)
-    elbow = (np.cross(o[:, 2] - o[:, 1], e - o[:, 2]) * z[:, 1]).sum(-1)
-    wrist = (np.cross(z[:, 3], z[:, 5]) * z[:, 4]).sum(-1)
+    shoulder = _triple(z[:, 0], z[:, 1], c - o[:, 0])
+    elbow = _triple(o[:, 2] - o[:, 1], e - o[:, 2], z[:, 1])
+    wrist = _triple(z[:, 3], z[:, 5], z[:, 4])
     return np.stack([_sign(shoulder), _sign(elbow), _sign(wrist)], axis=1)
 
 

@@ -10,10 +10,15 @@ The rotation rows are the SO(3) logarithm (a rotation vector in the target frame
 so large initial orientation errors converge too; only at an angle of pi is the log not differentiable (a
 seed there may fail, and the restarts take over). Position-only mode keeps the first three rows.
 
-``e`` is minimised by bounded least squares (:func:`scipy.optimize.least_squares`: trust-region reflective
-for the pose, dogbox for the position; every iterate stays within the joint limits; needs SciPy >= 1.16 for
-the stop at tolerance), first from the reference configuration ``q_ref``, which lands on the solution of
-``q_ref``'s branch (the nearest one for any reasonable seed). Only when that fails are ``restarts`` further
+From a seed, ``e`` is first driven to zero by damped Gauss-Newton steps, ``dq = -J^T (J J^T + mu I)^-1 e``
+(Newton's step for the square pose problem, the minimum-norm step for the underdetermined position problem),
+a few evaluations of one compiled function per target: the seed of a list of nearby targets is the previous
+solution, and this local solve is what a long list costs. When it does not reach the tolerance in
+``NEWTON_ITERATIONS`` steps, or a step would leave the joint limits, the same seed goes to bounded least
+squares (:func:`scipy.optimize.least_squares`: trust-region reflective for the pose, dogbox for the position;
+every iterate stays within the joint limits; needs SciPy >= 1.16 for the stop at tolerance). The first seed is
+the reference configuration ``q_ref``, which lands on the solution of ``q_ref``'s branch (the nearest one for
+any reasonable seed). Only when that fails are ``restarts`` further
 seeds tried, drawn uniformly within the limits by a fixed generator (reproducible); the converged solution
 nearest to ``q_ref`` (Euclidean norm in joint space) is returned.
 """
@@ -26,7 +31,6 @@ from typing import NamedTuple
 
 import casadi as ca
 import numpy as np
-from scipy.optimize import least_squares
 
 from calib.errors import ReachError
 from calib.robots.branches import Branch, flags, same_flags, unwrap
@@ -41,6 +45,10 @@ _UNBOUNDED_HALF_WIDTH = np.pi
 BRANCH_RESTARTS = 64
 #: Restart seeds are the best of this many uniform draws per seed.
 _POOL = 32
+#: Damped Gauss-Newton steps tried from a seed before bounded least squares takes over.
+NEWTON_ITERATIONS = 12
+#: Damping of the Gauss-Newton step (mu, relative to the largest diagonal entry of J J^T).
+_DAMPING = 1e-12
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,7 @@ class _PoseFunctions(NamedTuple):
 
     residual: ca.Function  # -> e (6,): position (m), rotation vector (rad)
     jacobian: ca.Function  # -> de/dq (6, dof)
+    linearised: ca.Function  # -> (e, de/dq) in one evaluation
     errors: ca.Function  # -> (2,): |position error| (m), rotation angle (rad), finite everywhere
 
 
@@ -94,6 +103,7 @@ def _build_pose_functions(chain: Chain) -> _PoseFunctions:
     return _PoseFunctions(
         residual=ca.Function("ik_residual", inputs, [e], names, ["e"]),
         jacobian=ca.Function("ik_jacobian", inputs, [ca.jacobian(e, q)], names, ["de_dq"]),
+        linearised=ca.Function("ik_linearised", inputs, [e, ca.jacobian(e, q)], names, ["e", "de_dq"]),
         errors=ca.Function("ik_errors", inputs, [ca.vertcat(ca.norm_2(dp), angle)], names, ["errors"]),
     )
 
@@ -104,10 +114,44 @@ def _pose_functions(chain: Chain) -> _PoseFunctions:
     return _build_pose_functions(chain)
 
 
+def _within(e: np.ndarray, rows: int, tol_pos: float, tol_rot: float) -> bool:
+    return np.linalg.norm(e[:3]) <= tol_pos and (rows == 3 or np.linalg.norm(e[3:]) <= tol_rot)
+
+
+def _newton_from(fns: _PoseFunctions, seed: np.ndarray, bounds, args, rows: int, tol_pos: float,
+                 tol_rot: float):
+    """Damped Gauss-Newton from ``seed`` (module docstring): (q, evaluations) once the first ``rows`` residuals
+    are within tolerance, or None (not there in ``NEWTON_ITERATIONS`` steps, a step leaving the limits, a
+    residual not finite)."""
+    lower, upper = bounds
+    if rows > len(seed):
+        return None  # more equations than joints: a least-squares problem, not a root
+    q = seed
+    for k in range(NEWTON_ITERATIONS + 1):
+        e, J = (m.full() for m in fns.linearised(q, *args))
+        e, J = e.ravel()[:rows], J[:rows]
+        if not np.all(np.isfinite(e)):
+            return None
+        if _within(e, rows, tol_pos, tol_rot):
+            return q, k + 1
+        if k == NEWTON_ITERATIONS:
+            return None
+        JJ = J @ J.T
+        try:
+            step = -J.T @ np.linalg.solve(JJ + _DAMPING * max(np.max(np.diag(JJ)), 1.0) * np.eye(rows), e)
+        except np.linalg.LinAlgError:
+            return None
+        q = q + step
+        if np.any(q < lower) or np.any(q > upper) or not np.all(np.isfinite(q)):
+            return None
+    return None
+
+
 def _solve_from(fns: _PoseFunctions, seed, bounds, args, rows: int, tol_pos: float, tol_rot: float,
                 max_iter: int):
-    """Bounded least squares of the first ``rows`` residuals from ``seed`` (dof,), stopped as soon as the
-    residual is within tolerance; (q, evaluations), or None when the residual is not finite at the seed.
+    """The first ``rows`` residuals driven within tolerance from ``seed`` (dof,): :func:`_newton_from`, else
+    bounded least squares stopped as soon as the residual is within tolerance; (q, evaluations), or None when
+    the residual is not finite at the seed.
 
     The 6-row pose problem uses the trust-region reflective method, the most robust from far seeds; the
     underdetermined 3-row position problem uses dogbox, whose steps stay close to the minimum-norm ones
@@ -120,12 +164,16 @@ def _solve_from(fns: _PoseFunctions, seed, bounds, args, rows: int, tol_pos: flo
         return fns.jacobian(q, *args).full()[:rows]
 
     def stop_within_tolerance(intermediate_result):
-        e = intermediate_result.fun
-        if np.linalg.norm(e[:3]) <= tol_pos and (rows == 3 or np.linalg.norm(e[3:]) <= tol_rot):
+        if _within(intermediate_result.fun, rows, tol_pos, tol_rot):
             raise StopIteration
 
+    fast = _newton_from(fns, seed, bounds, args, rows, tol_pos, tol_rot)
+    if fast is not None:
+        return fast
     if not np.all(np.isfinite(residual(seed))):
         return None
+    # 0.7 s to import: only when the local solve did not do
+    from scipy.optimize import least_squares
     sol = least_squares(residual, seed, jac=jacobian, bounds=bounds, method="dogbox" if rows == 3 else "trf",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=max_iter, callback=stop_within_tolerance)
     return sol.x, sol.nfev
@@ -249,6 +297,86 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
         if key not in best or np.linalg.norm(r.q - q_ref) < np.linalg.norm(best[key].q - q_ref):
             best[key] = r
     return sorted(best.values(), key=lambda r: np.linalg.norm(r.q - q_ref))
+
+
+def _newton_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, args, rows: int, tol_pos: float,
+                  tol_rot: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_newton_from` of n problems at once: args are (params, tool, targets (n, 4, 4)), the functions
+    evaluated over all of them in one mapped call per step. Returns (q (n, dof), converged (n,), evaluations
+    (n,) until converged)."""
+    lower, upper = bounds
+    n, dof = seeds.shape
+    if rows > dof:
+        return seeds, np.zeros(n, bool), np.zeros(n, int)
+    linearised = fns.linearised.map(n)
+    params, tool, targets = args
+    target_columns = ca.DM(np.concatenate(list(np.asarray(targets, float)), axis=1))
+    q, active, done, evaluations = seeds.copy(), np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
+    for k in range(NEWTON_ITERATIONS + 1):
+        e, J = (m.full() for m in linearised(q.T, params, tool, target_columns))
+        e, J = e.T[:, :rows], J.reshape(6, n, dof).transpose(1, 0, 2)[:, :rows]
+        active &= np.all(np.isfinite(e), axis=1)
+        within = (np.linalg.norm(e[:, :3], axis=1) <= tol_pos) & (
+            True if rows == 3 else np.linalg.norm(e[:, 3:], axis=1) <= tol_rot)
+        done |= active & within
+        evaluations[active & within] = k + 1
+        active &= ~within
+        if k == NEWTON_ITERATIONS or not active.any():
+            break
+        a = np.flatnonzero(active)
+        JJ = J[a] @ J[a].transpose(0, 2, 1)
+        mu = _DAMPING * np.maximum(np.max(np.diagonal(JJ, axis1=1, axis2=2), axis=1), 1.0)
+        try:
+            y = np.linalg.solve(JJ + mu[:, None, None] * np.eye(rows), e[a][:, :, None])
+        except np.linalg.LinAlgError:
+            break  # one singular system: the rest go the one-by-one way
+        q[a] = q[a] - (J[a].transpose(0, 2, 1) @ y)[:, :, 0]
+        left = np.any(q[a] < lower, axis=1) | np.any(q[a] > upper, axis=1) | ~np.all(np.isfinite(q[a]), axis=1)
+        active[a[left]] = False
+    return q, done, evaluations
+
+
+def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, tool=None,
+                   position_only: bool = False, params=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10,
+                   **options) -> list[IKResult]:
+    """:func:`solve_ik` of each of ``targets`` (n, 4, 4) from its own seed ``seeds[k]`` (n, dof) on its branch
+    ``branches[k]`` (None: any), with the local solves of all targets at once (one mapped evaluation per
+    Gauss-Newton step): for a list of targets whose seeds are near (a calibrated model seeded with the nominal
+    solutions), the per-target cost of a Python loop is gone. A target not solved so (not converged, a step
+    leaving the limits, landed off its branch) goes through :func:`solve_ik` with its restarts.
+
+    labels: n names for errors (default ``"target k"``); options: further keyword arguments of
+    :func:`solve_ik` (max_iter, restarts, raise_on_failure). Raises :class:`ReachError` as :func:`solve_ik`,
+    at the first target in order that cannot be reached.
+    """
+    targets = np.asarray(targets, dtype=float)
+    n = len(targets)
+    if n == 0:
+        return []
+    refs = np.asarray(seeds, dtype=float).reshape(n, chain.dof)
+    seeds = np.clip(refs, chain.lower, chain.upper)
+    branches = [None] * n if branches is None else list(branches)
+    labels = [f"target {k}" for k in range(n)] if labels is None else list(labels)
+    fns = _pose_functions(chain)
+    p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
+    tool_m = np.eye(4) if tool is None else np.asarray(tool, dtype=float)
+    rows = 3 if position_only else 6
+    q, done, evaluations = _newton_batch(fns, seeds, (chain.lower, chain.upper), (ca.DM(p), ca.DM(tool_m), targets),
+                                         rows, tol_pos, tol_rot)
+    f = flags(chain, q)
+    if f is not None:
+        done &= np.array([same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)], bool)
+    errors = fns.errors.map(n)(q.T, ca.DM(p), ca.DM(tool_m), ca.DM(np.concatenate(list(targets), axis=1))).full()
+    results = []
+    for k in range(n):
+        if done[k]:
+            results.append(IKResult(unwrap(chain, q[k], refs[k]), float(errors[0, k]), float(errors[1, k]),
+                                    int(evaluations[k]), True))
+        else:
+            results.append(solve_ik(chain, targets[k], refs[k], tool=tool, position_only=position_only,
+                                    params=params, tol_pos=tol_pos, tol_rot=tol_rot, label=labels[k],
+                                    branch=branches[k], **options))
+    return results
 
 
 def solve_ik_many(chain: Chain, targets, q_ref, *, labels=None, **options) -> list[IKResult]:

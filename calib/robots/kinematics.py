@@ -9,6 +9,7 @@ joint motions, the form URDF, Pinocchio and the compliance model need.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import casadi as ca
@@ -176,8 +177,10 @@ def motion(axis, value: float, prismatic: bool) -> np.ndarray:
     return _T(p=axis * value) if prismatic else _T(R=so3_exp(axis * value))
 
 
+@functools.lru_cache(maxsize=64)
 def joint_placements(chain: Chain) -> Placements:
-    """The chain's joints split into fixed placements and motions (see :class:`Placements`)."""
+    """The chain's joints split into fixed placements and motions (see :class:`Placements`); once per chain,
+    the arrays read-only."""
     origins, axes, links = [], [], []
     tail = np.eye(4)  # standard DH: the fixed part after the previous joint's motion
     for j in chain.joints:
@@ -198,4 +201,7 @@ def joint_placements(chain: Chain) -> Placements:
         axes.append(axis)
         links.append(link)
     flange = tail @ _T(rpy_to_matrix(chain.flange[3:]), chain.flange[:3])
-    return Placements(np.array(origins), np.array(axes), np.array(links), flange)
+    arrays = [np.array(origins), np.array(axes), np.array(links), flange]
+    for a in arrays:
+        a.flags.writeable = False
+    return Placements(*arrays)

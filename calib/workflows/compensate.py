@@ -30,10 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError, ReachError
-from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flags
-from calib.robots.ik import solve_ik
+from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
 from calib.robots.model_file import builtin_names, load_model
@@ -102,26 +101,33 @@ def tool_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.n
     return tcp, target_transforms(model, [tcp])[0]
 
 
-def _tcp_errors(T: np.ndarray, target: np.ndarray) -> tuple[float, float]:
-    return float(np.linalg.norm(T[:3, 3] - target[:3, 3])), float(np.linalg.norm(so3_log(target[:3, :3].T @ T[:3, :3])))
+def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position error (n,) m, rotation angle (n,) rad) of TCP poses T (n, 4, 4) against targets (n, 4, 4)."""
+    R = np.einsum("nji,njk->nik", targets[:, :3, :3], T[:, :3, :3])
+    sin = 0.5 * np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1),
+                               axis=1)
+    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1)
+    return np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1), np.arctan2(sin, cos)  # accurate near 0
 
 
-def _undeflect(model: RobotModel, q_eff: np.ndarray, label: str) -> np.ndarray:
-    """Commanded joints q with ``q + k * tau(q) = q_eff`` (fixed point), checked within the joint limits."""
+def _undeflect(model: RobotModel, q_eff: np.ndarray, names) -> np.ndarray:
+    """Commanded joints q (n, dof) with ``q + k * tau(q) = q_eff`` (n, dof) (fixed point, every row at once),
+    checked within the joint limits (the error names the first target of ``names`` beyond them)."""
     if not model.compliance:
         return q_eff
     q = q_eff.copy()
     for _ in range(_COMPLIANCE_ITERATIONS):
-        q_new = q_eff - (effective_joints(model, q)[0] - q)
-        step = np.max(np.abs(q_new - q))
+        q_new = q_eff - (effective_joints(model, q) - q)
+        step = np.max(np.abs(q_new - q), initial=0.0)
         q = q_new
         if step < _COMPLIANCE_TOL:
             break
     c = model.chain
-    if np.any(q < c.lower - 1e-12) or np.any(q > c.upper + 1e-12):
-        k = int(np.argmax(np.maximum(c.lower - q, q - c.upper)))
-        raise ReachError(f"{label}: {c.name} reaches it only with {c.joints[k].name} beyond its limits once the "
-                         f"compliance deflection is compensated")
+    beyond = np.maximum(c.lower - q, q - c.upper)
+    if np.any(beyond > 1e-12):
+        i, k = np.unravel_index(int(np.argmax(beyond > 1e-12)), q.shape)
+        raise ReachError(f"target {names[i]!r}: {c.name} reaches it only with {c.joints[k].name} beyond its limits "
+                         f"once the compliance deflection is compensated")
     return np.clip(q, c.lower, c.upper)
 
 
@@ -146,44 +152,45 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     position_only = targets.position_only
     ref = np.zeros(cal_chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     fixed = None if branch is None else tuple(branch)
-    q_out, q_nom, filtered, res_p, res_r = [], [], [], [], []
+    options = {"tool": tool, "position_only": position_only, "tol_pos": tol_pos, "tol_rot": tol_rot}
+    q_nom, starts, wants, solved = [], [], [], []  # the nominal solutions one after the other, each the next seed
     for i, (name, target) in enumerate(zip(targets.names, targets.poses)):
-        label = f"target {name!r}"
         seed = targets.q_ref[i] if targets.q_ref is not None else ref
         want = fixed
         if targets.config is not None:
             want = tuple(int(v) for v in targets.config[i])
         elif targets.q_ref is not None:
             want = _flags_of(nom_chain, targets.q_ref[i])
-        options = dict(tool=tool, position_only=position_only, tol_pos=tol_pos, tol_rot=tol_rot, label=label)
-        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want, **options)
+        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want,
+                                    label=f"target {name!r}", **options)
         if fixed is None and want is None and i == 0 and nominal_solution.success:
             fixed = _flags_of(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
-        if want is None:
-            want = fixed
-        start = nominal_solution.q if nominal_solution.success else seed
-        q_eff = solve_ik(cal_chain, target, start, branch=want, **options).q
-        q = _undeflect(calibrated, q_eff, label)
-        if nominal_solution.success:
-            change = np.max(np.abs(q - nominal_solution.q))
-            if change > max_correction:
-                k = int(np.argmax(np.abs(q - nominal_solution.q)))
-                raise ReachError(f"{label}: the calibrated command moves {cal_chain.joints[k].name} by "
-                                 f"{np.degrees(change):.3g} deg from the nominal controller's solution, more than the "
-                                 f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
-        T_cal = fk(cal_chain, effective_joints(calibrated, q)[0]) @ tool
-        pos, rot = _tcp_errors(T_cal, target)
-        if calibrated.compliance and (pos > _COMPLIANCE_ACCEPT or (not position_only and rot > _COMPLIANCE_ACCEPT)):
-            raise ReachError(f"{label}: the compliance correction did not converge (remaining error "
-                             f"{pos * 1e3:.3g} mm, {np.degrees(rot):.3g} deg)")
-        q_out.append(q)
         q_nom.append(nominal_solution.q)
-        filtered.append(fk(nom_chain, q) @ tool)
-        res_p.append(pos)
-        res_r.append(0.0 if position_only else rot)
-        ref = nominal_solution.q if nominal_solution.success else q
-    return Compensation(list(targets.names), np.array(q_out), np.array(q_nom), np.array(filtered), np.array(res_p),
-                        np.array(res_r), tcp, tool, position_only)
+        starts.append(nominal_solution.q if nominal_solution.success else seed)
+        wants.append(fixed if want is None else want)
+        solved.append(nominal_solution.success)
+        ref = nominal_solution.q if nominal_solution.success else seed
+    n = len(targets.names)
+    q_nom = np.array(q_nom).reshape(n, cal_chain.dof)
+    # the commands: every target at once, each from its nominal solution
+    q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
+                           labels=[f"target {name!r}" for name in targets.names], **options)
+    q_out = _undeflect(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), targets.names)
+    change = np.where(np.array(solved, bool)[:, None], np.abs(q_out - q_nom), 0.0)
+    if np.any(change > max_correction):
+        i, k = np.unravel_index(int(np.argmax(change > max_correction)), change.shape)
+        raise ReachError(f"target {targets.names[i]!r}: the calibrated command moves {cal_chain.joints[k].name} by "
+                         f"{np.degrees(change[i].max()):.3g} deg from the nominal controller's solution, more than the "
+                         f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
+    res_p, res_r = _tcp_errors(fk(cal_chain, effective_joints(calibrated, q_out)) @ tool, targets.poses)
+    if calibrated.compliance:
+        bad = np.flatnonzero((res_p > _COMPLIANCE_ACCEPT) | ((res_r > _COMPLIANCE_ACCEPT) & (not position_only)))
+        if len(bad):
+            k = bad[0]
+            raise ReachError(f"target {targets.names[k]!r}: the compliance correction did not converge (remaining "
+                             f"error {res_p[k] * 1e3:.3g} mm, {np.degrees(res_r[k]):.3g} deg)")
+    return Compensation(list(targets.names), q_out, q_nom, fk(nom_chain, q_out) @ tool, res_p,
+                        np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only)
 
 
 def _flags_of(chain, q) -> tuple | None:
