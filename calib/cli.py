@@ -211,6 +211,13 @@ def _print_summary(result) -> None:
 
 
 def cmd_identify(args) -> int:
+    from calib.report.drawing import Drawers
+
+    with Drawers() as drawers:  # started first: they import matplotlib while the set is read and fitted
+        return _identify(args, drawers)
+
+
+def _identify(args, drawers) -> int:
     from calib.fileio import check_output, write_folder
     from calib.measurements import load_set
     from calib.workflows.identify import calibrate, identification_files
@@ -220,7 +227,8 @@ def cmd_identify(args) -> int:
     check_output(out, s.inputs, args.force)
     result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
                        command=_command_line(args), verbose=not args.quiet, select=args.select)
-    files, warnings = identification_files(s, result)
+    files, warnings = identification_files(s, result, drawers)
+    drawers.close()
     for w in warnings:
         print(f"calib identify: warning: {w}", file=sys.stderr)
     write_folder(out, files, force=args.force, inputs=s.inputs)

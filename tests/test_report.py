@@ -4,6 +4,7 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -126,3 +127,36 @@ def test_report_prints_to_pdf_and_fits_600_px(out, tmp_path):
                    capture_output=True, timeout=120)
     data = pdf.read_bytes()
     assert data[:5] == b"%PDF-" and data.count(b"/Type /Page") - data.count(b"/Type /Pages") >= 3
+
+
+def test_figures_drawn_by_the_workers_are_the_ones_drawn_in_process(out):
+    """The two forked drawers (started before the fit) and the in-process path give the same PNG bytes."""
+    from calib.report.drawing import Drawers
+    from calib.result import read_result
+
+    rows = read_result(out).rows["calibration"]
+    jobs = {"hist": ("histograms", (rows, "rows")), "dist": ("error_vs_distance", (rows, "d")),
+            "blank": ("empty", ())}
+    with Drawers(parallel=True) as workers:
+        drawn = workers.render(jobs)
+    assert drawn == Drawers(parallel=False).render(jobs)
+
+
+def test_a_command_process_never_imports_matplotlib():
+    """matplotlib (0.5-1 s to import) lives in the drawing workers: the CLI and the identify workflow do not
+    import it."""
+    code = ("import sys, calib.cli, calib.workflows.identify, calib.report.page; "
+            "print('matplotlib' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False"
+
+
+def test_drawers_stop_at_once_when_the_command_fails():
+    from calib.report.drawing import Drawers
+
+    with pytest.raises(RuntimeError, match="bad input"), Drawers(parallel=True) as workers:
+        pool = workers._pool
+        raise RuntimeError("bad input")
+    assert workers._pool is None
+    with pytest.raises(ValueError):
+        pool.apply_async(len, ([],))  # terminated: accepts no more work

@@ -4,9 +4,6 @@
 from __future__ import annotations
 
 import io
-import multiprocessing
-import os
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -16,16 +13,11 @@ from calib.result import RowErrors
 BEFORE, AFTER, OUTLIER = "#c0504d", "#1f77b4", "#ff7f0e"
 
 
-def render(jobs: dict) -> dict:
-    """{name: PNG bytes} of independent figures {name: (function, args)}: drawing is most of a report's time, so
-    they are drawn by two forked processes where the platform forks and two CPUs are ours, else one after the
-    other in this process."""
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    if len(jobs) < 3 or cpus < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        return {name: f(*args) for name, (f, args) in jobs.items()}
-    with ProcessPoolExecutor(max_workers=2, mp_context=multiprocessing.get_context("fork")) as pool:
-        futures = {name: pool.submit(f, *args) for name, (f, args) in jobs.items()}
-        return {name: fut.result() for name, fut in futures.items()}
+def empty() -> bytes:
+    """A blank figure's PNG: drawn once by a worker to load matplotlib's fonts before the real figures."""
+    fig = Figure(figsize=(1, 1))
+    fig.text(0.5, 0.5, "calib")
+    return _png(fig)
 
 
 def _png(fig: Figure) -> bytes:

@@ -17,7 +17,7 @@ from string import Template
 
 from calib.errors import InputError
 from calib.inputs import read_text
-from calib.report import figures
+from calib.report import drawing
 from calib.result import BeforeAfter, CalibrationResult
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
@@ -185,37 +185,38 @@ def _img(name: str, png: bytes, alt: str) -> str:
     return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(alt)}" data-name="{name}"><figcaption>{html.escape(alt)}</figcaption></figure>'
 
 
-def build(result: CalibrationResult, iso: dict | None = None) -> dict:
+def build(result: CalibrationResult, iso: dict | None = None, drawers: drawing.Drawers | None = None) -> dict:
     """The report files: {"report.html": str, "report.md": str, "figures/NAME.png": bytes, ...}.
 
-    iso: :func:`iso_block` of an iso.json.
+    iso: :func:`iso_block` of an iso.json; drawers: the figure workers to draw with (:mod:`calib.report.drawing`;
+    default: started for this report).
     """
     cal = result.rows["calibration"]
     val = result.rows.get("validation")
-    jobs = {"per_pose_calibration": (figures.per_pose_errors, (cal, "calibration poses"),
+    jobs = {"per_pose_calibration": ("per_pose_errors", (cal, "calibration poses"),
                                      "Largest target error per calibration pose, before and after (log scale)"),
-            "histogram_calibration": (figures.histograms, (cal, "calibration rows"),
+            "histogram_calibration": ("histograms", (cal, "calibration rows"),
                                       "Error histograms, calibration rows")}
     if val is not None and len(val):
-        jobs["per_pose_validation"] = (figures.per_pose_errors, (val, "validation poses"),
+        jobs["per_pose_validation"] = ("per_pose_errors", (val, "validation poses"),
                                        "Largest target error per validation pose, before and after (log scale)")
-        jobs["histogram_validation"] = (figures.histograms, (val, "validation rows"),
+        jobs["histogram_validation"] = ("histograms", (val, "validation rows"),
                                         "Error histograms, validation rows")
-    jobs["vectors_3d"] = (figures.error_vectors_3d, (cal, "error vectors after calibration, base frame"),
+    jobs["vectors_3d"] = ("error_vectors_3d", (cal, "error vectors after calibration, base frame"),
                           "After-calibration error vectors over the workspace (base frame)")
-    jobs["error_vs_distance"] = (figures.error_vs_distance, (cal, "error vs distance from the base"),
+    jobs["error_vs_distance"] = ("error_vs_distance", (cal, "error vs distance from the base"),
                                  "Position error against the distance from the base origin")
     residual_figures = list(jobs)
-    jobs["correlation"] = (figures.correlation_heatmap, (list(result.correlation_names), result.correlation),
+    jobs["correlation"] = ("correlation_heatmap", (list(result.correlation_names), result.correlation),
                            "Correlation matrix of the estimated parameters")
     if result.accuracy_map is not None:
-        jobs["accuracy_map"] = (figures.accuracy_map, (result.accuracy_map,),
+        jobs["accuracy_map"] = ("accuracy_map", (result.accuracy_map,),
                                 "Predicted accuracy of the calibrated model over the joint space, and where "
                                 "extrapolation begins")
     if result.selection:
-        jobs["selection"] = (figures.selection_curve, (result.selection,),
+        jobs["selection"] = ("selection_curve", (result.selection,),
                              "Model selection: held-out error against the number of parameters estimated")
-    png = figures.render({k: (f, a) for k, (f, a, _) in jobs.items()})
+    png = drawing.render({k: (f, a) for k, (f, a, _) in jobs.items()}, drawers)
     alt = {k: v[2] for k, v in jobs.items()}
     figure = lambda name: _img(name, png[name], alt[name])  # noqa: E731
 

@@ -20,6 +20,7 @@ from calib.frames import apply_transform, invert_transform, matrix_to_rpy
 from calib.measurements import MeasurementSet, Measurements
 from calib import rigid_body
 from calib.report import page as report
+from calib.report.drawing import Drawers
 from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
                           FlaggedRow, IdentifiabilitySummary,
                           ParameterRow, RowErrors, json_text, residuals_csv, result_json)
@@ -405,14 +406,16 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         rows=rows, model=calibrated, before_model=before_model)
 
 
-def identification_files(mset: MeasurementSet, result: CalibrationResult) -> tuple[dict, list[str]]:
+def identification_files(mset: MeasurementSet, result: CalibrationResult,
+                         drawers: Drawers | None = None) -> tuple[dict, list[str]]:
     """(files, warnings) of an identification folder: model.toml, result.json, residuals.csv, iso.json when
-    the set has ISO recordings, report.html, report.md and figures/; warnings for what had to be left out."""
+    the set has ISO recordings, report.html, report.md and figures/ (drawn by ``drawers`` when given, see
+    :mod:`calib.report.drawing`); warnings for what had to be left out."""
     files = {"model.toml": "# Calibrated by calib identify; see result.json\n" + model_to_toml(result.model),
              "result.json": result_json(result), "residuals.csv": residuals_csv(result)}
     iso, warning = identification_iso(mset.path, result.model)
     if iso is not None:
         files["iso.json"] = json_text(iso)
-    files.update(report.build(result, iso=None if iso is None else report.iso_block(iso)))
+    files.update(report.build(result, iso=None if iso is None else report.iso_block(iso), drawers=drawers))
     return files, [warning] if warning else []
 
