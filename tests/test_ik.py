@@ -164,6 +164,22 @@ def test_batch_gives_what_one_by_one_gives(position_only):
                        restarts=1, **options)
 
 
+@pytest.mark.parametrize("name", ARMS)
+def test_buffered_evaluation_equals_the_casadi_call(name):
+    """The in-place evaluation (column-major inputs, dense outputs) against CasADi's own call, on chains whose
+    Jacobian has structural zeros (UR5's parallel axes) and with a tool and perturbed parameters."""
+    chain = chain_of(name)
+    fns = ik._pose_functions(chain)
+    p = parameter_values(chain) + 1e-3
+    q = random_configurations(chain, 1, seed=9)[0]
+    target = fk(chain, q + 0.2) @ TOOL
+    direct = [m.full() for m in fns.linearised(q, p, TOOL, target)]
+    e, J, errors = ik._Evaluation(fns, p, TOOL, target)(q)
+    np.testing.assert_array_equal(e, direct[0].ravel())
+    np.testing.assert_array_equal(J, direct[1])
+    np.testing.assert_array_equal(errors, direct[2].ravel())
+
+
 def test_pose_functions_built_once_per_chain(monkeypatch):
     built = []
 

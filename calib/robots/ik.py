@@ -72,10 +72,33 @@ class IKResult:
 class _PoseFunctions(NamedTuple):
     """CasADi functions of ``(q (dof,), params (n_params,), tool (4, 4), target (4, 4))``."""
 
-    residual: ca.Function  # -> e (6,): position (m), rotation vector (rad)
-    jacobian: ca.Function  # -> de/dq (6, dof)
-    linearised: ca.Function  # -> (e, de/dq) in one evaluation
+    linearised: ca.Function  # -> e (6,): position (m), rotation vector (rad); de/dq (6, dof); errors (2,)
     errors: ca.Function  # -> (2,): |position error| (m), rotation angle (rad), finite everywhere
+
+
+class _Evaluation:
+    """The pose functions of one chain at fixed params, tool and target, evaluated at joint values q on numpy
+    buffers in place (CasADi's FunctionBuffer: a quarter of the cost of a Python call with converted arguments,
+    which is most of a small solve's time; the outputs are dense, a buffer holds nonzeros only).
+    ``evaluation(q)`` -> (e (6,), J (6, dof), errors (2,)), copies."""
+
+    def __init__(self, fns: _PoseFunctions, params: np.ndarray, tool: np.ndarray, target: np.ndarray):
+        f = fns.linearised
+        self._fixed = [np.ascontiguousarray(a, dtype=float) for a in (params, tool.T, target.T)]  # column-major
+        self._q = np.empty(f.size1_in(0))
+        self._e, self._J, self._errors = np.empty(6), np.empty((len(self._q), 6)), np.empty(2)
+        self._buffer, self._evaluate = f.buffer()
+        for i, a in enumerate([self._q, *self._fixed]):
+            self._buffer.set_arg(i, memoryview(a))
+        for i, a in enumerate((self._e, self._J, self._errors)):
+            self._buffer.set_res(i, memoryview(a))
+
+    def __call__(self, q) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        self._q[:] = q
+        self._evaluate()
+        if self._buffer.ret() != 0:
+            raise RuntimeError("evaluation of the IK residual failed")
+        return self._e.copy(), self._J.T.copy(), self._errors.copy()
 
 
 def _so3_log_symbolic(R):
@@ -100,11 +123,11 @@ def _build_pose_functions(chain: Chain) -> _PoseFunctions:
     log, angle = _so3_log_symbolic(ca.mtimes(target[:3, :3].T, T[:3, :3]))
     e = ca.vertcat(dp, log)
     inputs, names = [q, params, tool, target], ["q", "params", "tool", "target"]
+    errors = ca.vertcat(ca.norm_2(dp), angle)
     return _PoseFunctions(
-        residual=ca.Function("ik_residual", inputs, [e], names, ["e"]),
-        jacobian=ca.Function("ik_jacobian", inputs, [ca.jacobian(e, q)], names, ["de_dq"]),
-        linearised=ca.Function("ik_linearised", inputs, [e, ca.jacobian(e, q)], names, ["e", "de_dq"]),
-        errors=ca.Function("ik_errors", inputs, [ca.vertcat(ca.norm_2(dp), angle)], names, ["errors"]),
+        linearised=ca.Function("ik_linearised", inputs, [e, ca.densify(ca.jacobian(e, q)), errors], names,
+                               ["e", "de_dq", "errors"]),
+        errors=ca.Function("ik_errors", inputs, [errors], names, ["errors"]),
     )
 
 
@@ -118,8 +141,7 @@ def _within(e: np.ndarray, rows: int, tol_pos: float, tol_rot: float) -> bool:
     return np.linalg.norm(e[:3]) <= tol_pos and (rows == 3 or np.linalg.norm(e[3:]) <= tol_rot)
 
 
-def _newton_from(fns: _PoseFunctions, seed: np.ndarray, bounds, args, rows: int, tol_pos: float,
-                 tol_rot: float):
+def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, tol_pos: float, tol_rot: float):
     """Damped Gauss-Newton from ``seed`` (module docstring): (q, evaluations) once the first ``rows`` residuals
     are within tolerance, or None (not there in ``NEWTON_ITERATIONS`` steps, a step leaving the limits, a
     residual not finite)."""
@@ -128,8 +150,8 @@ def _newton_from(fns: _PoseFunctions, seed: np.ndarray, bounds, args, rows: int,
         return None  # more equations than joints: a least-squares problem, not a root
     q = seed
     for k in range(NEWTON_ITERATIONS + 1):
-        e, J = (m.full() for m in fns.linearised(q, *args))
-        e, J = e.ravel()[:rows], J[:rows]
+        e, J, _ = evaluation(q)
+        e, J = e[:rows], J[:rows]
         if not np.all(np.isfinite(e)):
             return None
         if _within(e, rows, tol_pos, tol_rot):
@@ -147,8 +169,7 @@ def _newton_from(fns: _PoseFunctions, seed: np.ndarray, bounds, args, rows: int,
     return None
 
 
-def _solve_from(fns: _PoseFunctions, seed, bounds, args, rows: int, tol_pos: float, tol_rot: float,
-                max_iter: int):
+def _solve_from(evaluation: _Evaluation, seed, bounds, rows: int, tol_pos: float, tol_rot: float, max_iter: int):
     """The first ``rows`` residuals driven within tolerance from ``seed`` (dof,): :func:`_newton_from`, else
     bounded least squares stopped as soon as the residual is within tolerance; (q, evaluations), or None when
     the residual is not finite at the seed.
@@ -158,16 +179,16 @@ def _solve_from(fns: _PoseFunctions, seed, bounds, args, rows: int, tol_pos: flo
     (trust-region reflective converges only linearly there).
     """
     def residual(q):
-        return fns.residual(q, *args).full().ravel()[:rows]
+        return evaluation(q)[0][:rows]
 
     def jacobian(q):
-        return fns.jacobian(q, *args).full()[:rows]
+        return evaluation(q)[1][:rows]
 
     def stop_within_tolerance(intermediate_result):
         if _within(intermediate_result.fun, rows, tol_pos, tol_rot):
             raise StopIteration
 
-    fast = _newton_from(fns, seed, bounds, args, rows, tol_pos, tol_rot)
+    fast = _newton_from(evaluation, seed, bounds, rows, tol_pos, tol_rot)
     if fast is not None:
         return fast
     if not np.all(np.isfinite(residual(seed))):
@@ -225,17 +246,17 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     fns = _pose_functions(chain)
     q_ref = np.asarray(q_ref, dtype=float)
     p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
-    args = [ca.DM(p), ca.DM(np.eye(4) if tool is None else np.asarray(tool, dtype=float)),
-            ca.DM(np.asarray(target, dtype=float))]
+    evaluation = _Evaluation(fns, p, np.eye(4) if tool is None else np.asarray(tool, dtype=float),
+                             np.asarray(target, dtype=float))
     bounds = (chain.lower, chain.upper)
     rows = 3 if position_only else 6
 
     def attempt(seed) -> IKResult | None:
-        solved = _solve_from(fns, seed, bounds, args, rows, tol_pos, tol_rot, max_iter)
+        solved = _solve_from(evaluation, seed, bounds, rows, tol_pos, tol_rot, max_iter)
         if solved is None:
             return None
         q, evaluations = solved
-        pos_err, rot_err = fns.errors(q, *args).full().ravel()
+        pos_err, rot_err = evaluation(q)[2]
         success = pos_err <= tol_pos and (position_only or rot_err <= tol_rot)
         return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
 
@@ -313,7 +334,7 @@ def _newton_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, args, rows: in
     target_columns = ca.DM(np.concatenate(list(np.asarray(targets, float)), axis=1))
     q, active, done, evaluations = seeds.copy(), np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for k in range(NEWTON_ITERATIONS + 1):
-        e, J = (m.full() for m in linearised(q.T, params, tool, target_columns))
+        e, J, _ = (m.full() for m in linearised(q.T, params, tool, target_columns))
         e, J = e.T[:, :rows], J.reshape(6, n, dof).transpose(1, 0, 2)[:, :rows]
         active &= np.all(np.isfinite(e), axis=1)
         within = (np.linalg.norm(e[:, :3], axis=1) <= tol_pos) & (
