@@ -342,6 +342,13 @@ def _workspace_options(args) -> dict:
 
 
 def cmd_design(args) -> None:
+    from calib.report.drawing import Drawers
+
+    with Drawers(workers=1) as drawer:  # started first: it imports matplotlib while the candidates are drawn
+        _design(args, drawer)
+
+
+def _design(args, drawer) -> None:
     from calib.fileio import check_output, write_folder
     from calib.workflows.design import design, design_files
 
@@ -353,7 +360,8 @@ def cmd_design(args) -> None:
                acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
                collision=args.collision, collision_margin_mm=args.collision_margin_mm,
                collision_packages=args.collision_packages)
-    files = design_files(d)
+    files = design_files(d, drawer)
+    drawer.close()
     if args.program:
         from calib.programs import program, program_name
 

@@ -34,12 +34,13 @@ def _forks_in_parallel() -> bool:
 
 
 class Drawers:
-    """The two figure workers of one command, started when made (or none where they cannot run in parallel);
+    """The figure workers of one command (two, or ``workers``), started when made (or none where they cannot
+    run in parallel);
     a context manager: left normally, the workers finish; left by an exception, they are stopped at once."""
 
-    def __init__(self, parallel: bool | None = None):
+    def __init__(self, parallel: bool | None = None, workers: int = WORKERS):
         parallel = _forks_in_parallel() if parallel is None else parallel
-        self._pool = multiprocessing.get_context("fork").Pool(WORKERS, initializer=_warm) if parallel else None
+        self._pool = multiprocessing.get_context("fork").Pool(workers, initializer=_warm) if parallel else None
 
     def render(self, jobs: dict) -> dict:
         """{name: PNG bytes} of ``jobs`` {name: (function name, arguments)}, in the workers if there are."""

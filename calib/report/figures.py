@@ -217,3 +217,33 @@ def accuracy_map(amap: dict) -> bytes:
     ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)")
     ax.legend(fontsize=7, loc="upper left")
     return _png(fig)
+
+
+def design_views(points: np.ndarray, chosen: np.ndarray, tracker: np.ndarray, targets: list[str]) -> bytes:
+    """Top and side views of a pose design: the candidates' target positions ``points`` (n, targets, 3) (m, base
+    frame; 2 000 drawn), the ``chosen`` ones (indices, in travel order, numbered), the direction of the instrument
+    at ``tracker`` (3,) (m, base frame). A PNG without the Software tag (the same seed, the same bytes)."""
+    fig = Figure(figsize=(11, 5))
+    axes = fig.subplots(1, 2)
+    for ax, (i, j), label in zip(axes, ((0, 1), (0, 2)), ("top view", "side view")):
+        cloud = points[:: max(1, len(points) // 2000), 0]
+        ax.scatter(cloud[:, i], cloud[:, j], s=2, c="0.82", label="candidates (first target)")
+        ax.plot(points[chosen, 0, i], points[chosen, 0, j], "-", c="tab:blue", lw=0.6, alpha=0.6,
+                label="travel order")
+        for t in range(points.shape[1]):
+            ax.scatter(points[chosen, t, i], points[chosen, t, j], s=14, label=f"chosen: {targets[t]}")
+        for n, c in enumerate(chosen):
+            ax.annotate(str(n + 1), points[c, 0, [i, j]], fontsize=6, xytext=(2, 2), textcoords="offset points")
+        d = tracker[[i, j]] / np.linalg.norm(tracker[[i, j]])
+        edge = np.abs(points[:, :, [i, j]]).max()
+        ax.annotate("to instrument", xy=edge * d, xytext=0.75 * edge * d, arrowprops={"arrowstyle": "->"},
+                    fontsize=8, ha="center")
+        ax.set_xlabel("xyz"[i] + " (m, base frame)")
+        ax.set_ylabel("xyz"[j] + " (m, base frame)")
+        ax.set_aspect("equal")
+        ax.set_title(f"{label}: {len(chosen)} poses")
+    axes[0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    return buf.getvalue()

@@ -13,7 +13,6 @@ the chosen poses, of a random set of the same size and, for a set, of the poses 
 
 from __future__ import annotations
 
-import io
 import math
 import time
 from dataclasses import dataclass, fields, replace
@@ -26,6 +25,7 @@ from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, transform_from_xyz_rpy
 from calib.measurements import Measurements, load_cell, load_set
 from calib.pose_lists import poses_csv, read_task_poses
+from calib.report.drawing import Drawers, render
 from calib.result import json_text
 from calib.robots.model import RobotModel
 from calib.robots.model_file import load_model
@@ -186,38 +186,6 @@ def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
     return Js.T @ Js, len(Js)
 
 
-def figure_png(space: Space, chosen: np.ndarray, model: RobotModel) -> bytes:
-    """Top and side views (base frame, m) of the candidates' and the chosen poses' target positions."""
-    from matplotlib.figure import Figure
-
-    T_bm = invert_transform(model.measurement_to_base)
-    pts = apply_transform(T_bm, space.xyz.reshape(-1, 3)).reshape(space.xyz.shape)
-    tracker = apply_transform(T_bm, np.zeros((1, 3)))[0]
-    fig = Figure(figsize=(11, 5))
-    axes = fig.subplots(1, 2)
-    for ax, (i, j), label in zip(axes, ((0, 1), (0, 2)), ("top view", "side view")):
-        cloud = pts[:: max(1, len(pts) // 2000), 0]
-        ax.scatter(cloud[:, i], cloud[:, j], s=2, c="0.82", label="candidates (first target)")
-        ax.plot(pts[chosen, 0, i], pts[chosen, 0, j], "-", c="tab:blue", lw=0.6, alpha=0.6, label="travel order")
-        for t in range(pts.shape[1]):
-            ax.scatter(pts[chosen, t, i], pts[chosen, t, j], s=14, label=f"chosen: {list(model.targets)[t]}")
-        for n, c in enumerate(chosen):
-            ax.annotate(str(n + 1), pts[c, 0, [i, j]], fontsize=6, xytext=(2, 2), textcoords="offset points")
-        d = tracker[[i, j]] / np.linalg.norm(tracker[[i, j]])
-        edge = np.abs(pts[:, :, [i, j]]).max()
-        ax.annotate("to instrument", xy=edge * d, xytext=0.75 * edge * d, arrowprops={"arrowstyle": "->"},
-                    fontsize=8, ha="center")
-        ax.set_xlabel("xyz"[i] + " (m, base frame)")
-        ax.set_ylabel("xyz"[j] + " (m, base frame)")
-        ax.set_aspect("equal")
-        ax.set_title(f"{label}: {len(chosen)} poses")
-    axes[0].legend(fontsize=7, loc="lower left")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
-    return buf.getvalue()
-
-
 @dataclass(frozen=True, eq=False)
 class Design:
     """A designed pose set: ``result`` (the design.json content), the chosen poses ``q`` (n, dof) (rad / m,
@@ -306,7 +274,12 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     return Design(result, space.q[order], order, space, model)
 
 
-def design_files(d: Design) -> dict:
-    """The design folder's files: poses.csv, design.json, design.png."""
+def design_files(d: Design, drawers: Drawers | None = None) -> dict:
+    """The design folder's files: poses.csv, design.json, design.png (the candidates' and the chosen poses'
+    target positions in the base frame, drawn by ``drawers`` when given, see :mod:`calib.report.drawing`)."""
+    T_bm = invert_transform(d.model.measurement_to_base)
+    base_points = apply_transform(T_bm, d.space.xyz.reshape(-1, 3)).reshape(d.space.xyz.shape)
+    tracker = apply_transform(T_bm, np.zeros((1, 3)))[0]
+    job = ("design_views", (base_points, d.order, tracker, list(d.model.targets)))
     return {"poses.csv": poses_csv(d.q, d.model), "design.json": json_text(d.result),
-            "design.png": figure_png(d.space, d.order, d.model)}
+            "design.png": render({"design": job}, drawers)["design"]}
