@@ -18,9 +18,10 @@ solution, and this local solve is what a long list costs. When it does not reach
 squares (:func:`scipy.optimize.least_squares`: trust-region reflective for the pose, dogbox for the position;
 every iterate stays within the joint limits; needs SciPy >= 1.16 for the stop at tolerance). The first seed is
 the reference configuration ``q_ref``, which lands on the solution of ``q_ref``'s branch (the nearest one for
-any reasonable seed). Only when that fails are ``restarts`` further
-seeds tried, drawn uniformly within the limits by a fixed generator (reproducible); the converged solution
-nearest to ``q_ref`` (Euclidean norm in joint space) is returned.
+any reasonable seed). Only when that fails are ``restarts`` further seeds tried, drawn uniformly within the
+limits by a fixed generator (reproducible); the converged solution nearest to ``q_ref`` (Euclidean norm in joint
+space) is returned. :func:`solve_ik_batch` takes the Gauss-Newton steps of many targets, each from its own seed,
+in one mapped evaluation per step, and hands the ones that do not converge to :func:`solve_ik`.
 """
 
 from __future__ import annotations

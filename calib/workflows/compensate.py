@@ -7,7 +7,7 @@ A target is a TCP position (and optionally an orientation) in the robot BASE fra
 1. the nominal solution: inverse kinematics of the nominal model (what the controller would do by itself),
    seeded from the target's reference joints, or from the previous target's solution;
 2. the command ``q``: inverse kinematics of the calibrated model seeded with the nominal solution, within the
-   joint limits. With joint compliances (``q_eff = q + k * tau(q)``) the deflected robot must reach the
+   joint limits (every target at once, :func:`calib.robots.ik.solve_ik_batch`). With joint compliances (``q_eff = q + k * tau(q)``) the deflected robot must reach the
    target: the IK gives the effective joints ``q_eff*`` and ``q = q_eff* - k * tau(q)`` is iterated to its
    fixed point (``k * tau`` is ~1e-4 rad and varies slowly, so a few iterations reach 1e-15 rad);
 3. the filtered target: the nominal forward kinematics of ``q`` (no compliance: the controller's model), the
