@@ -228,7 +228,6 @@ def _identify(args, drawers) -> int:
     result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
                        command=_command_line(args), verbose=not args.quiet, select=args.select)
     files, warnings = identification_files(s, result, drawers)
-    drawers.close()
     for w in warnings:
         print(f"calib identify: warning: {w}", file=sys.stderr)
     write_folder(out, files, force=args.force, inputs=s.inputs)
@@ -361,7 +360,6 @@ def _design(args, drawer) -> None:
                collision=args.collision, collision_margin_mm=args.collision_margin_mm,
                collision_packages=args.collision_packages)
     files = design_files(d, drawer)
-    drawer.close()
     if args.program:
         from calib.programs import program, program_name
 

@@ -35,8 +35,8 @@ def _forks_in_parallel() -> bool:
 
 class Drawers:
     """The figure workers of one command (two, or ``workers``), started when made (or none where they cannot
-    run in parallel);
-    a context manager: left normally, the workers finish; left by an exception, they are stopped at once."""
+    run in parallel); a context manager: left normally, the workers finish; left by an exception, they are
+    stopped at once."""
 
     def __init__(self, parallel: bool | None = None, workers: int = WORKERS):
         parallel = _forks_in_parallel() if parallel is None else parallel

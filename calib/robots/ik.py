@@ -73,8 +73,8 @@ class IKResult:
 class _PoseFunctions(NamedTuple):
     """CasADi functions of ``(q (dof,), params (n_params,), tool (4, 4), target (4, 4))``."""
 
-    linearised: ca.Function  # -> e (6,): position (m), rotation vector (rad); de/dq (6, dof); errors (2,)
-    errors: ca.Function  # -> (2,): |position error| (m), rotation angle (rad), finite everywhere
+    linearised: ca.Function  # -> e (6,): position (m), rotation vector (rad); de/dq (6, dof); errors (2,):
+    #                            |position error| (m), rotation angle (rad), finite everywhere
 
 
 class _Evaluation:
@@ -128,7 +128,6 @@ def _build_pose_functions(chain: Chain) -> _PoseFunctions:
     return _PoseFunctions(
         linearised=ca.Function("ik_linearised", inputs, [e, ca.densify(ca.jacobian(e, q)), errors], names,
                                ["e", "de_dq", "errors"]),
-        errors=ca.Function("ik_errors", inputs, [errors], names, ["errors"]),
     )
 
 
@@ -138,8 +137,24 @@ def _pose_functions(chain: Chain) -> _PoseFunctions:
     return _build_pose_functions(chain)
 
 
-def _within(e: np.ndarray, rows: int, tol_pos: float, tol_rot: float) -> bool:
-    return np.linalg.norm(e[:3]) <= tol_pos and (rows == 3 or np.linalg.norm(e[3:]) <= tol_rot)
+def _within(e: np.ndarray, rows: int, tol_pos: float, tol_rot: float) -> np.ndarray:
+    """Whether residuals e (..., rows) are within tolerance: position norm, and rotation norm unless rows == 3."""
+    ok = np.linalg.norm(e[..., :3], axis=-1) <= tol_pos
+    return ok if rows == 3 else ok & (np.linalg.norm(e[..., 3:], axis=-1) <= tol_rot)
+
+
+def _step(J: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Damped Gauss-Newton steps ``-J^T (J J^T + mu I)^-1 e`` (k, dof) of Jacobians J (k, rows, dof) and residuals
+    e (k, rows), mu ``_DAMPING`` times the largest diagonal entry of J J^T (at least 1); LinAlgError if singular."""
+    JJ = J @ J.transpose(0, 2, 1)
+    mu = _DAMPING * np.maximum(np.max(np.diagonal(JJ, axis1=1, axis2=2), axis=1), 1.0)
+    y = np.linalg.solve(JJ + mu[:, None, None] * np.eye(J.shape[1]), e[:, :, None])
+    return -(J.transpose(0, 2, 1) @ y)[:, :, 0]
+
+
+def _outside(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Whether joint vectors q (..., dof) leave the limits or are not finite."""
+    return np.any(q < lower, axis=-1) | np.any(q > upper, axis=-1) | ~np.all(np.isfinite(q), axis=-1)
 
 
 def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, tol_pos: float, tol_rot: float):
@@ -159,13 +174,11 @@ def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, t
             return q, k + 1
         if k == NEWTON_ITERATIONS:
             return None
-        JJ = J @ J.T
         try:
-            step = -J.T @ np.linalg.solve(JJ + _DAMPING * max(np.max(np.diag(JJ)), 1.0) * np.eye(rows), e)
+            q = q + _step(J[None], e[None])[0]
         except np.linalg.LinAlgError:
             return None
-        q = q + step
-        if np.any(q < lower) or np.any(q > upper) or not np.all(np.isfinite(q)):
+        if _outside(q, lower, upper):
             return None
     return None
 
@@ -321,41 +334,33 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
     return sorted(best.values(), key=lambda r: np.linalg.norm(r.q - q_ref))
 
 
-def _newton_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, args, rows: int, tol_pos: float,
-                  tol_rot: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_newton_from` of n problems at once: args are (params, tool, targets (n, 4, 4)), the functions
-    evaluated over all of them in one mapped call per step. Returns (q (n, dof), converged (n,), evaluations
-    (n,) until converged)."""
+def _newton_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, params: np.ndarray, tool: np.ndarray,
+                  targets: np.ndarray, rows: int, tol_pos: float, tol_rot: float):
+    """:func:`_newton_from` of n problems at once, the targets (n, 4, 4), the function evaluated over all of
+    them in one mapped call per step. Returns (q (n, dof), converged (n,), evaluations (n,) until converged,
+    errors (2, n): position error (m) and rotation angle (rad) at q)."""
     lower, upper = bounds
     n, dof = seeds.shape
-    if rows > dof:
-        return seeds, np.zeros(n, bool), np.zeros(n, int)
     linearised = fns.linearised.map(n)
-    params, tool, targets = args
-    target_columns = ca.DM(np.concatenate(list(np.asarray(targets, float)), axis=1))
+    fixed = (ca.DM(params), ca.DM(tool), ca.DM(np.concatenate(list(targets), axis=1)))
     q, active, done, evaluations = seeds.copy(), np.ones(n, bool), np.zeros(n, bool), np.zeros(n, int)
     for k in range(NEWTON_ITERATIONS + 1):
-        e, J, _ = (m.full() for m in linearised(q.T, params, tool, target_columns))
+        e, J, errors = (m.full() for m in linearised(q.T, *fixed))  # at q, which does not move once converged
         e, J = e.T[:, :rows], J.reshape(6, n, dof).transpose(1, 0, 2)[:, :rows]
         active &= np.all(np.isfinite(e), axis=1)
-        within = (np.linalg.norm(e[:, :3], axis=1) <= tol_pos) & (
-            True if rows == 3 else np.linalg.norm(e[:, 3:], axis=1) <= tol_rot)
-        done |= active & within
-        evaluations[active & within] = k + 1
+        within = active & _within(e, rows, tol_pos, tol_rot)
+        done |= within
+        evaluations[within] = k + 1
         active &= ~within
-        if k == NEWTON_ITERATIONS or not active.any():
+        if k == NEWTON_ITERATIONS or not active.any() or rows > dof:  # rows > dof: least squares, not a root
             break
         a = np.flatnonzero(active)
-        JJ = J[a] @ J[a].transpose(0, 2, 1)
-        mu = _DAMPING * np.maximum(np.max(np.diagonal(JJ, axis1=1, axis2=2), axis=1), 1.0)
         try:
-            y = np.linalg.solve(JJ + mu[:, None, None] * np.eye(rows), e[a][:, :, None])
+            q[a] = q[a] + _step(J[a], e[a])
         except np.linalg.LinAlgError:
             break  # one singular system: the rest go the one-by-one way
-        q[a] = q[a] - (J[a].transpose(0, 2, 1) @ y)[:, :, 0]
-        left = np.any(q[a] < lower, axis=1) | np.any(q[a] > upper, axis=1) | ~np.all(np.isfinite(q[a]), axis=1)
-        active[a[left]] = False
-    return q, done, evaluations
+        active[a[_outside(q[a], lower, upper)]] = False
+    return q, done, evaluations, errors
 
 
 def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, tool=None,
@@ -383,12 +388,11 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
     p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
     tool_m = np.eye(4) if tool is None else np.asarray(tool, dtype=float)
     rows = 3 if position_only else 6
-    q, done, evaluations = _newton_batch(fns, seeds, (chain.lower, chain.upper), (ca.DM(p), ca.DM(tool_m), targets),
-                                         rows, tol_pos, tol_rot)
+    q, done, evaluations, errors = _newton_batch(fns, seeds, (chain.lower, chain.upper), p, tool_m, targets, rows,
+                                                 tol_pos, tol_rot)
     f = flags(chain, q)
     if f is not None:
         done &= np.array([same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)], bool)
-    errors = fns.errors.map(n)(q.T, ca.DM(p), ca.DM(tool_m), ca.DM(np.concatenate(list(targets), axis=1))).full()
     results = []
     for k in range(n):
         if done[k]:

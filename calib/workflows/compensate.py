@@ -7,8 +7,8 @@ A target is a TCP position (and optionally an orientation) in the robot BASE fra
 1. the nominal solution: inverse kinematics of the nominal model (what the controller would do by itself),
    seeded from the target's reference joints, or from the previous target's solution;
 2. the command ``q``: inverse kinematics of the calibrated model seeded with the nominal solution, within the
-   joint limits (every target at once, :func:`calib.robots.ik.solve_ik_batch`). With joint compliances (``q_eff = q + k * tau(q)``) the deflected robot must reach the
-   target: the IK gives the effective joints ``q_eff*`` and ``q = q_eff* - k * tau(q)`` is iterated to its
+   joint limits (every target at once, :func:`calib.robots.ik.solve_ik_batch`). With joint compliances
+   (``q_eff = q + k * tau(q)``) the deflected robot must reach the target: the IK gives the effective joints ``q_eff*`` and ``q = q_eff* - k * tau(q)`` is iterated to its
    fixed point (``k * tau`` is ~1e-4 rad and varies slowly, so a few iterations reach 1e-15 rad);
 3. the filtered target: the nominal forward kinematics of ``q`` (no compliance: the controller's model), the
    Cartesian command that a controller knowing only its nominal model turns into ``q``;
@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError, ReachError
+from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flags
 from calib.robots.ik import solve_ik, solve_ik_batch
@@ -104,15 +105,12 @@ def tool_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.n
 def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(position error (n,) m, rotation angle (n,) rad) of TCP poses T (n, 4, 4) against targets (n, 4, 4)."""
     R = np.einsum("nji,njk->nik", targets[:, :3, :3], T[:, :3, :3])
-    sin = 0.5 * np.linalg.norm(np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], 1),
-                               axis=1)
-    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1)
-    return np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1), np.arctan2(sin, cos)  # accurate near 0
+    return np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1), np.linalg.norm(so3_log(R), axis=-1)
 
 
-def _undeflect(model: RobotModel, q_eff: np.ndarray, names) -> np.ndarray:
+def _undeflect(model: RobotModel, q_eff: np.ndarray, labels: list[str]) -> np.ndarray:
     """Commanded joints q (n, dof) with ``q + k * tau(q) = q_eff`` (n, dof) (fixed point, every row at once),
-    checked within the joint limits (the error names the first target of ``names`` beyond them)."""
+    checked within the joint limits (the error names the first target of ``labels`` beyond them)."""
     if not model.compliance:
         return q_eff
     q = q_eff.copy()
@@ -126,7 +124,7 @@ def _undeflect(model: RobotModel, q_eff: np.ndarray, names) -> np.ndarray:
     beyond = np.maximum(c.lower - q, q - c.upper)
     if np.any(beyond > 1e-12):
         i, k = np.unravel_index(int(np.argmax(beyond > 1e-12)), q.shape)
-        raise ReachError(f"target {names[i]!r}: {c.name} reaches it only with {c.joints[k].name} beyond its limits "
+        raise ReachError(f"{labels[i]}: {c.name} reaches it only with {c.joints[k].name} beyond its limits "
                          f"once the compliance deflection is compensated")
     return np.clip(q, c.lower, c.upper)
 
@@ -153,16 +151,17 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     ref = np.zeros(cal_chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     fixed = None if branch is None else tuple(branch)
     options = {"tool": tool, "position_only": position_only, "tol_pos": tol_pos, "tol_rot": tol_rot}
+    labels = [f"target {name!r}" for name in targets.names]
     q_nom, starts, wants, solved = [], [], [], []  # the nominal solutions one after the other, each the next seed
-    for i, (name, target) in enumerate(zip(targets.names, targets.poses)):
+    for i, (label, target) in enumerate(zip(labels, targets.poses)):
         seed = targets.q_ref[i] if targets.q_ref is not None else ref
         want = fixed
         if targets.config is not None:
             want = tuple(int(v) for v in targets.config[i])
         elif targets.q_ref is not None:
             want = _flags_of(nom_chain, targets.q_ref[i])
-        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want,
-                                    label=f"target {name!r}", **options)
+        nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want, label=label,
+                                    **options)
         if fixed is None and want is None and i == 0 and nominal_solution.success:
             fixed = _flags_of(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
         q_nom.append(nominal_solution.q)
@@ -174,20 +173,21 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     q_nom = np.array(q_nom).reshape(n, cal_chain.dof)
     # the commands: every target at once, each from its nominal solution
     q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
-                           labels=[f"target {name!r}" for name in targets.names], **options)
-    q_out = _undeflect(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), targets.names)
+                           labels=labels, **options)
+    q_out = _undeflect(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), labels)
     change = np.where(np.array(solved, bool)[:, None], np.abs(q_out - q_nom), 0.0)
     if np.any(change > max_correction):
-        i, k = np.unravel_index(int(np.argmax(change > max_correction)), change.shape)
-        raise ReachError(f"target {targets.names[i]!r}: the calibrated command moves {cal_chain.joints[k].name} by "
-                         f"{np.degrees(change[i].max()):.3g} deg from the nominal controller's solution, more than the "
+        i = int(np.argmax(np.any(change > max_correction, axis=1)))  # the first such target, its largest change
+        k = int(np.argmax(change[i]))
+        raise ReachError(f"{labels[i]}: the calibrated command moves {cal_chain.joints[k].name} by "
+                         f"{np.degrees(change[i, k]):.3g} deg from the nominal controller's solution, more than the "
                          f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
     res_p, res_r = _tcp_errors(fk(cal_chain, effective_joints(calibrated, q_out)) @ tool, targets.poses)
     if calibrated.compliance:
         bad = np.flatnonzero((res_p > _COMPLIANCE_ACCEPT) | ((res_r > _COMPLIANCE_ACCEPT) & (not position_only)))
         if len(bad):
             k = bad[0]
-            raise ReachError(f"target {targets.names[k]!r}: the compliance correction did not converge (remaining "
+            raise ReachError(f"{labels[k]}: the compliance correction did not converge (remaining "
                              f"error {res_p[k] * 1e3:.3g} mm, {np.degrees(res_r[k]):.3g} deg)")
     return Compensation(list(targets.names), q_out, q_nom, fk(nom_chain, q_out) @ tool, res_p,
                         np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only)
