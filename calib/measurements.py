@@ -234,7 +234,9 @@ def _robot_model(robot: Table, cell_path: Path) -> RobotModel:
     spec = robot.string("model")
     path = resolve_model_path(spec, cell_path.parent, where=robot.key("model"))
     if path.suffix == ".urdf":
-        chain, info = chain_from_urdf_spec({**robot.d, "path": str(path)}, cell_path.parent, robot.where)
+        # path is resolved already (relative to cell.toml): joined to the folder again, a relative set path
+        # would name the folder twice
+        chain, info = chain_from_urdf_spec({**robot.d, "path": str(path.resolve())}, cell_path.parent, robot.where)
         return RobotModel(chain=chain, urdf=info)
     for key in ("base_link", "tip_link", "joints"):
         if key in robot:

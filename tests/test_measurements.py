@@ -379,3 +379,24 @@ def test_read_registration_bad_value(tmp_path):
         read_registration(tmp_path / "pts.csv", 1e-3)
     msg = str(info.value)
     assert str(tmp_path / "pts.csv") in msg and "row 3" in msg and "column 'y'" in msg
+
+
+def test_a_urdf_model_beside_cell_toml_loads_from_a_relative_set_path(tmp_path, monkeypatch):
+    """``model = "robot.urdf"`` is relative to cell.toml, whether the set is named by an absolute or a relative
+    path (the URDF was once looked for under the set folder twice)."""
+    from calib.robots.model_file import load_model
+    from calib.robots.urdf import model_to_urdf
+
+    folder = make_set(tmp_path)
+    (folder / "robot.urdf").write_text(model_to_urdf(load_model("aubo_i5"), measurement_frame=False))
+    cell = (folder / "cell.toml").read_text()
+    start = cell.index("model = ")
+    end = cell.index("\n", start)
+    (folder / "cell.toml").write_text(cell[:start] + 'model = "robot.urdf"\nbase_link = "base_link"\n'
+                                      'tip_link = "flange"\njoints = ["j1", "j2", "j3", "j4", "j5", "j6"]'
+                                      + cell[end:])
+    monkeypatch.chdir(tmp_path)
+    relative = load_set(Path(folder.name))
+    absolute = load_set(folder)
+    assert relative.model.urdf["path"] == absolute.model.urdf["path"] == str((folder / "robot.urdf").resolve())
+    assert relative.model.chain.dof == 6
