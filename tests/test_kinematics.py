@@ -485,3 +485,16 @@ def test_urdf_placement_rotations_keep_three_directions_at_pitch_90_deg():
             W = R0.T @ (Rp - Rm) / 2e-6
             cols.append([W[2, 1], W[0, 2], W[1, 0]])
         assert np.linalg.svd(np.array(cols), compute_uv=False).min() > 0.99  # three unit, orthogonal turns
+
+
+def test_a_urdf_chain_is_named_after_its_robot(tmp_path):
+    """The chain takes the <robot name=...> (it once took the last joint's name, 'world_joint' on AUBO's file)."""
+    from calib.robots.urdf import model_to_urdf
+
+    path = tmp_path / "arm.urdf"
+    text = model_to_urdf(load_model("aubo_i5"), measurement_frame=False).replace('<robot name="aubo_i5"',
+                                                                               '<robot name="my_arm"')
+    path.write_text(text)
+    chain = load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j3", "j4", "j5", "j6"])
+    assert chain.name == "my_arm"
+    assert load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j3", "j4", "j5", "j6"], name="x").name == "x"

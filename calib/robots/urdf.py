@@ -91,14 +91,14 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
         raise ModelError(f"{path}: not a URDF: the root element is <{root.tag}>, not <robot>")
     by_child = {}
     for el in root.findall("joint"):
-        name = el.get("name")
+        joint = el.get("name")
         parent, child = el.find("parent"), el.find("child")
         for tag, node in (("parent", parent), ("child", child)):
             if node is None or not node.get("link"):
-                raise ModelError(f"{path}: joint {name!r} has no <{tag} link=...>")
+                raise ModelError(f"{path}: joint {joint!r} has no <{tag} link=...>")
         if child.get("link") in by_child:
             raise ModelError(f"{path}: link {child.get('link')!r} is the child of two joints "
-                             f"({by_child[child.get('link')].get('name')!r} and {name!r})")
+                             f"({by_child[child.get('link')].get('name')!r} and {joint!r})")
         by_child[child.get("link")] = el
     links = {el.get("name") for el in root.findall("link")}
     for key, link in (("base_link", base_link), ("tip_link", tip_link)):
