@@ -342,3 +342,16 @@ def test_error_unknown_model_name():
     with pytest.raises(CalibError) as info:
         load_model("no_such_robot")
     assert "no_such_robot" in str(info.value)
+
+
+def test_a_bare_urdf_is_refused_with_the_model_file_that_would_name_its_chain(tmp_path):
+    from calib.errors import InputError
+    from calib.robots.model_file import load_model
+    from calib.robots.urdf import model_to_urdf
+
+    (tmp_path / "arm.urdf").write_text(model_to_urdf(load_model("aubo_i5"), measurement_frame=False))
+    with pytest.raises(InputError, match=r'urdf = "arm.urdf", base_link, tip_link and joints'):
+        load_model(tmp_path / "arm.urdf")
+    (tmp_path / "arm.toml").write_text('urdf = "arm.urdf"\nbase_link = "base_link"\ntip_link = "flange"\n'
+                                       'joints = ["j1", "j2", "j3", "j4", "j5", "j6"]\n')
+    assert load_model(tmp_path / "arm.toml").chain.joint_names == ["j1", "j2", "j3", "j4", "j5", "j6"]

@@ -60,8 +60,11 @@ JOINT_KEYS = {"mdh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign"
 
 
 def load_model(spec: str | Path, base_dir: Path | None = None) -> RobotModel:
-    """Read a model by built-in name or path (.toml model file)."""
+    """Read a model by built-in name or path (.toml model file; a .urdf alone does not say which chain)."""
     path = resolve_model_path(str(spec), base_dir)
+    if path.suffix == ".urdf":
+        raise InputError(f"{spec}: a URDF needs base_link, tip_link and joints to make a chain: write a model file "
+                         f'with urdf = "{path.name}", base_link, tip_link and joints = [...] (README, "Robot models")')
     return model_from_table(read_toml(path), path)
 
 
