@@ -6,6 +6,9 @@ from __future__ import annotations
 import io
 
 import numpy as np
+from matplotlib import image
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 
 from calib.result import RowErrors
@@ -20,9 +23,38 @@ def empty() -> bytes:
     return _png(fig)
 
 
+MARGIN = 1.0  # inch of room on every side for what sticks out of the figure's box (cropped away after)
+PAD = 0.1  # inch kept around the drawing, as savefig's bbox_inches="tight"
+TITLE_Y = 1.0  # axes titles placed just above the axes: matplotlib's automatic placement (which measures every
+# tick label to clear an upper axis none of these figures has) is most of a figure's layout time
+
+
 def _png(fig: Figure) -> bytes:
+    """PNG bytes of ``fig`` cropped to what it draws plus ``PAD``, as ``savefig(bbox_inches="tight")`` gives,
+    in one rendering instead of two: the figure is first given ``MARGIN`` of room on every side (axes and
+    figure texts keep their size and place relative to each other), drawn once, and the image cropped to its
+    tight box; where something sticks out further, the figure is saved the two-pass way."""
+    w, h = fig.get_size_inches()
+    W, H = w + 2 * MARGIN, h + 2 * MARGIN
+    fx = lambda x: (x * w + MARGIN) / W  # noqa: E731 - old figure fraction to the new
+    fy = lambda y: (y * h + MARGIN) / H  # noqa: E731
+    boxes = [(ax, ax.get_position(original=True)) for ax in fig.axes]
+    fig.set_size_inches(W, H)
+    for ax, b in boxes:
+        ax.set_position([fx(b.x0), fy(b.y0), b.width * w / W, b.height * h / H])
+    for t in fig.texts:
+        x, y = t.get_position()
+        t.set_position((fx(x), fy(y)))
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig.get_tightbbox(canvas.get_renderer()).padded(PAD).transformed(fig.dpi_scale_trans)
+    width, height = canvas.get_width_height()
+    x0, y0, x1, y1 = (int(v) for v in (np.floor(box.x0), np.floor(box.y0), np.ceil(box.x1), np.ceil(box.y1)))
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+        fig.savefig(buf, format="png", bbox_inches="tight", pad_inches=PAD)
+    else:
+        image.imsave(buf, np.asarray(canvas.buffer_rgba())[height - y1:height - y0, x0:x1], format="png")
     return buf.getvalue()
 
 
@@ -51,6 +83,14 @@ def _per_pose_max(res: RowErrors):
     return poses[order], b[order], a[order], out[order]
 
 
+def _bars(ax, x, height, width: float, color: str, label: str | None = None) -> None:
+    """Bars from 0 to ``height`` centred on ``x``, drawn as one collection (hundreds of Rectangle artists are
+    most of a figure's time)."""
+    left, right, zero = x - width / 2, x + width / 2, np.zeros_like(height)
+    verts = np.stack([np.c_[left, zero], np.c_[left, height], np.c_[right, height], np.c_[right, zero]], axis=1)
+    ax.add_collection(PolyCollection(verts, facecolors=color, edgecolors="none", label=label or "_nolegend_"))
+
+
 def per_pose_errors(res: RowErrors, title: str) -> bytes:
     """The largest target error per pose, before and after: one bar per pose up to ``PER_POSE_MAX`` poses
     (outlier poses marked and labelled); beyond, the median, 95th percentile and maximum per bin of poses in
@@ -60,10 +100,10 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
     ax = fig.subplots()
     x = np.arange(len(poses))
     if len(poses) <= PER_POSE_MAX:
-        ax.bar(x - 0.2, b, 0.4, color=BEFORE, label="before (registration only)")
-        ax.bar(x + 0.2, a, 0.4, color=AFTER, label="after")
+        _bars(ax, x - 0.2, b, 0.4, BEFORE, "before (registration only)")
+        _bars(ax, x + 0.2, a, 0.4, AFTER, "after")
+        _bars(ax, x[out] + 0.2, a[out], 0.4, OUTLIER)
         for k in np.flatnonzero(out):
-            ax.bar(x[k] + 0.2, a[k], 0.4, color=OUTLIER)
             ax.annotate(f"outlier {poses[k]}", (x[k], max(a[k], b[k])), rotation=90, fontsize=7, va="bottom",
                         ha="center")
         step = max(1, len(poses) // 25)
@@ -83,7 +123,7 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
         ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
     ax.set_yscale("log")
     ax.set_ylabel("largest target error, mm")
-    ax.set_title(title)
+    ax.set_title(title, y=TITLE_Y)
     ax.legend(fontsize=8, loc="upper right")
     return _png(fig)
 
@@ -129,7 +169,7 @@ def error_vectors_3d(res: RowErrors, title: str) -> bytes:
     ax.set_xlabel("x, mm")
     ax.set_ylabel("y, mm")
     ax.set_zlabel("z, mm")
-    ax.set_title(f"{title}\n(arrows x{scale:.0f}{shown})", fontsize=10)
+    ax.set_title(f"{title}\n(arrows x{scale:.0f}{shown})", fontsize=10, y=TITLE_Y)
     return _png(fig)
 
 
@@ -158,7 +198,7 @@ def error_vs_distance(res: RowErrors, title: str) -> bytes:
         ax.set_yscale("log")
     ax.set_xlabel("distance from the base origin, mm")
     ax.set_ylabel("position error, mm (log)")
-    ax.set_title(title)
+    ax.set_title(title, y=TITLE_Y)
     ax.legend(fontsize=8, loc="upper left")
     return _png(fig)
 
@@ -174,7 +214,7 @@ def correlation_heatmap(names: list[str], matrix) -> bytes:
     ax.set_xticks(range(n), names, rotation=90, fontsize=6)
     ax.set_yticks(range(n), names, fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.7, label="correlation")
-    ax.set_title("correlation of the estimates")
+    ax.set_title("correlation of the estimates", y=TITLE_Y)
     return _png(fig)
 
 
@@ -193,7 +233,7 @@ def selection_curve(selection: dict) -> bytes:
     ax.plot([k[c]], [cv[c]], "s", color=BEFORE, ms=8, label=f"chosen: {k[c]} of {k[-1]}")
     ax.set_xlabel("kinematic parameters estimated (in the order of the pivoted QR)")
     ax.set_ylabel("cross-validated RMS, mm")
-    ax.set_title(f"model selection ({selection['folds']} folds by pose)")
+    ax.set_title(f"model selection ({selection['folds']} folds by pose)", y=TITLE_Y)
     ax.legend(fontsize=8, loc="upper right")
     return _png(fig)
 
@@ -214,7 +254,7 @@ def accuracy_map(amap: dict) -> bytes:
     ax.set_yscale("log")
     ax.set_xlabel("RMS joint distance to the nearest calibration pose, deg")
     ax.set_ylabel(f"predicted 1-sigma at {amap['target']}, mm")
-    ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)")
+    ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)", y=TITLE_Y)
     ax.legend(fontsize=7, loc="upper left")
     return _png(fig)
 
@@ -241,7 +281,7 @@ def design_views(points: np.ndarray, chosen: np.ndarray, tracker: np.ndarray, ta
         ax.set_xlabel("xyz"[i] + " (m, base frame)")
         ax.set_ylabel("xyz"[j] + " (m, base frame)")
         ax.set_aspect("equal")
-        ax.set_title(f"{label}: {len(chosen)} poses")
+        ax.set_title(f"{label}: {len(chosen)} poses", y=TITLE_Y)
     axes[0].legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     buf = io.BytesIO()

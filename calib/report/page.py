@@ -216,7 +216,8 @@ def build(result: CalibrationResult, iso: dict | None = None, drawers: drawing.D
     if result.selection:
         jobs["selection"] = ("selection_curve", (result.selection,),
                              "Model selection: held-out error against the number of parameters estimated")
-    png = drawing.render({k: (f, a) for k, (f, a, _) in jobs.items()}, drawers)
+    order = sorted(jobs, key=lambda k: k != "correlation")  # the slowest (a label per parameter) started first
+    png = drawing.render({k: jobs[k][:2] for k in order}, drawers)
     alt = {k: v[2] for k, v in jobs.items()}
     figure = lambda name: _img(name, png[name], alt[name])  # noqa: E731
 
