@@ -32,25 +32,50 @@ from identification.problem import Problem, State  # noqa: E402
 from identification.selection import select_parameters  # noqa: E402
 from identification.solver import identify  # noqa: E402
 
-CASES = ((12, True), (25, True), (25, False), (100, False))  # (calibration poses, sparse errors)
+# (calibration poses, errors: "sparse" 5 parameters at twice the default size / "all" / "unmodelled" all and a
+# once-per-revolution joint transmission error no kinematic parameter explains; training region: "all" the
+# joint ranges / "middle" the middle half of each)
+CASES = ((12, "sparse", "all"), (25, "sparse", "all"), (25, "all", "all"), (100, "all", "all"),
+         (25, "unmodelled", "middle"), (40, "unmodelled", "middle"), (40, "sparse", "middle"))
+CYCLIC = 2e-4  # rad: amplitude of the unmodelled once-per-revolution joint error
 ROBOTS = ("aubo_i5", "ur5", "abb_irb120")
+GROUPINGS = ("workspace", "pose")
 
 
-def run(name: str, n_cal: int, seed: int, sparse: bool, n_hidden: int = 300) -> dict:
-    """One virtual calibration with and without selection: hidden-pose RMS errors (mm), kept count, and the
-    full and selected fits' actual / Cramer-Rao-predicted RMS ratio."""
+def _middle(cell, n: int, rng) -> np.ndarray:
+    """n poses of ``random_poses`` with every joint in the middle half of its range."""
+    lo, hi = cell.nominal.chain.lower, cell.nominal.chain.upper
+    lo, hi = np.where(np.isfinite(lo), lo, -np.pi), np.where(np.isfinite(hi), hi, np.pi)
+    a, b = lo + 0.25 * (hi - lo), hi - 0.25 * (hi - lo)
+    out = np.zeros((0, len(lo)))
+    while len(out) < n:
+        q = random_poses(cell, 4 * n, rng)
+        out = np.vstack([out, q[np.all((q >= a) & (q <= b), axis=1)]])
+    return out[:n]
+
+
+def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hidden: int = 300,
+        groupings: tuple[str, ...] = GROUPINGS) -> dict:
+    """One virtual calibration with and without selection (each grouping of the folds): hidden-pose RMS errors
+    (mm, hidden poses over the whole joint ranges), kept count, and the fits' actual / Cramer-Rao-predicted RMS
+    ratio."""
     rng = np.random.default_rng(seed)
-    cell = make_cell(load_model(name), rng, replace(PRESETS["default"], repeatability=0.0))
+    model = load_model(name)
+    cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=0.0))
     chain = cell.nominal.chain
-    if sparse:  # only a few parameters in error
+    if errors == "sparse":  # only a few parameters in error
         nom, tru = parameter_values(chain), parameter_values(cell.truth.chain)
         idx = np.flatnonzero(np.array(parameter_roles(chain)) != "held")
         keep = rng.choice(idx, 5, replace=False)
         new = nom.copy()
         new[keep] = tru[keep] + (tru[keep] - nom[keep]) * 2
         cell = replace(cell, truth=replace(cell.truth, chain=with_parameters(chain, new)))
-    q = random_poses(cell, n_cal, rng)
-    pose, tn, xyz = measure(cell, q, rng)
+    q = random_poses(cell, n_cal, rng) if region == "all" else _middle(cell, n_cal, rng)
+    cyclic = lambda q: q  # noqa: E731
+    if errors == "unmodelled":
+        phase = rng.uniform(0, 2 * np.pi, chain.dof)
+        cyclic = lambda q: q + CYCLIC * np.sin(q + phase)  # noqa: E731
+    pose, tn, xyz = measure(cell, cyclic(q), rng)
     ps = parameter_set(chain, cell.nominal.targets, 3)
     pb = Problem(chain, ps, cell_data(cell, q[pose], xyz, tn))
     before = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "registration"))
@@ -58,12 +83,10 @@ def run(name: str, n_cal: int, seed: int, sparse: bool, n_hidden: int = 300) -> 
     full = identify(pb, before.state, free, before.weights, start=False)
     cand = np.zeros(ps.size, bool)
     cand[:ps.n_kin] = True
-    sel = select_parameters(pb, full, ps.nominal, cand)
-    chosen = identify(pb, before.state, free & sel.keep, before.weights, start=False)
     qv = random_poses(cell, n_hidden, rng)
     tnames = list(cell.nominal.targets)
     rows, tv = np.repeat(qv, len(tnames), axis=0), np.tile(tnames, n_hidden)
-    y = predict_positions(cell.truth, rows, tv)
+    y = predict_positions(cell.truth, cyclic(rows), tv)
     pv = Problem(chain, ps, cell_data(cell, rows, y, tv, sigma=np.ones(len(y))))
 
     def rms_and_efficiency(fit):
@@ -73,9 +96,13 @@ def run(name: str, n_cal: int, seed: int, sparse: bool, n_hidden: int = 300) -> 
         actual = float(r @ r) / len(y)
         return np.sqrt(actual) * 1e3, np.sqrt(actual / predicted)
 
-    (e_full, eff_full), (e_sel, eff_sel) = rms_and_efficiency(full), rms_and_efficiency(chosen)
-    return {"full_mm": e_full, "selected_mm": e_sel, "kept": len(sel.kept), "of": len(sel.kept) + len(sel.fixed),
-            "efficiency_full": eff_full, "efficiency_selected": eff_sel}
+    out = dict(zip(("full_mm", "efficiency_full"), rms_and_efficiency(full)))
+    for grouping in groupings:
+        sel = select_parameters(pb, full, ps.nominal, cand, grouping=grouping)
+        chosen = identify(pb, before.state, free & sel.keep, before.weights, start=False)
+        out.update(zip((f"{grouping}_mm", f"efficiency_{grouping}"), rms_and_efficiency(chosen)))
+        out[f"kept_{grouping}"], out["of"] = len(sel.kept), len(sel.kept) + len(sel.fixed)
+    return out
 
 
 def main(argv=None) -> int:
@@ -83,22 +110,24 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     args = ap.parse_args(argv)
-    lines = ["| robot | poses | errors | full mm | selected mm | ratio | kept | efficiency full | "
-             "efficiency selected |", "|---|---|---|---|---|---|---|---|---|"]
+    head = " | ".join(f"{g} mm | ratio | kept" for g in GROUPINGS)
+    lines = [f"| robot | poses | errors | training region | full mm | {head} | efficiency full |",
+             "|" + "---|" * (5 + 3 * len(GROUPINGS) + 1)]
+    print("\n".join(lines), flush=True)
     for name in ROBOTS:
-        for n_cal, sparse in CASES:
-            res = [run(name, n_cal, s, sparse) for s in range(args.seeds)]
+        for n_cal, errors, region in CASES:
+            res = [run(name, n_cal, s, errors, region) for s in range(args.seeds)]
             mean = {k: float(np.mean([r[k] for r in res])) for k in res[0]}
-            line = (f"| {name} | {n_cal} | {'5 of them' if sparse else 'all'} | {mean['full_mm']:.4f} | "
-                    f"{mean['selected_mm']:.4f} | {mean['selected_mm'] / mean['full_mm']:.3f} | "
-                    f"{mean['kept']:.1f} / {mean['of']:.0f} | {mean['efficiency_full']:.3f} | "
-                    f"{mean['efficiency_selected']:.3f} |")
+            cells = " | ".join(f"{mean[g + '_mm']:.4f} | {mean[g + '_mm'] / mean['full_mm']:.3f} | "
+                               f"{mean['kept_' + g]:.1f} / {mean['of']:.0f}" for g in GROUPINGS)
+            line = (f"| {name} | {n_cal} | {errors} | {region} | {mean['full_mm']:.4f} | {cells} | "
+                    f"{mean['efficiency_full']:.3f} |")
             print(line, flush=True)
             lines.append(line)
     if args.out:
         args.out.write_text(f"# Model selection on virtual cells\n\n`python experiments/selection_study.py "
-                            f"--seeds {args.seeds}`, means over the seeds; hidden poses noiseless.\n\n"
-                            + "\n".join(lines) + "\n")
+                            f"--seeds {args.seeds}`, means over the seeds; hidden poses noiseless, over the whole "
+                            f"joint ranges.\n\n" + "\n".join(lines) + "\n")
     return 0
 
 

@@ -29,7 +29,13 @@ training data alone, it costs one fit and one model evaluation per step, and it 
 chosen. A Gaussian prior on the candidates with one width chosen by the marginal likelihood was tried on the
 same virtual cells and gained nothing there (it was removed). Its limit: held-out poses of the training session
 measure interpolation; on TIAGo (README, "Model selection") the smaller model it picks interpolates better but
-predicts another day's postures, outside the training range, worse than the full set.
+predicts another day's postures, outside the training range, worse than the full set. Folds of whole regions of
+the joint space (``grouping="workspace"``: k-means clusters, each predicted from the poses elsewhere, a measure
+of extrapolation) were compared on the same virtual cells and on cells trained in the middle half of every
+joint range with an unmodelled once-per-revolution joint error, hidden poses over the whole ranges
+(experiments/selection_study.py, 7 cases x 3 robots x 6 seeds): hidden-pose RMS / full set 0.958 on average
+either way, and neither grouping gains on the unmodelled error (0.99-1.02): no selection recovers what the model
+lacks. The default stays leave-one-pose-out, the simpler of two equals.
 """
 
 from __future__ import annotations
@@ -90,15 +96,46 @@ class ModelSelection:
     fixed: tuple[str, ...]
 
 
-def _folds(problem: Problem, active: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _workspace_clusters(q: np.ndarray, k: int, seed: int = 0, rounds: int = 50) -> np.ndarray:
+    """(n,) cluster index in 0..k-1 of the joint vectors ``q`` (n, dof): k-means (k-means++ seeds from a seeded
+    generator, Lloyd rounds) on the joints scaled by their range over ``q`` (joints that do not move left out),
+    so that a cluster is a region of the joint space the poses span."""
+    span = np.ptp(q, axis=0)
+    z = q[:, span > 0] / span[span > 0]
+    rng = np.random.default_rng(seed)
+    centres = [z[rng.integers(len(z))]]
+    for _ in range(1, k):  # k-means++: each next seed far from the ones before
+        d2 = np.min([np.sum((z - c) ** 2, axis=1) for c in centres], axis=0)
+        centres.append(z[rng.choice(len(z), p=d2 / d2.sum())] if d2.sum() > 0 else z[rng.integers(len(z))])
+    centres = np.array(centres)
+    label = np.zeros(len(z), int)
+    for _ in range(rounds):
+        new = np.argmin(((z[:, None, :] - centres[None]) ** 2).sum(axis=2), axis=1)
+        if _ and np.array_equal(new, label):
+            break
+        label = new
+        centres = np.array([z[label == j].mean(axis=0) if np.any(label == j) else centres[j] for j in range(k)])
+    return label
+
+
+def _folds(problem: Problem, active: np.ndarray, grouping: str = "pose") -> list[tuple[np.ndarray, np.ndarray]]:
     """The folds: (distinct poses of ``problem.pose``, row mask of their active rows), every row of a pose in
-    one fold (a pose per fold up to LOPO_MAX poses)."""
+    one fold. ``grouping`` "workspace": ``FOLDS`` clusters of the poses in joint space (fewer with fewer poses),
+    each held out whole, so that a fold's poses are predicted from poses elsewhere; "pose": leave one pose out
+    up to ``LOPO_MAX`` poses, beyond ``FOLDS`` folds of poses assigned by a seeded shuffle."""
     poses = np.unique(problem.pose[active])
-    if len(poses) <= LOPO_MAX:
-        groups = [np.array([p]) for p in poses]
+    if grouping == "workspace":
+        first = np.array([np.flatnonzero(active & (problem.pose == p))[0] for p in poses])
+        label = _workspace_clusters(problem.data.q[first], min(FOLDS, len(poses)))
+        groups = [poses[label == j] for j in range(label.max() + 1) if np.any(label == j)]
+    elif grouping == "pose":
+        if len(poses) <= LOPO_MAX:
+            groups = [np.array([p]) for p in poses]
+        else:
+            order = np.random.default_rng(0).permutation(poses)
+            groups = [np.sort(order[f::FOLDS]) for f in range(FOLDS)]
     else:
-        order = np.random.default_rng(0).permutation(poses)
-        groups = [np.sort(order[f::FOLDS]) for f in range(FOLDS)]
+        raise ValueError(f"grouping: 'workspace' or 'pose', got {grouping!r}")
     return [(g, np.isin(problem.pose, g) & active) for g in groups]
 
 
@@ -150,24 +187,25 @@ def _held_at_nominal(A, g, c, n, keep: np.ndarray, delta: np.ndarray) -> tuple:
 
 
 def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,
-                      priors: Priors | None = None, bounds=None) -> ModelSelection:
+                      priors: Priors | None = None, bounds=None, grouping: str = "pose") -> ModelSelection:
     """The parameters to estimate (see the module docstring).
 
     problem, fit: the full fit (every identifiable parameter) and its problem; nominal: (p,) the values the
     candidates are held at when left out; candidates: (p,) mask of the estimated parameters the selection may
     leave out (the kinematic and compliance ones; frames and targets are always kept); priors, bounds: the
-    fit's (bounds hold in the final fit, not along the path).
+    fit's (bounds hold in the final fit, not along the path); grouping: how poses are held out (see
+    :func:`_folds`).
     """
     ps, est = problem.ps, fit.estimated
     weights = fit.weights
     active = weights > 0
-    folds = _folds(problem, active)
+    folds = _folds(problem, active, grouping)
     cand = candidates[est]
     sums = _fold_sums(problem, fit.state, weights, est, folds)
     order = _visibility_order(sum(s[0] for s in sums), ps.scale[est], cand)
     sigma = float(np.median(problem.data.sigma[active])) if active.any() else 1.0
     to_m = lambda v: float(np.sqrt(max(v, 0.0) * problem.n_res) * sigma)  # noqa: E731 - per 3-D point, m
-    once = len(folds) < len(np.unique(problem.pose[active]))  # k-fold: many poses, one linearisation
+    once = len(np.unique(problem.pose[active])) > LOPO_MAX  # many poses: one linearisation
     if not once:
         x0 = fit.state.x.copy()
         x0[est[cand]] = nominal[est[cand]]

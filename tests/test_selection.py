@@ -10,7 +10,7 @@ from calib.robots.model_file import load_model
 from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Problem, State
-from identification.selection import _cross_validation, _fold_sums, _folds
+from identification.selection import _cross_validation, _fold_sums, _folds, _workspace_clusters
 from identification.solver import identify, levenberg_marquardt
 
 SEEDS = range(3)
@@ -19,20 +19,20 @@ SEEDS = range(3)
 @pytest.mark.parametrize("robot", ["aubo_i5", "ur5", "abb_irb120"])
 def test_few_poses_sparse_errors_selection_predicts_better(robot):
     """12 poses, 5 parameters in error: the selected model predicts hidden poses better than the full set."""
-    res = [run(robot, 12, s, sparse=True) for s in range(6)]
-    full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["selected_mm"] for r in res])
+    res = [run(robot, 12, s, "sparse", groupings=("pose",)) for s in range(6)]
+    full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["pose_mm"] for r in res])
     assert selected < 0.95 * full  # measured: 0.81-0.86 (experiments/results/selection_study.md)
-    assert np.mean([r["kept"] / r["of"] for r in res]) < 0.9
+    assert np.mean([r["kept_pose"] / r["of"] for r in res]) < 0.9
 
 
 @pytest.mark.parametrize("robot", ["aubo_i5", "ur5", "abb_irb120"])
 def test_many_poses_selection_loses_nothing(robot):
     """100 poses, every parameter in error: (nearly) the full set, as accurate and as efficient."""
-    res = [run(robot, 100, s, sparse=False) for s in SEEDS]
-    full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["selected_mm"] for r in res])
+    res = [run(robot, 100, s, "all", groupings=("pose",)) for s in SEEDS]
+    full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["pose_mm"] for r in res])
     assert selected < 1.01 * full
-    assert np.mean([r["kept"] / r["of"] for r in res]) > 0.95
-    assert 0.8 < np.mean([r["efficiency_selected"] for r in res]) < 1.1  # actual / Cramer-Rao RMS
+    assert np.mean([r["kept_pose"] / r["of"] for r in res]) > 0.95
+    assert 0.8 < np.mean([r["efficiency_pose"] for r in res]) < 1.1  # actual / Cramer-Rao RMS
 
 
 def test_leave_one_pose_out_matches_refitting_without_the_pose():
@@ -56,3 +56,35 @@ def test_leave_one_pose_out_matches_refitting_without_the_pose():
         r = pb.residuals(st, fit.weights * mask)
         ss, n = ss + r @ r, n + int(mask.sum()) * 3
     assert cv == pytest.approx(ss / n, rel=0.02)
+
+
+def test_workspace_clusters_are_regions_of_the_joint_space():
+    # three well-separated groups of joint vectors (and a joint that does not move): k-means finds them, whatever
+    # the order of the rows; the folds then hold whole poses
+    rng = np.random.default_rng(3)
+    centres = np.array([[-1.0, 0.0, 2.0], [1.0, 1.0, 2.0], [0.0, -1.5, 2.0]])
+    q = np.vstack([c + 0.05 * rng.standard_normal((7, 3)) * [1, 1, 0] for c in centres])
+    label = _workspace_clusters(q, 3)
+    assert sorted(np.bincount(label)) == [7, 7, 7]
+    assert all(len(set(label[7 * g:7 * g + 7])) == 1 for g in range(3))
+    perm = rng.permutation(len(q))
+    again = _workspace_clusters(q[perm], 3)
+    assert len({(a, b) for a, b in zip(label[perm], again)}) == 3  # the same partition
+
+
+def test_workspace_folds_hold_whole_poses_and_cover_every_row():
+    rng = np.random.default_rng(5)
+    cell = make_cell(load_model("ur5"), rng, PRESETS["default"])
+    q = random_poses(cell, 23, rng)
+    pose, tn, xyz = measure(cell, q, rng)
+    ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
+    pb = Problem(cell.nominal.chain, ps, cell_data(cell, q[pose], xyz, tn))
+    active = np.ones(pb.m, bool)
+    folds = _folds(pb, active, "workspace")
+    assert 2 <= len(folds) <= 10
+    masks = np.array([m for _, m in folds])
+    assert np.array_equal(masks.sum(axis=0), np.ones(pb.m))  # every row in exactly one fold
+    for poses, m in folds:
+        assert np.array_equal(m, np.isin(pb.pose, poses))  # a pose's rows together
+    with pytest.raises(ValueError, match="grouping"):
+        _folds(pb, active, "cluster")
