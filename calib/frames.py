@@ -181,17 +181,23 @@ def apply_transform(T, points) -> np.ndarray:
 def register_points(source, target, weights=None) -> np.ndarray:
     """Least-squares rigid transform T (4, 4) with ``target ~= R source + t`` (Kabsch / Horn).
 
-    source, target: (n, 3) paired points, n >= 3 not all collinear; weights: (n,) optional.
-    The reflection guard keeps det(R) = +1.
+    source, target: (n, 3) paired points, n >= 3 not all collinear, or (..., n, 3) for a stack of
+    registrations (T then (..., 4, 4)); weights: (n,) or (..., n) optional. The reflection guard keeps
+    det(R) = +1.
     """
     P = np.asarray(source, dtype=float)
     Q = np.asarray(target, dtype=float)
-    w = np.ones(len(P)) if weights is None else np.asarray(weights, dtype=float)
-    w = w / w.sum()
-    cp = w @ P
-    cq = w @ Q
-    H = (P - cp).T @ ((Q - cq) * w[:, None])
+    w = np.ones(P.shape[:-1]) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), P.shape[:-1])
+    w = w / w.sum(axis=-1, keepdims=True)
+    cp = np.einsum("...n,...ni->...i", w, P)
+    cq = np.einsum("...n,...ni->...i", w, Q)
+    H = np.einsum("...ni,...nj->...ij", P - cp[..., None, :], (Q - cq[..., None, :]) * w[..., None])
     U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
-    R = Vt.T @ D @ U.T
-    return make_transform(R, cq - R @ cp)
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))
+    R = (V * np.stack([np.ones_like(d), np.ones_like(d), np.where(d == 0, 1.0, d)], axis=-1)[..., None, :]) @ Ut
+    T = np.zeros(P.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = cq - np.einsum("...ij,...j->...i", R, cp)
+    T[..., 3, 3] = 1.0
+    return T

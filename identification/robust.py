@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.frames import apply_transform, register_points
+from calib.frames import register_points
 from identification.problem import Problem, State
 from identification.start import flange_poses, initial_state, predicted_base_points
 
@@ -27,6 +27,7 @@ TRIALS = 40  # random triples of rows
 KEEP = 3  # best candidates carried to convergence
 STEPS = 1  # concentration steps per trial before ranking
 MAX_STEPS = 20
+ROUNDS = 2  # registration rounds of a concentration step
 SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
 NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
 SEED = 0  # the trials are reproducible
@@ -36,55 +37,69 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     """(start state, row weights (m,)) for the frame and targets from the current kinematics, the rows beyond
     ``threshold`` robust sigmas of the least-trimmed-squares registration weighted 0 (see the module
     docstring); rows of weight 0 in ``weights`` stay out. The trials are ranked on a seeded subsample of at most
-    ``SUBSET`` rows, the best carried to convergence on every row."""
-    d = problem.data
+    ``SUBSET`` rows, the best carried to convergence on every row; all trials are concentrated together, as
+    stacks of frames and targets."""
+    ps, d = problem.ps, problem.data
     active = problem.row_weights(weights) > 0
     idx = np.flatnonzero(active)
     flange = flange_poses(problem, state.x)
-    p = 6 + problem.ps.target_dim * len(problem.ps.targets)  # frame and target parameters
+    p = 6 + ps.target_dim * len(ps.targets)  # frame and target parameters
     coverage = lambda n: (n + int(np.ceil(p / 3)) + 1) // 2  # noqa: E731 - LTS: just over half of the rows
     plain = initial_state(problem, state, active, flange=flange)
     if coverage(len(idx)) >= len(idx):
         return plain, problem.row_weights(active)
     rng = np.random.default_rng(SEED)
+    FR, Fp, nt = flange[:, :3, :3], flange[:, :3, 3], len(ps.targets)
+    targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 
-    def error(st: State, rows: np.ndarray) -> np.ndarray:  # error norm / sigma of the rows
-        pts = predicted_base_points(problem, flange[rows], st.x, d.target[rows])
-        return np.linalg.norm(apply_transform(st.base_transform(problem.ps), pts) - d.xyz[rows], axis=1) / d.sigma[rows]
+    def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows for B frames and target sets
+        pts = Fp[rows] + np.einsum("nij,bnj->bni", FR[rows], tg[:, d.target[rows]])
+        return np.linalg.norm(np.einsum("bij,bnj->bni", R, pts) + t[:, None] - d.xyz[rows], axis=2) / d.sigma[rows]
 
-    def concentrate(st: State, rows: np.ndarray, steps: int) -> tuple[float, State]:
-        h, kept = coverage(len(rows)), None
+    def refit(tg, kept):  # initial_state's rounds on each stack's rows kept (B, h): frames, new targets
+        R_, p_, y, tgt = FR[kept], Fp[kept], d.xyz[kept], d.target[kept]
+        onehot = (tgt[..., None] == np.arange(nt)).astype(float)  # (B, h, nt)
+        count = onehot.sum(axis=1)[..., None]
+        for _ in range(ROUNDS):
+            T = register_points(p_ + np.einsum("bnij,bnj->bni", R_, np.take_along_axis(tg, tgt[..., None], 1)), y)
+            back = np.einsum("bji,bnj->bni", T[:, :3, :3], y - T[:, None, :3, 3])  # measured, in the base frame
+            local = np.einsum("bnji,bnj->bni", R_, back - p_)  # in the flange frame
+            tg = np.where(count > 0, np.einsum("bnk,bni->bki", onehot, local) / np.maximum(count, 1), tg)
+        return T[:, :3, :3], T[:, :3, 3], tg
+
+    def concentrate(R, t, tg, rows, steps):  # (trimmed costs (B,), R, t, tg) after up to ``steps`` steps
+        h, kept, live = coverage(len(rows)), None, np.ones(len(R), bool)
+        R, t, tg = R.copy(), t.copy(), tg.copy()
         for _ in range(steps):
-            best = np.sort(rows[np.argsort(error(st, rows), kind="stable")[:h]])
-            if kept is not None and np.array_equal(best, kept):
+            best = np.sort(rows[np.argsort(error(R, t, tg, rows), axis=1, kind="stable")[:, :h]], axis=1)
+            if kept is not None:
+                live &= ~np.all(best == kept, axis=1)  # the same rows again: converged
+            if not live.any():
                 break
-            kept = best
-            w = np.zeros(problem.m)
-            w[kept] = 1.0
-            st = initial_state(problem, st, w, rounds=2, flange=flange)
-        e = np.sort(error(st, rows))[:h]
-        return float(e @ e), st
+            kept = best if kept is None else np.where(live[:, None], best, kept)
+            R[live], t[live], tg[live] = refit(tg[live], kept[live])
+        e = np.sort(error(R, t, tg, rows), axis=1)[:, :h]
+        return np.einsum("bi,bi->b", e, e), R, t, tg
 
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
-    candidates = [concentrate(plain, sub, STEPS)]
-    for _ in range(TRIALS):
-        three = rng.choice(len(sub), 3, replace=False)
-        P = points[three]
-        if np.linalg.norm(np.cross(P[1] - P[0], P[2] - P[0])) < 1e-6:  # collinear: the frame is undefined
-            continue
-        T = register_points(P, d.xyz[sub[three]])
-        x = state.x.copy()
-        x[problem.ps.base] = np.concatenate([T[:3, 3], np.zeros(3)])
-        candidates.append(concentrate(State(x, T[:3, :3], state.R0t), sub, STEPS))
-    candidates.sort(key=lambda c: c[0])
+    triples = [three for three in (rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS))
+               if np.linalg.norm(np.cross(*(points[three[1:]] - points[three[0]]))) >= 1e-6]  # collinear: no frame
+    T = np.concatenate([plain.base_transform(ps)[None],
+                        register_points(points[triples], d.xyz[sub[np.array(triples)]]).reshape(-1, 4, 4)])
+    tg = np.concatenate([targets(plain)[None], np.repeat(targets(state)[None], len(triples), axis=0)])
+    cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, sub, STEPS)
+    top = np.argsort(cost, kind="stable")[:KEEP]
     if len(sub) < len(idx):  # the best of the subsample refined on the subsample, then on every row
-        candidates = [concentrate(st, sub, MAX_STEPS) for _, st in candidates[:KEEP]]
-        candidates.sort(key=lambda c: c[0])
-        _, best = concentrate(candidates[0][1], idx, MAX_STEPS)
-    else:
-        _, best = min((concentrate(st, idx, MAX_STEPS) for _, st in candidates[:KEEP]), key=lambda c: c[0])
-    e = error(best, np.arange(problem.m))
+        cost, R, t, tg = concentrate(R[top], t[top], tg[top], sub, MAX_STEPS)
+        top = np.argsort(cost, kind="stable")[:1]
+    cost, R, t, tg = concentrate(R[top], t[top], tg[top], idx, MAX_STEPS)
+    b = int(np.argmin(cost))
+    e = error(R[b:b + 1], t[b:b + 1], tg[b:b + 1], np.arange(problem.m))[0]
     sigma = np.median(e[idx]) / NORM_MEDIAN
     keep = active & (e <= threshold * max(sigma, 1e-300))
-    return initial_state(problem, best, keep, flange=flange), problem.row_weights(keep)
+    x = state.x.copy()
+    x[ps.base] = np.concatenate([t[b], np.zeros(3)])
+    for i in range(nt):
+        x[ps.target(i).start:ps.target(i).start + 3] = tg[b, i]
+    return initial_state(problem, State(x, R[b], state.R0t), keep, flange=flange), problem.row_weights(keep)

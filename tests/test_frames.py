@@ -287,3 +287,17 @@ def test_register_points_weight_zero_ignores_outlier(rng):
     w = np.ones(10)
     w[4] = 0.0
     np.testing.assert_allclose(register_points(src, dst, w), T_true, atol=1e-12)
+
+
+def test_register_points_stacked_equals_one_at_a_time():
+    # a stack of registrations (the robust start's trials) gives each registration's own transform
+    rng = np.random.default_rng(11)
+    P = rng.normal(size=(6, 9, 3))
+    R = np.stack([rpy_to_matrix(rng.uniform(-3, 3, 3)) for _ in range(6)])
+    Q = np.einsum("bij,bnj->bni", R, P) + rng.normal(size=(6, 1, 3)) + 1e-4 * rng.normal(size=P.shape)
+    w = rng.uniform(0.5, 2.0, size=(6, 9))
+    T = register_points(P, Q, w)
+    assert T.shape == (6, 4, 4)
+    for b in range(6):
+        assert np.allclose(T[b], register_points(P[b], Q[b], w[b]), atol=1e-12)
+        assert np.linalg.det(T[b, :3, :3]) == pytest.approx(1.0)
