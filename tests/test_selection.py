@@ -10,7 +10,12 @@ from calib.robots.model_file import load_model
 from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Problem, State
-from identification.selection import _cross_validation, _fold_sums, _folds, _workspace_clusters
+from identification.selection import (
+    _cross_validation,
+    _fold_sums,
+    _folds,
+    _workspace_clusters,
+)
 from identification.solver import identify, levenberg_marquardt
 
 SEEDS = range(3)
