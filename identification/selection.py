@@ -33,9 +33,9 @@ predicts another day's postures, outside the training range, worse than the full
 the joint space (``grouping="workspace"``: k-means clusters, each predicted from the poses elsewhere, a measure
 of extrapolation) were compared on the same virtual cells and on cells trained in the middle half of every
 joint range with an unmodelled once-per-revolution joint error, hidden poses over the whole ranges
-(experiments/selection_study.py, 7 cases x 3 robots x 6 seeds): hidden-pose RMS / full set 0.958 on average
-either way, and neither grouping gains on the unmodelled error (0.99-1.02): no selection recovers what the model
-lacks. The default stays leave-one-pose-out, the simpler of two equals.
+(experiments/selection_study.py, 7 cases x 3 robots x 6 seeds): hidden-pose RMS / full set 0.966 on average
+by regions, 0.964 by pose, and neither gains on the unmodelled error (1.00-1.02 by regions, 0.99-1.01 by pose):
+no selection recovers what the model lacks. The default stays leave-one-pose-out.
 """
 
 from __future__ import annotations
