@@ -275,12 +275,24 @@ def result_json(result: CalibrationResult) -> str:
     return json_text(result.to_json())
 
 
+def _csv_field(text: str) -> str:
+    """``text`` as the csv module writes a field (minimal quoting: quoted where it holds a comma, a quote or a
+    line break, quotes doubled)."""
+    return '"' + text.replace('"', '""') + '"' if any(c in text for c in ',"\r\n') else text
+
+
+def _quoted(labels: np.ndarray) -> list[str]:
+    """The labels as csv fields, each distinct label quoted once (labels repeat over the rows)."""
+    distinct, inverse = np.unique(np.asarray(labels, dtype=str), return_inverse=True)
+    fields = [_csv_field(v) for v in distinct.tolist()]
+    return [fields[k] for k in inverse.ravel().tolist()]
+
+
 def residuals_csv(result: CalibrationResult) -> str:
-    """The text of ``residuals.csv`` (see the module docstring)."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    """The text of ``residuals.csv`` (see the module docstring). Written a line per row with one format per
+    line (a row's values formatted one at a time were most of a large set's output time)."""
     six = any(r.angle_after is not None for r in result.rows.values())
-    w.writerow(RESIDUAL_COLUMNS + (ANGLE_COLUMNS if six else ()))
+    lines = [",".join(RESIDUAL_COLUMNS + (ANGLE_COLUMNS if six else ()))]
     for name in SETS:
         r = result.rows.get(name)
         if r is None:
@@ -288,10 +300,11 @@ def residuals_csv(result: CalibrationResult) -> str:
         values = np.hstack([r.before, r.after, r.base]) * 1e3
         if six:
             values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
-        for i in range(len(r)):
-            w.writerow([name, r.pose[i], r.target[i], int(r.row[i]), int(r.outlier[i])]
-                       + [f"{v:.6f}" for v in values[i]])
-    return buf.getvalue()
+        fmt = ",".join(["%s"] * 5 + ["%.6f"] * values.shape[1])
+        pose, target = (_quoted(labels) for labels in (r.pose, r.target))
+        lines += [fmt % (name, p, t, i, o, *v) for p, t, i, o, v in
+                  zip(pose, target, r.row.tolist(), r.outlier.astype(int).tolist(), values.tolist())]
+    return "\n".join(lines) + "\n"
 
 
 def _stats(d, where: str, unit: str = "mm") -> ErrorStats | AngleStats:

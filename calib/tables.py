@@ -35,20 +35,21 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
         rows = _xlsx_rows(path)
     else:
         text = read_text(path, "CSV file")
-        if any(len(line) > MAX_FIELD for line in text.splitlines()):
-            big = next(i for i, line in enumerate(text.splitlines()) if len(line) > MAX_FIELD)
+        lines = text.splitlines()
+        if lines and max(map(len, lines)) > MAX_FIELD:
+            big = next(i for i, line in enumerate(lines) if len(line) > MAX_FIELD)
             raise InputError(f"{path}: line {big + 1}: over {MAX_FIELD} characters: not a table of measurements")
         try:
             rows = list(csv.reader(io.StringIO(text, newline="")))
         except csv.Error as exc:
             raise InputError(f"{path}: not a valid CSV file: {exc}") from None
-    while rows and not any(c.strip() for c in rows[-1]):
+    while rows and not "".join(rows[-1]).strip():
         rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
     if not rows:
         raise InputError(f"{path}: empty file")
-    for i, r in enumerate(rows):
-        if not any(c.strip() for c in r):
-            raise InputError(f"{path}: row {i + 1}: empty row (delete it or fill it in)")
+    blank = [not "".join(r).strip() for r in rows]
+    if any(blank):
+        raise InputError(f"{path}: row {blank.index(True) + 1}: empty row (delete it or fill it in)")
     header = [h.strip() for h in rows[0]]
     seen = set()
     for k, h in enumerate(header):
@@ -99,12 +100,9 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
 def text_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
     """A column of labels (stripped); an empty cell is an error naming row and column."""
     k = header.index(name)
-    out = []
-    for i, r in enumerate(rows):
-        text = r[k].strip() if k < len(r) else ""
-        if not text:
-            raise InputError(f"{path}: row {i + 2}, column {name!r}: empty label")
-        out.append(text)
+    out = [r[k].strip() if k < len(r) else "" for r in rows]
+    if "" in out:
+        raise InputError(f"{path}: row {out.index('') + 2}, column {name!r}: empty label")
     return np.array(out, dtype=object)
 
 

@@ -46,6 +46,43 @@ def test_residuals_csv_matches_result_json(out):
             assert rms == pytest.approx(r[name][when]["rms_mm"], rel=1e-5)
 
 
+def _residuals_csv_by_the_csv_module(result) -> str:
+    """residuals.csv as the csv module writes it, a value at a time: the reference for the fast writer."""
+    import csv
+    import io
+
+    from calib.result import ANGLE_COLUMNS, RESIDUAL_COLUMNS, SETS
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    six = any(r.angle_after is not None for r in result.rows.values())
+    w.writerow(RESIDUAL_COLUMNS + (ANGLE_COLUMNS if six else ()))
+    for name in SETS:
+        r = result.rows.get(name)
+        if r is None:
+            continue
+        values = np.hstack([r.before, r.after, r.base]) * 1e3
+        if six:
+            values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
+        for i in range(len(r)):
+            w.writerow([name, r.pose[i], r.target[i], int(r.row[i]), int(r.outlier[i])]
+                       + [f"{v:.6f}" for v in values[i]])
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("labels", [None, ('P,1', 'a "b"', "two\nlines", " spaced ", "", "plain")])
+def test_residuals_csv_is_what_the_csv_module_writes(out, labels):
+    from dataclasses import replace
+
+    from calib.result import read_result, residuals_csv
+    result = read_result(out)
+    if labels:  # awkward pose and target labels: quoted exactly as the csv module quotes them
+        rows = {k: replace(v, pose=np.array([labels[i % len(labels)] for i in range(len(v))]),
+                           target=np.array([labels[(i + 1) % len(labels)] for i in range(len(v))]))
+                for k, v in result.rows.items()}
+        result = replace(result, rows=rows)
+    assert residuals_csv(result) == _residuals_csv_by_the_csv_module(result)
+
+
 def test_markdown_digest_carries_the_summary_numbers(out):
     r = json.loads((out / "result.json").read_text())
     md = (out / "report.md").read_text()
