@@ -290,14 +290,18 @@ class Evaluation:
                 J[mine, 3:, s + 3:s + 6] = wa * self.Wt[j]
         return J.reshape(len(rows) * pb.n_res, ps.size)
 
-    def triangular_factor(self, scale: np.ndarray, chunk: int = 2048) -> np.ndarray:
-        """R (p, p) with R^T R = (J diag(scale))^T (J diag(scale)), by QRs of blocks of rows of the Jacobian
-        (computed a block at a time) and of their stacked factors: what the identifiability analysis needs of
-        J, in bounded memory."""
-        m = self.problem.m
-        blocks = [np.linalg.qr(self.jacobian_rows(np.arange(a, min(a + chunk, m))) * scale, mode="r")
+    def triangular_factor(self, scale: np.ndarray, columns: np.ndarray | None = None, chunk: int = 2048) -> np.ndarray:
+        """R (k, p) with R^T R = (J diag(scale))^T (J diag(scale)) on the ``columns`` (indices; default all;
+        k of them, fewer with fewer residuals; the other columns of R zero), by QRs of blocks of rows of the Jacobian (computed a block at a time)
+        and of their stacked factors: what the identifiability analysis needs of J, in bounded memory."""
+        m, p = self.problem.m, len(scale)
+        cols = np.arange(p) if columns is None else np.asarray(columns, dtype=int)
+        blocks = [np.linalg.qr(self.jacobian_rows(np.arange(a, min(a + chunk, m)))[:, cols] * scale[cols], mode="r")
                   for a in range(0, m, chunk)]
-        return np.linalg.qr(np.vstack(blocks), mode="r")
+        Rc = np.linalg.qr(np.vstack(blocks), mode="r")
+        R = np.zeros((len(Rc), p))
+        R[:, cols] = Rc
+        return R
 
 
 class Problem:

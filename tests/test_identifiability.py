@@ -190,3 +190,21 @@ def test_no_forced_parameter():
     for A in (J, J[:3]):
         ident = analyse(A, np.ones(4), ["a", "b", "c", "d"], np.ones(4, bool), np.zeros(4, bool))
         assert len(ident.estimated) == 3 if len(A) > 3 else len(ident.estimated) <= 3
+
+
+@pytest.mark.parametrize("level", ["registration", "offsets", "geometric"])
+def test_factor_of_the_free_columns_gives_the_analysis_of_the_whole_jacobian(level):
+    # identification.solver.identifiability factors only the free columns (in blocks of rows): the same subset,
+    # reasons and condition number as the analysis of the whole Jacobian
+    from identification.solver import identifiability
+
+    pb, st = _virtual("ur5", n_poses=40, seed=2)
+    free = free_mask(pb.chain, pb.ps, level)
+    ours, whole = identifiability(pb, st, free), _analyse(pb, st, level)
+    assert np.array_equal(ours.estimated, whole.estimated)
+    assert [i for i, _ in ours.unidentifiable] == [i for i, _ in whole.unidentifiable]
+    assert ours.condition_number == pytest.approx(whole.condition_number, rel=1e-8)
+    R = pb.evaluate(st).triangular_factor(pb.ps.scale, np.flatnonzero(free), chunk=7)  # several blocks
+    Js = pb.residuals_and_jacobian(st)[1][:, free] * pb.ps.scale[free]
+    assert R[:, free].T @ R[:, free] == pytest.approx(Js.T @ Js, rel=1e-9, abs=1e-9 * np.abs(Js.T @ Js).max())
+    assert not R[:, ~free].any()
