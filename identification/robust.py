@@ -7,7 +7,9 @@ and the targets to the h rows it fits best, h just over half of them, so that a 
 whatever their size, cannot move it. It is computed the FAST-LTS way (Rousseeuw & Van Driessen 2006): frames
 from random triples of rows (current targets, Kabsch) and from the plain least-squares start, concentration
 steps (refit on the h best rows, repeat) from each, ranked on a subsample of the rows when there are many, the
-best few carried to convergence.
+best few carried to convergence: until the trimmed cost falls by less than the noise of the scale it sets (a
+tenth of the robust sigma's standard error; with kinematic errors not yet fitted it falls slowly for many
+steps, the rows it trims already chosen). All trials are concentrated together, as stacks of frames.
 
 Rows whose error norm exceeds ``threshold`` robust sigmas of that fit start excluded; the robust sigma of a
 coordinate is the median error norm / 1.538 (the median of the norm of an isotropic normal 3-vector). The
@@ -28,6 +30,8 @@ KEEP = 3  # best candidates carried to convergence
 STEPS = 1  # concentration steps per trial before ranking
 MAX_STEPS = 20
 ROUNDS = 2  # registration rounds of a concentration step
+CONVERGED = 0.2  # a concentration has converged when the robust sigma it sets falls by less than a tenth of
+# its own standard error, 1 / sqrt(2 h) of itself for h rows (the trimmed cost then by 0.2 / sqrt(2 h))
 SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
 NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
 SEED = 0  # the trials are reproducible
@@ -67,19 +71,24 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
             tg = np.where(count > 0, np.einsum("bnk,bni->bki", onehot, local) / np.maximum(count, 1), tg)
         return T[:, :3, :3], T[:, :3, 3], tg
 
+    def trimmed(R, t, tg, rows, h):  # (trimmed costs (B,), the h rows of least error (B, h))
+        E = error(R, t, tg, rows)
+        part = np.argpartition(E, h - 1, axis=1)[:, :h]
+        e = np.take_along_axis(E, part, axis=1)
+        return np.einsum("bi,bi->b", e, e), rows[part]
+
     def concentrate(R, t, tg, rows, steps):  # (trimmed costs (B,), R, t, tg) after up to ``steps`` steps
-        h, kept, live = coverage(len(rows)), None, np.ones(len(R), bool)
+        h, live = coverage(len(rows)), np.ones(len(R), bool)
         R, t, tg = R.copy(), t.copy(), tg.copy()
+        cost, kept = trimmed(R, t, tg, rows, h)
         for _ in range(steps):
-            best = np.sort(rows[np.argsort(error(R, t, tg, rows), axis=1, kind="stable")[:, :h]], axis=1)
-            if kept is not None:
-                live &= ~np.all(best == kept, axis=1)  # the same rows again: converged
+            R[live], t[live], tg[live] = refit(tg[live], kept[live])
+            new, best = trimmed(R, t, tg, rows, h)
+            live &= cost - new > CONVERGED * cost / np.sqrt(2 * h)  # its fall is in the noise: converged
+            cost, kept = new, best
             if not live.any():
                 break
-            kept = best if kept is None else np.where(live[:, None], best, kept)
-            R[live], t[live], tg[live] = refit(tg[live], kept[live])
-        e = np.sort(error(R, t, tg, rows), axis=1)[:, :h]
-        return np.einsum("bi,bi->b", e, e), R, t, tg
+        return cost, R, t, tg
 
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
