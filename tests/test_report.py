@@ -197,3 +197,39 @@ def test_drawers_stop_at_once_when_the_command_fails():
     assert workers._pool is None
     with pytest.raises(ValueError):
         pool.apply_async(len, ([],))  # terminated: accepts no more work
+
+
+def _png_size(png: bytes) -> tuple[int, int]:
+    import struct
+    return struct.unpack(">II", png[16:24])
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_figure_png_is_cropped_as_savefig_tight_crops_it(far):
+    # figures._png draws once and crops to the inked pixels; the two-pass savefig(bbox_inches="tight") is the
+    # reference: the same size within a few pixels (text boxes carry a little blank), the same picture; a text
+    # far outside the figure's box falls back to the two-pass save, nothing cut off
+    import io
+
+    from matplotlib.figure import Figure
+
+    from calib.report import figures
+
+    def figure():
+        fig = Figure(figsize=(5, 3))
+        ax = fig.subplots()
+        ax.plot([0, 1, 2], [1, 3, 2])
+        ax.set_title("title", y=figures.TITLE_Y)
+        ax.set_xlabel("x label, mm")
+        ax.set_xticks([0, 1, 2], ["a long rotated label", "b", "c"], rotation=90)
+        if far:
+            fig.text(1.8, 0.5, "far to the right")  # 4 inches beyond the figure's edge
+        return fig
+
+    ours = _png_size(figures._png(figure()))
+    buf = io.BytesIO()
+    figure().savefig(buf, format="png", dpi=100, bbox_inches="tight", pad_inches=figures.PAD)
+    reference = _png_size(buf.getvalue())
+    assert abs(ours[0] - reference[0]) <= 6 and abs(ours[1] - reference[1]) <= 6
+    if far:
+        assert ours[0] > 5 * 100 + 3 * 100  # the far text is in the picture

@@ -33,7 +33,8 @@ def _png(fig: Figure) -> bytes:
     """PNG bytes of ``fig`` cropped to what it draws plus ``PAD``, as ``savefig(bbox_inches="tight")`` gives,
     in one rendering instead of two: the figure is first given ``MARGIN`` of room on every side (axes and
     figure texts keep their size and place relative to each other), drawn once, and the image cropped to its
-    tight box; where something sticks out further, the figure is saved the two-pass way."""
+    inked pixels (those not of the figure's background colour) plus ``PAD``; where the ink comes within ``PAD``
+    of the enlarged canvas's edge (something sticks out further), the figure is saved the two-pass way."""
     w, h = fig.get_size_inches()
     W, H = w + 2 * MARGIN, h + 2 * MARGIN
     fx = lambda x: (x * w + MARGIN) / W  # noqa: E731 - old figure fraction to the new
@@ -47,14 +48,17 @@ def _png(fig: Figure) -> bytes:
         t.set_position((fx(x), fy(y)))
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    box = fig.get_tightbbox(canvas.get_renderer()).padded(PAD).transformed(fig.dpi_scale_trans)
-    width, height = canvas.get_width_height()
-    x0, y0, x1, y1 = (int(v) for v in (np.floor(box.x0), np.floor(box.y0), np.ceil(box.x1), np.ceil(box.y1)))
+    rgba = np.asarray(canvas.buffer_rgba())
+    background = np.round(np.array(fig.get_facecolor()) * 255).astype(np.uint8)
+    ink = np.any(rgba != background, axis=2)
+    rows, cols = np.flatnonzero(ink.any(axis=1)), np.flatnonzero(ink.any(axis=0))
+    pad = int(round(PAD * fig.dpi))
     buf = io.BytesIO()
-    if x0 < 0 or y0 < 0 or x1 > width or y1 > height:
+    if not len(rows) or rows[0] < pad or cols[0] < pad or rows[-1] + pad >= ink.shape[0] \
+            or cols[-1] + pad >= ink.shape[1]:
         fig.savefig(buf, format="png", bbox_inches="tight", pad_inches=PAD)
     else:
-        image.imsave(buf, np.asarray(canvas.buffer_rgba())[height - y1:height - y0, x0:x1], format="png")
+        image.imsave(buf, rgba[rows[0] - pad:rows[-1] + 1 + pad, cols[0] - pad:cols[-1] + 1 + pad], format="png")
     return buf.getvalue()
 
 
@@ -136,7 +140,7 @@ def histograms(res: RowErrors, title: str) -> bytes:
     fig = Figure(figsize=(9, 3))
     axes = fig.subplots(1, 2)
     for ax, v, c, lab in ((axes[0], nb, BEFORE, "before"), (axes[1], na, AFTER, "after")):
-        ax.hist(v, bins=30, color=c)
+        ax.hist(v, bins=30, color=c, histtype="stepfilled")  # one polygon, drawn as the touching bars look
         ax.set_xlabel(f"{lab}: position error, mm")
         ax.set_ylabel("rows")
         ax.axvline(np.sqrt(np.mean(v ** 2)), color="k", lw=1, ls="--", label=f"RMS {np.sqrt(np.mean(v ** 2)):.3f}")
