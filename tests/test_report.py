@@ -167,7 +167,8 @@ def test_report_prints_to_pdf_and_fits_600_px(out, tmp_path):
 
 
 def test_figures_drawn_by_the_workers_are_the_ones_drawn_in_process(out):
-    """The two forked drawers (started before the fit) and the in-process path give the same PNG bytes."""
+    """The forked drawers (one started before the fit, the other forked from it) and the in-process path give
+    the same PNG bytes."""
     from calib.report.drawing import Drawers
     from calib.result import read_result
 
@@ -192,11 +193,19 @@ def test_drawers_stop_at_once_when_the_command_fails():
     from calib.report.drawing import Drawers
 
     with pytest.raises(RuntimeError, match="bad input"), Drawers(parallel=True) as workers:
-        pool = workers._pool
+        process = workers._process
         raise RuntimeError("bad input")
-    assert workers._pool is None
-    with pytest.raises(ValueError):
-        pool.apply_async(len, ([],))  # terminated: accepts no more work
+    assert workers._process is None
+    assert not process.is_alive() and process.exitcode == -15  # terminated, not left to finish
+
+
+def test_a_figure_that_fails_is_an_error_naming_it():
+    from calib.report.drawing import Drawers
+
+    with Drawers(parallel=True) as workers:
+        with pytest.raises(RuntimeError, match="drawing figure 'bad' failed"):
+            workers.render({"blank": ("empty", ()), "bad": ("histograms", (None, "x"))})
+        assert workers.render({"blank": ("empty", ())})["blank"][:4] == b"\x89PNG"  # the workers carry on
 
 
 def _png_size(png: bytes) -> tuple[int, int]:

@@ -1,10 +1,13 @@
-"""Drawing the report's figures (:mod:`calib.report.figures`) in two worker processes.
+"""Drawing the report's figures (:mod:`calib.report.figures`) in worker processes.
 
 Drawing is most of a report's time, and importing matplotlib is most of a command's start-up. Where the
-platform forks and two CPUs are ours, :class:`Drawers` forks two workers that import matplotlib and draw a first
-figure (the fonts) while the command reads its data and fits; the figures are then drawn side by side. This
-module does not import matplotlib: the command's own process never needs it. Elsewhere (one CPU, no fork)
-the figures are drawn one after the other in the calling process.
+platform forks and two CPUs are ours, :class:`Drawers` forks one worker when made: it imports matplotlib and
+draws a first figure (the fonts) on the CPU the command leaves free while the command reads its data and fits.
+When the figures are asked for, that warm worker forks the others, which start with matplotlib loaded, and
+they draw side by side, each taking the next figure as it finishes one. (Two workers importing matplotlib
+from the start would take the command's CPU while it fits.) This module does not import matplotlib: the
+command's own process never needs it. Elsewhere (one CPU, no fork) the figures are drawn one after the other
+in the calling process.
 
 A job is ``(name of a function of calib.report.figures, arguments)``; the function returns PNG bytes.
 """
@@ -14,18 +17,17 @@ from __future__ import annotations
 import importlib
 import multiprocessing
 import os
+import pickle
+import struct
+import traceback
 
 FIGURES = "calib.report.figures"
 WORKERS = 2
+_INDEX = struct.Struct("<i")  # a job's number in the job pipe: 4 bytes, read atomically from a pipe
 
 
 def _draw(function: str, args: tuple) -> bytes:
     return getattr(importlib.import_module(FIGURES), function)(*args)
-
-
-def _warm() -> None:
-    """A worker's start: matplotlib imported and its fonts loaded by drawing an empty figure."""
-    importlib.import_module(FIGURES).empty()
 
 
 def _forks_in_parallel() -> bool:
@@ -33,35 +35,99 @@ def _forks_in_parallel() -> bool:
     return cpus >= WORKERS and "fork" in multiprocessing.get_all_start_methods()
 
 
+def _take_and_draw(jobs: list, queue: int) -> dict:
+    """{job number: PNG bytes or the traceback text of its failure} of the jobs whose numbers this process
+    reads from the pipe ``queue`` until it is empty."""
+    out = {}
+    while len(data := os.read(queue, _INDEX.size)) == _INDEX.size:
+        k = _INDEX.unpack(data)[0]
+        try:
+            out[k] = _draw(*jobs[k])
+        except Exception:  # noqa: BLE001 - a figure's failure goes back to the command, which raises it
+            out[k] = traceback.format_exc()
+    return out
+
+
+def _draw_all(jobs: list, workers: int) -> dict:
+    """{job number: PNG bytes or traceback text} of ``jobs``, drawn by this process and ``workers - 1`` forks
+    of it taking jobs from one pipe."""
+    queue, feed = os.pipe()
+    for k in range(len(jobs)):
+        os.write(feed, _INDEX.pack(k))
+    os.close(feed)
+    children = []
+    for _ in range(min(workers, len(jobs)) - 1):
+        back, give = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # a child: draw, send the figures back, leave without running the parent's cleanup
+            code = 1
+            try:
+                os.close(back)
+                with os.fdopen(give, "wb") as f:
+                    pickle.dump(_take_and_draw(jobs, queue), f)
+                code = 0
+            finally:
+                os._exit(code)
+        os.close(give)
+        children.append((pid, back))
+    out = _take_and_draw(jobs, queue)
+    for pid, back in children:
+        with os.fdopen(back, "rb") as f:
+            out.update(pickle.load(f))
+        os.waitpid(pid, 0)
+    os.close(queue)
+    return out
+
+
+def _serve(conn, workers: int) -> None:
+    """The first worker: matplotlib imported and its fonts loaded, then each job list received drawn (with
+    forks of itself) and sent back, until None."""
+    importlib.import_module(FIGURES).empty()
+    while (jobs := conn.recv()) is not None:
+        conn.send(_draw_all(jobs, workers))
+
+
 class Drawers:
-    """The figure workers of one command (two, or ``workers``), started when made (or none where they cannot
-    run in parallel); a context manager: left normally, the workers finish; left by an exception, they are
-    stopped at once."""
+    """The figure workers of one command (``workers`` of them at drawing time, one before), started when made
+    (or none where they cannot run in parallel); a context manager: left normally, the worker finishes; left
+    by an exception, it is stopped at once."""
 
     def __init__(self, parallel: bool | None = None, workers: int = WORKERS):
         parallel = _forks_in_parallel() if parallel is None else parallel
-        self._pool = multiprocessing.get_context("fork").Pool(workers, initializer=_warm) if parallel else None
+        self._process = self._conn = None
+        if parallel:
+            context = multiprocessing.get_context("fork")
+            self._conn, theirs = context.Pipe()
+            self._process = context.Process(target=_serve, args=(theirs, workers), daemon=True)
+            self._process.start()
+            theirs.close()
 
     def render(self, jobs: dict) -> dict:
         """{name: PNG bytes} of ``jobs`` {name: (function name, arguments)}, in the workers if there are."""
-        if self._pool is None:
+        if self._process is None:
             return {name: _draw(f, args) for name, (f, args) in jobs.items()}
-        pending = {name: self._pool.apply_async(_draw, (f, args)) for name, (f, args) in jobs.items()}
-        return {name: p.get() for name, p in pending.items()}
+        names = list(jobs)
+        self._conn.send([jobs[n] for n in names])
+        drawn = self._conn.recv()
+        for k, name in enumerate(names):
+            if isinstance(drawn[k], str):
+                raise RuntimeError(f"drawing figure {name!r} failed:\n{drawn[k]}")
+        return {name: drawn[k] for k, name in enumerate(names)}
 
     def close(self, failed: bool = False) -> None:
-        if self._pool is not None:
+        if self._process is not None:
             if failed:
-                self._pool.terminate()
+                self._process.terminate()
             else:
-                self._pool.close()
-            self._pool.join()
-            self._pool = None
+                self._conn.send(None)
+            self._process.join()
+            self._conn.close()
+            self._process = self._conn = None
 
     def __enter__(self) -> Drawers:
         return self
 
-    def __exit__(self, kind, value, traceback) -> None:
+    def __exit__(self, kind, value, tb) -> None:
         self.close(failed=kind is not None)
 
 
