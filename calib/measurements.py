@@ -171,10 +171,10 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     pose = text_column(path, header, rows, "pose").astype(str)
     target = text_column(path, header, rows, "target").astype(str)
     rownum = np.arange(2, len(rows) + 2)
-    for i, t in enumerate(target):
-        if t not in model.targets:
-            raise InputError(f"{path}: row {i + 2}, column 'target': {str(t)!r} is not a key of [targets] in cell.toml "
-                             f"({', '.join(model.targets) or 'none defined'})")
+    if (unknown := np.flatnonzero(~np.isin(target, list(model.targets)))).size:
+        i = unknown[0]
+        raise InputError(f"{path}: row {i + 2}, column 'target': {str(target[i])!r} is not a key of [targets] in "
+                         f"cell.toml ({', '.join(model.targets) or 'none defined'})")
     q = read_joints(path, header, rows, model.chain, L, A, margin=None)
     if (bad := np.argwhere(np.abs(q) > MAX_JOINT)).size:
         i, k = bad[0]
@@ -315,10 +315,11 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     warnings = []
     priors, bounds = (), {}
     if calibration is not None:
-        unused = sorted(set(model.targets) - set(calibration.target))
+        seen = set(calibration.target)
+        unused = sorted(set(model.targets) - seen)
         if unused:
             warnings.append(f"targets defined in cell.toml but never measured: {', '.join(unused)}")
-        measured = [t for t in model.targets if t in set(calibration.target)]
+        measured = [t for t in model.targets if t in seen]
         ps = parameter_set(model.chain, {t: model.targets[t] for t in measured}, 3 if calibration.quat is None else 6)
         where = str(set_dir / "cell.toml")
         priors = _priors(ps, cell.get("priors"), L, A, where)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import re
+from operator import itemgetter
 from pathlib import Path
 
 import numpy as np
@@ -83,10 +84,17 @@ def _xlsx_rows(path: Path) -> list[list[str]]:
         raise InputError(f"{path}: not a readable .xlsx workbook ({type(exc).__name__})") from None
 
 
+def _column(rows: list[list[str]], k: int) -> list[str]:
+    """Field k of every row ("" where a row is shorter)."""
+    try:
+        return list(map(itemgetter(k), rows))
+    except IndexError:  # a short row
+        return [r[k] if k < len(r) else "" for r in rows]
+
+
 def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
     """A column as floats; a non-numeric, NaN or infinite value is an error naming row and column."""
-    k = header.index(name)
-    texts = [r[k] if k < len(r) else "" for r in rows]
+    texts = _column(rows, header.index(name))
     try:
         out = np.array(texts, dtype=float)  # numpy parses the whole column at once; Python's float() names the row
     except ValueError:
@@ -99,8 +107,7 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
 
 def text_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
     """A column of labels (stripped); an empty cell is an error naming row and column."""
-    k = header.index(name)
-    out = [r[k].strip() if k < len(r) else "" for r in rows]
+    out = [text.strip() for text in _column(rows, header.index(name))]
     if "" in out:
         raise InputError(f"{path}: row {out.index('') + 2}, column {name!r}: empty label")
     return np.array(out, dtype=object)
