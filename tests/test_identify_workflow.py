@@ -90,3 +90,16 @@ def test_the_same_call_twice_gives_the_same_result(base):
         j.pop("timing")
         j["provenance"].pop("date")
     assert ja == jb
+
+
+def test_unexplained_residuals_with_a_mass_model_point_to_the_compliance_level(tmp_path):
+    # a robot that bends (joint compliance in the virtual truth) calibrated at the geometric level: the residuals
+    # exceed the noise and the verdict names the level that models it; the compliance level explains the data
+    simulate_set("aubo_i5", tmp_path / "soft", 40, 0, seed=2, compliance=True)
+    s = load_set(tmp_path / "soft")
+    geometric = calibrate(s, level="geometric")
+    assert geometric.statistics["sigma_hat"] > 3
+    assert any("--level compliance" in r for r in geometric.reasons)
+    compliance = calibrate(s, level="compliance")
+    assert compliance.statistics["sigma_hat"] < 1.5
+    assert not any("--level compliance" in r for r in compliance.reasons)

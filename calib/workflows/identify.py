@@ -44,12 +44,6 @@ from identification.uncertainty import within_bound
 SELECTED_LEVELS = ("geometric", "compliance")
 
 
-def _has_masses(model: RobotModel) -> bool:
-    from calib.robots.compliance import has_mass_model
-
-    return has_mass_model(model)
-
-
 def _tau(mset: MeasurementSet, meas: Measurements, compliance: bool) -> np.ndarray | None:
     if not compliance:
         return None
@@ -232,7 +226,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         raise InputError(f"{mset.path}: no poses.csv: nothing to identify")
     model = mset.model
     compliance = level == "compliance"
-    if compliance and not _has_masses(model):
+    if compliance and not verdict.has_masses(model):
         raise InputError(f"{mset.path / 'cell.toml'}: --level compliance needs a mass model (mass, com per joint "
                          f"in the robot model file)")
     targets = mset.targets

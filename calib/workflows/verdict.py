@@ -71,6 +71,14 @@ OK, WARNING, FAILED = "ok", "warning", "failed"
 EXIT_FAILED = 3
 
 
+def has_masses(model) -> bool:
+    """Whether the model gives gravity torques (:func:`calib.robots.compliance.has_mass_model`; Pinocchio is
+    imported only when asked)."""
+    from calib.robots.compliance import has_mass_model
+
+    return has_mass_model(model)
+
+
 def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_poses: int, seed: int = 0):
     """(rank, identifiable names) that ``n_poses`` random poses within the joint limits give at ``state`` for
     the ``free`` mask: what the chain can identify at all, to compare the data's rank with. model: the robot
@@ -115,7 +123,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     elif s > SIGMA_HAT_WARN:
         warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the "
                     f"robot's repeatability, unmodelled errors, or too small a sigma); uncertainties are scaled "
-                    f"by it")
+                    f"by it" + ("; the model has masses: joint compliance (--level compliance) may be the "
+                                "unmodelled error" if level in ("offsets", "geometric") and has_masses(mset.model)
+                                else ""))
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
