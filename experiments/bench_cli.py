@@ -7,11 +7,12 @@ of 100 000 joint rows.
 Each command runs as its own process under ``/usr/bin/time -v`` (wall clock, maximum resident set size), with
 the default BLAS threads: what a user runs. ``solve s`` is result.json's ``timing.solve_s``. ``--baseline
 TREE`` runs the same identify commands with another checkout's code (e.g. the commit before this work) and
-prints the ratio baseline / ours. Sets are made once with ``calib simulate aubo_i5 --poses N --validation 50
+prints the ratio baseline / ours; ``--repeat N`` runs each identify N times (ours and the baseline's
+alternating) and reports the fastest of each, the run least disturbed by other work on a shared machine. Sets are made once with ``calib simulate aubo_i5 --poses N --validation 50
 --seed 1`` into ``--work`` and kept there.
 
     python experiments/bench_cli.py [--sizes 30 1000 10000 50000] [--baseline /tmp/old] [--work /tmp/bench_cli]
-        [--out experiments/results/bench_cli.md]
+        [--repeat 1] [--out experiments/results/bench_cli.md]
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline", type=Path, help="another checkout to run the same identify commands with")
     ap.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "bench_cli")
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs of each identify (ours and the baseline's alternating): the fastest is reported")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
     lines = [f"# calib end to end\n\n`python experiments/bench_cli.py {' '.join(argv or sys.argv[1:])}` on "
@@ -94,24 +97,31 @@ def main(argv=None) -> int:
         print(line, flush=True)
         lines.append(line)
 
+    fastest = lambda runs: min(runs, key=lambda r: r["wall_s"])  # noqa: E731 - the least disturbed run
+
     for n in args.sizes:
         s = make_set(args.work, n)
         identify(s, args.work / f"out_{n}")  # warm the compiled-code cache and the disk
-        ours = identify(s, args.work / f"out_{n}")
-        base = identify(s, args.work / f"base_{n}", args.baseline) if args.baseline else None
-        row("identify", n, ours, base)
+        ours, base = [], []
+        for _ in range(args.repeat):  # alternating: both see the same machine
+            ours.append(identify(s, args.work / f"out_{n}"))
+            if args.baseline:
+                base.append(identify(s, args.work / f"base_{n}", args.baseline))
+        row("identify", n, fastest(ours), fastest(base) if base else None)
     if 1000 in args.sizes:
         s = make_set(args.work, 1000)
-        procs = busy(1)
-        try:
-            loaded = identify(s, args.work / "out_busy")
-        finally:
-            for p in procs:
-                p.kill()
-        row("identify, 1 competing CPU-bound process", 1000, loaded)
-        with tempfile.TemporaryDirectory() as cache:
-            cold = identify(s, args.work / "out_cold", env={**os.environ, "CALIB_JIT_CACHE": cache})
-        row("identify, empty compiled-code cache", 1000, cold)
+        loaded, cold = [], []
+        for _ in range(args.repeat):
+            procs = busy(1)
+            try:
+                loaded.append(identify(s, args.work / "out_busy"))
+            finally:
+                for p in procs:
+                    p.kill()
+            with tempfile.TemporaryDirectory() as cache:
+                cold.append(identify(s, args.work / "out_cold", env={**os.environ, "CALIB_JIT_CACHE": cache}))
+        row("identify, 1 competing CPU-bound process", 1000, fastest(loaded))
+        row("identify, empty compiled-code cache", 1000, fastest(cold))
     row("calib --help", 0, timed([*calib(), "--help"]))
     row("calib info data/aubo_i5", 100, timed([*calib(), "info", str(ROOT / "data" / "aubo_i5")]))
     row("design --candidates 10000 --poses 60", 0, timed([*calib(), "design", "aubo_i5", "--poses", "60",

@@ -10,6 +10,7 @@ from matplotlib import image
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
+from matplotlib.ticker import MultipleLocator
 
 from calib.result import RowErrors
 
@@ -194,6 +195,7 @@ def error_vs_distance(res: RowErrors, title: str) -> bytes:
             rr = r if label == "before" else r[keep]
             ax.hexbin(rr, np.log10(np.maximum(v, 1e-6)), gridsize=60, bins="log", cmap=cmap, mincnt=1, alpha=0.8)
             ax.plot([], [], "s", color="tab:red" if label == "before" else "tab:blue", label=f"{label} (density)")
+        ax.yaxis.set_major_locator(MultipleLocator(1.0))  # decades of the log10 values
         ax.yaxis.set_major_formatter(lambda y, _: f"{10 ** y:g}")
     if res.outlier.any():
         y = na[~keep] if len(r) <= POINTS_MAX else np.log10(np.maximum(na[~keep], 1e-6))
