@@ -9,7 +9,9 @@ jitter). Files are written with fixed formatting so that the same seed gives byt
 
 from __future__ import annotations
 
+import json
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -22,7 +24,7 @@ from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, is_length, parameter_names, parameter_roles, parameter_values,
                                 with_parameters)
 from calib.robots.model import RobotModel
-from calib.robots.model_file import load_model, model_to_toml
+from calib.robots.model_file import builtin_names, load_model, model_to_toml, resolve_model_path
 from calib.robots.predict import predict_positions
 
 DEG = math.pi / 180
@@ -175,11 +177,19 @@ def _poses_csv(prefix: str, pose_idx, tnames, q, xyz, L: float, qf: np.ndarray) 
     return "\n".join(lines) + "\n"
 
 
+def _spec_from(model_spec: str, folder: Path) -> str:
+    """The model as the set's cell.toml names it: a built-in by its name, a model file by its path relative to
+    the set ``folder`` (cell.toml's paths are read from there, not from where the command ran)."""
+    if model_spec in builtin_names():
+        return model_spec
+    return Path(os.path.relpath(resolve_model_path(model_spec).resolve(), folder.resolve())).as_posix()
+
+
 def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
     tr = cell.tracker
     targets = "\n".join(f"{k} = [{', '.join(f'{x / L:.3f}' for x in v)}]" for k, v in cell.nominal.targets.items())
     return (f"# Virtual cell made by calib.virtual_cell (see README.md for the command)\n"
-            f"[robot]\nmodel = \"{model_spec}\"\n\n[units]\nlength = \"mm\"\nangle = \"deg\"\n\n"
+            f"[robot]\nmodel = {json.dumps(model_spec)}\n\n[units]\nlength = \"mm\"\nangle = \"deg\"\n\n"
             f"[instrument]\nkind = \"{tr.kind}\"\nsigma = {tr.a / L:.6f}\nsigma_per_m = {tr.b / L:.7f}\n\n"
             f"[targets]\n{targets}\n\n[frames]\nmeasurement_to_base = \"estimate\"\n")
 
@@ -206,7 +216,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
     cell = make_cell(model, rng, p, compliance=compliance)
     L, A = 1e-3, DEG
     qf = np.array([L if j.kind == PRISMATIC else A for j in model.chain.joints])
-    files = {"cell.toml": _cell_toml(model_spec, cell, L)}
+    files = {"cell.toml": _cell_toml(_spec_from(model_spec, Path(out)), cell, L)}
     for name, n, prefix in (("poses.csv", n_poses, "P"), ("validation.csv", n_validation, "V")):
         if n == 0:
             continue

@@ -173,3 +173,20 @@ def test_output_written_all_or_nothing(tmp_path, monkeypatch):
         simulate_set("aubo_i5", out, 6, 2, seed=2, force=True)
     assert files_of(out) == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["set"]
+
+
+def test_a_set_simulated_from_a_model_file_names_it_from_the_set_folder(tmp_path, monkeypatch):
+    # `calib simulate arm.toml --out cell` run beside arm.toml: cell.toml's paths are read from the set's folder,
+    # so the model is named relative to it (it was written as given, and the set could not be read)
+    from calib.robots.model_file import model_to_toml
+
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "arm.toml").write_text(model_to_toml(load_model("ur5")))
+    monkeypatch.chdir(tmp_path)
+    simulate_set("models/arm.toml", Path("sets") / "cell", 8, 0, seed=1)
+    assert 'model = "../../models/arm.toml"' in (tmp_path / "sets" / "cell" / "cell.toml").read_text()
+    monkeypatch.chdir(tmp_path / "models")  # from anywhere
+    s = load_set(tmp_path / "sets" / "cell")
+    assert s.model.chain.dof == 6 and len(s.calibration) == 8 * len(s.model.targets)
+    simulate_set("ur5", tmp_path / "builtin", 4, 0, seed=1)
+    assert 'model = "ur5"' in (tmp_path / "builtin" / "cell.toml").read_text()
