@@ -35,7 +35,9 @@ from pathlib import Path
 
 import casadi as ca
 
-FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+# -O1: the flange Jacobian's generated code (70 KB of straight-line C) compiles in 0.8-0.9 s against 1.3 s at
+# -O2, which a first run waits for, and evaluates 4 % slower (9.4 against 9.0 ms for 5 000 poses, best of 15)
+FLAGS = ("-O1", "-fPIC", "-shared", "-ffp-contract=off")
 _WARNED: set[str] = set()
 
 
