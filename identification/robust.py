@@ -94,8 +94,9 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
     triples = [three for three in (rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS))
                if np.linalg.norm(np.cross(*(points[three[1:]] - points[three[0]]))) >= 1e-6]  # collinear: no frame
-    T = np.concatenate([plain.base_transform(ps)[None],
-                        register_points(points[triples], d.xyz[sub[np.array(triples)]]).reshape(-1, 4, 4)])
+    T = plain.base_transform(ps)[None]
+    if triples:
+        T = np.concatenate([T, register_points(points[triples], d.xyz[sub[np.array(triples)]])])
     tg = np.concatenate([targets(plain)[None], np.repeat(targets(state)[None], len(triples), axis=0)])
     cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, sub, STEPS)
     top = np.argsort(cost, kind="stable")[:KEEP]

@@ -51,3 +51,22 @@ def test_many_rows_rank_the_trials_on_a_subsample(tmp_path):
     bad_set, bad = corrupt(mset, "shift", 0.4, seed=1)
     r = calibrate(bad_set, select="none")
     assert {o.row for o in r.outliers} == bad
+
+
+def test_every_pose_at_one_configuration_leaves_only_the_plain_start():
+    # one configuration repeated: every measured point of a target is the same, every random triple collinear;
+    # the start is the plain registration and nothing is excluded
+    import numpy as np
+
+    from calib.robots.model_file import load_model
+    from identification.parameters import parameter_set
+    from identification.problem import Data, Problem, State
+    from identification.robust import robust_start
+
+    model = load_model("ur5")
+    ps = parameter_set(model.chain, {"T1": np.zeros(3)}, 3)
+    q = np.repeat(np.array([[0.3, -1.0, 1.2, 0.1, 0.5, 0.0]]), 12, axis=0)
+    xyz = np.repeat(np.array([[0.4, 0.1, 0.3]]), 12, axis=0)
+    pb = Problem(model.chain, ps, Data.from_rows(q, xyz, np.full(12, 1e-5), np.array(["T1"] * 12), ["T1"]))
+    state, weights = robust_start(pb, State(ps.nominal.copy()), None, 5.0)
+    assert np.all(weights == 1) and np.all(np.isfinite(state.x))
