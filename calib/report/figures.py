@@ -26,6 +26,7 @@ def empty() -> bytes:
 
 MARGIN = 1.0  # inch of room on every side for what sticks out of the figure's box (cropped away after)
 PAD = 0.1  # inch kept around the drawing, as savefig's bbox_inches="tight"
+COMPRESS = 1  # zlib level of the PNGs: 10-22 ms less per figure than the default 6, files 0-13 % larger
 TITLE_Y = 1.0  # axes titles placed just above the axes: matplotlib's automatic placement (which measures every
 # tick label to clear an upper axis none of these figures has) is most of a figure's layout time
 
@@ -59,7 +60,8 @@ def _png(fig: Figure) -> bytes:
             or cols[-1] + pad >= ink.shape[1]:
         fig.savefig(buf, format="png", bbox_inches="tight", pad_inches=PAD)
     else:
-        image.imsave(buf, rgba[rows[0] - pad:rows[-1] + 1 + pad, cols[0] - pad:cols[-1] + 1 + pad], format="png")
+        image.imsave(buf, rgba[rows[0] - pad:rows[-1] + 1 + pad, cols[0] - pad:cols[-1] + 1 + pad], format="png",
+                     pil_kwargs={"compress_level": COMPRESS})
     return buf.getvalue()
 
 
