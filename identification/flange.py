@@ -11,6 +11,10 @@ of a data set in chunks, directly on numpy buffers (:class:`Mapped`).
 from __future__ import annotations
 
 import functools
+import hashlib
+import pickle
+import sys
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -115,6 +119,7 @@ class FlangeFunctions:
     """
 
     NAMES = ("flange", "flange_jacobian")
+    FUNCTION_NAMES = {"flange": "calib_flange", "flange_jacobian": "calib_flange_jacobian"}  # CasADi's names
     POSE_INPUTS = 2  # q, tau; then the shared kin, k, cs
 
     def __init__(self, chain: Chain, compile: bool | None = None):
@@ -151,10 +156,25 @@ class FlangeFunctions:
         compilations run side by side: a fit needs both)."""
         if name not in self._built:
             names = [n for n in self.NAMES if n not in self._built]
+            digest = self._digest() if self._compile is not False and (self._compile or jit.enabled()) else None
+            if digest is not None:
+                for n in names:  # compiled before from the same chain and code: loaded without building it
+                    if (hit := jit.find(self.FUNCTION_NAMES[n], digest)) is not None:
+                        self._built[n], self._status[n] = hit[0], jit.JitStatus(True, path=str(hit[1]))
+                names = [n for n in names if n not in self._built]
             built = jit.compiled_all([self._symbolic(n) for n in names], self._compile)
             for n, (f, status) in zip(names, built):
                 self._built[n], self._status[n] = f, status
+                if status.compiled and digest is not None:
+                    jit.remember(self.FUNCTION_NAMES[n], digest, Path(status.path))
         return self._built[name]
+
+    def _digest(self) -> str | None:
+        """Hash of everything the functions are made from: the chain (every field) and the code that builds
+        them (this module, the kinematics, the chain's parameters, the compiler driver); None where that code
+        cannot be read."""
+        code = _builder_code()
+        return None if code is None else hashlib.sha256(pickle.dumps(self.chain, protocol=4) + code).hexdigest()
 
     def mapped(self, name: str, n: int) -> ca.Function:
         """The flange function mapped over n poses (serial; shared inputs not repeated), built once."""
@@ -208,7 +228,7 @@ class FlangeFunctions:
         R, p = B[0], c[0]
         inputs, in_names = [q, tau, kin, k, cs], ["q", "tau", "kin", "k", "cs"]
         if name == "flange":
-            return ca.Function("calib_flange", inputs, [R.T, p], in_names, ["RT", "p"], {"cse": True})
+            return ca.Function(self.FUNCTION_NAMES[name], inputs, [R.T, p], in_names, ["RT", "p"], {"cse": True})
         # the base: translation (R^T R_b^T, 0), rotation (-R^T [p]x Wb, R^T Wb) (Wb: body rates of its rpy)
         Rb, Wb = ca.SX.sym("Rb", 3, 3), ca.SX.sym("Wb", 3, 3)
         tw_base = ca.vertcat(ca.horzcat(ca.mtimes(R.T, Rb.T), -ca.mtimes(R.T, ca.mtimes(ca.skew(p), Wb))),
@@ -221,8 +241,20 @@ class FlangeFunctions:
             if i < dof:
                 tw_k.append(tw[:, npj] * tau[i])
         Jb = ca.densify(ca.horzcat(*tw_kin, tw_base, *tw_k))
-        return ca.Function("calib_flange_jacobian", inputs + [Rb, Wb], [R.T, p, Jb.T], in_names + ["Rb", "Wb"],
+        return ca.Function(self.FUNCTION_NAMES[name], inputs + [Rb, Wb], [R.T, p, Jb.T], in_names + ["Rb", "Wb"],
                            ["RT", "p", "JbT"], {"cse": True})
+
+
+@functools.lru_cache(maxsize=1)
+def _builder_code() -> bytes | None:
+    """The source of the modules the flange functions are built by (a change to any of them misses the link);
+    None where a module has no readable file."""
+    from calib.robots import chain, kinematics
+
+    try:
+        return b"".join(Path(m.__file__).read_bytes() for m in (sys.modules[__name__], kinematics, chain, jit))
+    except (OSError, TypeError):
+        return None
 
 
 def flange_functions(chain: Chain, compile: bool | None = None) -> FlangeFunctions:

@@ -11,7 +11,10 @@ The cache folder is ``$CALIB_JIT_CACHE``, else ``$XDG_CACHE_HOME/calib/jit`` (``
 user's own: it is created with mode 0700, and a folder or file that is a symlink, is owned by another user,
 or is writable by group or others is refused (never loaded). A file that fails to load (truncated, corrupt)
 is replaced by a fresh compilation. Concurrent writers are safe: each compiles in a private temporary folder
-and renames its result into place atomically.
+and renames its result into place atomically. A small link file (:func:`remember`, :func:`find`) records which
+shared object a function built from given inputs compiled to, so that a later run loads it without building
+the function's expression graph and generating its code (0.1 s for the flange functions); it is keyed by a
+hash of everything the function is made from, held to the same checks, and any doubt is a miss.
 
 ``CALIB_JIT=0`` turns compilation off. When compilation is wanted but fails, the function is evaluated by
 CasADi's virtual machine (4-10x slower): said once per reason on stderr, and recorded in the
@@ -24,6 +27,7 @@ import functools
 import hashlib
 import os
 import platform
+import re
 import shutil
 import stat
 import subprocess
@@ -155,6 +159,51 @@ def _generate(f: ca.Function) -> tuple[str, str, str]:
 def shared_object_name(f: ca.Function) -> str:
     """The cache's file name for ``f`` (its key); JitUnavailable without a compiler."""
     return _generate(f)[2]
+
+
+_LINKED = re.compile(r"[A-Za-z0-9_]+_[0-9a-f]{24}\.so")
+
+
+def _link_name(function_name: str, digest: str) -> str:
+    """The link file of a function built from inputs hashed to ``digest``: keyed like a shared object (flags,
+    CasADi, compiler, machine), so that any change to those misses."""
+    return f"{function_name}_{cache_key(digest, _compiler(os.environ.get('CC') or 'cc')[1])}.link"
+
+
+def find(function_name: str, digest: str) -> tuple[ca.Function, Path] | None:
+    """(the compiled function, its shared object) recorded by :func:`remember` for ``digest`` (a hash of
+    everything that determines the function: its builder's code and inputs), loaded without building the
+    function; None on any miss (no compiler, no link, a link or file not to be trusted, a file gone)."""
+    try:
+        link = _link_name(function_name, digest)
+    except JitUnavailable:
+        return None
+    for folder in cache_folders():
+        try:
+            path = secure_folder(folder) / link
+            st = os.lstat(path)
+            if _owned_and_private(st) or not stat.S_ISREG(st.st_mode):
+                continue
+            target = path.read_text().strip()
+            if _LINKED.fullmatch(target) and (path.parent / target).is_file():
+                return _load(function_name, path.parent / target), path.parent / target
+        except (JitUnavailable, ValueError, OSError):
+            continue
+    return None
+
+
+def remember(function_name: str, digest: str, shared_object: Path) -> None:
+    """Record that the function of ``digest`` is compiled in ``shared_object`` (a file of the cache), for
+    :func:`find`; written whole (a temporary file renamed into place). Nothing when it cannot be written: the
+    link only saves the next run the building of the function."""
+    try:
+        link = shared_object.parent / _link_name(function_name, digest)
+        fd, tmp = tempfile.mkstemp(dir=shared_object.parent, suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            f.write(shared_object.name)
+        os.replace(tmp, link)
+    except (JitUnavailable, OSError):
+        pass
 
 
 def build(f: ca.Function) -> tuple[ca.Function, Path]:

@@ -157,3 +157,54 @@ def test_result_json_says_whether_the_code_was_compiled(tmp_path):
     assert json.loads((tmp_path / "o" / "result.json").read_text())["solver"]["compiled"] is False
     assert main(["identify", str(tmp_path / "s"), "--quiet", "--out", str(tmp_path / "o2")]) == 0
     assert json.loads((tmp_path / "o2" / "result.json").read_text())["solver"]["compiled"] is True
+
+
+@needs_cc
+def test_flange_functions_load_through_the_link_without_being_built(cache, monkeypatch):
+    # a second process (a new FlangeFunctions) finds the shared objects by the chain and the code, without
+    # building the expression graphs; any change to the chain misses; a stale or doubtful link is a miss
+    from dataclasses import replace
+
+    from calib.robots.model_file import load_model
+    from identification.flange import FlangeFunctions
+
+    chain = load_model("ur5").chain
+    first = FlangeFunctions(chain)
+    q = np.linspace(0.1, 0.6, 6)
+    args = [q, np.zeros(6), np.zeros(first.n_kin), np.zeros(6),
+            first.trig(np.zeros(first.n_kin))]
+    expected = [np.array(v) for v in first.function("flange")(*args)]
+    links = sorted(cache.glob("*.link"))
+    assert len(links) == 2 and all(stat.S_IMODE(os.lstat(p).st_mode) == 0o600 for p in links)
+
+    built = []
+    original = FlangeFunctions._symbolic
+    monkeypatch.setattr(FlangeFunctions, "_symbolic", lambda self, n: built.append(n) or original(self, n))
+    again = FlangeFunctions(chain)
+    got = [np.array(v) for v in again.function("flange")(*args)]
+    assert built == [] and again.compiled
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a, b)
+
+    moved = replace(chain, joints=(replace(chain.joints[0], d=chain.joints[0].d + 1e-12),) + chain.joints[1:])
+    FlangeFunctions(moved).function("flange")
+    assert built == ["flange", "flange_jacobian"]  # another chain: built (and its own links written)
+
+    built.clear()
+    for p in cache.glob("*.so"):  # the shared objects gone: the links are stale, the functions built again
+        p.unlink()
+    FlangeFunctions(chain).function("flange")
+    assert sorted(built) == ["flange", "flange_jacobian"]
+
+    built.clear()
+    for p in links:
+        p.write_text("../../elsewhere/evil_0123456789abcdef01234567.so")  # not a file of the cache
+    FlangeFunctions(chain).function("flange")
+    assert sorted(built) == ["flange", "flange_jacobian"]
+
+    built.clear()
+    for p in links:
+        os.chmod(p, 0o666)  # writable by others: not trusted
+    FlangeFunctions(chain).function("flange")
+    assert sorted(built) == ["flange", "flange_jacobian"]
+    assert all(stat.S_IMODE(os.lstat(p).st_mode) == 0o600 for p in links)  # written again, private
