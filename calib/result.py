@@ -288,6 +288,15 @@ def _quoted(labels: np.ndarray) -> list[str]:
     return [fields[k] for k in inverse.ravel().tolist()]
 
 
+def residual_values(r: RowErrors, six: bool) -> np.ndarray:
+    """(n, 9 or 11) the numeric columns of residuals.csv for the rows ``r``: errors before and after and the
+    base-frame position (mm), with ``six`` the angles before and after (deg)."""
+    values = np.hstack([r.before, r.after, r.base]) * 1e3
+    if six:
+        values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
+    return values
+
+
 def residuals_csv(result: CalibrationResult) -> str:
     """The text of ``residuals.csv`` (see the module docstring). Written a line per row with one format per
     line (a row's values formatted one at a time were most of a large set's output time)."""
@@ -297,9 +306,7 @@ def residuals_csv(result: CalibrationResult) -> str:
         r = result.rows.get(name)
         if r is None:
             continue
-        values = np.hstack([r.before, r.after, r.base]) * 1e3
-        if six:
-            values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
+        values = residual_values(r, six)
         fmt = ",".join(["%s"] * 5 + ["%.6f"] * values.shape[1])
         pose, target = (_quoted(labels) for labels in (r.pose, r.target))
         lines += [fmt % (name, p, t, i, o, *v) for p, t, i, o, v in

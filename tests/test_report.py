@@ -51,7 +51,7 @@ def _residuals_csv_by_the_csv_module(result) -> str:
     import csv
     import io
 
-    from calib.result import ANGLE_COLUMNS, RESIDUAL_COLUMNS, SETS
+    from calib.result import ANGLE_COLUMNS, RESIDUAL_COLUMNS, SETS, residual_values
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     six = any(r.angle_after is not None for r in result.rows.values())
@@ -60,9 +60,7 @@ def _residuals_csv_by_the_csv_module(result) -> str:
         r = result.rows.get(name)
         if r is None:
             continue
-        values = np.hstack([r.before, r.after, r.base]) * 1e3
-        if six:
-            values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
+        values = residual_values(r, six)  # the same numbers; the formatting is what is checked
         for i in range(len(r)):
             w.writerow([name, r.pose[i], r.target[i], int(r.row[i]), int(r.outlier[i])]
                        + [f"{v:.6f}" for v in values[i]])
