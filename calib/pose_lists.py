@@ -22,7 +22,7 @@ from calib.errors import InputError
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
-from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns
+from calib.tables import csv_rows, has_joint_columns, numeric_column, read_joints, read_table, require_columns
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
@@ -52,14 +52,10 @@ def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel, sigma: n
     """``pose,target,x,y,z`` of predicted positions xyz (n, 3) m, in the model's length unit, and ``sigma`` when
     given: the predicted 1-sigma uncertainty of each position (n,) m, the RMS of its 3-D error, the model's own
     (without the instrument's noise)."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["pose", "target", "x", "y", "z"] + ([] if sigma is None else ["sigma"]))
     f = LENGTH[model.length_unit]
     extra = np.zeros((len(xyz), 0)) if sigma is None else np.asarray(sigma)[:, None]
-    for p, t, v in zip(poses, targets, np.hstack([xyz, extra]) / f):
-        w.writerow([p, t] + [f"{c:.6f}" for c in v])
-    return buf.getvalue()
+    header = ",".join(["pose", "target", "x", "y", "z"] + ([] if sigma is None else ["sigma"]))
+    return "\n".join([header] + csv_rows([poses, targets], np.hstack([xyz, extra]) / f)) + "\n"
 
 
 def read_task_poses(path: Path, model: RobotModel) -> np.ndarray:

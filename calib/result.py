@@ -46,6 +46,7 @@ import numpy as np
 from calib.errors import InputError
 from calib.inputs import read_text
 from calib.robots.model import RobotModel
+from calib.tables import csv_rows
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
@@ -275,19 +276,6 @@ def result_json(result: CalibrationResult) -> str:
     return json_text(result.to_json())
 
 
-def _csv_field(text: str) -> str:
-    """``text`` as the csv module writes a field (minimal quoting: quoted where it holds a comma, a quote or a
-    line break, quotes doubled)."""
-    return '"' + text.replace('"', '""') + '"' if any(c in text for c in ',"\r\n') else text
-
-
-def _quoted(labels: np.ndarray) -> list[str]:
-    """The labels as csv fields, each distinct label quoted once (labels repeat over the rows)."""
-    distinct, inverse = np.unique(np.asarray(labels, dtype=str), return_inverse=True)
-    fields = [_csv_field(v) for v in distinct.tolist()]
-    return [fields[k] for k in inverse.ravel().tolist()]
-
-
 def residual_values(r: RowErrors, six: bool) -> np.ndarray:
     """(n, 9 or 11) the numeric columns of residuals.csv for the rows ``r``: errors before and after and the
     base-frame position (mm), with ``six`` the angles before and after (deg)."""
@@ -298,19 +286,14 @@ def residual_values(r: RowErrors, six: bool) -> np.ndarray:
 
 
 def residuals_csv(result: CalibrationResult) -> str:
-    """The text of ``residuals.csv`` (see the module docstring). Written a line per row with one format per
-    line (a row's values formatted one at a time were most of a large set's output time)."""
+    """The text of ``residuals.csv`` (see the module docstring)."""
     six = any(r.angle_after is not None for r in result.rows.values())
     lines = [",".join(RESIDUAL_COLUMNS + (ANGLE_COLUMNS if six else ()))]
     for name in SETS:
         r = result.rows.get(name)
-        if r is None:
-            continue
-        values = residual_values(r, six)
-        fmt = ",".join(["%s"] * 5 + ["%.6f"] * values.shape[1])
-        pose, target = (_quoted(labels) for labels in (r.pose, r.target))
-        lines += [fmt % (name, p, t, i, o, *v) for p, t, i, o, v in
-                  zip(pose, target, r.row.tolist(), r.outlier.astype(int).tolist(), values.tolist())]
+        if r is not None:
+            lines += csv_rows([np.full(len(r), name), r.pose, r.target, r.row, r.outlier.astype(int)],
+                              residual_values(r, six))
     return "\n".join(lines) + "\n"
 
 

@@ -1,5 +1,6 @@
 """CSV and XLSX tables as every reader of the toolkit reads them: header and rows of text, numeric columns,
-joint columns in a model's units. Errors name the file, the row (1-based, header = row 1) and the column.
+joint columns in a model's units. Errors name the file, the row (1-based, header = row 1) and the column. And
+the rows of the CSV files the toolkit writes (:func:`csv_rows`).
 """
 
 from __future__ import annotations
@@ -167,3 +168,24 @@ def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Cha
     if margin is not None:
         check_limits(path, q, np.arange(2, len(rows) + 2), chain, L, A, margin)
     return q
+
+
+def _csv_field(text: str) -> str:
+    """``text`` as the csv module writes a field (minimal quoting: quoted where it holds a comma, a quote or a
+    line break, quotes doubled)."""
+    return '"' + text.replace('"', '""') + '"' if any(c in text for c in ',"\r\n') else text
+
+
+def _quoted(labels) -> list[str]:
+    """The labels (n,) as csv fields, each distinct label quoted once (labels repeat over the rows)."""
+    distinct, inverse = np.unique(np.asarray(labels).astype(str), return_inverse=True)
+    fields = [_csv_field(v) for v in distinct.tolist()]
+    return [fields[k] for k in inverse.ravel().tolist()]
+
+
+def csv_rows(labels: list, values: np.ndarray, digits: int = 6) -> list[str]:
+    """CSV lines (no line ends) of n rows: the ``labels`` columns (each (n,) of labels or whole numbers, written
+    as the csv module writes them), then the ``values`` (n, k) with ``digits`` decimals. One format per line:
+    the values formatted one at a time were most of a large file's writing time."""
+    fmt = ",".join(["%s"] * len(labels) + [f"%.{digits}f"] * values.shape[1])
+    return [fmt % (*t, *v) for t, v in zip(zip(*(_quoted(c) for c in labels)), values.tolist())]

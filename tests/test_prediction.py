@@ -97,3 +97,25 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(tmp_path / "p3.csv"), "--result", str(tmp_path / "none.json")]) == 2
     assert "no covariance" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("with_sigma", [False, True])
+def test_predictions_csv_is_what_the_csv_module_writes(with_sigma):
+    # the fast writer (one format per line, labels quoted once) against the csv module, value by value
+    import io
+
+    from calib.pose_lists import predictions_csv
+    from calib.robots.model_file import load_model
+
+    model = load_model("ur5")
+    rng = np.random.default_rng(2)
+    poses = ["P1", "P,2", 'P "3"', "P1", "two\nlines", " s "]
+    targets = ["T1", "T1", "T,2", "T1", "T1", ""]
+    xyz, sigma = rng.normal(size=(6, 3)), rng.uniform(1e-5, 1e-4, 6)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["pose", "target", "x", "y", "z"] + (["sigma"] if with_sigma else []))
+    f = 1e-3 if model.length_unit == "mm" else 1.0
+    for p, t, v, s in zip(poses, targets, xyz, sigma):
+        w.writerow([p, t] + [f"{c / f:.6f}" for c in v] + ([f"{s / f:.6f}"] if with_sigma else []))
+    assert predictions_csv(poses, targets, xyz, model, sigma if with_sigma else None) == buf.getvalue()
