@@ -156,7 +156,7 @@ class FlangeFunctions:
         compilations run side by side: a fit needs both)."""
         if name not in self._built:
             names = [n for n in self.NAMES if n not in self._built]
-            digest = self._digest() if self._compile is not False and (self._compile or jit.enabled()) else None
+            digest = self._digest() if jit.wanted(self._compile) else None
             if digest is not None:
                 for n in names:  # compiled before from the same chain and code: loaded without building it
                     if (hit := jit.find(self.FUNCTION_NAMES[n], digest)) is not None:
@@ -261,7 +261,7 @@ def flange_functions(chain: Chain, compile: bool | None = None) -> FlangeFunctio
     """The flange functions of a chain, serving 3-DoF and 6-DoF data alike, one instance per chain and
     setting in the process; ``compile``: True to require compiled C, False for CasADi's virtual machine,
     None (default) for compiled when possible (:func:`identification.jit.compiled`)."""
-    return _cached(chain, jit.enabled() if compile is None else compile, compile is None)
+    return _cached(chain, jit.wanted(compile), compile is None)
 
 
 @functools.lru_cache(maxsize=32)

@@ -63,6 +63,11 @@ def enabled() -> bool:
     return os.environ.get("CALIB_JIT", "1") != "0"
 
 
+def wanted(compile: bool | None) -> bool:
+    """Whether a function is to be compiled: ``compile`` True or False as given, None unless ``CALIB_JIT=0``."""
+    return enabled() if compile is None else compile
+
+
 def cache_folders() -> list[Path]:
     """The cache folders to try, in order (see the module docstring)."""
     env = os.environ.get("CALIB_JIT_CACHE")
@@ -246,7 +251,7 @@ def compiled(f: ca.Function, compile: bool | None = None) -> tuple[ca.Function, 
     compile: True requires compiled code (JitUnavailable otherwise), False never compiles, None (default)
     compiles unless ``CALIB_JIT=0``, falling back to the VM with a one-line notice on stderr.
     """
-    if compile is False or (compile is None and not enabled()):
+    if not wanted(compile):
         return f, JitStatus(False)
     try:
         g, path = build(f)

@@ -23,7 +23,7 @@ import numpy as np
 
 from calib.frames import register_points
 from identification.problem import Problem, State
-from identification.start import flange_poses, initial_state, predicted_base_points
+from identification.start import alternate, flange_poses, initial_state, predicted_base_points
 
 TRIALS = 40  # random triples of rows
 KEEP = 3  # best candidates carried to convergence
@@ -60,17 +60,6 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
         pts = Fp[rows] + np.einsum("nij,bnj->bni", FR[rows], tg[:, d.target[rows]])
         return np.linalg.norm(np.einsum("bij,bnj->bni", R, pts) + t[:, None] - d.xyz[rows], axis=2) / d.sigma[rows]
 
-    def refit(tg, kept):  # initial_state's rounds on each stack's rows kept (B, h): frames, new targets
-        R_, p_, y, tgt = FR[kept], Fp[kept], d.xyz[kept], d.target[kept]
-        onehot = (tgt[..., None] == np.arange(nt)).astype(float)  # (B, h, nt)
-        count = onehot.sum(axis=1)[..., None]
-        for _ in range(ROUNDS):
-            T = register_points(p_ + np.einsum("bnij,bnj->bni", R_, np.take_along_axis(tg, tgt[..., None], 1)), y)
-            back = np.einsum("bji,bnj->bni", T[:, :3, :3], y - T[:, None, :3, 3])  # measured, in the base frame
-            local = np.einsum("bnji,bnj->bni", R_, back - p_)  # in the flange frame
-            tg = np.where(count > 0, np.einsum("bnk,bni->bki", onehot, local) / np.maximum(count, 1), tg)
-        return T[:, :3, :3], T[:, :3, 3], tg
-
     def trimmed(R, t, tg, rows, h):  # (trimmed costs (B,), the h rows of least error (B, h))
         E = error(R, t, tg, rows)
         part = np.argpartition(E, h - 1, axis=1)[:, :h]
@@ -82,7 +71,9 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
         R, t, tg = R.copy(), t.copy(), tg.copy()
         cost, kept = trimmed(R, t, tg, rows, h)
         for _ in range(steps):
-            R[live], t[live], tg[live] = refit(tg[live], kept[live])
+            held = kept[live]  # the rows each live stack keeps: initial_state's rounds on them
+            R[live], t[live], tg[live] = alternate(FR[held], Fp[held], d.xyz[held], d.target[held], tg[live],
+                                                   ROUNDS)
             new, best = trimmed(R, t, tg, rows, h)
             live &= cost - new > CONVERGED * cost / np.sqrt(2 * h)  # its fall is in the noise: converged
             cost, kept = new, best

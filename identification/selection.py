@@ -108,10 +108,10 @@ def _workspace_clusters(q: np.ndarray, k: int, seed: int = 0, rounds: int = 50) 
         d2 = np.min([np.sum((z - c) ** 2, axis=1) for c in centres], axis=0)
         centres.append(z[rng.choice(len(z), p=d2 / d2.sum())] if d2.sum() > 0 else z[rng.integers(len(z))])
     centres = np.array(centres)
-    label = np.zeros(len(z), int)
+    label = None
     for _ in range(rounds):
         new = np.argmin(((z[:, None, :] - centres[None]) ** 2).sum(axis=2), axis=1)
-        if _ and np.array_equal(new, label):
+        if label is not None and np.array_equal(new, label):
             break
         label = new
         centres = np.array([z[label == j].mean(axis=0) if np.any(label == j) else centres[j] for j in range(k)])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.frames import apply_transform, invert_transform, register_points
+from calib.frames import make_transform, register_points
 from calib.robots.kinematics import fk
 from identification.problem import Problem, State
 
@@ -27,14 +27,12 @@ def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5,
     x = state.x.copy()
     flange = flange_poses(problem, x) if flange is None else flange
     rows = np.flatnonzero(problem.row_weights(weights) > 0)  # the work is over these rows only
-    F, y, target = flange[rows], d.xyz[rows], d.target[rows]
-    for _ in range(rounds):
-        T = register_points(predicted_base_points(problem, F, x, target), y)
-        local = np.einsum("nji,nj->ni", F[:, :3, :3], apply_transform(invert_transform(T), y) - F[:, :3, 3])
-        for i in range(len(ps.targets)):
-            mine = target == i
-            if mine.any():
-                x[ps.target(i).start:ps.target(i).start + 3] = local[mine].mean(axis=0)
+    F, target = flange[rows], d.target[rows]
+    tg = np.stack([x[ps.target(i)][:3] for i in range(len(ps.targets))])
+    R, t, tg = alternate(F[None, :, :3, :3], F[None, :, :3, 3], d.xyz[rows][None], target[None], tg[None], rounds)
+    T = make_transform(R[0], t[0])
+    for i in range(len(ps.targets)):
+        x[ps.target(i).start:ps.target(i).start + 3] = tg[0, i]
     x[ps.base] = np.concatenate([T[:3, 3], np.zeros(3)])
     R0t = state.R0t
     if ps.target_dim == 6:
@@ -46,6 +44,24 @@ def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5,
             x[ps.target(i).start + 3:ps.target(i).stop] = 0.0
         R0t = tuple(R0t)
     return State(x, T[:3, :3], R0t)
+
+
+def alternate(FR: np.ndarray, Fp: np.ndarray, y: np.ndarray, target: np.ndarray, tg: np.ndarray,
+              rounds: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``rounds`` of the closed-form registration for B stacks of h rows at once: a Kabsch registration of the
+    rows' predicted base-frame points onto the measured ones ``y`` (B, h, 3), then each target's position in the
+    flange frame as the mean of its rows' measured points brought there (a target without rows keeps its
+    value). FR (B, h, 3, 3), Fp (B, h, 3): the rows' flange rotations and positions; target (B, h) target
+    indices; tg (B, n_targets, 3) the targets. Returns the frames of the last round (R (B, 3, 3), t (B, 3)) and
+    the targets updated after it."""
+    onehot = (target[..., None] == np.arange(tg.shape[1])).astype(float)  # (B, h, n_targets)
+    count = onehot.sum(axis=1)[..., None]
+    for _ in range(rounds):
+        T = register_points(Fp + np.einsum("bnij,bnj->bni", FR, np.take_along_axis(tg, target[..., None], 1)), y)
+        back = np.einsum("bji,bnj->bni", T[:, :3, :3], y - T[:, None, :3, 3])  # measured, in the base frame
+        local = np.einsum("bnji,bnj->bni", FR, back - Fp)  # in the flange frame
+        tg = np.where(count > 0, np.einsum("bnk,bni->bki", onehot, local) / np.maximum(count, 1), tg)
+    return T[:, :3, :3], T[:, :3, 3], tg
 
 
 def predicted_base_points(problem: Problem, flange: np.ndarray, x: np.ndarray, target=None) -> np.ndarray:
