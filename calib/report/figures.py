@@ -52,7 +52,7 @@ def _png(fig: Figure) -> bytes:
     canvas.draw()
     rgba = np.asarray(canvas.buffer_rgba())
     background = np.round(np.array(fig.get_facecolor()) * 255).astype(np.uint8)
-    ink = np.any(rgba != background, axis=2)
+    ink = rgba.view(np.uint32)[:, :, 0] != background.view(np.uint32)[0]  # a pixel's 4 bytes compared at once
     rows, cols = np.flatnonzero(ink.any(axis=1)), np.flatnonzero(ink.any(axis=0))
     pad = int(round(PAD * fig.dpi))
     buf = io.BytesIO()
