@@ -212,15 +212,21 @@ def error_vs_distance(res: RowErrors, title: str) -> bytes:
 
 
 def correlation_heatmap(names: list[str], matrix) -> bytes:
-    """Correlation matrix of the estimates as a heat map (-1 .. 1)."""
+    """Correlation matrix of the estimates as a heat map (-1 .. 1), each row and column named by its parameter
+    (texts beside the cells: a tick per parameter, three lines and two texts each, was most of the figure's
+    time)."""
     C = np.asarray(matrix, float)
     n = len(names)
     size = min(12, 3 + 0.22 * n)
     fig = Figure(figsize=(size, size))
     ax = fig.subplots()
     im = ax.imshow(C, cmap="RdBu_r", vmin=-1, vmax=1)
-    ax.set_xticks(range(n), names, rotation=90, fontsize=6)
-    ax.set_yticks(range(n), names, fontsize=6)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    gap = 3 / 72 / (0.77 * size)  # 3 pt between the cells and their names, in axes fractions (about)
+    for i, name in enumerate(names):
+        ax.text(i, -gap, name, transform=ax.get_xaxis_transform(), rotation=90, ha="center", va="top", fontsize=6)
+        ax.text(-gap, i, name, transform=ax.get_yaxis_transform(), ha="right", va="center", fontsize=6)
     fig.colorbar(im, ax=ax, shrink=0.7, label="correlation")
     ax.set_title("correlation of the estimates", y=TITLE_Y)
     return _png(fig)
