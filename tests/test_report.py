@@ -178,6 +178,23 @@ def test_figures_drawn_by_the_workers_are_the_ones_drawn_in_process(out):
     assert drawn == Drawers(parallel=False).render(jobs)
 
 
+def test_figures_submitted_are_drawn_while_the_caller_goes_on(out):
+    """Drawers.submit returns at once; its waiter gives what render gives; a second batch before the first is
+    collected is refused; a batch never collected does not keep the workers from finishing."""
+    from calib.report.drawing import Drawers
+    from calib.result import read_result
+
+    rows = read_result(out).rows["calibration"]
+    jobs = {"hist": ("histograms", (rows, "rows")), "blank": ("empty", ())}
+    with Drawers(parallel=True) as workers:
+        wait = workers.submit(jobs)
+        with pytest.raises(RuntimeError, match="not collected"):
+            workers.submit(jobs)
+        assert wait() == Drawers(parallel=False).render(jobs)
+        workers.submit(jobs)  # left uncollected
+    assert workers._process is None
+
+
 def test_a_command_process_never_imports_matplotlib():
     """matplotlib (0.5-1 s to import) lives in the drawing workers: the CLI and the identify workflow do not
     import it."""

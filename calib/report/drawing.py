@@ -4,7 +4,8 @@ Drawing is most of a report's time, and importing matplotlib is most of a comman
 platform forks and two CPUs are ours, :class:`Drawers` forks one worker when made: it imports matplotlib and
 draws a first figure (the fonts) on the CPU the command leaves free while the command reads its data and fits.
 When the figures are asked for, that warm worker forks the others, which start with matplotlib loaded, and
-they draw side by side, each taking the next figure as it finishes one. (Two workers importing matplotlib
+they draw side by side, each taking the next figure as it finishes one, while the command goes on
+(:meth:`Drawers.submit`: it writes its other files meanwhile). (Two workers importing matplotlib
 from the start would take the command's CPU while it fits.) This module does not import matplotlib: the
 command's own process never needs it. Elsewhere (one CPU, no fork) the figures are drawn one after the other
 in the calling process.
@@ -20,6 +21,7 @@ import os
 import pickle
 import struct
 import traceback
+from collections.abc import Callable
 
 FIGURES = "calib.report.figures"
 WORKERS = 2
@@ -95,6 +97,7 @@ class Drawers:
     def __init__(self, parallel: bool | None = None, workers: int = WORKERS):
         parallel = _forks_in_parallel() if parallel is None else parallel
         self._process = self._conn = None
+        self._pending = False  # a batch submitted and not yet collected
         if parallel:
             context = multiprocessing.get_context("fork")
             self._conn, theirs = context.Pipe()
@@ -102,23 +105,38 @@ class Drawers:
             self._process.start()
             theirs.close()
 
+    def submit(self, jobs: dict) -> Callable[[], dict]:
+        """Start drawing ``jobs`` {name: (function name, arguments)}; returns the function that waits for them and
+        gives {name: PNG bytes}. In the workers if there are (the caller works on meanwhile; one batch at a
+        time), else drawn in this process when that function is called."""
+        names = list(jobs)
+        if self._process is None:
+            return lambda: {name: _draw(*jobs[name]) for name in names}
+        if self._pending:
+            raise RuntimeError("Drawers.submit: the figures submitted before were not collected")
+        self._conn.send([jobs[n] for n in names])
+        self._pending = True
+
+        def collect() -> dict:
+            drawn = self._conn.recv()
+            self._pending = False
+            for k, name in enumerate(names):
+                if isinstance(drawn[k], str):
+                    raise RuntimeError(f"drawing figure {name!r} failed:\n{drawn[k]}")
+            return {name: drawn[k] for k, name in enumerate(names)}
+        return collect
+
     def render(self, jobs: dict) -> dict:
         """{name: PNG bytes} of ``jobs`` {name: (function name, arguments)}, in the workers if there are."""
-        if self._process is None:
-            return {name: _draw(f, args) for name, (f, args) in jobs.items()}
-        names = list(jobs)
-        self._conn.send([jobs[n] for n in names])
-        drawn = self._conn.recv()
-        for k, name in enumerate(names):
-            if isinstance(drawn[k], str):
-                raise RuntimeError(f"drawing figure {name!r} failed:\n{drawn[k]}")
-        return {name: drawn[k] for k, name in enumerate(names)}
+        return self.submit(jobs)()
 
     def close(self, failed: bool = False) -> None:
         if self._process is not None:
             if failed:
                 self._process.terminate()
             else:
+                if self._pending:  # drawn and never asked for: taken, so that the worker can finish
+                    self._conn.recv()
                 self._conn.send(None)
             self._process.join()
             self._conn.close()

@@ -11,6 +11,7 @@ import base64
 import html
 import json
 import math
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from string import Template
@@ -185,15 +186,14 @@ def _img(name: str, png: bytes, alt: str) -> str:
     return f'<figure><img src="data:image/png;base64,{data}" alt="{html.escape(alt)}" data-name="{name}"><figcaption>{html.escape(alt)}</figcaption></figure>'
 
 
-def build(result: CalibrationResult, iso: dict | None = None, drawers: drawing.Drawers | None = None) -> dict:
-    """The report files: {"report.html": str, "report.md": str, "figures/NAME.png": bytes, ...}.
-
-    iso: :func:`iso_block` of an iso.json; drawers: the figure workers to draw with (:mod:`calib.report.drawing`;
-    default: started for this report).
-    """
+def _figure_jobs(result: CalibrationResult) -> dict:
+    """{name: (function of calib.report.figures, arguments, alt text)} of the report's figures, the slowest
+    (the correlation matrix, a name per parameter) first."""
     cal = result.rows["calibration"]
     val = result.rows.get("validation")
-    jobs = {"per_pose_calibration": ("per_pose_errors", (cal, "calibration poses"),
+    jobs = {"correlation": ("correlation_heatmap", (list(result.correlation_names), result.correlation),
+                            "Correlation matrix of the estimated parameters"),
+            "per_pose_calibration": ("per_pose_errors", (cal, "calibration poses"),
                                      "Largest target error per calibration pose, before and after (log scale)"),
             "histogram_calibration": ("histograms", (cal, "calibration rows"),
                                       "Error histograms, calibration rows")}
@@ -206,9 +206,6 @@ def build(result: CalibrationResult, iso: dict | None = None, drawers: drawing.D
                           "After-calibration error vectors over the workspace (base frame)")
     jobs["error_vs_distance"] = ("error_vs_distance", (cal, "error vs distance from the base"),
                                  "Position error against the distance from the base origin")
-    residual_figures = list(jobs)
-    jobs["correlation"] = ("correlation_heatmap", (list(result.correlation_names), result.correlation),
-                           "Correlation matrix of the estimated parameters")
     if result.accuracy_map is not None:
         jobs["accuracy_map"] = ("accuracy_map", (result.accuracy_map,),
                                 "Predicted accuracy of the calibrated model over the joint space, and where "
@@ -216,10 +213,27 @@ def build(result: CalibrationResult, iso: dict | None = None, drawers: drawing.D
     if result.selection:
         jobs["selection"] = ("selection_curve", (result.selection,),
                              "Model selection: held-out error against the number of parameters estimated")
-    order = sorted(jobs, key=lambda k: k != "correlation")  # the slowest (a label per parameter) started first
-    png = drawing.render({k: jobs[k][:2] for k in order}, drawers)
+    return jobs
+
+
+def start_figures(result: CalibrationResult, drawers: drawing.Drawers) -> Callable[[], dict]:
+    """Start drawing the report's figures with ``drawers`` (:mod:`calib.report.drawing`); returns the function
+    that waits for them, giving the ``png`` of :func:`build`."""
+    return drawers.submit({k: v[:2] for k, v in _figure_jobs(result).items()})
+
+
+def build(result: CalibrationResult, iso: dict | None = None, png: dict | None = None) -> dict:
+    """The report files: {"report.html": str, "report.md": str, "figures/NAME.png": bytes, ...}.
+
+    iso: :func:`iso_block` of an iso.json; png: the figures {name: PNG bytes} drawn by :func:`start_figures`
+    (default: drawn here, by workers started for them).
+    """
+    jobs = _figure_jobs(result)
+    if png is None:
+        png = drawing.render({k: v[:2] for k, v in jobs.items()})
     alt = {k: v[2] for k, v in jobs.items()}
     figure = lambda name: _img(name, png[name], alt[name])  # noqa: E731
+    residual_figures = [k for k in jobs if k not in ("correlation", "accuracy_map", "selection")]
 
     rep = None
     if iso and iso.get("before", {}).get("pose"):

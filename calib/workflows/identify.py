@@ -405,11 +405,13 @@ def identification_files(mset: MeasurementSet, result: CalibrationResult,
     """(files, warnings) of an identification folder: model.toml, result.json, residuals.csv, iso.json when
     the set has ISO recordings, report.html, report.md and figures/ (drawn by ``drawers`` when given, see
     :mod:`calib.report.drawing`); warnings for what had to be left out."""
+    # the figures drawn by the given workers while the rest is written (else by workers of report.build's own)
+    figures = (lambda: None) if drawers is None else report.start_figures(result, drawers)
     files = {"model.toml": "# Calibrated by calib identify; see result.json\n" + model_to_toml(result.model),
              "result.json": result_json(result), "residuals.csv": residuals_csv(result)}
     iso, warning = identification_iso(mset.path, result.model)
     if iso is not None:
         files["iso.json"] = json_text(iso)
-    files.update(report.build(result, iso=None if iso is None else report.iso_block(iso), drawers=drawers))
+    files.update(report.build(result, iso=None if iso is None else report.iso_block(iso), png=figures()))
     return files, [warning] if warning else []
 
