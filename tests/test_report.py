@@ -193,6 +193,10 @@ def test_figures_submitted_are_drawn_while_the_caller_goes_on(out):
         assert wait() == Drawers(parallel=False).render(jobs)
         workers.submit(jobs)  # left uncollected
     assert workers._process is None
+    with pytest.raises(RuntimeError, match="bad input"), Drawers(parallel=True) as workers:
+        workers.submit({f"blank{k}": ("empty", ()) for k in range(2000)})  # more than a pipe holds
+        raise RuntimeError("bad input")
+    assert workers._process is None  # stopped with a batch still being sent
 
 
 def test_a_command_process_never_imports_matplotlib():

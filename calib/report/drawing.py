@@ -20,6 +20,7 @@ import multiprocessing
 import os
 import pickle
 import struct
+import threading
 import traceback
 from collections.abc import Callable
 
@@ -97,7 +98,7 @@ class Drawers:
     def __init__(self, parallel: bool | None = None, workers: int = WORKERS):
         parallel = _forks_in_parallel() if parallel is None else parallel
         self._process = self._conn = None
-        self._pending = False  # a batch submitted and not yet collected
+        self._pending = None  # the thread sending a batch submitted and not yet collected
         if parallel:
             context = multiprocessing.get_context("fork")
             self._conn, theirs = context.Pipe()
@@ -112,19 +113,28 @@ class Drawers:
         names = list(jobs)
         if self._process is None:
             return lambda: {name: _draw(*jobs[name]) for name in names}
-        if self._pending:
+        if self._pending is not None:
             raise RuntimeError("Drawers.submit: the figures submitted before were not collected")
-        self._conn.send([jobs[n] for n in names])
-        self._pending = True
+        # sent by a thread: the pipe holds 64 KB, and a worker still loading matplotlib reads nothing yet
+        sender = threading.Thread(target=self._send, args=([jobs[n] for n in names],), daemon=True)
+        sender.start()
+        self._pending = sender
 
         def collect() -> dict:
+            sender.join()
             drawn = self._conn.recv()
-            self._pending = False
+            self._pending = None
             for k, name in enumerate(names):
                 if isinstance(drawn[k], str):
                     raise RuntimeError(f"drawing figure {name!r} failed:\n{drawn[k]}")
             return {name: drawn[k] for k, name in enumerate(names)}
         return collect
+
+    def _send(self, batch: list) -> None:
+        try:
+            self._conn.send(batch)
+        except OSError:  # the worker was stopped (the command failed): nothing to send to
+            pass
 
     def render(self, jobs: dict) -> dict:
         """{name: PNG bytes} of ``jobs`` {name: (function name, arguments)}, in the workers if there are."""
@@ -134,8 +144,11 @@ class Drawers:
         if self._process is not None:
             if failed:
                 self._process.terminate()
+                if self._pending is not None:  # its send ends (broken pipe) with the worker
+                    self._pending.join()
             else:
-                if self._pending:  # drawn and never asked for: taken, so that the worker can finish
+                if self._pending is not None:  # drawn and never asked for: taken, so that the worker can finish
+                    self._pending.join()
                     self._conn.recv()
                 self._conn.send(None)
             self._process.join()
