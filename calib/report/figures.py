@@ -18,9 +18,12 @@ BEFORE, AFTER, OUTLIER = "#c0504d", "#1f77b4", "#ff7f0e"
 
 
 def empty() -> bytes:
-    """A blank figure's PNG: drawn once by a worker to load matplotlib's fonts before the real figures."""
+    """A small figure's PNG, drawn once by a worker before the real figures (on a CPU otherwise idle): a text
+    and a log axis's tick label in mathtext load matplotlib's fonts and its mathtext machinery (0.1 s, which
+    the first log-scale figure paid)."""
     fig = Figure(figsize=(1, 1))
     fig.text(0.5, 0.5, "calib")
+    fig.text(0.1, 0.1, r"$\mathdefault{10^{-2}}$")
     return _png(fig)
 
 
