@@ -30,7 +30,8 @@ without uncertainty) is written as null.
 row,outlier`` then the errors (model minus measured) in the measurement frame ``ex_before,ey_before,ez_before,
 ex_after,ey_after,ez_after`` and the measured target position in the calibrated base frame ``x_base,y_base,
 z_base``, all in mm; for 6-DoF sets then the orientation errors ``angle_before_deg,angle_after_deg`` (the
-rotation angle between the modelled and the measured probe orientation, degrees).
+rotation angle between the modelled and the measured probe orientation, degrees; ``nan`` on the rows of a file
+measured without orientations, the validation file of a 6-DoF calibration say).
 """
 
 from __future__ import annotations
@@ -281,7 +282,9 @@ def residual_values(r: RowErrors, six: bool) -> np.ndarray:
     base-frame position (mm), with ``six`` the angles before and after (deg)."""
     values = np.hstack([r.before, r.after, r.base]) * 1e3
     if six:
-        values = np.hstack([values, np.degrees(np.column_stack([r.angle_before, r.angle_after]))])
+        angles = (np.full((len(r), 2), np.nan) if r.angle_after is None  # a set measured without orientations
+                  else np.degrees(np.column_stack([r.angle_before, r.angle_after])))
+        values = np.hstack([values, angles])
     return values
 
 
@@ -382,6 +385,8 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
         try:
             col = lambda *names: np.array([[float(r[n]) for n in names] for r in part]) * 1e-3
             angle = lambda n: np.radians([float(r[n]) for r in part]) if n in part[0] else None
+            if all(r.get(ANGLE_COLUMNS[1]) == "nan" for r in part):  # this set was measured without orientations
+                angle = lambda n: None  # noqa: E731
             out[name] = RowErrors(np.array([r["pose"] for r in part]), np.array([r["target"] for r in part]),
                                   np.array([int(r["row"]) for r in part]), np.array([r["outlier"] == "1" for r in part]),
                                   col("ex_before", "ey_before", "ez_before"), col("ex_after", "ey_after", "ez_after"),

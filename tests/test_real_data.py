@@ -185,3 +185,31 @@ def test_ur5_joints_in_degrees_under_rad_are_named_by_the_reader(tmp_path):
     catalogue._rows("poses.csv", catalogue._map_q(lambda q: [np.degrees(v) for v in q]))(folder, tmp_path)
     with pytest.raises(InputError, match="look like degrees"):
         load_set(folder)
+
+
+def _drop_orientations(path):
+    import csv
+
+    rows = list(csv.reader(open(path, newline="")))
+    keep = [i for i, c in enumerate(rows[0]) if c not in ("qw", "qx", "qy", "qz")]
+    with open(path, "w", newline="") as f:
+        csv.writer(f).writerows([[r[i] for i in keep] for r in rows])
+
+
+@pytest.mark.parametrize("plain", ["validation.csv", "poses.csv"])
+def test_ur5_six_dof_and_position_only_files_mixed(tmp_path, plain):
+    # a 6-DoF calibration checked with a reflector's positions, and the reverse: positions compared where both
+    # files have them, orientations only where the fit had them; residuals.csv says nan where a file has none
+    from calib.result import read_residuals, residuals_csv
+
+    folder = ur5_set(tmp_path / "set")
+    _drop_orientations(folder / plain)
+    r = calibrate(load_set(folder), level="geometric")
+    six = plain == "validation.csv"
+    assert set(r.orientation or {}) == ({"calibration"} if six else set())
+    assert any("orientations were not used" in n for n in r.notes) == (not six)
+    (tmp_path / "residuals.csv").write_text(residuals_csv(r))
+    back = read_residuals(tmp_path / "residuals.csv")
+    assert back["validation"].angle_after is None
+    assert (back["calibration"].angle_after is not None) == six
+    assert r.validation_without_flagged.after.rms_mm < 0.5  # the positions still compared: 0.36-0.43 mm

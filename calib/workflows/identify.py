@@ -85,6 +85,10 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     kinematics held fixed. A target not in the calibration set always gets its own offset fitted that way.
     """
     val = mset.validation
+    notes = []
+    if val.quat is not None and ps.target_dim == 3:  # the targets' orientations were never fitted
+        val = replace(val, quat=None)
+        notes.append("the validation file's orientations were not used: the calibration file has positions only")
     targets = list(ps.targets)
     new = sorted(set(val.target) - set(targets))
     all_targets = targets + new
@@ -105,7 +109,6 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
         x = np.where(keep, state.x, start.x)
         state = State(x, start.R0, tuple(start.R0t[i] if i in refit else r for i, r in enumerate(state.R0t)))
         cols.append(np.arange(vps.base.start, vps.base.stop))
-    notes = []
     if cols:
         state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
@@ -354,7 +357,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
     if cal.angle_after is not None:
         orientation = {"calibration": BeforeAfter(AngleStats.of(cal.angle_before[act_b]),
                                                   AngleStats.of(cal.angle_after[~cal.outlier]))}
-        if val is not None:
+        if val is not None and val.angle_after is not None:  # a validation file with orientations
             orientation["validation"] = BeforeAfter(AngleStats.of(val.angle_before), AngleStats.of(val.angle_after))
     est_names = [ps.names[i] for i in after.estimated]
     std = after.std
