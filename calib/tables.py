@@ -162,8 +162,10 @@ def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Cha
                 margin: float | None = 0.0) -> np.ndarray:
     """(n, dof) joint values (SI) of the columns q1..qN, given in the file's units (L m and A rad per unit
     of length and angle); checked against the chain's limits widened by ``margin`` (file units; None: not
-    checked)."""
+    checked). A table without rows is an error."""
     cols = joint_columns(path, header, chain.dof)
+    if not rows:
+        raise InputError(f"{path}: no data rows")
     q = np.column_stack([numeric_column(path, header, rows, c) for c in cols]) * joint_factors(chain, L, A)
     if margin is not None:
         check_limits(path, q, np.arange(2, len(rows) + 2), chain, L, A, margin)

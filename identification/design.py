@@ -229,8 +229,10 @@ class _Sequential:
         self.B = _products(self.JT, self.P, self.r)
         if self.logdet:
             self.Pn = np.linalg.inv(self.M[np.ix_(self.nuis, self.nuis)])
-            JTn = self.JT.reshape(p, self.r, -1)[self.nuis].reshape(len(self.nuis), -1)
-            self.Bn = _products(JTn, self.Pn, self.r) if len(self.nuis) else None
+            self.Bn = None  # no nuisance parameters (the registration level: the frame and targets are the aim)
+            if len(self.nuis):
+                JTn = self.JT.reshape(p, self.r, -1)[self.nuis].reshape(len(self.nuis), -1)
+                self.Bn = _products(JTn, self.Pn, self.r)
         else:
             self.Z = (self.F.T @ self.P @ self.JT).reshape(self.F.shape[1], self.r, -1)
         self.updates = 0

@@ -265,6 +265,15 @@ def test_predict_needs_a_target(sim, cal, tmp_path, capsys):
     assert not (tmp_path / "p.csv").exists()
 
 
+def test_predict_of_a_header_only_file_is_an_error(sim, cal, tmp_path, capsys):
+    out, _ = cal
+    write_csv(tmp_path / "joints.csv", ["pose", "target", *(f"q{k}" for k in range(1, 7))], [])
+    assert main(["predict", str(out / "model.toml"), str(tmp_path / "joints.csv"), "--out", str(tmp_path / "p.csv")]) == 2
+    line = one_error_line(capsys.readouterr().err, "predict")
+    assert str(tmp_path / "joints.csv") in line and "no data rows" in line
+    assert not (tmp_path / "p.csv").exists()
+
+
 # ---------------------------------------------------------------- register
 
 XYZ, RPY = np.array([1250.0, -340.0, 85.0]), np.array([0.4, -0.3, 35.0])  # mm, deg

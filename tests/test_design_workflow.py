@@ -96,12 +96,26 @@ def test_workspace_box_range_and_floor_are_honoured(tmp_path):
     (["--cell", str(SET / "cell.toml")], "give --cell only with a MODEL"),
     (["--method", "relaxation", "--criterion", "O2"], "not concave"),
     (["--candidates", "5"], "fewer than"),
+    (["--criterion", "I", "--task-poses", "HEADER_ONLY"], "no data rows"),
 ])
 def test_user_errors_exit_2_with_one_line(tmp_path, capsys, args, message):
     source = str(SET) if "--cell" in args else "aubo_i5"
+    if "HEADER_ONLY" in args:
+        (tmp_path / "task.csv").write_text("pose,q1,q2,q3,q4,q5,q6\n")
+        args = [str(tmp_path / "task.csv") if a == "HEADER_ONLY" else a for a in args]
     assert main(["design", source, "--poses", "10", "--out", str(tmp_path / "o"), *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("calib design: error: ") and message in err[0]
+
+
+@pytest.mark.parametrize("criterion", ["D", "I"])
+def test_design_for_the_registration_level(tmp_path, criterion):
+    # the frame and the targets are what the poses are chosen for: no nuisance parameters to marginalise
+    out = tmp_path / "reg"
+    assert main(["design", "aubo_i5", "--poses", "10", "--candidates", "500", "--level", "registration",
+                 "--criterion", criterion, "--out", str(out)]) == 0
+    d = check_folder(out, 10, load_model("aubo_i5"))
+    assert d["chosen"]["D"] > d["random"]["D"]
 
 
 def test_existing_output_needs_force(tmp_path, capsys):
