@@ -48,6 +48,7 @@ from calib.errors import InputError
 from calib.inputs import read_text
 from calib.robots.model import RobotModel
 from calib.tables import csv_rows
+from identification.parameters import LEVELS
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
@@ -321,6 +322,25 @@ def _float(v, default=np.nan) -> float:
     return default if v is None else float(v)
 
 
+def _selection(d, where: str) -> dict | None:
+    """The ``selection`` block of result.json checked: its path of {k, added, cv_rms_mm, cv_se_mm} and the
+    chosen step's index into it (None: no selection ran)."""
+    if d is None:
+        return None
+    try:
+        path = [{"k": int(st["k"]), "added": None if st.get("added") is None else str(st["added"]),
+                 "cv_rms_mm": float(st["cv_rms_mm"]), "cv_se_mm": float(st["cv_se_mm"])} for st in d["path"]]
+        chosen = int(d["chosen"])
+        out = {**d, "path": path, "chosen": chosen, "folds": int(d["folds"]),
+               "kept": [str(n) for n in d["kept"]], "fixed": [str(n) for n in d["fixed"]]}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{where}: expected {{folds, chosen, kept, fixed, path: [{{k, added, cv_rms_mm, "
+                         f"cv_se_mm}}, ...]}} ({type(exc).__name__}: {exc})") from None
+    if not 0 <= chosen < len(path):
+        raise InputError(f"{where}: chosen {chosen} is not a step of its path (0 to {len(path) - 1})")
+    return out
+
+
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
     """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
     if not isinstance(d, dict):
@@ -334,6 +354,8 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
         status = d.get("status", "ok")
         if status not in ("ok", "warning", "failed"):
             raise InputError(f"{path}: status {status!r} is not ok, warning or failed")
+        if d["level"] not in LEVELS:
+            raise InputError(f"{path}: level {d['level']!r} is not one of {', '.join(LEVELS)}")
         return CalibrationResult(
             level=str(d["level"]), status=status, reasons=tuple(map(str, d.get("reasons", []))), robot=dict(d["robot"]), instrument=dict(d["instrument"]),
             counts=dict(d["counts"]), set=str(d.get("set", "")),
@@ -358,7 +380,7 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
             outliers=flagged(d["outliers"]), validation_outliers=flagged(d.get("validation_outliers", [])),
             statistics=dict(d["statistics"]), solver=dict(d["solver"]), timing=dict(d.get("timing", {})),
             provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}),
-            selection=d.get("selection"))
+            selection=_selection(d.get("selection"), f"{path}: selection"))
     except InputError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -377,6 +399,9 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
     if not rows or set(RESIDUAL_COLUMNS) - set(rows[0]) or any(None in r.values() for r in rows):
         raise InputError(f"{path}: not a residuals.csv written by calib identify (columns "
                          f"{', '.join(RESIDUAL_COLUMNS)})")
+    unknown = sorted({r["set"] for r in rows} - set(SETS))
+    if unknown:
+        raise InputError(f"{path}: set {unknown[0]!r} is not one of {', '.join(SETS)}")
     out = {}
     for name in SETS:
         part = [r for r in rows if r["set"] == name]
@@ -403,7 +428,25 @@ def read_result(folder) -> CalibrationResult:
     if not path.is_file():
         raise InputError(f"{path}: missing file (run calib identify first)")
     try:
-        d = json.loads(read_text(path, "result.json"))
-    except (json.JSONDecodeError, RecursionError) as exc:
+        d = json.loads(read_text(path, "result.json"), parse_constant=_not_finite, parse_float=_finite)
+    except (json.JSONDecodeError, RecursionError, ValueError) as exc:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
-    return replace(result_from_json(d, str(path)), rows=read_residuals(folder / "residuals.csv"))
+    result = result_from_json(d, str(path))
+    rows = read_residuals(folder / "residuals.csv")
+    for name in SETS:
+        n, key = len(rows[name]) if name in rows else 0, f"{name}_rows"
+        if key in result.counts and n != result.counts[key]:
+            raise InputError(f"{folder / 'residuals.csv'}: {n} {name} rows, result.json counts "
+                             f"{result.counts[key]}: the two files are not of one identification")
+    return replace(result, rows=rows)
+
+
+def _not_finite(name: str):
+    raise ValueError(f"{name} is not a number result.json holds (calib writes null)")
+
+
+def _finite(text: str) -> float:
+    v = float(text)
+    if not np.isfinite(v):
+        raise ValueError(f"{text} is out of range")
+    return v

@@ -261,3 +261,31 @@ def test_figure_png_is_cropped_as_savefig_tight_crops_it(far):
     assert abs(ours[0] - reference[0]) <= 6 and abs(ours[1] - reference[1]) <= 6
     if far:
         assert ours[0] > 5 * 100 + 3 * 100  # the far text is in the picture
+
+
+def _selection_path_broken(folder):
+    d = json.loads((folder / "result.json").read_text())
+    d["selection"]["path"] = [{"x": 1}]
+    (folder / "result.json").write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_selection_path_broken, "selection: expected"),
+    (lambda f: (f / "result.json").write_text(re.sub(r'"sigma_mm": [0-9.e+-]+', '"sigma_mm": NaN',
+                                                     (f / "result.json").read_text(), count=1)), "NaN is not a number"),
+    (lambda f: (f / "result.json").write_text(re.sub(r'"sigma_mm": [0-9.e+-]+', '"sigma_mm": 1e999',
+                                                     (f / "result.json").read_text(), count=1)), "out of range"),
+    (lambda f: (f / "result.json").write_text((f / "result.json").read_text().replace('"level": "geometric"',
+                                                                                      '"level": "xyz"')), "level 'xyz'"),
+    (lambda f: (f / "residuals.csv").write_text("".join((f / "residuals.csv").read_text().splitlines(True)[:20])),
+     "not of one identification"),
+    (lambda f: (f / "residuals.csv").write_text((f / "residuals.csv").read_text().replace("\ncalibration,", "\ncalibrat,", 1)),
+     "set 'calibrat'"),
+])
+def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, edit, message):
+    folder = tmp_path / "copy"
+    shutil.copytree(out, folder)
+    edit(folder)
+    assert main(["report", str(folder)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
