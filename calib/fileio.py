@@ -165,19 +165,30 @@ def write_folder(out, files: dict[str, str | bytes], force: bool = False, inputs
 
 
 def write_files(folder, files: dict[str, str | bytes]) -> None:
-    """Write files into an existing folder of calib's, each replaced whole (written beside it, then renamed over
-    it), under the folder's lock."""
+    """Write files into an existing folder of calib's (one with its marker), all or nothing, under the folder's
+    lock: every file is written beside its target first (a failure removes them all and names the file), then
+    each is renamed over its target."""
     folder = _absolute(folder)
+    if not is_calib_folder(folder):
+        raise InputError(f"{folder}: was not written by calib (no {MARKER} marker in it): only calib's own output "
+                         f"folders are written into")
     with _lock(folder):
-        for name, content in files.items():
-            target = folder / name
-            try:
-                target.parent.mkdir(parents=True, exist_ok=True)
+        written = []
+        try:
+            for name, content in files.items():
+                target = folder / name
                 tmp = target.with_name(target.name + ".partial")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                if target.is_dir() and not target.is_symlink():
+                    raise IsADirectoryError(21, "is a folder")
+                written.append((tmp, target))
                 tmp.write_bytes(content) if isinstance(content, bytes) else tmp.write_text(content)
-                tmp.replace(target)
-            except OSError as exc:
-                raise InputError(f"{target}: cannot write: {exc.strerror or exc}") from None
+        except OSError as exc:
+            for tmp, _ in written:
+                tmp.unlink(missing_ok=True)
+            raise InputError(f"{target}: cannot write: {exc.strerror or exc}") from None
+        for tmp, target in written:
+            tmp.replace(target)
 
 
 def check_output_file(path, inputs=(), force: bool = False) -> Path:

@@ -167,3 +167,21 @@ def test_ctrl_c_during_identify_exits_130_and_leaves_nothing(tmp_path):
     assert err.strip().splitlines()[-1] == "calib identify: interrupted; nothing written"
     assert "Traceback" not in err
     assert sorted(q.name for q in tmp_path.iterdir()) == ["set"]
+
+
+def test_write_files_into_a_calib_folder_all_or_nothing(tmp_path):
+    from calib.fileio import MARKER, write_files
+
+    folder = tmp_path / "out"
+    folder.mkdir()
+    with pytest.raises(InputError, match="no .calib marker"):  # a folder of the user's is never written into
+        write_files(folder, {"a.txt": "new"})
+    (folder / MARKER).write_text("calib\n")
+    (folder / "a.txt").write_text("old")
+    (folder / "b.txt").mkdir()  # the second file cannot be written: the first is not replaced either
+    with pytest.raises(InputError, match="b.txt: cannot write"):
+        write_files(folder, {"a.txt": "new", "b.txt": "new", "c/d.png": b"new"})
+    assert (folder / "a.txt").read_text() == "old"
+    assert sorted(p.name for p in folder.iterdir()) == [MARKER, "a.txt", "b.txt"]  # nothing half-written
+    write_files(folder, {"a.txt": "new", "c/d.png": b"\x89"})
+    assert (folder / "a.txt").read_text() == "new" and (folder / "c" / "d.png").read_bytes() == b"\x89"
