@@ -286,7 +286,7 @@ def cmd_predict(args) -> None:
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
-    cov = None if result is None else read_covariance(result)
+    cov = None if result is None else read_covariance(result, model)
     if args.result and cov is None:
         raise InputError(f"{result}: no covariance (missing file, or written by an older calib identify)")
     sigma = None if cov is None else sigma_of(prediction_covariances(model, cov, q, targets))

@@ -274,6 +274,36 @@ def test_predict_of_a_header_only_file_is_an_error(sim, cal, tmp_path, capsys):
     assert not (tmp_path / "p.csv").exists()
 
 
+def _result_of_another_robot(result):
+    result["robot"]["name"] = "ur5"
+
+
+def _negated_covariance(result):
+    result["covariance"]["matrix"] = [[-v for v in row] for row in result["covariance"]["matrix"]]
+
+
+def _foreign_names(result):
+    result["covariance"]["names"] = [f"x{k}" for k in range(len(result["covariance"]["names"]))]
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_result_of_another_robot, "not of this model's 'aubo_i5'"),
+    (_negated_covariance, "not symmetric positive semi-definite"),
+    (_foreign_names, "none of its parameters"),
+])
+def test_predict_refuses_a_covariance_not_of_the_model(sim, cal, tmp_path, capsys, edit, message):
+    out, _ = cal
+    result = json.loads((out / "result.json").read_text())
+    edit(result)
+    (tmp_path / "result.json").write_text(json.dumps(result))
+    write_csv(tmp_path / "joints.csv", ["pose", "target", *(f"q{k}" for k in range(1, 7))], [["A", "T1", 0, 0, 0, 0, 0, 0]])
+    assert main(["predict", str(out / "model.toml"), str(tmp_path / "joints.csv"), "--result", str(tmp_path / "result.json"),
+                 "--out", str(tmp_path / "p.csv")]) == 2
+    line = one_error_line(capsys.readouterr().err, "predict")
+    assert message in line
+    assert not (tmp_path / "p.csv").exists()
+
+
 # ---------------------------------------------------------------- register
 
 XYZ, RPY = np.array([1250.0, -340.0, 85.0]), np.array([0.4, -0.3, 35.0])  # mm, deg

@@ -50,23 +50,33 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
     that do not move a position, such as a 6-DoF probe's orientation, drop out)."""
     problem, state = _problem(model, np.atleast_2d(np.asarray(q, dtype=float)), targets)
     keep = [i for i, n in enumerate(cov.names) if n in problem.ps.names]
+    if cov.names and not keep:
+        raise InputError(f"covariance: none of its parameters ({cov.names[0]}, ...) is one of the model's")
     idx = [problem.ps.index(cov.names[i]) for i in keep]
     return position_covariances(problem, state, idx, cov.matrix[np.ix_(keep, keep)])
 
 
-def read_covariance(path) -> Covariance | None:
-    """The ``covariance`` block of a result.json (None when the file or the block is absent)."""
+def read_covariance(path, model: RobotModel) -> Covariance | None:
+    """The ``covariance`` block of a result.json (None when the file or the block is absent), checked to be of
+    ``model``'s robot (its name and joints, as result.json's ``robot`` records them) and a covariance
+    (symmetric, positive semi-definite)."""
     import json
 
     path = Path(path)
     if not path.is_file():
         return None
     try:
-        block = json.loads(read_text(path, "result.json")).get("covariance")
+        d = json.loads(read_text(path, "result.json"))
+        block, robot = d.get("covariance"), d.get("robot") or {}
     except (json.JSONDecodeError, AttributeError) as exc:
         raise InputError(f"{path}: not a result.json written by calib identify ({exc})") from None
     if block is None:
         return None
+    chain = model.chain
+    joints = [j.name for j in chain.joints]
+    if robot.get("name") != chain.name or robot.get("joints") != joints:
+        raise InputError(f"{path}: the identification of robot {robot.get('name')!r} (joints "
+                         f"{robot.get('joints')}), not of this model's {chain.name!r} ({joints})")
     try:
         names = tuple(map(str, block["names"]))
         matrix = np.array(block["matrix"], dtype=float).reshape(len(names), len(names))
@@ -74,8 +84,11 @@ def read_covariance(path) -> Covariance | None:
         raise InputError(f"{path}: covariance: expected {{names, matrix}} ({exc})") from None
     if not np.all(np.isfinite(matrix)):
         raise InputError(f"{path}: covariance: not finite")
+    scale = max(float(np.abs(matrix).max(initial=0.0)), 1e-300)
+    if np.abs(matrix - matrix.T).max(initial=0.0) > 1e-9 * scale or \
+            np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min(initial=0.0) < -1e-9 * scale:
+        raise InputError(f"{path}: covariance: not symmetric positive semi-definite")
     return Covariance(names, matrix)
-
 
 
 MAP_POSES = 300  # joint configurations drawn over the joint limits for the accuracy map
