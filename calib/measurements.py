@@ -360,7 +360,11 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
         lo, hi = vector(spec, (2,), f"{where} [bounds] {name}")
         if not lo < hi:
             raise InputError(f"{where} [bounds] {name}: expected [lower, upper] with lower < upper, got {spec!r}")
-        f = _factor(ps.units[ps.index(name)], L, A)
+        k = ps.index(name)
+        f = _factor(ps.units[k], L, A)
+        if not ps.base.start <= k < ps.base.stop and not lo * f <= ps.nominal[k] <= hi * f:  # fits start there
+            raise InputError(f"{where} [bounds] {name}: [{lo:g}, {hi:g}] excludes its nominal value "
+                             f"{ps.nominal[k] / f:g} (file units): bounds must contain the model's value")
         out[name] = (lo * f, hi * f)
     return out
 

@@ -44,10 +44,19 @@ def test_bounds_are_respected(base, tmp_path):
     assert -0.01 - 1e-12 <= _param(r, "j2.a").estimate <= 0.01 + 1e-12
 
 
+def test_a_frame_bound_the_data_push_against_is_named_in_the_verdict(base, tmp_path):
+    # the frame's start is the registration's, hundreds of mm away: held in [0, 1] mm, the fit fails, and says
+    # which bound it was held by
+    r = calibrate(_with_cell(base, tmp_path, '\n[bounds]\n"base.tx" = [0.0, 1.0]\n'))
+    assert 0.0 <= _param(r, "base.tx").estimate <= 1.0
+    assert r.status == "failed" and any("base.tx sits at a bound" in x for x in r.reasons)
+
+
 @pytest.mark.parametrize("extra, words", [
     ('\n[priors]\n"j9.a" = { sigma = 0.1 }\n', ["[priors] j9.a", "not a parameter"]),
     ('\n[priors]\n"j2.a" = 0.1\n', ["[priors] j2.a", "sigma"]),
     ('\n[bounds]\n"j2.a" = [1.0, -1.0]\n', ["[bounds] j2.a", "lower < upper"]),
+    ('\n[bounds]\n"j3.a" = [100.0, 101.0]\n', ["[bounds] j3.a", "excludes its nominal value -408"]),
 ])
 def test_bad_priors_and_bounds_name_the_key(base, tmp_path, extra, words):
     with pytest.raises(InputError) as info:

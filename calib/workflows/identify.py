@@ -261,7 +261,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     if verbose:
         print(f"after: level {level}", file=sys.stderr)
     priors, bounds = _priors(mset, ps), _bounds(mset, ps)
-    after = identify(problem, before.state, free, before.weights, priors=priors, bounds=bounds,
+    start = before.state if bounds is None else replace(before.state, x=np.clip(before.state.x, *bounds))
+    after = identify(problem, start, free, before.weights, priors=priors, bounds=bounds,
                      outlier_threshold=threshold, progress=progress, start=False)
     selection, full = None, after
     if select == "auto" and level in SELECTED_LEVELS:
@@ -273,7 +274,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
             if verbose:
                 print(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
                       f"parameters kept by cross-validation", file=sys.stderr)
-            after = identify(problem, before.state, free & selection.keep, before.weights, priors=priors,
+            after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
                              bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
     solve_s = time.perf_counter() - t1
     if not np.isfinite(after.cost_final):

@@ -188,13 +188,15 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         if ps.compliance.start <= i < ps.compliance.stop and std[k] >= abs(after.state.x[i]):
             warn.append(f"{ps.names[i]} = {after.state.x[i]:.3g} +- {std[k]:.2g} {ps.units[i]}: not determined by "
                         f"these poses (its uncertainty is as large as the estimate)")
+    at_bound = []
     if bounds is not None:
         lo, hi = bounds
         for i in after.estimated:
             x = after.state.x[i]
             if np.isfinite(lo[i]) and abs(x - lo[i]) <= 1e-9 * max(1.0, abs(lo[i])) or \
                     np.isfinite(hi[i]) and abs(x - hi[i]) <= 1e-9 * max(1.0, abs(hi[i])):
-                warn.append(f"{ps.names[i]} sits at a bound of [bounds]: the data want it beyond")
+                at_bound.append(f"{ps.names[i]} sits at a bound of [bounds]: the data want it beyond")
+    warn += at_bound
     m = int(np.count_nonzero(after.weights)) * problem.n_res
     if m < REDUNDANCY * len(after.estimated):
         warn.append(f"{m} measured coordinates for {len(after.estimated)} estimated parameters, fewer than "
@@ -202,7 +204,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:
-        return FAILED, failed
+        return FAILED, failed + at_bound  # a bound the data push against may be why
     return (WARNING, warn) if warn else (OK, [])
 
 
