@@ -112,3 +112,17 @@ def test_unexplained_residuals_with_a_mass_model_point_to_the_compliance_level(t
     compliance = calibrate(s, level="compliance")
     assert compliance.statistics["sigma_hat"] < 1.5
     assert not any("--level compliance" in r for r in compliance.reasons)
+
+
+def test_a_given_frame_is_the_start_and_the_notes_say_how_far_it_moved(base, tmp_path):
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    text = (d / "cell.toml").read_text()
+    assert 'measurement_to_base = "estimate"' in text
+    (d / "cell.toml").write_text(text.replace('measurement_to_base = "estimate"',
+                                              'measurement_to_base = { xyz = [0, 0, 0], rpy = [0, 0, 0] }'))
+    r = calibrate(load_set(d))
+    T = r.model.measurement_to_base
+    note = [n for n in r.notes if n.startswith("[frames] measurement_to_base")]
+    assert len(note) == 1 and f"{np.linalg.norm(T[:3, 3]) * 1e3:.4g} mm" in note[0]
+    assert r.status == "ok"  # a start far from the frame still converges (closed-form registration)

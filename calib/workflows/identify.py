@@ -290,6 +290,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         va, notes = _validation_errors(mset, after.state, ps, compliance)
         rows["validation"] = _row_errors(mset.validation, vb, va,
                                          validation_outliers(mset.validation, va[0], threshold), calibrated)
+    if model.measurement_to_base is not None:
+        notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state),
                      _selection_json(selection))
@@ -313,6 +315,16 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     if status == verdict.FAILED:
         reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
+
+
+def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:
+    """The note on a measurement_to_base given in cell.toml: the start of its estimate, and how far the fit
+    moved it (mm, deg)."""
+    d = np.linalg.norm(fitted[:3, 3] - given[:3, 3]) * 1e3
+    c = (np.trace(given[:3, :3].T @ fitted[:3, :3]) - 1) / 2
+    return (f"[frames] measurement_to_base of cell.toml was the start of the frame's estimate (it is always "
+            f"estimated): the fitted frame is {d:.4g} mm and {np.degrees(np.arccos(np.clip(c, -1, 1))):.4g} deg "
+            f"from it")
 
 
 def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, sigma_hat: float) -> dict:
