@@ -181,12 +181,7 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
         raise InputError(f"{path}: row {i + 2}, column 'q{k + 1}': {q[i, k] / joint_factors(model.chain, L, A)[k]:.6g} "
                          f"is far outside the joint limits: not a joint reading (beyond {MAX_JOINT:g} rad / m)"
                          f"{degrees_hint(q, model.chain, A)}")
-    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
-    far = np.abs(xyz).max(axis=1) > MAX_DISTANCE  # before any square can overflow
-    far[~far] = np.linalg.norm(xyz[~far], axis=1) > MAX_DISTANCE
-    if (bad := np.flatnonzero(far)).size:
-        raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
-                         f"more than {MAX_DISTANCE:g} m from the instrument: not a measurement in [units] length")
+    xyz = _positions(path, header, rows, ("x", "y", "z"), L, "the instrument", "[units] length")
     _, first, which = np.unique(pose, return_index=True, return_inverse=True)
     differ = np.abs(q - q[first[which.ravel()]]).max(axis=1) > 1e-12  # each row against its pose's first row
     if (bad := np.flatnonzero(differ)).size:
@@ -372,17 +367,42 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
 REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")
 
 
+def _positions(path, header, rows, columns, L: float, origin: str, unit: str) -> np.ndarray:
+    """(n, 3) positions (m) of three columns in file units (L m each), each within ``MAX_DISTANCE`` of
+    ``origin`` (an error naming the row and ``unit`` otherwise)."""
+    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in columns]) * L
+    far = np.abs(xyz).max(axis=1) > MAX_DISTANCE  # before any square can overflow
+    far[~far] = np.linalg.norm(xyz[~far], axis=1) > MAX_DISTANCE
+    if (bad := np.flatnonzero(far)).size:
+        raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
+                         f"more than {MAX_DISTANCE:g} m from {origin}: not a measurement in {unit}")
+    return xyz
+
+
+RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
+
+
 def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """Paired points ``point,x_base,y_base,z_base,x,y,z``: (labels, base (n, 3) m, measured (n, 3) m); n >= 3."""
+    """Paired points ``point,x_base,y_base,z_base,x,y,z``: (labels, base (n, 3) m, measured (n, 3) m); n >= 3,
+    labels unique, every point within ``MAX_DISTANCE`` of its frame's origin, and the two sets of one size
+    (their RMS distances from their centroids within ``RIGID`` of each other: a rigid motion keeps distances)."""
     path = Path(path)
     header, rows = read_table(path)
     require_columns(path, header, REGISTRATION)
     if len(rows) < 3:
         raise InputError(f"{path}: {len(rows)} points; a rigid registration needs at least 3 (the paper uses 4)")
     labels = [r[header.index("point")] for r in rows]
-    base = np.column_stack([numeric_column(path, header, rows, c) for c in REGISTRATION[1:4]]) * L
-    meas = np.column_stack([numeric_column(path, header, rows, c) for c in REGISTRATION[4:]]) * L
+    if len(set(labels)) < len(labels):
+        i = next(i for i, lab in enumerate(labels) if labels.index(lab) < i)
+        raise InputError(f"{path}: row {i + 2}, column 'point': {labels[i]!r} is given twice")
+    base = _positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "--unit")
+    meas = _positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "--unit")
     centred = base - base.mean(axis=0)
     if np.linalg.svd(centred, compute_uv=False)[1] < 1e-6 * max(np.abs(centred).max(), 1e-12):
         raise InputError(f"{path}: the base-frame points are collinear: the rotation about their line is undefined")
+    size = lambda p: np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))  # noqa: E731
+    ratio = size(meas) / size(base)
+    if abs(ratio - 1) > RIGID:
+        raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "
+                         f"rigid motion maps one set on the other (are both in one length unit?)")
     return labels, base, meas

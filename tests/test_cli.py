@@ -352,6 +352,33 @@ def test_register_collinear_points(tmp_path, capsys):
     assert str(path) in line and "collinear" in line
 
 
+def _edited_points(tmp_path, edit):
+    rows = read_csv(_points(tmp_path, 1e-3))
+    edit(rows)
+    path = tmp_path / "edited.csv"
+    write_csv(path, list(rows[0]), [list(r.values()) for r in rows])
+    return path
+
+
+def _base_in_metres(rows):
+    for r in rows:
+        for c in ("x_base", "y_base", "z_base"):
+            r[c] = f"{float(r[c]) / 1000:.9f}"
+
+
+@pytest.mark.parametrize("edit, unit, words", [
+    (lambda rows: rows[2].update(point="P1"), "mm", ["row 4, column 'point'", "'P1' is given twice"]),
+    (_base_in_metres, "mm", ["no rigid motion", "one length unit"]),
+    (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument"]),  # mm read as m
+    (lambda rows: rows[1].update(x="1e300"), "mm", ["row 3", "more than 1000 m from the instrument"]),
+])
+def test_register_refuses_points_no_rigid_motion_relates(tmp_path, capsys, edit, unit, words):
+    path = _edited_points(tmp_path, edit)
+    assert main(["register", "--unit", unit, str(path)]) == 2
+    line = one_error_line(capsys.readouterr().err, "register")
+    assert str(path) in line and all(w in line for w in words), line
+
+
 # ---------------------------------------------------------------- errors through the real command line
 
 
