@@ -294,7 +294,9 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     cell, model, instrument, lu, au = load_cell(set_dir)
     L, A = LENGTH[lu], ANGLE[au]
     poses_path = set_dir / "poses.csv"
-    if not poses_path.exists() and (set_dir / "poses.xlsx").exists():
+    if (set_dir / "poses.xlsx").exists():
+        if poses_path.exists():
+            raise InputError(f"{set_dir}: both poses.csv and poses.xlsx: which are the calibration rows? keep one")
         poses_path = set_dir / "poses.xlsx"
     robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
     margin = robot.number("limit_margin", 0.0, 0.0, 1e3)

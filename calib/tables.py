@@ -100,7 +100,7 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
         out = np.array(texts, dtype=float)  # numpy parses the whole column at once; Python's float() names the row
     except ValueError:
         out = None
-    if out is None or not np.isfinite(out).all():
+    if out is None or not np.isfinite(out).all() or any("_" in t for t in texts):
         for i, raw in enumerate(texts):
             number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
     return out

@@ -450,8 +450,22 @@ def cases() -> list[Case]:
             ("export: --urdf over its own model file", ("export", "{tmp}/m.toml", "--urdf", "{tmp}/m.toml",
                                                          "--force"),
              lambda d, t: shutil.copy(Path(__file__).resolve().parents[1] / "calib/robots/models/ur5.toml", t / "m.toml"),
-             ("input",))]:
-        C.append(Case(name, "traceback", args, setup, words=words, outputs=("{out}", "{out}.csv")))
+             ("input",)),
+            ("poses.csv: a number written 1_000", info, _rows(poses, lambda r: [r[0], r[1][:2] + ["1_0"] + r[1][3:]]
+                                                               + r[2:]), ("poses.csv", "row 2", "'1_0'")),
+            ("poses.csv and poses.xlsx both there", info, _write("poses.xlsx", b""), ("poses.xlsx", "keep one")),
+            ("design --level registration", ("design", "aubo_i5", "{N}", "10", "--candidates", "300", "--level",
+                                             "registration", "--out", "{out}"), None, ()),
+            ("design: task poses header only", ("design", "aubo_i5", "{N}", "10", "--candidates", "200", "--criterion",
+                                                "I", "--task-poses", "{tmp}/task.csv", "--out", "{out}"),
+             _write_in("task.csv", "pose,q1,q2,q3,q4,q5,q6\n"), ("task.csv", "no data rows")),
+            ("predict: joints header only", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out", "{out}"),
+             _then(_calibrated, _joints_csv("j.csv", "")), ("j.csv", "no data rows")),
+            ("register: mm and m points", ("register", "{tmp}/r.csv"), _write_in(
+                "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0.1,0,0,101,2,3\nR3,0,0.1,0,1,102,3\n"),
+             ("r.csv", "no rigid motion"))]:
+        C.append(Case(name, "traceback", args, setup, words=words, outputs=("{out}", "{out}.csv"),
+                      expect="ok" if name == "design --level registration" else "error"))
 
     # --- wrong fits
     for name, setup, words in [
