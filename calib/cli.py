@@ -39,16 +39,20 @@ class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpF
     """Help with the description as written and every option's default."""
 
 
-def _int(lo: int):
+def _int(lo: int, hi: int | None = None):
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"expected a whole number >= {lo}, got {text!r}")
+        if v < lo or hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"expected a whole number >= {lo}"
+                                             + ("" if hi is None else f" and <= {hi}") + f", got {text!r}")
         return v
     return parse
+
+
+MAX_ROWS = 1_000_000  # poses a virtual cell simulates, candidates a design draws: beyond, hours of work and GBs
 
 
 def _float(lo: float = -math.inf, hi: float = math.inf, above: bool = False):
@@ -508,8 +512,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("simulate", "write a virtual measurement set (a true robot with known errors)", cmd_simulate)
     s.add_argument("model", help="built-in model name (aubo_i5, ur5, abb_irb120, ...) or model file")
     s.add_argument("--out", required=True, help="output set folder (must not exist unless --force)")
-    s.add_argument("--poses", type=_int(1), default=100, help="calibration poses")
-    s.add_argument("--validation", type=_int(0), default=50, help="validation poses")
+    s.add_argument("--poses", type=_int(1, MAX_ROWS), default=100, help="calibration poses")
+    s.add_argument("--validation", type=_int(0, MAX_ROWS), default=50, help="validation poses")
     s.add_argument("--seed", type=_int(0), default=0, help="random seed; the same seed gives byte-identical files")
     s.add_argument("--preset", default="default", help="error sizes: 'default' (lengths 0.3 mm, angles 0.05 deg "
                    "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP offset, over 0.3 mm of "
@@ -597,7 +601,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="greedy, exchange (exchanges from the multiplicative algorithm's rounded weights for D "
                         "and O1, from the greedy design otherwise), relaxation (cvxpy, rounded, then exchanges; "
                         "reports an upper bound) or random")
-    s.add_argument("--candidates", type=_int(1), default=10000, help="measurable candidate poses")
+    s.add_argument("--candidates", type=_int(1, MAX_ROWS), default=10000, help="measurable candidate poses")
     s.add_argument("--cell", help="cell.toml (or its folder) for a MODEL: instrument, targets and frame")
     s.add_argument("--seed", type=_int(0), default=0, help="random seed (candidates, task poses, random baseline)")
     s.add_argument("--level", default="geometric", choices=LEVELS, help="error model whose parameters are to be "
@@ -646,7 +650,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--orientation", default="180,0,0", metavar="A,B,C",
                    help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a), in the model's angle unit (180,0,0: tool "
                         "pointing down in degrees)")
-    s.add_argument("--cycles", type=_int(2), default=30, help="cycles P1->P2->P3->P4->P5")
+    s.add_argument("--cycles", type=_int(2, 1000), default=30, help="cycles P1->P2->P3->P4->P5 (ISO 9283: 30)")
     s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame, in the model's length unit (default: "
                    "the model's first target, else the flange origin)")
     s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference configuration, in the model's joint units: P1's "

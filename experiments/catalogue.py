@@ -410,7 +410,10 @@ def cases() -> list[Case]:
             ("iso-program --cube-size 0", ("iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "0",
                                            "--out", "{out}"), ("cube",)),
             ("iso-program --cycles 1", ("iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "300",
-                                        "--cycles", "1", "--out", "{out}"), ("cycles",))]:
+                                        "--cycles", "1", "--out", "{out}"), ("cycles",)),
+            ("iso-program --cycles 10**8 (hours, GBs)", ("iso-program", "aubo_i5", "--cycles", "100000000", "--out",
+                                                         "{out}"), ("cycles", "<= 1000")),
+            ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "<= 1000000"))]:
         C.append(Case(name, "accepted", args, words=words))
     C.append(Case("predict --out a folder", "traceback", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out",
                                                           "{tmp}/d"),
