@@ -185,6 +185,20 @@ def test_model_that_knows_only_the_nominal_robot_changes_nothing(sim, tmp_path):
         assert row["AD_p"] == pytest.approx(r["distance"][name]["AD_p"], abs=1e-5)
 
 
+def test_a_model_of_another_robot_or_cell_is_refused(sim, tmp_path, capsys):
+    s = copy_set(sim, tmp_path / "s")
+    truth = load_model(sim / "truth.toml")
+    other = tmp_path / "ur5.toml"
+    other.write_text(model_to_toml(replace(load_model("ur5"), targets=truth.targets)))
+    assert "the model is of robot 'ur5', the set's robot is 'aubo_i5'" in run_error(capsys, ["iso", str(s), "--model", str(other)])
+    moved = truth.measurement_to_base.copy()
+    moved[:3, 3] += [1.0, 0.0, 0.0]  # another cell's frame: 1 m away
+    far = tmp_path / "far.toml"
+    far.write_text(model_to_toml(replace(truth, measurement_to_base=moved)))
+    err = run_error(capsys, ["iso", str(s), "--model", str(far)])
+    assert "1000 mm RMS" in err and "not a calibration of this robot in this cell" in err
+
+
 def test_model_needs_joint_columns(sim, tmp_path, capsys):
     s = copy_set(sim, tmp_path / "s")
     rows = rows_of(s / "iso" / "pose.csv")

@@ -40,6 +40,7 @@ from calib.iso.characteristics import (average_row, distance_characteristics, mu
                                        stabilization_summary, trace_problems)
 from calib.iso.recordings import IsoSet
 from calib.robots.branches import branch_changes
+from calib.robots.chain import FAR_FROM_MODEL
 from calib.robots.model import RobotModel
 from calib.robots.predict import predict_positions
 
@@ -169,6 +170,9 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
         raise InputError(f"{rec.source}: --model needs the joint columns q1..q{iso.model.chain.dof} of every attained pose")
     if model.chain.dof != rec.q.shape[1]:
         raise InputError(f"{rec.source}: the model has {model.chain.dof} joints but the file has {rec.q.shape[1]}")
+    mine, theirs = iso.model.chain, model.chain
+    if theirs.name != mine.name or [j.name for j in theirs.joints] != [j.name for j in mine.joints]:
+        raise InputError(f"the model is of robot {theirs.name!r}, the set's robot is {mine.name!r} (cell.toml)")
     name, point = tcp_point(model, iso.tcp, iso.path / "cell.toml")
     base_model = replace(model, measurement_to_base=None, targets={"__tcp__": point})
     predicted = predict_positions(base_model, rec.q, ["__tcp__"] * len(rec.q))
@@ -176,6 +180,11 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
         attained = apply_transform(invert_transform(model.measurement_to_base), rec.xyz_recorded)
     else:
         attained = rec.xyz
+    rms = float(np.sqrt(np.mean(np.sum((attained - predicted) ** 2, axis=1))))
+    if rms > FAR_FROM_MODEL * theirs.reach:
+        raise InputError(f"the model puts the attained poses {rms * 1e3:.4g} mm RMS from where they were measured, "
+                         f"more than {FAR_FROM_MODEL:.0%} of the robot's reach: not a calibration of this robot in this "
+                         f"cell (another cell's measurement_to_base, or another robot's model)")
     commanded = np.array([iso.commanded[p][0] for p in rec.pose])
     return commanded + (attained - predicted), name
 

@@ -95,6 +95,10 @@ class Chain:
                      + np.linalg.norm(self.flange[:3]))
 
 
+FAR_FROM_MODEL = 0.02  # of the reach: a robot is never this far (RMS) from its model; data that are come from
+# another robot, frame, unit or column (1 mm on a 1 m arm is a large calibration error)
+
+
 def parameter_names(chain: Chain) -> list[str]:
     """Names of every kinematic parameter of the chain, in vector order: ``j1.alpha, ..., flange.yaw``."""
     names = [f"{j.name}.{p}" for j in chain.joints for p in JOINT_PARAMETERS[chain.convention]]

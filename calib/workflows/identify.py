@@ -24,7 +24,7 @@ from calib.report.drawing import Drawers
 from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
                           FlaggedRow, IdentifiabilitySummary,
                           ParameterRow, RowErrors, json_text, residuals_csv, result_json)
-from calib.robots.chain import with_parameters
+from calib.robots.chain import FAR_FROM_MODEL, with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
@@ -191,7 +191,7 @@ def _flagged(rows: RowErrors, meas: Measurements, index, reach: float) -> tuple[
     say of each: the rigid-body check (:mod:`calib.rigid_body`), and an error no robot model could make (more
     than 2 % of the ``reach`` (m) or 10 deg, the verdict's limits, from a model that fits the other rows)."""
     rb = rigid_body.check(meas.pose, meas.target, meas.xyz, meas.sigma)
-    impossible = np.linalg.norm(rows.after, axis=1) > verdict.RMS_FAIL * reach
+    impossible = np.linalg.norm(rows.after, axis=1) > FAR_FROM_MODEL * reach
     if rows.angle_after is not None:
         impossible |= rows.angle_after > verdict.ANGLE_CHANGE_WARN
     inconsistent = rb.inconsistent | impossible

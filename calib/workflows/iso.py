@@ -28,12 +28,16 @@ def identification_iso(set_dir, model: RobotModel) -> tuple[dict | None, str | N
     set_dir = Path(set_dir)
     if not (set_dir / ISO_DIR).is_dir():
         return None, None
+    warning = None
     try:
         iso = load_iso(set_dir)
         with_joints = iso.poses is not None and iso.poses.q is not None
-        results = evaluate(iso, model=model if with_joints else None, model_label="calibrated model")
+        try:
+            results = evaluate(iso, model=model if with_joints else None, model_label="calibrated model")
+        except CalibError as exc:  # the calibrated model cannot predict them (a failed fit): measured only
+            results, warning = evaluate(iso), f"ISO 9283 predicted after calibration left out: {exc}"
         if (set_dir / COMPENSATED).is_dir():
             results["compensated"] = evaluate(load_iso(set_dir, COMPENSATED))
     except CalibError as exc:
         return None, f"ISO 9283 section left out of the report: {exc}"
-    return results, None
+    return results, warning

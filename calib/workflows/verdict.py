@@ -50,6 +50,7 @@ from dataclasses import replace
 import numpy as np
 
 from calib.measurements import MeasurementSet
+from calib.robots.chain import FAR_FROM_MODEL
 from identification.candidates import joint_box
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
@@ -58,7 +59,6 @@ from identification.solver import Fit, identifiability, identify
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
 SIGMA_HAT_LOW = 0.3
-RMS_FAIL = 0.02  # of the robot's reach
 VALIDATION_FAIL = 10.0
 LENGTH_CHANGE_FAIL = 0.1  # of the robot's reach
 ANGLE_CHANGE_WARN = np.radians(10.0)
@@ -110,9 +110,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     failed, warn = [], []
     s = after.sigma_hat
     reach_mm = problem.chain.reach * 1e3
-    if calibration.after.rms_mm is not None and calibration.after.rms_mm > RMS_FAIL * reach_mm:
+    if calibration.after.rms_mm is not None and calibration.after.rms_mm > FAR_FROM_MODEL * reach_mm:
         failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
-                      f"{RMS_FAIL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot against its "
+                      f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot against its "
                       f"model")
     if level == "registration":
         pass  # the nominal model's residual is the robot's inaccuracy: that is the answer, not a failure
@@ -267,8 +267,8 @@ def _explained(found: list, given: float, what: str) -> list[str]:
 
 def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     """Whether a reading explains the rows: a tenth of the error as given, and within what a robot can be off
-    its model (:data:`RMS_FAIL` of its reach)."""
-    return rms < 0.1 * given and rms < RMS_FAIL * mset.model.chain.reach
+    its model (:data:`FAR_FROM_MODEL` of its reach)."""
+    return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
 def diagnose(mset: MeasurementSet, model) -> list[str]:
