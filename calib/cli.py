@@ -417,6 +417,8 @@ def cmd_iso_program(args) -> None:
     L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
     center = _numbers(args.cube_center, 3, "--cube-center") * L
     size = _numbers(args.cube_size, 1, "--cube-size")[0] * L
+    if size <= 0:
+        raise InputError(f"--cube-size: expected an edge length > 0 ({model.length_unit}), got {args.cube_size!r}")
     orientation = _numbers(args.orientation, 3, "--orientation") * A
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)

@@ -18,8 +18,8 @@ from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import (check_limits, degrees_hint, numeric_column, read_joints, read_table, require_columns,
-                          text_column)
+from calib.tables import (MAX_DISTANCE, check_limits, degrees_hint, numeric_column, positions, read_joints, read_table,
+                          require_columns, text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
@@ -154,7 +154,6 @@ CELL_SECTIONS = {
     "bounds": None,
     "iso": ("frame", "distance_pairs", "path_points", "bands", "settle_window", "path_speed", "tcp"),
 }
-MAX_DISTANCE = 1000.0  # m: no instrument of the kind measures beyond this
 MAX_SIGMA = 0.1  # m: a coordinate uncertainty beyond 10 cm is not a calibration instrument
 MAX_SIGMA_PER_M = 0.01  # m/m
 MAX_ANGLE_SIGMA = 0.1  # rad
@@ -181,7 +180,7 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
         raise InputError(f"{path}: row {i + 2}, column 'q{k + 1}': {q[i, k] / joint_factors(model.chain, L, A)[k]:.6g} "
                          f"is far outside the joint limits: not a joint reading (beyond {MAX_JOINT:g} rad / m)"
                          f"{degrees_hint(q, model.chain, A)}")
-    xyz = _positions(path, header, rows, ("x", "y", "z"), L, "the instrument", "[units] length")
+    xyz = positions(path, header, rows, ("x", "y", "z"), L, "the instrument", "not a measurement in [units] length")
     _, first, which = np.unique(pose, return_index=True, return_inverse=True)
     differ = np.abs(q - q[first[which.ravel()]]).max(axis=1) > 1e-12  # each row against its pose's first row
     if (bad := np.flatnonzero(differ)).size:
@@ -369,18 +368,6 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
 REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")
 
 
-def _positions(path, header, rows, columns, L: float, origin: str, unit: str) -> np.ndarray:
-    """(n, 3) positions (m) of three columns in file units (L m each), each within ``MAX_DISTANCE`` of
-    ``origin`` (an error naming the row and ``unit`` otherwise)."""
-    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in columns]) * L
-    far = np.abs(xyz).max(axis=1) > MAX_DISTANCE  # before any square can overflow
-    far[~far] = np.linalg.norm(xyz[~far], axis=1) > MAX_DISTANCE
-    if (bad := np.flatnonzero(far)).size:
-        raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
-                         f"more than {MAX_DISTANCE:g} m from {origin}: not a measurement in {unit}")
-    return xyz
-
-
 RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
 
 
@@ -397,8 +384,8 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if len(set(labels)) < len(labels):
         i = next(i for i, lab in enumerate(labels) if labels.index(lab) < i)
         raise InputError(f"{path}: row {i + 2}, column 'point': {labels[i]!r} is given twice")
-    base = _positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "--unit")
-    meas = _positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "--unit")
+    base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "not a point in --unit")
+    meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "not a point in --unit")
     centred = base - base.mean(axis=0)
     if np.linalg.svd(centred, compute_uv=False)[1] < 1e-6 * max(np.abs(centred).max(), 1e-12):
         raise InputError(f"{path}: the base-frame points are collinear: the rotation about their line is undefined")

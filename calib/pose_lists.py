@@ -22,7 +22,8 @@ from calib.errors import InputError
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
-from calib.tables import csv_rows, has_joint_columns, numeric_column, read_joints, read_table, require_columns
+from calib.tables import (csv_rows, has_joint_columns, numeric_column, positions, read_joints, read_table,
+                          require_columns)
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
@@ -109,7 +110,8 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     for i, n in enumerate(names):
         if not n:
             raise InputError(f"{path}: row {i + 2}, column {label!r}: empty label")
-    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in ("x", "y", "z")]) * L
+    xyz = positions(path, header, rows, ("x", "y", "z"), L, f"the {frame} frame's origin",
+                    "not a target in the model's length unit")
     abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A
            if present else np.zeros_like(xyz))
     poses = np.array([transform_from_xyz_rpy(p, r) for p, r in zip(xyz, abc)])

@@ -191,3 +191,18 @@ def csv_rows(labels: list, values: np.ndarray, digits: int = 6) -> list[str]:
     the values formatted one at a time were most of a large file's writing time."""
     fmt = ",".join(["%s"] * len(labels) + [f"%.{digits}f"] * values.shape[1])
     return [fmt % (*t, *v) for t, v in zip(zip(*(_quoted(c) for c in labels)), values.tolist())]
+
+
+MAX_DISTANCE = 1000.0  # m: no instrument of the kind measures beyond this
+
+
+def positions(path, header, rows, columns, L: float, origin: str, hint: str) -> np.ndarray:
+    """(n, 3) positions (m) of three columns in file units (L m each), each within ``MAX_DISTANCE`` of
+    ``origin`` (an error naming the row, ending with ``hint``, otherwise)."""
+    xyz = np.column_stack([numeric_column(path, header, rows, c) for c in columns]) * L
+    far = np.abs(xyz).max(axis=1) > MAX_DISTANCE  # before any square can overflow
+    far[~far] = np.linalg.norm(xyz[~far], axis=1) > MAX_DISTANCE
+    if (bad := np.flatnonzero(far)).size:
+        raise InputError(f"{path}: row {bad[0] + 2}: position ({', '.join(f'{v / L:.6g}' for v in xyz[bad[0]])}) is "
+                         f"more than {MAX_DISTANCE:g} m from {origin}: {hint}")
+    return xyz

@@ -464,6 +464,11 @@ def cases() -> list[Case]:
              _write_in("task.csv", "pose,q1,q2,q3,q4,q5,q6\n"), ("task.csv", "no data rows")),
             ("predict: joints header only", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out", "{out}"),
              _then(_calibrated, _joints_csv("j.csv", "")), ("j.csv", "no data rows")),
+            ("compensate: a target at 1e300", ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv", "--out", "{out}"),
+             _then(_calibrated, _write_in("t.csv", "name,x,y,z\nfar,1e300,0,400\n")), ("t.csv", "row 2", "1000 m")),
+            ("identify: one pose", I, _rows(poses, lambda r: r[:4]), ("poses.csv", "underdetermined")),
+            ("iso-program --cube-size -240", ("iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size",
+                                              "-240", "--out", "{out}"), None, ("--cube-size", "'-240'")),
             ("register: mm and m points", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0.1,0,0,101,2,3\nR3,0,0.1,0,1,102,3\n"),
              ("r.csv", "no rigid motion"))]:

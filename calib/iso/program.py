@@ -63,7 +63,7 @@ def cube_corners(center, size) -> np.ndarray:
 def cube_poses(center, size) -> tuple[list[str], np.ndarray]:
     """Labels ``P1..P5`` and their positions (5, 3) in the units of ``center`` and ``size``."""
     if not np.isfinite(size) or size <= 0:
-        raise InputError(f"cube size must be a finite number > 0, got {size!r}")
+        raise InputError(f"cube size must be a finite number > 0, got {float(size):g}")
     corners = cube_corners(center, size)
     opposite = corners[[2, 3, 0, 1]]
     points = np.vstack([np.asarray(center, dtype=float)[None], corners + 0.1 * (opposite - corners)])

@@ -10,7 +10,9 @@ from __future__ import annotations
 import hashlib
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
@@ -254,28 +256,29 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     t1 = time.perf_counter()
     if verbose:
         print("before: registration only (nominal kinematics)", file=sys.stderr)
-    before = identify(problem, state0, free_mask(model.chain, ps, "registration"), outlier_threshold=threshold,
-                      progress=progress)
-    # the after fit starts without the rows the registration fit rejected (gross errors would pull a
-    # kinematic fit into a wrong minimum); further outliers may be found
-    if verbose:
-        print(f"after: level {level}", file=sys.stderr)
-    priors, bounds = _priors(mset, ps), _bounds(mset, ps)
-    start = before.state if bounds is None else replace(before.state, x=np.clip(before.state.x, *bounds))
-    after = identify(problem, start, free, before.weights, priors=priors, bounds=bounds,
-                     outlier_threshold=threshold, progress=progress, start=False)
-    selection, full = None, after
-    if select == "auto" and level in SELECTED_LEVELS:
-        candidates = np.zeros(ps.size, bool)
-        candidates[:ps.n_kin] = True
-        candidates[ps.compliance] = True
-        selection = select_parameters(problem, after, ps.nominal, candidates, priors)
-        if selection.fixed:
-            if verbose:
-                print(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
-                      f"parameters kept by cross-validation", file=sys.stderr)
-            after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
-                             bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
+    with _named(meas.source):  # a fit the rows cannot carry names the file
+        before = identify(problem, state0, free_mask(model.chain, ps, "registration"), outlier_threshold=threshold,
+                          progress=progress)
+        # the after fit starts without the rows the registration fit rejected (gross errors would pull a
+        # kinematic fit into a wrong minimum); further outliers may be found
+        if verbose:
+            print(f"after: level {level}", file=sys.stderr)
+        priors, bounds = _priors(mset, ps), _bounds(mset, ps)
+        start = before.state if bounds is None else replace(before.state, x=np.clip(before.state.x, *bounds))
+        after = identify(problem, start, free, before.weights, priors=priors, bounds=bounds,
+                         outlier_threshold=threshold, progress=progress, start=False)
+        selection, full = None, after
+        if select == "auto" and level in SELECTED_LEVELS:
+            candidates = np.zeros(ps.size, bool)
+            candidates[:ps.n_kin] = True
+            candidates[ps.compliance] = True
+            selection = select_parameters(problem, after, ps.nominal, candidates, priors)
+            if selection.fixed:
+                if verbose:
+                    print(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
+                          f"parameters kept by cross-validation", file=sys.stderr)
+                after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
+                                 bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
     solve_s = time.perf_counter() - t1
     if not np.isfinite(after.cost_final):
         raise FitError(f"{mset.path}: the fit diverged (non-finite cost)")
@@ -315,6 +318,15 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     if status == verdict.FAILED:
         reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
+
+
+@contextmanager
+def _named(path: Path):
+    """FitError messages prefixed with the file whose rows the fit is of."""
+    try:
+        yield
+    except FitError as exc:
+        raise FitError(f"{path}: {exc}") from None
 
 
 def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:
