@@ -288,6 +288,8 @@ def test_changes_table(tmp_path):
     assert "| j2.a | -425.000000 | -424.500000 | 0.500000 | mm |" in md
     with pytest.raises(ModelError, match="does not match"):
         changes_table(cal, load_model("aubo_i5"))
+    with pytest.raises(ModelError, match="joint j3 turns the other way"):  # the paper's model: j3 with j2 and j4
+        changes_table(load_model("aubo_i5_paper"), load_model("aubo_i5"))
 
 
 def test_table_paths():

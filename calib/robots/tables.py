@@ -122,6 +122,10 @@ def changes_table(calibrated: RobotModel, nominal: RobotModel) -> tuple[str, str
             j.kind for j in nc.joints]:
         raise ModelError(f"changes: the nominal model {nc.name} ({nc.convention}, joints {nc.joint_names}) does not "
                          f"match the calibrated one ({cc.convention}, joints {cc.joint_names})")
+    turned = [c.name for c, n in zip(cc.joints, nc.joints) if c.sign != n.sign or c.axis != n.axis]
+    if turned:  # a calibration never turns a joint around: these are two different models of the robot
+        raise ModelError(f"changes: joint {turned[0]} turns the other way (its sign or axis) in {cc.name} than in "
+                         f"{nc.name}: a change of the model's structure, which no parameter row can show")
     entries = []  # (name, nominal SI or None, calibrated SI or None, kind: length / angle / compliance)
     kinds = {j.name: j.kind for j in cc.joints}
     for name, n, c in zip(parameter_names(cc), parameter_values(nc), parameter_values(cc)):
