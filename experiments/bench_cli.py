@@ -8,8 +8,11 @@ Each command runs as its own process under ``/usr/bin/time -v`` (wall clock, max
 the default BLAS threads: what a user runs. ``solve s`` is result.json's ``timing.solve_s``. ``--baseline
 TREE`` runs the same identify commands with another checkout's code (e.g. the commit before this work) and
 prints the ratio baseline / ours; ``--repeat N`` runs each identify N times (ours and the baseline's
-alternating) and reports the fastest of each, the run least disturbed by other work on a shared machine. Sets are made once with ``calib simulate aubo_i5 --poses N --validation 50
---seed 1`` into ``--work`` and kept there.
+alternating) and reports the fastest of each, the run least disturbed by other work on a shared machine. Sets
+are made once with ``calib simulate aubo_i5 --poses N --validation 50 --seed 1`` into ``--work`` and kept
+there. Both trees' Python bytecode is compiled first (``compileall``), as ``pip install`` leaves an installed
+package: where ``PYTHONDONTWRITEBYTECODE`` is set (this project's machine sets it) an editable install never
+writes it, and every command would compile calib's modules from source (0.25-0.3 s).
 
     python experiments/bench_cli.py [--sizes 30 1000 10000 50000] [--baseline /tmp/old] [--work /tmp/bench_cli]
         [--repeat 1] [--out experiments/results/bench_cli.md]
@@ -18,6 +21,7 @@ alternating) and reports the fastest of each, the run least disturbed by other w
 from __future__ import annotations
 
 import argparse
+import compileall
 import json
 import os
 import platform
@@ -82,6 +86,9 @@ def main(argv=None) -> int:
                     help="runs of each identify (ours and the baseline's alternating): the fastest is reported")
     args = ap.parse_args(argv)
     args.work.mkdir(parents=True, exist_ok=True)
+    for tree in [ROOT] + ([args.baseline] if args.baseline else []):
+        compileall.compile_dir(tree / "calib", quiet=1)
+        compileall.compile_dir(tree / "identification", quiet=1)
     lines = [f"# calib end to end\n\n`python experiments/bench_cli.py {' '.join(argv or sys.argv[1:])}` on "
              f"{platform.node()} ({os.cpu_count()} CPUs), {time.strftime('%Y-%m-%d %H:%M')}; warm compiled-code "
              f"cache unless said.\n",
