@@ -163,6 +163,12 @@ def cmd_import(args) -> None:
         markers = tuple(int(m) for m in names(args.markers))
     except ValueError:
         raise InputError(f"--markers: expected whole numbers separated by commas, got {args.markers!r}") from None
+    if len(set(markers)) < len(markers):
+        raise InputError(f"--markers: a marker named twice in {args.markers!r}")
+    if args.probe_turn_deg and not args.probe_angles:
+        raise InputError("--probe-turn-deg turns the probe's orientations: give --probe-angles rad|deg with it")
+    if args.markers and args.format != "qualisys-static":
+        raise InputError(f"--markers: for qualisys-static recordings, not {args.format}")
     options = ImportOptions(
         model=args.model, validation=tuple(Path(p) for p in (args.validation or [])),
         joints=Path(args.joints) if args.joints else None, sigma=args.sigma, kind=args.kind,
@@ -577,8 +583,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "orientation frame turned this much (deg) about the tracker's z axis from the X/Y/Z frame")
     s.add_argument("--hold-out-every", type=_int(2), help="leica-tscan: every N-th pose (by number) to "
                    "validation.csv")
-    s.add_argument("--markers", default="1", help="qualisys-static: the marker points k (columns xk,yk,zk) used "
-                   "as targets Mk, comma-separated")
+    s.add_argument("--markers", help="qualisys-static: the marker points k (columns xk,yk,zk) used "
+                   "as targets Mk, comma-separated (default: 1)")
     s.add_argument("--joint-columns", help="qualisys-static: the joint columns, comma-separated, in the model's "
                    "joint order (default: the model's joint names)")
     s.add_argument("--validation-target", help="points-csv: target name of a validation file's single point px,py,pz")

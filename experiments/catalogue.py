@@ -411,6 +411,11 @@ def cases() -> list[Case]:
                                            "--out", "{out}"), ("cube",)),
             ("iso-program --cycles 1", ("iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "300",
                                         "--cycles", "1", "--out", "{out}"), ("cycles",)),
+            ("import --probe-turn-deg without --probe-angles", ("import", "leica-tscan", "{tmp}/t.txt", "--joints",
+                                                                "{tmp}/j.txt", "--model", "ur5", "--probe-turn-deg",
+                                                                "90", "--out", "{out}"), ("--probe-angles",)),
+            ("import --markers 1,1", ("import", "qualisys-static", "{tmp}/r.csv", "--model", "ur5", "--markers", "1,1",
+                                      "--out", "{out}"), ("--markers", "twice")),
             ("iso-program --cycles 10**8 (hours, GBs)", ("iso-program", "aubo_i5", "--cycles", "100000000", "--out",
                                                          "{out}"), ("cycles", "<= 1000")),
             ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "<= 1000000"))]:
