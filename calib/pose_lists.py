@@ -107,9 +107,12 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
         raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
     k = header.index(label)
     names = [r[k].strip() if k < len(r) else "" for r in rows]
+    first = {}
     for i, n in enumerate(names):
         if not n:
             raise InputError(f"{path}: row {i + 2}, column {label!r}: empty label")
+        if first.setdefault(n, i) < i:  # the output's rows are named by it
+            raise InputError(f"{path}: row {i + 2}, column {label!r}: {n!r} names row {first[n] + 2} too")
     xyz = positions(path, header, rows, ("x", "y", "z"), L, f"the {frame} frame's origin",
                     "not a target in the model's length unit")
     abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A

@@ -469,6 +469,8 @@ def cases() -> list[Case]:
              _write_in("task.csv", "pose,q1,q2,q3,q4,q5,q6\n"), ("task.csv", "no data rows")),
             ("predict: joints header only", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out", "{out}"),
              _then(_calibrated, _joints_csv("j.csv", "")), ("j.csv", "no data rows")),
+            ("compensate: a target name twice", ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv", "--out", "{out}"),
+             _then(_calibrated, _write_in("t.csv", "name,x,y,z\nA,400,0,400\nA,410,0,400\n")), ("t.csv", "row 3", "'A'")),
             ("compensate: a target at 1e300", ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv", "--out", "{out}"),
              _then(_calibrated, _write_in("t.csv", "name,x,y,z\nfar,1e300,0,400\n")), ("t.csv", "row 2", "1000 m")),
             ("identify: one pose", I, _rows(poses, lambda r: r[:4]), ("poses.csv", "underdetermined")),
