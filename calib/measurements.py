@@ -161,10 +161,15 @@ MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
 
 
 def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrument: Instrument,
-                      limit_margin: float = 0.0) -> Measurements:
-    """Read and validate one poses/validation file against the model (SI result)."""
+                      limit_margin: float = 0.0, warnings: list | None = None) -> Measurements:
+    """Read and validate one poses/validation file against the model (SI result). Columns it does not read are
+    ignored; one whose name is close to a column it reads (``sigam``) is named in ``warnings``."""
     header, rows = read_table(path)
     require_columns(path, header, REQUIRED)
+    known = [*REQUIRED, *(f"q{k + 1}" for k in range(model.chain.dof)), *QUATERNION, "t", "sigma"]
+    for name in header:
+        if name not in known and (hint := closest(name, known)):
+            (warnings if warnings is not None else []).append(f"{path}: column {name!r} is not read{hint}")
     if not rows:
         raise InputError(f"{path}: no data rows")
     pose = text_column(path, header, rows, "pose").astype(str)
@@ -299,16 +304,16 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
         poses_path = set_dir / "poses.xlsx"
     robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
     margin = robot.number("limit_margin", 0.0, 0.0, 1e3)
+    warnings = []
     calibration = None
     if poses_path.exists() or require_poses:
         if not model.targets:
             raise InputError(f"{set_dir / 'cell.toml'}: no [targets] defined")
-        calibration = read_measurements(poses_path, model, L, A, instrument, margin)
+        calibration = read_measurements(poses_path, model, L, A, instrument, margin, warnings)
         check_length_unit(calibration, model, lu)
     validation = None
     if (set_dir / "validation.csv").exists():
-        validation = read_measurements(set_dir / "validation.csv", model, L, A, instrument, margin)
-    warnings = []
+        validation = read_measurements(set_dir / "validation.csv", model, L, A, instrument, margin, warnings)
     priors, bounds = (), {}
     if calibration is not None:
         seen = set(calibration.target)

@@ -259,9 +259,25 @@ def test_extra_columns_ignored(tmp_path):
         r[2:2] = ["jd"]
         r += ["21.5", f"shot {i}, re-measured"]
     write_rows(d / "poses.csv", rows)
-    a, b = load_set(SRC).calibration, load_set(d).calibration
+    a, s = load_set(SRC).calibration, load_set(d)
     for k in ("pose", "target", "q", "xyz", "sigma", "row"):
-        np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+        np.testing.assert_array_equal(getattr(a, k), getattr(s.calibration, k), err_msg=k)
+    assert s.warnings == []  # nothing like a column it reads
+
+
+def test_a_column_named_almost_like_one_read_is_a_warning(tmp_path):
+    # a per-row sigma misspelled would be dropped without a word: the set says so, and identify's notes too
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    rows[0].append("sigam")
+    for r in rows[1:]:
+        r.append("0.01")
+    write_rows(d / "poses.csv", rows)
+    s = load_set(d)
+    assert s.warnings == [f"{d / 'poses.csv'}: column 'sigam' is not read (did you mean 'sigma'?)"]
+    from calib.workflows.identify import calibrate
+
+    assert s.warnings[0] in calibrate(s, level="registration").notes
 
 
 def test_row_sigma_column_used(tmp_path):

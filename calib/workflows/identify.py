@@ -403,7 +403,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         orientation=orientation,
         validation_registration=None if val is None else {"frame": mset.validation_frame,
                                                           "targets": mset.validation_targets},
-        notes=tuple(notes + before.notes + after.notes),
+        notes=tuple(mset.warnings + notes + before.notes + after.notes),
         parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set()),
         identifiability=IdentifiabilitySummary(
             int(len(after.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,
