@@ -317,7 +317,7 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     priors, bounds = (), {}
     if calibration is not None:
         seen = set(calibration.target)
-        unused = sorted(set(model.targets) - seen)
+        unused = sorted(set(model.targets) - seen - set(() if validation is None else validation.target))
         if unused:
             warnings.append(f"targets defined in cell.toml but never measured: {', '.join(unused)}")
         measured = [t for t in model.targets if t in seen]

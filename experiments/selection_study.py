@@ -39,7 +39,8 @@ CASES = ((12, "sparse", "all"), (25, "sparse", "all"), (25, "all", "all"), (100,
          (25, "unmodelled", "middle"), (40, "unmodelled", "middle"), (40, "sparse", "middle"))
 CYCLIC = 2e-4  # rad: amplitude of the unmodelled once-per-revolution joint error
 ROBOTS = ("aubo_i5", "ur5", "abb_irb120")
-GROUPINGS = ("workspace", "pose")
+VARIANTS = {"workspace": ("workspace", "least"), "pose": ("pose", "least"),
+            "pose, significant": ("pose", "significant")}  # label: (grouping of the folds, rule of the choice)
 
 
 def _middle(cell, n: int, rng) -> np.ndarray:
@@ -55,7 +56,7 @@ def _middle(cell, n: int, rng) -> np.ndarray:
 
 
 def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hidden: int = 300,
-        groupings: tuple[str, ...] = GROUPINGS) -> dict:
+        variants: dict = VARIANTS) -> dict:
     """One virtual calibration with and without selection (each grouping of the folds): hidden-pose RMS errors
     (mm, hidden poses over the whole joint ranges), kept count, and the fits' actual / Cramer-Rao-predicted RMS
     ratio."""
@@ -97,11 +98,11 @@ def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hi
         return np.sqrt(actual) * 1e3, np.sqrt(actual / predicted)
 
     out = dict(zip(("full_mm", "efficiency_full"), rms_and_efficiency(full)))
-    for grouping in groupings:
-        sel = select_parameters(pb, full, ps.nominal, cand, grouping=grouping)
+    for label, (grouping, rule) in variants.items():
+        sel = select_parameters(pb, full, ps.nominal, cand, grouping=grouping, rule=rule)
         chosen = identify(pb, before.state, free & sel.keep, before.weights, start=False)
-        out.update(zip((f"{grouping}_mm", f"efficiency_{grouping}"), rms_and_efficiency(chosen)))
-        out[f"kept_{grouping}"], out["of"] = len(sel.kept), len(sel.kept) + len(sel.fixed)
+        out.update(zip((f"{label}_mm", f"efficiency_{label}"), rms_and_efficiency(chosen)))
+        out[f"kept_{label}"], out["of"] = len(sel.kept), len(sel.kept) + len(sel.fixed)
     return out
 
 
@@ -110,16 +111,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=6)
     ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     args = ap.parse_args(argv)
-    head = " | ".join(f"{g} mm | ratio | kept" for g in GROUPINGS)
+    head = " | ".join(f"{g} mm | ratio | kept" for g in VARIANTS)
     lines = [f"| robot | poses | errors | training region | full mm | {head} | efficiency full |",
-             "|" + "---|" * (5 + 3 * len(GROUPINGS) + 1)]
+             "|" + "---|" * (5 + 3 * len(VARIANTS) + 1)]
     print("\n".join(lines), flush=True)
     for name in ROBOTS:
         for n_cal, errors, region in CASES:
             res = [run(name, n_cal, s, errors, region) for s in range(args.seeds)]
             mean = {k: float(np.mean([r[k] for r in res])) for k in res[0]}
             cells = " | ".join(f"{mean[g + '_mm']:.4f} | {mean[g + '_mm'] / mean['full_mm']:.3f} | "
-                               f"{mean['kept_' + g]:.1f} / {mean['of']:.0f}" for g in GROUPINGS)
+                               f"{mean['kept_' + g]:.1f} / {mean['of']:.0f}" for g in VARIANTS)
             line = (f"| {name} | {n_cal} | {errors} | {region} | {mean['full_mm']:.4f} | {cells} | "
                     f"{mean['efficiency_full']:.3f} |")
             print(line, flush=True)

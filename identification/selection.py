@@ -152,11 +152,12 @@ def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, f
     return out
 
 
-def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a model, and its
-    Gauss-Newton step on all the rows (SI), from the fold sums at a state near its solution: each fold's
-    parameters re-solved without it (one Gauss-Newton step, exact for the linearised model), its rows predicted
-    with them."""
+def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray,
+                                                                                            np.ndarray]:
+    """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a model, its
+    Gauss-Newton step on all the rows (SI), and the held-out squared residual of each fold, from the fold sums at
+    a state near its solution: each fold's parameters re-solved without it (one Gauss-Newton step, exact for the
+    linearised model), its rows predicted with them."""
     A_all, g_all = sum(s[0] for s in sums), sum(s[1] for s in sums)
 
     def solve(A, g):
@@ -174,7 +175,7 @@ def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarr
     ss, n = np.array(ss), np.array(n)
     per = ss / np.maximum(n, 1)
     se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
-    return float(ss.sum() / n.sum()), se, solve(A_all, g_all)
+    return float(ss.sum() / n.sum()), se, solve(A_all, g_all), ss
 
 
 def _held_at_nominal(A, g, c, n, keep: np.ndarray, delta: np.ndarray) -> tuple:
@@ -187,14 +188,17 @@ def _held_at_nominal(A, g, c, n, keep: np.ndarray, delta: np.ndarray) -> tuple:
 
 
 def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,
-                      priors: Priors | None = None, bounds=None, grouping: str = "pose") -> ModelSelection:
+                      priors: Priors | None = None, bounds=None, grouping: str = "pose",
+                      rule: str = "least") -> ModelSelection:
     """The parameters to estimate (see the module docstring).
 
     problem, fit: the full fit (every identifiable parameter) and its problem; nominal: (p,) the values the
     candidates are held at when left out; candidates: (p,) mask of the estimated parameters the selection may
     leave out (the kinematic and compliance ones; frames and targets are always kept); priors, bounds: the
     fit's (bounds hold in the final fit, not along the path); grouping: how poses are held out (see
-    :func:`_folds`).
+    :func:`_folds`); rule: "least" (the step of least cross-validated error) or "significant" (that step only
+    when its held-out error is below the full set's by more than the standard error of their paired
+    difference over the folds, else the full set).
     """
     ps, est = problem.ps, fit.estimated
     weights = fit.weights
@@ -212,7 +216,7 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
         state = levenberg_marquardt(problem, replace(fit.state, x=x0), est[~cand], weights, priors=priors,
                                     bounds=bounds).state  # frames and targets alone: the path's first point
     shift = nominal[est] - fit.state.x[est]  # from the full fit to a left-out candidate's nominal value
-    steps = []
+    steps, held = [], []  # the path, and each step's held-out squared residual per fold
     for k in range(len(order) + 1):
         keep = ~cand.copy()
         keep[order[:k]] = True
@@ -227,13 +231,22 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
             path_sums = [_held_at_nominal(A, g, c, n, keep, np.where(keep, 0.0, shift)) for A, g, c, n in sums]
         else:
             path_sums = _fold_sums(problem, state, weights, cols, folds)
-        mean, se, step = _cross_validation(path_sums, ps.scale[cols], prior_info)
+        mean, se, step, fold_ss = _cross_validation(path_sums, ps.scale[cols], prior_info)
+        held.append(fold_ss)
         steps.append(Step(k, None if k == 0 else ps.names[est[order[k - 1]]], to_m(mean), to_m(mean + se) - to_m(mean)))
         if not once:
             x = state.x.copy()
             x[cols] += step  # the Gauss-Newton step to this model's solution: the next one starts there
             state = replace(state, x=x)
     chosen = int(np.argmin([s.cv_rms for s in steps]))
+    if rule == "significant" and chosen < len(steps) - 1:
+        n = np.array([f[3] for f in sums], dtype=float)
+        d = (held[chosen] - held[-1]) / n  # per fold: the smaller model's held-out error less the full set's
+        se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.inf
+        if not (held[chosen] - held[-1]).sum() / n.sum() + se < 0:  # not better by a standard error: all kept
+            chosen = len(steps) - 1
+    elif rule != "least":
+        raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     keep = np.zeros(ps.size, bool)
     keep[est] = ~cand
     keep[est[order[:chosen]]] = True

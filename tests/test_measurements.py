@@ -416,3 +416,11 @@ def test_a_urdf_model_beside_cell_toml_loads_from_a_relative_set_path(tmp_path, 
     absolute = load_set(folder)
     assert relative.model.urdf["path"] == absolute.model.urdf["path"] == str((folder / "robot.urdf").resolve())
     assert relative.model.chain.dof == 6
+
+
+def test_a_target_defined_but_never_measured_is_a_warning(tmp_path):
+    d = make_set(tmp_path)
+    with open(d / "cell.toml") as f:
+        text = f.read()
+    (d / "cell.toml").write_text(text.replace("[targets]\n", "[targets]\nT9 = [0.0, 0.0, 10.0]\n"))
+    assert load_set(d).warnings == ["targets defined in cell.toml but never measured: T9"]

@@ -24,7 +24,7 @@ SEEDS = range(3)
 @pytest.mark.parametrize("robot", ["aubo_i5", "ur5", "abb_irb120"])
 def test_few_poses_sparse_errors_selection_predicts_better(robot):
     """12 poses, 5 parameters in error: the selected model predicts hidden poses better than the full set."""
-    res = [run(robot, 12, s, "sparse", groupings=("pose",)) for s in range(6)]
+    res = [run(robot, 12, s, "sparse", variants={"pose": ("pose", "least")}) for s in range(6)]
     full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["pose_mm"] for r in res])
     assert selected < 0.95 * full  # measured: 0.81-0.86 (experiments/results/selection_study.md)
     assert np.mean([r["kept_pose"] / r["of"] for r in res]) < 0.9
@@ -33,7 +33,7 @@ def test_few_poses_sparse_errors_selection_predicts_better(robot):
 @pytest.mark.parametrize("robot", ["aubo_i5", "ur5", "abb_irb120"])
 def test_many_poses_selection_loses_nothing(robot):
     """100 poses, every parameter in error: (nearly) the full set, as accurate and as efficient."""
-    res = [run(robot, 100, s, "all", groupings=("pose",)) for s in SEEDS]
+    res = [run(robot, 100, s, "all", variants={"pose": ("pose", "least")}) for s in SEEDS]
     full, selected = np.mean([r["full_mm"] for r in res]), np.mean([r["pose_mm"] for r in res])
     assert selected < 1.01 * full
     assert np.mean([r["kept_pose"] / r["of"] for r in res]) > 0.95
@@ -53,7 +53,7 @@ def test_leave_one_pose_out_matches_refitting_without_the_pose():
     fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "geometric"))
     folds = _folds(pb, fit.weights > 0)
     assert len(folds) == 15  # leave-one-pose-out
-    cv, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds), ps.scale[fit.estimated],
+    cv, _, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds), ps.scale[fit.estimated],
                               np.zeros((len(fit.estimated),) * 2))
     ss, n = 0.0, 0
     for _, mask in folds:
