@@ -35,7 +35,10 @@ of extrapolation) were compared on the same virtual cells and on cells trained i
 joint range with an unmodelled once-per-revolution joint error, hidden poses over the whole ranges
 (experiments/selection_study.py, 7 cases x 3 robots x 6 seeds): hidden-pose RMS / full set 0.966 on average
 by regions, 0.964 by pose, and neither gains on the unmodelled error (1.00-1.02 by regions, 0.99-1.01 by pose):
-no selection recovers what the model lacks. The default stays leave-one-pose-out.
+no selection recovers what the model lacks. The default stays leave-one-pose-out. Nor does keeping the full set
+unless the least-error step beats it by a standard error of their paired fold differences (``rule=
+"significant"``, a guard against choosing on the criterion's noise) predict better there: 0.9651 against 0.9637
+on average (its worst case 1.001 against 1.008): the default stays the step of least error.
 """
 
 from __future__ import annotations
@@ -238,6 +241,8 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
             x = state.x.copy()
             x[cols] += step  # the Gauss-Newton step to this model's solution: the next one starts there
             state = replace(state, x=x)
+    if rule not in ("least", "significant"):
+        raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     chosen = int(np.argmin([s.cv_rms for s in steps]))
     if rule == "significant" and chosen < len(steps) - 1:
         n = np.array([f[3] for f in sums], dtype=float)
@@ -245,8 +250,6 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
         se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.inf
         if not (held[chosen] - held[-1]).sum() / n.sum() + se < 0:  # not better by a standard error: all kept
             chosen = len(steps) - 1
-    elif rule != "least":
-        raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     keep = np.zeros(ps.size, bool)
     keep[est] = ~cand
     keep[est[order[:chosen]]] = True

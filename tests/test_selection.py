@@ -40,6 +40,16 @@ def test_many_poses_selection_loses_nothing(robot):
     assert 0.8 < np.mean([r["efficiency_pose"] for r in res]) < 1.1  # actual / Cramer-Rao RMS
 
 
+def test_the_significant_rule_keeps_at_least_what_the_least_error_rule_keeps():
+    # it moves from the least-error step only towards the full set, and only when the gain is within the noise
+    variants = {"least": ("pose", "least"), "significant": ("pose", "significant")}
+    for seed in range(3):
+        r = run("ur5", 25, seed, "unmodelled", "middle", variants=variants)
+        assert r["kept_significant"] in (r["kept_least"], r["of"])
+    with pytest.raises(ValueError, match="rule"):
+        run("ur5", 12, 0, "sparse", variants={"x": ("pose", "bogus")})
+
+
 def test_leave_one_pose_out_matches_refitting_without_the_pose():
     """The one-step re-solve of each fold equals a refit without the pose to a small fraction (the model is
     nearly linear over a fold's change)."""
