@@ -290,16 +290,19 @@ class Evaluation:
                 J[mine, 3:, s + 3:s + 6] = wa * self.Wt[j]
         return J.reshape(len(rows) * pb.n_res, ps.size)
 
-    def triangular_factor(self, scale: np.ndarray, columns: np.ndarray | None = None, chunk: int = 2048) -> np.ndarray:
-        """R (k, p) with R^T R = (J diag(scale))^T (J diag(scale)) on the ``columns`` (indices; default all;
-        k of them, fewer with fewer residuals; the other columns of R zero), by QRs of blocks of rows of the Jacobian (computed a block at a time)
-        and of their stacked factors: what the identifiability analysis needs of J, in bounded memory."""
-        m, p = self.problem.m, len(scale)
+    def gram_factor(self, scale: np.ndarray, columns: np.ndarray | None = None) -> np.ndarray:
+        """R (k, p) with R^T R = (J diag(scale))^T (J diag(scale)) on the ``columns`` (indices, k of them; default
+        all; the other columns of R zero): what the identifiability analysis needs of J (column norms, angles,
+        least-squares fits, singular values), from the normal equations without forming J. R = L^(1/2) V^T of
+        the eigen-decomposition V L V^T of the scaled information matrix: its rounding (1e-8 of a column's norm)
+        is far below the analysis's tolerance (1e-5); a column with no effect at all (zero in J) stays zero."""
+        p = len(scale)
         cols = np.arange(p) if columns is None else np.asarray(columns, dtype=int)
-        blocks = [np.linalg.qr(self.jacobian_rows(np.arange(a, min(a + chunk, m)))[:, cols] * scale[cols], mode="r")
-                  for a in range(0, m, chunk)]
-        Rc = np.linalg.qr(np.vstack(blocks), mode="r")
-        R = np.zeros((len(Rc), p))
+        A = self.normal_equations(cols)[0] * np.outer(scale[cols], scale[cols])
+        lam, V = np.linalg.eigh(A)
+        Rc = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
+        Rc[:, np.diag(A) == 0.0] = 0.0
+        R = np.zeros((len(cols), p))
         R[:, cols] = Rc
         return R
 

@@ -205,7 +205,7 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
 def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:
     """Which of the ``free`` (p,) mask's parameters the rows of nonzero weight identify at ``state``
     (:func:`identification.identifiability.analyse`; frames and targets always kept)."""
-    R = problem.evaluate(state, weights).triangular_factor(problem.ps.scale, np.flatnonzero(free))  # scaled J
+    R = problem.evaluate(state, weights).gram_factor(problem.ps.scale, np.flatnonzero(free))  # as scaled J
     return analyse(R, np.ones(problem.ps.size), problem.ps.names, free, problem.ps.is_frame())
 
 

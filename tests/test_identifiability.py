@@ -194,7 +194,7 @@ def test_no_forced_parameter():
 
 @pytest.mark.parametrize("level", ["registration", "offsets", "geometric"])
 def test_factor_of_the_free_columns_gives_the_analysis_of_the_whole_jacobian(level):
-    # identification.solver.identifiability factors only the free columns (in blocks of rows): the same subset,
+    # identification.solver.identifiability factors only the free columns (from the normal equations): the same subset,
     # reasons and condition number as the analysis of the whole Jacobian
     from identification.solver import identifiability
 
@@ -204,7 +204,7 @@ def test_factor_of_the_free_columns_gives_the_analysis_of_the_whole_jacobian(lev
     assert np.array_equal(ours.estimated, whole.estimated)
     assert [i for i, _ in ours.unidentifiable] == [i for i, _ in whole.unidentifiable]
     assert ours.condition_number == pytest.approx(whole.condition_number, rel=1e-8)
-    R = pb.evaluate(st).triangular_factor(pb.ps.scale, np.flatnonzero(free), chunk=7)  # several blocks
+    R = pb.evaluate(st).gram_factor(pb.ps.scale, np.flatnonzero(free))
     Js = pb.residuals_and_jacobian(st)[1][:, free] * pb.ps.scale[free]
     assert R[:, free].T @ R[:, free] == pytest.approx(Js.T @ Js, rel=1e-9, abs=1e-9 * np.abs(Js.T @ Js).max())
     assert not R[:, ~free].any()
