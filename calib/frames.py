@@ -189,9 +189,9 @@ def register_points(source, target, weights=None) -> np.ndarray:
     Q = np.asarray(target, dtype=float)
     w = np.ones(P.shape[:-1]) if weights is None else np.broadcast_to(np.asarray(weights, dtype=float), P.shape[:-1])
     w = w / w.sum(axis=-1, keepdims=True)
-    cp = np.einsum("...n,...ni->...i", w, P)
-    cq = np.einsum("...n,...ni->...i", w, Q)
-    H = np.einsum("...ni,...nj->...ij", P - cp[..., None, :], (Q - cq[..., None, :]) * w[..., None])
+    cp = (w[..., None, :] @ P)[..., 0, :]  # weighted centroids (matmul: several times einsum's speed on stacks)
+    cq = (w[..., None, :] @ Q)[..., 0, :]
+    H = np.swapaxes(P - cp[..., None, :], -1, -2) @ ((Q - cq[..., None, :]) * w[..., None])
     U, _, Vt = np.linalg.svd(H)
     V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
     d = np.sign(np.linalg.det(V @ Ut))

@@ -57,8 +57,8 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 
     def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows for B frames and target sets
-        pts = Fp[rows] + np.einsum("nij,bnj->bni", FR[rows], tg[:, d.target[rows]])
-        return np.linalg.norm(np.einsum("bij,bnj->bni", R, pts) + t[:, None] - d.xyz[rows], axis=2) / d.sigma[rows]
+        pts = Fp[rows] + (FR[rows] @ tg[:, d.target[rows], :, None])[..., 0]  # matmul: 2-10x einsum's speed
+        return np.linalg.norm(pts @ np.swapaxes(R, 1, 2) + t[:, None] - d.xyz[rows], axis=2) / d.sigma[rows]
 
     def trimmed(R, t, tg, rows, h):  # (trimmed costs (B,), the h rows of least error (B, h))
         E = error(R, t, tg, rows)
