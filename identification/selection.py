@@ -142,52 +142,54 @@ def _folds(problem: Problem, active: np.ndarray, grouping: str = "pose") -> list
     return [(g, np.isin(problem.pose, g) & active) for g in groups]
 
 
-def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> list[tuple]:
-    """Per fold (A_f, g_f, c_f, n_f): the normal equations of the fold's rows on ``cols``, their squared
-    residual and coordinate count, from one evaluation of the model (sums per pose, no Jacobian formed)."""
+def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> tuple:
+    """The folds' sums as stacks (A (F, n, n), g (F, n), c (F,), n (F,)): the normal equations of each fold's rows
+    on ``cols``, their squared residual and coordinate count, from one evaluation of the model (sums per pose,
+    no Jacobian formed)."""
     ev = problem.evaluate(state, weights)
     r = ev.r.reshape(problem.m, problem.n_res)
-    out = []
-    for poses, mask in folds:
-        A, g = ev.normal_equations(cols, poses)
-        rf = r[mask]
-        out.append((A, g, float(np.sum(rf * rf)), int(mask.sum()) * problem.n_res))
-    return out
+    A, g = zip(*(ev.normal_equations(cols, poses) for poses, _ in folds))
+    c = np.array([float(np.sum(r[mask] * r[mask])) for _, mask in folds])
+    n = np.array([int(mask.sum()) * problem.n_res for _, mask in folds], dtype=float)
+    return np.stack(A), np.stack(g), c, n
 
 
-def _cross_validation(sums: list[tuple], scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray,
-                                                                                            np.ndarray]:
+def _cross_validation(sums: tuple, scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray,
+                                                                                   np.ndarray]:
     """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a model, its
-    Gauss-Newton step on all the rows (SI), and the held-out squared residual of each fold, from the fold sums at
-    a state near its solution: each fold's parameters re-solved without it (one Gauss-Newton step, exact for the
-    linearised model), its rows predicted with them."""
-    A_all, g_all = sum(s[0] for s in sums), sum(s[1] for s in sums)
+    Gauss-Newton step on all the rows (SI), and the held-out squared residual of each fold, from the fold sums
+    (:func:`_fold_sums`) at a state near its solution: each fold's parameters re-solved without it (one
+    Gauss-Newton step, exact for the linearised model; the folds' systems solved as one stack), its rows
+    predicted with them."""
+    A_f, g_f, c_f, n_f = sums
+    A_all, g_all = A_f.sum(axis=0), g_f.sum(axis=0)
+    S = np.outer(scale, scale)
 
-    def solve(A, g):
-        A_s, g_s = (A + prior_info) * np.outer(scale, scale), g * scale
+    def solve(A, g):  # A (..., n, n), g (..., n): the steps (..., n), SI
+        A_s, g_s = (A + prior_info) * S, g * scale
         try:
-            return -np.linalg.solve(A_s, g_s) * scale
-        except np.linalg.LinAlgError:
-            return -np.linalg.lstsq(A_s, g_s, rcond=None)[0] * scale
+            return -np.linalg.solve(A_s, g_s[..., None])[..., 0] * scale
+        except np.linalg.LinAlgError:  # a singular system among them: least squares, one at a time
+            flat = [-np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A_s.reshape(-1, *A_s.shape[-2:]),
+                                                                          g_s.reshape(-1, g_s.shape[-1]))]
+            return np.reshape(flat, g.shape) * scale
 
-    ss, n = [], []
-    for A_f, g_f, c_f, n_f in sums:
-        d = solve(A_all - A_f, g_all - g_f)
-        ss.append(max(c_f + 2 * d @ g_f + d @ A_f @ d, 0.0))
-        n.append(n_f)
-    ss, n = np.array(ss), np.array(n)
-    per = ss / np.maximum(n, 1)
+    d = solve(A_all - A_f, g_all - g_f)  # (F, n): each fold's parameters without its rows
+    ss = np.maximum(c_f + 2 * np.einsum("fi,fi->f", d, g_f) + np.einsum("fi,fij,fj->f", d, A_f, d), 0.0)
+    per = ss / np.maximum(n_f, 1)
     se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
-    return float(ss.sum() / n.sum()), se, solve(A_all, g_all), ss
+    return float(ss.sum() / n_f.sum()), se, solve(A_all, g_all), ss
 
 
-def _held_at_nominal(A, g, c, n, keep: np.ndarray, delta: np.ndarray) -> tuple:
-    """A fold's sums (A, g, c, n) over the full fit's columns, linearised there, turned into those of a model
-    estimating the columns ``keep`` with the others moved by ``delta`` (to their nominal values): exact for
-    the linearised model, r = r* + J_keep d + J_fixed delta."""
+def _held_at_nominal(sums: tuple, keep: np.ndarray, delta: np.ndarray) -> tuple:
+    """The folds' sums (:func:`_fold_sums`) over the full fit's columns, linearised there, turned into those of a
+    model estimating the columns ``keep`` with the others moved by ``delta`` (to their nominal values): exact
+    for the linearised model, r = r* + J_keep d + J_fixed delta."""
+    A, g, c, n = sums
     fixed = ~keep
-    Ad = A[:, fixed] @ delta[fixed]
-    return (A[np.ix_(keep, keep)], g[keep] + Ad[keep], c + 2 * g[fixed] @ delta[fixed] + delta[fixed] @ Ad[fixed], n)
+    Ad = A[:, :, fixed] @ delta[fixed]  # (F, p)
+    moved = c + 2 * g[:, fixed] @ delta[fixed] + Ad[:, fixed] @ delta[fixed]
+    return A[:, keep][:, :, keep], g[:, keep] + Ad[:, keep], moved, n
 
 
 def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,
@@ -209,7 +211,7 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
     folds = _folds(problem, active, grouping)
     cand = candidates[est]
     sums = _fold_sums(problem, fit.state, weights, est, folds)
-    order = _visibility_order(sum(s[0] for s in sums), ps.scale[est], cand)
+    order = _visibility_order(sums[0].sum(axis=0), ps.scale[est], cand)
     sigma = float(np.median(problem.data.sigma[active])) if active.any() else 1.0
     to_m = lambda v: float(np.sqrt(max(v, 0.0) * problem.n_res) * sigma)  # noqa: E731 - per 3-D point, m
     once = len(np.unique(problem.pose[active])) > LOPO_MAX  # many poses: one linearisation
@@ -231,7 +233,7 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
                     j = int(np.flatnonzero(cols == idx)[0])
                     prior_info[j, j] += 1.0 / sig ** 2
         if once:
-            path_sums = [_held_at_nominal(A, g, c, n, keep, np.where(keep, 0.0, shift)) for A, g, c, n in sums]
+            path_sums = _held_at_nominal(sums, keep, np.where(keep, 0.0, shift))
         else:
             path_sums = _fold_sums(problem, state, weights, cols, folds)
         mean, se, step, fold_ss = _cross_validation(path_sums, ps.scale[cols], prior_info)
@@ -245,7 +247,7 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
         raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     chosen = int(np.argmin([s.cv_rms for s in steps]))
     if rule == "significant" and chosen < len(steps) - 1:
-        n = np.array([f[3] for f in sums], dtype=float)
+        n = sums[3]
         d = (held[chosen] - held[-1]) / n  # per fold: the smaller model's held-out error less the full set's
         se = np.std(d, ddof=1) / np.sqrt(len(d)) if len(d) > 1 else np.inf
         if not (held[chosen] - held[-1]).sum() / n.sum() + se < 0:  # not better by a standard error: all kept
