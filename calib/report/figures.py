@@ -10,7 +10,7 @@ from matplotlib import image
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
-from matplotlib.ticker import MultipleLocator
+from matplotlib.ticker import MaxNLocator, MultipleLocator
 
 from calib.result import RowErrors
 
@@ -132,6 +132,8 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
                         ha="center")
         ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
     ax.set_yscale("log")
+    lo, hi = ax.get_ylim()
+    ax.set_ylim(lo, hi * (hi / lo) ** 0.3)  # room above the bars for the legend
     ax.set_ylabel("largest target error, mm")
     ax.set_title(title, y=TITLE_Y)
     ax.legend(fontsize=8, loc="upper right")
@@ -248,6 +250,7 @@ def selection_curve(selection: dict) -> bytes:
     ax.plot(k, cv, "o-", color=AFTER, ms=3, label="held-out error")
     c = selection["chosen"]
     ax.plot([k[c]], [cv[c]], "s", color=BEFORE, ms=8, label=f"chosen: {k[c]} of {k[-1]}")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # a count of parameters
     ax.set_xlabel("kinematic parameters estimated (in the order of the pivoted QR)")
     ax.set_ylabel("cross-validated RMS, mm")
     ax.set_title(f"model selection ({selection['folds']} folds by pose)", y=TITLE_Y)
