@@ -93,6 +93,19 @@ def test_bad_collision_files_are_one_line_errors(tmp_path, arm):
         load_self_collision(arm, ["j1", "j2", "j3"], margin=-1.0)
 
 
+def test_what_the_urdf_parser_says_becomes_the_one_line_error(tmp_path, capfd):
+    # urdfdom writes its errors to the process's stderr and may parse on past an element it could not read
+    box = tmp_path / "box.urdf"
+    box.write_text(ARM.replace(f'<sphere radius="{R}"/>', '<box size="1 1"/>'))
+    with pytest.raises(InputError, match=r"box\.urdf: the URDF parser could not read all of it \(Parser found 2 elements"):
+        load_self_collision(box, ["j1", "j2", "j3"])
+    broken = tmp_path / "broken.urdf"
+    broken.write_text('<robot name="x"><link name="a"></robot>\n')
+    with pytest.raises(InputError, match=r"broken\.urdf: the URDF parser could not read it \(.*MISMATCHED"):
+        load_self_collision(broken, ["j1"])
+    assert capfd.readouterr().err == ""  # nothing of it left on the terminal
+
+
 def test_design_rejects_self_colliding_candidates_of_the_aubo_i5(tmp_path):
     if not AUBO_URDF.is_file():
         pytest.skip(f"AUBO URDF not found at {AUBO_URDF} (shared datasets folder missing)")

@@ -34,7 +34,11 @@ bodies and meshes into a :class:`calib.robots.collision.SelfCollision`.
 from __future__ import annotations
 
 import math
+import os
+import sys
+import tempfile
 import xml.etree.ElementTree as ET
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -250,14 +254,20 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         raise InputError(f"{path}: missing file (the collision URDF)")
     if not np.isfinite(margin) or margin < 0:
         raise InputError(f"{path}: collision margin must be a finite number >= 0, got {margin!r}")
+    said = []  # what urdfdom's parser writes to the process's stderr: its errors become ours, in one line
     try:
-        model = pin.buildModelFromUrdf(str(path))
-        geometry = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.COLLISION,
-                                         package_dirs=[str(d) for d in package_dirs])
+        with _native_stderr(said):
+            model = pin.buildModelFromUrdf(str(path))
+            geometry = pin.buildGeomFromUrdf(model, str(path), pin.GeometryType.COLLISION,
+                                             package_dirs=[str(d) for d in package_dirs])
     except (ValueError, RuntimeError, OSError) as exc:
+        if _parser_error(said[0]):
+            raise InputError(f"{path}: the URDF parser could not read it ({_parser_error(said[0])})") from None
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{path}: cannot load its collision geometry ({first}); give the folder holding its "
                          f"meshes (--collision-packages) or a URDF with primitive shapes") from None
+    if _parser_error(said[0]):  # parsed on past an element it could not read: not the robot the file describes
+        raise InputError(f"{path}: the URDF parser could not read all of it ({_parser_error(said[0])})")
     if geometry.ngeoms < 2:
         raise InputError(f"{path}: fewer than two collision bodies: nothing to check")
     index = _joint_index(model, list(joint_names), path)
@@ -269,6 +279,28 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         if a == b or model.parents[a] == b or model.parents[b] == a:
             geometry.removeCollisionPair(pair)
     return SelfCollision(model, geometry, index, float(margin), path)
+
+
+@contextmanager
+def _native_stderr(said: list):
+    """Collect into ``said`` (one string) what native code writes to file descriptor 2 while the block runs."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            said.append(tmp.read().decode("utf-8", "replace"))
+
+
+def _parser_error(text: str) -> str:
+    """The first ``Error:`` message of urdfdom's output, or ''."""
+    errors = [line.split("Error:", 1)[1].strip() for line in text.splitlines() if line.strip().startswith("Error:")]
+    return errors[0] if errors else ""
 
 
 def _joint_index(model, names: list[str], path: Path) -> np.ndarray:
