@@ -30,7 +30,7 @@ from pathlib import Path
 
 from calib.errors import InputError
 from calib.frames import matrix_to_quat, rot_x, rot_y, rot_z
-from calib.inputs import number_text, read_text
+from calib.inputs import number_text, read_text, toml_key, toml_string
 
 FORMATS = ("leica-tscan", "qualisys-static", "points-csv")
 
@@ -227,7 +227,7 @@ def cell_toml(robot: dict, length: str, angle: str, kind: str, sigma: float, tar
     zero (their offsets are estimated)."""
     def value(v):
         if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            return toml_string(v)
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(value(x) for x in v) + "]"
         return repr(v)
@@ -236,5 +236,5 @@ def cell_toml(robot: dict, length: str, angle: str, kind: str, sigma: float, tar
     lines += ["[units]", f'length = "{length}"', f'angle = "{angle}"', "[instrument]", f"kind = {value(kind)}",
               f"sigma = {sigma!r}"]
     lines += [f"{k} = {value(v)}" for k, v in (extra or {}).items()]
-    lines += ["[targets]"] + [f"{t} = [0.0, 0.0, 0.0]" for t in targets]
+    lines += ["[targets]"] + [f"{toml_key(t)} = [0.0, 0.0, 0.0]" for t in targets]
     return "\n".join(lines) + "\n"

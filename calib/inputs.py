@@ -11,7 +11,9 @@ and the key.
 from __future__ import annotations
 
 import difflib
+import json
 import math
+import re
 import tomllib
 from pathlib import Path
 
@@ -71,6 +73,16 @@ def read_toml(path) -> dict:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     except (OverflowError, ValueError, RecursionError) as exc:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
+
+
+def toml_string(text: str) -> str:
+    """``text`` as a TOML basic string: JSON's escapes (quotes, backslashes, control characters) are TOML's."""
+    return json.dumps(text, ensure_ascii=False)
+
+
+def toml_key(key: str) -> str:
+    """A TOML key: bare when it can be, else a quoted string."""
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else toml_string(key)
 
 
 def closest(name: str, known) -> str:

@@ -118,6 +118,19 @@ def test_points_csv_calibration_and_a_validation_point(tmp_path):
     assert s.length_unit == "mm" and s.angle_unit == "deg"
 
 
+def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
+    # the instrument's kind and a target's name are the user's text: written as TOML strings and keys, read back
+    _points(tmp_path / "cal.csv")
+    _points(tmp_path / "test.csv", single=True)
+    out = tmp_path / "set"
+    kind, target = 'tracker "B"\nsecond line', 'tip "9", left'
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--validation", str(tmp_path / "test.csv"),
+                 "--validation-target", target, "--model", "abb_irb120", "--sigma", "0.05", "--kind", kind,
+                 "--out", str(out)]) == 0
+    s = load_set(out)
+    assert s.instrument.kind == kind and list(s.model.targets) == ["P1", "P2", target]
+
+
 @pytest.mark.parametrize("make, args, words", [
     (lambda p: _points(p, unit="mm", angle="rad") or p.write_text(p.read_text().replace("p2z_mm", "p2z_m")), [],
      ["mixed units"]),

@@ -9,9 +9,7 @@ addressed by name. Values in the file are in its ``[units]``; a :class:`RobotMod
 
 from __future__ import annotations
 
-import json
 import math
-import re
 from importlib import resources
 from pathlib import Path
 
@@ -19,7 +17,7 @@ import numpy as np
 
 from calib.errors import InputError, ModelError
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
-from calib.inputs import Table, check_keys, closest, finite, read_toml, vector
+from calib.inputs import Table, check_keys, closest, finite, read_toml, toml_key, toml_string, vector
 from calib.robots.chain import CONVENTIONS, PRISMATIC, REVOLUTE, Chain, Joint
 from calib.robots.model import LinkMass, RobotModel
 from calib.robots.urdf import load_urdf_chain
@@ -219,22 +217,17 @@ def _fmt_xyz_rpy(p, L: float, A: float) -> str:
     return f"{{ xyz = {_fmt_list(np.array(p[:3]) / L)}, rpy = {_fmt_list(np.array(p[3:]) / A)} }}"
 
 
-def _fmt_key(k: str) -> str:
-    """A TOML key: bare when it can be, else a quoted string."""
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
-
-
 def model_to_toml(model: RobotModel) -> str:
     """The model file text, in the model's own units, full float precision."""
     L, A = length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units")
     c = model.chain
-    out = [f"name = {json.dumps(c.name)}", f'convention = "{c.convention}"']
+    out = [f"name = {toml_string(c.name)}", f'convention = "{c.convention}"']
     if model.urdf is not None:
         out.append(f"# joint placements below are the calibrated ones; source URDF: {model.urdf['path']}")
     out += ["", "[units]", f'length = "{model.length_unit}"', f'angle = "{model.angle_unit}"']
     for j in c.joints:
         qf = L if j.kind == PRISMATIC else A
-        out += ["", "[[joints]]", f"name = {json.dumps(j.name)}", f'type = "{j.kind}"']
+        out += ["", "[[joints]]", f"name = {toml_string(j.name)}", f'type = "{j.kind}"']
         if c.convention == "urdf":
             out += [f"origin = {_fmt_xyz_rpy(j.origin, L, A)}", f"axis = {_fmt_list(j.axis)}", f"offset = {_fmt(j.offset / qf)}"]
         else:
@@ -255,10 +248,10 @@ def model_to_toml(model: RobotModel) -> str:
         out += ["", "[targets]"]
         for name, v in model.targets.items():
             scaled = np.concatenate([v[:3] / L, v[3:] / A])
-            out.append(f"{_fmt_key(name)} = {_fmt_list(scaled)}")
+            out.append(f"{toml_key(name)} = {_fmt_list(scaled)}")
     if model.compliance:
         out += ["", "[compliance]  # rad/(N m)"]
-        out += [f"{_fmt_key(jn)} = {_fmt(k)}" for jn, k in model.compliance.items()]
+        out += [f"{toml_key(jn)} = {_fmt(k)}" for jn, k in model.compliance.items()]
     return "\n".join(out) + "\n"
 
 
