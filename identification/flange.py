@@ -273,11 +273,13 @@ class Mapped:
     """A flange function evaluated over n poses on numpy buffers in place, in chunks of CHUNK poses.
 
     CasADi maps of a fixed size (shared inputs not repeated) are built once per function
-    (:meth:`FlangeFunctions.mapped`): building a map costs time in proportion to its size, and the chunks keep it
-    small and shared by every problem of the chain.
+    (:meth:`FlangeFunctions.mapped`): building a map costs time in proportion to its size (the Jacobian's, 10 ms
+    at 512 poses), and the chunks keep it small and shared by every problem of the chain. 64 poses: the maps of
+    a 1 000-pose problem built in 7 ms instead of 28 (first evaluation), its evaluations as fast (2.6-2.9 ms),
+    10 000 poses 1 % slower.
     """
 
-    CHUNK = 512
+    CHUNK = 64
 
     def __init__(self, fun: FlangeFunctions, name: str, n: int):
         f = fun.function(name)
