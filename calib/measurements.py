@@ -18,7 +18,7 @@ from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import (MAX_DISTANCE, check_limits, degrees_hint, numeric_column, positions, read_joints, read_table,
+from calib.tables import (MAX_DISTANCE, check_limits, check_unique, degrees_hint, numeric_column, positions, read_joints, read_table,
                           require_columns, text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
@@ -167,9 +167,9 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     header, rows = read_table(path)
     require_columns(path, header, REQUIRED)
     known = [*REQUIRED, *(f"q{k + 1}" for k in range(model.chain.dof)), *QUATERNION, "t", "sigma"]
-    for name in header:
+    for name in header if warnings is not None else ():
         if name not in known and (hint := closest(name, known)):
-            (warnings if warnings is not None else []).append(f"{path}: column {name!r} is not read{hint}")
+            warnings.append(f"{path}: column {name!r} is not read{hint}")
     if not rows:
         raise InputError(f"{path}: no data rows")
     pose = text_column(path, header, rows, "pose").astype(str)
@@ -386,9 +386,7 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if len(rows) < 3:
         raise InputError(f"{path}: {len(rows)} points; a rigid registration needs at least 3 (the paper uses 4)")
     labels = [r[header.index("point")] for r in rows]
-    if len(set(labels)) < len(labels):
-        i = next(i for i, lab in enumerate(labels) if labels.index(lab) < i)
-        raise InputError(f"{path}: row {i + 2}, column 'point': {labels[i]!r} is given twice")
+    check_unique(path, labels, "point")
     base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "not a point in --unit")
     meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "not a point in --unit")
     centred = base - base.mean(axis=0)

@@ -22,7 +22,7 @@ from calib.errors import InputError
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
-from calib.tables import (csv_rows, has_joint_columns, numeric_column, positions, read_joints, read_table,
+from calib.tables import (check_unique, csv_rows, has_joint_columns, numeric_column, positions, read_joints, read_table,
                           require_columns)
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
@@ -107,12 +107,10 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
         raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
     k = header.index(label)
     names = [r[k].strip() if k < len(r) else "" for r in rows]
-    first = {}
     for i, n in enumerate(names):
         if not n:
             raise InputError(f"{path}: row {i + 2}, column {label!r}: empty label")
-        if first.setdefault(n, i) < i:  # the output's rows are named by it
-            raise InputError(f"{path}: row {i + 2}, column {label!r}: {n!r} names row {first[n] + 2} too")
+    check_unique(path, names, label)  # the output's rows are named by it
     xyz = positions(path, header, rows, ("x", "y", "z"), L, f"the {frame} frame's origin",
                     "not a target in the model's length unit")
     abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A

@@ -100,7 +100,7 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
         out = np.array(texts, dtype=float)  # numpy parses the whole column at once; Python's float() names the row
     except ValueError:
         out = None
-    if out is None or not np.isfinite(out).all() or any("_" in t for t in texts):
+    if out is None or not np.isfinite(out).all() or "_" in "".join(texts):  # numpy reads "1_000" as 1000
         for i, raw in enumerate(texts):
             number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
     return out
@@ -156,6 +156,14 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     rev = chain.is_revolute
     inside = (q[:, rev] * np.pi / 180 >= chain.lower[rev] - 1e-9) & (q[:, rev] * np.pi / 180 <= chain.upper[rev] + 1e-9)
     return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
+
+
+def check_unique(path: Path, labels: list[str], column: str) -> None:
+    """Error naming the rows and the ``column`` of the first label given twice (the rows are named by it)."""
+    first = {}
+    for i, label in enumerate(labels):
+        if first.setdefault(label, i) < i:
+            raise InputError(f"{path}: row {i + 2}, column {column!r}: {label!r} is given twice (row {first[label] + 2})")
 
 
 def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Chain, L: float, A: float,

@@ -9,7 +9,6 @@ jitter). Files are written with fixed formatting so that the same seed gives byt
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, replace
@@ -19,7 +18,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.fileio import write_folder
-from calib.inputs import closest
+from calib.inputs import closest, toml_string
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, is_length, parameter_names, parameter_roles, parameter_values,
                                 with_parameters)
@@ -189,7 +188,7 @@ def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
     tr = cell.tracker
     targets = "\n".join(f"{k} = [{', '.join(f'{x / L:.3f}' for x in v)}]" for k, v in cell.nominal.targets.items())
     return (f"# Virtual cell made by calib.virtual_cell (see README.md for the command)\n"
-            f"[robot]\nmodel = {json.dumps(model_spec)}\n\n[units]\nlength = \"mm\"\nangle = \"deg\"\n\n"
+            f"[robot]\nmodel = {toml_string(model_spec)}\n\n[units]\nlength = \"mm\"\nangle = \"deg\"\n\n"
             f"[instrument]\nkind = \"{tr.kind}\"\nsigma = {tr.a / L:.6f}\nsigma_per_m = {tr.b / L:.7f}\n\n"
             f"[targets]\n{targets}\n\n[frames]\nmeasurement_to_base = \"estimate\"\n")
 

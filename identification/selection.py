@@ -205,6 +205,8 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
     when its held-out error is below the full set's by more than the standard error of their paired
     difference over the folds, else the full set).
     """
+    if rule not in ("least", "significant"):
+        raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     ps, est = problem.ps, fit.estimated
     weights = fit.weights
     active = weights > 0
@@ -243,8 +245,6 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
             x = state.x.copy()
             x[cols] += step  # the Gauss-Newton step to this model's solution: the next one starts there
             state = replace(state, x=x)
-    if rule not in ("least", "significant"):
-        raise ValueError(f"rule: 'least' or 'significant', got {rule!r}")
     chosen = int(np.argmin([s.cv_rms for s in steps]))
     if rule == "significant" and chosen < len(steps) - 1:
         n = sums[3]

@@ -18,7 +18,7 @@ import numpy as np
 
 from calib import __version__
 from calib.errors import FitError, InputError
-from calib.frames import apply_transform, invert_transform, matrix_to_rpy
+from calib.frames import apply_transform, invert_transform, matrix_to_rpy, so3_log
 from calib.measurements import MeasurementSet, Measurements
 from calib import rigid_body
 from calib.report import page as report
@@ -333,10 +333,9 @@ def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:
     """The note on a measurement_to_base given in cell.toml: the start of its estimate, and how far the fit
     moved it (mm, deg)."""
     d = np.linalg.norm(fitted[:3, 3] - given[:3, 3]) * 1e3
-    c = (np.trace(given[:3, :3].T @ fitted[:3, :3]) - 1) / 2
+    turn = np.linalg.norm(so3_log(given[:3, :3].T @ fitted[:3, :3]))
     return (f"[frames] measurement_to_base of cell.toml was the start of the frame's estimate (it is always "
-            f"estimated): the fitted frame is {d:.4g} mm and {np.degrees(np.arccos(np.clip(c, -1, 1))):.4g} deg "
-            f"from it")
+            f"estimated): the fitted frame is {d:.4g} mm and {np.degrees(turn):.4g} deg from it")
 
 
 def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, sigma_hat: float) -> dict:

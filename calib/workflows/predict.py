@@ -73,10 +73,9 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
     if block is None:
         return None
     chain = model.chain
-    joints = [j.name for j in chain.joints]
-    if robot.get("name") != chain.name or robot.get("joints") != joints:
+    if robot.get("name") != chain.name or robot.get("joints") != chain.joint_names:
         raise InputError(f"{path}: the identification of robot {robot.get('name')!r} (joints "
-                         f"{robot.get('joints')}), not of this model's {chain.name!r} ({joints})")
+                         f"{robot.get('joints')}), not of this model's {chain.name!r} ({chain.joint_names})")
     try:
         names = tuple(map(str, block["names"]))
         matrix = np.array(block["matrix"], dtype=float).reshape(len(names), len(names))
