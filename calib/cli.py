@@ -83,6 +83,26 @@ def _numbers(text: str, n: int, option: str):
     return values
 
 
+def _joints(text: str, model, option: str):
+    """(dof,) joint values (SI) of a joint option (e.g. ``--q-ref``), given in the model's joint units and within
+    its joint limits: a reference configuration the robot cannot take is a mistake, not a preference."""
+    import numpy as np
+
+    from calib.units import angle_factor, joint_factors, length_factor
+
+    chain = model.chain
+    L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
+    f = joint_factors(chain, L, A)
+    q = _numbers(text, chain.dof, option) * f
+    bad = np.flatnonzero((q < chain.lower - 1e-9) | (q > chain.upper + 1e-9))
+    if bad.size:
+        k = int(bad[0])
+        unit = model.length_unit if not chain.is_revolute[k] else model.angle_unit
+        raise InputError(f"{option}: {chain.joints[k].name} = {q[k] / f[k]:.6g} {unit} is outside its joint limits "
+                         f"[{chain.lower[k] / f[k]:.6g}, {chain.upper[k] / f[k]:.6g}] {unit}")
+    return q
+
+
 def _command_line(args) -> str:
     """The command as typed (the argv given to :func:`main`), for provenance."""
     return "calib " + " ".join(shlex.quote(a) for a in args.argv)
@@ -428,7 +448,7 @@ def cmd_iso_program(args) -> None:
     orientation = _numbers(args.orientation, 3, "--orientation") * A
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
-    q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
+    q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
     branch = None if args.config is None else parse_flags(args.config, "--config")
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle, branch=branch)
@@ -454,7 +474,6 @@ def cmd_compensate(args) -> None:
     from calib.pose_lists import compensation_csv, read_cartesian_targets
     from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
-    from calib.units import angle_factor, joint_factors, length_factor
     from calib.workflows.compensate import compensate, nominal_for, summary
 
     inputs = [_model_file(args.model), args.targets, _model_file(args.nominal)]
@@ -468,8 +487,7 @@ def cmd_compensate(args) -> None:
     model = load_model(args.model)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
-    qf = joint_factors(model.chain, length_factor(model.length_unit, "units"), angle_factor(model.angle_unit, "units"))
-    q_ref = None if args.q_ref is None else _numbers(args.q_ref, model.chain.dof, "--q-ref") * qf
+    q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
     branch = None if args.config is None else parse_flags(args.config, "--config")
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
     write_file(args.out, compensation_csv(result, model), args.force, inputs)

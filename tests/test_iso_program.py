@@ -118,3 +118,14 @@ def test_cli_unreachable_pose_exits_2_naming_it(tmp_path, capsys):
     assert main(["iso-program", "aubo_i5", "--cube-center", "400,0", "--cube-size", "300",
                  "--out", str(tmp_path / "q")]) == 2
     assert "--cube-center" in capsys.readouterr().err
+
+
+def test_cli_q_ref_outside_the_joint_limits_is_refused(tmp_path, capsys):
+    # a reference configuration the robot cannot take (here 400 deg on j1, or radians typed for degrees) is
+    # a mistake: one line naming the option, the joint and its limits, nothing written
+    argv = ["iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "300", "--out", str(tmp_path / "p"),
+            "--q-ref", "400,0,90,0,90,0"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--q-ref" in err and "400 deg" in err and "outside its joint limits" in err
+    assert not (tmp_path / "p").exists()
