@@ -143,10 +143,13 @@ def so3_log(R) -> np.ndarray:
 
 
 def make_transform(R, p) -> np.ndarray:
-    """Homogeneous transform (4, 4) from a rotation (3, 3) and a translation (3,)."""
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
+    """Homogeneous transform (4, 4) from a rotation (3, 3) and a translation (3,), or a stack (..., 4, 4) from
+    stacks (..., 3, 3) and (..., 3)."""
+    R = np.asarray(R, dtype=float)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = p
+    T[..., 3, 3] = 1.0
     return T
 
 
@@ -192,12 +195,15 @@ def register_points(source, target, weights=None) -> np.ndarray:
     cp = (w[..., None, :] @ P)[..., 0, :]  # weighted centroids (matmul: several times einsum's speed on stacks)
     cq = (w[..., None, :] @ Q)[..., 0, :]
     H = np.swapaxes(P - cp[..., None, :], -1, -2) @ ((Q - cq[..., None, :]) * w[..., None])
+    return kabsch(H, cp, cq)
+
+
+def kabsch(H, cp, cq) -> np.ndarray:
+    """The rigid transform T (..., 4, 4) of a registration ``q ~= R p + t`` from its moments: the
+    cross-covariance H = sum_i w_i (p_i - cp)(q_i - cq)^T (..., 3, 3) (weights summing to 1) and the weighted
+    centroids cp, cq (..., 3); the reflection guard keeps det(R) = +1."""
     U, _, Vt = np.linalg.svd(H)
     V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
     d = np.sign(np.linalg.det(V @ Ut))
     R = (V * np.stack([np.ones_like(d), np.ones_like(d), np.where(d == 0, 1.0, d)], axis=-1)[..., None, :]) @ Ut
-    T = np.zeros(P.shape[:-2] + (4, 4))
-    T[..., :3, :3] = R
-    T[..., :3, 3] = cq - np.einsum("...ij,...j->...i", R, cp)
-    T[..., 3, 3] = 1.0
-    return T
+    return make_transform(R, cq - np.einsum("...ij,...j->...i", R, cp))

@@ -379,6 +379,12 @@ class Problem:
         out = self._maps[name](*args)
         return out[0], out[1].reshape(self.n_poses, 3), (out[2] if jacobian else None)
 
+    def flange_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flange rotations (m, 3, 3) and positions (m, 3) of every row in the robot base frame at parameters
+        ``x`` (p,) (the compliance included), evaluated once per distinct pose."""
+        R, p, _ = self._flange(State(np.asarray(x, dtype=float)), jacobian=False)
+        return np.take(R, self.pose, axis=0), np.take(p, self.pose, axis=0)
+
     def row_weights(self, weights=None) -> np.ndarray:
         """(m,) read-only row weights: ``weights`` checked and frozen, or ones when None."""
         if weights is None:

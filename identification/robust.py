@@ -57,8 +57,15 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 
     def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows for B frames and target sets
-        pts = Fp[rows] + (FR[rows] @ tg[:, d.target[rows], :, None])[..., 0]  # matmul: 2-10x einsum's speed
-        return np.linalg.norm(pts @ np.swapaxes(R, 1, 2) + t[:, None] - d.xyz[rows], axis=2) / d.sigma[rows]
+        pts = np.empty((len(R), len(rows), 3))
+        FRr, tr = FR[rows], d.target[rows]
+        for j in range(nt):  # the rows of a target against its B positions: one product
+            mine = tr == j
+            pts[:, mine] = np.moveaxis((FRr[mine].reshape(-1, 3) @ tg[:, j].T).reshape(-1, 3, len(R)), 2, 0)
+        pts += Fp[rows]
+        e = pts @ np.swapaxes(R, 1, 2)
+        e += t[:, None] - d.xyz[rows]
+        return np.sqrt(np.einsum("bni,bni->bn", e, e)) / d.sigma[rows]
 
     def trimmed(R, t, tg, rows, h):  # (trimmed costs (B,), the h rows of least error (B, h))
         E = error(R, t, tg, rows)

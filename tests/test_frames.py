@@ -193,6 +193,8 @@ def test_make_transform():
     np.testing.assert_array_equal(T[:3, :3], R)
     np.testing.assert_array_equal(T[:3, 3], [1, 2, 3])
     np.testing.assert_array_equal(T[3], [0, 0, 0, 1])
+    stack = make_transform(np.stack([R, R.T]), [[1, 2, 3], [4, 5, 6]])  # stacks: each its own transform
+    np.testing.assert_array_equal(stack[1], make_transform(R.T, [4, 5, 6]))
 
 
 def test_invert_transform(rng):

@@ -2,6 +2,7 @@
 virtual cells: every corrupted row found, no good row flagged, the calibration as good as on clean data; the
 plain least-squares start is captured by the 'shift' corruption (the case the robust start exists for)."""
 
+import numpy as np
 import pytest
 from robust_start import FRACTIONS, MODES, corrupt, plain_start
 
@@ -70,3 +71,41 @@ def test_every_pose_at_one_configuration_leaves_only_the_plain_start():
     pb = Problem(model.chain, ps, Data.from_rows(q, xyz, np.full(12, 1e-5), np.array(["T1"] * 12), ["T1"]))
     state, weights = robust_start(pb, State(ps.nominal.copy()), None, 5.0)
     assert np.all(weights == 1) and np.all(np.isfinite(state.x))
+
+
+def _alternate_by_rows(FR, Fp, y, target, tg, rounds):
+    """The registration rounds written row by row: Kabsch of the predicted points, then each target the mean
+    of its rows' measured points in the flange frame (the definition :func:`identification.start.alternate`
+    computes from sums)."""
+    from calib.frames import register_points
+
+    tg = tg.copy()
+    for _ in range(rounds):
+        T = register_points(Fp + np.einsum("nij,nj->ni", FR, tg[target]), y)
+        local = np.einsum("nji,nj->ni", FR, (y - T[:3, 3]) @ T[:3, :3] - Fp)
+        tg = np.array([local[target == j].mean(axis=0) if (target == j).any() else tg[j] for j in range(len(tg))])
+    return T[:3, :3], T[:3, 3], tg
+
+
+@pytest.mark.parametrize("offset_m", [0.0, 1000.0])  # an instrument 1 km away: sums of large numbers
+def test_alternate_from_sums_matches_the_rows(offset_m):
+    from calib.frames import rpy_to_matrix
+    from identification.start import alternate
+
+    rng = np.random.default_rng(3)
+    B, h, nt = 4, 60, 3
+    FR = np.array([rpy_to_matrix(a) for a in rng.uniform(-3, 3, (B * h, 3))]).reshape(B, h, 3, 3)
+    Fp = 0.5 * rng.normal(size=(B, h, 3))
+    target = rng.integers(0, nt, (B, h))
+    target[1][target[1] == 2] = 0  # a stack where a target has no rows: it keeps its value
+    truth = 0.1 * rng.normal(size=(nt, 3))
+    y = (Fp + np.einsum("bnij,bnj->bni", FR, truth[target])) @ rpy_to_matrix([0.3, -0.2, 1.0]).T
+    y += np.array([1.0, 2.0, 0.5]) + offset_m + 1e-4 * rng.normal(size=y.shape)
+    tg = 0.05 * rng.normal(size=(B, nt, 3))
+    R, t, out = alternate(FR, Fp, y, target, tg, 3)
+    for b in range(B):
+        Rb, tb, tgb = _alternate_by_rows(FR[b], Fp[b], y[b], target[b], tg[b], 3)
+        np.testing.assert_allclose(R[b], Rb, atol=1e-12)
+        np.testing.assert_allclose(t[b], tb, atol=1e-12 * (1 + offset_m))
+        np.testing.assert_allclose(out[b], tgb, atol=1e-12 * (1 + offset_m))
+    np.testing.assert_array_equal(out[1, 2], tg[1, 2])
