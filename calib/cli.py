@@ -165,7 +165,7 @@ def cmd_simulate(args) -> None:
         controller = load_model(args.iso_controller)
     simulate_set(args.model, out, args.poses, args.validation, args.seed, preset=args.preset,
                  compliance=args.compliance, command=_command_line(args), force=args.force, iso=args.iso,
-                 iso_controller=controller, inputs=inputs)
+                 iso_controller=controller, inputs=inputs, samples=args.samples)
     print(f"wrote {out} ({args.poses} calibration poses, {args.validation} validation poses, seed {args.seed}"
           + (", ISO 9283 recordings in iso/" if args.iso else "")
           + (", compensated re-run in iso_compensated/)" if controller else ")"))
@@ -541,6 +541,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--poses", type=_int(1, MAX_ROWS), default=100, help="calibration poses")
     s.add_argument("--validation", type=_int(0, MAX_ROWS), default=50, help="validation poses")
     s.add_argument("--seed", type=_int(0), default=0, help="random seed; the same seed gives byte-identical files")
+    s.add_argument("--samples", type=_int(1, 1000), default=1, help="readings of each target at each pose (a "
+                   "tracker's repeated readings at rest: the robot's jitter shared, the tracker noise their own)")
     s.add_argument("--preset", default="default", help="error sizes: 'default' (lengths 0.3 mm, angles 0.05 deg "
                    "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP offset, over 0.3 mm of "
                    "geometric error; as in the reference paper)")

@@ -151,28 +151,31 @@ def random_poses(cell: VirtualCell, n: int, rng: np.random.Generator, floor: flo
     return out
 
 
-def measure(cell: VirtualCell, q: np.ndarray, rng: np.random.Generator):
-    """Measured positions (n_poses * n_targets, 3) (m) of every target at every pose, with the row labels.
+def measure(cell: VirtualCell, q: np.ndarray, rng: np.random.Generator, samples: int = 1):
+    """Measured positions (n_poses * n_targets * samples, 3) (m) of every target at every pose, with the row
+    labels: ``samples`` readings of each target at each pose (a tracker's repeated readings at rest), rows in
+    the order pose, target, sample.
 
-    Returns (pose_index, target_names, xyz): the robot's repeatability jitter is drawn once per pose, the
-    tracker noise once per coordinate.
+    Returns (pose_index, target_names, xyz): the robot's repeatability jitter is drawn once per pose (the
+    samples of a pose share it), the tracker noise once per coordinate of every sample.
     """
     names = list(cell.truth.targets)
     jitter = cell.repeatability * rng.standard_normal(q.shape)
-    q_true = np.repeat(q + jitter, len(names), axis=0)
-    tnames = np.tile(names, len(q))
+    q_true = np.repeat(q + jitter, len(names) * samples, axis=0)
+    tnames = np.tile(np.repeat(names, samples), len(q))
     xyz = predict_positions(cell.truth, q_true, tnames)
     sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz, axis=1)
     xyz = xyz + sigma[:, None] * rng.standard_normal(xyz.shape)
-    return np.repeat(np.arange(len(q)), len(names)), tnames, xyz
+    return np.repeat(np.arange(len(q)), len(names) * samples), tnames, xyz
 
 
-def _poses_csv(prefix: str, pose_idx, tnames, q, xyz, L: float, qf: np.ndarray) -> str:
+def _poses_csv(prefix: str, pose_idx, tnames, q, xyz, L: float, qf: np.ndarray, samples: int = 1) -> str:
     dof = q.shape[1]
-    lines = ["pose,target," + ",".join(f"q{k + 1}" for k in range(dof)) + ",x,y,z"]
-    for i, t, p in zip(pose_idx, tnames, xyz):
+    lines = ["pose,target," + ",".join(f"q{k + 1}" for k in range(dof)) + ",x,y,z" + (",sample" if samples > 1 else "")]
+    for n, (i, t, p) in enumerate(zip(pose_idx, tnames, xyz)):
         joints = ",".join(f"{v:.8f}" for v in q[i] / qf)
-        lines.append(f"{prefix}{i + 1:03d},{t},{joints}," + ",".join(f"{v:.6f}" for v in p / L))
+        lines.append(f"{prefix}{i + 1:03d},{t},{joints}," + ",".join(f"{v:.6f}" for v in p / L)
+                     + (f",{n % samples + 1}" if samples > 1 else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -196,16 +199,19 @@ def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
 def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, seed: int,
                  preset: str = "default", compliance: bool = False, command: str = "",
                  force: bool = False, iso: bool = False, iso_controller: RobotModel | None = None,
-                 inputs=()) -> VirtualCell:
+                 inputs=(), samples: int = 1) -> VirtualCell:
     """Write a measurement set (cell.toml, poses.csv, validation.csv, truth.toml, README.md) into ``out``.
 
-    Lengths are written in mm and angles in degrees. With ``iso``, also the ISO 9283 recordings ``iso/``
+    Lengths are written in mm and angles in degrees; ``samples`` readings of each target at each pose (a
+    ``sample`` column when more than 1). With ``iso``, also the ISO 9283 recordings ``iso/``
     (:func:`calib.iso.virtual.simulate_iso`, from a generator of its own). Returns the virtual cell (the truth).
     """
     if preset not in PRESETS:
         raise InputError(f"--preset {preset!r}: unknown; one of {', '.join(PRESETS)}{closest(preset, PRESETS)}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise InputError(f"--seed {seed!r}: expected a whole number >= 0")
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or not 1 <= samples <= 1000:
+        raise InputError(f"--samples {samples!r}: expected a whole number from 1 to 1000")
     if n_poses < 1 or n_validation < 0:
         raise InputError(f"expected at least 1 calibration pose and 0 or more validation poses, got {n_poses}, "
                          f"{n_validation}")
@@ -220,11 +226,11 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
         if n == 0:
             continue
         q = np.round(random_poses(cell, n, rng) / qf, 8) * qf  # what the file can hold
-        pose_idx, tnames, xyz = measure(cell, q, rng)
-        files[name] = _poses_csv(prefix, pose_idx, tnames, q, xyz, L, qf)
+        pose_idx, tnames, xyz = measure(cell, q, rng, samples)
+        files[name] = _poses_csv(prefix, pose_idx, tnames, q, xyz, L, qf, samples)
     truth = replace(cell.truth, length_unit="mm", angle_unit="deg")
     files["truth.toml"] = "# The true robot of this virtual cell: never give it to the identification.\n" + model_to_toml(truth)
-    files["README.md"] = _readme(model_spec, n_poses, n_validation, seed, preset, compliance, command, cell)
+    files["README.md"] = _readme(model_spec, n_poses, n_validation, seed, preset, compliance, command, cell, samples)
     if iso:
         from calib.iso.virtual import simulate_iso
 
@@ -238,15 +244,17 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
     return cell
 
 
-def _readme(model_spec, n_poses, n_validation, seed, preset, compliance, command, cell) -> str:
+def _readme(model_spec, n_poses, n_validation, seed, preset, compliance, command, cell, samples=1) -> str:
     p = PRESETS[preset]
     e = p.errors
     cmd = command or (f"calib simulate {model_spec} --out <SET> --poses {n_poses} --validation {n_validation} "
                       f"--seed {seed}" + (f" --preset {preset}" if preset != "default" else "")
-                      + (" --compliance" if compliance else ""))
+                      + (" --compliance" if compliance else "") + (f" --samples {samples}" if samples > 1 else ""))
     xyz, rpy = xyz_rpy_from_transform(cell.truth.measurement_to_base)
     return (f"# Virtual measurement set ({model_spec})\n\nMade by the virtual cell of calib, with:\n\n    {cmd}\n\n"
-            f"- {n_poses} calibration poses, {n_validation} validation poses, {len(cell.truth.targets)} targets each.\n"
+            f"- {n_poses} calibration poses, {n_validation} validation poses, {len(cell.truth.targets)} targets each"
+            + (f", {samples} readings of each (the robot's jitter shared, the tracker's noise their own)" if samples > 1
+               else "") + ".\n"
             f"- True robot: nominal + Gaussian errors, 1 sigma: lengths {e.length * 1e3:.3g} mm, angles "
             f"{e.angle / DEG:.3g} deg, joint zeros {e.joint_zero / DEG:.3g} deg, Hayati twists on parallel axes "
             f"{e.beta / DEG:.3g} deg; targets off by {e.target * 1e3:.3g} mm"

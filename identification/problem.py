@@ -385,6 +385,18 @@ class Problem:
         R, p, _ = self._flange(State(np.asarray(x, dtype=float)), jacobian=False)
         return np.take(R, self.pose, axis=0), np.take(p, self.pose, axis=0)
 
+    def pose_groups(self, weights=None) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of nonzero ``weights`` at poses measured by more than one of them (several targets, or
+        repeated samples): (rows, starts), their indices grouped by pose, and where each pose's group starts in
+        them (both empty when every pose has one row)."""
+        active = self.row_weights(weights) > 0
+        rows = self._by_cell[active[self._by_cell]]  # by (pose, target): grouped by pose
+        starts = np.flatnonzero(np.diff(self.pose[rows], prepend=-1))
+        counts = np.diff(np.append(starts, len(rows)))
+        rows = rows[np.repeat(counts >= 2, counts)]
+        kept = counts[counts >= 2]
+        return rows, np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(int) if len(kept) else np.zeros(0, int)
+
     def row_weights(self, weights=None) -> np.ndarray:
         """(m,) read-only row weights: ``weights`` checked and frozen, or ones when None."""
         if weights is None:

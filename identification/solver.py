@@ -68,6 +68,7 @@ class Fit:
     dof: int  # m - p
     history: list = field(default_factory=list)
     notes: list = field(default_factory=list)
+    pose_noise: PoseNoise | None = None  # the residuals split into a pose's shared error and the rest
 
     @property
     def std(self) -> np.ndarray:
@@ -178,28 +179,105 @@ def normalised_residuals(problem: Problem, state: State, weights=None) -> np.nda
     return out
 
 
+@dataclass(frozen=True)
+class PoseNoise:
+    """The residuals of a set with several rows per pose (several targets, repeated samples) split into two
+    components, in unit weight (multiples of the declared sigma): ``shared``, the error every row of a pose has
+    in common (the robot's repeatability between poses and the errors the model lacks move the flange, and all
+    its targets with it), which more rows per pose do not average out; and ``within``, the rest (the
+    instrument's noise, the parts of the pose's error that differ between its targets)."""
+
+    within: float
+    shared: float
+    rows: int  # the rows at poses with more than one
+    poses: int
+
+
+CHUNK_ROWS = 20000  # Jacobian rows formed at once for the pose groups' sums
+
+
+def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss: float, m: int):
+    """(PoseNoise, Q) when some pose has more than one row of nonzero weight, else None.
+
+    Row errors ``e_i = u_k + eps_i`` in unit weight: u_k shared by the rows of pose k (variance t^2 per
+    coordinate), eps_i their own (s^2). With K_k the sum of pose k's Jacobian rows, ``Q = sum_k K_k^T K_k`` and
+    ``Qn = sum_k K_k^T K_k / n_k``, the least-squares residuals give (moments, A = J^T J):
+    ``E[W] = s^2 (n_w - p + tr(A^-1 Qn)) + t^2 tr(A^-1 (A - Qn) A^-1 Q)`` for the scatter W of the rows about
+    their pose's mean residual (n_w coordinates less one row per pose), and ``E[RSS] = s^2 (m - p) + t^2 (m -
+    tr(A^-1 Q))``; solved for s^2 and t >= 0. None also when the poses cannot separate the two."""
+    rows, starts = problem.pose_groups(ev.weights)
+    if not len(rows):
+        return None
+    nr, k = problem.n_res, len(estimated)
+    counts = np.diff(np.append(starts, len(rows)))
+    R = ev.r.reshape(problem.m, nr)[rows]
+    dev = R - np.repeat(np.add.reduceat(R, starts, axis=0) / counts[:, None], counts, axis=0)
+    W, n_w = float(np.sum(dev * dev)), nr * (len(rows) - len(starts))
+    Q, Qn = A.copy(), A.copy()  # the single-row poses' K^T K are their rows' J^T J, in A already
+    bounds = np.append(starts, len(rows))
+    cut = [0]
+    for b in bounds[1:]:
+        if b - bounds[cut[-1]] >= CHUNK_ROWS or b == len(rows):
+            cut.append(int(np.searchsorted(bounds, b)))
+    for a, b in zip(cut[:-1], cut[1:]):
+        lo, hi = bounds[a], bounds[b]
+        J = ev.jacobian_rows(rows[lo:hi])[:, estimated].reshape(hi - lo, nr, k)
+        K = np.add.reduceat(J, starts[a:b] - lo, axis=0)  # (poses, nr, k)
+        Jf = J.reshape(-1, k)
+        JJ = Jf.T @ Jf
+        Q += K.reshape(-1, k).T @ K.reshape(-1, k) - JJ
+        Kn = K / np.sqrt(counts[a:b])[:, None, None]
+        Qn += Kn.reshape(-1, k).T @ Kn.reshape(-1, k) - JJ
+    AiQ, AiQn = np.linalg.solve(A, Q), np.linalg.solve(A, Qn)
+    M = np.array([[n_w - k + np.trace(AiQn), np.trace((np.eye(k) - AiQn) @ AiQ)],
+                  [m - k, m - np.trace(AiQ)]])
+    try:
+        s2, t2 = np.linalg.solve(M, [W, rss])
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.isfinite(s2) and np.isfinite(t2)) or M[1, 1] <= 0:
+        return None
+    if t2 < 0:  # no shared error: every coordinate its own
+        s2, t2 = rss / (m - k), 0.0
+    elif s2 < 0:  # all of it shared
+        s2, t2 = 0.0, rss / M[1, 1]
+    return PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts)), Q
+
+
 def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=None,
                priors: Priors | None = None):
-    """(cov (k, k), sigma_hat, dof) of the estimated parameters at ``state`` with row ``weights``.
+    """(cov (k, k), sigma_hat, dof, pose_noise) of the estimated parameters at ``state`` with row ``weights``.
 
-    ``sigma_hat^2 = RSS / (m - p)`` over the data rows scales the data's information; prior rows keep their
-    stated sigmas: ``cov = (J_d^T J_d / sigma_hat^2 + J_p^T J_p)^-1``.
+    ``sigma_hat^2 = RSS / (m - p)`` over the data rows; with one row per pose it scales the data's information,
+    prior rows keep their stated sigmas: ``cov = (J_d^T J_d / sigma_hat^2 + J_p^T J_p)^-1``. When poses have
+    several rows (targets, samples), the rows of a pose share its error, and counting them as independent makes
+    the estimates look up to sqrt(rows per pose) times better than they are: the residuals are split
+    (:class:`PoseNoise`, s within, t shared) and the covariance is that of the least-squares estimate under that
+    error model, ``H^-1 (H + t^2 / s^4 Q) H^-1`` with ``H = J_d^T J_d / s^2 + J_p^T J_p`` (s^2 A^-1 + t^2 A^-1 Q
+    A^-1 without priors; rows given twice, s = 0, count once); ``pose_noise`` is None otherwise.
     """
     weights = problem.row_weights(weights)
     ev = problem.evaluate(state, weights)
     info, _ = ev.normal_equations(estimated)
     m = int(np.count_nonzero(weights)) * problem.n_res
     dof = m - len(estimated)
-    sigma_hat = float(np.sqrt(ev.r @ ev.r / dof)) if dof > 0 else float("nan")
-    info = info / (sigma_hat ** 2 if dof > 0 else 1.0)
+    rss = float(ev.r @ ev.r)
+    sigma_hat = float(np.sqrt(rss / dof)) if dof > 0 else float("nan")
+    split = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else None
     _, Jp = _prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
-    info += Jp.T @ Jp
     try:
-        cov = np.linalg.inv(info)
+        if split is None:
+            cov = np.linalg.inv(info / (sigma_hat ** 2 if dof > 0 else 1.0) + Jp.T @ Jp)
+        else:
+            (noise, Q), s2 = split, split[0].within ** 2  # H^-1 (...) H^-1 times s^4 / s^4: no division by s
+            P = Jp.T @ Jp
+            H_inv = np.linalg.inv(info + s2 * P)
+            cov = H_inv @ (s2 * info + s2 ** 2 * P + noise.shared ** 2 * Q) @ H_inv
+            cov = 0.5 * (cov + cov.T)
     except np.linalg.LinAlgError:
         raise FitError("the information matrix of the estimated parameters is singular at the solution "
                        "(too few rows left, or a degenerate pose set)") from None
-    return cov, sigma_hat, dof
+    return cov, sigma_hat, dof, (None if split is None else split[0])
 
 
 def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:
@@ -250,7 +328,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             break
         outliers = flagged
         weights = problem.row_weights(~outliers)
-    cov, sigma_hat, dof = covariance(problem, state, est, weights, priors)
+    cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
     last = history[-1]
     return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,
-               last.message, first_cost, last.cost_final, dof, history, notes)
+               last.message, first_cost, last.cost_final, dof, history, notes, pose_noise)

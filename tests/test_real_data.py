@@ -157,13 +157,15 @@ import catalogue  # noqa: E402
 
 
 @pytest.mark.parametrize("build, status, words", [
-    (irb120_set, "warning", "poorly determined"),  # j5's twist and zero: +-1.4 mrad from 36 poses
+    # j5's zero +-0.98 mrad from 36 poses once the error a pose's three points share is allowed for (1.29, a
+    # warning, when every row counted as independent), sigma_hat 2.6: regression pin
+    (irb120_set, "ok", None),
     (lambda out: ur5_set(out, every=None), "warning", "times the instrument's declared sigma"),  # 4.8: repeatability
     (lambda out: tiago_set(out, points=(1,)), "warning", "poorly determined"),  # arm 7's tilt, barely seen
 ])
 def test_valid_real_sets_are_not_failed(tmp_path, build, status, words):
     r = calibrate(load_set(build(tmp_path / "set")), level="geometric")
-    assert r.status == status and any(words in reason for reason in r.reasons), r.reasons
+    assert r.status == status and (words is None or any(words in reason for reason in r.reasons)), r.reasons
 
 
 @pytest.mark.parametrize("name, edit, diagnosis", [

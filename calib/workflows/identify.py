@@ -300,7 +300,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                      _selection_json(selection))
     cov = Covariance(tuple(result.correlation_names), after.cov)
     if mset.validation is not None:
-        result = replace(result, prediction=_prediction_check(mset, result, cov, after.sigma_hat))
+        result = replace(result, prediction=_prediction_check(mset, result, cov, _noise_scale(after)))
     first = targets[0]
     result = replace(result, accuracy_map=accuracy_map(
         calibrated, cov, np.unique(meas.q[meas.target == first], axis=0), first,
@@ -338,14 +338,22 @@ def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:
             f"estimated): the fitted frame is {d:.4g} mm and {np.degrees(turn):.4g} deg from it")
 
 
-def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, sigma_hat: float) -> dict:
+def _noise_scale(fit: Fit) -> float:
+    """The error of one new measured row beyond the model's, in units of the declared sigma: sigma_hat, or with
+    several rows per pose the pose's shared error and the row's own together (a new row has both)."""
+    if fit.pose_noise is not None:
+        return float(np.hypot(fit.pose_noise.within, fit.pose_noise.shared))
+    return fit.sigma_hat
+
+
+def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, scale: float) -> dict:
     """The predicted uncertainty checked on the validation rows: the share of their errors inside the 95 %
-    ellipsoid of the model's covariance plus the instrument noise (the declared sigma, times sigma_hat where the
-    fit says it is too small), and the predicted against the actual RMS error."""
+    ellipsoid of the model's covariance plus the noise of a row (the declared sigma, times ``scale``
+    (:func:`_noise_scale`) where the fit says it is too small), and the predicted against the actual RMS error."""
     val = mset.validation
     model = replace(result.model, targets={**mset.model.targets, **result.model.targets})
     C = prediction_covariances(model, cov, val.q, val.target)
-    noise = val.sigma * max(1.0, sigma_hat if np.isfinite(sigma_hat) else 1.0)
+    noise = val.sigma * max(1.0, scale if np.isfinite(scale) else 1.0)
     err = result.rows["validation"].after
     inside = within_bound(err, C, noise)
     return {"noise_sigma_mm": float(np.median(noise) * 1e3), "validation_within_95": float(inside.mean()),
@@ -353,6 +361,15 @@ def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Cova
             "validation_predicted_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C) + 3 * noise ** 2)) * 1e3),
             "validation_model_sigma_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C))) * 1e3),
             "validation_actual_rms_mm": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))) * 1e3)}
+
+
+def _pose_noise_json(noise, sigma: np.ndarray) -> dict | None:
+    """The ``statistics.pose_noise`` block of result.json (None when every pose has one row)."""
+    if noise is None:
+        return None
+    s = float(np.median(sigma) * 1e3)
+    return {"within": noise.within, "shared": noise.shared, "within_mm": noise.within * s,
+            "shared_mm": noise.shared * s, "rows": noise.rows, "poses": noise.poses}
 
 
 def _selection_json(sel) -> dict | None:
@@ -415,7 +432,8 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         validation_outliers=() if val is None else _flagged(val, mset.validation, np.flatnonzero(val.outlier),
                                                             model.chain.reach),
         statistics={"sigma_hat": after.sigma_hat, "dof": after.dof,
-                    "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3)},
+                    "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3),
+                    "pose_noise": _pose_noise_json(after.pose_noise, meas.sigma)},
         solver={"iterations": after.iterations, "status": after.status, "message": after.message,
                 "cost_initial": after.cost_initial, "cost_final": after.cost_final, "compiled": compiled,
                 "before": {"iterations": before.iterations, "status": before.status,

@@ -15,6 +15,10 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
 - **warning** when 3 < sigma_hat <= 30: the residuals are larger than the instrument's declared noise (the
   robot's repeatability, unmodelled errors, or too small a sigma): the figures hold, the uncertainties are
   scaled by sigma_hat.
+- With several rows per pose (targets, a tracker's repeated samples at rest), the residuals are split into
+  the error a pose's rows share and the rest (:class:`identification.solver.PoseNoise`): when the rest is
+  within the declared sigma, the warning says the excess is shared per pose (repeatability between poses,
+  errors the model lacks), which more rows per pose would not reduce.
 - **warning** when sigma_hat < 0.3: the declared sigma is too pessimistic, or the lengths are in another unit
   (positions read in inches as mm fit a scaled-down robot at sigma_hat 0.06).
 - Validation rows that a model-free test shows to be wrong measurements (:mod:`calib.rigid_body`, or errors no
@@ -120,6 +124,15 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         failed.append(f"the fit does not explain the data: the residuals are {s:.3g} times the instrument's "
                       f"declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or column, not "
                       f"noise)")
+    elif s > SIGMA_HAT_WARN and after.pose_noise is not None and after.pose_noise.within <= SIGMA_HAT_WARN:
+        noise = after.pose_noise
+        warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma, but the rows of a pose scatter "
+                    f"only {noise.within:.3g} times it about their common error: the rest, "
+                    f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
+                    f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
+                    f"samples or targets per pose do not average it out; the uncertainties allow for it" + (
+                        "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
+                        if level in ("offsets", "geometric") and has_masses(mset.model) else ""))
     elif s > SIGMA_HAT_WARN:
         warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the "
                     f"robot's repeatability, unmodelled errors, or too small a sigma); uncertainties are scaled "

@@ -1,0 +1,81 @@
+"""Several rows per pose (targets, repeated samples): the residuals split into the error a pose's rows share and
+the rest (identification.solver.PoseNoise), and a covariance that allows for the shared part. Virtual cells
+whose robot jitters between poses (a pose's targets and samples share the jitter, the tracker noise is their
+own)."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from consistency import validation_errors
+
+from calib.robots.model_file import load_model
+from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
+from identification.flange import flange_functions
+from identification.parameters import free_mask, parameter_set
+from identification.problem import Data, Problem, State
+from identification.solver import covariance, identify
+
+SAMPLES = 5
+JITTER = 6e-5  # rad per joint and pose: the pose's shared error several times the tracker's noise
+
+
+def _fit(model_name, samples, seed=4, jitter=JITTER, targets=None):
+    """A virtual calibration with ``samples`` readings of each target at each of 40 poses (``targets``: a subset
+    of the cell's, default all three)."""
+    model = load_model(model_name)
+    fun = flange_functions(model.chain)
+    rng = np.random.default_rng(seed)
+    cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=jitter))
+    q = random_poses(cell, 40, rng)
+    pose, tn, xyz = measure(cell, q, rng, samples)
+    names = list(cell.nominal.targets) if targets is None else targets
+    keep = np.isin(tn, names)
+    ps = parameter_set(cell.nominal.chain, {t: cell.nominal.targets[t] for t in names}, 3)
+    sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz[keep], axis=1)
+    data = Data.from_rows(q[pose][keep], xyz[keep], sigma, tn[keep], names)
+    pb = Problem(cell.nominal.chain, ps, data, fun)
+    fit = identify(pb, State(ps.nominal.copy()), free_mask(cell.nominal.chain, ps, "geometric"))
+    return cell, pb, ps, fun, fit, rng
+
+
+@pytest.mark.parametrize("model_name", ["aubo_i5", "ur5"])
+def test_repeated_samples_predict_the_actual_error(model_name):
+    cell, pb, ps, fun, fit, rng = _fit(model_name, SAMPLES)
+    rep = fit.pose_noise
+    assert rep is not None and rep.poses == 40 and rep.rows == 40 * 3 * SAMPLES
+    assert 0.85 < rep.within < 1.15  # the tracker's noise, as declared
+    assert rep.shared > 2.0  # the jitter the samples share
+    actual, predicted = validation_errors(cell, fit, ps, fun, 300, rng)
+    assert 0.8 <= np.sqrt(actual / predicted) <= 1.25, np.sqrt(actual / predicted)
+    # counted as independent rows (sigma_hat^2 (J^T J)^-1), the same fit claims to be much better than it is
+    A = pb.evaluate(fit.state, fit.weights).normal_equations(fit.estimated)[0]
+    naive = replace(fit, cov=fit.sigma_hat ** 2 * np.linalg.inv(A))
+    assert np.sqrt(actual / validation_errors(cell, naive, ps, fun, 300, np.random.default_rng(9))[1]) > 1.6
+
+
+def test_one_row_per_pose_keeps_the_plain_covariance():
+    _, pb, _, _, fit, _ = _fit("aubo_i5", 1, targets=["T2"])
+    assert fit.pose_noise is None
+    A = pb.evaluate(fit.state, fit.weights).normal_equations(fit.estimated)[0]
+    np.testing.assert_allclose(fit.cov, fit.sigma_hat ** 2 * np.linalg.inv(A), rtol=1e-8)
+
+
+def test_rows_given_twice_do_not_shrink_the_uncertainty():
+    # the same rows twice (a file pasted into itself): no new information, the covariance of the single rows
+    _, pb, _, fun, fit, _ = _fit("aubo_i5", 1, targets=["T2"])
+    d = pb.data
+    twice = Data(np.repeat(d.q, 2, axis=0), np.repeat(d.xyz, 2, axis=0), np.repeat(d.sigma, 2),
+                 np.repeat(d.target, 2))
+    pb2 = Problem(pb.chain, pb.ps, twice, fun)
+    cov2, _, _, rep = covariance(pb2, fit.state, fit.estimated)
+    assert rep.within < 1e-6 and rep.poses == pb.n_poses
+    np.testing.assert_allclose(cov2, fit.cov, rtol=1e-8, atol=1e-30)
+
+
+def test_excluded_rows_leave_the_groups():
+    _, pb, _, _, fit, _ = _fit("aubo_i5", 2, targets=["T2"])
+    w = np.ones(pb.m)
+    w[::2] = 0.0  # one of the two samples of every pose out: no pose has two rows any more
+    assert len(pb.pose_groups(w)[0]) == 0 and len(pb.pose_groups()[0]) == pb.m
+    assert covariance(pb, fit.state, fit.estimated, w)[3] is None
