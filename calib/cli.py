@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import shlex
 import sys
 from pathlib import Path
@@ -163,6 +164,10 @@ def cmd_simulate(args) -> None:
         if not args.iso:
             raise InputError("--iso-controller: needs --iso (it re-runs the ISO test with that model's commands)")
         controller = load_model(args.iso_controller)
+        robot = load_model(args.model).chain
+        if controller.chain.name != robot.name or controller.chain.joint_names != robot.joint_names:
+            raise InputError(f"--iso-controller {args.iso_controller}: a model of robot {controller.chain.name!r} "
+                             f"({', '.join(controller.chain.joint_names)}), the cell's robot is {robot.name!r}")
     simulate_set(args.model, out, args.poses, args.validation, args.seed, preset=args.preset,
                  compliance=args.compliance, command=_command_line(args), force=args.force, iso=args.iso,
                  iso_controller=controller, inputs=inputs, samples=args.samples)
@@ -483,6 +488,9 @@ def cmd_compensate(args) -> None:
         from calib.programs import program, program_name
 
         program_out = Path(args.out).with_name(program_name(args.program, Path(args.out).stem))
+        if program_out.resolve() == Path(args.out).resolve():
+            raise InputError(f"--out {args.out}: the {args.program} program would be written over it (its name is "
+                             f"--out's with {program_out.suffix}); give --out another suffix, e.g. .csv")
         check_output_file(program_out, inputs, args.force)
     model = load_model(args.model)
     nominal = nominal_for(model, args.nominal)
@@ -726,6 +734,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    # the command draws into files only (matplotlib's Agg canvas): a backend set for interactive use elsewhere
+    # (MPLBACKEND) is not its business, and an unknown one would stop matplotlib loading
+    os.environ["MPLBACKEND"] = "agg"
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import quat_to_matrix
+from calib.frames import apply_transform, quat_to_matrix, register_points
 from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
@@ -397,4 +397,11 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if abs(ratio - 1) > RIGID:
         raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "
                          f"rigid motion maps one set on the other (are both in one length unit?)")
+    res = np.linalg.norm(apply_transform(register_points(base, meas), base) - meas, axis=1)
+    if np.sqrt(np.mean(res ** 2)) > RIGID * size(base):
+        worst = int(np.argmax(res))
+        raise InputError(f"{path}: no rigid motion maps the base-frame points on the measured ones: "
+                         f"{np.sqrt(np.mean(res ** 2)) * 1e3:.4g} mm RMS left, the points being {size(base) * 1e3:.4g} mm (RMS) "
+                         f"from their centre, {res[worst] * 1e3:.4g} mm at point {labels[worst]!r} (row {worst + 2}): "
+                         f"points swapped or mislabelled, or one frame mirrored?")
     return labels, base, meas

@@ -37,6 +37,8 @@ def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple
     require_columns(path, header, ["pose"])
     if "target" not in header and not target:
         raise InputError(f"{path}: no 'target' column; give --target NAME")
+    if "target" in header and target:
+        raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
     q = read_joints(path, header, rows, model.chain, L, A)  # within the joint limits: the model says nothing beyond
     kp = header.index("pose")

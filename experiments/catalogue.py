@@ -123,6 +123,15 @@ def _map_xyz(fn):
     return edit
 
 
+def _map_abc(fn):
+    def edit(rows):
+        for r in rows[1:]:
+            for k in _cols(rows[0], "abc"):
+                r[k] = repr(fn(float(r[k])))
+        return rows
+    return edit
+
+
 def _swap_q(a: int, b: int):
     def edit(rows):
         i, j = rows[0].index(f"q{a}"), rows[0].index(f"q{b}")
@@ -478,8 +487,32 @@ def cases() -> list[Case]:
                                               "-240", "--out", "{out}"), None, ("--cube-size", "'-240'")),
             ("register: mm and m points", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0.1,0,0,101,2,3\nR3,0,0.1,0,1,102,3\n"),
-             ("r.csv", "no rigid motion"))]:
-        C.append(Case(name, "traceback", args, setup, words=words, outputs=("{out}", "{out}.csv"),
+             ("r.csv", "no rigid motion")),
+            ("register: two points' base coordinates swapped", ("register", "{tmp}/r.csv"), _write_in(
+                "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0,100,0,101,2,3\nR3,100,0,0,1,102,3\n"
+                         "R4,0,0,100,1,2,103\n"), ("r.csv", "no rigid motion", "swapped")),
+            ("register: a mirrored instrument frame", ("register", "{tmp}/r.csv"), _write_in(
+                "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,0,0,0\nR2,100,0,0,-100,0,0\nR3,0,100,0,0,100,0\n"
+                         "R4,0,0,100,0,0,100\n"), ("r.csv", "no rigid motion", "mirrored")),
+            ("iso: attained positions in m under mm", iso, _rows("iso/pose.csv", _map_xyz(lambda x: x / 1000)),
+             ("pose.csv", "row 2", "[units] length")),
+            ("iso: attained angles in radians under deg", iso, _rows("iso/pose.csv", _map_abc(lambda a: a * 0.017453292519943295)),
+             ("pose.csv", "row 2", "[units] angle")),
+            ("iso: a distance pair of one pose", iso, _edit(cell, '[["P1", "P2"], ["P1", "P3"]', '[["P1", "P2"], ["P1", "P1"]'),
+             ("distance_pairs", "one pose twice")),
+            ("compensate --program over its own --out", ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv", "--program",
+                                                         "urscript", "--out", "{out}.script"),
+             _then(_calibrated, _write_in("t.csv", "name,x,y,z\nA,400,0,400\n")), ("--out", "urscript")),
+            ("export: --table and --changes of one name", ("export", "{tmp}/cal/model.toml", "--table", "{out}",
+                                                           "--changes", "aubo_i5", "--out", "{out}"),
+             _calibrated, ("two exports",)),
+            ("predict --target and a target column", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--target", "T2",
+                                                      "--out", "{out}"),
+             _then(_calibrated, _joints_csv("j.csv", "A,T1,0,0,0,0,0,0\n")), ("j.csv", "--target")),
+            ("simulate --iso-controller of another robot", ("simulate", "ur5", "--out", "{out}", "--poses", "10", "--iso",
+                                                            "--iso-controller", "{tmp}/cal/model.toml"),
+             _calibrated, ("--iso-controller", "aubo_i5", "ur5"))]:
+        C.append(Case(name, "traceback", args, setup, words=words, outputs=("{out}", "{out}.csv", "{out}.script"),
                       expect="ok" if name == "design --level registration" else "error"))
 
     # --- wrong fits
@@ -498,6 +531,8 @@ def cases() -> list[Case]:
     C.append(Case("positions in m under mm (reader)", "wrong fit", info, _rows(poses, _map_xyz(lambda x: x / 1000)),
                   words=("[units]",)))
     C.append(Case("a valid set", "wrong fit", I, None, expect="ok", outputs=()))
+    C.append(Case("identify with an unknown MPLBACKEND", "traceback", I, None, expect="ok", outputs=(),
+                  env={"MPLBACKEND": "bogus"}))
     # --- interruption
     C.append(Case("Ctrl-C during identify", "partial", I, None, expect="interrupted", signal_after=3.0, outputs=(),
                   base="big"))

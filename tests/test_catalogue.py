@@ -14,7 +14,8 @@ import catalogue
 from calib.cli import main
 
 CASES = catalogue.cases()
-SUBPROCESS = {c.name for c in CASES if c.group == "hang" or c.fsize is not None or c.signal_after is not None}
+SUBPROCESS = {c.name for c in CASES if c.group == "hang" or c.fsize is not None or c.signal_after is not None
+              or c.env}  # an environment of its own: a process of its own
 
 
 @pytest.fixture(scope="module")

@@ -35,9 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix
+from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix, so3_log
 from calib.inputs import Table, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
+from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN
 from calib.robots.model import RobotModel
 from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
 from calib.units import ANGLE, LENGTH
@@ -130,6 +131,10 @@ def _options(cell: dict, cell_path: Path, L: float) -> dict:
             raise InputError(f"{t.key('distance_pairs')}: expected a list of pose-name pairs like [[\"P1\", \"P2\"]], "
                              f"got {pairs!r}")
         pairs = [tuple(p) for p in pairs]
+        for a, b in pairs:
+            if a == b:
+                raise InputError(f"{t.key('distance_pairs')}: the pair [{a!r}, {b!r}] is one pose twice; a distance "
+                                 f"needs two poses")
     speed = t.number("path_speed", 0.0, 0.0, 10.0 / L, low_open=True) if "path_speed" in t else None  # <= 10 m/s
     return {"frame": t.string("frame", "base", ("base", "measurement")), "path_points": m, "bands_mm": bands,
             "distance_pairs": pairs, "settle_window": t.number("settle_window", 0.1, 0.0, 1e4, low_open=True),
@@ -197,6 +202,28 @@ def _poses(path: Path, commanded: dict, model: RobotModel, L: float, A: float, t
                        abc, direction, q)
 
 
+def _near_commanded(poses: PoseRecords, commanded: dict, model: RobotModel, lu: str, au: str, frame: str) -> None:
+    """Error naming the first attained pose further from its commanded pose than a robot ever is from its
+    model (:data:`~calib.robots.chain.FAR_FROM_MODEL` of its reach, or ``FAR_FROM_MODEL_TURN``): positions or
+    angles in another unit, or recordings in another frame than ``[iso] frame`` says."""
+    far = FAR_FROM_MODEL * model.chain.reach
+    d = np.linalg.norm(poses.xyz - np.array([commanded[p][0] for p in poses.pose]), axis=1)
+    turn = np.zeros(len(d))
+    if poses.abc is not None:
+        turn = np.array([np.linalg.norm(so3_log(rpy_to_matrix(commanded[p][1]).T @ rpy_to_matrix(abc)))
+                         for p, abc in zip(poses.pose, poses.abc)])
+    for i in range(len(d)):
+        if d[i] > far:
+            raise InputError(f"{poses.source}: row {poses.row[i]}: the attained position is {d[i] * 1e3:.4g} mm from "
+                             f"the commanded pose {poses.pose[i]!r}, more than {FAR_FROM_MODEL:.0%} of the robot's "
+                             f"reach ({far * 1e3:.0f} mm): not a pose error; are the positions in the [units] length "
+                             f"({lu}) and in the frame [iso] frame says ({frame!r})?")
+        if turn[i] > FAR_FROM_MODEL_TURN:
+            raise InputError(f"{poses.source}: row {poses.row[i]}: the attained orientation is "
+                             f"{math.degrees(turn[i]):.4g} deg from the commanded pose {poses.pose[i]!r}: not a pose "
+                             f"error; are a,b,c in the [units] angle ({au}), as roll, pitch, yaw about x, y, z?")
+
+
 def _grouped(path: Path, group: str, member: str, L: float, to_base: np.ndarray) -> dict:
     """``{group label: [Trace]}`` from a file with columns group, member, t, x, y, z (first-appearance order)."""
     header, rows = _table(path, [group, member, "t", "x", "y", "z"])
@@ -259,6 +286,7 @@ def load_iso(path, folder: str = ISO_DIR) -> IsoSet:
             raise InputError(f"{iso_dir / 'commanded.csv'}: missing file (pose.csv needs the commanded poses)")
         commanded = _commanded(files["commanded"], L, A)
         poses = _poses(files["pose"], commanded, model, L, A, to_base)
+        _near_commanded(poses, commanded, model, lu, au, opts["frame"])
     elif "commanded" in files:
         commanded = _commanded(files["commanded"], L, A)
 

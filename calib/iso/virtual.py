@@ -238,7 +238,8 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     cube = default_cube(cell.nominal)
     if controller is not None:  # the nominal program's joints seed the controller's, keeping the same branches
         seeds = _program(cell.nominal, cube, settings).q
-        cell = replace(cell, nominal=replace(controller, compliance={}))
+        # a controller model without [targets] (a nominal model file) keeps the cell's TCP
+        cell = replace(cell, nominal=replace(controller, compliance={}, targets=controller.targets or cell.nominal.targets))
     nominal = cell.nominal
     names = list(nominal.targets)
     tcp_name = names[0]

@@ -24,6 +24,8 @@ import threading
 import traceback
 from collections.abc import Callable
 
+from calib.errors import CalibError
+
 FIGURES = "calib.report.figures"
 WORKERS = 2
 _INDEX = struct.Struct("<i")  # a job's number in the job pipe: 4 bytes, read atomically from a pipe
@@ -122,7 +124,12 @@ class Drawers:
 
         def collect() -> dict:
             sender.join()
-            drawn = self._conn.recv()
+            try:
+                drawn = self._conn.recv()
+            except EOFError:  # the worker ended without answering (killed, or matplotlib failed to load)
+                self._process.join(1.0)
+                raise CalibError(f"drawing the report's figures: the drawing process stopped (exit code "
+                                 f"{self._process.exitcode}) before it sent them; nothing written") from None
             self._pending = None
             for k, name in enumerate(names):
                 if isinstance(drawn[k], str):

@@ -26,14 +26,17 @@ def write_exports(model: RobotModel, *, urdf=None, table=None, changes_nominal: 
     """Write the requested exports (URDF file, OUT.csv/OUT.md table, CHANGES.csv/CHANGES.md), each file whole;
     every output is checked before any is written (none may be an input, or exist without ``force``).
     Returns the paths written."""
-    texts = {}
+    texts = []  # (path, text): a list, so that two exports of one name are seen
     if urdf is not None:
-        texts[Path(urdf)] = model_to_urdf(model, measurement_frame=measurement_frame)
+        texts.append((Path(urdf), model_to_urdf(model, measurement_frame=measurement_frame)))
     for stem, make in ((table, lambda: parameter_table(model)), (changes, lambda: changes_table(model, changes_nominal))):
         if stem is not None:
-            texts.update(zip(table_paths(stem), make()))
-    if len(set(map(str, texts))) < len(texts):
-        raise InputError("two exports would write the same file; give them different names")
+            texts += list(zip(table_paths(stem), make()))
+    seen = {}
+    for path, _ in texts:
+        if seen.setdefault(path.resolve(), path) is not path:
+            raise InputError(f"{path}: two exports would write this file; give them different names")
+    texts = dict(texts)
     for path in texts:
         check_output_file(path, inputs, force)
     return [write_file(path, text, force, inputs) for path, text in texts.items()]

@@ -26,7 +26,7 @@ from calib.report.drawing import Drawers
 from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
                           FlaggedRow, IdentifiabilitySummary,
                           ParameterRow, RowErrors, json_text, residuals_csv, result_json)
-from calib.robots.chain import FAR_FROM_MODEL, with_parameters
+from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN, with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
@@ -195,7 +195,7 @@ def _flagged(rows: RowErrors, meas: Measurements, index, reach: float) -> tuple[
     rb = rigid_body.check(meas.pose, meas.target, meas.xyz, meas.sigma)
     impossible = np.linalg.norm(rows.after, axis=1) > FAR_FROM_MODEL * reach
     if rows.angle_after is not None:
-        impossible |= rows.angle_after > verdict.ANGLE_CHANGE_WARN
+        impossible |= rows.angle_after > FAR_FROM_MODEL_TURN
     inconsistent = rb.inconsistent | impossible
     kind = lambda i: INCONSISTENT if inconsistent[i] else MODEL_ERRS if rb.checked[i] else MODEL_WORD
     return tuple(FlaggedRow(str(rows.pose[i]), str(rows.target[i]), int(rows.row[i]),
