@@ -435,6 +435,8 @@ def cmd_iso(args) -> None:
 
 
 def cmd_iso_program(args) -> None:
+    import numpy as np
+
     from calib.fileio import check_output, write_folder
     from calib.iso.program import make_program, program_files
     from calib.robots.branches import parse_flags
@@ -450,7 +452,12 @@ def cmd_iso_program(args) -> None:
     size = _numbers(args.cube_size, 1, "--cube-size")[0] * L
     if size <= 0:
         raise InputError(f"--cube-size: expected an edge length > 0 ({model.length_unit}), got {args.cube_size!r}")
+    if size > 2 * model.chain.reach:  # no cube wider than the reach sphere fits in it
+        raise InputError(f"--cube-size: {args.cube_size} {model.length_unit} is more than twice the robot's reach "
+                         f"({model.chain.reach / L:.4g} {model.length_unit}): no such cube is within reach")
     orientation = _numbers(args.orientation, 3, "--orientation") * A
+    if np.any(np.abs(orientation) > 2 * np.pi + 1e-9):
+        raise InputError(f"--orientation: expected angles within one turn ({model.angle_unit}), got {args.orientation!r}")
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")

@@ -347,8 +347,21 @@ def _priors(ps, table, L: float, A: float, where: str) -> tuple[Prior, ...]:
         t = Table(spec, f"{where} [priors] {name}", ("sigma", "mean"))
         f = _factor(ps.units[ps.index(name)], L, A)
         mean = t.number("mean", None, -1e6, 1e6) * f if "mean" in t else None
-        out.append(Prior(name, mean, t.number("sigma", None, 0.0, 1e6, low_open=True) * f))
+        sigma = t.number("sigma", None, 0.0, 1e6, low_open=True) * f
+        unit = ps.units[ps.index(name)]
+        if sigma < PRIOR_SIGMA_MIN.get(unit, 0.0):
+            raise InputError(f"{where} [priors] {name}: sigma {spec['sigma']!r} (file units) is below "
+                             f"{PRIOR_SIGMA_MIN[unit]:g} {unit}: the parameter is fixed in effect, and so tight a prior "
+                             f"only breaks the arithmetic; give a wider one")
+        if mean is not None and abs(mean) > PRIOR_MEAN_MAX.get(unit, np.inf):
+            raise InputError(f"{where} [priors] {name}: mean {spec['mean']!r} (file units) is beyond "
+                             f"{PRIOR_MEAN_MAX[unit]:g} {unit}: no robot's parameter (a unit mistake?)")
+        out.append(Prior(name, mean, sigma))
     return tuple(out)
+
+
+PRIOR_SIGMA_MIN = {"m": 1e-9, "rad": 1e-9}  # 1 nm, 1 nrad: tighter is a fixed parameter
+PRIOR_MEAN_MAX = {"m": 10.0, "rad": 2 * np.pi}  # as far as any target from the flange; a full turn
 
 
 def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float, float]]:

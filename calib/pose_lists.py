@@ -117,6 +117,10 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
                     "not a target in the model's length unit")
     abc = (np.column_stack([numeric_column(path, header, rows, c) for c in ORIENTATION]) * A
            if present else np.zeros_like(xyz))
+    if (bad := np.argwhere(np.abs(abc) > 2 * np.pi + 1e-9)).size:
+        i, k = bad[0]
+        raise InputError(f"{path}: row {i + 2}, column {ORIENTATION[k]!r}: {abc[i, k] / A:.6g} {model.angle_unit} is "
+                         f"not an orientation angle (beyond one turn)")
     poses = np.array([transform_from_xyz_rpy(p, r) for p, r in zip(xyz, abc)])
     if frame == "measurement":
         if model.measurement_to_base is None:
@@ -126,7 +130,7 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
         raise InputError(f"--frame {frame!r}: use 'base' or 'measurement'")
     q_ref = None
     if has_joint_columns(header):
-        q_ref = read_joints(path, header, rows, model.chain, L, A, margin=None)
+        q_ref = read_joints(path, header, rows, model.chain, L, A)  # a reference the robot can take
     config = None
     if any(c in header for c in FLAG_NAMES):
         require_columns(path, header, FLAG_NAMES)

@@ -26,8 +26,9 @@ MAX_FIELD = 1 << 16  # characters in one field: a joint value or a label is far 
 
 def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     """Header and rows (strings) of a CSV file (UTF-8, with or without a byte-order mark), or of the first
-    sheet of an .xlsx file. A row with more fields than the header, an empty interior row, a duplicated or
-    empty column name, or a field over 64 K characters is an error naming the row."""
+    sheet of an .xlsx file. A row with more non-empty fields than the header (trailing empty ones are ignored),
+    an empty interior row, a duplicated or empty column name, a field over 64 K characters, a comment line or a
+    separator other than the comma is an error naming the row."""
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{path}: is a folder, expected a table file")
@@ -52,7 +53,17 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     blank = [not "".join(r).strip() for r in rows]
     if any(blank):
         raise InputError(f"{path}: row {blank.index(True) + 1}: empty row (delete it or fill it in)")
+    filled = [sum(bool(c.strip()) for c in r) for r in rows]
+    for i, r in enumerate(rows):  # '#...' with fewer fields than the header (or than the next row): a comment
+        if r[0].lstrip().startswith("#") and filled[i] < (filled[1] if i == 0 and len(rows) > 1 else filled[0]):
+            raise InputError(f"{path}: row {i + 1} is a comment ({r[0].strip()[:40]!r}...): a table holds a header and "
+                             f"data rows only; remove the comment lines")
     header = [h.strip() for h in rows[0]]
+    if len(header) == 1:
+        for sep, name in ((";", "semicolons"), ("\t", "tabs"), ("|", "bars")):
+            if sep in header[0]:
+                raise InputError(f"{path}: the header {header[0][:60]!r} is separated by {name}: calib reads "
+                                 f"comma-separated tables (a spreadsheet's 'CSV (comma delimited)' export)")
     seen = set()
     for k, h in enumerate(header):
         if not h:

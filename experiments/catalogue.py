@@ -309,6 +309,35 @@ def cases() -> list[Case]:
                   words=("[priors] j2.a", "sigma")))
     C.append(Case("bounds reversed", "accepted", I, _append(cell, '\n[bounds]\n"j2.a" = [1.0, -1.0]\n'),
                   words=("[bounds] j2.a",)))
+    C.append(Case("prior sigma 1e-300", "accepted", I, _append(cell, '\n[priors]\n"j2.a" = { sigma = 1e-300 }\n'),
+                  words=("[priors] j2.a", "sigma")))
+    C.append(Case("prior mean 1e6 mm", "accepted", I, _append(cell, '\n[priors]\n"j2.a" = { sigma = 1, mean = 1e6 }\n'),
+                  words=("[priors] j2.a", "mean")))
+    C.append(Case("poses.csv with a comment line", "accepted", info, _encode(poses, "utf-8", lambda t: "# recorded today\n" + t),
+                  words=("poses.csv", "row 1", "comment")))
+    C.append(Case("poses.csv separated by semicolons", "accepted", info,
+                  _encode(poses, "utf-8", lambda t: t.replace(",", ";")), words=("poses.csv", "semicolons")))
+    C.append(Case("iso: a stabilization trial shorter than the settle window", "accepted", iso,
+                  _rows("iso/stabilization.csv", lambda r: r[:4]), words=("stabilization.csv", "settle window")))
+    C.append(Case("[iso] tcp not a target", "accepted", iso, _edit(cell, 'tcp = "T1"', 'tcp = "T9"'),
+                  words=("[iso] tcp", "T9")))
+    C.append(Case("design --cell of another robot", "accepted", ("design", "ur5", "{N}", "10", "--candidates", "200",
+                                                                 "--cell", "{set}/cell.toml", "--out", "{out}"),
+                  words=("--cell", "aubo_i5")))
+    C.append(Case("compensate: a target angle of 1e300", "accepted", ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv",
+                                                                      "--out", "{out}"),
+                  _then(_calibrated, _write_in("t.csv", "name,x,y,z,a,b,c\nA,400,0,400,1e300,0,0\n")),
+                  words=("t.csv", "row 2", "'a'")))
+    C.append(Case("compensate: reference joints beyond the limits", "accepted",
+                  ("compensate", "{tmp}/cal/model.toml", "{tmp}/t.csv", "--out", "{out}"),
+                  _then(_calibrated, _write_in("t.csv", "name,x,y,z,q1,q2,q3,q4,q5,q6\nA,400,0,400,500,0,90,0,90,0\n")),
+                  words=("t.csv", "row 2", "q1")))
+    C.append(Case("iso-program --orientation 1e300", "accepted", ("iso-program", "aubo_i5", "--cube-center", "400,0,400",
+                                                                  "--cube-size", "300", "--orientation", "1e300,0,0",
+                                                                  "--out", "{out}"), words=("--orientation",)))
+    C.append(Case("iso-program --cube-size 1e300", "accepted", ("iso-program", "aubo_i5", "--cube-center", "400,0,400",
+                                                                "--cube-size", "1e300", "--out", "{out}"),
+                  words=("--cube-size", "reach")))
     # --- accepted without a word: unknown keys and sections
     for name, setup, key, near in [
             ("lenght", _edit(cell, 'length = "mm"', 'lenght = "mm"'), "lenght", "length"),

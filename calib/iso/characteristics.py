@@ -551,6 +551,9 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     window = _positive(settle_window, label, "settle_window")
     order = np.argsort(t, kind="stable")
     t, x = t[order], x[order]
+    if t[-1] - t[0] <= window:
+        raise InputError(f"{label}: the samples span {t[-1] - t[0]:.4g} s, no more than the settle window "
+                         f"({window:g} s) that defines the stable position: record until the robot has settled")
     stable = x[t >= t[-1] - window].mean(axis=0)
     d = np.linalg.norm(x - stable, axis=1)
     return {

@@ -273,6 +273,9 @@ def load_iso(path, folder: str = ISO_DIR) -> IsoSet:
     if not iso_dir.is_dir():
         raise InputError(f"{iso_dir}: missing folder (the ISO 9283 recordings: commanded.csv, pose.csv, ...)")
     opts = _options(cell, set_dir / "cell.toml", L)
+    if opts["tcp"] is not None and opts["tcp"] not in model.targets:
+        raise InputError(f"{set_dir / 'cell.toml'} [iso] tcp: {opts['tcp']!r} is not one of the [targets] "
+                         f"({', '.join(model.targets) or 'none'})")
     files = {kind: iso_dir / name for kind, name in (
         ("commanded", "commanded.csv"), ("pose", "pose.csv"), ("path_commanded", "path_commanded.csv"),
         ("path", "path.csv"), ("stabilization", "stabilization.csv")) if (iso_dir / name).exists()}

@@ -106,6 +106,9 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
     model = load_model(source)
     if cell:
         _, cmodel, inst, _, _ = load_cell(_cell_toml(Path(cell)))
+        if cmodel.chain.name != model.chain.name or cmodel.chain.joint_names != model.chain.joint_names:
+            raise InputError(f"--cell {cell}: a cell of robot {cmodel.chain.name!r}, the design is for "
+                             f"{model.chain.name!r}: its targets and frame belong to another robot")
         frame = "cell.toml [frames]" if cmodel.measurement_to_base is not None else "default (3 m from the instrument)"
         T = cmodel.measurement_to_base if cmodel.measurement_to_base is not None else DEFAULT_FRAME
         return Cell(replace(model, targets=cmodel.targets, measurement_to_base=T), inst.sigma, inst.sigma_per_m, frame)
