@@ -203,7 +203,7 @@ def cmd_import(args) -> None:
         urdf_joints=names(args.urdf_joints), limit_margin=args.limit_margin)
     files = import_files(args.format, inputs, options)
     out = Path(args.out)
-    check_set(files, out)
+    check_set(files, out, inputs + extra)
     files["README.md"] = (f"# Measurement set imported by calib\n\n`{_command_line(args)}`\n\nFrom: "
                           + ", ".join(str(p) for p in inputs + extra) + "\n")
     write_folder(out, files, args.force, inputs + extra)

@@ -161,7 +161,8 @@ def test_import_refuses_to_overwrite_without_force(tmp_path, capsys):
 
 
 def test_an_imported_set_that_does_not_load_is_not_written(tmp_path, capsys):
-    """Joint values beyond the model's limits: the check after import refuses the set, naming its file."""
+    """Joint values beyond the model's limits: the check after import refuses the set, naming the input and the
+    set's file that would not load."""
     _points(tmp_path / "cal.csv")
     text = (tmp_path / "cal.csv").read_text().splitlines()
     cells = text[1].split(",")
@@ -170,4 +171,4 @@ def test_an_imported_set_that_does_not_load_is_not_written(tmp_path, capsys):
     assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--sigma", "0.05",
                  "--out", str(tmp_path / "set")]) == 2
     line = one_error_line(capsys.readouterr().err, "import")
-    assert str(tmp_path / "set" / "poses.csv") in line and not (tmp_path / "set").exists()
+    assert str(tmp_path / "cal.csv") in line and "poses.csv: row" in line and not (tmp_path / "set").exists()

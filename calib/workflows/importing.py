@@ -100,15 +100,18 @@ def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> dict[str, st
     return files
 
 
-def check_set(files: dict[str, str], out: Path) -> None:
-    """Load the imported set from a scratch folder, as ``calib info`` would: an imported file that does not make
-    a valid set is refused before anything is written (the error names the file as it would be in ``out``)."""
+def check_set(files: dict[str, str], out: Path, inputs=()) -> None:
+    """Load the imported set from a scratch folder, as ``calib info`` would: input files that do not make a
+    valid set are refused before anything is written; the error names the ``inputs`` and the file of the set
+    ``out`` that would not load (which is not written)."""
     with tempfile.TemporaryDirectory() as tmp:
         for name, text in files.items():
             Path(tmp, name).write_text(text)
         try:
             load_set(tmp)
         except InputError as exc:
-            raise InputError(str(exc).replace(tmp, str(out))) from None
+            sources = ", ".join(str(p) for p in inputs) or "the input"
+            raise InputError(f"{sources}: the set made from it would not load (nothing written to {out}): "
+                             + str(exc).replace(tmp + "/", "").replace(tmp, str(out))) from None
 
 
