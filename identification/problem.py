@@ -254,6 +254,34 @@ class Evaluation:
         A, g = A[np.ix_(plan.order, plan.order)], g[plan.order]
         return 0.5 * (A + A.T), g
 
+    def pose_information(self, cols, factor: np.ndarray) -> np.ndarray:
+        """``sum_k factor_k K_k^T K_k`` ((n, n)) on the columns ``cols`` (n parameter indices), K_k the sum of the
+        weighted Jacobian rows of pose k, for position rows only (a 6-DoF problem: :meth:`jacobian_rows`);
+        factor: (n_poses,). With ``c_kj`` the sum of the row weights ws of pose k's rows of target j, the rows'
+        rotation R_b R_k drops out of K_k^T K_k and ``K_k = [H_k^T F_k | c_kj I on target j]``, ``H_k = sum_j
+        c_kj Gamma_j``: sums per pose, as in :meth:`normal_equations`, without forming J."""
+        pb, ps = self.problem, self.problem.ps
+        if pb.six_dof:
+            raise ValueError("pose_information: position rows only")
+        nt = len(ps.targets)
+        plan = pb._columns(cols)
+        c = pb._cell_sums(self.ws[:, None])[:, :, 0]  # (n_poses, n_targets)
+        G = np.zeros((nt, 6, 3))  # Gamma_j = [I; [t_j]x]
+        G[:, [0, 1, 2], [0, 1, 2]] = 1.0
+        G[:, 3:] = _skew(self.targets)
+        H = (c @ G.reshape(nt, 18)).reshape(-1, 6, 3)
+        F = np.take(self.F, plan.twist_source, axis=2)
+        n = F.shape[2]
+        a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
+        fa = a * factor[:, None, None]
+        A = np.zeros((n + 3 * nt, n + 3 * nt))
+        A[:n, :n] = fa.reshape(-1, n).T @ a.reshape(-1, n)
+        A[:n, n:] = np.einsum("kj,kan->nja", c, fa).reshape(n, 3 * nt)
+        A[n:, :n] = A[:n, n:].T
+        A[n:, n:] = np.kron(c.T @ (c * factor[:, None]), np.eye(3))
+        A = A[np.ix_(plan.order, plan.order)]
+        return 0.5 * (A + A.T)
+
     def jacobian(self) -> np.ndarray:
         """(m * n_res, p) Jacobian of the weighted residuals w.r.t. the full parameter vector (read-only; kept
         with the evaluation), :meth:`jacobian_rows` of every row."""

@@ -196,6 +196,31 @@ class PoseNoise:
 CHUNK_ROWS = 20000  # Jacobian rows formed at once for the pose groups' sums
 
 
+def _pose_sums_by_rows(problem: Problem, ev, estimated: np.ndarray, rows: np.ndarray, starts: np.ndarray,
+                       A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Q, Qn) of :func:`_pose_noise` from the Jacobian rows of the poses with several rows, a chunk of them at a
+    time (any data; :meth:`~identification.problem.Evaluation.pose_information` computes them from sums for
+    position rows)."""
+    nr, k = problem.n_res, len(estimated)
+    counts = np.diff(np.append(starts, len(rows)))
+    Q, Qn = A.copy(), A.copy()  # the single-row poses' K^T K are their rows' J^T J, in A already
+    bounds = np.append(starts, len(rows))
+    cut = [0]
+    for b in bounds[1:]:
+        if b - bounds[cut[-1]] >= CHUNK_ROWS or b == len(rows):
+            cut.append(int(np.searchsorted(bounds, b)))
+    for a, b in zip(cut[:-1], cut[1:]):
+        lo, hi = bounds[a], bounds[b]
+        J = ev.jacobian_rows(rows[lo:hi])[:, estimated].reshape(hi - lo, nr, k)
+        K = np.add.reduceat(J, starts[a:b] - lo, axis=0)  # (poses, nr, k)
+        Jf = J.reshape(-1, k)
+        JJ = Jf.T @ Jf
+        Q += K.reshape(-1, k).T @ K.reshape(-1, k) - JJ
+        Kn = K / np.sqrt(counts[a:b])[:, None, None]
+        Qn += Kn.reshape(-1, k).T @ Kn.reshape(-1, k) - JJ
+    return Q, Qn
+
+
 def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss: float, m: int):
     """(PoseNoise, Q) when some pose has more than one row of nonzero weight, else None.
 
@@ -213,21 +238,12 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
     R = ev.r.reshape(problem.m, nr)[rows]
     dev = R - np.repeat(np.add.reduceat(R, starts, axis=0) / counts[:, None], counts, axis=0)
     W, n_w = float(np.sum(dev * dev)), nr * (len(rows) - len(starts))
-    Q, Qn = A.copy(), A.copy()  # the single-row poses' K^T K are their rows' J^T J, in A already
-    bounds = np.append(starts, len(rows))
-    cut = [0]
-    for b in bounds[1:]:
-        if b - bounds[cut[-1]] >= CHUNK_ROWS or b == len(rows):
-            cut.append(int(np.searchsorted(bounds, b)))
-    for a, b in zip(cut[:-1], cut[1:]):
-        lo, hi = bounds[a], bounds[b]
-        J = ev.jacobian_rows(rows[lo:hi])[:, estimated].reshape(hi - lo, nr, k)
-        K = np.add.reduceat(J, starts[a:b] - lo, axis=0)  # (poses, nr, k)
-        Jf = J.reshape(-1, k)
-        JJ = Jf.T @ Jf
-        Q += K.reshape(-1, k).T @ K.reshape(-1, k) - JJ
-        Kn = K / np.sqrt(counts[a:b])[:, None, None]
-        Qn += Kn.reshape(-1, k).T @ Kn.reshape(-1, k) - JJ
+    if problem.six_dof:
+        Q, Qn = _pose_sums_by_rows(problem, ev, estimated, rows, starts, A)
+    else:
+        n_k = np.bincount(problem.pose[ev.weights > 0], minlength=problem.n_poses)
+        Q = ev.pose_information(estimated, np.ones(problem.n_poses))
+        Qn = ev.pose_information(estimated, 1.0 / np.maximum(n_k, 1))
     AiQ, AiQn = np.linalg.solve(A, Q), np.linalg.solve(A, Qn)
     M = np.array([[n_w - k + np.trace(AiQn), np.trace((np.eye(k) - AiQn) @ AiQ)],
                   [m - k, m - np.trace(AiQ)]])

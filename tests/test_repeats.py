@@ -79,3 +79,22 @@ def test_excluded_rows_leave_the_groups():
     w[::2] = 0.0  # one of the two samples of every pose out: no pose has two rows any more
     assert len(pb.pose_groups(w)[0]) == 0 and len(pb.pose_groups()[0]) == pb.m
     assert covariance(pb, fit.state, fit.estimated, w)[3] is None
+
+
+@pytest.mark.parametrize("samples, targets", [(1, None), (3, None), (4, ["T2"])])
+def test_pose_sums_from_sums_match_the_rows(samples, targets):
+    # Q and Qn from the per-pose sums of the weights (position rows) against the Jacobian rows themselves
+    from identification.solver import _pose_sums_by_rows
+
+    _, pb, _, _, fit, _ = _fit("aubo_i5", samples, targets=targets)
+    w = np.ones(pb.m)
+    w[::7] = 0.0  # some rows out: their poses keep fewer rows
+    ev = pb.evaluate(fit.state, w)
+    est = fit.estimated
+    A = ev.normal_equations(est)[0]
+    rows, starts = pb.pose_groups(w)
+    Q, Qn = _pose_sums_by_rows(pb, ev, est, rows, starts, A)
+    n_k = np.bincount(pb.pose[w > 0], minlength=pb.n_poses)
+    np.testing.assert_allclose(ev.pose_information(est, np.ones(pb.n_poses)), Q, rtol=1e-9, atol=1e-9 * abs(Q).max())
+    np.testing.assert_allclose(ev.pose_information(est, 1.0 / np.maximum(n_k, 1)), Qn, rtol=1e-9,
+                               atol=1e-9 * abs(Qn).max())
