@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shlex
 import sys
 from pathlib import Path
@@ -414,7 +413,7 @@ def _design(args, drawer) -> None:
     print(f"wrote {out}/: " + ", ".join(sorted(files)))
 
 
-def cmd_iso(args) -> None:
+def cmd_iso(args) -> int:
     from calib.fileio import check_output, write_folder
     from calib.iso.tables import format_markdown, format_text
     from calib.result import json_text
@@ -432,6 +431,10 @@ def cmd_iso(args) -> None:
                  inputs=inputs)
     print(format_text(results), end="")
     print(f"wrote {out}/iso.json, iso.md")
+    if results.get("status") == "failed":
+        print(f"calib iso: the test could not be scored: {results['reasons'][-1]}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
 
 
 def cmd_iso_program(args) -> None:
@@ -741,9 +744,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    # the command draws into files only (matplotlib's Agg canvas): a backend set for interactive use elsewhere
-    # (MPLBACKEND) is not its business, and an unknown one would stop matplotlib loading
-    os.environ["MPLBACKEND"] = "agg"
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)

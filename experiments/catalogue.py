@@ -390,9 +390,19 @@ def cases() -> list[Case]:
             ('xyz="nan 0 0"', links + ok_joints.replace('xyz="0 0 0.1"', 'xyz="nan 0 0"'), ("robot.urdf", "xyz")),
             ("links in a cycle", links + _JOINT.format(n="j1", p="l1", c="tip", xyz="0 0 0.1", lo="-3")
              + _JOINT.format(n="j2", p="tip", c="l1", xyz="0 0 0", lo="-3"), ("robot.urdf", "cycle")),
-            ("not XML", "<<<", ("robot.urdf",))]:
+            ("not XML", "<<<", ("robot.urdf",)),
+            ("lengths in millimetres", links + ok_joints.replace('xyz="0 0 0.1"', 'xyz="0 0 400"'),
+             ("robot.urdf", "millimetres")),
+            ("a joint without type", links + ok_joints.replace(' type="revolute"', '', 1), ("robot.urdf", "type")),
+            ("a joint naming a link that is not there", "".join(_LINK.format(n) for n in ("base", "tip")) + ok_joints,
+             ("robot.urdf", "'l1'", "<link>"))]:
         C.append(Case(f"URDF: {name}", "traceback" if "cycle" not in name else "hang", info, _urdf(body),
                       words=words))
+    C.append(Case("model file: lengths in m under [units] mm", "accepted", ("export", "{tmp}/m.toml", "--table", "{out}"),
+                  _write_in("m.toml", 'name = "arm"\nconvention = "dh"\n[units]\nlength = "mm"\nangle = "deg"\n'
+                                      '[[joints]]\nname = "j1"\nalpha = 90.0\na = 0.0\nd = 0.089\ntheta = 0.0\n'
+                                      '[[joints]]\nname = "j2"\nalpha = 0.0\na = -0.425\nd = 0.0\ntheta = 0.0\n'),
+                  words=("m.toml", "reaches", "[units] length")))
     # --- report of a damaged folder
     for name, damage in [("result.json not JSON", _write_in("cal/result.json", "{ not json")),
                          ("result.json a list", _write_in("cal/result.json", "[1, 2]")),

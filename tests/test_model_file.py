@@ -262,11 +262,19 @@ def test_unit_change_on_write():
 
 
 def test_default_units_are_mm_deg():
-    text = SI_TEXT.replace('length = "m"\nangle = "rad"\n', "")
-    model = model_from_table(tomllib.loads(text), Path("d.toml"))
+    ur5 = Path(__file__).resolve().parents[1] / "calib/robots/models/ur5.toml"
+    text = ur5.read_text()
+    assert '[units]\nlength = "mm"\nangle = "deg"\n' in text
+    model = model_from_table(tomllib.loads(text.replace('[units]\nlength = "mm"\nangle = "deg"\n', "")), Path("d.toml"))
     assert (model.length_unit, model.angle_unit) == ("mm", "deg")
-    assert model.chain.joints[0].a == pytest.approx(0.1e-3, abs=1e-18)
-    assert model.chain.joints[0].alpha == pytest.approx(math.radians(0.5), abs=1e-15)
+    assert model.chain.joints[1].a == pytest.approx(-0.425, abs=1e-15)
+    assert model.chain.joints[0].alpha == pytest.approx(math.radians(90.0), abs=1e-15)
+
+
+def test_a_robot_of_implausible_size_is_refused_naming_the_units():
+    # SI values without [units] read as mm: a robot 1 mm across, refused with the reason (a unit mistake)
+    with pytest.raises(CalibError, match=r"reaches 0.85\d* mm.*no length unit: mm is assumed"):
+        model_from_table(tomllib.loads(SI_TEXT.replace('length = "m"\nangle = "rad"\n', "")), Path("d.toml"))
 
 
 # --- errors ---------------------------------------------------------------------------------------------------------

@@ -31,8 +31,20 @@ WORKERS = 2
 _INDEX = struct.Struct("<i")  # a job's number in the job pipe: 4 bytes, read atomically from a pipe
 
 
+def _figures():
+    """calib.report.figures, imported with MPLBACKEND out of the environment: the figures are drawn on Agg
+    canvases, never through pyplot, and a backend named for interactive use elsewhere (an unknown one would stop
+    matplotlib loading) is not theirs to check."""
+    saved = os.environ.pop("MPLBACKEND", None)
+    try:
+        return importlib.import_module(FIGURES)
+    finally:
+        if saved is not None:
+            os.environ["MPLBACKEND"] = saved
+
+
 def _draw(function: str, args: tuple) -> bytes:
-    return getattr(importlib.import_module(FIGURES), function)(*args)
+    return getattr(_figures(), function)(*args)
 
 
 def _forks_in_parallel() -> bool:
@@ -87,7 +99,7 @@ def _draw_all(jobs: list, workers: int) -> dict:
 def _serve(conn, workers: int) -> None:
     """The first worker: matplotlib imported and its fonts loaded, then each job list received drawn (with
     forks of itself) and sent back, until None."""
-    importlib.import_module(FIGURES).empty()
+    _figures().empty()
     while (jobs := conn.recv()) is not None:
         conn.send(_draw_all(jobs, workers))
 

@@ -57,6 +57,9 @@ JOINT_KEYS = {"mdh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign"
               "urdf": ("name", "type", "origin", "axis", "offset", "sign", "lower", "upper")}
 
 
+REACH = (0.01, 100.0)  # m: the sum of an arm's link lengths, from a desktop arm to a gantry; beyond, a unit mistake
+
+
 def load_model(spec: str | Path, base_dir: Path | None = None) -> RobotModel:
     """Read a model by built-in name or path (.toml model file; a .urdf alone does not say which chain)."""
     path = resolve_model_path(str(spec), base_dir)
@@ -128,6 +131,10 @@ def chain_from_urdf_spec(spec: dict, base_dir: Path, where: str) -> tuple[Chain,
         raise InputError(f"{where}: URDF file {str(urdf_path)!r} not found")
     name = spec.get("name")
     chain = load_urdf_chain(urdf_path, base_link, tip_link, list(joints), name=None if name is None else str(name))
+    if not REACH[0] <= chain.reach <= REACH[1]:
+        raise ModelError(f"{urdf_path}: the chain {base_link} -> {tip_link} reaches {chain.reach:.4g} m (the sum of its "
+                         f"link lengths): no robot arm; URDF lengths are metres "
+                         + ("(these look like millimetres)" if chain.reach > REACH[1] else "(these look too small)"))
     info = {"path": str(urdf_path.resolve()), "base_link": base_link, "tip_link": tip_link, "joints": list(joints)}
     return chain, info
 
@@ -184,6 +191,11 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
         if not isinstance(name, str):
             raise ModelError(f"{where} name: expected a string, got {name!r}")
         chain = Chain(name=name, convention=convention, joints=joints, flange=flange, source=where)
+        if not REACH[0] <= chain.reach <= REACH[1]:
+            raise ModelError(f"{where}: the robot reaches {chain.reach / L:.4g} {lu} ({chain.reach:.4g} m, the sum of its "
+                             f"link lengths): no robot arm; are the lengths in the [units] length ({lu})"
+                             + ("? The file gives no length unit: mm is assumed"
+                                if "length" not in (table.get("units") or {}) else "?"))
     frames = Table(table.get("frames", {}), f"{where} [frames]", ("measurement_to_base",))
     mtb = frames.get("measurement_to_base")
     T = None if mtb is None or mtb == "estimate" else read_pose(mtb, L, A, f"{where} [frames] measurement_to_base")

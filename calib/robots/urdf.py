@@ -105,6 +105,10 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
                              f"({by_child[child.get('link')].get('name')!r} and {joint!r})")
         by_child[child.get("link")] = el
     links = {el.get("name") for el in root.findall("link")}
+    for child, el in by_child.items():
+        for link in (el.find("parent").get("link"), child):
+            if link not in links:
+                raise ModelError(f"{path}: joint {el.get('name')!r} names link {link!r}, which has no <link> element")
     for key, link in (("base_link", base_link), ("tip_link", tip_link)):
         if link not in links:
             raise ModelError(f"{path}: {key} {link!r} is not a link of the URDF")
@@ -137,6 +141,8 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
         if jname not in joints:
             continue
         jtype = el.get("type")
+        if jtype is None:
+            raise ModelError(f"{where}: no type attribute (revolute, continuous or prismatic for a calibrated joint)")
         if jtype in ("revolute", "continuous"):
             kind = REVOLUTE
         elif jtype == "prismatic":
