@@ -124,21 +124,21 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         failed.append(f"the fit does not explain the data: the residuals are {s:.3g} times the instrument's "
                       f"declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or column, not "
                       f"noise)")
-    elif s > SIGMA_HAT_WARN and after.pose_noise is not None and after.pose_noise.within <= SIGMA_HAT_WARN:
+    elif s > SIGMA_HAT_WARN:
         noise = after.pose_noise
-        warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma, but the rows of a pose scatter "
+        if noise is not None and noise.within <= SIGMA_HAT_WARN:
+            text = (f"the residuals are {s:.3g} times the instrument's declared sigma, but the rows of a pose scatter "
                     f"only {noise.within:.3g} times it about their common error: the rest, "
                     f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
                     f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
-                    f"samples or targets per pose do not average it out; the uncertainties allow for it" + (
-                        "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
-                        if level in ("offsets", "geometric") and has_masses(mset.model) else ""))
-    elif s > SIGMA_HAT_WARN:
-        warn.append(f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the "
-                    f"robot's repeatability, unmodelled errors, or too small a sigma); uncertainties are scaled "
-                    f"by it" + ("; the model has masses: joint compliance (--level compliance) may be the "
-                                "unmodelled error" if level in ("offsets", "geometric") and has_masses(mset.model)
-                                else ""))
+                    f"samples or targets per pose do not average it out; the uncertainties allow for it")
+        else:
+            text = (f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the robot's "
+                    f"repeatability, unmodelled errors, or too small a sigma); "
+                    + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it"))
+        if level in ("offsets", "geometric") and has_masses(mset.model):
+            text += "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
+        warn.append(text)
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
