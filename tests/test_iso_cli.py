@@ -274,3 +274,17 @@ def test_direction_column_gives_multidirectional_variation(sim, tmp_path, capsys
     expected = np.linalg.norm(xyz[odd].mean(axis=0) - xyz[~odd].mean(axis=0))
     assert r["vAP"]["P3"] == pytest.approx(expected, rel=1e-9)
     assert r["pose"]["P3"]["n"] == 30 and r["distance"]["P1-P2"]["n"] == 30
+
+
+def test_a_test_that_cannot_be_scored_exits_3(sim, tmp_path, capsys):
+    # one trace per path: no path can be scored (repeatability needs two); the files are written, the status is
+    # failed and the exit status says so, as identify's does for a failed fit
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    lines = (s / "iso" / "path.csv").read_text().splitlines()
+    col = lines[0].split(",").index("trace")
+    first = lines[1].split(",")[col]
+    (s / "iso" / "path.csv").write_text("\n".join([lines[0]] + [r for r in lines[1:] if r.split(",")[col] == first]) + "\n")
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 3
+    assert json.loads((tmp_path / "res" / "iso.json").read_text())["status"] == "failed"
+    assert "could not be scored" in capsys.readouterr().err
