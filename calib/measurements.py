@@ -18,8 +18,8 @@ from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import (MAX_DISTANCE, check_limits, check_unique, degrees_hint, numeric_column, positions, read_joints, read_table,
-                          require_columns, text_column)
+from calib.tables import (MAX_DISTANCE, check_limits, check_unique, degrees_hint, numeric_column, positions,
+                          radians_hint, read_joints, read_table, require_columns, text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
@@ -193,6 +193,8 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
         raise InputError(f"{path}: row {i + 2}: pose {str(pose[i])!r} has joint values that disagree with row "
                          f"{j + 2}")
     check_limits(path, q, rownum, model.chain, L, A, limit_margin)
+    if warnings is not None and (hint := radians_hint(q, model.chain, A)):
+        warnings.append(f"{path}: {hint}")
     quat = None
     if any(c in header for c in QUATERNION):
         require_columns(path, header, QUATERNION)
@@ -304,6 +306,10 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
         poses_path = set_dir / "poses.xlsx"
     robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
     margin = robot.number("limit_margin", 0.0, 0.0, 1e3)
+    for folder in ("iso", "iso_compensated"):
+        if (set_dir / folder).exists() and not (set_dir / folder).is_dir():
+            raise InputError(f"{set_dir / folder}: a file; the ISO 9283 recordings are a folder of that name "
+                             f"(commanded.csv, pose.csv, ...)")
     warnings = []
     calibration = None
     if poses_path.exists() or require_poses:

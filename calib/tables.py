@@ -169,6 +169,18 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
 
 
+def radians_hint(q: np.ndarray, chain: Chain, A: float) -> str:
+    """A warning for joint values (SI) read in degrees that look like radians (every revolute value within
+    +-pi of the file's numbers, some of them above 0.5, over a range a calibration's poses never keep to), or
+    ``""``."""
+    rev = chain.is_revolute
+    if A == 1.0 or not rev.any() or len(q) < 2:
+        return ""
+    v = np.abs(q[:, rev]) / A  # the file's numbers
+    return ("every revolute joint value is within +-3.15: they look like radians, and the [units] angle is deg"
+            if v.max() <= np.pi + 1e-6 and v.max() > 0.5 else "")
+
+
 def check_unique(path: Path, labels: list[str], column: str) -> None:
     """Error naming the rows and the ``column`` of the first label given twice (the rows are named by it)."""
     first = {}

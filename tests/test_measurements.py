@@ -424,3 +424,21 @@ def test_a_target_defined_but_never_measured_is_a_warning(tmp_path):
         text = f.read()
     (d / "cell.toml").write_text(text.replace("[targets]\n", "[targets]\nT9 = [0.0, 0.0, 10.0]\n"))
     assert load_set(d).warnings == ["targets defined in cell.toml but never measured: T9"]
+
+
+def test_joints_in_radians_under_deg_are_warned_about(tmp_path):
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    qi = [k for k, c in enumerate(rows[0]) if c.startswith("q")]
+    for r in rows[1:]:
+        for k in qi:
+            r[k] = repr(math.radians(float(r[k])))
+    write_rows(d / "poses.csv", rows)
+    assert any("look like radians" in w and "poses.csv" in w for w in load_set(d).warnings)
+    assert not any("radians" in w for w in load_set(make_set(tmp_path, name="ok")).warnings)
+
+
+def test_an_iso_file_where_the_folder_belongs_is_refused(tmp_path):
+    d = make_set(tmp_path)
+    (d / "iso").write_text("not a folder")
+    expect_error(d, "iso", "a file", "folder")
