@@ -297,9 +297,16 @@ class Mapped:
         """Inputs as C-contiguous float arrays: per-pose ones (n, k) (one pose's values in column-major
         order), shared ones flat. Outputs (n, k2, k1): each pose's k1 x k2 block transposed (column-major)."""
         outs = [np.empty(s) for s in self.out_shapes]
+        k = FlangeFunctions.POSE_INPUTS
+        shared = [memoryview(a) for a in args[k:]]
+        done = set()
         for s, e, buffer, evaluate in self.chunks:
-            for i, a in enumerate(args):
-                buffer.set_arg(i, memoryview(a[s:e] if i < FlangeFunctions.POSE_INPUTS else a))
+            if id(buffer) not in done:  # the shared inputs once per buffer (chunks of one size share one)
+                done.add(id(buffer))
+                for i, m in enumerate(shared):
+                    buffer.set_arg(k + i, m)
+            for i, a in enumerate(args[:k]):
+                buffer.set_arg(i, memoryview(a[s:e]))
             for i, o in enumerate(outs):
                 buffer.set_res(i, memoryview(o[s:e]))
             evaluate()
