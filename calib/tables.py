@@ -112,8 +112,10 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
     except ValueError:
         out = None
     if out is None or not np.isfinite(out).all() or "_" in "".join(texts):  # numpy reads "1_000" as 1000
-        for i, raw in enumerate(texts):
-            number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
+        # one by one: the first bad value named; a column numpy does not parse whole but Python does value by
+        # value (a space character numpy does not strip) is those values
+        out = np.array([number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
+                        for i, raw in enumerate(texts)], dtype=float)
     return out
 
 

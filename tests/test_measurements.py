@@ -442,3 +442,12 @@ def test_an_iso_file_where_the_folder_belongs_is_refused(tmp_path):
     d = make_set(tmp_path)
     (d / "iso").write_text("not a folder")
     expect_error(d, "iso", "a file", "folder")
+
+
+def test_a_number_numpy_does_not_parse_but_python_does_is_read(tmp_path):
+    # found by the long fuzz: a control character Python strips as a space (0x1c) made numeric_column
+    # return None (a traceback later); the column is now the values read one by one
+    from calib.tables import numeric_column
+
+    col = numeric_column(tmp_path / "f.csv", ["x"], [["1.5\x1c"], ["2"]], "x")
+    assert col.tolist() == [1.5, 2.0]
