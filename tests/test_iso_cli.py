@@ -288,3 +288,23 @@ def test_a_test_that_cannot_be_scored_exits_3(sim, tmp_path, capsys):
     assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 3
     assert json.loads((tmp_path / "res" / "iso.json").read_text())["status"] == "failed"
     assert "could not be scored" in capsys.readouterr().err
+
+
+def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim, tmp_path, capsys):
+    # 30 mm off every command (a badly set-up TCP: beyond a robot's error, within 10 % of the reach) is scored
+    # as such; 300 mm off (another frame or unit) is refused naming the file and the row
+    for shift, code in ((30.0, 0), (300.0, 2)):
+        s = tmp_path / f"set{shift:g}"
+        shutil.copytree(sim, s)
+        rows = list(csv.reader((s / "iso" / "pose.csv").read_text().splitlines()))
+        k = rows[0].index("x")
+        for r in rows[1:]:
+            r[k] = repr(float(r[k]) + shift)
+        (s / "iso" / "pose.csv").write_text("\n".join(",".join(r) for r in rows) + "\n")
+        assert main(["iso", str(s), "--out", str(tmp_path / f"res{shift:g}")]) == code
+        err = capsys.readouterr().err
+        if code:
+            assert "pose.csv: row 2" in err and "10% of the robot's reach" in err
+        else:
+            ap = json.loads((tmp_path / f"res{shift:g}" / "iso.json").read_text())["pose"]["Avg"]["AP_p"]
+            assert 25.0 < ap < 35.0

@@ -38,7 +38,7 @@ from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix, so3_log
 from calib.inputs import Table, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
-from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN
+from calib.robots.chain import FAR_FROM_MODEL_TURN
 from calib.robots.model import RobotModel
 from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
 from calib.units import ANGLE, LENGTH
@@ -202,11 +202,15 @@ def _poses(path: Path, commanded: dict, model: RobotModel, L: float, A: float, t
                        abc, direction, q)
 
 
+FAR_FROM_COMMAND = 0.1  # of the reach: an attained pose this far from its command is not the robot's error but
+# another unit or frame (a robot is within 2 % of its model; the rest allows a TCP or frame set up badly)
+
+
 def _near_commanded(poses: PoseRecords, commanded: dict, model: RobotModel, lu: str, au: str, frame: str) -> None:
-    """Error naming the first attained pose further from its commanded pose than a robot ever is from its
-    model (:data:`~calib.robots.chain.FAR_FROM_MODEL` of its reach, or ``FAR_FROM_MODEL_TURN``): positions or
-    angles in another unit, or recordings in another frame than ``[iso] frame`` says."""
-    far = FAR_FROM_MODEL * model.chain.reach
+    """Error naming the first attained pose further from its commanded pose than ``FAR_FROM_COMMAND`` of the
+    robot's reach or :data:`~calib.robots.chain.FAR_FROM_MODEL_TURN`: positions or angles in another unit, or
+    recordings in another frame than ``[iso] frame`` says."""
+    far = FAR_FROM_COMMAND * model.chain.reach
     d = np.linalg.norm(poses.xyz - np.array([commanded[p][0] for p in poses.pose]), axis=1)
     turn = np.zeros(len(d))
     if poses.abc is not None:
@@ -215,7 +219,7 @@ def _near_commanded(poses: PoseRecords, commanded: dict, model: RobotModel, lu: 
     for i in range(len(d)):
         if d[i] > far:
             raise InputError(f"{poses.source}: row {poses.row[i]}: the attained position is {d[i] * 1e3:.4g} mm from "
-                             f"the commanded pose {poses.pose[i]!r}, more than {FAR_FROM_MODEL:.0%} of the robot's "
+                             f"the commanded pose {poses.pose[i]!r}, more than {FAR_FROM_COMMAND:.0%} of the robot's "
                              f"reach ({far * 1e3:.0f} mm): not a pose error; are the positions in the [units] length "
                              f"({lu}) and in the frame [iso] frame says ({frame!r})?")
         if turn[i] > FAR_FROM_MODEL_TURN:
