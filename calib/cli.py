@@ -310,7 +310,8 @@ def cmd_predict(args) -> None:
     from calib.pose_lists import predictions_csv, read_joint_list
     from calib.robots.model_file import load_model
     from calib.robots.predict import predict_positions
-    from calib.units import LENGTH
+    from calib.tables import radians_hint
+    from calib.units import ANGLE, LENGTH
     from calib.workflows.predict import prediction_covariances, read_covariance
     from identification.uncertainty import sigma_of
 
@@ -320,6 +321,8 @@ def cmd_predict(args) -> None:
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
+    if hint := radians_hint(q, model.chain, ANGLE[model.angle_unit]):
+        print(f"warning: {args.joints}: {hint}", file=sys.stderr)
     cov = None if result is None else read_covariance(result, model)
     if args.result and cov is None:
         raise InputError(f"{result}: no covariance (missing file, or written by an older calib identify)")
