@@ -185,7 +185,9 @@ class PoseNoise:
     components, in unit weight (multiples of the declared sigma): ``shared``, the error every row of a pose has
     in common (the robot's repeatability between poses and the errors the model lacks move the flange, and all
     its targets with it), which more rows per pose do not average out; and ``within``, the rest (the
-    instrument's noise, the parts of the pose's error that differ between its targets)."""
+    instrument's noise, the parts of the pose's error that differ between its targets). The shared part is one
+    vector per pose in the rows' residual frames: a translation for position rows; for 6-DoF rows of several
+    targets, whose orientation residuals are each in its target's frame, an approximation."""
 
     within: float
     shared: float
