@@ -260,7 +260,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
              ["level", result.level], ["improvement factor", f"{factor:.1f}"]]
     noise = result.statistics.get("pose_noise")
     if noise:
-        facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (its repeatability, "
+        facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's repeatability, "
                       f"errors the model lacks) and scatter {noise['within_mm']:.3g} mm about it (1 sigma per "
                       f"coordinate, {noise['poses']} poses with several rows); the uncertainties allow for both"])
     h.append(_table(["", ""], facts, "facts"))
