@@ -463,7 +463,8 @@ def cmd_iso_program(args) -> None:
                          f"({model.chain.reach / L:.4g} {model.length_unit}): no such cube is within reach")
     orientation = _numbers(args.orientation, 3, "--orientation") * A
     if np.any(np.abs(orientation) > 2 * np.pi + 1e-9):
-        raise InputError(f"--orientation: expected angles within one turn ({model.angle_unit}), got {args.orientation!r}")
+        raise InputError(f"--orientation: expected angles within one turn ({model.angle_unit}), "
+                         f"got {args.orientation!r}")
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")

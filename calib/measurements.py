@@ -357,8 +357,8 @@ def _priors(ps, table, L: float, A: float, where: str) -> tuple[Prior, ...]:
         unit = ps.units[ps.index(name)]
         if sigma < PRIOR_SIGMA_MIN.get(unit, 0.0):
             raise InputError(f"{where} [priors] {name}: sigma {spec['sigma']!r} (file units) is below "
-                             f"{PRIOR_SIGMA_MIN[unit]:g} {unit}: the parameter is fixed in effect, and so tight a prior "
-                             f"only breaks the arithmetic; give a wider one")
+                             f"{PRIOR_SIGMA_MIN[unit]:g} {unit}: the parameter is fixed in effect, and so tight a "
+                             f"prior only breaks the arithmetic; give a wider one")
         if mean is not None and abs(mean) > PRIOR_MEAN_MAX.get(unit, np.inf):
             raise InputError(f"{where} [priors] {name}: mean {spec['mean']!r} (file units) is beyond "
                              f"{PRIOR_MEAN_MAX[unit]:g} {unit}: no robot's parameter (a unit mistake?)")
@@ -420,7 +420,8 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if np.sqrt(np.mean(res ** 2)) > RIGID * size(base):
         worst = int(np.argmax(res))
         raise InputError(f"{path}: no rigid motion maps the base-frame points on the measured ones: "
-                         f"{np.sqrt(np.mean(res ** 2)) * 1e3:.4g} mm RMS left, the points being {size(base) * 1e3:.4g} mm (RMS) "
-                         f"from their centre, {res[worst] * 1e3:.4g} mm at point {labels[worst]!r} (row {worst + 2}): "
+                         f"{np.sqrt(np.mean(res ** 2)) * 1e3:.4g} mm RMS left, the points being "
+                         f"{size(base) * 1e3:.4g} mm (RMS) from their centre, {res[worst] * 1e3:.4g} mm at point "
+                         f"{labels[worst]!r} (row {worst + 2}): "
                          f"points swapped or mislabelled, or one frame mirrored?")
     return labels, base, meas

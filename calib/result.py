@@ -13,7 +13,8 @@
      "row", "residual_mm", "kind"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",
      "instrument_sigma_mm", "pose_noise": null or {"within", "shared", "within_mm", "shared_mm", "rows",
      "poses"} (sets with several rows per pose, targets or samples: the error the rows of a pose share and the
-     rest, unit weight and mm; the covariance then allows for the shared part)}, "solver": {"iterations", "status", "message", "cost_initial", "cost_final",
+     rest, unit weight and mm; the covariance then allows for the shared part)}, "solver": {"iterations",
+     "status", "message", "cost_initial", "cost_final",
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},
      "provenance": {"inputs", "version", "command", "date"}, "observability": {...}, "covariance": {"names",
      "matrix"} (the estimates' covariance, SI: m, rad, rad/(N m)), "prediction": null or {"noise_sigma_mm",

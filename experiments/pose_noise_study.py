@@ -67,7 +67,8 @@ def main(argv=None) -> None:
              "noiseless hidden poses (1.0: the covariance tells the truth), mean over the seeds (range); 40 "
              "calibration poses, 3 targets each; the jitter is shared by a pose's rows, the tracker noise "
              "(0.01 mm + 0.4 um/m) is each row's own.", "",
-             "| robot | samples per target | jitter per pose, rad | allowing for the shared error | every row independent |",
+             "| robot | samples per target | jitter per pose, rad | allowing for the shared error "
+             "| every row independent |",
              "|---|---|---|---|---|"]
     for r in robots:
         for samples, jitter in CASES:

@@ -284,7 +284,8 @@ def test_a_test_that_cannot_be_scored_exits_3(sim, tmp_path, capsys):
     lines = (s / "iso" / "path.csv").read_text().splitlines()
     col = lines[0].split(",").index("trace")
     first = lines[1].split(",")[col]
-    (s / "iso" / "path.csv").write_text("\n".join([lines[0]] + [r for r in lines[1:] if r.split(",")[col] == first]) + "\n")
+    kept = [lines[0]] + [r for r in lines[1:] if r.split(",")[col] == first]
+    (s / "iso" / "path.csv").write_text("\n".join(kept) + "\n")
     assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 3
     assert json.loads((tmp_path / "res" / "iso.json").read_text())["status"] == "failed"
     assert "could not be scored" in capsys.readouterr().err

@@ -239,7 +239,8 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     if controller is not None:  # the nominal program's joints seed the controller's, keeping the same branches
         seeds = _program(cell.nominal, cube, settings).q
         # a controller model without [targets] (a nominal model file) keeps the cell's TCP
-        cell = replace(cell, nominal=replace(controller, compliance={}, targets=controller.targets or cell.nominal.targets))
+        targets = controller.targets or cell.nominal.targets
+        cell = replace(cell, nominal=replace(controller, compliance={}, targets=targets))
     nominal = cell.nominal
     names = list(nominal.targets)
     tcp_name = names[0]

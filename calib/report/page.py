@@ -260,9 +260,10 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
              ["level", result.level], ["improvement factor", f"{factor:.1f}"]]
     noise = result.statistics.get("pose_noise")
     if noise:
-        facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's repeatability, "
-                      f"errors the model lacks) and scatter {noise['within_mm']:.3g} mm about it (1 sigma per "
-                      f"coordinate, {noise['poses']} poses with several rows); the uncertainties allow for both"])
+        facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's "
+                      f"repeatability, errors the model lacks) and scatter {noise['within_mm']:.3g} mm about it "
+                      f"(1 sigma per coordinate, {noise['poses']} poses with several rows); the uncertainties allow "
+                      f"for both"])
     h.append(_table(["", ""], facts, "facts"))
     header = ["set", "", "RMS mm", "mean mm", "p95 mm", "max mm", "n"]
     h.append(_table(header, summary_rows(result), "summary"))
