@@ -9,6 +9,7 @@ measurement frame, where both robots live.
 """
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,6 +178,15 @@ def test_tcp_and_nominal_choices(virtual, tmp_path):
         f'[[joints]]\nname = "j{k}"\nalpha = 0.0\na = 100.0\nd = 0.0\ntheta = 0.0\n' for k in (1, 2)))
     with pytest.raises(InputError, match="joints"):
         nominal_for(model, str(two))
+    # same joints, another robot: another convention, or a link 10 % of the reach off, is not this nominal
+    with pytest.raises(InputError, match="convention 'dh'"):
+        nominal_for(model, "ur5")
+    own = (Path(__file__).resolve().parents[1] / "calib/robots/models" / f"{nominal.chain.name}.toml").read_text()
+    longer = tmp_path / "longer.toml"
+    assert own.count("a = -408.0") == 1
+    longer.write_text(own.replace("a = -408.0", "a = -608.0"))
+    with pytest.raises(InputError, match=r"j3\.a differs .* by (199|200)\.\d mm"):
+        nominal_for(model, str(longer))
     res = compensate(model, nominal, base_targets(model, p_meas[:3]), tcp="T2")
     np.testing.assert_allclose((fk(model.chain, res.q) @ target_transforms(model, ["T2"])[0])[:, :3, 3],
                                base_targets(model, p_meas[:3]).poses[:, :3, 3], atol=1e-9)

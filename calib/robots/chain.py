@@ -98,6 +98,7 @@ class Chain:
 FAR_FROM_MODEL = 0.02  # of the reach: a robot is never this far (RMS) from its model; data that are come from
 # another robot, frame, unit or column (1 mm on a 1 m arm is a large calibration error)
 FAR_FROM_MODEL_TURN = math.radians(10.0)  # nor is its orientation this far off: another angle unit or convention
+LENGTH_CHANGE_FAIL = 0.1  # of the reach: no link of a robot is this far from its nominal length (real data: 1 %)
 
 
 def parameter_names(chain: Chain) -> list[str]:

@@ -33,6 +33,7 @@ from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flags
+from calib.robots.chain import LENGTH_CHANGE_FAIL, is_length, parameter_names, parameter_values
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -86,6 +87,17 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
     if nominal.chain.joint_names != calibrated.chain.joint_names:
         raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
                          f"model's {calibrated.chain.joint_names}")
+    if nominal.chain.convention != calibrated.chain.convention:
+        raise InputError(f"nominal model {spec!r}: convention {nominal.chain.convention!r}, the calibrated model's "
+                         f"is {calibrated.chain.convention!r}: not the nominal of this calibration")
+    names = parameter_names(nominal.chain)
+    moved = np.abs(parameter_values(calibrated.chain) - parameter_values(nominal.chain))
+    lengths = np.array([is_length(n) for n in names])
+    if moved[lengths].max(initial=0.0) > LENGTH_CHANGE_FAIL * nominal.chain.reach:
+        k = int(np.flatnonzero(lengths)[np.argmax(moved[lengths])])
+        raise InputError(f"nominal model {spec!r}: {names[k]} differs from the calibrated model's by "
+                         f"{moved[k] * 1e3:.4g} mm, more than {LENGTH_CHANGE_FAIL:.0%} of the robot's reach: not the "
+                         f"nominal of this calibration (another robot's model?)")
     return nominal
 
 

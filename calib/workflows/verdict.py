@@ -54,7 +54,7 @@ from dataclasses import replace
 import numpy as np
 
 from calib.measurements import MeasurementSet
-from calib.robots.chain import FAR_FROM_MODEL
+from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from identification.candidates import joint_box
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
@@ -64,7 +64,6 @@ SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
 SIGMA_HAT_LOW = 0.3
 VALIDATION_FAIL = 10.0
-LENGTH_CHANGE_FAIL = 0.1  # of the robot's reach
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit is warned about
