@@ -1,11 +1,18 @@
-"""Does the covariance describe the error of hidden poses when a pose has several rows? Virtual cells whose
-robot jitters between poses (the targets and samples of a pose share the jitter; the tracker's noise is each
-row's own), 40 calibration poses, 3 targets, geometric level: the RMS actual error of 300 noiseless hidden
-poses over the RMS predicted by the covariance, for the covariance that allows for the error a pose's rows
-share (identification.solver.PoseNoise, the default) and for ``sigma_hat^2 (J^T J)^-1`` (every row counted as
-independent). 1.0 is a covariance that tells the truth; above 1, it claims too much.
+"""Several rows per pose on virtual cells whose robot jitters between poses (the targets and samples of a pose
+share the jitter; the tracker's noise is each row's own), 40 calibration poses, 3 targets, geometric level, 300
+noiseless hidden poses. Two questions:
 
-    python experiments/pose_noise_study.py [--seeds 5] [--out experiments/results/pose_noise.md]
+- ``--study covariance``: does the covariance describe the error of hidden poses? The RMS actual error over the
+  RMS predicted by the covariance, for the covariance that allows for the error a pose's rows share
+  (identification.solver.PoseNoise, the default) and for ``sigma_hat^2 (J^T J)^-1`` (every row counted as
+  independent). 1.0 is a covariance that tells the truth; above 1, it claims too much.
+- ``--study gls``: would weighting the fit by that model help? The efficient fit whitens each pose's residuals:
+  the pose-mean part of its rows (variance s^2 + n_k t^2) is scaled by s / sqrt(s^2 + n_k t^2) against the rest
+  (variance s^2). That fit is made by Gauss-Newton steps on the whitened residuals from the default fit's
+  solution (with its s and t, on its estimated parameters); both fits are scored by the RMS error of the hidden
+  poses (mm). A study, not the toolkit's fit.
+
+    python experiments/pose_noise_study.py [--study covariance|gls] [--seeds 5] [--out FILE]
 """
 
 from __future__ import annotations
@@ -29,54 +36,102 @@ from identification.parameters import free_mask, parameter_set  # noqa: E402
 from identification.problem import Data, Problem, State  # noqa: E402
 from identification.solver import identify  # noqa: E402
 
-CASES = [  # (samples per target, joint jitter per pose rad)
-    (1, 0.0), (1, 1e-5), (1, 6e-5), (5, 1e-5), (5, 6e-5)]
 
-
-def ratios(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float]:
-    """(split, independent): RMS actual / RMS predicted error of hidden poses for one virtual calibration."""
+def virtual_calibration(model_name: str, samples: int, jitter: float, seed: int, fun, **identify_options):
+    """(cell, problem, fit) of one virtual calibration: ``samples`` readings of each target at 40 poses, the
+    robot's joints jittering by ``jitter`` (rad, 1 sigma) per pose."""
     model = load_model(model_name)
     rng = np.random.default_rng(seed)
     cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=jitter))
     q = random_poses(cell, 40, rng)
     pose, tn, xyz = measure(cell, q, rng, samples)
-    names = list(cell.nominal.targets)
     ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
     sigma = cell.tracker.a + cell.tracker.b * np.linalg.norm(xyz, axis=1)
-    pb = Problem(cell.nominal.chain, ps, Data.from_rows(q[pose], xyz, sigma, tn, names), fun)
-    fit = identify(pb, State(ps.nominal.copy()), free_mask(cell.nominal.chain, ps, "geometric"))
+    pb = Problem(cell.nominal.chain, ps, Data.from_rows(q[pose], xyz, sigma, tn, list(cell.nominal.targets)), fun)
+    fit = identify(pb, State(ps.nominal.copy()), free_mask(cell.nominal.chain, ps, "geometric"), **identify_options)
+    return cell, pb, fit
+
+
+def hidden(cell, fit, pb, fun, seed: int) -> tuple[float, float]:
+    """(actual, predicted) mean squared error (m^2) of 300 noiseless hidden poses (the same ones for a seed)."""
+    return validation_errors(cell, fit, pb.ps, fun, 300, np.random.default_rng(seed + 1000))
+
+
+def covariance_ratios(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float]:
+    """(split, independent): RMS actual / RMS predicted error of hidden poses for one virtual calibration."""
+    cell, pb, fit = virtual_calibration(model_name, samples, jitter, seed, fun)
     A = pb.evaluate(fit.state, fit.weights).normal_equations(fit.estimated)[0]
     naive = replace(fit, cov=fit.sigma_hat ** 2 * np.linalg.inv(A))
-    out = []
-    for f in (fit, naive):
-        actual, predicted = validation_errors(cell, f, ps, fun, 300, np.random.default_rng(seed + 1000))
-        out.append(float(np.sqrt(actual / predicted)))
-    return out[0], out[1]
+    return tuple(float(np.sqrt(a / p)) for a, p in (hidden(cell, f, pb, fun, seed) for f in (fit, naive)))
+
+
+def whitened(pb: Problem, state: State, est: np.ndarray, s: float, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residuals (m n_res,) and Jacobian (m n_res, k) with each pose's mean part scaled against the rest."""
+    r, J = pb.residuals_and_jacobian(state)
+    r, J = r.reshape(pb.m, pb.n_res).copy(), J[:, est].reshape(pb.m, pb.n_res, len(est)).copy()
+    for k in range(pb.n_poses):
+        rows = np.flatnonzero(pb.pose == k)
+        alpha = s / np.sqrt(s * s + len(rows) * t * t)
+        for X in (r, J):
+            X[rows] -= (1.0 - alpha) * X[rows].mean(axis=0)
+    return r.ravel(), J.reshape(-1, len(est))
+
+
+def gls(pb: Problem, fit, steps: int = 6) -> State:
+    """The whitened fit, from the default fit's state, with its pose noise (Gauss-Newton)."""
+    s, t = fit.pose_noise.within, fit.pose_noise.shared
+    state, est = fit.state, fit.estimated
+    for _ in range(steps):
+        r, J = whitened(pb, state, est, s, t)
+        x = state.x.copy()
+        x[est] += np.linalg.lstsq(J, -r, rcond=None)[0]
+        state = replace(state, x=x).folded(pb.ps)
+    return state
+
+
+def gls_errors(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float]:
+    """(default, whitened): RMS error (mm) of the hidden poses."""
+    cell, pb, fit = virtual_calibration(model_name, samples, jitter, seed, fun, outlier_threshold=None)
+    return tuple(float(np.sqrt(hidden(cell, replace(fit, state=st), pb, fun, seed)[0]) * 1e3)
+                 for st in (fit.state, gls(pb, fit)))
+
+
+STUDIES = {  # study: (function, cases (readings per target, jitter rad), title, column header, results file)
+    "covariance": (covariance_ratios, [(1, 0.0), (1, 1e-5), (1, 6e-5), (5, 1e-5), (5, 6e-5)],
+                   "Pose noise: does the covariance describe hidden poses?",
+                   "allowing for the shared error | every row independent |", "pose_noise.md"),
+    "gls": (gls_errors, [(1, 0.0), (1, 1e-5), (1, 6e-5), (5, 6e-5), (1, 2e-4), (5, 2e-4)],
+            "Pose noise in the fit: whitened (feasible GLS) against the default fit",
+            "default fit, mm | whitened fit, mm | whitened / default |", "pose_gls.md"),
+}
 
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--study", default="covariance", choices=list(STUDIES))
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--robots", default="aubo_i5,ur5,abb_irb120")
-    ap.add_argument("--out", default=str(HERE / "results" / "pose_noise.md"))
+    ap.add_argument("--out")
     a = ap.parse_args(argv)
+    fn, cases, title, columns, out = STUDIES[a.study]
     robots = a.robots.split(",")
     funs = {r: flange_functions(load_model(r).chain) for r in robots}
-    lines = ["# Pose noise: does the covariance describe hidden poses?", "",
-             f"`python experiments/pose_noise_study.py --seeds {a.seeds}`: RMS actual / RMS predicted error of 300 "
-             "noiseless hidden poses (1.0: the covariance tells the truth), mean over the seeds (range); 40 "
-             "calibration poses, 3 targets each; the jitter is shared by a pose's rows, the tracker noise "
-             "(0.01 mm + 0.4 um/m) is each row's own.", "",
-             "| robot | samples per target | jitter per pose, rad | allowing for the shared error "
-             "| every row independent |",
-             "|---|---|---|---|---|"]
+    lines = [f"# {title}", "",
+             f"`python experiments/pose_noise_study.py --study {a.study} --seeds {a.seeds}`: 300 noiseless hidden "
+             "poses, mean over the seeds (range); 40 calibration poses, 3 targets each; the jitter is shared by a "
+             "pose's rows, the tracker noise (0.01 mm + 0.4 um/m) is each row's own.", "",
+             f"| robot | readings per target | jitter per pose, rad | {columns}",
+             "|---" * (3 + columns.count("|")) + "|"]
     for r in robots:
-        for samples, jitter in CASES:
-            res = np.array([ratios(r, samples, jitter, seed, funs[r]) for seed in range(a.seeds)])
-            cells = [f"{res[:, k].mean():.2f} ({res[:, k].min():.2f}-{res[:, k].max():.2f})" for k in range(2)]
-            lines.append(f"| {r} | {samples} | {jitter:g} | {cells[0]} | {cells[1]} |")
+        for samples, jitter in cases:
+            res = np.array([fn(r, samples, jitter, seed, funs[r]) for seed in range(a.seeds)])
+            if a.study == "gls":
+                res = np.column_stack([res, res[:, 1] / res[:, 0]])
+            cells = [f"{res[:, k].mean():.4g} ({res[:, k].min():.4g}-{res[:, k].max():.4g})"
+                     for k in range(res.shape[1])]
+            lines.append(f"| {r} | {samples} | {jitter:g} | " + " | ".join(cells) + " |")
             print(lines[-1], flush=True)
-    Path(a.out).write_text("\n".join(lines) + "\n")
+    Path(a.out or HERE / "results" / out).write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
