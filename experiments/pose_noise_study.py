@@ -96,12 +96,15 @@ def gls_errors(model_name: str, samples: int, jitter: float, seed: int, fun) -> 
                  for st in (fit.state, gls(pb, fit)))
 
 
-STUDIES = {  # study: (function, cases (readings per target, jitter rad), title, column header, results file)
+STUDIES = {  # study: (function, cases (readings per target, jitter rad), title, what the figures are, column
+    # header, results file)
     "covariance": (covariance_ratios, [(1, 0.0), (1, 1e-5), (1, 6e-5), (5, 1e-5), (5, 6e-5)],
                    "Pose noise: does the covariance describe hidden poses?",
+                   "RMS actual / RMS predicted error (1.0: the covariance tells the truth; above 1 it claims "
+                   "too much)",
                    "allowing for the shared error | every row independent |", "pose_noise.md"),
     "gls": (gls_errors, [(1, 0.0), (1, 1e-5), (1, 6e-5), (5, 6e-5), (1, 2e-4), (5, 2e-4)],
-            "Pose noise in the fit: whitened (feasible GLS) against the default fit",
+            "Pose noise in the fit: whitened (feasible GLS) against the default fit", "RMS error (mm)",
             "default fit, mm | whitened fit, mm | whitened / default |", "pose_gls.md"),
 }
 
@@ -113,12 +116,12 @@ def main(argv=None) -> None:
     ap.add_argument("--robots", default="aubo_i5,ur5,abb_irb120")
     ap.add_argument("--out")
     a = ap.parse_args(argv)
-    fn, cases, title, columns, out = STUDIES[a.study]
+    fn, cases, title, what, columns, out = STUDIES[a.study]
     robots = a.robots.split(",")
     funs = {r: flange_functions(load_model(r).chain) for r in robots}
     lines = [f"# {title}", "",
-             f"`python experiments/pose_noise_study.py --study {a.study} --seeds {a.seeds}`: 300 noiseless hidden "
-             "poses, mean over the seeds (range); 40 calibration poses, 3 targets each; the jitter is shared by a "
+             f"`python experiments/pose_noise_study.py --study {a.study} --seeds {a.seeds}`: {what} of 300 "
+             "noiseless hidden poses, mean over the seeds (range); 40 calibration poses, 3 targets each; the jitter is shared by a "
              "pose's rows, the tracker noise (0.01 mm + 0.4 um/m) is each row's own.", "",
              f"| robot | readings per target | jitter per pose, rad | {columns}",
              "|---" * (3 + columns.count("|")) + "|"]
