@@ -164,7 +164,7 @@ def cmd_simulate(args) -> None:
             raise InputError("--iso-controller: needs --iso (it re-runs the ISO test with that model's commands)")
         controller = load_model(args.iso_controller)
         robot = load_model(args.model).chain
-        if controller.chain.name != robot.name or controller.chain.joint_names != robot.joint_names:
+        if not controller.chain.same_robot(robot):
             raise InputError(f"--iso-controller {args.iso_controller}: a model of robot {controller.chain.name!r} "
                              f"({', '.join(controller.chain.joint_names)}), the cell's robot is {robot.name!r}")
     simulate_set(args.model, out, args.poses, args.validation, args.seed, preset=args.preset,

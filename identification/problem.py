@@ -421,9 +421,8 @@ class Problem:
         rows = self._by_cell[active[self._by_cell]]  # by (pose, target): grouped by pose
         starts = np.flatnonzero(np.diff(self.pose[rows], prepend=-1))
         counts = np.diff(np.append(starts, len(rows)))
-        rows = rows[np.repeat(counts >= 2, counts)]
         kept = counts[counts >= 2]
-        return rows, np.concatenate([[0], np.cumsum(kept)[:-1]]).astype(int) if len(kept) else np.zeros(0, int)
+        return rows[np.repeat(counts >= 2, counts)], np.cumsum(kept) - kept
 
     def row_weights(self, weights=None) -> np.ndarray:
         """(m,) read-only row weights: ``weights`` checked and frozen, or ones when None."""

@@ -206,11 +206,11 @@ def _pose_sums_by_rows(problem: Problem, ev, estimated: np.ndarray, rows: np.nda
     nr, k = problem.n_res, len(estimated)
     counts = np.diff(np.append(starts, len(rows)))
     Q, Qn = A.copy(), A.copy()  # the single-row poses' K^T K are their rows' J^T J, in A already
-    bounds = np.append(starts, len(rows))
+    bounds = np.append(starts, len(rows))  # chunks of whole poses, about CHUNK_ROWS rows each
     cut = [0]
-    for b in bounds[1:]:
-        if b - bounds[cut[-1]] >= CHUNK_ROWS or b == len(rows):
-            cut.append(int(np.searchsorted(bounds, b)))
+    for g in range(1, len(bounds)):
+        if bounds[g] - bounds[cut[-1]] >= CHUNK_ROWS or g == len(bounds) - 1:
+            cut.append(g)
     for a, b in zip(cut[:-1], cut[1:]):
         lo, hi = bounds[a], bounds[b]
         J = ev.jacobian_rows(rows[lo:hi])[:, estimated].reshape(hi - lo, nr, k)
@@ -224,17 +224,17 @@ def _pose_sums_by_rows(problem: Problem, ev, estimated: np.ndarray, rows: np.nda
 
 
 def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss: float, m: int):
-    """(PoseNoise, Q) when some pose has more than one row of nonzero weight, else None.
+    """(PoseNoise, Q) when some pose has more than one row of nonzero weight, else (None, None).
 
     Row errors ``e_i = u_k + eps_i`` in unit weight: u_k shared by the rows of pose k (variance t^2 per
     coordinate), eps_i their own (s^2). With K_k the sum of pose k's Jacobian rows, ``Q = sum_k K_k^T K_k`` and
     ``Qn = sum_k K_k^T K_k / n_k``, the least-squares residuals give (moments, A = J^T J):
     ``E[W] = s^2 (n_w - p + tr(A^-1 Qn)) + t^2 tr(A^-1 (A - Qn) A^-1 Q)`` for the scatter W of the rows about
     their pose's mean residual (n_w coordinates less one row per pose), and ``E[RSS] = s^2 (m - p) + t^2 (m -
-    tr(A^-1 Q))``; solved for s^2 and t >= 0. None also when the poses cannot separate the two."""
+    tr(A^-1 Q))``; solved for s^2 and t >= 0. (None, None) also when the poses cannot separate the two."""
     rows, starts = problem.pose_groups(ev.weights)
     if not len(rows):
-        return None
+        return None, None
     nr, k = problem.n_res, len(estimated)
     counts = np.diff(np.append(starts, len(rows)))
     R = ev.r.reshape(problem.m, nr)[rows]
@@ -252,9 +252,9 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
     try:
         s2, t2 = np.linalg.solve(M, [W, rss])
     except np.linalg.LinAlgError:
-        return None
+        return None, None
     if not (np.isfinite(s2) and np.isfinite(t2)) or M[1, 1] <= 0:
-        return None
+        return None, None
     if t2 < 0:  # no shared error: every coordinate its own
         s2, t2 = rss / (m - k), 0.0
     elif s2 < 0:  # all of it shared
@@ -281,21 +281,21 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     dof = m - len(estimated)
     rss = float(ev.r @ ev.r)
     sigma_hat = float(np.sqrt(rss / dof)) if dof > 0 else float("nan")
-    split = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else None
+    noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
     _, Jp = _prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
+    P = Jp.T @ Jp
     try:
-        if split is None:
-            cov = np.linalg.inv(info / (sigma_hat ** 2 if dof > 0 else 1.0) + Jp.T @ Jp)
-        else:
-            (noise, Q), s2 = split, split[0].within ** 2  # H^-1 (...) H^-1 times s^4 / s^4: no division by s
-            P = Jp.T @ Jp
+        if noise is None:
+            cov = np.linalg.inv(info / (sigma_hat ** 2 if dof > 0 else 1.0) + P)
+        else:  # H^-1 (...) H^-1 multiplied through by s^4: no division by s
+            s2 = noise.within ** 2
             H_inv = np.linalg.inv(info + s2 * P)
             cov = H_inv @ (s2 * info + s2 ** 2 * P + noise.shared ** 2 * Q) @ H_inv
             cov = 0.5 * (cov + cov.T)
     except np.linalg.LinAlgError:
         raise FitError("the information matrix of the estimated parameters is singular at the solution "
                        "(too few rows left, or a degenerate pose set)") from None
-    return cov, sigma_hat, dof, (None if split is None else split[0])
+    return cov, sigma_hat, dof, noise
 
 
 def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:

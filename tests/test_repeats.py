@@ -82,9 +82,13 @@ def test_excluded_rows_leave_the_groups():
 
 
 @pytest.mark.parametrize("samples, targets", [(1, None), (3, None), (4, ["T2"])])
-def test_pose_sums_from_sums_match_the_rows(samples, targets):
-    # Q and Qn from the per-pose sums of the weights (position rows) against the Jacobian rows themselves
+def test_pose_sums_from_sums_match_the_rows(samples, targets, monkeypatch):
+    # Q and Qn from the per-pose sums of the weights (position rows) against the Jacobian rows themselves, those
+    # formed in chunks of a few poses
+    import identification.solver as solver
     from identification.solver import _pose_sums_by_rows
+
+    monkeypatch.setattr(solver, "CHUNK_ROWS", 7)
 
     _, pb, _, _, fit, _ = _fit("aubo_i5", samples, targets=targets)
     w = np.ones(pb.m)

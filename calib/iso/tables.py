@@ -171,7 +171,7 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
     if model.chain.dof != rec.q.shape[1]:
         raise InputError(f"{rec.source}: the model has {model.chain.dof} joints but the file has {rec.q.shape[1]}")
     mine, theirs = iso.model.chain, model.chain
-    if theirs.name != mine.name or theirs.joint_names != mine.joint_names:
+    if not theirs.same_robot(mine):
         raise InputError(f"the model is of robot {theirs.name!r}, the set's robot is {mine.name!r} (cell.toml)")
     name, point = tcp_point(model, iso.tcp, iso.path / "cell.toml")
     base_model = replace(model, measurement_to_base=None, targets={"__tcp__": point})

@@ -88,6 +88,11 @@ class Chain:
     def is_revolute(self) -> np.ndarray:
         return np.array([j.kind == REVOLUTE for j in self.joints])
 
+    def same_robot(self, other: Chain) -> bool:
+        """Whether ``other`` is a chain of the same robot: the same name and joints (a calibrated model of it
+        included, whatever its parameters)."""
+        return self.name == other.name and self.joint_names == other.joint_names
+
     @property
     def reach(self) -> float:
         """An upper bound (m) of the distance from the base to the flange: the sum of the link lengths."""

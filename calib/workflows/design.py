@@ -106,7 +106,7 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
     model = load_model(source)
     if cell:
         _, cmodel, inst, _, _ = load_cell(_cell_toml(Path(cell)))
-        if cmodel.chain.name != model.chain.name or cmodel.chain.joint_names != model.chain.joint_names:
+        if not cmodel.chain.same_robot(model.chain):
             raise InputError(f"--cell {cell}: a cell of robot {cmodel.chain.name!r}, the design is for "
                              f"{model.chain.name!r}: its targets and frame belong to another robot")
         frame = "cell.toml [frames]" if cmodel.measurement_to_base is not None else "default (3 m from the instrument)"
