@@ -86,17 +86,15 @@ def _numbers(text: str, n: int, option: str):
 def _joints(text: str, model, option: str):
     """(dof,) joint values (SI) of a joint option (e.g. ``--q-ref``), given in the model's joint units and within
     its joint limits: a reference configuration the robot cannot take is a mistake, not a preference."""
-    import numpy as np
-
+    from calib.tables import outside_limits
     from calib.units import angle_factor, joint_factors, length_factor
 
     chain = model.chain
     L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
     f = joint_factors(chain, L, A)
     q = _numbers(text, chain.dof, option) * f
-    bad = np.flatnonzero((q < chain.lower - 1e-9) | (q > chain.upper + 1e-9))
-    if bad.size:
-        k = int(bad[0])
+    if (first := outside_limits(q[None], chain)) is not None:
+        k = first[1]
         unit = model.length_unit if not chain.is_revolute[k] else model.angle_unit
         raise InputError(f"{option}: {chain.joints[k].name} = {q[k] / f[k]:.6g} {unit} is outside its joint limits "
                          f"[{chain.lower[k] / f[k]:.6g}, {chain.upper[k] / f[k]:.6g}] {unit}")

@@ -155,12 +155,18 @@ def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, chain: Chain, L: f
     the joint and the limit."""
     lo, hi = chain.lower, chain.upper
     f = joint_factors(chain, L, A)
-    bad = (q < lo - (1e-9 + margin * f)) | (q > hi + (1e-9 + margin * f))
-    if bad.any():
-        i, k = map(int, np.argwhere(bad)[0])
+    if (first := outside_limits(q, chain, margin * f)) is not None:
+        i, k = first
         raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f[k]:.6g} is outside the joint "
                          f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}"
                          f"{degrees_hint(q, chain, A)}")
+
+
+def outside_limits(q: np.ndarray, chain: Chain, margin=0.0) -> tuple[int, int] | None:
+    """(row, joint) of the first joint value of q (n, dof) (SI) outside the chain's limits widened by ``margin``
+    (SI, scalar or (dof,)), or None."""
+    bad = (q < chain.lower - (1e-9 + margin)) | (q > chain.upper + (1e-9 + margin))
+    return tuple(map(int, np.argwhere(bad)[0])) if bad.any() else None
 
 
 def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
