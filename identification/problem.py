@@ -366,11 +366,10 @@ class Problem:
         self._cell_starts = np.flatnonzero(np.diff(cells, prepend=-1))
         self._cells_seen = cells[self._cell_starts]
         self.target_rows = [np.flatnonzero(self.target == j) for j in range(nt)]
-        self._maps = {}
         self._plans = {}
         self._cache = None
-        for name in FlangeFunctions.NAMES:  # build (or load) the functions now, not at the first evaluation
-            self.fun.function(name)
+        # the functions built (or loaded) and mapped over the poses now, not at the first evaluation
+        self._maps = {name: Mapped(self.fun, name, self.n_poses) for name in FlangeFunctions.NAMES}
 
     @property
     def n_res(self) -> int:
@@ -397,8 +396,6 @@ class Problem:
         """Flange rotations (n_poses, 3, 3), positions (n_poses, 3) and, with ``jacobian``, the body-frame
         twists (n_poses, 6, n_kin + 6 + dof) of every pose (:meth:`~identification.flange.FlangeFunctions.function`)."""
         name = "flange_jacobian" if jacobian else "flange"
-        if name not in self._maps:
-            self._maps[name] = Mapped(self.fun, name, self.n_poses)
         x = np.asarray(state.x, dtype=float)
         kin = x[self.ps.kin]
         args = [self._q, self._tau, flat(kin), flat(x[self.ps.compliance]), self.fun.trig(kin)]

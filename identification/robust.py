@@ -20,6 +20,7 @@ Only positions enter: an orientation row of a 6-DoF probe is flagged by those ro
 from __future__ import annotations
 
 import numpy as np
+from numpy.random import default_rng
 
 from calib.frames import register_points
 from identification.problem import Problem, State
@@ -52,7 +53,7 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     plain = initial_state(problem, state, active, flange=flange)
     if coverage(len(idx)) >= len(idx):
         return plain, problem.row_weights(active)
-    rng = np.random.default_rng(SEED)
+    rng = default_rng(SEED)
     FR, Fp, nt = flange[:, :3, :3], flange[:, :3, 3], len(ps.targets)
     targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 

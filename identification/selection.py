@@ -46,6 +46,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from numpy.random import default_rng
 
 from identification.problem import Problem
 from identification.solver import Fit, Priors, levenberg_marquardt
@@ -105,7 +106,7 @@ def _workspace_clusters(q: np.ndarray, k: int, seed: int = 0, rounds: int = 50) 
     so that a cluster is a region of the joint space the poses span."""
     span = np.ptp(q, axis=0)
     z = q[:, span > 0] / span[span > 0]
-    rng = np.random.default_rng(seed)
+    rng = default_rng(seed)
     centres = [z[rng.integers(len(z))]]
     for _ in range(1, k):  # k-means++: each next seed far from the ones before
         d2 = np.min([np.sum((z - c) ** 2, axis=1) for c in centres], axis=0)
@@ -135,7 +136,7 @@ def _folds(problem: Problem, active: np.ndarray, grouping: str = "pose") -> list
         if len(poses) <= LOPO_MAX:
             groups = [np.array([p]) for p in poses]
         else:
-            order = np.random.default_rng(0).permutation(poses)
+            order = default_rng(0).permutation(poses)
             groups = [np.sort(order[f::FOLDS]) for f in range(FOLDS)]
     else:
         raise ValueError(f"grouping: 'workspace' or 'pose', got {grouping!r}")
