@@ -57,10 +57,12 @@ class Measurements:
         return Measurements(self.source, self.pose[mask], self.target[mask], self.q[mask], self.xyz[mask],
                             self.sigma[mask], self.row[mask], pick(self.quat), pick(self.t))
 
-    def data(self, targets, angle_sigma: float = DEFAULT_ANGLE_SIGMA, tau: np.ndarray | None = None) -> Data:
+    def data(self, targets, angle_sigma: float = DEFAULT_ANGLE_SIGMA, tau: np.ndarray | None = None,
+             orientations: bool = True) -> Data:
         """The rows as identification data: targets indexed in the order ``targets`` (names), orientations
-        from the quaternions, angle sigma (rad), gravity torques tau (m, dof) N m or None."""
-        R = None if self.quat is None else quat_to_matrix(self.quat)
+        from the quaternions (unless ``orientations`` is False: positions only, as a position-target parameter
+        set needs), angle sigma (rad), gravity torques tau (m, dof) N m or None."""
+        R = None if self.quat is None or not orientations else quat_to_matrix(self.quat)
         return Data.from_rows(self.q, self.xyz, self.sigma, self.target, list(targets), tau, R, angle_sigma)
 
 

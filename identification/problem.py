@@ -347,6 +347,9 @@ class Problem:
     """
 
     def __init__(self, chain: Chain, ps: ParameterSet, data: Data, functions: FlangeFunctions | None = None):
+        if data.R is not None and ps.target_dim != 6:
+            raise ValueError("rows with orientations need targets with orientations (a parameter set of "
+                             "target_dim 6)")
         self.chain, self.ps, self.data = chain, ps, data
         self.fun = functions or flange_functions(chain)
         self.m = len(data)

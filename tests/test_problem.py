@@ -315,3 +315,9 @@ def test_weights_are_arguments_not_state():
     np.testing.assert_array_equal(problem.evaluate(st).weights, np.ones(problem.m))
     with pytest.raises(ValueError, match="shape"):
         problem.evaluate(st, np.ones(problem.m + 1))
+
+
+def test_rows_with_orientations_need_target_orientations():
+    problem = _problem("aubo_i5", 6)[0]
+    with pytest.raises(ValueError, match="target_dim 6"):
+        Problem(problem.chain, parameter_set(problem.chain, TARGETS, 3), problem.data, problem.fun)

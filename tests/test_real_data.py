@@ -215,3 +215,14 @@ def test_ur5_six_dof_and_position_only_files_mixed(tmp_path, plain):
     assert back["validation"].angle_after is None
     assert (back["calibration"].angle_after is not None) == six
     assert r.validation_without_flagged.after.rms_mm < 0.5  # the positions still compared: 0.36-0.43 mm
+
+
+def test_design_from_a_six_dof_set_counts_its_positions(tmp_path):
+    # a design is of position measurements: the 6-DoF probe's rows count by their positions, as the same
+    # recording imported without orientations (it crashed on the orientations, sweep 3)
+    from calib.workflows.design import design
+
+    six = design(str(ur5_set(tmp_path / "six")), 10, n_candidates=300).result["measured"]
+    plain = design(str(ur5_set(tmp_path / "plain", six_dof=False)), 10, n_candidates=300).result["measured"]
+    assert six["n_rows"] == plain["n_rows"] > 0
+    assert six["D"] == pytest.approx(plain["D"], rel=1e-9)

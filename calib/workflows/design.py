@@ -84,7 +84,8 @@ def _cell_toml(path: Path) -> Path:
 def _register(model: RobotModel, meas: Measurements) -> RobotModel:
     """The frame and targets registered on measured rows with the nominal kinematics (the solver's start)."""
     ps = parameter_set(model.chain, model.targets, 3)
-    st = initial_state(Problem(model.chain, ps, meas.data(list(model.targets))), State(ps.nominal.copy()))
+    st = initial_state(Problem(model.chain, ps, meas.data(list(model.targets), orientations=False)),
+                       State(ps.nominal.copy()))
     return replace(model, measurement_to_base=st.base_transform(ps),
                    targets={t: st.target_vector(ps, i) for i, t in enumerate(ps.targets)})
 
@@ -182,9 +183,11 @@ def design_criteria(space: Space, M: np.ndarray, m: int) -> dict:
 
 
 def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
-    """(M (p, p), rows) of the rows already measured, on the design's parameters."""
+    """(M (p, p), rows) of the rows already measured, on the design's parameters: their positions (the design is
+    of position measurements; a 6-DoF probe's orientations are left out)."""
     meas, model, ps = cell.measured, cell.model, space.ps
-    _, J = Problem(model.chain, ps, meas.data(list(model.targets))).residuals_and_jacobian(space.state)
+    data = meas.data(list(model.targets), orientations=False)
+    _, J = Problem(model.chain, ps, data).residuals_and_jacobian(space.state)
     Js = (J * ps.scale)[:, space.ident.estimated]
     return Js.T @ Js, len(Js)
 
