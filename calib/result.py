@@ -23,7 +23,11 @@
      "orientation": null or
      {"calibration": {"before", "after"}, "validation": null or the same} (6-DoF sets; blocks {"rms_deg",
      "mean_deg", "max_deg", "p95_deg", "n"}), "selection": null or
-     {"method", "folds", "chosen", "kept", "fixed", "path": [{"k", "added", "cv_rms_mm", "cv_se_mm"}]}}
+     {"method", "folds", "chosen", "kept", "fixed", "path": [{"k", "added", "cv_rms_mm", "cv_se_mm"}]},
+     "accuracy_map": null or {"target", "edge_deg", "distance_deg", "sigma_mm", "calibration_sigma_mm",
+     ["validation_distance_deg", "validation_sigma_mm"]} (the report's predicted-accuracy figure: the calibrated
+     model's 1-sigma at the target, mm, against the RMS joint distance to the nearest calibration pose, deg, for
+     configurations drawn over the joint limits, the calibration and the validation poses; 6 digits)}
 
 each error block ``{"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}`` over position error norms. No value is
 NaN or infinite: a number that is not finite (an infinite condition number, the correlation of a parameter
@@ -48,15 +52,16 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import read_text
+from calib.inputs import number_text, read_text
 from calib.robots.model import RobotModel
-from calib.tables import csv_rows
+from calib.tables import csv_rows, numeric_column
 from identification.parameters import LEVELS
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
 ANGLE_COLUMNS = ("angle_before_deg", "angle_after_deg")  # appended for 6-DoF sets
 SETS = ("calibration", "validation")
+MAP_SERIES = ("distance_deg", "sigma_mm", "calibration_sigma_mm", "validation_distance_deg", "validation_sigma_mm")
 
 
 def _summary(values) -> tuple:
@@ -213,7 +218,7 @@ class CalibrationResult:
     validation_registration: dict | None = None  # {"frame", "targets"}: "same" or "refit" on the validation rows
     selection: dict | None = None  # method, folds, path [{k, added, cv_rms_mm, cv_se_mm}], chosen, kept, fixed
     rows: dict = field(default_factory=dict)  # "calibration" / "validation" -> RowErrors
-    accuracy_map: dict | None = None  # calib.workflows.predict.accuracy_map, for the report (not in the files)
+    accuracy_map: dict | None = None  # calib.workflows.predict.accuracy_map: the report's predicted-accuracy figure
     model: RobotModel | None = None
     before_model: RobotModel | None = None
 
@@ -255,6 +260,8 @@ class CalibrationResult:
             "outliers": flagged(self.outliers), "validation_outliers": flagged(self.validation_outliers),
             "statistics": self.statistics, "solver": self.solver, "timing": self.timing,
             "provenance": self.provenance, "observability": self.observability, "selection": self.selection,
+            "accuracy_map": None if self.accuracy_map is None else {
+                k: ([float(f"{x:.6g}") for x in v] if k in MAP_SERIES else v) for k, v in self.accuracy_map.items()},
         }
 
 
@@ -344,6 +351,29 @@ def _selection(d, where: str) -> dict | None:
     return out
 
 
+def _accuracy_map(d, where: str) -> dict | None:
+    """The ``accuracy_map`` block of result.json checked: its target, edge (deg) and series of finite numbers,
+    the distances and sigmas of a series pair of one length (None: not written, by an earlier version)."""
+    if d is None:
+        return None
+    try:
+        out = {"target": str(d["target"]), "edge_deg": float(d["edge_deg"])}
+        for k in MAP_SERIES:
+            if k in d:
+                out[k] = np.array([float(v) for v in d[k]])
+                if not np.isfinite(out[k]).all():
+                    raise ValueError(f"{k}: a value that is not finite")
+        for a, b in (("distance_deg", "sigma_mm"), ("validation_distance_deg", "validation_sigma_mm")):
+            if (a in out or b in out) and len(out.get(a, ())) != len(out.get(b, ())):
+                raise ValueError(f"{a} and {b} of different lengths")
+        if "sigma_mm" not in out or "calibration_sigma_mm" not in out:
+            raise KeyError("sigma_mm, calibration_sigma_mm")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{where}: expected {{target, edge_deg, distance_deg, sigma_mm, calibration_sigma_mm, "
+                         f"[validation_distance_deg, validation_sigma_mm]}} ({type(exc).__name__}: {exc})") from None
+    return out
+
+
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
     """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
     if not isinstance(d, dict):
@@ -383,7 +413,8 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
             outliers=flagged(d["outliers"]), validation_outliers=flagged(d.get("validation_outliers", [])),
             statistics=dict(d["statistics"]), solver=dict(d["solver"]), timing=dict(d.get("timing", {})),
             provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}),
-            selection=_selection(d.get("selection"), f"{path}: selection"))
+            selection=_selection(d.get("selection"), f"{path}: selection"),
+            accuracy_map=_accuracy_map(d.get("accuracy_map"), f"{path}: accuracy_map"))
     except InputError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
@@ -391,37 +422,68 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
 
 
 def read_residuals(path: Path) -> dict[str, RowErrors]:
-    """``residuals.csv`` -> "calibration" / "validation" -> :class:`RowErrors` (SI)."""
+    """``residuals.csv`` -> "calibration" / "validation" -> :class:`RowErrors` (SI); a value that is not a number
+    (or, in the angle columns, ``nan``) or an outlier flag not 0 or 1 is an error naming its row and column."""
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: missing file (written by calib identify)")
     try:
-        rows = list(csv.DictReader(io.StringIO(read_text(path, "residuals.csv"), newline="")))
+        table = list(csv.reader(io.StringIO(read_text(path, "residuals.csv"), newline="")))
     except csv.Error as exc:
         raise InputError(f"{path}: not a residuals.csv written by calib identify ({exc})") from None
-    if not rows or set(RESIDUAL_COLUMNS) - set(rows[0]) or any(None in r.values() for r in rows):
+    header, rows = (table[0], table[1:]) if table else ([], [])
+    if not rows or set(RESIDUAL_COLUMNS) - set(header) or any(len(r) != len(header) for r in rows):
         raise InputError(f"{path}: not a residuals.csv written by calib identify (columns "
                          f"{', '.join(RESIDUAL_COLUMNS)})")
-    unknown = sorted({r["set"] for r in rows} - set(SETS))
+    text = lambda name: np.array([r[header.index(name)] for r in rows], dtype=object)  # noqa: E731
+    sets = text("set")
+    unknown = sorted(set(sets) - set(SETS))
     if unknown:
         raise InputError(f"{path}: set {unknown[0]!r} is not one of {', '.join(SETS)}")
+    flag = text("outlier")
+    bad = np.flatnonzero((flag != "0") & (flag != "1"))
+    if len(bad):
+        raise InputError(f"{path}: row {bad[0] + 2}, column 'outlier': expected 0 or 1, got {flag[bad[0]]!r}")
+    mm = lambda *names: np.column_stack([numeric_column(path, header, rows, n) for n in names]) * 1e-3  # noqa: E731
+    before, after = mm("ex_before", "ey_before", "ez_before"), mm("ex_after", "ey_after", "ez_after")
+    base, row = mm("x_base", "y_base", "z_base"), numeric_column(path, header, rows, "row")
+    angles = {n: _angle_column(path, header, rows, n) for n in ANGLE_COLUMNS if n in header}
     out = {}
     for name in SETS:
-        part = [r for r in rows if r["set"] == name]
-        if not part:
+        mine = sets == name
+        if not mine.any():
             continue
-        try:
-            col = lambda *names: np.array([[float(r[n]) for n in names] for r in part]) * 1e-3
-            angle = lambda n: np.radians([float(r[n]) for r in part]) if n in part[0] else None
-            if all(r.get(ANGLE_COLUMNS[1]) == "nan" for r in part):  # this set was measured without orientations
-                angle = lambda n: None  # noqa: E731
-            out[name] = RowErrors(np.array([r["pose"] for r in part]), np.array([r["target"] for r in part]),
-                                  np.array([int(r["row"]) for r in part]), np.array([r["outlier"] == "1" for r in part]),
-                                  col("ex_before", "ey_before", "ez_before"), col("ex_after", "ey_after", "ez_after"),
-                                  col("x_base", "y_base", "z_base"), *map(angle, ANGLE_COLUMNS))
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"{path}: a {name} row is not a residuals.csv row ({exc})") from None
+        # a set measured without orientations has nan in the angle columns
+        ang = [None if n not in angles or np.isnan(angles[n][mine]).all() else angles[n][mine] for n in ANGLE_COLUMNS]
+        out[name] = RowErrors(text("pose")[mine].astype(str), text("target")[mine].astype(str), row[mine].astype(int),
+                              flag[mine] == "1", before[mine], after[mine], base[mine], *ang)
     return out
+
+
+def _angle_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:
+    """An angle column (deg in the file) in rad; ``nan`` where the row's file had no orientations."""
+    k = header.index(name)
+    return np.radians([np.nan if r[k] == "nan" else number_text(r[k], f"{path}: row {i + 2}, column {name!r}")
+                       for i, r in enumerate(rows)])
+
+
+def check_rows_agree(result: CalibrationResult, rows: dict[str, RowErrors], where: str) -> None:
+    """InputError unless the error figures of result.json are those of the residuals.csv rows (each pair over
+    the rows result.json counts: validation every row, calibration the rows not flagged; to the files'
+    rounding): the two files must be of one identification, unedited."""
+    for name, pair in (("calibration", result.calibration), ("validation", result.validation)):
+        r = rows.get(name)
+        if r is None or pair is None:
+            continue
+        kept = np.ones(len(r), bool) if name == "validation" else ~r.outlier
+        for side, stats, e in (("before", pair.before, r.before), ("after", pair.after, r.after)):
+            if name == "calibration" and side == "before" and stats.n != kept.sum():
+                continue  # written before both sides were over the same rows: the before side is not checkable
+            got = ErrorStats.of(np.linalg.norm(e[kept], axis=1))
+            if got.n != stats.n or (stats.n and abs(got.rms_mm - stats.rms_mm) > 1e-5 + 1e-4 * stats.rms_mm):
+                raise InputError(f"{where}: its {name} rows give {side} RMS {got.rms_mm:.6g} mm over {got.n} rows, "
+                                 f"result.json {stats.rms_mm:.6g} mm over {stats.n}: the two files are not of one "
+                                 f"identification (or one was edited)")
 
 
 def read_result(folder) -> CalibrationResult:
@@ -441,6 +503,7 @@ def read_result(folder) -> CalibrationResult:
         if key in result.counts and n != result.counts[key]:
             raise InputError(f"{folder / 'residuals.csv'}: {n} {name} rows, result.json counts "
                              f"{result.counts[key]}: the two files are not of one identification")
+    check_rows_agree(result, rows, str(folder / "residuals.csv"))
     return replace(result, rows=rows)
 
 

@@ -1,6 +1,7 @@
 """calib.workflows.identify: priors and bounds from cell.toml, before/after models, the typed result."""
 
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -126,3 +127,24 @@ def test_a_given_frame_is_the_start_and_the_notes_say_how_far_it_moved(base, tmp
     note = [n for n in r.notes if n.startswith("[frames] measurement_to_base")]
     assert len(note) == 1 and f"{np.linalg.norm(T[:3, 3]) * 1e3:.4g} mm" in note[0]
     assert r.status == "ok"  # a start far from the frame still converges (closed-form registration)
+
+
+def test_before_and_after_count_the_same_calibration_rows(base, monkeypatch):
+    # a row the registration fit alone rejects (on the nominal model's word) and the calibrated fit keeps is
+    # counted before and after: the pair is over the same rows, those the calibrated fit kept (sweep 3)
+    import calib.workflows.identify as workflow
+
+    fits = []
+
+    def identify(*args, **kwargs):
+        fit = real(*args, **kwargs)
+        if not fits:  # the registration fit: as if it had rejected row 0
+            fit = replace(fit, outliers=np.union1d(fit.outliers, [0]))
+        fits.append(fit)
+        return fit
+
+    real = workflow.identify
+    monkeypatch.setattr(workflow, "identify", identify)
+    r = calibrate(load_set(base))
+    assert 0 in fits[0].outliers and 0 not in fits[-1].outliers
+    assert r.calibration.before.n == r.calibration.after.n == r.counts["calibration_rows"] - len(r.outliers)

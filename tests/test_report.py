@@ -104,8 +104,12 @@ def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):
     copy = tmp_path / "cal"
     shutil.copytree(out, copy)
     (copy / "report.html").unlink()
+    (copy / "report.md").unlink()
     assert main(["report", str(copy)]) == 0
     assert (copy / "report.html").read_text().count("data:image/png;base64,") >= 5
+    # the same report as identify wrote, the predicted-accuracy map included (it was left out, sweep 3)
+    assert (copy / "report.md").read_text() == (out / "report.md").read_text()
+    assert "figures/accuracy_map.png" in (out / "report.md").read_text()
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium package is not installed")
@@ -171,7 +175,7 @@ def test_figures_drawn_by_the_workers_are_the_ones_drawn_in_process(out):
     from calib.result import read_result
 
     rows = read_result(out).rows["calibration"]
-    jobs = {"hist": ("histograms", (rows, "rows")), "dist": ("error_vs_distance", (rows, "d")),
+    jobs = {"hist": ("histograms", (rows, "rows", False)), "dist": ("error_vs_distance", (rows, "d")),
             "blank": ("empty", ())}
     with Drawers(parallel=True) as workers:
         drawn = workers.render(jobs)
@@ -185,7 +189,7 @@ def test_figures_submitted_are_drawn_while_the_caller_goes_on(out):
     from calib.result import read_result
 
     rows = read_result(out).rows["calibration"]
-    jobs = {"hist": ("histograms", (rows, "rows")), "blank": ("empty", ())}
+    jobs = {"hist": ("histograms", (rows, "rows", False)), "blank": ("empty", ())}
     with Drawers(parallel=True) as workers:
         wait = workers.submit(jobs)
         with pytest.raises(RuntimeError, match="not collected"):
@@ -263,6 +267,22 @@ def test_figure_png_is_cropped_as_savefig_tight_crops_it(far):
         assert ours[0] > 5 * 100 + 3 * 100  # the far text is in the picture
 
 
+def _residual_cell(folder, column, value):
+    """residuals.csv with the first calibration row's ``column`` set to ``value``."""
+    lines = (folder / "residuals.csv").read_text().splitlines(True)
+    k = lines[0].rstrip("\n").split(",").index(column)
+    cells = lines[1].rstrip("\n").split(",")
+    cells[k] = value
+    lines[1] = ",".join(cells) + "\n"
+    (folder / "residuals.csv").write_text("".join(lines))
+
+
+def _map_broken(folder):
+    d = json.loads((folder / "result.json").read_text())
+    d["accuracy_map"]["sigma_mm"] = d["accuracy_map"]["sigma_mm"][:-1]
+    (folder / "result.json").write_text(json.dumps(d))
+
+
 def _selection_path_broken(folder):
     d = json.loads((folder / "result.json").read_text())
     d["selection"]["path"] = [{"x": 1}]
@@ -281,6 +301,10 @@ def _selection_path_broken(folder):
      "not of one identification"),
     (lambda f: (f / "residuals.csv").write_text((f / "residuals.csv").read_text().replace("\ncalibration,", "\ncalibrat,", 1)),
      "set 'calibrat'"),
+    (lambda f: _residual_cell(f, "ex_before", "-99.0"), "the two files are not of one identification (or one was edited)"),
+    (lambda f: _residual_cell(f, "outlier", "x"), "row 2, column 'outlier': expected 0 or 1"),
+    (lambda f: _residual_cell(f, "ey_after", "abc"), "row 2, column 'ey_after': not a number"),
+    (_map_broken, "accuracy_map: expected"),
 ])
 def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, edit, message):
     folder = tmp_path / "copy"

@@ -140,11 +140,13 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
     return _png(fig)
 
 
-def histograms(res: RowErrors, title: str) -> bytes:
-    """Histograms of the error norms before and after (outliers excluded from 'after')."""
+def histograms(res: RowErrors, title: str, every_row: bool) -> bytes:
+    """Histograms of the error norms before and after, both over the same rows: every row (``every_row``, the
+    validation headline) or those not flagged (the calibration fit's rows)."""
     before, after, _ = _mm(res)
-    nb = np.linalg.norm(before, axis=1)
-    na = np.linalg.norm(after[~res.outlier], axis=1)
+    rows = np.ones(len(before), bool) if every_row else ~res.outlier
+    nb = np.linalg.norm(before[rows], axis=1)
+    na = np.linalg.norm(after[rows], axis=1)
     fig = Figure(figsize=(9, 3))
     axes = fig.subplots(1, 2)
     for ax, v, c, lab in ((axes[0], nb, BEFORE, "before"), (axes[1], na, AFTER, "after")):

@@ -195,13 +195,13 @@ def _figure_jobs(result: CalibrationResult) -> dict:
                             "Correlation matrix of the estimated parameters"),
             "per_pose_calibration": ("per_pose_errors", (cal, "calibration poses"),
                                      "Largest target error per calibration pose, before and after (log scale)"),
-            "histogram_calibration": ("histograms", (cal, "calibration rows"),
-                                      "Error histograms, calibration rows")}
+            "histogram_calibration": ("histograms", (cal, "calibration rows", False),
+                                      "Error histograms, calibration rows (the flagged rows left out, on both sides)")}
     if val is not None and len(val):
         jobs["per_pose_validation"] = ("per_pose_errors", (val, "validation poses"),
                                        "Largest target error per validation pose, before and after (log scale)")
-        jobs["histogram_validation"] = ("histograms", (val, "validation rows"),
-                                        "Error histograms, validation rows")
+        jobs["histogram_validation"] = ("histograms", (val, "validation rows (every row)", True),
+                                        "Error histograms, validation rows (every row)")
     jobs["vectors_3d"] = ("error_vectors_3d", (cal, "error vectors after calibration, base frame"),
                           "After-calibration error vectors over the workspace (base frame)")
     jobs["error_vs_distance"] = ("error_vs_distance", (cal, "error vs distance from the base"),

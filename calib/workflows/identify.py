@@ -387,8 +387,8 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
             command, observability, calibrated, before_model, selection) -> CalibrationResult:
     cal = rows["calibration"]
     norm = lambda e: np.linalg.norm(e, axis=1)
-    act_b = np.ones(len(cal), bool)
-    act_b[before.outliers] = False
+    kept = ~cal.outlier  # before and after over the same rows: those the calibrated fit kept (the rows the
+    # registration fit alone rejected, on the nominal model's word, are counted on both sides)
     val = rows.get("validation")
     # the validation headline counts every row; the figure without the flagged rows is secondary and labelled
     validation = None if val is None else BeforeAfter(ErrorStats.of(norm(val.before)), ErrorStats.of(norm(val.after)))
@@ -396,8 +396,8 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         ErrorStats.of(norm(val.before[~val.outlier])), ErrorStats.of(norm(val.after[~val.outlier])))
     orientation = None
     if cal.angle_after is not None:
-        orientation = {"calibration": BeforeAfter(AngleStats.of(cal.angle_before[act_b]),
-                                                  AngleStats.of(cal.angle_after[~cal.outlier]))}
+        orientation = {"calibration": BeforeAfter(AngleStats.of(cal.angle_before[kept]),
+                                                  AngleStats.of(cal.angle_after[kept]))}
         if val is not None and val.angle_after is not None:  # a validation file with orientations
             orientation["validation"] = BeforeAfter(AngleStats.of(val.angle_before), AngleStats.of(val.angle_after))
     est_names = [ps.names[i] for i in after.estimated]
@@ -414,7 +414,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
                 "validation_poses": 0 if val is None else int(len(set(val.pose))),
                 "validation_rows": 0 if val is None else int(len(val)), "targets": list(model.targets)},
         set=str(mset.path),
-        calibration=BeforeAfter(ErrorStats.of(norm(cal.before[act_b])), ErrorStats.of(norm(cal.after[~cal.outlier]))),
+        calibration=BeforeAfter(ErrorStats.of(norm(cal.before[kept])), ErrorStats.of(norm(cal.after[kept]))),
         validation=validation, validation_without_flagged=without,
         orientation=orientation,
         validation_registration=None if val is None else {"frame": mset.validation_frame,
