@@ -97,6 +97,14 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(tmp_path / "p3.csv"), "--result", str(tmp_path / "none.json")]) == 2
     assert "no covariance" in capsys.readouterr().err
+    # another identification's result.json (same set and robot, registration only): its covariance is not this
+    # model's (sweep 3: it was taken, 20x the sigma)
+    assert main(["identify", str(s), "--out", str(tmp_path / "reg"), "--level", "registration", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(tmp_path / "p4.csv"), "--result", str(tmp_path / "reg" / "result.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not this model's" in err[0] and "base.tx" in err[0], err
 
 
 @pytest.mark.parametrize("with_sigma", [False, True])

@@ -11,6 +11,7 @@ import numpy as np
 from calib.errors import InputError
 from calib.inputs import read_text
 from calib.robots.model import RobotModel
+from calib.units import LENGTH
 from identification.flange import flange_functions
 from identification.parameters import parameter_set
 from identification.problem import Data, Problem, State
@@ -56,6 +57,25 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
     return position_covariances(problem, state, idx, cov.matrix[np.ix_(keep, keep)])
 
 
+def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
+    """The first estimate of result.json's ``parameters`` rows (targets, instrument-to-base translation) that is
+    not ``model``'s value (to 1 nm: both files hold the fit's numbers in full), described; None if all agree."""
+    values = {f"{t}.{c}": v for t, p in model.targets.items() for c, v in zip("xyz", p[:3])}
+    if model.measurement_to_base is not None:
+        values |= {f"base.t{c}": v for c, v in zip("xyz", model.measurement_to_base[:3, 3])}
+    try:
+        for row in parameters:
+            name, unit = str(row["name"]), row["unit"]
+            if name in values and unit in LENGTH and row["status"] == "estimated":
+                got = float(row["estimate"]) * LENGTH[unit]
+                if abs(got - values[name]) > 1e-9 + 1e-12 * abs(values[name]):
+                    return f"{name} ({row['estimate']} {unit}, the model {values[name] / LENGTH[unit]})"
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: parameters: expected [{{name, unit, estimate, status}}, ...] "
+                         f"({type(exc).__name__}: {exc})") from None
+    return None
+
+
 def read_covariance(path, model: RobotModel) -> Covariance | None:
     """The ``covariance`` block of a result.json (None when the file or the block is absent), checked to be of
     ``model``'s robot (its name and joints, as result.json's ``robot`` records them) and a covariance
@@ -76,6 +96,10 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
     if robot.get("name") != chain.name or robot.get("joints") != chain.joint_names:
         raise InputError(f"{path}: the identification of robot {robot.get('name')!r} (joints "
                          f"{robot.get('joints')}), not of this model's {chain.name!r} ({chain.joint_names})")
+    differs = _differing_estimate(d.get("parameters"), model, path)
+    if differs is not None:
+        raise InputError(f"{path}: an identification whose {differs} is not this model's: the covariance of "
+                         f"another fit (give the result.json written beside this model.toml)")
     try:
         names = tuple(map(str, block["names"]))
         matrix = np.array(block["matrix"], dtype=float).reshape(len(names), len(names))
