@@ -249,6 +249,11 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     order = sel.index[dz.travel_order(space.q[sel.index])]
     blocks, r = space.blocks, space.blocks.J.shape[1]
     ps, est = space.ps, space.ident.estimated
+    chosen = design_criteria(space, blocks.information(sel.index), n * r)
+    if not chosen.get("D"):  # singular: enough coordinates in number, not in what they see
+        raise InputError(f"--poses {n}: the best {n} poses found leave the information of the "
+                         f"{int(blocks.keep.sum())} parameters of interest singular (so few poses do not separate "
+                         f"every parameter): more poses are needed")
     result = {
         "robot": model.chain.name, "source": str(source), "level": level, "criterion": criterion, "method": method,
         "n_poses": n, "seed": seed, "frame": cell.frame,
@@ -261,7 +266,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
                                           for i, why in space.ident.unidentifiable]},
         "criteria_basis": BASIS,
         "task_poses": task_src,
-        "chosen": design_criteria(space, blocks.information(sel.index), n * r),
+        "chosen": chosen,
         "random": design_criteria(space, blocks.information(rand.index), n * r),
     }
     if sel.bound is not None:
