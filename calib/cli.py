@@ -459,7 +459,9 @@ def cmd_iso_program(args) -> None:
     if size > 2 * model.chain.reach:  # no cube wider than the reach sphere fits in it
         raise InputError(f"--cube-size: {args.cube_size} {model.length_unit} is more than twice the robot's reach "
                          f"({model.chain.reach / L:.4g} {model.length_unit}): no such cube is within reach")
-    orientation = _numbers(args.orientation, 3, "--orientation") * A
+    # default: the tool pointing down, (180, 0, 0) deg in whichever angle unit the model uses
+    orientation = np.array([np.pi, 0.0, 0.0]) if args.orientation is None else \
+        _numbers(args.orientation, 3, "--orientation") * A
     if np.any(np.abs(orientation) > 2 * np.pi + 1e-9):
         raise InputError(f"--orientation: expected angles within one turn ({model.angle_unit}), "
                          f"got {args.orientation!r}")
@@ -695,9 +697,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cube centre in the base frame, in the model's length unit (mm for the built-ins; write "
                         "--cube-center=-100,0,400 when it starts with '-')")
     s.add_argument("--cube-size", required=True, metavar="L", help="cube edge length, in the model's length unit")
-    s.add_argument("--orientation", default="180,0,0", metavar="A,B,C",
-                   help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a), in the model's angle unit (180,0,0: tool "
-                        "pointing down in degrees)")
+    s.add_argument("--orientation", metavar="A,B,C",
+                   help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a), in the model's angle unit (default: the tool "
+                        "pointing down, 180,0,0 in degrees, 3.14159,0,0 in radians)")
     s.add_argument("--cycles", type=_int(2, 1000), default=30, help="cycles P1->P2->P3->P4->P5 (ISO 9283: 30)")
     s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame, in the model's length unit (default: "
                    "the model's first target, else the flange origin)")

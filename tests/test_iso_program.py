@@ -129,3 +129,20 @@ def test_cli_q_ref_outside_the_joint_limits_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "--q-ref" in err and "400 deg" in err and "outside its joint limits" in err
     assert not (tmp_path / "p").exists()
+
+
+def test_cli_default_orientation_is_the_tool_down_in_the_models_angle_unit(tmp_path, aubo):
+    # a model in radians (as identify writes for a set in radians): the default was 180 of its unit (sweep 3)
+    from dataclasses import replace
+
+    from calib.robots.model_file import model_to_toml
+
+    rad = tmp_path / "rad.toml"
+    rad.write_text(model_to_toml(replace(aubo, angle_unit="rad")))
+    for model, out in (("aubo_i5", "deg"), (str(rad), "rad")):
+        assert main(["iso-program", model, "--cube-center", "400,0,400", "--cube-size", "300", "--cycles", "2",
+                     "--out", str(tmp_path / out)]) == 0
+    deg_q = [[float(r[f"q{k}"]) for k in range(1, 7)] for r in read_csv(tmp_path / "deg" / "program.csv")]
+    rad_q = [[float(r[f"q{k}"]) for k in range(1, 7)] for r in read_csv(tmp_path / "rad" / "program.csv")]
+    assert np.allclose(np.radians(deg_q), rad_q, atol=1e-6)
+    assert float(read_csv(tmp_path / "rad" / "commanded.csv")[0]["a"]) == pytest.approx(math.pi)
