@@ -162,3 +162,22 @@ def test_new_fields_round_trip(base, tmp_path):
     back = read_result(out)
     assert back.to_json() == cal.to_json()
     assert back.validation_outliers[0].kind == INCONSISTENT and back.validation_without_flagged is not None
+
+
+@pytest.mark.parametrize("rows, outcome", [(1, "refused"), (3, "warning"), (9, "ok")])
+def test_a_validation_refit_on_few_rows_is_warned_or_refused(base, tmp_path, rows, outcome):
+    # the frame re-registered on the validation rows absorbs their error when they are few (sweep 3: one pose,
+    # 9 coordinates for 6 parameters, 0.013 mm "before" and "after", status ok)
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    lines = (d / "validation.csv").read_text().splitlines()
+    (d / "validation.csv").write_text("\n".join(lines[:1 + rows]) + "\n")
+    with open(d / "cell.toml", "a") as f:
+        f.write('\n[validation]\nframe = "refit"\n')
+    if outcome == "refused":
+        with pytest.raises(InputError, match="3 coordinates.*cannot re-register the 6 frame"):
+            calibrate(load_set(d))
+        return
+    r = calibrate(load_set(d))
+    warned = [x for x in r.reasons if "re-registered with 6 parameters" in x]
+    assert bool(warned) == (outcome == "warning") and (r.status == "warning") == (outcome == "warning")

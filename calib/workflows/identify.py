@@ -80,7 +80,8 @@ def _model_from_state(nominal: RobotModel, ps: ParameterSet, state: State) -> Ro
 
 
 def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet, compliance: bool):
-    """Validation errors (m, 3) with the fitted kinematics, and notes.
+    """Validation errors (m, 3) with the fitted kinematics, notes, and (coordinates, parameters) of the
+    re-registration on the validation rows (None without one).
 
     The instrument frame and the targets are the calibration's unless the set's [validation] section says
     "refit": then they are re-registered on the validation rows (closed-form start, then least squares) with the
@@ -111,12 +112,18 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
         x = np.where(keep, state.x, start.x)
         state = State(x, start.R0, tuple(start.R0t[i] if i in refit else r for i, r in enumerate(state.R0t)))
         cols.append(np.arange(vps.base.start, vps.base.stop))
+    refit = None
     if cols:
+        refit = (len(val) * problem.n_res, int(sum(len(c) for c in cols)))  # (coordinates, parameters refitted)
+        if refit[0] <= refit[1]:
+            raise InputError(f"{val.source}: {len(val)} rows ({refit[0]} coordinates) cannot re-register the "
+                             f"{refit[1]} frame and target parameters the validation refits: more rows are needed "
+                             f"(or [validation] frame = \"same\")")
         state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "
                      f"fitted alone on the validation rows, everything else held fixed")
-    return row_errors(problem, state), notes
+    return row_errors(problem, state), notes, refit
 
 
 def row_errors(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray | None]:
@@ -287,10 +294,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     outlier[after.outliers] = True
     rows = {"calibration": _row_errors(meas, row_errors(problem, before.state), row_errors(problem, after.state),
                                        outlier, calibrated)}
-    notes = []
+    notes, refit = [], None
     if mset.validation is not None:
-        vb, _ = _validation_errors(mset, before.state, ps, compliance)
-        va, notes = _validation_errors(mset, after.state, ps, compliance)
+        vb, _, _ = _validation_errors(mset, before.state, ps, compliance)
+        va, notes, refit = _validation_errors(mset, after.state, ps, compliance)
         rows["validation"] = _row_errors(mset.validation, vb, va,
                                          validation_outliers(mset.validation, va[0], threshold), calibrated)
     if model.measurement_to_base is not None:
@@ -314,7 +321,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                  ErrorStats.of(np.linalg.norm(v.after[keep], axis=1)))
     status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
                                      free, bounds, identified=full.estimated, consistent=consistent,
-                                     n_inconsistent=len(bad))
+                                     n_inconsistent=len(bad), refit=refit)
     if status == verdict.FAILED:
         reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))

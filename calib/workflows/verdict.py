@@ -43,8 +43,10 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   sits at a bound of [bounds], when there are fewer than 3 measured coordinates per estimated parameter (a fit
   with fewer measurements than parameters, and one more to estimate the noise, is refused by the solver), when
   more than 10 % of the calibration rows were excluded as gross errors (the robust start finds up to just under
-  half; a recording with that many is suspect even when the rest fits), and when the solver stopped before
-  converging.
+  half; a recording with that many is suspect even when the rest fits), when a validation re-registered on its
+  own rows (``[validation] frame = "refit"``, or targets) has fewer than 3 coordinates per refitted parameter
+  (the refit absorbs the error the figure should show; fewer coordinates than parameters are refused), and
+  when the solver stopped before converging.
 """
 
 from __future__ import annotations
@@ -102,12 +104,14 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
 
 
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
-           free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0) -> tuple[str, list[str]]:
+           free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
+           refit: tuple[int, int] | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
     ``after.estimated``); consistent: the validation statistics without its ``n_inconsistent`` rows that a
-    model-free test shows to be wrong measurements (those judge the model; the others are reported)."""
+    model-free test shows to be wrong measurements (those judge the model; the others are reported); refit:
+    (coordinates, parameters) of the frame and targets re-registered on the validation rows, or None."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -159,6 +163,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         elif va > VALIDATION_FAIL * max(ca, floor):
             failed.append(f"the calibrated model does not predict the validation rows: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows")
+    if refit is not None and refit[0] < REDUNDANCY * refit[1]:
+        warn.append(f"the validation rows' frame and targets were re-registered with {refit[1]} parameters on "
+                    f"{refit[0]} coordinates, fewer than {REDUNDANCY} per parameter: the re-registration absorbs "
+                    f"much of the error the validation should show (its figure is optimistic)")
     reach = problem.chain.reach
     kin = [i for i in after.estimated if i < ps.n_kin]
     change = {ps.names[i]: after.state.x[i] - ps.nominal[i] for i in kin}
