@@ -337,7 +337,7 @@ def cmd_predict(args) -> None:
 def cmd_register(args) -> None:
     import numpy as np
 
-    from calib.frames import apply_transform, register_points, xyz_rpy_from_transform
+    from calib.frames import apply_transform, register_points, registration_rotation_sigma, xyz_rpy_from_transform
     from calib.measurements import read_registration
     from calib.units import LENGTH
 
@@ -353,6 +353,8 @@ def cmd_register(args) -> None:
     for lab, r in zip(labels, res):
         print(f"  {lab:<10}{np.linalg.norm(r) / f:10.4f}   ({', '.join(f'{v / f:+.4f}' for v in r)})")
     print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:10.4f}")
+    print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res)):.3g} deg (1 sigma from the "
+          f"residuals, about its weakest axis)")
 
 
 def _workspace_options(args) -> dict:

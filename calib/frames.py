@@ -181,6 +181,19 @@ def apply_transform(T, points) -> np.ndarray:
     return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
 
+def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray) -> float:
+    """Largest 1-sigma (rad) of the rotation of a rigid registration of n >= 3 points ``source`` (n, 3) with
+    ``residuals`` (n, 3) (any length unit, the same for both): the noise per coordinate estimated from the
+    residuals (3n - 6 degrees of freedom), over the information of a small rotation of the centred points,
+    ``sum_i |p_i|^2 I - p_i p_i^T``, about its weakest axis (the points' line, when they nearly lie on one)."""
+    p = source - source.mean(axis=0)
+    info = np.sum(p * p) * np.eye(3) - p.T @ p
+    dof = 3 * len(p) - 6
+    s2 = float(np.sum(residuals ** 2)) / dof if dof > 0 else 0.0
+    weakest = float(np.linalg.eigvalsh(info)[0])
+    return float(np.sqrt(s2 / weakest)) if weakest > 0 else float("inf")
+
+
 def register_points(source, target, weights=None) -> np.ndarray:
     """Least-squares rigid transform T (4, 4) with ``target ~= R source + t`` (Kabsch / Horn).
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import apply_transform, quat_to_matrix, register_points
+from calib.frames import apply_transform, quat_to_matrix, register_points, registration_rotation_sigma
 from calib.inputs import Table, closest, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
@@ -394,6 +394,8 @@ def _bounds(ps, table, L: float, A: float, where: str) -> dict[str, tuple[float,
 REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")
 
 
+ROTATION_UNDETERMINED = np.radians(1.0)  # a frame's rotation known no better than this is no registration: 1 deg
+# is 17 mm at 1 m, more than any error a calibration corrects
 RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
 
 
@@ -418,7 +420,8 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if abs(ratio - 1) > RIGID:
         raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "
                          f"rigid motion maps one set on the other (are both in one length unit?)")
-    res = np.linalg.norm(apply_transform(register_points(base, meas), base) - meas, axis=1)
+    left = apply_transform(register_points(base, meas), base) - meas  # (n, 3) residuals, m
+    res = np.linalg.norm(left, axis=1)
     if np.sqrt(np.mean(res ** 2)) > RIGID * size(base):
         worst = int(np.argmax(res))
         raise InputError(f"{path}: no rigid motion maps the base-frame points on the measured ones: "
@@ -426,4 +429,9 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
                          f"{size(base) * 1e3:.4g} mm (RMS) from their centre, {res[worst] * 1e3:.4g} mm at point "
                          f"{labels[worst]!r} (row {worst + 2}): "
                          f"points swapped or mislabelled, or one frame mirrored?")
+    turn = registration_rotation_sigma(base, left)
+    if turn > ROTATION_UNDETERMINED:
+        raise InputError(f"{path}: the points nearly lie on one line: the rotation about it is known to "
+                         f"{np.degrees(turn):.3g} deg (1 sigma, from the residuals), more than "
+                         f"{np.degrees(ROTATION_UNDETERMINED):g} deg: teach points farther off that line")
     return labels, base, meas

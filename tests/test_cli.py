@@ -336,6 +336,7 @@ def test_register(tmp_path, capsys):
         assert m and float(m.group(1)) < 1e-3, out
     rms = re.search(r"RMS\s+([0-9.]+)", out)
     assert rms and float(rms.group(1)) < 1e-3
+    assert "rotation known to" in out
 
     assert main(["register", str(_points(tmp_path, 1.0)), "--unit", "m"]) == 0
     xyz_m, rpy_m = _printed_transform(capsys.readouterr().out)
@@ -350,6 +351,13 @@ def test_register_collinear_points(tmp_path, capsys):
     assert main(["register", str(path)]) == 2
     line = one_error_line(capsys.readouterr().err, "register")
     assert str(path) in line and "collinear" in line
+    # 0.05 mm off a 300 mm line: the rotation about it follows the noise (sweep 3: 75 deg, exit 0)
+    write_csv(path, ["point", "x_base", "y_base", "z_base", "x", "y", "z"],
+              [["A", 0, 0, 0, 1000, 2000, 0], ["B", 100, 0, 0, 1100, 2000.02, -0.03],
+               ["C", 200, 0.05, 0, 1200, 2000.03, 0.04], ["D", 300, 0, 0.02, 1300.01, 2000, -0.02]])
+    assert main(["register", str(path)]) == 2
+    line = one_error_line(capsys.readouterr().err, "register")
+    assert str(path) in line and "nearly lie on one line" in line
 
 
 def _edited_points(tmp_path, edit):

@@ -12,6 +12,7 @@ from calib.frames import (
     matrix_to_rpy,
     quat_to_matrix,
     register_points,
+    registration_rotation_sigma,
     rot_x,
     rot_y,
     rot_z,
@@ -303,3 +304,21 @@ def test_register_points_stacked_equals_one_at_a_time():
     for b in range(6):
         assert np.allclose(T[b], register_points(P[b], Q[b], w[b]), atol=1e-12)
         assert np.linalg.det(T[b, :3, :3]) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("off_line", [0.3, 0.002])
+def test_registration_rotation_sigma_matches_the_scatter_of_noisy_registrations(off_line):
+    # 4 points, well spread or nearly on a line (0.3 or 0.002 m off it), 50 um noise: the predicted 1-sigma of
+    # the rotation about the weakest axis against the spread of 4000 registrations (Monte Carlo)
+    rng = np.random.default_rng(0)
+    src = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, off_line], [0.6, off_line, 0.0], [0.9, 0.0, 0.0]])
+    sigma, n = 5e-5, 4000
+    noisy = src + rng.normal(0.0, sigma, (n, 4, 3))
+    T = register_points(np.broadcast_to(src, noisy.shape), noisy)
+    p = src - src.mean(axis=0)
+    axis = np.linalg.eigh(np.sum(p * p) * np.eye(3) - p.T @ p)[1][:, 0]  # the weakest axis
+    turns = np.array([so3_log(R) @ axis for R in T[:, :3, :3]])
+    predicted = [registration_rotation_sigma(src, apply_transform(t, src) - q) for t, q in zip(T[:400], noisy)]
+    # the estimate from each registration's own residuals (3 degrees of freedom) scatters; its RMS is sigma's
+    ratio = np.std(turns) / np.sqrt(np.mean(np.square(predicted)))
+    assert 0.9 < ratio < 1.1
