@@ -88,6 +88,7 @@ class CartesianTargets:
     position_only: bool
     q_ref: np.ndarray | None = None
     config: np.ndarray | None = None  # (n, 3) branch flags shoulder, elbow, wrist (+1 / -1), when given
+    source: Path | None = None  # the file, when read from one (errors name its row)
 
 
 def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
@@ -139,7 +140,7 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
             i, k = bad[0]
             raise InputError(f"{path}: row {i + 2}, column {FLAG_NAMES[k]!r}: expected +1 or -1, got {config[i, k]:g}")
         config = config.astype(int)
-    return CartesianTargets(names, poses, not present, q_ref, config)
+    return CartesianTargets(names, poses, not present, q_ref, config, path)
 
 
 def compensation_csv(result, model: RobotModel) -> str:

@@ -278,6 +278,6 @@ def test_cli_end_to_end(virtual, tmp_path, capsys):
     # an unreachable target: exit 2, the target named
     _write_targets(tmp_path / "far.csv", ["HOME", "FAR"], np.vstack([base[0], [2500.0, 0.0, 300.0]]))
     assert main(["compensate", str(model_path), str(tmp_path / "far.csv"), "--out", str(tmp_path / "x.csv")]) == 2
-    assert "target 'FAR'" in capsys.readouterr().err
+    assert f"{tmp_path / 'far.csv'}: row 3, target 'FAR'" in capsys.readouterr().err  # the file and row named
     assert main(["compensate", str(model_path), str(tmp_path / "far.csv"), "--out", str(tmp_path / "x.csv"),
                  "--tcp", "T7"]) == 2

@@ -148,3 +148,37 @@ def test_before_and_after_count_the_same_calibration_rows(base, monkeypatch):
     r = calibrate(load_set(base))
     assert 0 in fits[0].outliers and 0 not in fits[-1].outliers
     assert r.calibration.before.n == r.calibration.after.n == r.counts["calibration_rows"] - len(r.outliers)
+
+
+def test_few_poses_give_a_poorly_determined_model_not_a_failed_one(tmp_path):
+    # 7 poses of a clean cell: 63 coordinates for 33 parameters; the fit follows its rows (0.01 mm) and predicts
+    # others as well as its uncertainty says (0.15 mm; 0.11 predicted): a warning naming the redundancy, not a
+    # failure blaming the data (sweep 3)
+    simulate_set("aubo_i5", tmp_path / "s", 7, 10, seed=1)
+    r = calibrate(load_set(tmp_path / "s"), select="none")
+    assert r.validation.after.rms_mm > 10 * r.calibration.after.rms_mm
+    assert r.status == "warning" and any("fewer than 3 per parameter" in x for x in r.reasons), r.reasons
+
+
+def test_an_offsets_fit_of_a_robot_with_link_errors_names_the_level(tmp_path):
+    # the default cell's link errors (0.3 mm) are beyond joint zeros: the offsets fit fails, and the first reason
+    # is what a geometric fit of the same rows shows, not "is this the robot's data?" (sweep 3)
+    simulate_set("ur5", tmp_path / "s", 30, 10, seed=3, samples=3)
+    r = calibrate(load_set(tmp_path / "s"), level="offsets")
+    assert r.status == "failed"
+    assert r.reasons[0].startswith("the offsets level estimates the joint zeros only"), r.reasons
+
+
+def test_identical_poses_fail_on_what_they_identify_not_on_a_misreading(base, tmp_path):
+    # every row a copy of the first pose's: the nominal model registers to the noise, so no misreading (swapped
+    # columns "registering to 0 mm") is offered; the first reason is that the poses identify nothing (sweep 3)
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    lines = (d / "poses.csv").read_text().splitlines()
+    first = lines[1:4]  # P001's three targets
+    (d / "poses.csv").write_text("\n".join([lines[0]] + [row.replace("P001", f"P{k:03d}") for k in range(1, 31)
+                                                          for row in first]) + "\n")
+    r = calibrate(load_set(d))
+    assert r.status == "failed"
+    assert r.reasons[0].startswith("these poses identify none"), r.reasons
+    assert not any("look swapped" in x or "none of the usual mistakes" in x for x in r.reasons), r.reasons

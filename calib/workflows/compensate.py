@@ -163,7 +163,8 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     ref = np.zeros(cal_chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     fixed = None if branch is None else tuple(branch)
     options = {"tool": tool, "position_only": position_only, "tol_pos": tol_pos, "tol_rot": tol_rot}
-    labels = [f"target {name!r}" for name in targets.names]
+    labels = [f"target {name!r}" if targets.source is None else f"{targets.source}: row {i + 2}, target {name!r}"
+              for i, name in enumerate(targets.names)]
     q_nom, starts, wants, solved = [], [], [], []  # the nominal solutions one after the other, each the next seed
     for i, (label, target) in enumerate(zip(labels, targets.poses)):
         seed = targets.q_ref[i] if targets.q_ref is not None else ref

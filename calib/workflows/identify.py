@@ -321,9 +321,11 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                  ErrorStats.of(np.linalg.norm(v.after[keep], axis=1)))
     status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
                                      free, bounds, identified=full.estimated, consistent=consistent,
-                                     n_inconsistent=len(bad), refit=refit)
+                                     n_inconsistent=len(bad), refit=refit,
+                                     predicted=None if result.prediction is None
+                                     else result.prediction["validation_predicted_rms_mm"])
     if status == verdict.FAILED:
-        reasons = verdict.diagnose(mset, calibrated) + reasons  # the likely cause first
+        reasons = verdict.diagnose(mset, calibrated, level) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
 
@@ -426,7 +428,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         orientation=orientation,
         validation_registration=None if val is None else {"frame": mset.validation_frame,
                                                           "targets": mset.validation_targets},
-        notes=tuple(mset.warnings + notes + before.notes + after.notes),
+        notes=tuple(dict.fromkeys(mset.warnings + notes + before.notes + after.notes)),  # each said once
         parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set()),
         identifiability=IdentifiabilitySummary(
             int(len(after.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,

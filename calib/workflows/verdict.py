@@ -26,9 +26,11 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   tests below then judge the other rows (the headline still counts every row).
 - **failed** when the validation error after calibration is above the error before and above twice the noise
   floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
-  more than 10 times the calibration rows' error (and the noise floor): the model does not predict the robot
-  away from its training rows (the real datasets: 1.0-2.6 times, TIAGo on another day included; a validation
-  file in other units: hundreds).
+  more than 10 times the calibration rows' error (and the noise floor, and the error its own covariance and
+  noise predict there): the model does not predict the robot away from its training rows (the real datasets:
+  1.0-2.6 times, TIAGo on another day included; a validation file in other units: hundreds). A fit with few
+  coordinates per parameter follows its rows closely and predicts others no better than its uncertainty says:
+  that is a poorly determined model (the redundancy warning below), not a failed one.
 - **failed** when an estimated length moves more than 10 % of the robot's reach from nominal (the real datasets:
   at most 1 %, TIAGo's URDF placements 14 mm): the fit absorbed a unit or model mistake into the links;
   **warning** when an angle moves more than 10 deg (real data: at most 6.3 deg): a joint zero or direction
@@ -70,6 +72,7 @@ ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit is warned about
 CONDITION_WARN = 1000.0
+NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 OK, WARNING, FAILED = "ok", "warning", "failed"
 #: Exit status of ``calib identify`` for a failed fit (its files are written all the same).
@@ -105,13 +108,14 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
 
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
            free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
-           refit: tuple[int, int] | None = None) -> tuple[str, list[str]]:
+           refit: tuple[int, int] | None = None, predicted: float | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
     ``after.estimated``); consistent: the validation statistics without its ``n_inconsistent`` rows that a
     model-free test shows to be wrong measurements (those judge the model; the others are reported); refit:
-    (coordinates, parameters) of the frame and targets re-registered on the validation rows, or None."""
+    (coordinates, parameters) of the frame and targets re-registered on the validation rows, or None;
+    predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -150,6 +154,19 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
                     f"errors: the fit rests on the rest; check the recording (mis-tracked markers, a swapped "
                     f"reflector, wrong rows) before trusting it")
+    # what the poses identify first: a pose set that identifies nothing explains the failures that follow
+    kin_free = free[:ps.n_kin].any()
+    kin_est = identified[identified < ps.n_kin]
+    if kin_free:
+        if len(kin_est) == 0:
+            failed.append(f"these poses identify none of the {level} level's kinematic parameters (every pose at "
+                          f"one configuration, or the joints do not move)")
+        else:
+            n_generic, names = generic_rank(problem, after.state, free, mset.model, max(30, ps.size))
+            if len(identified) < n_generic:
+                lost = sorted(set(names) - {ps.names[i] for i in identified})
+                warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
+                            f"robot identify {n_generic}; not identified: {_listed(lost)}")
     floor = float(np.sqrt(3) * mset.instrument.sigma * 1e3)
     if validation is not None and n_inconsistent:
         warn.append(f"{n_inconsistent} validation rows are inconsistent measurements (see the flagged rows): the "
@@ -160,9 +177,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
         if va > vb and va > 2 * floor:
             failed.append(f"the validation error does not improve: {vb:.4g} mm RMS before, {va:.4g} mm after")
-        elif va > VALIDATION_FAIL * max(ca, floor):
+        elif va > VALIDATION_FAIL * max(ca, floor, predicted or 0.0):
             failed.append(f"the calibrated model does not predict the validation rows: {va:.4g} mm RMS there, "
-                          f"{ca:.4g} mm on the calibration rows")
+                          f"{ca:.4g} mm on the calibration rows"
+                          + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
         warn.append(f"the validation rows' frame and targets were re-registered with {refit[1]} parameters on "
                     f"{refit[0]} coordinates, fewer than {REDUNDANCY} per parameter: the re-registration absorbs "
@@ -181,18 +199,6 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     + _listed([f"{n} {np.degrees(change[n]):+.3g} deg" for n in turned])
                     + "): more than calibration errors; do the controller's joint zeros or directions differ from "
                       "the model's?")
-    kin_free = free[:ps.n_kin].any()
-    kin_est = identified[identified < ps.n_kin]
-    if kin_free:
-        if len(kin_est) == 0:
-            failed.append(f"these poses identify none of the {level} level's kinematic parameters (every pose at "
-                          f"one configuration, or the joints do not move)")
-        else:
-            n_generic, names = generic_rank(problem, after.state, free, mset.model, max(30, ps.size))
-            if len(identified) < n_generic:
-                lost = sorted(set(names) - {ps.names[i] for i in identified})
-                warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
-                            f"robot identify {n_generic}; not identified: {_listed(lost)}")
     std = after.std
     poor = [(ps.names[i], std[k]) for k, i in enumerate(after.estimated)
             if i < ps.n_kin and std[k] > STD_WARN]
@@ -235,19 +241,31 @@ def _listed(items: list[str], most: int = 6) -> str:
 # ---------------------------------------------------------------------------------------------- diagnosis
 
 
-def _registration_rms(mset: MeasurementSet, q: np.ndarray, xyz: np.ndarray) -> float:
-    """RMS position error (m) of a registration-only fit (frame and targets) of the nominal model to the
-    calibration rows read with joints q and positions xyz."""
+def _nominal_fit(mset: MeasurementSet, level: str, q: np.ndarray, xyz: np.ndarray):
+    """(problem, fit) of the nominal model at ``level`` (no outlier rounds) to the calibration rows read with
+    joints q and positions xyz (positions only); None where no fit can be made (that reading explains nothing)."""
     meas = replace(mset.calibration, q=q, xyz=xyz, quat=None)
     model = mset.model
     ps = parameter_set(model.chain, {t: model.targets[t] for t in mset.targets}, 3)
     problem = Problem(model.chain, ps, meas.data(mset.targets))
     try:
-        fit = identify(problem, State(ps.nominal.copy()), free_mask(model.chain, ps, "registration"),
-                       outlier_threshold=None)
-    except Exception:  # noqa: BLE001 - a reading that cannot even be registered explains nothing
-        return np.inf
-    return _rms(problem.predict(fit.state)[0] - xyz)
+        return problem, identify(problem, State(ps.nominal.copy()), free_mask(model.chain, ps, level),
+                                 outlier_threshold=None)
+    except Exception:  # noqa: BLE001 - a reading that cannot even be fitted explains nothing
+        return None
+
+
+def _registration_rms(mset: MeasurementSet, q: np.ndarray, xyz: np.ndarray) -> float:
+    """RMS position error (m) of a registration-only fit (frame and targets) of the nominal model to the
+    calibration rows read with joints q and positions xyz."""
+    done = _nominal_fit(mset, "registration", q, xyz)
+    return np.inf if done is None else _rms(done[0].predict(done[1].state)[0] - xyz)
+
+
+def _level_sigma_hat(mset: MeasurementSet, level: str) -> float:
+    """sigma_hat of a fit at ``level`` of the nominal model to the calibration rows' positions."""
+    done = _nominal_fit(mset, level, mset.calibration.q, mset.calibration.xyz)
+    return np.inf if done is None else float(done[1].sigma_hat)
 
 
 def _rms(e: np.ndarray) -> float:
@@ -291,13 +309,16 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
-def diagnose(mset: MeasurementSet, model) -> list[str]:
-    """Plain-language causes of a failed fit: each usual misreading (:func:`readings`) of the calibration rows
-    whose registration-only fit leaves less than a tenth of the error of the rows as given (and less than a robot
-    can be off its model), best first; the same for the validation rows with the calibrated ``model``; or a
-    line saying none explains it."""
+def diagnose(mset: MeasurementSet, model, level: str) -> list[str]:
+    """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`readings`) of the
+    calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given (and
+    less than a robot can be off its model), best first; the same for the validation rows with the calibrated
+    ``model``; at the offsets level, the geometric level's fit when it explains the rows; else a line saying
+    none explains it. Nothing when the nominal model already registers to the noise (no misreading to find)."""
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
+    if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
+        return []
     found = [(rms, t) for t, q, xyz in readings(mset, cal)
              if _better(rms := _registration_rms(mset, q, xyz), given, mset)]
     out = _explained(found, given, "the nominal model registers to")
@@ -314,6 +335,12 @@ def diagnose(mset: MeasurementSet, model) -> list[str]:
             out = _explained(found, v_given, "the calibrated model predicts them to")
     if out:
         return out
+    if level == "offsets":
+        s = _level_sigma_hat(mset, "geometric")
+        if s <= SIGMA_HAT_FAIL:
+            return [f"the offsets level estimates the joint zeros only; at --level geometric (link lengths and "
+                    f"twists too) the residuals are {s:.3g} times the declared sigma: this robot's errors are "
+                    f"more than its zeros"]
     return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns) explains the "
             f"data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): are the rows in "
             f"order, and is this the robot's data and model?"]
