@@ -7,6 +7,8 @@ of the file (validation included) unless the test says otherwise; the defaults (
 unless ``select="none"`` is named.
 """
 
+import csv
+
 import numpy as np
 import pytest
 
@@ -190,8 +192,6 @@ def test_ur5_joints_in_degrees_under_rad_are_named_by_the_reader(tmp_path):
 
 
 def _drop_orientations(path):
-    import csv
-
     rows = list(csv.reader(open(path, newline="")))
     keep = [i for i, c in enumerate(rows[0]) if c not in ("qw", "qx", "qy", "qz")]
     with open(path, "w", newline="") as f:
@@ -226,3 +226,20 @@ def test_design_from_a_six_dof_set_counts_its_positions(tmp_path):
     plain = design(str(ur5_set(tmp_path / "plain", six_dof=False)), 10, n_candidates=300).result["measured"]
     assert six["n_rows"] == plain["n_rows"] > 0
     assert six["D"] == pytest.approx(plain["D"], rel=1e-9)
+
+
+def test_ur5_quaternions_in_another_order_are_named_by_the_diagnosis(tmp_path):
+    # x,y,z,w written under the qw,qx,qy,qz header: the positions still fit, the orientations do not; the
+    # diagnosis names the orientations (sweep 3: "is this the robot's data and model?")
+    folder = ur5_set(tmp_path / "set")
+    for name in ("poses.csv", "validation.csv"):
+        rows = list(csv.reader(open(folder / name, newline="")))
+        k = [rows[0].index(c) for c in ("qw", "qx", "qy", "qz")]
+        for r in rows[1:]:
+            q = [r[i] for i in k]
+            for i, v in zip(k, q[1:] + q[:1]):
+                r[i] = v
+        with open(folder / name, "w", newline="") as f:
+            csv.writer(f).writerows(rows)
+    r = calibrate(load_set(folder), level="geometric")
+    assert r.status == "failed" and "the orientations do not" in r.reasons[0], r.reasons

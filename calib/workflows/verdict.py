@@ -313,8 +313,8 @@ def diagnose(mset: MeasurementSet, model, level: str) -> list[str]:
     """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`readings`) of the
     calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given (and
     less than a robot can be off its model), best first; the same for the validation rows with the calibrated
-    ``model``; at the offsets level, the geometric level's fit when it explains the rows; else a line saying
-    none explains it. Nothing when the nominal model already registers to the noise (no misreading to find)."""
+    ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
+    offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it. Nothing when the nominal model already registers to the noise (no misreading to find)."""
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
@@ -335,6 +335,12 @@ def diagnose(mset: MeasurementSet, model, level: str) -> list[str]:
             out = _explained(found, v_given, "the calibrated model predicts them to")
     if out:
         return out
+    if cal.quat is not None and level != "registration":
+        s = _level_sigma_hat(mset, level)
+        if s <= SIGMA_HAT_FAIL:
+            return [f"{cal.source.name}: the positions alone fit at this level to {s:.3g} times the declared "
+                    f"sigma, the orientations do not: are the probe's orientations read as written (quaternion "
+                    f"order qw,qx,qy,qz, the angle unit, the probe's frame)?"]
     if level == "offsets":
         s = _level_sigma_hat(mset, "geometric")
         if s <= SIGMA_HAT_FAIL:
