@@ -431,7 +431,7 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
         table = list(csv.reader(io.StringIO(read_text(path, "residuals.csv"), newline="")))
     except csv.Error as exc:
         raise InputError(f"{path}: not a residuals.csv written by calib identify ({exc})") from None
-    header, rows = (table[0], table[1:]) if table else ([], [])
+    header, rows = (table[0], [r for r in table[1:] if r]) if table else ([], [])  # blank lines skipped
     if not rows or set(RESIDUAL_COLUMNS) - set(header) or any(len(r) != len(header) for r in rows):
         raise InputError(f"{path}: not a residuals.csv written by calib identify (columns "
                          f"{', '.join(RESIDUAL_COLUMNS)})")
@@ -447,7 +447,11 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
     mm = lambda *names: np.column_stack([numeric_column(path, header, rows, n) for n in names]) * 1e-3  # noqa: E731
     before, after = mm("ex_before", "ey_before", "ez_before"), mm("ex_after", "ey_after", "ez_after")
     base, row = mm("x_base", "y_base", "z_base"), numeric_column(path, header, rows, "row")
+    if np.any(row != np.round(row)):
+        k = int(np.flatnonzero(row != np.round(row))[0])
+        raise InputError(f"{path}: row {k + 2}, column 'row': expected a whole number, got {rows[k][header.index('row')]!r}")
     angles = {n: _angle_column(path, header, rows, n) for n in ANGLE_COLUMNS if n in header}
+    pose, target = text("pose").astype(str), text("target").astype(str)
     out = {}
     for name in SETS:
         mine = sets == name
@@ -455,8 +459,8 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
             continue
         # a set measured without orientations has nan in the angle columns
         ang = [None if n not in angles or np.isnan(angles[n][mine]).all() else angles[n][mine] for n in ANGLE_COLUMNS]
-        out[name] = RowErrors(text("pose")[mine].astype(str), text("target")[mine].astype(str), row[mine].astype(int),
-                              flag[mine] == "1", before[mine], after[mine], base[mine], *ang)
+        out[name] = RowErrors(pose[mine], target[mine], row[mine].astype(int), flag[mine] == "1", before[mine],
+                              after[mine], base[mine], *ang)
     return out
 
 
