@@ -116,9 +116,10 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     if cols:
         refit = (len(val) * problem.n_res, int(sum(len(c) for c in cols)))  # (coordinates, parameters refitted)
         if refit[0] <= refit[1]:
+            hint = " (or [validation] frame = \"same\")" if mset.validation_frame == "refit" else ""
             raise InputError(f"{val.source}: {len(val)} rows ({refit[0]} coordinates) cannot re-register the "
-                             f"{refit[1]} frame and target parameters the validation refits: more rows are needed "
-                             f"(or [validation] frame = \"same\")")
+                             f"{refit[1]} frame and target parameters the validation refits: more rows are "
+                             f"needed{hint}")
         state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "
