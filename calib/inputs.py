@@ -106,8 +106,8 @@ def is_number(v) -> bool:
 def number_text(text: str, where: str, error=InputError) -> float:
     """The finite number a text field holds; ``error`` (InputError by default) naming ``where`` otherwise."""
     try:
-        if "_" in text:  # Python reads "1_000" as 1000: no instrument or controller writes that
-            raise ValueError(text)
+        if "_" in text or not text.isascii():  # Python reads "1_000" as 1000 and other scripts' digits: no
+            raise ValueError(text)  # instrument or controller writes those
         v = float(text)
     except ValueError:
         raise error(f"{where}: not a number: {text!r}") from None

@@ -498,3 +498,23 @@ def test_a_urdf_chain_is_named_after_its_robot(tmp_path):
     chain = load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j3", "j4", "j5", "j6"])
     assert chain.name == "my_arm"
     assert load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j3", "j4", "j5", "j6"], name="x").name == "x"
+
+
+@pytest.mark.parametrize("edit, message", [
+    # a mimic joint on the path would be held at zero, its motion lost (sweep 4: 220 mm off, exit 0)
+    (lambda t: t.replace('<joint name="j3" type="revolute">',
+                         '<joint name="j3" type="revolute"><mimic joint="j2" multiplier="-1"/>'), "mimics joint 'j2'"),
+    # numbers urdfdom refuses: an empty attribute (it was read as 0 0 0), digit separators, other scripts' digits
+    (lambda t: t.replace('<origin xyz="', '<origin xyz="" data-xyz="', 1), "origin xyz: expected 3 numbers, got ''"),
+    (lambda t: t.replace('<axis xyz="0 0 1.0"', '<axis xyz="0 0 1_0"', 1), "axis: not 3 numbers"),
+    (lambda t: t.replace('<axis xyz="0 0 1.0"', '<axis xyz="0 0 \u0661"', 1), "axis: not 3 numbers"),
+])
+def test_urdf_chains_refuse_what_they_cannot_model(tmp_path, edit, message):
+    from calib.errors import ModelError
+    from calib.robots.urdf import model_to_urdf
+
+    path = tmp_path / "arm.urdf"
+    path.write_text(edit(model_to_urdf(load_model("aubo_i5"), measurement_frame=False)))
+    with pytest.raises(ModelError, match=message):
+        load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j4", "j5", "j6"] if "mimic" in message
+                        else ["j1", "j2", "j3", "j4", "j5", "j6"])

@@ -55,8 +55,9 @@ _PRISMATIC_UNBOUNDED = 1000.0
 
 
 def _floats(text: str | None, default: str, n: int, where: str) -> np.ndarray:
+    """``n`` numbers of an attribute (``default`` when it is absent; an empty one is an error, as urdfdom's)."""
     try:
-        vals = np.array([float(v) for v in (text or default).split()])
+        vals = np.array([number_text(v, where, ValueError) for v in (default if text is None else text).split()])
     except ValueError:
         raise ModelError(f"{where}: not {n} numbers: {text!r}") from None
     if vals.shape != (n,):
@@ -137,6 +138,11 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
     for el in path_joints:
         jname = el.get("name")
         where = f"{path}: joint {jname!r}"
+        mimic = el.find("mimic")
+        if mimic is not None and el.get("type") != "fixed":
+            raise ModelError(f"{where}: mimics joint {mimic.get('joint')!r}: calib models every joint of the chain "
+                             f"as independent (a joint left out of the list is held at zero), so a mimic joint "
+                             f"cannot be followed; give the URDF without it")
         pending = pending @ _origin(el, where)
         if jname not in joints:
             continue
