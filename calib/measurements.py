@@ -121,9 +121,9 @@ class MeasurementSet:
         out = [self.path / "cell.toml"]
         out += [m.source for m in (self.calibration, self.validation) if m is not None]
         out += [self.path / d for d in ("iso", "iso_compensated") if (self.path / d).is_dir()]
-        model = self.model.urdf["path"] if self.model.urdf else self.model.chain.source
-        if model and Path(model).is_file():
-            out.append(Path(model))
+        for model in (self.model.chain.source, self.model.urdf["path"] if self.model.urdf else None):
+            if model and Path(model).is_file() and Path(model) not in out:
+                out.append(Path(model))
         return tuple(out)
 
     @property

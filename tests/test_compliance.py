@@ -55,6 +55,29 @@ def test_urdf_inertials_carry_the_whole_subtree(tmp_path):
     np.testing.assert_allclose(gravity_torques(model, q), [_by_hand(x) for x in q], rtol=1e-9, atol=1e-9)
 
 
+def test_a_calibrated_urdf_model_keeps_the_urdfs_inertials(tmp_path):
+    # model.toml of a compliance fit of a URDF chain: its joints are listed, its gravity torques still the URDF's
+    # (gravity_urdf), so that predict and compensate can use it (sweep 4: "needs a mass model", exit 2)
+    from dataclasses import replace
+
+    from calib.robots.model_file import model_to_toml
+
+    path = tmp_path / "planar.urdf"
+    path.write_text(URDF)
+    chain, info = chain_from_urdf_spec({"path": str(path), "base_link": "base", "tip_link": "tool",
+                                        "joints": ["j1", "j2"]}, tmp_path, "test")
+    calibrated = replace(RobotModel(chain=chain, urdf=info), compliance={"j1": 1e-4, "j2": 2e-4})
+    written = tmp_path / "out" / "model.toml"
+    written.parent.mkdir()
+    written.write_text(model_to_toml(calibrated))
+    back = load_model(str(written))
+    assert back.compliance == calibrated.compliance and has_mass_model(back)
+    q = np.array([[0.3, -0.7], [-1.1, 2.0]])
+    np.testing.assert_allclose(gravity_torques(back, q), [_by_hand(x) for x in q], rtol=1e-9, atol=1e-9)
+    # without compliance there is nothing to weigh: the model file stands alone
+    assert "gravity_urdf" not in model_to_toml(replace(calibrated, compliance={}))
+
+
 def test_urdf_without_inertials_has_no_mass_model(tmp_path):
     path = tmp_path / "bare.urdf"
     text = URDF

@@ -51,7 +51,7 @@ MAX_ANGLE = 100.0
 MAX_MASS = 1e4
 MAX_COMPLIANCE = 1.0  # rad/(N m) or m/N
 TOP_KEYS = ("name", "convention", "units", "joints", "flange", "frames", "targets", "compliance", "urdf",
-            "base_link", "tip_link")
+            "base_link", "tip_link", "gravity_urdf")
 JOINT_KEYS = {"mdh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign", "lower", "upper", "mass", "com"),
               "dh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign", "lower", "upper", "mass", "com"),
               "urdf": ("name", "type", "origin", "axis", "offset", "sign", "lower", "upper")}
@@ -173,6 +173,8 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
     lu, au, L, A = read_units(table, where)
     urdf_info = None
     if "urdf" in table:
+        if "gravity_urdf" in table:
+            raise ModelError(f"{where}: gravity_urdf belongs to a model whose joints are listed, not read from a URDF")
         chain, urdf_info = chain_from_urdf_spec({**table, "path": table["urdf"]}, path.parent, where)
     else:
         convention = table.get("convention")
@@ -196,6 +198,8 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
                              f"its link lengths): no robot arm; are the lengths in the [units] length ({lu})"
                              + ("? The file gives no length unit: mm is assumed"
                                 if "length" not in (table.get("units") or {}) else "?"))
+    if "gravity_urdf" in table:
+        urdf_info = _gravity_urdf(table["gravity_urdf"], chain, path.parent, where)
     frames = Table(table.get("frames", {}), f"{where} [frames]", ("measurement_to_base",))
     mtb = frames.get("measurement_to_base")
     T = None if mtb is None or mtb == "estimate" else read_pose(mtb, L, A, f"{where} [frames] measurement_to_base")
@@ -210,6 +214,21 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
             masses[jt["name"]] = LinkMass(finite(jt["mass"], f"{jw} mass", 0.0, MAX_MASS), tuple(com))
     return RobotModel(chain=chain, length_unit=lu, angle_unit=au, measurement_to_base=T, targets=targets,
                       compliance=compliance, masses=masses, urdf=urdf_info)
+
+
+def _gravity_urdf(spec, chain: Chain, base_dir: Path, where: str) -> dict:
+    """``gravity_urdf = { path, joints }``: the URDF whose inertials give the chain's gravity torques (a model
+    calibrated from a URDF chain, written with its compliance); its joints are the chain's, base to tip."""
+    t = Table(spec, f"{where} gravity_urdf", ("path", "joints"))
+    urdf_path = Path(t.string("path"))
+    urdf_path = urdf_path if urdf_path.is_absolute() else base_dir / urdf_path
+    if not urdf_path.is_file():
+        raise InputError(f"{where} gravity_urdf: URDF file {str(urdf_path)!r} not found (the compliance's gravity "
+                         f"torques come from its inertials)")
+    joints = t.get("joints")
+    if joints != chain.joint_names:
+        raise ModelError(f"{where} gravity_urdf joints: expected the model's joints {chain.joint_names}, got {joints!r}")
+    return {"path": str(urdf_path.resolve()), "joints": list(joints)}
 
 
 def _fmt(v: float) -> str:
@@ -236,6 +255,9 @@ def model_to_toml(model: RobotModel) -> str:
     out = [f"name = {toml_string(c.name)}", f'convention = "{c.convention}"']
     if model.urdf is not None:
         out.append(f"# joint placements below are the calibrated ones; source URDF: {model.urdf['path']}")
+        if model.compliance:  # its gravity torques come from the URDF's inertials
+            out.append(f"gravity_urdf = {{ path = {toml_string(model.urdf['path'])}, joints = "
+                       f"[{', '.join(toml_string(j) for j in model.urdf['joints'])}] }}")
     out += ["", "[units]", f'length = "{model.length_unit}"', f'angle = "{model.angle_unit}"']
     for j in c.joints:
         qf = L if j.kind == PRISMATIC else A
