@@ -318,7 +318,7 @@ def cmd_predict(args) -> None:
     inputs = [p for p in (model_file, args.joints, result) if p is not None]
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
-    poses, targets, q = read_joint_list(Path(args.joints), model, args.target)
+    poses, targets, q = read_joint_list(Path(args.joints), model, args.target, args.limit_margin)
     if hint := radians_hint(q, model.chain, ANGLE[model.angle_unit]):
         print(f"warning: {args.joints}: {hint}", file=sys.stderr)
     cov = None if result is None else read_covariance(result, model)
@@ -603,6 +603,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("model", help="model file (a calibrated model.toml stores frames and targets)")
     s.add_argument("joints", help="CSV with pose,target,q1..qN (or pose,q1..qN with --target), model units")
     s.add_argument("--target", help="target name when JOINTS has no target column")
+    s.add_argument("--limit-margin", type=_float(0.0, 1e3), default=0.0, metavar="M",
+                   help="accept joint values up to M beyond the model's limits, in its joint units (as the set's "
+                        "[robot] limit_margin: readings of a joint at its end stop)")
     s.add_argument("--result", help="result.json whose covariance gives each position's predicted 1-sigma "
                    "uncertainty (default: result.json beside MODEL, when there is one)")
     s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z[,sigma] in the model's length unit "

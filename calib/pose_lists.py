@@ -29,9 +29,11 @@ from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_facto
 ORIENTATION = ("a", "b", "c")
 
 
-def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple[list[str], list[str], np.ndarray]:
+def read_joint_list(path, model: RobotModel, target: str | None = None,
+                    margin: float = 0.0) -> tuple[list[str], list[str], np.ndarray]:
     """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row) in the model's units:
-    (poses, target names, joints (n, dof) SI); targets checked against the model's."""
+    (poses, target names, joints (n, dof) SI); joints within the limits widened by ``margin`` (the model's joint
+    units, as a cell.toml's limit_margin), targets checked against the model's."""
     path = Path(path)
     header, rows = read_table(path)
     require_columns(path, header, ["pose"])
@@ -40,7 +42,7 @@ def read_joint_list(path, model: RobotModel, target: str | None = None) -> tuple
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    q = read_joints(path, header, rows, model.chain, L, A)  # within the joint limits: the model says nothing beyond
+    q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
     kp = header.index("pose")
     poses = [r[kp] for r in rows]
     targets = [r[header.index("target")] for r in rows] if "target" in header else [target] * len(rows)

@@ -159,7 +159,7 @@ def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, chain: Chain, L: f
         i, k = first
         raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f[k]:.6g} is outside the joint "
                          f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}"
-                         f"{degrees_hint(q, chain, A)}")
+                         f"{degrees_hint(q, chain, A) if chain.is_revolute[k] else ''}")  # a length is no angle
 
 
 def outside_limits(q: np.ndarray, chain: Chain, margin=0.0) -> tuple[int, int] | None:

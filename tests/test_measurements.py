@@ -451,3 +451,19 @@ def test_a_number_numpy_does_not_parse_but_python_does_is_read(tmp_path):
 
     col = numeric_column(tmp_path / "f.csv", ["x"], [["1.5\x1c"], ["2"]], "x")
     assert col.tolist() == [1.5, 2.0]
+
+
+def test_a_length_joint_past_its_limit_gets_no_degrees_hint():
+    # a prismatic joint (TIAGo's torso lift, m) 0.14 mm past its limit, the rest radians within theirs: no "look
+    # like degrees" (sweep 4); a revolute joint past its limit with values that fit as degrees still gets it
+    from calib.errors import InputError
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+    from calib.tables import check_limits
+
+    chain = Chain("lift", "mdh", (Joint("lift", kind=PRISMATIC, lower=0.0, upper=0.35),
+                                  Joint("j1", lower=-3.0, upper=3.0)))
+    with pytest.raises(InputError) as lift:
+        check_limits(Path("q.csv"), np.array([[0.35014, 0.1]]), np.array([2]), chain, 1.0, 1.0)
+    assert "outside the joint limits" in str(lift.value) and "degrees" not in str(lift.value)
+    with pytest.raises(InputError, match="look like degrees"):
+        check_limits(Path("q.csv"), np.array([[0.1, 90.0]]), np.array([2]), chain, 1.0, 1.0)

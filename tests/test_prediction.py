@@ -9,6 +9,7 @@ import pytest
 
 from calib.cli import main
 from calib.measurements import load_set
+from calib.robots.model_file import load_model
 from calib.robots.predict import predict_positions
 from calib.virtual_cell import random_poses, simulate_set
 from calib.workflows.identify import calibrate
@@ -97,6 +98,13 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(tmp_path / "p3.csv"), "--result", str(tmp_path / "none.json")]) == 2
     assert "no covariance" in capsys.readouterr().err
+    # a reading just past a joint limit: refused, accepted within --limit-margin (the set's limit_margin)
+    upper = np.degrees(load_model("ur5").chain.upper[1])
+    (tmp_path / "edge.csv").write_text(f"pose,q1,q2,q3,q4,q5,q6\nA,0,{upper + 0.01},60,0,45,0\n")
+    edge = ["predict", str(tmp_path / "cal" / "model.toml"), str(tmp_path / "edge.csv"), "--target", "T1"]
+    assert main(edge + ["--out", str(tmp_path / "e1.csv")]) == 2
+    assert "outside the joint limits" in capsys.readouterr().err
+    assert main(edge + ["--out", str(tmp_path / "e2.csv"), "--limit-margin", "0.02"]) == 0
     # another identification's result.json (same set and robot, registration only): its covariance is not this
     # model's (sweep 3: it was taken, 20x the sigma)
     assert main(["identify", str(s), "--out", str(tmp_path / "reg"), "--level", "registration", "--quiet"]) == 0
