@@ -539,6 +539,10 @@ def cmd_export(args) -> None:
     for path in write_exports(model, urdf=args.urdf, table=args.table, changes_nominal=nominal, changes=args.out,
                               measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):
         print(f"wrote {path}")
+    if model.compliance and (args.urdf or args.table):
+        print(f"warning: the model's joint compliance ([compliance]: {', '.join(model.compliance)}) is in neither "
+              f"a URDF nor a DH table: the exported kinematics are the calibrated model without its gravity "
+              f"deflection (calib predict and calib compensate include it)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------------- parser
