@@ -173,6 +173,13 @@ def cmd_simulate(args) -> None:
           + (", compensated re-run in iso_compensated/)" if controller else ")"))
 
 
+#: The options of ``calib import`` that only some formats read.
+IMPORT_OPTIONS = {"joints": ("leica-tscan",), "probe_angles": ("leica-tscan",), "probe_turn_deg": ("leica-tscan",),
+                  "hold_out_every": ("leica-tscan",), "markers": ("qualisys-static",),
+                  "joint_columns": ("qualisys-static",), "validation_target": ("points-csv",),
+                  "validation": ("qualisys-static", "points-csv")}
+
+
 def cmd_import(args) -> None:
     from calib.fileio import check_output, write_folder
     from calib.workflows.importing import ImportOptions, check_set, import_files
@@ -189,8 +196,9 @@ def cmd_import(args) -> None:
         raise InputError(f"--markers: a marker named twice in {args.markers!r}")
     if args.probe_turn_deg and not args.probe_angles:
         raise InputError("--probe-turn-deg turns the probe's orientations: give --probe-angles rad|deg with it")
-    if args.markers and args.format != "qualisys-static":
-        raise InputError(f"--markers: for qualisys-static recordings, not {args.format}")
+    for option, formats in IMPORT_OPTIONS.items():  # an option of another format would be silently ignored
+        if getattr(args, option) and args.format not in formats:
+            raise InputError(f"--{option.replace('_', '-')}: for {' and '.join(formats)} files, not {args.format}")
     options = ImportOptions(
         model=args.model, validation=tuple(Path(p) for p in (args.validation or [])),
         joints=Path(args.joints) if args.joints else None, sigma=args.sigma, kind=args.kind,

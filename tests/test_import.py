@@ -137,6 +137,11 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
     (lambda p: _points(p), ["--sigma", "0.05", "--validation-target", "X"], None),  # valid: control case
     (lambda p: _points(p, single=True), ["--sigma", "0.05"], ["single point", "--validation-target"]),
     (lambda p: _points(p), [], ["give --sigma"]),
+    # another format's options, silently ignored before (sweep 4: --hold-out-every gave no validation.csv)
+    (lambda p: _points(p), ["--sigma", "0.05", "--hold-out-every", "3"], ["--hold-out-every", "leica-tscan", "points-csv"]),
+    (lambda p: _points(p), ["--sigma", "0.05", "--probe-angles", "deg"], ["--probe-angles", "leica-tscan"]),
+    (lambda p: _points(p), ["--sigma", "0.05", "--joint-columns", "a,b"], ["--joint-columns", "qualisys-static"]),
+    (lambda p: _points(p), ["--sigma", "0.05", "--markers", "1"], ["--markers", "qualisys-static"]),
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")
