@@ -61,6 +61,7 @@ RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
 ANGLE_COLUMNS = ("angle_before_deg", "angle_after_deg")  # appended for 6-DoF sets
 SETS = ("calibration", "validation")
+ISO_LEFT_OUT = "ISO 9283 section left out of the report"  # how a note of result.json says the ISO part is missing
 MAP_SERIES = ("distance_deg", "sigma_mm", "calibration_sigma_mm", "validation_distance_deg", "validation_sigma_mm")
 
 

@@ -291,6 +291,26 @@ def test_a_test_that_cannot_be_scored_exits_3(sim, tmp_path, capsys):
     assert "could not be scored" in capsys.readouterr().err
 
 
+def test_a_trial_that_never_settles_leaves_out_stabilization_only(sim, tmp_path, capsys):
+    # P1's first trial oscillating 5 mm to the end of its record: the robot did not settle, a measured outcome;
+    # the poses, distances and paths are scored, the stabilization part left out with the reason, exit 3 (sweep 4:
+    # exit 2, nothing written; identify's report said the set had no ISO recordings)
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    rows = list(csv.reader((s / "iso" / "stabilization.csv").open()))
+    h = rows[0]
+    for r in rows[1:]:
+        if r[h.index("trial")] == "1" and r[h.index("pose")] == "P1":
+            r[h.index("x")] = f"{float(r[h.index('x')]) + 5 * math.sin(60 * float(r[h.index('t')])):.6f}"
+    with (s / "iso" / "stabilization.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 3
+    r = json.loads((tmp_path / "res" / "iso.json").read_text())
+    assert r["status"] == "failed" and "stabilization" not in r and {"pose", "distance", "path"} <= set(r)
+    assert any("pose P1, trial 1: still outside the band" in x and "left out" in x for x in r["reasons"])
+    capsys.readouterr()
+
+
 def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim, tmp_path, capsys):
     # 30 mm off every command (a badly set-up TCP: beyond a robot's error, within 10 % of the reach) is scored
     # as such; 300 mm off (another frame or unit) is refused naming the file and the row
@@ -309,3 +329,21 @@ def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim,
         else:
             ap = json.loads((tmp_path / f"res{shift:g}" / "iso.json").read_text())["pose"]["Avg"]["AP_p"]
             assert 25.0 < ap < 35.0
+
+
+def test_identify_says_why_recordings_it_could_not_score_are_missing(sim, tmp_path):
+    # a broken iso/pose.csv: the identification is reported without the ISO part, and the report says why
+    # instead of "the set has no ISO 9283 recordings" (sweep 4); calib report, from the folder, says the same
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    lines = (s / "iso" / "pose.csv").read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[-1] = ""
+    (s / "iso" / "pose.csv").write_text("\n".join([lines[0], ",".join(cells)] + lines[2:]) + "\n")
+    out = tmp_path / "cal"
+    assert main(["identify", str(s), "--out", str(out), "--quiet"]) == 0
+    assert not (out / "iso.json").exists()
+    first = (out / "report.md").read_text()
+    assert "ISO 9283 section left out of the report" in first and "has no ISO 9283 recordings" not in first
+    assert main(["report", str(out)]) == 0
+    assert (out / "report.md").read_text() == first

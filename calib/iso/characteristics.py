@@ -505,17 +505,22 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
 # pose stabilization
 
 
+class NotSettled(InputError):
+    """A stabilization trial that does not settle within a band by the end of its record: a measured outcome
+    (the robot did not settle), not a malformed file; the stabilization part then cannot be scored."""
+
+
 def _band_stabilization(t: np.ndarray, d: np.ndarray, band: float, label: str) -> dict:
     """Stabilization time and overshoot for one band, from sorted times t (k,) and distances d (k,)."""
     inside = d <= band
     if not inside.any():
-        raise InputError(f"{label}: never within the band {band:g} of the stable position (closest {d.min():g})")
+        raise NotSettled(f"{label}: never within the band {band:g} of the stable position (closest {d.min():g})")
     first_in = int(np.argmax(inside))
     excursions = first_in + np.flatnonzero(~inside[first_in:])
     if excursions.size == 0:
         settle = 0.0
     elif excursions[-1] == len(t) - 1:
-        raise InputError(f"{label}: still outside the band {band:g} at the end of the record (t = {t[-1]:g} s)")
+        raise NotSettled(f"{label}: still outside the band {band:g} at the end of the record (t = {t[-1]:g} s)")
     else:
         settle = float(t[excursions[-1] + 1] - t[first_in])
     peak = float(d[first_in:].max())

@@ -35,7 +35,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform
-from calib.iso.characteristics import (average_row, distance_characteristics, multidirectional_variation,
+from calib.iso.characteristics import (NotSettled, average_row, distance_characteristics, multidirectional_variation,
                                        path_characteristics, pose_characteristics, stabilization,
                                        stabilization_summary, trace_problems)
 from calib.iso.recordings import IsoSet
@@ -218,7 +218,12 @@ def evaluate(iso: IsoSet, model: RobotModel | None = None, model_label: str | No
         if iso.path_speed is not None:
             info["path_speed_mm_s"] = iso.path_speed * MM
     if iso.stabilization:
-        out["stabilization"] = _stabilization_table(iso)
+        try:
+            out["stabilization"] = _stabilization_table(iso)
+        except NotSettled as exc:  # the other parts are scored; this one cannot be
+            out["status"] = "failed"
+            out["reasons"] = out.get("reasons", []) + [f"{exc}: the stabilization part is left out (the robot "
+                                                       f"did not settle within the record)"]
         info["bands_mm"] = iso.bands_mm
         info["settle_window_s"] = iso.settle_window
     if model is not None:

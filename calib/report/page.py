@@ -19,7 +19,7 @@ from string import Template
 from calib.errors import InputError
 from calib.inputs import read_text
 from calib.report import drawing
-from calib.result import BeforeAfter, CalibrationResult
+from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
                 ("distance", "Distance accuracy and repeatability (paper Table 4)", ""),
@@ -311,8 +311,10 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
             h += ["<h3>Stabilization time and overshoot (paper Tables 6-7)</h3>", _table(hd, rows, "iso")]
             md += ["### Stabilization time and overshoot (paper Tables 6-7)", "", _md_table(hd, rows), ""]
     else:
-        h.append("<p>The set has no ISO 9283 recordings (iso/).</p>")
-        md += ["The set has no ISO 9283 recordings (iso/).", ""]
+        left_out = [n for n in result.notes if n.startswith(ISO_LEFT_OUT)]
+        text = " ".join(left_out) if left_out else "The set has no ISO 9283 recordings (iso/)."
+        h.append(f"<p>{html.escape(text)}</p>")
+        md += [text, ""]
 
     h.append("<h2>3. Parameters</h2>")
     md += ["## 3. Parameters", ""]

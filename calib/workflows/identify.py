@@ -462,9 +462,11 @@ def identification_files(mset: MeasurementSet, result: CalibrationResult,
     :mod:`calib.report.drawing`); warnings for what had to be left out."""
     # the figures drawn by the given workers while the rest is written (else by workers of report.build's own)
     figures = (lambda: None) if drawers is None else report.start_figures(result, drawers)
+    iso, warning = identification_iso(mset.path, result.model)
+    if warning:  # in the notes too: the report (and calib report, from result.json) says what was left out
+        result = replace(result, notes=result.notes + (warning,))
     files = {"model.toml": "# Calibrated by calib identify; see result.json\n" + model_to_toml(result.model),
              "result.json": result_json(result), "residuals.csv": residuals_csv(result)}
-    iso, warning = identification_iso(mset.path, result.model)
     if iso is not None:
         files["iso.json"] = json_text(iso)
     files.update(report.build(result, iso=None if iso is None else report.iso_block(iso), png=figures()))

@@ -9,6 +9,7 @@ from pathlib import Path
 from calib.errors import CalibError
 from calib.iso.recordings import ISO_DIR, load_iso
 from calib.iso.tables import evaluate
+from calib.result import ISO_LEFT_OUT
 from calib.robots.model import RobotModel
 from calib.virtual_cell import COMPENSATED
 
@@ -39,5 +40,5 @@ def identification_iso(set_dir, model: RobotModel) -> tuple[dict | None, str | N
         if (set_dir / COMPENSATED).is_dir():
             results["compensated"] = evaluate(load_iso(set_dir, COMPENSATED))
     except CalibError as exc:
-        return None, f"ISO 9283 section left out of the report: {exc}"
+        return None, f"{ISO_LEFT_OUT}: {exc}"
     return results, warning
