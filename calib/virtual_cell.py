@@ -218,6 +218,12 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
     rng = np.random.default_rng(seed)
     p = PRESETS[preset]
     model = load_model(model_spec)
+    if compliance:
+        from calib.robots.compliance import has_mass_model
+
+        if not has_mass_model(model):
+            raise InputError(f"--compliance: model {model_spec} has no mass model (mass, com per joint in the "
+                             f"model file, or a URDF with inertials) to give gravity its deflection")
     cell = make_cell(model, rng, p, compliance=compliance)
     L, A = 1e-3, DEG
     qf = np.array([L if j.kind == PRISMATIC else A for j in model.chain.joints])

@@ -190,3 +190,10 @@ def test_a_set_simulated_from_a_model_file_names_it_from_the_set_folder(tmp_path
     assert s.model.chain.dof == 6 and len(s.calibration) == 8 * len(s.model.targets)
     simulate_set("ur5", tmp_path / "builtin", 4, 0, seed=1)
     assert 'model = "ur5"' in (tmp_path / "builtin" / "cell.toml").read_text()
+
+
+def test_compliance_without_a_mass_model_names_the_option_and_model(tmp_path):
+    # it named only the robot ("ur5: joint compliance needs ...", sweep 4), and nothing was written
+    with pytest.raises(InputError, match="--compliance: model ur5 has no mass model"):
+        simulate_set("ur5", tmp_path / "s", 10, 0, 0, compliance=True)
+    assert not (tmp_path / "s").exists()

@@ -241,7 +241,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     compliance = level == "compliance"
     if compliance and not verdict.has_masses(model):
         raise InputError(f"{mset.path / 'cell.toml'}: --level compliance needs a mass model (mass, com per joint "
-                         f"in the robot model file)")
+                         f"in the robot model file, or a URDF with inertials)")
     targets = mset.targets
     six = meas.quat is not None
     ps = parameter_set(model.chain, {t: model.targets[t] for t in targets}, 6 if six else 3)
