@@ -117,6 +117,8 @@ def read_joint_lines(path: Path, dof: int) -> dict[int, list[str]]:
         if not line.strip():
             continue
         fields = [f.strip() for f in line.split(",")]
+        while len(fields) > dof + 1 and not fields[-1]:  # trailing empty fields, as spreadsheets export them
+            fields.pop()
         if len(fields) != dof + 1:
             raise InputError(f"{path}: line {n}: {len(fields)} fields, expected N,q1..q{dof} ({dof + 1})")
         try:

@@ -45,6 +45,15 @@ def test_leica_tscan_every_sample_a_row_with_its_orientation(tmp_path):
     assert rows[0]["x"] == "-5010.000" and rows[1]["sample"] == "2"  # the numbers as written
 
 
+def test_leica_joints_file_with_trailing_empty_fields(tmp_path):
+    # a spreadsheet's export adds empty fields at the ends of lines: ignored, as in every other table (sweep 4)
+    export, joints = _leica(tmp_path)
+    joints.write_text("".join(line + ",,\n" for line in joints.read_text().splitlines()))
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set")]) == 0
+    np.testing.assert_allclose(load_set(tmp_path / "set").calibration.q[0], Q[0])
+
+
 @pytest.mark.parametrize("edit, words", [
     (dict(extra_line="\nthe operator's note\n"), ["scan.txt: line 25", "neither a 'Pos N' line nor a sample"]),
     (dict(remark="\nCnt=1 X=1 Y=2 RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6", "sample without Z"]),
@@ -142,9 +151,11 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
     (lambda p: _points(p), ["--sigma", "0.05", "--probe-angles", "deg"], ["--probe-angles", "leica-tscan"]),
     (lambda p: _points(p), ["--sigma", "0.05", "--joint-columns", "a,b"], ["--joint-columns", "qualisys-static"]),
     (lambda p: _points(p), ["--sigma", "0.05", "--markers", "1"], ["--markers", "qualisys-static"]),
+    (lambda p: _points(p), ["--sigma", "0.05", "--validation", "CAL"], ["the calibration recording itself"]),
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")
+    args = [str(tmp_path / "cal.csv") if a == "CAL" else a for a in args]
     code = main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--out",
                  str(tmp_path / "set"), *args])
     if words is None:

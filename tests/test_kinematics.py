@@ -508,6 +508,9 @@ def test_a_urdf_chain_is_named_after_its_robot(tmp_path):
     (lambda t: t.replace('<origin xyz="', '<origin xyz="" data-xyz="', 1), "origin xyz: expected 3 numbers, got ''"),
     (lambda t: t.replace('<axis xyz="0 0 1.0"', '<axis xyz="0 0 1_0"', 1), "axis: not 3 numbers"),
     (lambda t: t.replace('<axis xyz="0 0 1.0"', '<axis xyz="0 0 \u0661"', 1), "axis: not 3 numbers"),
+    # degrees typed where a URDF takes radians (sweep 4: accepted as +-170 rad)
+    (lambda t: t.replace('lower="-3.0400144911237232" upper="3.0400144911237232"', 'lower="-170" upper="170"', 1),
+     "degrees typed where a URDF takes radians"),
 ])
 def test_urdf_chains_refuse_what_they_cannot_model(tmp_path, edit, message):
     from calib.errors import ModelError

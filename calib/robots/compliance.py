@@ -2,7 +2,8 @@
 
 The deflection model is ``q_eff = q + k * tau``, ``tau`` the torque gravity exerts on each joint (N m, the
 negative of Pinocchio's generalized gravity, which is the torque that holds the arm), ``k`` in rad/(N m)
-(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis.
+(m/N for prismatic joints). Gravity is -9.81 m/s^2 along the base z axis (for a URDF's inertials, the z axis
+of the URDF's root link, which is the base unless the URDF places the robot, e.g. ceiling-mounted).
 
 Two mass models: a model file's ``mass``, ``com`` per joint (the Pinocchio model is then built from the chain's
 placements, :func:`calib.robots.kinematics.joint_placements`, the kinematics the fit uses), or, for a chain read

@@ -50,6 +50,8 @@ from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint
 from calib.robots.kinematics import joint_placements
 from calib.robots.model import RobotModel
 
+#: Revolute limits beyond this (rad, 16 turns; a model file's bound too) are not a joint's.
+MAX_REVOLUTE_LIMIT = 100.0
 #: Limits written for a prismatic joint without limits (m).
 _PRISMATIC_UNBOUNDED = 1000.0
 
@@ -166,6 +168,10 @@ def load_urdf_chain(path, base_link: str, tip_link: str, joints: list[str], name
         upper = _limit(lim, "upper", math.inf, where) if bounded else math.inf
         if lower >= upper:
             raise ModelError(f"{where}: limit lower {lower:g} is not below upper {upper:g}")
+        finite_limits = [abs(v) for v in (lower, upper) if math.isfinite(v)]
+        if kind == REVOLUTE and max(finite_limits, default=0.0) > MAX_REVOLUTE_LIMIT:
+            raise ModelError(f"{where}: limits [{lower:g}, {upper:g}] rad are more than {MAX_REVOLUTE_LIMIT:g} rad "
+                             f"from zero: degrees typed where a URDF takes radians?")
         chain_joints.append(Joint(name=jname, kind=kind, lower=lower, upper=upper,
                                   origin=_placement(pending), axis=tuple(map(float, axis))))
         pending = np.eye(4)

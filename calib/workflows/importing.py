@@ -60,6 +60,10 @@ def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> dict[str, st
     :mod:`calib.importers`)."""
     if fmt not in FORMATS:
         raise InputError(f"calib import: unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    same = [v for v in o.validation if any(v.resolve() == p.resolve() for p in inputs if p.exists())]
+    if same:
+        raise InputError(f"--validation {same[0]}: the calibration recording itself; a validation is another "
+                         f"recording (another session or set of poses)")
     robot, model = _robot(o)
     dof = model.chain.dof
     if fmt == "leica-tscan":
