@@ -170,6 +170,6 @@ def compensation_csv(result, model: RobotModel) -> str:
             row.append(f"{np.degrees(result.residual_rad[k]):.3e}")
         row.append(f"{dq[k]:.6f}")
         buf = io.StringIO()
-        csv.writer(buf, lineterminator="").writerow(row)
-        lines.append(buf.getvalue() + config[k + 1])
+        csv.writer(buf, lineterminator="\n").writerow(row)  # a name holding a line break quoted: "\n" is special
+        lines.append(buf.getvalue()[:-1] + config[k + 1])
     return "\n".join(lines) + "\n"

@@ -154,6 +154,20 @@ def test_compliance_is_honoured(tmp_path):
     assert rms(e) < 0.05 and rms(e) < rms(e_no) / 3
 
 
+def test_compensation_csv_quotes_names_with_line_breaks(virtual):
+    # a name holding a line break was written unquoted: the file did not read back (sweep 5)
+    import csv
+    import io
+
+    from calib.pose_lists import compensation_csv
+
+    _, model, nominal, _, p_meas = virtual
+    t = base_targets(model, p_meas[:2])
+    res = compensate(model, nominal, CartesianTargets(["multi\nline", 'q"uote,d'], t.poses, True))
+    rows = list(csv.reader(io.StringIO(compensation_csv(res, model), newline="")))
+    assert [r[0] for r in rows[1:]] == ["multi\nline", 'q"uote,d'] and len({len(r) for r in rows}) == 1
+
+
 def test_unreachable_target_is_named(virtual):
     _, model, nominal, _, p_meas = virtual
     t = base_targets(model, p_meas[:2])
@@ -281,3 +295,22 @@ def test_cli_end_to_end(virtual, tmp_path, capsys):
     assert f"{tmp_path / 'far.csv'}: row 3, target 'FAR'" in capsys.readouterr().err  # the file and row named
     assert main(["compensate", str(model_path), str(tmp_path / "far.csv"), "--out", str(tmp_path / "x.csv"),
                  "--tcp", "T7"]) == 2
+
+
+def test_an_option_and_the_files_columns_choosing_the_branch_are_refused_together(virtual, tmp_path, capsys):
+    # the file's q1..qN (or shoulder,elbow,wrist) won and --config / --q-ref was ignored (sweep 5)
+    _, model, _, q_true, p_meas = virtual
+    save_model(model, tmp_path / "model.toml")
+    base = apply_transform(invert_transform(model.measurement_to_base), p_meas[:2]) * 1e3
+    _write_targets(tmp_path / "t.csv", ["A", "B"], base, q=np.degrees(q_true[:2]))
+    for option in (["--config", "1,1,1"], ["--q-ref", "0,0,0,0,0,0"]):
+        assert main(["compensate", str(tmp_path / "model.toml"), str(tmp_path / "t.csv"), "--out",
+                     str(tmp_path / "c.csv"), *option]) == 2
+        assert f"{option[0]} and the q1..qN columns" in capsys.readouterr().err
+
+
+def test_a_nominal_whose_joint_turns_the_other_way_is_not_this_calibrations(virtual):
+    # aubo_i5_paper's j3 turns the other way: it was taken, and the target blamed for a 221 deg change (sweep 5)
+    _, model, _, _, _ = virtual
+    with pytest.raises(InputError, match="joint j3 is revolute, sign \\+1.*sign -1.*not the nominal"):
+        nominal_for(model, "aubo_i5_paper")

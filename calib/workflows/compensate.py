@@ -90,6 +90,11 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
     if nominal.chain.convention != calibrated.chain.convention:
         raise InputError(f"nominal model {spec!r}: convention {nominal.chain.convention!r}, the calibrated model's "
                          f"is {calibrated.chain.convention!r}: not the nominal of this calibration")
+    for a, b in zip(nominal.chain.joints, calibrated.chain.joints):  # a calibration moves no joint's direction
+        if (a.kind, a.sign, a.axis) != (b.kind, b.sign, b.axis):
+            raise InputError(f"nominal model {spec!r}: joint {a.name} is {a.kind}, sign {a.sign:+d}, axis {a.axis}; "
+                             f"in the calibrated model {b.kind}, sign {b.sign:+d}, axis {b.axis}: not the nominal of "
+                             f"this calibration")
     names = parameter_names(nominal.chain)
     moved = np.abs(parameter_values(calibrated.chain) - parameter_values(nominal.chain))
     lengths = np.array([is_length(n) for n in names])
