@@ -410,7 +410,7 @@ def _design(args, drawer) -> None:
 
         names = [f"D{k + 1:03d}" for k in range(len(d.q))]  # as in poses.csv
         files[program_name(args.program)] = program(args.program, names, d.q, d.model,
-                                                    title=f"calib design: {_command_line(args)}")
+                                                    title=f"calib design: {_command_line(args)}", stem="poses")
     write_folder(out, files, force=args.force, inputs=inputs)
     r = d.result
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
@@ -486,7 +486,7 @@ def cmd_iso_program(args) -> None:
         from calib.programs import program as robot_program, program_name
 
         files[program_name(args.program, "program")] = robot_program(
-            args.program, program.labels, program.q, model, cycles=args.cycles,
+            args.program, program.labels, program.q, model, cycles=args.cycles, stem="program",
             title=f"ISO 9283 pose cycles (program.csv): {_command_line(args)}")
     write_folder(out, files, force=args.force, inputs=inputs)
     print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); TCP "
@@ -527,10 +527,11 @@ def cmd_compensate(args) -> None:
             raise InputError(f"{option} and the {chosen} columns of {args.targets} both choose the targets' branch: "
                              f"give one or the other")
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
-    write_file(args.out, compensation_csv(result, model), args.force, inputs)
-    if program_out is not None:
-        write_file(program_out, program(args.program, result.names, result.q, model,
-                                        title=f"calib compensate: {_command_line(args)}"), args.force, inputs)
+    text = None if program_out is None else program(args.program, result.names, result.q, model,
+                                                     stem=program_out.stem, title=f"calib compensate: {_command_line(args)}")
+    write_file(args.out, compensation_csv(result, model), args.force, inputs)  # both made before either is written
+    if text is not None:
+        write_file(program_out, text, args.force, inputs)
     out = Path(args.out)
     for line in summary(result, model, targets):
         print(line)

@@ -12,8 +12,9 @@ the controller's readings, unchanged. Only 6-axis arms with revolute joints are 
 A list run several times (the ISO 9283 cycles) is one loop around the poses.
 - ``rapid``: a module ``CalibPoses`` with a ``CONST jointtarget`` per pose (robax in deg, external axes 9E9)
   and ``MoveAbsJ ..., v100, fine, tool0; WaitTime WAIT;`` in ``PROC main()``.
-- ``krl``: ``DEF calib_poses()`` with axis velocity and acceleration in percent, ``PTP {A1 .., A6 ..}`` and
-  ``WAIT SEC WAIT`` per pose.
+- ``krl``: ``DEF <name>()``, the name of its .src file (KUKA's controller loads a program whose DEF is named as
+  its file), with axis velocity and acceleration in percent, ``PTP {A1 .., A6 ..}`` and ``WAIT SEC WAIT`` per
+  pose.
 """
 
 from __future__ import annotations
@@ -62,10 +63,14 @@ def _comment(name: str) -> str:
 
 
 def program(kind: str, names, q: np.ndarray, model: RobotModel, title: str = "calib poses",
-            wait_s: float = WAIT_S, cycles: int = 1) -> str:
+            wait_s: float = WAIT_S, cycles: int = 1, stem: str = "poses") -> str:
     """The text of a ``kind`` program moving through joint poses q (n, 6) (rad) named ``names`` (n,), waiting
-    ``wait_s`` seconds at each, the whole list ``cycles`` times (a loop); ``title`` heads its comments."""
+    ``wait_s`` seconds at each, the whole list ``cycles`` times (a loop); ``title`` heads its comments; ``stem``:
+    its file's name without the suffix (:func:`program_name`), KRL's DEF name."""
     _check(model, kind)
+    if kind == "krl" and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,23}", stem):
+        raise InputError(f"--program krl: the file name {stem + SUFFIX[kind]!r} is the program's DEF name, which KRL "
+                         f"wants of letters, digits and '_', starting with a letter, at most 24 characters")
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if len(q) != len(names):
         raise ValueError("one name per pose")
@@ -101,7 +106,7 @@ def program(kind: str, names, q: np.ndarray, model: RobotModel, title: str = "ca
             body = [f"FOR cycle FROM 1 TO {cycles} DO"] + [f"  {b}" for b in body] + ["ENDFOR"]
         lines += ["  PROC main()"] + [f"    {b}" for b in body] + ["  ENDPROC", "ENDMODULE"]
         return "\n".join(lines) + "\n"
-    lines = ["DEF calib_poses()", f"; {title}",
+    lines = [f"DEF {stem}()", f"; {title}",
              f"; {model.chain.name}: {len(q)} poses{loop}, axes in deg, PTP at {KUKA_PERCENT} % of the axes' "
              f"velocity, {wait_s:g} s at rest at each", "DECL INT I", "DECL INT CYCLE", "BAS(#INITMOV, 0)",
              "FOR I = 1 TO 6", f"  $VEL_AXIS[I] = {KUKA_PERCENT}", f"  $ACC_AXIS[I] = {KUKA_PERCENT}", "ENDFOR"]

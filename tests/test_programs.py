@@ -104,6 +104,12 @@ def test_design_iso_program_and_compensate_write_programs(tmp_path, capsys):
     assert [m[0] for m in moves] == ["A", "B"]
     np.testing.assert_allclose([m[1] for m in moves], np.radians([[float(r[f"q{k}"]) for k in range(1, 7)]
                                                                   for r in rows]), atol=1e-8)
+    # KUKA loads a program whose DEF is named as its file (sweep 5: always DEF calib_poses())
+    assert (tmp_path / "comp.src").read_text().startswith("DEF comp()\n")
     capsys.readouterr()
     assert main(["compensate", str(cal / "model.toml"), str(targets), "--out", str(comp), "--program", "krl"]) == 2
     assert "--force" in one_error_line(capsys.readouterr().err, "compensate")
+    # a file name KRL cannot name its program by: refused before anything is written
+    odd = tmp_path / "2 joints.csv"
+    assert main(["compensate", str(cal / "model.toml"), str(targets), "--out", str(odd), "--program", "krl"]) == 2
+    assert "DEF name" in one_error_line(capsys.readouterr().err, "compensate") and not odd.exists()
