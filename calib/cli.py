@@ -790,6 +790,10 @@ def main(argv=None) -> int:
         where = f"{exc.filename}: " if exc.filename else ""
         print(f"calib {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return EXIT_INPUT
+    except MemoryError as exc:  # numpy's says how much it wanted; nothing was written (outputs are whole or none)
+        print(f"calib {args.command}: error: out of memory ({exc or 'an allocation failed'}): ask for less (fewer "
+              f"rows, candidates or poses) or run where there is more; nothing written", file=sys.stderr)
+        return EXIT_INPUT
 
 
 if __name__ == "__main__":

@@ -40,11 +40,19 @@ def _inside(a: Path, b: Path) -> bool:
     return a == b or b in a.parents
 
 
+NAME_MAX = 255  # bytes of a file name (Linux, macOS, Windows)
+BESIDE = len("..partial")  # bytes the name of the temporary beside an output adds to its name
+
+
 def _check_path(out: Path, inputs, what: str) -> Path:
     """Refusals common to folders and files; returns ``out`` absolute (symbolic links unresolved)."""
     out = _absolute(out)
     if out.is_symlink():
         raise InputError(f"{out}: is a symbolic link; give the {what} itself")
+    size = len(os.fsencode(out.name))
+    if size + BESIDE > NAME_MAX:  # the output is written beside itself first, as .NAME.partial or NAME.partial
+        raise InputError(f"{out.parent / out.name[:40]}...: a name of {size} bytes; with the {BESIDE} calib adds to "
+                         f"write it whole, more than the {NAME_MAX} a file name may have: give a shorter name")
     for parent in out.parents:
         if parent.exists() and not parent.is_dir():
             raise InputError(f"{out}: lies under {parent}, which is a file, not a folder")

@@ -406,3 +406,16 @@ def test_bad_set_one_line_error_subprocess(tmp_path):
         assert str(bad / "poses.csv") in line and "row 5" in line and "column 'q3'" in line and "not a number" in line
     assert hashes(bad) == before
     assert sorted(p.name for p in bad.iterdir()) == ["cell.toml", "poses.csv"]
+
+
+def test_out_of_memory_is_one_line_and_nothing_written(tmp_path, capsys, monkeypatch):
+    # design with a huge candidate count ran out of memory in numpy's QR with a traceback, exit 1 (sweep 5)
+    import calib.workflows.design as design
+
+    def short_of_memory(*args, **kwargs):
+        raise MemoryError("Unable to allocate 1.53 GiB for an array with shape (400000, 513) and data type float64")
+
+    monkeypatch.setattr(design, "design_space", short_of_memory)
+    assert main(["design", "aubo_i5", "--poses", "10", "--out", str(tmp_path / "d")]) == 2
+    line = one_error_line(capsys.readouterr().err, "design")
+    assert "out of memory (Unable to allocate 1.53 GiB" in line and not (tmp_path / "d").exists()

@@ -185,3 +185,14 @@ def test_write_files_into_a_calib_folder_all_or_nothing(tmp_path):
     assert sorted(p.name for p in folder.iterdir()) == [MARKER, "a.txt", "b.txt"]  # nothing half-written
     write_files(folder, {"a.txt": "new", "c/d.png": b"\x89"})
     assert (folder / "a.txt").read_text() == "new" and (folder / "c" / "d.png").read_bytes() == b"\x89"
+
+
+def test_a_name_too_long_for_its_temporary_is_refused_before_any_work(tmp_path):
+    # a 250-byte folder name: legal, but OUT.partial is not; the fit ran, then failed naming OUT.partial (sweep 5)
+    from calib.errors import InputError
+    from calib.fileio import check_output, check_output_file
+
+    for check in (check_output, check_output_file):
+        with pytest.raises(InputError, match="a name of 250 bytes"):
+            check(tmp_path / ("x" * 250))
+        check(tmp_path / ("y" * 246))  # fits with the temporary's suffix

@@ -179,7 +179,7 @@ def error_vectors_3d(res: RowErrors, title: str) -> bytes:
     if res.outlier.any():
         q = base[res.outlier]
         ax.scatter(q[:, 0], q[:, 1], q[:, 2], color=OUTLIER, s=30, label="outliers")
-        ax.legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=8, loc="lower left")  # the title holds the top
     ax.set_xlabel("x, mm")
     ax.set_ylabel("y, mm")
     ax.set_zlabel("z, mm")
