@@ -125,16 +125,18 @@ def candidate_poses(model: RobotModel, ws: Workspace, n: int, seed: int, batch: 
     from scipy.stats import qmc  # scipy.stats takes a second to import: only where candidates are drawn
 
     sobol = qmc.Sobol(model.chain.dof, scramble=True, rng=np.random.default_rng(seed))
-    kept, drawn, rejected = [], 0, {}
+    kept, drawn, rejected, alone = [], 0, {}, {}
     while sum(map(len, kept)) < n:
-        if drawn >= max_draws:
-            worst = max(rejected, key=rejected.get)
+        if drawn >= max_draws:  # the tests that turn away poses every other test lets through: widen those
+            gates = ", ".join(f"'{k}' {v}" for k, v in sorted(alone.items(), key=lambda kv: -kv[1]) if v)
             raise InputError(f"only {sum(map(len, kept))} of {drawn} candidate poses are measurable, {n} asked "
-                             f"for; the test rejecting most is '{worst}' ({rejected[worst]} poses): widen it")
+                             f"for; the poses only one test rejects, by test: {gates or 'none'}: widen those")
         q = lo + sobol.random(batch) * (hi - lo)
         tests = measurable(model, q, ws)
         drawn += batch
+        fails = np.sum([~passed for passed in tests.values()], axis=0)  # (batch,) tests each pose fails
         for name, passed in tests.items():
             rejected[name] = rejected.get(name, 0) + int(np.count_nonzero(~passed))
+            alone[name] = alone.get(name, 0) + int(np.count_nonzero(~passed & (fails == 1)))
         kept.append(q[np.logical_and.reduce(list(tests.values()))])
     return np.concatenate(kept)[:n], {"drawn": drawn, "rejected": rejected}

@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from calib.errors import InputError
 from calib.workflows.design import design_space, load_design_cell
 from calib.robots.kinematics import fk
 from identification import candidates as cz
@@ -58,6 +59,13 @@ def test_candidates_pass_every_test_and_are_deterministic(cell, space):
     assert np.all(cz.min_singular_values(cell.model.chain, q) >= ws.min_singular)
     other, _ = cz.candidate_poses(cell.model, ws, N_CAND, 1)
     assert not np.array_equal(q, other)
+
+
+def test_no_measurable_candidate_names_the_tests_that_alone_reject_poses(cell):
+    # an impossible --min-singular: "the test rejecting most is 'cone'" was the message (sweep 5), the cone
+    # counting poses the other tests reject too; now the poses each test alone turns away, the singularity among
+    with pytest.raises(InputError, match="only 0 of 4096 candidate poses are measurable.*'singularity' [1-9]"):
+        cz.candidate_poses(cell.model, cz.Workspace(min_singular=2.0), 10, 0, batch=4096, max_draws=4096)
 
 
 def test_a_narrower_cone_rejects_more(cell):
