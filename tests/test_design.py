@@ -252,8 +252,6 @@ def test_upper_bound_at_the_full_candidate_set_is_valid_for_every_design(blocks)
 
 
 def test_unknown_names_are_user_errors(blocks):
-    from calib.errors import InputError
-
     with pytest.raises(InputError, match="criterion"):
         dz.greedy(blocks, N, "X")
     with pytest.raises(InputError, match="method"):
