@@ -521,11 +521,11 @@ def cmd_compensate(args) -> None:
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
     branch = None if args.config is None else parse_flags(args.config, "--config")
-    for option, given in (("--config", branch is not None), ("--q-ref", q_ref is not None)):
-        chosen = "shoulder,elbow,wrist" if targets.config is not None else "q1..qN" if targets.q_ref is not None else ""
-        if given and chosen:  # the file's columns would win, the option be ignored
-            raise InputError(f"{option} and the {chosen} columns of {args.targets} both choose the targets' branch: "
-                             f"give one or the other")
+    columns = "shoulder,elbow,wrist" if targets.config is not None else "q1..qN" if targets.q_ref is not None else None
+    option = "--config" if branch is not None else "--q-ref" if q_ref is not None else None
+    if columns and option:  # the file's columns would win, the option be ignored
+        raise InputError(f"{option} and the {columns} columns of {args.targets} both choose the targets' branch: "
+                         f"give one or the other")
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
     text = None if program_out is None else program(args.program, result.names, result.q, model,
                                                      stem=program_out.stem, title=f"calib compensate: {_command_line(args)}")
