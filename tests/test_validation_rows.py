@@ -175,9 +175,30 @@ def test_a_validation_refit_on_few_rows_is_warned_or_refused(base, tmp_path, row
     with open(d / "cell.toml", "a") as f:
         f.write('\n[validation]\nframe = "refit"\n')
     if outcome == "refused":
-        with pytest.raises(InputError, match="3 coordinates.*cannot re-register the 6 frame"):
+        with pytest.raises(InputError, match="1 rows \\(3 coordinates\\) cannot re-register the 6 parameters"):
             calibrate(load_set(d))
         return
     r = calibrate(load_set(d))
     warned = [x for x in r.reasons if "re-registered with 6 parameters" in x]
     assert bool(warned) == (outcome == "warning") and (r.status == "warning") == (outcome == "warning")
+
+
+@pytest.mark.parametrize("rows, outcome", [(1, "refused"), (2, "warning"), (3, "ok")])
+def test_a_new_validation_target_is_refitted_on_enough_of_its_own_rows(base, tmp_path, rows, outcome):
+    # a validation target not in the calibration set gets its offset from its own rows: on one row it is fitted
+    # exactly and that row's error is 0 (the refit rule counted every validation row)
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    text = (d / "cell.toml").read_text().replace("[targets]\n", "[targets]\nT9 = [0.0, 0.0, 60.0]\n")
+    (d / "cell.toml").write_text(text)
+    lines = (d / "validation.csv").read_text().splitlines()
+    moved = [k for k, line in enumerate(lines) if ",T1," in line][:rows]
+    for k in moved:
+        lines[k] = lines[k].replace(",T1,", ",T9,")
+    (d / "validation.csv").write_text("\n".join(lines) + "\n")
+    if outcome == "refused":
+        with pytest.raises(InputError, match="target 'T9''s 1 rows \\(3 coordinates\\) cannot re-register the 3"):
+            calibrate(load_set(d))
+        return
+    r = calibrate(load_set(d))
+    assert any("re-registered with 3 parameters on 6 coordinates" in x for x in r.reasons) == (outcome == "warning")

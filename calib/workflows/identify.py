@@ -101,8 +101,8 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     R0t = fit_state.R0t + tuple(np.eye(3) for _ in new) if ps.target_dim == 6 else ()
     state = State(x, fit_state.R0, R0t)
     problem = Problem(mset.model.chain, vps, val.data(all_targets, mset.angle_sigma, _tau(mset, val, compliance)))
-    refit = [i for i, t in enumerate(all_targets) if t in new or mset.validation_targets == "refit"]
-    cols = [np.arange(vps.target(i).start, vps.target(i).stop) for i in refit]
+    refitted = [i for i, t in enumerate(all_targets) if t in new or mset.validation_targets == "refit"]
+    cols = [np.arange(vps.target(i).start, vps.target(i).stop) for i in refitted]
     if mset.validation_frame == "refit":
         start = initial_state(problem, state)  # a frame hundreds of mm away needs a closed-form start
         keep = np.ones(vps.size, bool)
@@ -110,16 +110,20 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
         for c in cols:
             keep[c] = False
         x = np.where(keep, state.x, start.x)
-        state = State(x, start.R0, tuple(start.R0t[i] if i in refit else r for i, r in enumerate(state.R0t)))
+        state = State(x, start.R0, tuple(start.R0t[i] if i in refitted else r for i, r in enumerate(state.R0t)))
         cols.append(np.arange(vps.base.start, vps.base.stop))
     refit = None
-    if cols:
-        refit = (len(val) * problem.n_res, int(sum(len(c) for c in cols)))  # (coordinates, parameters refitted)
-        if refit[0] <= refit[1]:
+    if cols:  # (what, coordinates, parameters) of the whole refit and of each refitted target's own rows
+        parts = [(f"{len(val)} rows", len(val) * problem.n_res, int(sum(len(c) for c in cols)))]
+        for i in refitted:
+            rows = int(np.count_nonzero(val.target == all_targets[i]))
+            parts.append((f"target {str(all_targets[i])!r}'s {rows} rows", rows * problem.n_res, vps.target_dim))
+        what, n, k = min(parts, key=lambda part: part[1] / part[2])  # the least redundant
+        if n <= k:
             hint = " (or [validation] frame = \"same\")" if mset.validation_frame == "refit" else ""
-            raise InputError(f"{val.source}: {len(val)} rows ({refit[0]} coordinates) cannot re-register the "
-                             f"{refit[1]} frame and target parameters the validation refits: more rows are "
-                             f"needed{hint}")
+            raise InputError(f"{val.source}: {what} ({n} coordinates) cannot re-register the {k} parameters the "
+                             f"validation refits with them (they would be fitted exactly): more rows are needed{hint}")
+        refit = (n, k)
         state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "

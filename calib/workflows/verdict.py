@@ -114,7 +114,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     rows); identified: the parameters the data identify (before a model selection left some out; default
     ``after.estimated``); consistent: the validation statistics without its ``n_inconsistent`` rows that a
     model-free test shows to be wrong measurements (those judge the model; the others are reported); refit:
-    (coordinates, parameters) of the frame and targets re-registered on the validation rows, or None;
+    (coordinates, parameters) of the least redundant part (all rows with every refitted parameter, or one
+    refitted target's rows with its offset) of the re-registration on the validation rows, or None;
     predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
@@ -182,9 +183,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
-        warn.append(f"the validation rows' frame and targets were re-registered with {refit[1]} parameters on "
-                    f"{refit[0]} coordinates, fewer than {REDUNDANCY} per parameter: the re-registration absorbs "
-                    f"much of the error the validation should show (its figure is optimistic)")
+        warn.append(f"the validation rows' frame or targets were re-registered with {refit[1]} parameters on "
+                    f"{refit[0]} coordinates (its least redundant part), fewer than {REDUNDANCY} per parameter: the "
+                    f"re-registration absorbs much of the error the validation should show (its figure is "
+                    f"optimistic)")
     reach = problem.chain.reach
     kin = [i for i in after.estimated if i < ps.n_kin]
     change = {ps.names[i]: after.state.x[i] - ps.nominal[i] for i in kin}
