@@ -69,16 +69,25 @@ _TRACE = ("A", "O5", "I")
 
 # ----------------------------------------------------------------------------------------------- information
 
+POSE_CHUNK = 2048  # poses evaluated at a time by pose_rows
+
+
 def pose_rows(chain: Chain, ps: ParameterSet, state: State, q: np.ndarray,
               tau: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Every target of ``ps`` at every pose q (n, dof), at ``state``: predicted positions (n, k, 3) (m) and
     the unweighted position Jacobian (n, 3k, p) (m per SI unit of each parameter). tau: (n, dof) gravity
     torques for compliance parameters, or None."""
     k, n = len(ps.targets), len(q)
-    data = Data(np.repeat(q, k, axis=0), np.zeros((n * k, 3)), np.ones(n * k), np.tile(np.arange(k), n),
-                None if tau is None else np.repeat(tau, k, axis=0))
-    r, J = Problem(chain, ps, data).residuals_and_jacobian(state)
-    return r.reshape(n, k, 3), J.reshape(n, 3 * k, ps.size)
+    xyz, J = np.empty((n, k, 3)), np.empty((n, 3 * k, ps.size))  # the caller's own (writable)
+    for s in range(0, n, POSE_CHUNK):  # in chunks: the evaluation's temporaries stay bounded
+        e = min(s + POSE_CHUNK, n)
+        m = (e - s) * k
+        data = Data(np.repeat(q[s:e], k, axis=0), np.zeros((m, 3)), np.ones(m), np.tile(np.arange(k), e - s),
+                    None if tau is None else np.repeat(tau[s:e], k, axis=0))
+        ev = Problem(chain, ps, data).evaluate(state)
+        xyz[s:e] = ev.r.reshape(e - s, k, 3)
+        J[s:e] = ev.jacobian_rows(np.arange(m)).reshape(e - s, 3 * k, ps.size)
+    return xyz, J
 
 
 @dataclass(frozen=True, eq=False)

@@ -327,12 +327,19 @@ class Evaluation:
         p = len(scale)
         cols = np.arange(p) if columns is None else np.asarray(columns, dtype=int)
         A = self.normal_equations(cols)[0] * np.outer(scale[cols], scale[cols])
-        lam, V = np.linalg.eigh(A)
-        Rc = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
-        Rc[:, np.diag(A) == 0.0] = 0.0
         R = np.zeros((len(cols), p))
-        R[:, cols] = Rc
+        R[:, cols] = gram_root(A)
         return R
+
+
+def gram_root(A: np.ndarray) -> np.ndarray:
+    """R (p, p) with R^T R = A for a Gram matrix A = J^T J (p, p): ``L^(1/2) V^T`` of its eigen-decomposition
+    ``V L V^T`` (negative rounding clipped), a column with no effect at all (zero diagonal) kept zero; an
+    equivalent J for what depends on J only through J^T J (:meth:`Evaluation.gram_factor`)."""
+    lam, V = np.linalg.eigh(A)
+    R = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
+    R[:, np.diag(A) == 0.0] = 0.0
+    return R
 
 
 class Problem:

@@ -35,7 +35,7 @@ from identification import design as dz
 from identification.identifiability import Identifiability, analyse
 from identification.observability import criteria
 from identification.parameters import ParameterSet, free_mask, parameter_set
-from identification.problem import Problem, State
+from identification.problem import Problem, State, gram_root
 from identification.start import initial_state
 from identification.threads import one_blas_thread
 
@@ -140,11 +140,12 @@ def design_space(cell: Cell, level: str, ws: cz.Workspace, n_candidates: int, se
     x = ps.nominal.copy()
     x[ps.base] = np.concatenate([model.measurement_to_base[:3, 3], np.zeros(3)])
     state = State(x, model.measurement_to_base[:3, :3].copy())
-    xyz, J = dz.pose_rows(model.chain, ps, state, q, _tau(model, q, level))
+    xyz, Jw = dz.pose_rows(model.chain, ps, state, q, _tau(model, q, level))
     sigma = cell.sigma + cell.sigma_per_m * np.linalg.norm(xyz, axis=2)  # (n, k)
-    Jw = J / np.repeat(sigma, 3, axis=1)[:, :, None]
-    # the analysis sees J only through J^T J: the triangular factor R (p, p) of J = QR is an equivalent, smaller J
-    R = np.linalg.qr(Jw.reshape(-1, ps.size), mode="r")
+    Jw /= np.repeat(sigma, 3, axis=1)[:, :, None]  # in place: the rows weighted (the largest array held)
+    # the analysis sees J only through J^T J: a root R (p, p) of it is an equivalent, smaller J
+    flat = Jw.reshape(-1, ps.size)
+    R = gram_root(flat.T @ flat)
     ident = analyse(R, ps.scale, ps.names, free_mask(model.chain, ps, level), ps.is_frame())
     est = ident.estimated
     keep = ~ps.is_frame()[est]
@@ -154,7 +155,7 @@ def design_space(cell: Cell, level: str, ws: cz.Workspace, n_candidates: int, se
     if task_q is not None:
         _, Jt = dz.pose_rows(model.chain, ps, state, task_q, _tau(model, task_q, level))
         J_task = (Jt * ps.scale)[:, :, est].reshape(-1, len(est))
-    blocks = dz.Blocks((Jw * ps.scale)[:, :, est], keep, None if J_task is None else dz.task_factor(J_task))
+    blocks = dz.Blocks(Jw[:, :, est] * ps.scale[est], keep, None if J_task is None else dz.task_factor(J_task))
     return Space(q, xyz, blocks, ps, ident, state, report, J_task)
 
 
