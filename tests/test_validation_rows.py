@@ -202,3 +202,16 @@ def test_a_new_validation_target_is_refitted_on_enough_of_its_own_rows(base, tmp
         return
     r = calibrate(load_set(d))
     assert any("re-registered with 3 parameters on 6 coordinates" in x for x in r.reasons) == (outcome == "warning")
+
+
+def test_targets_refit_on_a_validation_measuring_some_of_them(base, tmp_path):
+    # targets = "refit" where validation.csv measures T1 and T2 only: T3 keeps the calibration's offset (it was
+    # "refitted" on its 0 rows and refused, sweep 6)
+    d = tmp_path / "set"
+    shutil.copytree(base, d)
+    lines = (d / "validation.csv").read_text().splitlines()
+    (d / "validation.csv").write_text("\n".join(line for line in lines if ",T3," not in line) + "\n")
+    with open(d / "cell.toml", "a") as f:
+        f.write('\n[validation]\nframe = "refit"\ntargets = "refit"\n')
+    r = calibrate(load_set(d))
+    assert r.status == "ok" and r.validation.after.n == len(lines) - 1 - sum(",T3," in line for line in lines)

@@ -101,7 +101,9 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     R0t = fit_state.R0t + tuple(np.eye(3) for _ in new) if ps.target_dim == 6 else ()
     state = State(x, fit_state.R0, R0t)
     problem = Problem(mset.model.chain, vps, val.data(all_targets, mset.angle_sigma, _tau(mset, val, compliance)))
-    refitted = [i for i, t in enumerate(all_targets) if t in new or mset.validation_targets == "refit"]
+    seen = set(val.target)  # only the targets the validation rows measure can be refitted on them
+    refitted = [i for i, t in enumerate(all_targets)
+                if t in seen and (t in new or mset.validation_targets == "refit")]
     cols = [np.arange(vps.target(i).start, vps.target(i).stop) for i in refitted]
     if mset.validation_frame == "refit":
         start = initial_state(problem, state)  # a frame hundreds of mm away needs a closed-form start
