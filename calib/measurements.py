@@ -353,6 +353,9 @@ def _priors(ps, table, L: float, A: float, where: str) -> tuple[Prior, ...]:
         if not isinstance(spec, dict) or "sigma" not in spec:
             raise InputError(f"{where} [priors] {name}: expected {{sigma = ...[, mean = ...]}} in file units")
         t = Table(spec, f"{where} [priors] {name}", ("sigma", "mean"))
+        if name.startswith("base.") and "mean" not in t:  # it would default to a nominal value: there is none
+            raise InputError(f"{where} [priors] {name}: the instrument-to-base frame has no nominal value: give the "
+                             f"prior's mean")
         f = _factor(ps.units[ps.index(name)], L, A)
         mean = t.number("mean", None, -1e6, 1e6) * f if "mean" in t else None
         sigma = t.number("sigma", None, 0.0, 1e6, low_open=True) * f

@@ -50,7 +50,8 @@ def test_a_frame_bound_the_data_push_against_is_named_in_the_verdict(base, tmp_p
     # which bound it was held by
     r = calibrate(_with_cell(base, tmp_path, '\n[bounds]\n"base.tx" = [0.0, 1.0]\n'))
     assert 0.0 <= _param(r, "base.tx").estimate <= 1.0
-    assert r.status == "failed" and any("base.tx sits at a bound" in x for x in r.reasons)
+    assert r.status == "failed" and r.reasons[0].startswith("base.tx sits at a bound")  # first (sweep 6)
+    assert not any("none of the usual mistakes" in x for x in r.reasons)
 
 
 @pytest.mark.parametrize("extra, words", [
@@ -58,6 +59,8 @@ def test_a_frame_bound_the_data_push_against_is_named_in_the_verdict(base, tmp_p
     ('\n[priors]\n"j2.a" = 0.1\n', ["[priors] j2.a", "sigma"]),
     ('\n[bounds]\n"j2.a" = [1.0, -1.0]\n', ["[bounds] j2.a", "lower < upper"]),
     ('\n[bounds]\n"j3.a" = [100.0, 101.0]\n', ["[bounds] j3.a", "excludes its nominal value -408"]),
+    # the frame has no nominal: a prior without a mean was centred on 0 (sweep 6)
+    ('\n[priors]\n"base.tx" = { sigma = 0.01 }\n', ["[priors] base.tx", "no nominal value: give the prior's mean"]),
 ])
 def test_bad_priors_and_bounds_name_the_key(base, tmp_path, extra, words):
     with pytest.raises(InputError) as info:
@@ -182,3 +185,12 @@ def test_identical_poses_fail_on_what_they_identify_not_on_a_misreading(base, tm
     assert r.status == "failed"
     assert r.reasons[0].startswith("these poses identify none"), r.reasons
     assert not any("look swapped" in x or "none of the usual mistakes" in x for x in r.reasons), r.reasons
+
+
+def test_priors_and_bounds_of_parameters_not_estimated_are_noted(base, tmp_path):
+    # a prior on j1.d (not identifiable: the frame takes it) and a bound on a compliance at the geometric level
+    # had no effect and said nothing (sweep 6)
+    r = calibrate(_with_cell(base, tmp_path, '\n[priors]\n"j1.d" = { sigma = 0.001, mean = 130 }\n'
+                                              '\n[bounds]\n"j2.k" = [0.0, 1.0]\n'))
+    assert any(n.startswith("cell.toml [priors] j1.d: not estimated") for n in r.notes), r.notes
+    assert any(n.startswith("cell.toml [bounds] j2.k: not estimated") for n in r.notes), r.notes

@@ -309,6 +309,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                          validation_outliers(mset.validation, va[0], threshold), calibrated)
     if model.measurement_to_base is not None:
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
+    notes += _unused(mset, ps, after)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state),
                      _selection_json(selection))
@@ -331,7 +332,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      n_inconsistent=len(bad), refit=refit,
                                      predicted=None if result.prediction is None
                                      else result.prediction["validation_predicted_rms_mm"])
-    if status == verdict.FAILED:
+    if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
         reasons = verdict.diagnose(mset, calibrated, level) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
@@ -343,6 +344,20 @@ def _named(path: Path):
         yield
     except FitError as exc:
         raise FitError(f"{path}: {exc}") from None
+
+
+def _unused(mset: MeasurementSet, ps: ParameterSet, fit: Fit) -> list[str]:
+    """Notes on the [priors] and [bounds] of parameters the fit did not estimate (a level that does not free
+    them, not identifiable, not selected): they had no effect."""
+    estimated = {ps.names[i] for i in fit.estimated}
+    out = []
+    for section, names in (("priors", [p.name for p in mset.priors]), ("bounds", list(mset.bounds))):
+        idle = [n for n in names if n not in estimated]
+        if idle:
+            out.append(f"cell.toml [{section}] {', '.join(idle)}: not estimated by this fit (the level does not "
+                       f"free {'it' if len(idle) == 1 else 'them'}, or the data do not identify or select "
+                       f"{'it' if len(idle) == 1 else 'them'}): no effect")
+    return out
 
 
 def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:

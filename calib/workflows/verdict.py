@@ -74,6 +74,7 @@ REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit
 CONDITION_WARN = 1000.0
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
+AT_BOUND = "sits at a bound of [bounds]"
 OK, WARNING, FAILED = "ok", "warning", "failed"
 #: Exit status of ``calib identify`` for a failed fit (its files are written all the same).
 EXIT_FAILED = 3
@@ -223,7 +224,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             x = after.state.x[i]
             if np.isfinite(lo[i]) and abs(x - lo[i]) <= 1e-9 * max(1.0, abs(lo[i])) or \
                     np.isfinite(hi[i]) and abs(x - hi[i]) <= 1e-9 * max(1.0, abs(hi[i])):
-                at_bound.append(f"{ps.names[i]} sits at a bound of [bounds]: the data want it beyond")
+                at_bound.append(f"{ps.names[i]} {AT_BOUND}: the data want it beyond")
     warn += at_bound
     m = int(np.count_nonzero(after.weights)) * problem.n_res
     if m < REDUNDANCY * len(after.estimated):
@@ -232,7 +233,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:
-        return FAILED, failed + at_bound  # a bound the data push against may be why
+        return FAILED, at_bound + failed  # a bound the data push against is the likely why: first
     return (WARNING, warn) if warn else (OK, [])
 
 
