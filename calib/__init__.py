@@ -52,9 +52,21 @@ def predict(model, q, targets):
 
     from calib.robots.predict import predict_positions
 
+    from calib.errors import InputError
+    from calib.tables import outside_limits
+
     if not hasattr(model, "chain"):
         model = load_model(model)
     q = np.atleast_2d(np.asarray(q, dtype=float))
+    dof = model.chain.dof
+    if q.ndim != 2 or q.shape[1] != dof:
+        raise InputError(f"q: shape {q.shape}, expected (n, {dof}) joint values of {model.chain.name}")
+    if not np.isfinite(q).all():
+        raise InputError(f"q: row {int(np.flatnonzero(~np.isfinite(q).all(axis=1))[0])} holds a value that is not "
+                         f"finite")
+    if (bad := outside_limits(q, model.chain)) is not None:  # the model says nothing beyond its limits
+        raise InputError(f"q: row {bad[0]}, joint {model.chain.joints[bad[1]].name}: {q[bad]:.6g} (rad / m) is "
+                         f"outside its limits")
     names = [targets] * len(q) if isinstance(targets, str) else list(targets)
     return predict_positions(model, q, names)
 
@@ -77,11 +89,18 @@ def identify(mset, level: str = "geometric", *, select: str = "auto", keep_outli
 
 
 def read_result(folder):
-    """The :class:`CalibrationResult` of an identification folder (result.json, residuals.csv); its models
-    are None (the calibrated one is in ``folder/model.toml``)."""
+    """The :class:`CalibrationResult` of an identification folder (result.json, residuals.csv; or the path of
+    its result.json), with the calibrated model of ``model.toml`` beside them in ``.model`` (None without one;
+    ``.before_model`` is None)."""
+    from dataclasses import replace
+    from pathlib import Path
+
     from calib.result import read_result as _read
 
-    return _read(folder)
+    folder = Path(folder)
+    folder = folder.parent if folder.name == "result.json" and folder.is_file() else folder
+    result = _read(folder)
+    return replace(result, model=load_model(folder / "model.toml")) if (folder / "model.toml").is_file() else result
 
 
 def iso_characteristics(set_path, model=None, recordings: str = "iso") -> dict:
