@@ -50,9 +50,8 @@ def predict(model, q, targets):
     model's joint compliances."""
     import numpy as np
 
-    from calib.robots.predict import predict_positions
-
     from calib.errors import InputError
+    from calib.robots.predict import predict_positions
     from calib.tables import outside_limits
 
     if not hasattr(model, "chain"):

@@ -354,9 +354,8 @@ def _unused(mset: MeasurementSet, ps: ParameterSet, fit: Fit) -> list[str]:
     for section, names in (("priors", [p.name for p in mset.priors]), ("bounds", list(mset.bounds))):
         idle = [n for n in names if n not in estimated]
         if idle:
-            out.append(f"cell.toml [{section}] {', '.join(idle)}: not estimated by this fit (the level does not "
-                       f"free {'it' if len(idle) == 1 else 'them'}, or the data do not identify or select "
-                       f"{'it' if len(idle) == 1 else 'them'}): no effect")
+            out.append(f"cell.toml [{section}] {', '.join(idle)}: not estimated by this fit (not freed by the "
+                       f"level, or not identified or selected by the data): no effect")
     return out
 
 
