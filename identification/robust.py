@@ -91,11 +91,12 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
 
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
-    triples = [three for three in (rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS))
-               if np.linalg.norm(np.cross(*(points[three[1:]] - points[three[0]]))) >= 1e-6]  # collinear: no frame
+    triples = np.array([rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS)])
+    edges = points[triples[:, 1:]] - points[triples[:, :1]]
+    triples = triples[np.linalg.norm(np.cross(edges[:, 0], edges[:, 1]), axis=1) >= 1e-6]  # collinear: no frame
     T = plain.base_transform(ps)[None]
-    if triples:
-        T = np.concatenate([T, register_points(points[triples], d.xyz[sub[np.array(triples)]])])
+    if len(triples):
+        T = np.concatenate([T, register_points(points[triples], d.xyz[sub[triples]])])
     tg = np.concatenate([targets(plain)[None], np.repeat(targets(state)[None], len(triples), axis=0)])
     cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, sub, STEPS)
     top = np.argsort(cost, kind="stable")[:KEEP]
