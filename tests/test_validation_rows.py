@@ -8,6 +8,7 @@ import pytest
 
 from calib import rigid_body
 from calib.errors import InputError
+from calib.frames import so3_exp
 from calib.measurements import load_set
 from calib.result import INCONSISTENT, MODEL_ERRS, MODEL_WORD, read_result, residuals_csv, result_json
 from calib.virtual_cell import simulate_set
@@ -52,6 +53,44 @@ def test_rigid_body_check_keeps_a_rigidly_moved_pose():
     assert not rigid_body.check(pose, target, xyz, sigma).inconsistent.any()
 
 
+def _sampled(rows, n, noise, rng):
+    """Each row of ``rows`` (pose, target, xyz, sigma) read ``n`` times, with ``noise`` (m) per coordinate."""
+    pose, target, xyz, sigma = (np.repeat(a, n, axis=0) for a in rows)
+    return pose, target, xyz + rng.normal(0, noise, xyz.shape), sigma
+
+
+def test_every_reading_of_a_pose_is_checked_and_a_stray_one_condemned():
+    """Repeated readings: every one of them is checked against the other targets of its pose, and one that
+    disagrees with its own repeats is condemned alone, even with a single target (which distances cannot
+    check)."""
+    rng = np.random.default_rng(1)
+    pose, target, xyz, sigma = _sampled(_rigid_rows(), 3, 1e-5, rng)
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert rb.checked.all() and not rb.inconsistent.any()
+    xyz[22] += [0, 0, 0.002]  # pose 2, T1, its second reading: 2 mm off
+    assert list(np.flatnonzero(rigid_body.check(pose, target, xyz, sigma).inconsistent)) == [22]
+    pose, target, xyz, sigma = _sampled(_rigid_rows(targets=1), 3, 1e-5, rng)
+    xyz[4] += [0.001, 0, 0]
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert not rb.checked.any() and list(np.flatnonzero(rb.inconsistent)) == [4]
+    pose, target, xyz, sigma = _sampled(_rigid_rows(targets=1), 2, 1e-5, rng)
+    xyz[4] += [0.001, 0, 0]  # two readings that disagree: nothing tells which
+    assert list(np.flatnonzero(rigid_body.check(pose, target, xyz, sigma).inconsistent)) == [4, 5]
+
+
+def test_repeated_readings_judged_on_their_own_scatter_and_orientations():
+    """Readings scattering 3x the declared sigma condemn none of them (the file's robust scale); a 6-DoF
+    reading turned 0.5 deg from its repeats is condemned alone."""
+    rng = np.random.default_rng(2)
+    pose, target, xyz, sigma = _sampled(_rigid_rows(targets=1, n_poses=30), 4, 3e-5, rng)
+    assert not rigid_body.check(pose, target, xyz, sigma).inconsistent.any()
+    R0 = np.repeat(np.array([so3_exp(v) for v in rng.normal(0, 1, (30, 3))]), 4, axis=0)
+    R = R0 @ np.array([so3_exp(v) for v in rng.normal(0, 1e-4, (120, 3))])
+    assert not rigid_body.check(pose, target, xyz, sigma, R, 1e-4).inconsistent.any()
+    R[9] = R[9] @ so3_exp([0, np.radians(0.5), 0])
+    assert list(np.flatnonzero(rigid_body.check(pose, target, xyz, sigma, R, 1e-4).inconsistent)) == [9]
+
+
 @pytest.fixture(scope="module")
 def base(tmp_path_factory):
     path = tmp_path_factory.mktemp("val") / "set"
@@ -89,6 +128,22 @@ def test_validation_counts_every_row_and_classifies_the_flagged(base, tmp_path):
     assert wo.after.n == len(v) - 1 and wo.after.rms_mm < r.validation.after.rms_mm / 10
     # the verdict judges the model on the consistent rows, and says why
     assert r.status == "warning" and any("inconsistent measurements" in x for x in r.reasons)
+
+
+def test_a_stray_repeated_reading_is_a_measurement_inconsistency(tmp_path):
+    """With 3 readings of each target per pose, a stray first reading (8 mm off) is flagged and classified
+    "measurement inconsistent"; its pose's other readings are not flagged."""
+    simulate_set("aubo_i5", tmp_path / "s", 30, 10, seed=5, samples=3)
+    path = tmp_path / "s" / "validation.csv"
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    assert lines[1].split(",")[header.index("sample")] == "1"
+    cells = lines[1].split(",")
+    cells[header.index("y")] = f"{float(cells[header.index('y')]) + 8.0:.6f}"
+    lines[1] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    r = calibrate(load_set(tmp_path / "s"))
+    assert [(o.row, o.kind) for o in r.validation_outliers] == [(2, INCONSISTENT)]
 
 
 def test_a_pose_off_as_a_rigid_body_is_the_models_error(base, tmp_path):

@@ -18,7 +18,7 @@ import numpy as np
 
 from calib import __version__
 from calib.errors import FitError, InputError
-from calib.frames import apply_transform, invert_transform, matrix_to_rpy, so3_log
+from calib.frames import apply_transform, invert_transform, matrix_to_rpy, quat_to_matrix, so3_log
 from calib.measurements import MeasurementSet, Measurements
 from calib import rigid_body
 from calib.report import page as report
@@ -202,11 +202,15 @@ def _row_errors(meas: Measurements, before: tuple, after: tuple, outlier: np.nda
     return RowErrors(meas.pose, meas.target, meas.row, outlier, before[0], after[0], base, before[1], after[1])
 
 
-def _flagged(rows: RowErrors, meas: Measurements, index, reach: float) -> tuple[FlaggedRow, ...]:
+def _flagged(rows: RowErrors, meas: Measurements, index, reach: float, angle_sigma: float) -> tuple[FlaggedRow, ...]:
     """The flagged rows ``index`` of a file with their errors after calibration and what the model-free tests
-    say of each: the rigid-body check (:mod:`calib.rigid_body`), and an error no robot model could make (more
-    than 2 % of the ``reach`` (m) or 10 deg, the verdict's limits, from a model that fits the other rows)."""
-    rb = rigid_body.check(meas.pose, meas.target, meas.xyz, meas.sigma)
+    say of each: the rigid-body and repeated-reading checks (:mod:`calib.rigid_body`; ``angle_sigma``, rad, of
+    6-DoF readings), and an error no robot model could make (more than 2 % of the ``reach`` (m) or 10 deg, the
+    verdict's limits, from a model that fits the other rows)."""
+    if not len(index):
+        return ()
+    rb = rigid_body.check(meas.pose, meas.target, meas.xyz, meas.sigma,
+                          None if meas.quat is None else quat_to_matrix(meas.quat), angle_sigma)
     impossible = np.linalg.norm(rows.after, axis=1) > FAR_FROM_MODEL * reach
     if rows.angle_after is not None:
         impossible |= rows.angle_after > FAR_FROM_MODEL_TURN
@@ -458,9 +462,9 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         correlation_names=tuple(est_names),
         correlation=after.cov / np.outer(std, std),
         covariance={"names": est_names, "matrix": after.cov.tolist()},
-        outliers=_flagged(cal, meas, after.outliers, model.chain.reach),
+        outliers=_flagged(cal, meas, after.outliers, model.chain.reach, mset.angle_sigma),
         validation_outliers=() if val is None else _flagged(val, mset.validation, np.flatnonzero(val.outlier),
-                                                            model.chain.reach),
+                                                            model.chain.reach, mset.angle_sigma),
         statistics={"sigma_hat": after.sigma_hat, "dof": after.dof,
                     "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3),
                     "pose_noise": _pose_noise_json(after.pose_noise, meas.sigma)},
