@@ -7,6 +7,7 @@ import pytest
 
 from calib.errors import InputError
 from calib.iso.characteristics import (
+    NotSettled,
     average_row,
     calculation_points,
     corner_deviations,
@@ -500,21 +501,40 @@ def test_stabilization_underdamped_second_order():
 
 
 def test_stabilization_errors():
-    t = [0.0, 1.0, 2.0, 3.0]
-    xyz = [[5, 0, 0], [0, 0, 0], [0.1, 0, 0], [-0.1, 0, 0]]
-    # Window 1.0 s -> samples t = 2, 3 -> x_f = 0, D = 5, 0, 0.1, 0.1: inside the band 0.05 at t = 1,
-    # then outside to the end, so no stabilization time can be given.
-    with pytest.raises(InputError, match=r"trial 3: still outside the band 0.05 at the end of the record \(t = 3 s\)"):
+    t = np.arange(0.0, 3.01, 0.25)  # 13 samples, 0.25 s apart
+    x = np.where(t < 0.9, 5.0, 0.0)
+    x[t >= 1.9] = [0.1, -0.1, 0.1, -0.1, 0.1]
+    xyz = np.column_stack([x, np.zeros((len(t), 2))])
+    # Window 1.0 s -> samples t = 2 .. 3 -> x_f = 0.02: D = 4.98 until t = 0.75, 0.02 at t = 1 to 1.75, then
+    # 0.08 / 0.12 alternately: inside the band 0.05 at t = 1, then outside, in the settle window, to the end.
+    with pytest.raises(InputError, match=r"trial 3: still outside the band 0.05 at t = 3 s, in the settle window"):
         stabilization(t, xyz, [0.05], settle_window=1.0, label="trial 3")
-    # Window 0.5 s -> only t = 3, x_f = (-0.1,0,0): D = 5.1, 0.1, 0.2, 0 -> band 0.05 first met at t = 3.
-    assert stabilization(t, xyz, [0.05], settle_window=0.5)[0.05] == pytest.approx({"t_s": 0.0, "OV": 0.0})
-    # First three samples, window 1.5 s -> t = 1, 2 -> x_f = (0.05,0,0): D = 4.95, 0.05, 0.05 > 0.01.
-    with pytest.raises(InputError, match="trial 3: never within the band 0.01"):
-        stabilization(t[:3], xyz[:3], [0.01], settle_window=1.5, label="trial 3")
+    # the same outside the window (band 0.15: every sample from t = 1 on inside): settled on entering
+    assert stabilization(t, xyz, [0.15], settle_window=1.0)[0.15] == pytest.approx({"t_s": 0.0, "OV": 0.0})
+    with pytest.raises(InputError, match=r"trial 3: never within the band 0.01"):
+        stabilization(t, xyz, [0.01], settle_window=1.0, label="trial 3")
+    # a window of too few samples (times in ms would give one per 'second'): refused
+    with pytest.raises(InputError, match=r"trial 3: the settle window \(0.3 s\) holds 2 sample\(s\)"):
+        stabilization(t, xyz, [0.05], settle_window=0.3, label="trial 3")
     with pytest.raises(InputError, match="trial 3: xyz has a NaN .* sample 2"):
-        stabilization(t, [[5, 0, 0], [0, 0, 0], [np.nan, 0, 0], [0, 0, 0]], [1.0], 1.0, label="trial 3")
+        stabilization(t[:4], [[5, 0, 0], [0, 0, 0], [np.nan, 0, 0], [0, 0, 0]], [1.0], 1.0, label="trial 3")
     with pytest.raises(InputError, match="band must be a finite number > 0"):
         stabilization(t, xyz, [0.0], 1.0)
+
+
+def test_stabilization_of_a_robot_still_moving():
+    """A record whose settle window is not at rest gives no stabilization time: an oscillation that ends at a
+    zero crossing (every sample of the window but the last outside the band), and a creep that never stops
+    (2 mm/s: 0.2 mm across a 0.1 s window, every sample of it inside the band); a creep of 0.1 mm/s is at rest to
+    a band of 0.1 mm."""
+    t = np.arange(0.0, 0.5, 0.001)
+    osc = np.column_stack([0.2 * np.sin(2 * np.pi * 10 * t), np.zeros((len(t), 2))])
+    with pytest.raises(NotSettled, match="still outside the band 0.1 at t = 0.49"):
+        stabilization(t, osc, [0.1], settle_window=0.1)
+    creep = np.column_stack([2.0 * t, np.zeros((len(t), 2))])  # mm, 2 mm/s
+    with pytest.raises(NotSettled, match=r"still moving in the settle window \(0.2 across its 0.1 s\)"):
+        stabilization(t, creep, [0.15], settle_window=0.1)
+    assert stabilization(t, 0.05 * creep, [0.1], settle_window=0.1)[0.1] == {"t_s": 0.0, "OV": 0.0}
 
 
 def test_stabilization_summary():

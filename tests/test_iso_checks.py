@@ -64,6 +64,20 @@ def test_a_gap_and_a_stray_are_flagged(recordings):
                           speed=200.0) == []
 
 
+def test_a_trace_in_milliseconds_or_too_coarse_is_flagged():
+    # sweep 7: times in ms gave AV -99.9 %; a trace of its two end samples passed (its gap was its median
+    # interval) and changed RV from 0.04 to 25 %
+    line = np.array([[0.0, 0, 0], [200.0, 0, 0]])
+    t = np.linspace(0, 1, 101)
+    xyz = np.column_stack([t * 200.0, 0 * t, 0 * t])
+    assert trace_problems(t, xyz, line, speed=200.0, points=10) == []
+    assert any("1000 times slower than commanded (are the times in s?)" in p
+               for p in trace_problems(t * 1000, xyz, line, speed=200.0, points=10))
+    problems = trace_problems(t[[0, -1]], xyz[[0, -1]], line, speed=200.0, points=10)
+    assert problems == ["sampled every 200 along a path of 200, more coarsely than its 10 calculation points are "
+                        "spaced"]
+
+
 def test_a_program_whose_poses_change_branch_is_named(recordings, capsys):
     lines = (recordings / "iso" / "pose.csv").read_text().splitlines()
     head = lines[0].split(",")

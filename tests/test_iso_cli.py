@@ -311,6 +311,33 @@ def test_a_trial_that_never_settles_leaves_out_stabilization_only(sim, tmp_path,
     capsys.readouterr()
 
 
+@pytest.mark.parametrize("edit, words", [
+    ("metres", ["stabilization.csv: pose 'P1', trial '1': its last sample is", "[units] length (mm)"]),
+    ("relabelled", ["stabilization.csv: pose 'P1', trial '", "from the commanded pose 'P1'"]),
+    ("unknown", ["stabilization.csv: pose 'P7' is not in commanded.csv"]),
+])
+def test_stabilization_trials_are_checked_against_their_commanded_pose(sim, tmp_path, capsys, edit, words):
+    # sweep 7: positions in m under a cell.toml in mm scored every band 0 s; P3's trials labelled P1 were merged
+    # into P1; a pose not commanded was scored
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    rows = list(csv.reader((s / "iso" / "stabilization.csv").open()))
+    h = rows[0]
+    poses = list(dict.fromkeys(r[h.index("pose")] for r in rows[1:]))
+    for r in rows[1:]:
+        if edit == "metres":
+            for c in "xyz":
+                r[h.index(c)] = f"{float(r[h.index(c)]) / 1000:.9f}"
+        elif r[h.index("pose")] == poses[-1]:  # P3's trials as further trials of P1, or of a pose not commanded
+            r[h.index("pose")], r[h.index("trial")] = "P1" if edit == "relabelled" else "P7", "x" + r[h.index("trial")]
+    with (s / "iso" / "stabilization.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    assert poses[-1] != "P1"
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words) and "Traceback" not in err and not (tmp_path / "res").exists()
+
+
 def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim, tmp_path, capsys):
     # 30 mm off every command (a badly set-up TCP: beyond a robot's error, within 10 % of the reach) is scored
     # as such; 300 mm off (another frame or unit) is refused naming the file and the row

@@ -450,7 +450,8 @@ def path_characteristics(
 # plausibility of a recorded trace
 
 #: A trace is implausible when, over windows of at least TRACE_WINDOW s, it moves faster than TRACE_SPEED times the
-#: reference speed (the commanded path speed, else the trace's own 90th percentile), accelerates beyond
+#: reference speed (the commanded path speed, else the trace's own 90th percentile) or, 90 % of the time, slower
+#: than the commanded speed / TRACE_SPEED (times in ms rather than s), accelerates beyond
 #: TRACE_ACCEL, leaves a time gap longer than TRACE_GAP times its median sampling interval, or strays farther than
 #: TRACE_DISTANCE from the commanded path: a branch flip, a lost tracker lock, a mislabelled trace, not a robot's
 #: path error (robots track ISO paths within a few mm; their servos within tens of % of the commanded speed).
@@ -461,15 +462,25 @@ TRACE_GAP = 5.0
 TRACE_DISTANCE = 10.0  # mm
 
 
-def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: float = 1e3) -> list[str]:
-    """Why a recorded trace cannot be a robot following its path (see TRACE_*): [] when it can.
+def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: float = 1e3,
+                   points: int | None = None) -> list[str]:
+    """Why a recorded trace cannot be a robot following its path (see TRACE_*), or cannot resolve it: [] when
+    it can.
 
     t: (k,) s, sorted; xyz: (k, 3) attained positions and vertices: (v, 3) the commanded polyline, in a length
-    unit of ``unit_per_m`` per metre (mm by default); speed: the commanded path speed (that unit / s) or None.
+    unit of ``unit_per_m`` per metre (mm by default); speed: the commanded path speed (that unit / s) or None;
+    points: the path's calculation points m (a trace sampled more coarsely than they are spaced, the path's
+    length / m, cannot be scored at them), or None.
     """
     t = np.asarray(t, dtype=float)
     xyz = np.asarray(xyz, dtype=float)
     out = []
+    steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
+    if points and len(steps):
+        length = float(np.linalg.norm(np.diff(np.asarray(vertices, dtype=float), axis=0), axis=1).sum())
+        if np.median(steps) > length / points:
+            out.append(f"sampled every {np.median(steps):.4g} along a path of {length:.4g}, more coarsely than its "
+                       f"{points} calculation points are spaced")
     dt = np.diff(t)
     if len(dt) and np.median(dt) > 0:
         big = np.flatnonzero(dt > TRACE_GAP * np.median(dt))
@@ -482,6 +493,9 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
             d = np.linalg.norm(xyz[step:] - xyz[:-step], axis=1)
             v = d / (t[step:] - t[:-step])
             reference = speed if speed else np.percentile(v, 90)
+            if speed and np.percentile(v, 90) < speed / TRACE_SPEED:
+                out.append(f"moves at {np.percentile(v, 90) / unit_per_m:.3g} m/s (90th percentile), "
+                           f"{speed / np.percentile(v, 90):.0f} times slower than commanded (are the times in s?)")
             if reference > 0 and v.max() > TRACE_SPEED * reference:
                 k = int(np.argmax(v))
                 out.append(f"moves at {v[k] / unit_per_m:.3g} m/s at t = {t[k]:.3f} s, "
@@ -510,19 +524,25 @@ class NotSettled(InputError):
     (the robot did not settle), not a malformed file; the stabilization part then cannot be scored."""
 
 
-def _band_stabilization(t: np.ndarray, d: np.ndarray, band: float, label: str) -> dict:
-    """Stabilization time and overshoot for one band, from sorted times t (k,) and distances d (k,)."""
+WINDOW_SAMPLES = 3  # samples the settle window must hold: a mean, and motion within it, need a few
+
+
+def _band_stabilization(t: np.ndarray, d: np.ndarray, band: float, window: float, drift: float,
+                        label: str) -> dict:
+    """Stabilization time and overshoot for one band, from sorted times t (k,) and distances d (k,) to the
+    stable position, the settle window (s) and the drift (length) across it (:func:`stabilization`)."""
     inside = d <= band
     if not inside.any():
         raise NotSettled(f"{label}: never within the band {band:g} of the stable position (closest {d.min():g})")
     first_in = int(np.argmax(inside))
     excursions = first_in + np.flatnonzero(~inside[first_in:])
-    if excursions.size == 0:
-        settle = 0.0
-    elif excursions[-1] == len(t) - 1:
-        raise NotSettled(f"{label}: still outside the band {band:g} at the end of the record (t = {t[-1]:g} s)")
-    else:
-        settle = float(t[excursions[-1] + 1] - t[first_in])
+    if excursions.size and t[excursions[-1]] >= t[-1] - window:
+        raise NotSettled(f"{label}: still outside the band {band:g} at t = {t[excursions[-1]]:g} s, in the settle "
+                         f"window that defines the stable position (the record ends at t = {t[-1]:g} s)")
+    if drift >= band:
+        raise NotSettled(f"{label}: still moving in the settle window ({drift:.4g} across its {window:g} s): at that "
+                         f"speed it leaves the band {band:g} within half a window of the record's end")
+    settle = 0.0 if excursions.size == 0 else float(t[excursions[-1] + 1] - t[first_in])
     peak = float(d[first_in:].max())
     return {"t_s": settle, "OV": peak if peak > band else 0.0}
 
@@ -538,6 +558,10 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     - Stabilization time ``t_s`` = 0 if D stays ``<= b`` from t_in on; otherwise the time of the first
       sample after the last sample with ``D > b``, minus t_in (sample times, no interpolation).
     - Overshoot ``OV = max_{t >= t_in} D(t)`` when that exceeds b, else 0.
+    - The robot must be at rest in the settle window: a sample there outside the band, or a drift across the
+      window (its least-squares straight line) of b or more (at that speed it leaves the band within half a
+      window of the end), means it has not settled (:class:`NotSettled`); the window must hold at least
+      ``WINDOW_SAMPLES`` samples.
 
     Args:
         times: (k,) sample times (s), any order, k >= 2.
@@ -559,10 +583,17 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     if t[-1] - t[0] <= window:
         raise InputError(f"{label}: the samples span {t[-1] - t[0]:.4g} s, no more than the settle window "
                          f"({window:g} s) that defines the stable position: record until the robot has settled")
-    stable = x[t >= t[-1] - window].mean(axis=0)
+    last = t >= t[-1] - window
+    if last.sum() < WINDOW_SAMPLES:
+        raise InputError(f"{label}: the settle window ({window:g} s) holds {last.sum()} sample(s) (median interval "
+                         f"{np.median(np.diff(t)):.4g} s), too few to define the stable position (are the times in "
+                         f"s?)")
+    stable = x[last].mean(axis=0)
     d = np.linalg.norm(x - stable, axis=1)
+    tw = t[last] - t[last].mean()
+    drift = float(np.linalg.norm(tw @ (x[last] - stable)) / (tw @ tw) * (t[-1] - t[last][0])) if tw.any() else 0.0
     return {
-        float(b): _band_stabilization(t, d, _positive(b, label, "band"), label) for b in bands
+        float(b): _band_stabilization(t, d, _positive(b, label, "band"), window, drift, label) for b in bands
     }
 
 

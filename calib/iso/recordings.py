@@ -8,7 +8,8 @@ Files (lengths and angles in the units of ``cell.toml``, times in s; only ``cell
   the joint columns let a calibrated model re-score the test (``calib iso --model``);
 - ``iso/path_commanded.csv``: ``path,x,y,z``, the vertices of each commanded path (a polyline, in order, base
   frame); ``iso/path.csv``: ``path,trace,t,x,y,z``, the samples of each repeated trace;
-- ``iso/stabilization.csv``: ``trial,pose,t,x,y,z``, samples from the end of the commanded motion on;
+- ``iso/stabilization.csv``: ``trial,pose,t,x,y,z``, samples from the end of the commanded motion on (with a
+  commanded.csv, each pose one of it, each trial ending near it: as pose.csv, within 10 % of the reach);
 - ``iso/registration.csv`` (optional): ``point,x_base,y_base,z_base,x,y,z``, taught points for the frame.
 
 ``[iso]`` in ``cell.toml``:
@@ -218,14 +219,33 @@ def _near_commanded(poses: PoseRecords, commanded: dict, model: RobotModel, lu: 
                          for p, abc in zip(poses.pose, poses.abc)])
     for i in range(len(d)):
         if d[i] > far:
-            raise InputError(f"{poses.source}: row {poses.row[i]}: the attained position is {d[i] * 1e3:.4g} mm from "
-                             f"the commanded pose {poses.pose[i]!r}, more than {FAR_FROM_COMMAND:.0%} of the robot's "
-                             f"reach ({far * 1e3:.0f} mm): not a pose error; are the positions in the [units] length "
-                             f"({lu}) and in the frame [iso] frame says ({frame!r})?")
+            raise InputError(f"{poses.source}: row {poses.row[i]}: the attained position is "
+                             f"{_too_far(d[i], poses.pose[i], far, lu, frame)}")
         if turn[i] > FAR_FROM_MODEL_TURN:
             raise InputError(f"{poses.source}: row {poses.row[i]}: the attained orientation is "
                              f"{math.degrees(turn[i]):.4g} deg from the commanded pose {poses.pose[i]!r}: not a pose "
                              f"error; are a,b,c in the [units] angle ({au}), as roll, pitch, yaw about x, y, z?")
+
+
+def _too_far(d: float, pose: str, far: float, lu: str, frame: str) -> str:
+    return (f"{d * 1e3:.4g} mm from the commanded pose {pose!r}, more than {FAR_FROM_COMMAND:.0%} of the robot's "
+            f"reach ({far * 1e3:.0f} mm): not a pose error; are the positions in the [units] length ({lu}) and in "
+            f"the frame [iso] frame says ({frame!r})?")
+
+
+def _stabilization_near_commanded(path: Path, trials: dict, commanded: dict, model: RobotModel, lu: str,
+                                  frame: str) -> None:
+    """Error naming the first stabilization pose that is not a commanded one, or trial that settles further
+    from its commanded pose than ``FAR_FROM_COMMAND`` of the reach (its last sample)."""
+    far = FAR_FROM_COMMAND * model.chain.reach
+    for name, recorded in trials.items():
+        if name not in commanded:
+            raise InputError(f"{path}: pose {name!r} is not in commanded.csv ({', '.join(commanded)})")
+        for tr in recorded:
+            d = float(np.linalg.norm(tr.xyz[-1] - commanded[name][0]))
+            if d > far:
+                raise InputError(f"{path}: pose {name!r}, trial {tr.label!r}: its last sample is "
+                                 f"{_too_far(d, name, far, lu, frame)}")
 
 
 def _grouped(path: Path, group: str, member: str, L: float, to_base: np.ndarray) -> dict:
@@ -309,6 +329,8 @@ def load_iso(path, folder: str = ISO_DIR) -> IsoSet:
                                  f"({', '.join(path_commanded)})")
 
     stab = _grouped(files["stabilization"], "pose", "trial", L, to_base) if "stabilization" in files else {}
+    if stab and commanded:
+        _stabilization_near_commanded(files["stabilization"], stab, commanded, model, lu, opts["frame"])
 
     pairs = opts["distance_pairs"]
     if poses is not None:

@@ -121,7 +121,7 @@ def _path_table(iso: IsoSet) -> tuple[dict, list, list]:
         commanded = iso.path_commanded[name] * MM
         good = []
         for tr in traces:
-            problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed)
+            problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed, points=iso.path_points)
             if problems:
                 flagged.append({"path": name, "trace": tr.label, "problems": problems})
                 reasons.append(f"path {name}, trace {tr.label} left out: {problems[0]}")
