@@ -98,6 +98,18 @@ def test_verdict_compares_with_repeatability_and_noise_floor():
     assert factor == pytest.approx(20.0)
     assert "2.0x the measured repeatability" in line
     assert f"{0.06 / (np.sqrt(3) * 0.01):.1f}x the instrument's noise floor" in line
+    assert "1.2 mm -> 0.060 mm (20x better)" in line.replace("1.200", "1.2")
+
+
+def test_verdict_says_worse_and_quotes_the_rows_without_the_flagged():
+    # sweep 7: a failed fit read "1.572 -> 1.632 mm (1.0x better)" in a green box; a set with a flagged gross
+    # error quoted only its every-row figure while the status judged the rows without it
+    stats = lambda rms, n=10: ErrorStats(rms, rms, rms, rms, n)  # noqa: E731
+    _, line = verdict(BeforeAfter(stats(1.572), stats(1.632)), "validation", 0.01, None)
+    assert "1.572 mm -> 1.632 mm (1.04x worse)" in line
+    _, line = verdict(BeforeAfter(stats(226.9), stats(226.2)), "validation", 0.01, None,
+                      BeforeAfter(stats(1.448, 9), stats(0.359, 9)))
+    assert "(1.00x better), without the 1 flagged row 1.448 mm -> 0.359 mm" in line
 
 
 def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):
@@ -110,6 +122,24 @@ def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):
     # the same report as identify wrote, the predicted-accuracy map included (it was left out, sweep 3)
     assert (copy / "report.md").read_text() == (out / "report.md").read_text()
     assert "figures/accuracy_map.png" in (out / "report.md").read_text()
+
+
+def test_report_gives_parameters_in_mm_and_degrees_whatever_the_set_units(out, tmp_path):
+    # sweep 7: a set in m and rad had its parameters reported in rad to 4 decimals (j1.theta 0.0000 rad)
+    copy = tmp_path / "cal"
+    shutil.copytree(out, copy)
+    r = json.loads((copy / "result.json").read_text())
+    si = {"mm": ("m", 1e-3), "deg": ("rad", np.pi / 180)}
+    for p in r["parameters"]:
+        if p["unit"] in si:
+            p["unit"], f = si[p["unit"]]
+            for k in ("nominal", "estimate", "std"):
+                p[k] = None if p[k] is None else p[k] * f
+    (copy / "result.json").write_text(json.dumps(r))
+    assert main(["report", str(copy)]) == 0
+    section = lambda md: md.split("## 3. Parameters")[1].split("\n## ")[0]  # noqa: E731
+    assert section((copy / "report.md").read_text()) == section((out / "report.md").read_text())
+    assert "| deg |" in section((out / "report.md").read_text())
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium package is not installed")

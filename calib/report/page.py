@@ -20,6 +20,7 @@ from calib.errors import InputError
 from calib.inputs import read_text
 from calib.report import drawing
 from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult
+from calib.units import ANGLE, LENGTH
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
                 ("distance", "Distance accuracy and repeatability (paper Table 4)", ""),
@@ -97,14 +98,26 @@ def summary_rows(result: CalibrationResult) -> list[list]:
     return rows
 
 
-def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm: float | None) -> tuple[float, str]:
+def change_text(factor: float) -> str:
+    """An improvement factor (before / after) in words: "20x better", "4.03x better", "1.04x worse"."""
+    x = factor if factor >= 1 else 1 / factor
+    return (f"{x:.0f}x" if x >= 10 else f"{x:.2f}x") + (" better" if factor >= 1 else " worse")
+
+
+def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm: float | None,
+            without_flagged: BeforeAfter | None = None) -> tuple[float, str]:
     """(improvement factor, one-line verdict) comparing the accuracy after calibration (``headline``, the
-    ``which`` rows) with the measured repeatability (ISO RP_l, when recorded) and the instrument's noise floor
-    (sqrt(3) sigma per point, ``sigma_mm`` per coordinate)."""
+    ``which`` rows, every one of them; ``without_flagged``: the same without the flagged rows, given beside it)
+    with the measured repeatability (ISO RP_l, when recorded) and the instrument's noise floor (sqrt(3) sigma
+    per point, ``sigma_mm`` per coordinate)."""
     before, after = headline.before.rms_mm, headline.after.rms_mm
     factor = before / after if after else math.inf
     floor = math.sqrt(3) * sigma_mm
-    parts = [f"{which} RMS error {before:.3f} mm -> {after:.3f} mm ({factor:.1f}x better)"]
+    parts = [f"{which} RMS error {before:.3f} mm -> {after:.3f} mm ({change_text(factor)})"]
+    if without_flagged is not None:
+        b, a = without_flagged.before.rms_mm, without_flagged.after.rms_mm
+        k = headline.after.n - without_flagged.after.n
+        parts[0] += f", without the {k} flagged row{'s' if k != 1 else ''} {b:.3f} mm -> {a:.3f} mm"
     if repeatability_mm:
         parts.append(f"accuracy after calibration is {after / repeatability_mm:.1f}x the measured repeatability "
                      f"(RP_l {repeatability_mm:.3f} mm)")
@@ -240,7 +253,8 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
         rp = [v["RP_l"] for k, v in iso["before"]["pose"].items() if k != "Avg"]
         rep = sum(rp) / len(rp) if rp else None
     factor, line = verdict(result.headline, "validation" if result.validation else "calibration",
-                           result.instrument["sigma_mm"], rep)
+                           result.instrument["sigma_mm"], rep,
+                           result.validation_without_flagged if result.validation else None)
     robot, inst, counts = result.robot, result.instrument, result.counts
     ident = result.identifiability
 
@@ -257,7 +271,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
              ["calibration", f"{counts['calibration_poses']} poses, {counts['calibration_rows']} target measurements"],
              ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"
               + _registration_text(result.validation_registration)],
-             ["level", result.level], ["improvement factor", f"{factor:.1f}"]]
+             ["level", result.level], ["improvement factor", change_text(factor)]]
     noise = result.statistics.get("pose_noise")
     if noise:
         facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's "
@@ -275,7 +289,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
                                                                                ("after", block.after))]
         h.append(_table(oh, orows, "summary"))
         md += [_md_table(oh, orows), ""]
-    h.append(f'<p class="verdict">{html.escape(line)}</p>')
+    h.append(f'<p class="verdict {result.status}">{html.escape(line)}</p>')
     md += [f"**Verdict:** {line}", ""]
     text = prediction_text(result)
     if text:
@@ -319,9 +333,12 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     h.append("<h2>3. Parameters</h2>")
     md += ["## 3. Parameters", ""]
     prow = []
-    for p in result.parameters:
-        change = None if p.nominal is None else p.estimate - p.nominal
-        prow.append([p.name, p.unit, p.nominal, p.estimate, change, p.std, p.status])
+    for p in result.parameters:  # result.json's rows are in the set's units; the report's in mm and degrees
+        f = LENGTH[p.unit] * 1e3 if p.unit in LENGTH else ANGLE[p.unit] * 180 / math.pi if p.unit in ANGLE else 1.0
+        unit = "mm" if p.unit in LENGTH else "deg" if p.unit in ANGLE else p.unit
+        scaled = [None if v is None else v * f for v in (p.nominal, p.estimate, p.std)]
+        change = None if p.nominal is None else (p.estimate - p.nominal) * f
+        prow.append([p.name, unit, scaled[0], scaled[1], change, scaled[2], p.status])
     ph = ["parameter", "unit", "nominal", "estimate", "change", "std", "status"]
     h.append(_table(ph, prow, "params"))
     md += [_md_table(ph, prow), ""]
