@@ -99,8 +99,69 @@ def check_keys(d: dict, known, where: str, what: str = "key") -> None:
 
 
 def is_number(v) -> bool:
-    """A TOML int or float, not a boolean."""
+    """A TOML or JSON int or float, not a boolean."""
     return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def read_json(path, what: str):
+    """The content of a JSON file calib wrote (``what`` names it, :func:`read_text`): NaN, Infinity and numbers
+    beyond the float range refused, as calib never writes them; a one-line InputError."""
+    try:
+        return json.loads(read_text(path, what), parse_constant=_not_finite, parse_float=_finite_float)
+    except (json.JSONDecodeError, RecursionError, ValueError) as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from None
+
+
+def _not_finite(name: str):
+    raise ValueError(f"{name} is not a number calib writes (it writes null)")
+
+
+def _finite_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise ValueError(f"{text} is out of range")
+    return v
+
+
+def json_kind(v) -> str:
+    """How a JSON value reads in an error message."""
+    return "null" if v is None else "a list" if isinstance(v, list) else "an object" if isinstance(v, dict) \
+        else repr(v)[:40]
+
+
+def json_object(v, where: str, keys: dict | None = None) -> dict:
+    """``v`` checked as a JSON object, with ``keys`` {key: check} each present and passing its check (a function
+    of the value and its ``where``, e.g. :func:`json_number`); InputError naming ``where`` and the key."""
+    if not isinstance(v, dict):
+        raise InputError(f"{where}: expected an object, got {json_kind(v)}")
+    for key, check in (keys or {}).items():
+        if key not in v:
+            raise InputError(f"{where}: missing key {key!r}")
+        check(v[key], f"{where}.{key}")
+    return v
+
+
+def json_number(v, where: str, null: bool = False):
+    """``v`` checked as a JSON number (or null, with ``null``)."""
+    if (v is None and null) or is_number(v):
+        return v
+    raise InputError(f"{where}: expected a number, got {json_kind(v)}")
+
+
+def json_string(v, where: str) -> str:
+    """``v`` checked as a JSON string."""
+    if not isinstance(v, str):
+        raise InputError(f"{where}: expected a text, got {json_kind(v)}")
+    return v
+
+
+def json_texts(v, where: str) -> list:
+    """``v`` checked as a JSON list of texts."""
+    if not isinstance(v, list):
+        raise InputError(f"{where}: expected a list of texts, got {json_kind(v)}")
+    for i, x in enumerate(v):
+        json_string(x, f"{where}[{i}]")
+    return v
 
 
 def number_text(text: str, where: str, error=InputError) -> float:

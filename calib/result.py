@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import number_text, read_text
+from calib.inputs import json_number, json_object, json_string, json_texts, number_text, read_json, read_text
 from calib.robots.model import RobotModel
 from calib.tables import csv_rows, numeric_column
 from identification.parameters import LEVELS
@@ -314,10 +314,8 @@ def residuals_csv(result: CalibrationResult) -> str:
 
 def _stats(d, where: str, unit: str = "mm") -> ErrorStats | AngleStats:
     keys = [f"{k}_{unit}" for k in ("rms", "mean", "max", "p95")] + ["n"]
-    try:
-        return (ErrorStats if unit == "mm" else AngleStats)(*(d[k] for k in keys[:4]), int(d["n"]))
-    except (KeyError, TypeError, ValueError):
-        raise InputError(f"{where}: expected {{{', '.join(keys)}}}") from None
+    json_object(d, where, dict.fromkeys(keys, json_number))
+    return (ErrorStats if unit == "mm" else AngleStats)(*(float(d[k]) for k in keys[:4]), int(d["n"]))
 
 
 def _pair(d, where: str, unit: str = "mm") -> BeforeAfter | None:
@@ -375,10 +373,31 @@ def _accuracy_map(d, where: str) -> dict | None:
     return out
 
 
+RESULT_OBJECTS = {  # result.json's objects with the keys the report reads of them: {key: check}
+    "robot": {"name": json_string, "convention": json_string, "dof": json_number},
+    "instrument": {"kind": json_string, "sigma_mm": json_number},
+    "counts": dict.fromkeys(("calibration_poses", "calibration_rows", "validation_poses", "validation_rows"),
+                            json_number),
+    "provenance": {"command": json_string, "version": json_string, "inputs": json_object},
+    "prediction": dict.fromkeys(("validation_model_sigma_rms_mm", "validation_predicted_rms_mm", "noise_sigma_mm",
+                                 "validation_actual_rms_mm", "validation_within_95", "validation_rows"),
+                                json_number),
+    "validation_registration": {"frame": json_string, "targets": json_string},
+    "statistics": {}, "solver": {},
+}
+OPTIONAL_OBJECTS = ("prediction", "validation_registration")  # null when there are no validation rows
+
+
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
     """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
     if not isinstance(d, dict):
         raise InputError(f"{path}: not a result.json written by calib identify (expected an object)")
+    for key, fields in RESULT_OBJECTS.items():  # the parts a report reads, checked before it reads them
+        if key in OPTIONAL_OBJECTS and d.get(key) is None:
+            continue
+        json_object(d.get(key), f"{path}: {key}", fields)
+    for key in ("reasons", "notes"):
+        json_texts(d.get(key, []), f"{path}: {key}")
     try:
         ident = d["identifiability"]
         corr = d["correlation"]
@@ -497,11 +516,7 @@ def read_result(folder) -> CalibrationResult:
     path = folder / "result.json"
     if not path.is_file():
         raise InputError(f"{path}: missing file (run calib identify first)")
-    try:
-        d = json.loads(read_text(path, "result.json"), parse_constant=_not_finite, parse_float=_finite)
-    except (json.JSONDecodeError, RecursionError, ValueError) as exc:
-        raise InputError(f"{path}: not valid JSON: {exc}") from None
-    result = result_from_json(d, str(path))
+    result = result_from_json(read_json(path, "result.json"), str(path))
     rows = read_residuals(folder / "residuals.csv")
     for name in SETS:
         n, key = len(rows[name]) if name in rows else 0, f"{name}_rows"
@@ -512,12 +527,3 @@ def read_result(folder) -> CalibrationResult:
     return replace(result, rows=rows)
 
 
-def _not_finite(name: str):
-    raise ValueError(f"{name} is not a number result.json holds (calib writes null)")
-
-
-def _finite(text: str) -> float:
-    v = float(text)
-    if not np.isfinite(v):
-        raise ValueError(f"{text} is out of range")
-    return v

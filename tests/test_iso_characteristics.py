@@ -1,6 +1,8 @@
 """ISO 9283 characteristics: hand-worked examples and independent brute-force computations."""
 
+import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from calib.errors import InputError
 from calib.iso.characteristics import (
     NotSettled,
     average_row,
+    check_results,
     calculation_points,
     corner_deviations,
     distance_characteristics,
@@ -556,3 +559,27 @@ def test_average_row():
     assert average_row(rows) == pytest.approx({"AP_p": 2.0, "RP_l": 3.5, "n": 30.0})
     with pytest.raises(InputError, match="no rows"):
         average_row({})
+
+
+def test_iso_json_is_checked_before_a_report_reads_it():
+    """calib report's iso.json: tables of rows of numbers whose Avg row is their mean, stabilization bands of
+    t_s, t_max_s, OV; each fault a one-line error naming the key (sweep 7: a KeyError traceback, a NaN shown as
+    "-", an Avg of 5.0 over rows of mean 0.79 printed as is)."""
+    pose = {"P1": {"AP_p": 0.7, "RP_l": 0.04, "n": 30}, "P2": {"AP_p": 0.9, "RP_l": 0.05, "n": 30}}
+    good = {"pose": {**pose, "Avg": average_row(pose)}, "stabilization": {"P1": {"0.1": {"t_s": 0.06, "t_max_s": 0.09,
+            "OV": 0.18}}}, "after": {"pose": {**pose, "Avg": average_row(pose)}}, "reasons": [], "status": "ok"}
+    assert check_results(good, "iso.json") is good
+    bad = [
+        (lambda d: d["pose"]["P1"].pop("RP_l"), "iso.json: pose.P1: missing 'RP_l'"),
+        (lambda d: d["pose"]["Avg"].update(AP_p=5.0), "iso.json: pose.Avg.AP_p: 5.0 is not the mean of its rows"),
+        (lambda d: d["pose"]["P2"].update(AP_p="0.9"), "iso.json: pose.P2.AP_p: expected a number"),
+        (lambda d: d["after"]["pose"].update(P1=5), "iso.json: after: pose.P1: expected an object, got 5"),
+        (lambda d: d["stabilization"]["P1"]["0.1"].pop("OV"), "stabilization.P1.0.1: missing key 'OV'"),
+        (lambda d: d.update(status="fine"), "status 'fine'"),
+        (lambda d: d.update(reasons="x"), "reasons: expected a list of texts"),
+    ]
+    for edit, message in bad:
+        d = json.loads(json.dumps(good))
+        edit(d)
+        with pytest.raises(InputError, match=re.escape(message)):
+            check_results(d, "iso.json")

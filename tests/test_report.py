@@ -307,6 +307,16 @@ def _residual_cell(folder, column, value):
     (folder / "residuals.csv").write_text("".join(lines))
 
 
+def _json_edit(folder, keys, value):
+    """result.json with the value at ``keys`` replaced (sweep 7: 13 such edits gave tracebacks)."""
+    d = json.loads((folder / "result.json").read_text())
+    inner = d
+    for k in keys[:-1]:
+        inner = inner[k]
+    inner[keys[-1]] = value
+    (folder / "result.json").write_text(json.dumps(d))
+
+
 def _map_broken(folder):
     d = json.loads((folder / "result.json").read_text())
     d["accuracy_map"]["sigma_mm"] = d["accuracy_map"]["sigma_mm"][:-1]
@@ -335,6 +345,12 @@ def _selection_path_broken(folder):
     (lambda f: _residual_cell(f, "outlier", "x"), "row 2, column 'outlier': expected 0 or 1"),
     (lambda f: _residual_cell(f, "ey_after", "abc"), "row 2, column 'ey_after': not a number"),
     (_map_broken, "accuracy_map: expected"),
+    (lambda f: _json_edit(f, ["robot"], []), "result.json: robot: expected an object, got a list"),
+    (lambda f: _json_edit(f, ["counts", "validation_rows"], "10"), "counts.validation_rows: expected a number"),
+    (lambda f: _json_edit(f, ["provenance", "command"], None), "provenance.command: expected a text, got null"),
+    (lambda f: _json_edit(f, ["prediction"], "x"), "prediction: expected an object, got 'x'"),
+    (lambda f: _json_edit(f, ["calibration", "before", "rms_mm"], "x"), "calibration.before.rms_mm: expected a number"),
+    (lambda f: _json_edit(f, ["notes"], "x"), "notes: expected a list of texts"),
 ])
 def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, edit, message):
     folder = tmp_path / "copy"

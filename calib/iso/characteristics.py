@@ -13,11 +13,13 @@ Conventions
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
 from calib.errors import InputError
+from calib.inputs import json_number, json_object, json_texts
 
 # ----------------------------------------------------------------------------------------------
 # validation and statistics helpers
@@ -651,3 +653,56 @@ def average_row(rows: Mapping[str, Mapping]) -> dict:
         if _is_number(value) and all(key in row and _is_number(row[key]) for row in tables[1:])
     ]
     return {key: float(np.mean([row[key] for row in tables])) for key in columns}
+
+
+ROW_TABLES = ("pose", "distance", "path")  # {row: {column: number or null}}, with their Avg row
+STATUSES = ("ok", "warning", "failed")
+
+
+def check_results(d, where: str) -> dict:
+    """``iso.json`` content as :func:`calib.iso.tables.evaluate` writes it (its "after" and "compensated" parts
+    alike), checked: each table an object of rows of numbers (null where calib wrote a non-finite value), every
+    row with the columns of its table's Avg row and the Avg row their mean; stabilization {pose: {band: {t_s,
+    t_max_s, OV}}}; reasons a list of texts, status ok, warning or failed. An InputError names ``where`` and the
+    key."""
+    _check_part(d, where)
+    for part in ("after", "compensated"):
+        if d.get(part) is not None:
+            _check_part(d[part], f"{where}: {part}")
+    return d
+
+
+def _check_part(d, where: str) -> None:
+    json_object(d, where)
+    for name in ROW_TABLES:
+        if name in d:
+            _check_rows(json_object(d[name], f"{where}: {name}"), f"{where}: {name}")
+    for pose, v in json_object(d.get("vAP", {}), f"{where}: vAP").items():
+        _cell(v, f"{where}: vAP.{pose}")
+    for pose, bands in json_object(d.get("stabilization", {}), f"{where}: stabilization").items():
+        for band, v in json_object(bands, f"{where}: stabilization.{pose}").items():
+            json_object(v, f"{where}: stabilization.{pose}.{band}", dict.fromkeys(("t_s", "t_max_s", "OV"), _cell))
+    json_texts(d.get("reasons", []), f"{where}: reasons")
+    if d.get("status", "ok") not in STATUSES:
+        raise InputError(f"{where}: status {d.get('status')!r} is not {', '.join(STATUSES)}")
+
+
+def _cell(v, where: str):
+    return json_number(v, where, null=True)  # null: a value calib could not give (not finite)
+
+
+def _check_rows(rows: dict, where: str) -> None:
+    if not rows:
+        return
+    avg = json_object(rows.get("Avg"), f"{where}.Avg")
+    others = {k: json_object(v, f"{where}.{k}") for k, v in rows.items() if k != "Avg"}
+    for label, row in others.items():
+        for key in avg:
+            if key not in row:
+                raise InputError(f"{where}.{label}: missing {key!r} (a column of its Avg row)")
+        for key, v in row.items():
+            _cell(v, f"{where}.{label}.{key}")
+    for key, v in average_row(others).items():
+        if key in avg and not math.isclose(json_number(avg[key], f"{where}.Avg.{key}"), v,
+                                           rel_tol=1e-9, abs_tol=1e-12):
+            raise InputError(f"{where}.Avg.{key}: {avg[key]!r} is not the mean of its rows ({v!r})")

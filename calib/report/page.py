@@ -9,17 +9,15 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 import math
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from string import Template
 
-from calib.errors import InputError
-from calib.inputs import read_text
 from calib.report import drawing
-from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult
+from calib.iso.characteristics import check_results
+from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult, read_json
 from calib.units import ANGLE, LENGTH
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
@@ -185,13 +183,7 @@ def read_iso_json(path) -> dict | None:
     path = Path(path)
     if not path.is_file():
         return None
-    try:
-        results = json.loads(read_text(path, "iso.json"))
-    except (json.JSONDecodeError, RecursionError) as exc:
-        raise InputError(f"{path}: not valid JSON: {exc}") from None
-    if not isinstance(results, dict):
-        raise InputError(f"{path}: not an iso.json written by calib (expected an object)")
-    return iso_block(results)
+    return iso_block(check_results(read_json(path, "iso.json"), str(path)))
 
 
 def _img(name: str, png: bytes, alt: str) -> str:
