@@ -31,6 +31,7 @@ from pathlib import Path
 from calib.errors import InputError
 from calib.frames import matrix_to_quat, rot_x, rot_y, rot_z
 from calib.inputs import number_text, read_text, toml_key, toml_string
+from calib.tables import read_table
 
 FORMATS = ("leica-tscan", "qualisys-static", "points-csv")
 
@@ -57,15 +58,12 @@ def _checked(text: str, where: str) -> str:
 
 
 def _table(path: Path) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of a CSV file (1-based line numbers in errors: header = line 1)."""
-    rows = list(csv.reader(io.StringIO(read_text(path, "CSV file"), newline="")))
-    if not rows or not any(rows[0]):
-        raise InputError(f"{path}: empty file (expected a header line)")
-    header = [h.strip() for h in rows[0]]
-    body = rows[1:]
+    """Header and rows of a CSV file (:func:`calib.tables.read_table`: duplicated columns, comment and blank
+    lines refused), every row with a field for every column (row numbers in errors: header = row 1)."""
+    header, body = read_table(path)
     for i, r in enumerate(body):
-        if len(r) != len(header):
-            raise InputError(f"{path}: line {i + 2}: {len(r)} fields, the header has {len(header)}")
+        if len(r) < len(header):
+            raise InputError(f"{path}: row {i + 2}: {len(r)} fields, the header has {len(header)}")
     return header, body
 
 
@@ -93,7 +91,11 @@ def read_leica_tscan(path: Path) -> dict[int, list[dict[str, str]]]:
         elif "X=" in line:
             if current is None:
                 raise InputError(f"{path}: line {n}: a sample before the first 'Pos N' line")
-            values = dict(SAMPLE.findall(line))
+            pairs = SAMPLE.findall(line)
+            values = dict(pairs)
+            if len(values) < len(pairs):
+                twice = next(k for i, (k, _) in enumerate(pairs) if k in dict(pairs[:i]))
+                raise InputError(f"{path}: line {n}: {twice}= given twice in one sample")
             missing = [k for k in ("X", "Y", "Z", "RotX", "RotY", "RotZ") if k not in values]
             if missing:
                 raise InputError(f"{path}: line {n}: sample without {', '.join(missing)}")

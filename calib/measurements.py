@@ -411,7 +411,7 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     require_columns(path, header, REGISTRATION)
     if len(rows) < 3:
         raise InputError(f"{path}: {len(rows)} points; a rigid registration needs at least 3 (the paper uses 4)")
-    labels = [r[header.index("point")] for r in rows]
+    labels = list(text_column(path, header, rows, "point"))
     check_unique(path, labels, "point")
     base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "not a point in --unit")
     meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "not a point in --unit")

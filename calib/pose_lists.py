@@ -23,7 +23,7 @@ from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
 from calib.tables import (check_unique, csv_rows, has_joint_columns, numeric_column, positions, read_joints, read_table,
-                          require_columns)
+                          require_columns, text_column)
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
@@ -43,9 +43,8 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
     q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
-    kp = header.index("pose")
-    poses = [r[kp] for r in rows]
-    targets = [r[header.index("target")] for r in rows] if "target" in header else [target] * len(rows)
+    poses = list(text_column(path, header, rows, "pose"))
+    targets = list(text_column(path, header, rows, "target")) if "target" in header else [target] * len(rows)
     for i, t in enumerate(targets):
         if t not in model.targets:
             raise InputError(f"{path}: row {i + 2}: target {t!r} is not in the model's "

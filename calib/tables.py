@@ -140,7 +140,10 @@ def has_joint_columns(header: list[str]) -> bool:
 
 
 def joint_columns(path: Path, header: list[str], dof: int) -> list[str]:
-    """The joint columns q1..qN, checked against the model's number of joints."""
+    """The joint columns q1..qN, checked against the model's number of joints (q01 is not q1)."""
+    odd = [h for h in header if _JOINT_COLUMN.match(h) and h != f"q{int(h[1:])}"]
+    if odd:
+        raise InputError(f"{path}: column {odd[0]!r}: joint columns are named q1..q{dof}, without leading zeros")
     found = sorted((int(m.group(1)) for h in header if (m := _JOINT_COLUMN.match(h))))
     expected = list(range(1, dof + 1))
     if found != expected:

@@ -274,6 +274,23 @@ def test_predict_of_a_header_only_file_is_an_error(sim, cal, tmp_path, capsys):
     assert not (tmp_path / "p.csv").exists()
 
 
+@pytest.mark.parametrize("header, rows, words", [
+    # sweep 7: tracebacks (q01 read as joint 1 then looked up as 'q1'; a short row's label after the numbers)
+    (["pose", "target", "q01", *(f"q{k}" for k in range(2, 7))], [["A", "T1", 0, 0, 0, 0, 0, 0]],
+     ["column 'q01'", "without leading zeros"]),
+    ([*(f"q{k}" for k in range(1, 7)), "target", "pose"], [[0, 0, 0, 0, 0, 0, "T1", "A"], [1, 2, 3, 4, 5, 6, "T1"]],
+     ["row 3, column 'pose': empty label"]),
+    (["pose", "target", *(f"q{k}" for k in range(1, 7))], [["", "T1", 0, 0, 0, 0, 0, 0]],
+     ["row 2, column 'pose': empty label"]),
+])
+def test_predict_reads_its_joints_strictly(sim, cal, tmp_path, capsys, header, rows, words):
+    out, _ = cal
+    write_csv(tmp_path / "joints.csv", header, rows)
+    assert main(["predict", str(out / "model.toml"), str(tmp_path / "joints.csv"), "--out", str(tmp_path / "p.csv")]) == 2
+    line = one_error_line(capsys.readouterr().err, "predict")
+    assert str(tmp_path / "joints.csv") in line and all(w in line for w in words), line
+
+
 def _result_of_another_robot(result):
     result["robot"]["name"] = "ur5"
 
@@ -376,6 +393,7 @@ def _base_in_metres(rows):
 
 @pytest.mark.parametrize("edit, unit, words", [
     (lambda rows: rows[2].update(point="P1"), "mm", ["row 4, column 'point'", "'P1' is given twice"]),
+    (lambda rows: rows[0].update(point=" "), "mm", ["row 2, column 'point': empty label"]),
     (_base_in_metres, "mm", ["no rigid motion", "one length unit"]),
     (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument"]),  # mm read as m
     (lambda rows: rows[1].update(x="1e300"), "mm", ["row 3", "more than 1000 m from the instrument"]),

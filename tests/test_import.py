@@ -57,6 +57,7 @@ def test_leica_joints_file_with_trailing_empty_fields(tmp_path):
 @pytest.mark.parametrize("edit, words", [
     (dict(extra_line="\nthe operator's note\n"), ["scan.txt: line 25", "neither a 'Pos N' line nor a sample"]),
     (dict(remark="\nCnt=1 X=1 Y=2 RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6", "sample without Z"]),
+    (dict(remark="\nCnt=1 X=1 Y=2 Z=3 RotX=0 RotY=0 RotZ=0 X=9"), ["scan.txt: line 6", "X= given twice"]),
 ])
 def test_leica_tscan_lines_that_do_not_match_are_named(tmp_path, capsys, edit, words):
     export, joints = _leica(tmp_path, **edit)
@@ -152,6 +153,11 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
     (lambda p: _points(p), ["--sigma", "0.05", "--joint-columns", "a,b"], ["--joint-columns", "qualisys-static"]),
     (lambda p: _points(p), ["--sigma", "0.05", "--markers", "1"], ["--markers", "qualisys-static"]),
     (lambda p: _points(p), ["--sigma", "0.05", "--validation", "CAL"], ["the calibration recording itself"]),
+    # a column given twice was read from one of its copies (sweep 7: 99.7 mm imported as 1099.7 mm)
+    (lambda p: _points(p) or p.write_text("\n".join(line + "," + line.split(",")[-1] for line in
+                                                    p.read_text().splitlines()) + "\n"), ["--sigma", "0.05"],
+     ["cal.csv: duplicated column"]),
+    (lambda p: _points(p) or p.write_text(p.read_text() + "\n\n"), ["--sigma", "0.05"], None),  # trailing blanks
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")
