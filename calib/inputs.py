@@ -49,6 +49,19 @@ def _latin1(data: bytes) -> bool:
         return False
 
 
+def present(path) -> bool:
+    """Whether a file of a set is there: it exists, or it is a link (a dangling or looping link is a file the
+    user put there; reading it is then an error, never an optional file silently absent)."""
+    path = Path(path)
+    return path.is_symlink() or path.exists()
+
+
+def missing(path) -> str:
+    """Why a path cannot be read as a file: missing, or a link that leads nowhere."""
+    path = Path(path)
+    return "a link that leads to no file" if path.is_symlink() else "missing file"
+
+
 def read_text(path, what: str = "file") -> str:
     """The text of a file (see :func:`decode`); InputError when it is missing, a folder or unreadable."""
     path = Path(path)
@@ -57,7 +70,7 @@ def read_text(path, what: str = "file") -> str:
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise InputError(f"{path}: missing file") from None
+        raise InputError(f"{path}: {missing(path)}") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read: {exc.strerror or exc}") from None
     return decode(data, str(path))

@@ -14,7 +14,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, quat_to_matrix, register_points, registration_rotation_sigma
-from calib.inputs import Table, closest, read_toml, vector
+from calib.inputs import Table, closest, present, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
@@ -302,8 +302,8 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
     cell, model, instrument, lu, au = load_cell(set_dir)
     L, A = LENGTH[lu], ANGLE[au]
     poses_path = set_dir / "poses.csv"
-    if (set_dir / "poses.xlsx").exists():
-        if poses_path.exists():
+    if present(set_dir / "poses.xlsx"):
+        if present(poses_path):
             raise InputError(f"{set_dir}: both poses.csv and poses.xlsx: which are the calibration rows? keep one")
         poses_path = set_dir / "poses.xlsx"
     robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
@@ -314,13 +314,13 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
                              f"(commanded.csv, pose.csv, ...)")
     warnings = []
     calibration = None
-    if poses_path.exists() or require_poses:
+    if present(poses_path) or require_poses:
         if not model.targets:
             raise InputError(f"{set_dir / 'cell.toml'}: no [targets] defined")
         calibration = read_measurements(poses_path, model, L, A, instrument, margin, warnings)
         check_length_unit(calibration, model, lu)
     validation = None
-    if (set_dir / "validation.csv").exists():
+    if present(set_dir / "validation.csv"):
         validation = read_measurements(set_dir / "validation.csv", model, L, A, instrument, margin, warnings)
     priors, bounds = (), {}
     if calibration is not None:

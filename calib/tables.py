@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import number_text, read_text
+from calib.inputs import missing, number_text, read_text
 from calib.robots.chain import Chain
 from calib.units import joint_factors
 
@@ -33,7 +33,7 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     if path.is_dir():
         raise InputError(f"{path}: is a folder, expected a table file")
     if not path.is_file():
-        raise InputError(f"{path}: missing file")
+        raise InputError(f"{path}: {missing(path)}")
     if path.suffix == ".xlsx":
         rows = _xlsx_rows(path)
     else:

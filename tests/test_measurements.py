@@ -467,3 +467,13 @@ def test_a_length_joint_past_its_limit_gets_no_degrees_hint():
     assert "outside the joint limits" in str(lift.value) and "degrees" not in str(lift.value)
     with pytest.raises(InputError, match="look like degrees"):
         check_limits(Path("q.csv"), np.array([[0.1, 90.0]]), np.array([2]), chain, 1.0, 1.0)
+
+
+@pytest.mark.parametrize("name, target", [("validation.csv", "/nonexistent/validation.csv"),
+                                          ("poses.csv", "poses.csv")])  # dangling, and a link to itself
+def test_a_link_that_leads_nowhere_is_an_error_not_an_absent_file(tmp_path, name, target):
+    # sweep 7: a dangling validation.csv gave a calibration without validation, status ok
+    d = make_set(tmp_path)
+    (d / name).unlink(missing_ok=True)
+    (d / name).symlink_to(target)
+    expect_error(d, str(d / name), "a link that leads to no file")

@@ -37,7 +37,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix, so3_log
-from calib.inputs import Table, vector
+from calib.inputs import Table, present, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
 from calib.robots.chain import FAR_FROM_MODEL_TURN
 from calib.robots.model import RobotModel
@@ -148,7 +148,7 @@ def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str =
     if frame == "base":
         return np.eye(4), "base frame (as recorded)"
     reg = set_dir / folder / "registration.csv"
-    if reg.exists():
+    if present(reg):
         labels, base, meas = read_registration(reg, L)
         T_mb = register_points(base, meas)
         rms = math.sqrt(np.mean(np.sum((apply_transform(T_mb, base) - meas) ** 2, axis=1)))
@@ -302,7 +302,7 @@ def load_iso(path, folder: str = ISO_DIR) -> IsoSet:
                          f"({', '.join(model.targets) or 'none'})")
     files = {kind: iso_dir / name for kind, name in (
         ("commanded", "commanded.csv"), ("pose", "pose.csv"), ("path_commanded", "path_commanded.csv"),
-        ("path", "path.csv"), ("stabilization", "stabilization.csv")) if (iso_dir / name).exists()}
+        ("path", "path.csv"), ("stabilization", "stabilization.csv")) if present(iso_dir / name)}
     if not any(k in files for k in ("pose", "path", "stabilization")):
         raise InputError(f"{iso_dir}: no recordings (pose.csv, path.csv or stabilization.csv)")
     to_base, frame_source = _frame(set_dir, opts["frame"], model, L, folder)
