@@ -499,7 +499,7 @@ def cmd_iso_program(args) -> None:
 
 
 def cmd_compensate(args) -> None:
-    from calib.fileio import check_output_file, write_file
+    from calib.fileio import check_output_file, write_output_files
     from calib.pose_lists import compensation_csv, read_cartesian_targets
     from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
@@ -529,9 +529,8 @@ def cmd_compensate(args) -> None:
     result = compensate(model, nominal, targets, tcp=args.tcp, q_ref=q_ref, branch=branch)
     text = None if program_out is None else program(args.program, result.names, result.q, model,
                                                      stem=program_out.stem, title=f"calib compensate: {_command_line(args)}")
-    write_file(args.out, compensation_csv(result, model), args.force, inputs)  # both made before either is written
-    if text is not None:
-        write_file(program_out, text, args.force, inputs)
+    outputs = {args.out: compensation_csv(result, model)} | ({} if text is None else {program_out: text})
+    write_output_files(outputs, args.force, inputs)  # all or nothing
     out = Path(args.out)
     for line in summary(result, model, targets):
         print(line)

@@ -211,19 +211,48 @@ def check_output_file(path, inputs=(), force: bool = False) -> Path:
 
 
 def write_file(path, content: str | bytes, force: bool = False, inputs=()) -> Path:
-    """Write one output file whole: checked (:func:`check_output_file`), written beside it, renamed over it."""
-    path = check_output_file(path, inputs, force)
-    tmp = path.with_name(f".{path.name}.partial")
+    """Write one output file whole (:func:`write_output_files`)."""
+    return write_output_files({path: content}, force, inputs)[0]
+
+
+def write_output_files(files: dict, force: bool = False, inputs=()) -> list[Path]:
+    """Write output files {path: content}, all or nothing: each checked (:func:`check_output_file`), all
+    written beside their targets first (a failure removes every one of them and names the file), then each
+    renamed over its target, a replaced file moved aside until all are in (a failure puts them back). Returns
+    the paths, absolute."""
+    paths = [check_output_file(path, inputs, force) for path in files]
+    written = []
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_bytes(content) if isinstance(content, bytes) else tmp.write_text(content)
-        tmp.replace(path)
+        for path, content in zip(paths, files.values()):
+            tmp = path.with_name(f".{path.name}.partial")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            written.append(tmp)
+            tmp.write_bytes(content) if isinstance(content, bytes) else tmp.write_text(content)
     except OSError as exc:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        _remove(written)
         raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
     except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
+        _remove(written)
         raise
-    return path
+    done = []  # (target, its former content moved aside or None), to put back if a later one fails
+    try:
+        for tmp, path in zip(written, paths):
+            aside = path.with_name(f".{path.name}.old") if path.exists() else None
+            if aside is not None:
+                path.replace(aside)
+            done.append((path, aside))
+            tmp.replace(path)
+    except OSError as exc:
+        for target, aside in reversed(done):
+            with contextlib.suppress(OSError):
+                aside.replace(target) if aside is not None else target.unlink()
+        _remove(written)
+        raise InputError(f"{path}: cannot write: {exc.strerror or exc}") from None
+    _remove([aside for _, aside in done if aside is not None])
+    return paths
+
+
+def _remove(paths) -> None:
+    for p in paths:
+        with contextlib.suppress(OSError):
+            p.unlink()

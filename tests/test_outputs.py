@@ -196,3 +196,30 @@ def test_a_name_too_long_for_its_temporary_is_refused_before_any_work(tmp_path):
         with pytest.raises(InputError, match="a name of 250 bytes"):
             check(tmp_path / ("x" * 250))
         check(tmp_path / ("y" * 246))  # fits with the temporary's suffix
+
+
+@pytest.mark.parametrize("stage", ["write", "rename"])
+def test_output_files_are_written_all_or_nothing(tmp_path, monkeypatch, stage):
+    # sweep 7: export --urdf A --table B left A written when B could not be; compensate likewise its CSV
+    a, b = tmp_path / "a.csv", tmp_path / "b.txt"
+    a.write_text("old a")
+    real_write, real_replace = Path.write_text, Path.replace
+
+    def write_text(self, *args, **kw):
+        if stage == "write" and self.name == ".b.txt.partial":
+            raise OSError(28, "No space left on device")
+        return real_write(self, *args, **kw)
+
+    def replace(self, target):
+        if stage == "rename" and Path(target) == b:
+            raise OSError(1, "Operation not permitted")
+        return real_replace(self, target)
+
+    monkeypatch.setattr(Path, "write_text", write_text)
+    monkeypatch.setattr(Path, "replace", replace)
+    with pytest.raises(InputError, match="b.txt: cannot write"):
+        fileio.write_output_files({a: "new a", b: "new b"}, force=True)
+    assert a.read_text() == "old a" and not b.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["a.csv"]
+    monkeypatch.undo()
+    fileio.write_output_files({a: "new a", b: "new b"}, force=True)
+    assert (a.read_text(), b.read_text()) == ("new a", "new b") and len(list(tmp_path.iterdir())) == 2

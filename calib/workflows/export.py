@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from calib.errors import InputError
-from calib.fileio import check_output_file, write_file
+from calib.fileio import write_output_files
 from calib.robots.model import RobotModel
 from calib.robots.tables import changes_table, parameter_table
 from calib.robots.urdf import model_to_urdf
@@ -23,9 +23,9 @@ def table_paths(out) -> tuple[Path, Path]:
 
 def write_exports(model: RobotModel, *, urdf=None, table=None, changes_nominal: RobotModel | None = None,
                   changes=None, measurement_frame: bool = True, force: bool = False, inputs=()) -> list[Path]:
-    """Write the requested exports (URDF file, OUT.csv/OUT.md table, CHANGES.csv/CHANGES.md), each file whole;
-    every output is checked before any is written (none may be an input, or exist without ``force``).
-    Returns the paths written."""
+    """Write the requested exports (URDF file, OUT.csv/OUT.md table, CHANGES.csv/CHANGES.md), all or nothing
+    (:func:`calib.fileio.write_output_files`: none may be an input, or exist without ``force``). Returns the
+    paths written."""
     texts = []  # (path, text): a list, so that two exports of one name are seen
     if urdf is not None:
         texts.append((Path(urdf), model_to_urdf(model, measurement_frame=measurement_frame)))
@@ -36,7 +36,4 @@ def write_exports(model: RobotModel, *, urdf=None, table=None, changes_nominal: 
     for path, _ in texts:
         if seen.setdefault(path.resolve(), path) is not path:
             raise InputError(f"{path}: two exports would write this file; give them different names")
-    texts = dict(texts)
-    for path in texts:
-        check_output_file(path, inputs, force)
-    return [write_file(path, text, force, inputs) for path, text in texts.items()]
+    return write_output_files(dict(texts), force, inputs)
