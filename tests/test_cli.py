@@ -306,7 +306,10 @@ def _foreign_names(result):
 @pytest.mark.parametrize("edit, message", [
     (_result_of_another_robot, "not of this model's 'aubo_i5'"),
     (_negated_covariance, "not symmetric positive semi-definite"),
-    (_foreign_names, "none of its parameters"),
+    (_foreign_names, "covariance: parameter 'x0' is not one of this model's"),
+    (lambda r: r["covariance"]["names"].__setitem__(-1, "j9.theta"), "parameter 'j9.theta' is not one of"),
+    (lambda r: r["covariance"].update(matrix=[[v * 1e300 for v in row] for row in r["covariance"]["matrix"]]),
+     "no calibration's estimate is known to worse than 1000 m or rad"),
 ])
 def test_predict_refuses_a_covariance_not_of_the_model(sim, cal, tmp_path, capsys, edit, message):
     out, _ = cal

@@ -76,10 +76,13 @@ def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
     return None
 
 
+PLAUSIBLE_STD = 1e3  # m or rad (SI): a standard deviation no identification gives
+
+
 def read_covariance(path, model: RobotModel) -> Covariance | None:
     """The ``covariance`` block of a result.json (None when the file or the block is absent), checked to be of
     ``model``'s robot (its name and joints, as result.json's ``robot`` records them) and a covariance
-    (symmetric, positive semi-definite)."""
+    (symmetric, positive semi-definite, of the model's parameters, with plausible variances)."""
     import json
 
     path = Path(path)
@@ -107,6 +110,14 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
         raise InputError(f"{path}: covariance: expected {{names, matrix}} ({exc})") from None
     if not np.all(np.isfinite(matrix)):
         raise InputError(f"{path}: covariance: not finite")
+    known = set(parameter_set(chain, {t: np.asarray(v)[:3] for t, v in model.targets.items()}, 6).names)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise InputError(f"{path}: covariance: parameter {unknown[0]!r} is not one of this model's")
+    if np.abs(np.diag(matrix)).max(initial=0.0) > PLAUSIBLE_STD ** 2:
+        k = int(np.argmax(np.abs(np.diag(matrix))))
+        raise InputError(f"{path}: covariance: the variance of {names[k]} is {matrix[k, k]:.3g} (SI): no "
+                         f"calibration's estimate is known to worse than {PLAUSIBLE_STD:g} m or rad")
     scale = max(float(np.abs(matrix).max(initial=0.0)), 1e-300)
     if np.abs(matrix - matrix.T).max(initial=0.0) > 1e-9 * scale or \
             np.linalg.eigvalsh(0.5 * (matrix + matrix.T)).min(initial=0.0) < -1e-9 * scale:
