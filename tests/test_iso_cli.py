@@ -338,6 +338,23 @@ def test_stabilization_trials_are_checked_against_their_commanded_pose(sim, tmp_
     assert all(w in err for w in words) and "Traceback" not in err and not (tmp_path / "res").exists()
 
 
+@pytest.mark.parametrize("name, column, value, words", [
+    ("path.csv", "x", "1e30", ["path.csv: row 2: position (1e+30", "more than 1000 m"]),
+    ("stabilization.csv", "t", "1e300", ["stabilization.csv: row 2, column 't': 1e+300 s"]),
+])
+def test_iso_samples_far_off_in_space_or_time_are_refused(sim, tmp_path, capsys, name, column, value, words):
+    # sweep 7: a sample at 1e30 mm only dropped its trace; a time of 1e300 s was reported without its row
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    rows = list(csv.reader((s / "iso" / name).open()))
+    rows[1][rows[0].index(column)] = value
+    with (s / "iso" / name).open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 2
+    err = capsys.readouterr().err
+    assert all(w in err for w in words) and "Traceback" not in err, err
+
+
 def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim, tmp_path, capsys):
     # 30 mm off every command (a badly set-up TCP: beyond a robot's error, within 10 % of the reach) is scored
     # as such; 300 mm off (another frame or unit) is refused naming the file and the row

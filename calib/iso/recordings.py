@@ -41,7 +41,8 @@ from calib.inputs import Table, present, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
 from calib.robots.chain import FAR_FROM_MODEL_TURN
 from calib.robots.model import RobotModel
-from calib.tables import has_joint_columns, numeric_column, read_joints, read_table, require_columns, text_column
+from calib.tables import (has_joint_columns, numeric_column, positions, read_joints, read_table, require_columns,
+                          text_column)
 from calib.units import ANGLE, LENGTH
 
 ISO_DIR = "iso"
@@ -97,8 +98,9 @@ class IsoSet:
     files: dict = field(default_factory=dict)  # kind -> Path
 
 
-def _xyz(path: Path, header, rows, L: float, names=("x", "y", "z")) -> np.ndarray:
-    return np.column_stack([numeric_column(path, header, rows, c) for c in names]) * L
+def _xyz(path: Path, header, rows, L: float) -> np.ndarray:
+    """(n, 3) positions (m) of columns x, y, z, each within MAX_DISTANCE of its frame's origin."""
+    return positions(path, header, rows, ("x", "y", "z"), L, "its frame's origin", "not a position in [units] length")
 
 
 def _angles(path: Path, header, rows, A: float) -> np.ndarray | None:
@@ -248,12 +250,20 @@ def _stabilization_near_commanded(path: Path, trials: dict, commanded: dict, mod
                                  f"{_too_far(d, name, far, lu, frame)}")
 
 
+MAX_RECORD = 86400.0  # s: the samples of an ISO 9283 recording lie within a day of each other
+
+
 def _grouped(path: Path, group: str, member: str, L: float, to_base: np.ndarray) -> dict:
     """``{group label: [Trace]}`` from a file with columns group, member, t, x, y, z (first-appearance order)."""
     header, rows = _table(path, [group, member, "t", "x", "y", "z"])
     g = text_column(path, header, rows, group)
     k = text_column(path, header, rows, member)
     t = numeric_column(path, header, rows, "t")
+    far = np.abs(t - np.median(t)) > MAX_RECORD
+    if far.any():
+        r = int(np.argmax(np.abs(t - np.median(t))))
+        raise InputError(f"{path}: row {r + 2}, column 't': {t[r]:g} s, more than {MAX_RECORD:g} s from the "
+                         f"file's median time: not a time of one test (the times are in s)")
     xyz = apply_transform(to_base, _xyz(path, header, rows, L))
     index: dict = {}
     for i, key in enumerate(zip(g, k)):
