@@ -306,6 +306,10 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
         if present(poses_path):
             raise InputError(f"{set_dir}: both poses.csv and poses.xlsx: which are the calibration rows? keep one")
         poses_path = set_dir / "poses.xlsx"
+    if "iso" in cell:  # checked with the rest of cell.toml, whatever the command (not only by calib iso)
+        from calib.iso.recordings import options  # it reads cell.toml with this module
+
+        options(cell, set_dir / "cell.toml", L, model)
     robot = Table(cell["robot"], f"{set_dir / 'cell.toml'} [robot]")
     margin = robot.number("limit_margin", 0.0, 0.0, 1e3)
     for folder in ("iso", "iso_compensated"):

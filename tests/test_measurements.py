@@ -477,3 +477,10 @@ def test_a_link_that_leads_nowhere_is_an_error_not_an_absent_file(tmp_path, name
     (d / name).unlink(missing_ok=True)
     (d / name).symlink_to(target)
     expect_error(d, str(d / name), "a link that leads to no file")
+
+
+def test_an_iso_section_is_checked_by_every_command(tmp_path):
+    # sweep 7: tcp = "T9" passed calib info and let identify leave the ISO part out with a warning, exit 0
+    d = make_set(tmp_path)
+    edit_cell(d, 'tcp = "T1"', 'tcp = "T9"')
+    expect_error(d, "cell.toml [iso] tcp: 'T9' is not one of the [targets]")

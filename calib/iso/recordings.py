@@ -145,6 +145,16 @@ def _options(cell: dict, cell_path: Path, L: float) -> dict:
             "tcp": t.string("tcp") if "tcp" in t else None}
 
 
+def options(cell: dict, cell_path: Path, L: float, model: RobotModel) -> dict:
+    """The ``[iso]`` options of a cell.toml (L: m per length unit), checked: keys, values, the tcp one of the
+    model's targets."""
+    opts = _options(cell, cell_path, L)
+    if opts["tcp"] is not None and opts["tcp"] not in model.targets:
+        raise InputError(f"{cell_path} [iso] tcp: {opts['tcp']!r} is not one of the [targets] "
+                         f"({', '.join(model.targets) or 'none'})")
+    return opts
+
+
 def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str = ISO_DIR) -> tuple[np.ndarray, str]:
     """(4, 4) transform base <- recording frame, and where it came from."""
     if frame == "base":
@@ -306,10 +316,7 @@ def load_iso(path, folder: str = ISO_DIR) -> IsoSet:
     iso_dir = set_dir / folder
     if not iso_dir.is_dir():
         raise InputError(f"{iso_dir}: missing folder (the ISO 9283 recordings: commanded.csv, pose.csv, ...)")
-    opts = _options(cell, set_dir / "cell.toml", L)
-    if opts["tcp"] is not None and opts["tcp"] not in model.targets:
-        raise InputError(f"{set_dir / 'cell.toml'} [iso] tcp: {opts['tcp']!r} is not one of the [targets] "
-                         f"({', '.join(model.targets) or 'none'})")
+    opts = options(cell, set_dir / "cell.toml", L, model)
     files = {kind: iso_dir / name for kind, name in (
         ("commanded", "commanded.csv"), ("pose", "pose.csv"), ("path_commanded", "path_commanded.csv"),
         ("path", "path.csv"), ("stabilization", "stabilization.csv")) if present(iso_dir / name)}
