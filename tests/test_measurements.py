@@ -311,7 +311,8 @@ def test_m_rad_units_give_the_same_si_arrays(tmp_path):
                      ("sigma_per_m = 0.0004000", f"sigma_per_m = {0.0004 * L!r}"),
                      ("T1 = [0.000, 0.000, 60.000]", f"T1 = [0.0, 0.0, {60.0 * L!r}]"),
                      ("T2 = [50.000, 0.000, 40.000]", f"T2 = [{50.0 * L!r}, 0.0, {40.0 * L!r}]"),
-                     ("T3 = [0.000, 50.000, 40.000]", f"T3 = [0.0, {50.0 * L!r}, {40.0 * L!r}]")):
+                     ("T3 = [0.000, 50.000, 40.000]", f"T3 = [0.0, {50.0 * L!r}, {40.0 * L!r}]"),
+                     ("path_speed = 250", "path_speed = 0.25")):  # the [iso] section is checked too
         assert cell.count(old) == 1
         cell = cell.replace(old, new)
     (d / "cell.toml").write_text(cell)
