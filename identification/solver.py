@@ -305,6 +305,27 @@ def identifiability(problem: Problem, state: State, free: np.ndarray, weights=No
     return analyse(R, np.ones(problem.ps.size), problem.ps.names, free, problem.ps.is_frame())
 
 
+def _every_row(problem: Problem, starts: tuple[State, State], est: np.ndarray, est_every: np.ndarray,
+               weights: np.ndarray, priors: Priors | None, bounds, threshold: float) -> LMResult | None:
+    """The fit of every row (of the parameters ``est_every`` they identify), from the fit of the rows of
+    ``weights`` (of the parameters ``est``) or else from the state that fit started from (``starts``), when it
+    explains each row within ``threshold`` times the noise the fit without the excluded ones found (its
+    sigma_hat, in units of the declared sigmas, at least 1); None otherwise.
+
+    The outlier rounds judge an excluded row by a fit without it; with few rows per parameter that fit follows
+    its own rows and predicts the others badly (and the robust start judges them by the nominal model), so
+    clean rows can stay out. Rows with gross errors cannot pass: a fit that takes them in leaves them, or the
+    rows they pull, far beyond the noise of the rows without them."""
+    ev = problem.evaluate(starts[0], weights)
+    dof = int(np.count_nonzero(weights)) * problem.n_res - len(est)
+    scale = max(1.0, float(np.sqrt(ev.r @ ev.r / dof))) if dof > 0 else 1.0
+    for state in starts:
+        res = levenberg_marquardt(problem, state, est_every, None, priors=priors, bounds=bounds)
+        if np.abs(problem.residuals(res.state)).max(initial=0.0) <= threshold * scale:
+            return res
+    return None
+
+
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True) -> Fit:
@@ -327,7 +348,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
     total_it = 0
     history = []
     notes = []
-    first_cost = None
+    first_cost, first_state = None, state
     for _ in range(max_rounds):
         res = levenberg_marquardt(problem, state, est, weights, priors=priors, bounds=bounds, progress=progress)
         state, total_it = res.state, total_it + res.iterations
@@ -346,6 +367,17 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             break
         outliers = flagged
         weights = problem.row_weights(~outliers)
+    if outlier_threshold is not None and outliers.any():
+        every = identifiability(problem, state, free)  # more rows may identify more parameters
+        readmitted = _every_row(problem, (state, first_state), est, every.estimated, weights, priors, bounds,
+                                outlier_threshold)
+        if readmitted is not None:
+            ident, est = every, every.estimated
+            notes.append(f"{np.count_nonzero(outliers)} rows excluded on the way (the start's model, or a fit "
+                         f"without them, did not explain them) are explained by the fit of every row: none excluded")
+            history.append(readmitted)
+            state, weights, outliers = readmitted.state, problem.row_weights(), np.zeros(problem.m, bool)
+            total_it += readmitted.iterations
     cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
     last = history[-1]
     return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,

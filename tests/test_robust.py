@@ -109,3 +109,16 @@ def test_alternate_from_sums_matches_the_rows(offset_m):
         np.testing.assert_allclose(t[b], tb, atol=1e-12 * (1 + offset_m))
         np.testing.assert_allclose(out[b], tgb, atol=1e-12 * (1 + offset_m))
     np.testing.assert_array_equal(out[1, 2], tg[1, 2])
+
+
+@pytest.mark.parametrize("robot, poses, seed", [("aubo_i5", 8, 9), ("abb_irb120", 8, 4), ("abb_irb120", 12, 4),
+                                                ("aubo_i5", 6, 1)])
+def test_clean_rows_of_a_small_set_are_all_kept(tmp_path, robot, poses, seed):
+    # sweep 7: with few poses the start (nominal kinematics) excluded 9 of 24 clean rows, and the fit of the rest
+    # followed its rows too closely to re-admit them (validation 3.0 mm, 142 mm on the IRB 120, against 0.03)
+    simulate_set(robot, tmp_path / "s", poses, 30, seed)
+    mset = load_set(tmp_path / "s")
+    r = calibrate(mset, select="none")
+    kept = calibrate(mset, select="none", keep_outliers=True)
+    assert r.outliers == () and r.validation.after.rms_mm == pytest.approx(kept.validation.after.rms_mm, rel=1e-6)
+    assert r.validation.after.rms_mm < 0.15
