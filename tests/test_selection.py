@@ -103,3 +103,21 @@ def test_workspace_folds_hold_whole_poses_and_cover_every_row():
         assert np.array_equal(m, np.isin(pb.pose, poses))  # a pose's rows together
     with pytest.raises(ValueError, match="grouping"):
         _folds(pb, active, "cluster")
+
+
+def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
+    # sweep 7: once the selection fixed a parameter, the unidentifiable ones (j1.*, j6.d, ...) were listed as
+    # plain "fixed", the report lost its table of them and the rank counted the selected parameters
+    from calib.measurements import load_set
+    from calib.virtual_cell import simulate_set
+    from calib.workflows.identify import calibrate
+
+    simulate_set("aubo_i5", tmp_path / "s", 12, 10, 8)
+    mset = load_set(tmp_path / "s")
+    auto, none = calibrate(mset), calibrate(mset, select="none")
+    assert auto.selection["fixed"]  # this set's selection leaves some out
+    assert auto.identifiability.unidentifiable == none.identifiability.unidentifiable != ()
+    assert auto.identifiability.rank == none.identifiability.rank
+    status = {p.name: p.status for p in auto.parameters}
+    assert {n for n, _ in none.identifiability.unidentifiable} <= {n for n, s in status.items() if s == "unidentifiable"}
+    assert {n for n, s in status.items() if s == "not selected"} == set(auto.selection["fixed"])

@@ -168,13 +168,13 @@ def _observability(problem: Problem, fit: Fit) -> dict:
 
 
 def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.ndarray,
-                     not_selected: set = frozenset()) -> tuple[ParameterRow, ...]:
+                     not_selected: set = frozenset(), identified: Fit | None = None) -> tuple[ParameterRow, ...]:
     """Parameters in the set's units: nominal, estimate, std, status (estimated, unidentifiable, not selected,
     fixed)."""
     L, A = mset.L, mset.A
     std = np.full(ps.size, np.nan)
     std[fit.estimated] = fit.std
-    unident = {i for i, _ in fit.identifiability.unidentifiable}
+    unident = {i for i, _ in (identified or fit).identifiability.unidentifiable}
     estimated = set(fit.estimated.tolist())
     rpy = matrix_to_rpy(fit.state.base_transform(ps)[:3, :3])
     rows = []
@@ -316,7 +316,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     notes += _unused(mset, ps, after)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state),
-                     _selection_json(selection))
+                     _selection_json(selection), full)
     cov = Covariance(tuple(result.correlation_names), after.cov)
     if mset.validation is not None:
         result = replace(result, prediction=_prediction_check(mset, result, cov, _noise_scale(after)))
@@ -418,7 +418,9 @@ def _selection_json(sel) -> dict | None:
 
 
 def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, compiled: bool, build_s, solve_s,
-            command, observability, calibrated, before_model, selection) -> CalibrationResult:
+            command, observability, calibrated, before_model, selection, full: Fit) -> CalibrationResult:
+    """The result of a calibration; ``full``: the fit of every identifiable parameter (``after`` itself without
+    a selection), whose identifiability is reported (a selection fixes parameters the data do identify)."""
     cal = rows["calibration"]
     norm = lambda e: np.linalg.norm(e, axis=1)
     kept = ~cal.outlier  # before and after over the same rows: those the calibrated fit kept (the rows the
@@ -437,7 +439,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
     est_names = [ps.names[i] for i in after.estimated]
     std = after.std
     model, meas = mset.model, mset.calibration
-    ident = after.identifiability
+    ident = full.identifiability
     return CalibrationResult(
         level=level, status="ok", reasons=(),
         robot={"name": model.chain.name, "convention": model.chain.convention, "dof": model.chain.dof,
@@ -454,9 +456,9 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         validation_registration=None if val is None else {"frame": mset.validation_frame,
                                                           "targets": mset.validation_targets},
         notes=tuple(dict.fromkeys(mset.warnings + notes + before.notes + after.notes)),  # each said once
-        parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set()),
+        parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set(), full),
         identifiability=IdentifiabilitySummary(
-            int(len(after.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,
+            int(len(full.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,
             tuple((ps.names[i], r) for i, r in ident.unidentifiable),
             tuple(correlated_pairs(after.cov, est_names))),
         correlation_names=tuple(est_names),
