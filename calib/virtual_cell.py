@@ -20,7 +20,7 @@ from calib.errors import InputError
 from calib.fileio import write_folder
 from calib.inputs import closest, toml_string
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
-from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, is_length, parameter_names, parameter_roles, parameter_values,
+from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, length_parameters, parameter_names, parameter_roles, parameter_values,
                                 with_parameters)
 from calib.robots.model import RobotModel
 from calib.robots.model_file import builtin_names, load_model, model_to_toml, resolve_model_path
@@ -95,14 +95,15 @@ def perturbed_parameters(model: RobotModel, sizes: ErrorSizes, rng: np.random.Ge
     chain = model.chain
     kinds = {j.name: j.kind for j in chain.joints}
     out = parameter_values(chain)
-    for k, (name, role) in enumerate(zip(parameter_names(chain), parameter_roles(chain))):
+    for k, (name, role, length) in enumerate(zip(parameter_names(chain), parameter_roles(chain),
+                                                 length_parameters(chain))):
         owner = name.rsplit(".", 1)[0]
         if owner == "flange":
             continue
         if role == ZERO:
             size = sizes.length if kinds[owner] == PRISMATIC else sizes.joint_zero
         elif role == GEOMETRIC:
-            size = sizes.beta if name.endswith(".beta") else sizes.length if is_length(name) else sizes.angle
+            size = sizes.beta if name.endswith(".beta") else sizes.length if length else sizes.angle
         else:
             size = 0.0  # held, drawn all the same: one draw per joint parameter keeps the cells of a seed
         out[k] += size * rng.standard_normal()

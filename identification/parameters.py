@@ -15,7 +15,7 @@ from functools import cached_property
 
 import numpy as np
 
-from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, Chain, is_length, parameter_names, parameter_roles,
+from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, Chain, length_parameters, parameter_names, parameter_roles,
                                 parameter_values)
 
 LEVELS = ("registration", "offsets", "geometric", "compliance")
@@ -72,7 +72,7 @@ def parameter_set(chain: Chain, targets: dict[str, np.ndarray], target_dim: int)
     """The full parameter vector for a chain and its targets (reference values: nominal chain, zero increments)."""
     kin_names = parameter_names(chain)
     names = list(kin_names) + list(BASE)
-    units = ["m" if is_length(n) else "rad" for n in kin_names] + ["m"] * 3 + ["rad"] * 3
+    units = ["m" if length else "rad" for length in length_parameters(chain)] + ["m"] * 3 + ["rad"] * 3
     nominal = list(parameter_values(chain)) + [0.0] * 6
     for t, v in targets.items():
         names += [f"{t}.x", f"{t}.y", f"{t}.z"]

@@ -40,8 +40,8 @@ def test_irb120_registration_matches_published_nominal_error(irb120):
     assert r.calibration.after.max_mm == pytest.approx(11.85, abs=0.005)  # published
 
 
-@pytest.mark.parametrize("select, val_after, rank", [("auto", 0.2405, 32), ("none", 0.2394, 33)])
-def test_irb120_geometric_on_test_set_1(irb120, select, val_after, rank):
+@pytest.mark.parametrize("select, val_after, estimated", [("auto", 0.2405, 32), ("none", 0.2394, 33)])
+def test_irb120_geometric_on_test_set_1(irb120, select, val_after, estimated):
     # the source's redundant kinematic fit: 0.36 mm RMS on test set 1 (published, Wu 2015's repository)
     r = calibrate(irb120, level="geometric", select=select)
     assert r.validation.after.rms_mm < 0.36  # published figure, beaten
@@ -49,9 +49,9 @@ def test_irb120_geometric_on_test_set_1(irb120, select, val_after, rank):
     assert r.validation.before.rms_mm == pytest.approx(3.927, abs=SLACK)  # regression pin
     assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)  # regression pin
     assert any("P4" in n for n in r.notes)  # test set 1's own point, fitted alone
-    assert r.identifiability.rank == rank  # regression pin (33 identifiable; selection fixes one)
-    if select == "none":
-        assert dict(r.identifiability.unidentifiable)["j1.theta"] == "not separable from base.rz"
+    assert r.identifiability.rank == 33  # regression pin: 33 identifiable, whatever the selection then fixes
+    assert sum(p.status == "estimated" for p in r.parameters) == estimated  # regression pin: selection fixes one
+    assert dict(r.identifiability.unidentifiable)["j1.theta"] == "not separable from base.rz"
 
 
 def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):

@@ -125,9 +125,12 @@ def parameter_values(chain: Chain) -> np.ndarray:
     return np.array(vals + list(chain.flange), dtype=float)
 
 
-def is_length(name: str) -> bool:
-    """Whether a parameter name (``"j2.a"``, ``"flange.z"``) denotes a length (m) rather than an angle (rad)."""
-    return name.rsplit(".", 1)[-1] in LENGTH_PARAMETERS
+def length_parameters(chain: Chain) -> np.ndarray:
+    """(n_kin,) mask of the kinematic parameters (:func:`parameter_names`) that are lengths (m) rather than
+    angles (rad): a, d, x, y, z, and a prismatic URDF joint's offset (its zero, a length)."""
+    prismatic = {j.name for j in chain.joints if j.kind == PRISMATIC}
+    return np.array([(par := name.rsplit(".", 1))[1] in LENGTH_PARAMETERS
+                     or (par[1] == "offset" and par[0] in prismatic) for name in parameter_names(chain)])
 
 
 def with_parameters(chain: Chain, values) -> Chain:

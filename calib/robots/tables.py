@@ -12,7 +12,7 @@ import numpy as np
 
 from calib.errors import ModelError
 from calib.frames import matrix_to_rpy
-from calib.robots.chain import PRISMATIC, Chain, is_length, parameter_names, parameter_values
+from calib.robots.chain import PRISMATIC, Chain, length_parameters, parameter_names, parameter_values
 from calib.robots.model import RobotModel
 
 MM = 1e-3
@@ -127,14 +127,9 @@ def changes_table(calibrated: RobotModel, nominal: RobotModel) -> tuple[str, str
         raise ModelError(f"changes: joint {turned[0]} turns the other way (its sign or axis) in {cc.name} than in "
                          f"{nc.name}: a change of the model's structure, which no parameter row can show")
     entries = []  # (name, nominal SI or None, calibrated SI or None, kind: length / angle / compliance)
-    kinds = {j.name: j.kind for j in cc.joints}
-    for name, n, c in zip(parameter_names(cc), parameter_values(nc), parameter_values(cc)):
-        owner, par = name.rsplit(".", 1)
-        if par == "offset":
-            kind = "length" if kinds[owner] == PRISMATIC else "angle"
-        else:
-            kind = "length" if is_length(name) else "angle"
-        entries.append((name, n, c, kind))
+    for name, n, c, length in zip(parameter_names(cc), parameter_values(nc), parameter_values(cc),
+                                  length_parameters(cc)):
+        entries.append((name, n, c, "length" if length else "angle"))
     cal_base = _pose_entries("base", calibrated.measurement_to_base)
     nom_base = _pose_entries("base", nominal.measurement_to_base) or {}
     if cal_base:

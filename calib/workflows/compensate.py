@@ -33,7 +33,7 @@ from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flags
-from calib.robots.chain import LENGTH_CHANGE_FAIL, is_length, parameter_names, parameter_values
+from calib.robots.chain import LENGTH_CHANGE_FAIL, length_parameters, parameter_names, parameter_values
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -97,7 +97,7 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
                              f"this calibration")
     names = parameter_names(nominal.chain)
     moved = np.abs(parameter_values(calibrated.chain) - parameter_values(nominal.chain))
-    lengths = np.array([is_length(n) for n in names])
+    lengths = length_parameters(nominal.chain)
     if moved[lengths].max(initial=0.0) > LENGTH_CHANGE_FAIL * nominal.chain.reach:
         k = int(np.flatnonzero(lengths)[np.argmax(moved[lengths])])
         raise InputError(f"nominal model {spec!r}: {names[k]} differs from the calibrated model's by "
