@@ -321,3 +321,12 @@ def test_rows_with_orientations_need_target_orientations():
     problem = _problem("aubo_i5", 6)[0]
     with pytest.raises(ValueError, match="target_dim 6"):
         Problem(problem.chain, parameter_set(problem.chain, TARGETS, 3), problem.data, problem.fun)
+
+
+def test_a_prismatic_joints_offset_is_a_length():
+    # sweep 7: TIAGo's torso_lift_joint.offset was labelled deg in result.json and the report
+    chain = _chain("tiago")
+    ps = parameter_set(chain, TARGETS, 3)
+    units = dict(zip(ps.names, ps.units))
+    assert units["torso_lift_joint.offset"] == "m" and units["arm_1_joint.offset"] == "rad"
+    assert units["torso_lift_joint.z"] == "m" and units["torso_lift_joint.roll"] == "rad"
