@@ -53,6 +53,7 @@ def _int(lo: int, hi: int | None = None):
 
 
 MAX_ROWS = 1_000_000  # poses a virtual cell simulates, candidates a design draws: beyond, hours of work and GBs
+MIN_CUBE = 1e-3  # m: an ISO 9283 test cube smaller than 1 mm has its poses closer than a robot's pose errors
 
 
 def _float(lo: float = -math.inf, hi: float = math.inf, above: bool = False):
@@ -466,6 +467,9 @@ def cmd_iso_program(args) -> None:
     size = _numbers(args.cube_size, 1, "--cube-size")[0] * L
     if size <= 0:
         raise InputError(f"--cube-size: expected an edge length > 0 ({model.length_unit}), got {args.cube_size!r}")
+    if size < MIN_CUBE:
+        raise InputError(f"--cube-size: {args.cube_size} {model.length_unit} is below {MIN_CUBE / L:g} "
+                         f"{model.length_unit}: the test's poses would be closer together than its own errors")
     if size > 2 * model.chain.reach:  # no cube wider than the reach sphere fits in it
         raise InputError(f"--cube-size: {args.cube_size} {model.length_unit} is more than twice the robot's reach "
                          f"({model.chain.reach / L:.4g} {model.length_unit}): no such cube is within reach")

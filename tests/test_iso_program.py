@@ -118,6 +118,10 @@ def test_cli_unreachable_pose_exits_2_naming_it(tmp_path, capsys):
     assert main(["iso-program", "aubo_i5", "--cube-center", "400,0", "--cube-size", "300",
                  "--out", str(tmp_path / "q")]) == 2
     assert "--cube-center" in capsys.readouterr().err
+    # sweep 7: a 1e-9 mm cube wrote five coincident poses that calib iso then refused
+    assert main(["iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "1e-9",
+                 "--out", str(tmp_path / "r")]) == 2
+    assert "--cube-size: 1e-9 mm is below 1 mm" in capsys.readouterr().err and not (tmp_path / "r").exists()
 
 
 def test_cli_q_ref_outside_the_joint_limits_is_refused(tmp_path, capsys):
