@@ -355,6 +355,27 @@ def test_iso_samples_far_off_in_space_or_time_are_refused(sim, tmp_path, capsys,
     assert all(w in err for w in words) and "Traceback" not in err, err
 
 
+def test_a_pose_test_short_of_the_standard_is_a_warning(sim, tmp_path, capsys):
+    # sweep 7: 2 cycles instead of 30, and a commanded pose never recorded, were scored without a word
+    s = tmp_path / "set"
+    shutil.copytree(sim, s)
+    rows = list(csv.reader((s / "iso" / "pose.csv").open()))
+    h = rows[0]
+    cycles = list(dict.fromkeys(r[h.index("cycle")] for r in rows[1:]))[:2]
+    kept = [r for r in rows[1:] if r[h.index("cycle")] in cycles and r[h.index("pose")] != "P5"]
+    with (s / "iso" / "pose.csv").open("w", newline="") as f:
+        csv.writer(f).writerows([h] + kept)
+    with open(s / "cell.toml") as f:
+        cell = f.read()
+    (s / "cell.toml").write_text(cell.replace('["P3", "P5"]', '["P3", "P4"]').replace('["P2", "P5"], ', ''))
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 0
+    r = json.loads((tmp_path / "res" / "iso.json").read_text())
+    assert r["status"] == "warning" and r["pose"]["P1"]["n"] == 2 and "P5" not in r["pose"]
+    assert any("attained 2 times at the fewest, ISO 9283 asks 30" in x for x in r["reasons"])
+    assert any("commanded pose P5 never recorded" in x for x in r["reasons"])
+    capsys.readouterr()
+
+
 def test_attained_poses_far_off_are_scored_within_reason_and_refused_beyond(sim, tmp_path, capsys):
     # 30 mm off every command (a badly set-up TCP: beyond a robot's error, within 10 % of the reach) is scored
     # as such; 300 mm off (another frame or unit) is refused naming the file and the row

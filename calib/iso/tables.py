@@ -189,6 +189,25 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
     return commanded + (attained - predicted), name
 
 
+ISO_CYCLES = 30  # ISO 9283: each pose attained 30 times
+
+
+def _shortfalls(iso: IsoSet) -> list[str]:
+    """How the recorded pose test falls short of the standard's protocol: fewer than 30 cycles, commanded poses
+    never recorded."""
+    rec, out = iso.poses, []
+    counts = {name: int(np.sum(rec.pose == name)) for name in iso.commanded}
+    fewest = min((n for n in counts.values() if n), default=0)
+    if fewest < ISO_CYCLES:
+        out.append(f"{rec.source.name}: poses attained {fewest} times at the fewest, ISO 9283 asks {ISO_CYCLES}: "
+                   f"the repeatabilities rest on fewer cycles")
+    missing = [name for name, n in counts.items() if n == 0]
+    if missing:
+        out.append(f"{rec.source.name}: commanded pose{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
+                   f"never recorded: left out of the tables")
+    return out
+
+
 def evaluate(iso: IsoSet, model: RobotModel | None = None, model_label: str | None = None) -> dict:
     """The ISO 9283 results of a set (see the module docstring)."""
     info = {"set": str(iso.path), "units": {"length": "mm", "angle": "deg"}, "frame": iso.frame,
@@ -196,6 +215,10 @@ def evaluate(iso: IsoSet, model: RobotModel | None = None, model_label: str | No
     out: dict = {"info": info}
     if iso.poses is not None:
         out.update(_pose_tables(iso, iso.poses.xyz, iso.poses.abc))
+        shortfalls = _shortfalls(iso)
+        if shortfalls:
+            out["status"] = "warning"
+            out.setdefault("reasons", []).extend(shortfalls)
         if iso.poses.q is not None:  # the program's joints: one branch for the whole test
             first = {}
             for i, name in enumerate(iso.poses.pose):
