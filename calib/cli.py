@@ -293,9 +293,10 @@ def _print_iso_summary(iso: dict) -> None:
     if comp.get("pose"):
         parts.append(f"{comp['pose']['Avg']['AP_p']:.4g} mm measured on the compensated re-run")
     line = f"ISO 9283 (iso/, Avg of P1-P5): {' -> '.join(parts)}; repeatability RP_l {pose['RP_l']:.4g} mm"
-    if dist.get("AD_p") is not None:
-        line += f"; distance accuracy AD_p {dist['AD_p']:.4g} mm" + (
-            f" -> {after['distance']['Avg']['AD_p']:.4g} mm predicted" if after.get("distance") else "")
+    if dist.get("AD_p") is not None:  # the largest |AD_p|: the signed values of the pairs cancel in their mean
+        worst = lambda table: max(abs(v["AD_p"]) for k, v in table.items() if k != "Avg")  # noqa: E731
+        line += f"; distance accuracy max |AD_p| {worst(iso['distance']):.4g} mm" + (
+            f" -> {worst(after['distance']):.4g} mm predicted" if after.get("distance") else "")
     print(line)
 
 
