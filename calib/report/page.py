@@ -54,10 +54,10 @@ def _md_table(header: list[str], rows: list[list]) -> str:
 
 
 FLAG_TEXT = ("Rows beyond 5 robust sigmas of the calibrated model's residuals. Where a pose measured several "
-             "targets, their mutual distances (fixed on a rigid body) test each row without the model: "
-             "\u201cmeasurement inconsistent\u201d rows fail that test, \u201cthe model errs here\u201d rows pass it; "
-             "\u201cthe model's word only\u201d rows could not be tested (one target per pose) and were flagged on the "
-             "model's word.")
+             "targets, their mutual distances (fixed on a rigid body) test each row without the model, and a "
+             "target's repeated readings at one pose must agree: \u201cmeasurement inconsistent\u201d rows fail a "
+             "test, \u201cthe model errs here\u201d rows pass the distances; \u201cthe model's word only\u201d rows "
+             "could not be tested that way (one target per pose) and were flagged on the model's word.")
 
 
 def prediction_text(result: CalibrationResult) -> str:
@@ -360,6 +360,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
         h += ["<h3>Strongly correlated estimates (|rho| > 0.95)</h3>", _table(["a", "b", "rho"], cc)]
         md += ["### Strongly correlated estimates (|rho| > 0.95)", "", _md_table(["a", "b", "rho"], cc), ""]
     h.append(figure("correlation"))
+    md += [f"![{alt['correlation']}](figures/correlation.png)", ""]
 
     h.append("<h2>4. Residuals</h2>")
     md += ["## 4. Residuals", ""]
