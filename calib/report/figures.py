@@ -76,6 +76,7 @@ def _mm(res: RowErrors):
 PER_POSE_MAX = 150  # poses drawn one bar each; beyond, per-bin quantiles and the worst poses named
 BINS = 60
 WORST = 5
+NAME_GAP = 0.03  # of the poses: the worst poses nearer than this have their names stacked
 ARROWS_MAX = 400  # error vectors drawn in the 3-D figure (the largest, then evenly spread ones)
 POINTS_MAX = 2000  # rows drawn as points; beyond, a 2-D histogram
 
@@ -126,14 +127,17 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
             q = np.array([np.percentile(v[i:j], [50, 95, 100]) for i, j in zip(edges[:-1], edges[1:])])
             ax.fill_between(mid, q[:, 0], q[:, 2], color=color, alpha=0.2, lw=0)
             ax.plot(mid, q[:, 1], color=color, lw=1.2, label=f"{label}: p95 (band: median to max)")
-        for k in np.argsort(a)[-WORST:]:
+        last, level = -np.inf, 0
+        for k in np.sort(np.argsort(a)[-WORST:]):  # left to right; neighbours' names stacked, not overprinted
+            level = level + 1 if x[k] - last < NAME_GAP * len(poses) else 0
+            last = x[k]
             ax.plot([x[k]], [a[k]], "v", color=OUTLIER if out[k] else AFTER, ms=5)
-            ax.annotate(str(poses[k]), (x[k], a[k]), fontsize=7, xytext=(0, 4), textcoords="offset points",
-                        ha="center")
+            ax.annotate(str(poses[k]), (x[k], a[k]), fontsize=7, xytext=(0, 4 + 9 * level),
+                        textcoords="offset points", ha="center")
         ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
     ax.set_yscale("log")
     lo, hi = ax.get_ylim()
-    ax.set_ylim(lo, hi * (hi / lo) ** 0.3)  # room above the bars for the legend
+    ax.set_ylim(lo, hi * (hi / lo) ** (0.6 if out.any() else 0.3))  # room above the bars: legend, outlier names
     ax.set_ylabel("largest target error, mm")
     ax.set_title(title, y=TITLE_Y)
     ax.legend(fontsize=8, loc="upper right")
@@ -151,10 +155,10 @@ def histograms(res: RowErrors, title: str, every_row: bool) -> bytes:
     axes = fig.subplots(1, 2)
     for ax, v, c, lab in ((axes[0], nb, BEFORE, "before"), (axes[1], na, AFTER, "after")):
         ax.hist(v, bins=30, color=c, histtype="stepfilled")  # one polygon, drawn as the touching bars look
-        ax.set_xlabel(f"{lab}: position error, mm")
+        rms = np.sqrt(np.mean(v ** 2))
+        ax.set_xlabel(f"{lab}: position error, mm (dashed: RMS {rms:.3f})")  # no legend over the bars
         ax.set_ylabel("rows")
-        ax.axvline(np.sqrt(np.mean(v ** 2)), color="k", lw=1, ls="--", label=f"RMS {np.sqrt(np.mean(v ** 2)):.3f}")
-        ax.legend(fontsize=8, loc="upper right")
+        ax.axvline(rms, color="k", lw=1, ls="--")
     fig.suptitle(title)
     return _png(fig)
 
