@@ -330,7 +330,8 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True) -> Fit:
     """Identify the parameters of the ``free`` (p,) mask: start (``start``: robust when there are outlier rounds,
-    :mod:`identification.robust`), identifiability at the start, LM, outlier rounds, statistics. weights: (m,)
+    :mod:`identification.robust`), identifiability at the start, LM, outlier rounds (after them, the fit of every
+    row when it explains them all, :func:`_every_row`), statistics. weights: (m,)
     initial row weights (None: ones; rows of weight 0 start excluded; with outlier rounds every row is judged
     again after each fit). FitError when the identifiable parameters outnumber the measured coordinates."""
     weights = problem.row_weights(weights)
