@@ -331,9 +331,9 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
              progress=None, start: bool = True) -> Fit:
     """Identify the parameters of the ``free`` (p,) mask: start (``start``: robust when there are outlier rounds,
     :mod:`identification.robust`), identifiability at the start, LM, outlier rounds (after them, the fit of every
-    row when it explains them all, :func:`_every_row`), statistics. weights: (m,)
-    initial row weights (None: ones; rows of weight 0 start excluded; with outlier rounds every row is judged
-    again after each fit). FitError when the identifiable parameters outnumber the measured coordinates."""
+    row when it explains them all, :func:`_every_row`), statistics. weights: (m,) initial row weights (None:
+    ones; rows of weight 0 start excluded; with outlier rounds every row is judged again after each fit).
+    FitError when the identifiable parameters outnumber the measured coordinates."""
     weights = problem.row_weights(weights)
     m = int(np.count_nonzero(weights)) * problem.n_res
     if start and outlier_threshold is not None:
