@@ -49,7 +49,7 @@ import numpy as np
 from numpy.random import default_rng
 
 from identification.problem import Problem
-from identification.solver import Fit, Priors, levenberg_marquardt
+from identification.solver import REDUNDANCY, Fit, Priors, levenberg_marquardt
 
 LOPO_MAX = 100  # poses: leave-one-pose-out up to this, k-fold beyond
 FOLDS = 10
@@ -191,6 +191,21 @@ def _held_at_nominal(sums: tuple, keep: np.ndarray, delta: np.ndarray) -> tuple:
     Ad = A[:, :, fixed] @ delta[fixed]  # (F, p)
     moved = c + 2 * g[:, fixed] @ delta[fixed] + Ad[:, fixed] @ delta[fixed]
     return A[:, keep][:, :, keep], g[:, keep] + Ad[:, keep], moved, n
+
+
+def unjudged(problem: Problem, fit: Fit, priors: Priors | None = None) -> str | None:
+    """Why cross-validation by pose cannot judge ``fit``'s full set of parameters, or None: fewer than
+    ``REDUNDANCY`` measured coordinates (and prior rows) per parameter. The held-out error of a fold is that of
+    a model fitted without the fold's poses; with so little redundancy, removing a pose degrades the larger
+    models far more than it would degrade the fit of every pose, and the criterion prefers models smaller than
+    the data support (virtual cells of 6 poses, 1.6 coordinates per parameter: the selected model predicted
+    hidden poses 3-4 times worse than the full set)."""
+    coords = int(np.count_nonzero(fit.weights)) * problem.n_res
+    coords += 0 if priors is None else int(np.isin(priors.index, fit.estimated).sum())
+    if coords >= REDUNDANCY * len(fit.estimated):
+        return None
+    return (f"{coords} measured coordinates for {len(fit.estimated)} parameters, fewer than {REDUNDANCY} per "
+            f"parameter: too few for cross-validation by pose to judge the full set")
 
 
 def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidates: np.ndarray,

@@ -25,6 +25,7 @@ from identification.start import initial_state
 
 OUTLIER_THRESHOLD = 5.0
 MAX_OUTLIER_SHARE = 0.2  # more rows than this over the threshold in one round means the model is wrong
+REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit rests on little redundancy
 LAMBDA_INITIAL = 1e-3  # Marquardt damping, relative to the diagonal of J^T J
 LAMBDA_DOWN = 10  # divides the damping after an accepted step
 LAMBDA_UP = 4  # multiplies it after a rejected one

@@ -121,3 +121,17 @@ def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
     status = {p.name: p.status for p in auto.parameters}
     assert {n for n, _ in none.identifiability.unidentifiable} <= {n for n, s in status.items() if s == "unidentifiable"}
     assert {n for n, s in status.items() if s == "not selected"} == set(auto.selection["fixed"])
+
+
+def test_too_few_coordinates_per_parameter_skip_the_selection(tmp_path):
+    # a virtual AUBO-i5 of 6 poses (54 coordinates for 33 parameters): cross-validation by pose picked 19
+    # parameters and predicted hidden poses 3.8 times worse than the full set; now skipped, and said so
+    from calib.measurements import load_set
+    from calib.virtual_cell import simulate_set
+    from calib.workflows.identify import calibrate
+
+    simulate_set("aubo_i5", tmp_path / "s", 6, 30, 1)
+    mset = load_set(tmp_path / "s")
+    auto, none = calibrate(mset), calibrate(mset, select="none")
+    assert auto.selection is None and auto.validation.after.rms_mm == none.validation.after.rms_mm
+    assert any("model selection skipped" in n and "fewer than 3 per parameter" in n for n in auto.notes)

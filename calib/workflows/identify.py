@@ -37,7 +37,7 @@ from identification.identifiability import correlated_pairs
 from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
-from identification.selection import select_parameters
+from identification.selection import select_parameters, unjudged
 from identification.solver import MAX_OUTLIER_SHARE, OUTLIER_THRESHOLD, Fit, Priors, identify, levenberg_marquardt
 from identification.start import initial_state
 from identification.threads import one_blas_thread
@@ -286,7 +286,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         after = identify(problem, start, free, before.weights, priors=priors, bounds=bounds,
                          outlier_threshold=threshold, progress=progress, start=False)
         selection, full = None, after
-        if select == "auto" and level in SELECTED_LEVELS:
+        skipped = unjudged(problem, after, priors) if select == "auto" and level in SELECTED_LEVELS else None
+        if select == "auto" and level in SELECTED_LEVELS and skipped is None:
             candidates = np.zeros(ps.size, bool)
             candidates[:ps.n_kin] = True
             candidates[ps.compliance] = True
@@ -311,6 +312,9 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         va, notes, refit = _validation_errors(mset, after.state, ps, compliance)
         rows["validation"] = _row_errors(mset.validation, vb, va,
                                          validation_outliers(mset.validation, va[0], threshold), calibrated)
+    if skipped is not None:
+        notes.append(f"model selection skipped ({skipped}): every identifiable parameter estimated, as with "
+                     f"--select none")
     if model.measurement_to_base is not None:
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
     notes += _unused(mset, ps, after)

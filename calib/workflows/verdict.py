@@ -62,7 +62,7 @@ from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from identification.candidates import joint_box
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import Fit, identifiability, identify
+from identification.solver import REDUNDANCY, Fit, identifiability, identify
 
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
@@ -70,7 +70,6 @@ SIGMA_HAT_LOW = 0.3
 VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
-REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit is warned about
 CONDITION_WARN = 1000.0
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
