@@ -67,6 +67,9 @@ def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):
     assert r.calibration.after.rms_mm == pytest.approx(0.193, abs=SLACK)  # regression pin
     assert r.identifiability.rank == 30  # regression pin: the orientations make 30 identifiable (27 with positions)
     assert r.orientation["calibration"].after.rms_deg < r.orientation["calibration"].before.rms_deg
+    # the probe's rotation as the calibrated model holds it (sweep 8: the table gave its increments, 0 +- 0.02 deg)
+    rows = {p.name: p.estimate for p in r.parameters}
+    np.testing.assert_allclose([rows[f"T.r{c}"] for c in "xyz"], r.model.targets["T"][3:], atol=1e-9)
 
 
 def test_ur5_held_out_poses(tmp_path):

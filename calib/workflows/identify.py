@@ -18,7 +18,7 @@ import numpy as np
 
 from calib import __version__
 from calib.errors import FitError, InputError
-from calib.frames import apply_transform, invert_transform, matrix_to_rpy, quat_to_matrix, so3_log
+from calib.frames import apply_transform, invert_transform, matrix_to_rpy, quat_to_matrix, rpy_to_matrix, so3_log
 from calib.measurements import MeasurementSet, Measurements
 from calib import rigid_body
 from calib.report import page as report
@@ -176,7 +176,10 @@ def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.
     std[fit.estimated] = fit.std
     unident = {i for i, _ in (identified or fit).identifiability.unidentifiable}
     estimated = set(fit.estimated.tolist())
-    rpy = matrix_to_rpy(fit.state.base_transform(ps)[:3, :3])
+    rpy = {f"base.r{c}": v for c, v in zip("xyz", matrix_to_rpy(fit.state.base_transform(ps)[:3, :3]))}
+    for i, (t, R0) in enumerate(zip(ps.targets, fit.state.R0t)):  # a 6-DoF target's rotation: its start's times
+        turn = R0 @ rpy_to_matrix(fit.state.x[ps.target(i)][3:])  # the increments the fit estimated
+        rpy |= {f"{t}.r{c}": v for c, v in zip("xyz", matrix_to_rpy(turn))}
     rows = []
     for i, name in enumerate(ps.names):
         if name.startswith("flange.") or (name.endswith(".k") and not free[i]):
@@ -184,8 +187,8 @@ def _parameter_table(mset: MeasurementSet, ps: ParameterSet, fit: Fit, free: np.
         unit = ps.units[i]
         f, label = (L, mset.length_unit) if unit == "m" else (A, mset.angle_unit) if unit == "rad" else (1.0, unit)
         est, nominal = fit.state.x[i], ps.nominal[i]
-        if name in ("base.rx", "base.ry", "base.rz"):  # report the frame's rpy; std of the small increments
-            est, nominal = rpy["xyz".index(name[-1])], None
+        if name in rpy:  # a frame's or 6-DoF target's rotation: its rpy; the std of the small increments
+            est, nominal = rpy[name], None
         if name.startswith("base.t"):
             nominal = None
         status = ("estimated" if i in estimated else "unidentifiable" if i in unident else
