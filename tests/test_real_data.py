@@ -35,6 +35,9 @@ def irb120(tmp_path_factory):
 
 def test_irb120_registration_matches_published_nominal_error(irb120):
     r = calibrate(irb120, level="registration", keep_outliers=True)
+    # no calibration, the nominal model's 5.3 mm at 0.05 mm: a warning saying so (sweep 8: "ok, the fit explains
+    # the data")
+    assert r.status == "warning" and any("registration only" in x for x in r.reasons)
     # published (Wu 2015's repository): nominal + best rigid registration, RMS 5.33 mm, max 11.85 mm, 108 points
     assert r.calibration.after.rms_mm == pytest.approx(5.33, abs=0.005)  # published
     assert r.calibration.after.max_mm == pytest.approx(11.85, abs=0.005)  # published

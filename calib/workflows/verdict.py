@@ -7,7 +7,8 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   arms of 0.5-1.5 m; uncalibrated robots are 0.5-10 mm off their models, the IRB 120's 5.3 mm the worst of the
   datasets): at every level, the registration-only one included, whose residual is otherwise the robot's
   inaccuracy and no failure.
-- **failed** when sigma_hat > 30 (levels above registration): the fit does not explain the data. Virtual cells give 0.9-1.2; the real
+- **failed** when sigma_hat > 30 (levels above registration; at the registration level a **warning** from 3 on,
+  naming the nominal model's inaccuracy): the fit does not explain the data. Virtual cells give 0.9-1.2; the real
   datasets 2-7 (their declared sigmas leave out the robot's repeatability: UR5 4.8, IRB 120 2.6, TIAGo 2.2-2.7,
   IRB 120 at level offsets 7.0); joint values in the wrong unit, swapped joint columns, shuffled rows or another
   robot's data give hundreds to tens of thousands. 30 sits a factor 4 above the worst valid case and far below
@@ -126,8 +127,11 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
                       f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot against its "
                       f"model")
-    if level == "registration":
-        pass  # the nominal model's residual is the robot's inaccuracy: that is the answer, not a failure
+    if level == "registration":  # the nominal model's residual is the robot's inaccuracy: the answer, no failure
+        if s > SIGMA_HAT_WARN:  # but no fit that explains its data either
+            warn.append(f"registration only: the nominal model's residuals are {s:.3g} times the instrument's "
+                        f"declared sigma, the robot's inaccuracy against its nominal model (nothing is calibrated "
+                        f"at this level)")
     elif not np.isfinite(s) or s > SIGMA_HAT_FAIL:
         failed.append(f"the fit does not explain the data: the residuals are {s:.3g} times the instrument's "
                       f"declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or column, not "
