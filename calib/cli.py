@@ -36,7 +36,11 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Help with the description as written and every option's default."""
+    """Help with the description as written and every option's default (unless its help says it already)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        return text if "(default:" in text else super()._get_help_string(action)
 
 
 def _int(lo: int, hi: int | None = None):

@@ -20,8 +20,8 @@ from calib.errors import InputError
 from calib.fileio import write_folder
 from calib.inputs import closest, toml_string
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
-from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, length_parameters, parameter_names, parameter_roles, parameter_values,
-                                with_parameters)
+from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, length_parameters, parameter_names, parameter_roles,
+                                parameter_values, with_parameters)
 from calib.robots.model import RobotModel
 from calib.robots.model_file import builtin_names, load_model, model_to_toml, resolve_model_path
 from calib.robots.predict import predict_positions

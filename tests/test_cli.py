@@ -286,7 +286,8 @@ def test_predict_of_a_header_only_file_is_an_error(sim, cal, tmp_path, capsys):
 def test_predict_reads_its_joints_strictly(sim, cal, tmp_path, capsys, header, rows, words):
     out, _ = cal
     write_csv(tmp_path / "joints.csv", header, rows)
-    assert main(["predict", str(out / "model.toml"), str(tmp_path / "joints.csv"), "--out", str(tmp_path / "p.csv")]) == 2
+    assert main(["predict", str(out / "model.toml"), str(tmp_path / "joints.csv"), "--out",
+                 str(tmp_path / "p.csv")]) == 2
     line = one_error_line(capsys.readouterr().err, "predict")
     assert str(tmp_path / "joints.csv") in line and all(w in line for w in words), line
 

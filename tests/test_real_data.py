@@ -164,16 +164,27 @@ def test_tiago_validation_refit_frame_and_targets(tmp_path):
 import catalogue  # noqa: E402
 
 
-@pytest.mark.parametrize("build, status, words", [
+@pytest.mark.parametrize("build, select, status, words", [
     # j5's zero +-0.98 mrad from 36 poses once the error a pose's three points share is allowed for (1.29, a
     # warning, when every row counted as independent), sigma_hat 2.6: regression pin
-    (irb120_set, "ok", None),
-    (lambda out: ur5_set(out, every=None), "warning", "times the instrument's declared sigma"),  # 4.8: repeatability
-    (lambda out: tiago_set(out, points=(1,)), "warning", "poorly determined"),  # arm 7's tilt, barely seen
+    (irb120_set, "auto", "ok", None),
+    (lambda out: ur5_set(out, every=None), "auto", "warning", "times the instrument's declared sigma"),  # 4.8
+    (lambda out: tiago_set(out, points=(1,)), "none", "warning", "poorly determined"),  # arm 7's tilt, barely seen
 ])
-def test_valid_real_sets_are_not_failed(tmp_path, build, status, words):
-    r = calibrate(load_set(build(tmp_path / "set")), level="geometric")
+def test_valid_real_sets_are_not_failed(tmp_path, build, select, status, words):
+    r = calibrate(load_set(build(tmp_path / "set")), level="geometric", select=select)
     assert r.status == status and (words is None or any(words in reason for reason in r.reasons)), r.reasons
+
+
+def test_tiago_default_calibration_fails_at_the_validation_poses_it_was_not_trained_on(tmp_path):
+    # 37 of the 62 postures of 2021-11-26 repeat postures of 2021-11-30 (joints within 0.007 deg): there the
+    # validation measures repeatability. The verdict judges the other 25: with the default model selection the
+    # calibrated model is worse there than the nominal one (sweep 8; the every-row figure hid it)
+    r = calibrate(load_set(tiago_set(tmp_path / "set", points=(1,))), level="geometric")
+    assert r.status == "failed", r.reasons
+    assert any("does not improve at the 25 validation poses that are not calibration poses: 6.011 mm RMS before, "
+               "6.647 mm after" in x for x in r.reasons), r.reasons  # regression pin
+    assert r.validation.after.rms_mm == pytest.approx(4.677, abs=SLACK)  # the headline counts every row
 
 
 @pytest.mark.parametrize("name, edit, diagnosis", [

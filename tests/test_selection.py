@@ -119,7 +119,8 @@ def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
     assert auto.identifiability.unidentifiable == none.identifiability.unidentifiable != ()
     assert auto.identifiability.rank == none.identifiability.rank
     status = {p.name: p.status for p in auto.parameters}
-    assert {n for n, _ in none.identifiability.unidentifiable} <= {n for n, s in status.items() if s == "unidentifiable"}
+    unidentifiable = {n for n, s in status.items() if s == "unidentifiable"}
+    assert {n for n, _ in none.identifiability.unidentifiable} <= unidentifiable
     assert {n for n, s in status.items() if s == "not selected"} == set(auto.selection["fixed"])
 
 

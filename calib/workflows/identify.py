@@ -31,7 +31,7 @@ from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
-from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
+from calib.workflows.predict import Covariance, accuracy_map, nearest_distance, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs
 from identification.observability import criteria
@@ -332,19 +332,26 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         calibrated, cov, np.unique(meas.q[meas.target == first], axis=0), first,
         None if mset.validation is None else np.unique(mset.validation.q, axis=0)))
     bad = {o.row for o in result.validation_outliers if o.kind == INCONSISTENT}
-    consistent = None
-    if bad:
-        keep = ~np.isin(rows["validation"].row, list(bad))
+    consistent, repeats = None, None
+    if mset.validation is not None:
         v = rows["validation"]
-        consistent = BeforeAfter(ErrorStats.of(np.linalg.norm(v.before[keep], axis=1)),
-                                 ErrorStats.of(np.linalg.norm(v.after[keep], axis=1)))
+        keep = ~np.isin(v.row, list(bad))
+        stats = lambda m: BeforeAfter(ErrorStats.of(np.linalg.norm(v.before[m], axis=1)),  # noqa: E731
+                                      ErrorStats.of(np.linalg.norm(v.after[m], axis=1)))
+        consistent = stats(keep) if bad else None
+        repeated = np.degrees(nearest_distance(mset.validation.q, np.unique(meas.q, axis=0))) < verdict.REPEAT_DEG
+        if repeated.any():
+            fresh = keep & ~repeated
+            repeats = (len(set(mset.validation.pose[repeated])), len(set(mset.validation.pose)),
+                       stats(fresh) if fresh.any() else None)
     status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
                                      free, bounds, identified=full.estimated, consistent=consistent,
                                      n_inconsistent=len(bad), refit=refit,
                                      predicted=None if result.prediction is None
-                                     else result.prediction["validation_predicted_rms_mm"])
+                                     else result.prediction["validation_predicted_rms_mm"], repeats=repeats)
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
-        reasons = verdict.diagnose(mset, calibrated, level) + reasons  # the likely cause first
+        explained = bool(np.isfinite(after.sigma_hat) and after.sigma_hat <= verdict.SIGMA_HAT_FAIL)
+        reasons = verdict.diagnose(mset, calibrated, level, explained) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
 

@@ -25,6 +25,9 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
 - Validation rows that a model-free test shows to be wrong measurements (:mod:`calib.rigid_body`, or errors no
   robot model could make: beyond 2 % of the reach or 10 deg) give a **warning** naming them; the validation
   tests below then judge the other rows (the headline still counts every row).
+- Validation poses that repeat calibration poses (joints within ``REPEAT_DEG`` RMS: the same commanded posture)
+  measure the robot's repeatability, not its accuracy away from the calibration: a **warning** names them and the
+  validation tests below judge the other poses (all of them repeats: a warning that the validation is none).
 - **failed** when the validation error after calibration is above the error before and above twice the noise
   floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
   more than 10 times the calibration rows' error (and the noise floor, and the error its own covariance and
@@ -59,6 +62,7 @@ from dataclasses import replace
 import numpy as np
 
 from calib.measurements import MeasurementSet
+from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from identification.candidates import joint_box
 from identification.parameters import free_mask, parameter_set
@@ -72,6 +76,7 @@ VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
 CONDITION_WARN = 1000.0
+REPEAT_DEG = 0.1  # RMS joint distance below which a validation pose is a calibration pose commanded again
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 AT_BOUND = "sits at a bound of [bounds]"
@@ -109,7 +114,8 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
 
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
            free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
-           refit: tuple[int, int] | None = None, predicted: float | None = None) -> tuple[str, list[str]]:
+           refit: tuple[int, int] | None = None, predicted: float | None = None,
+           repeats: tuple[int, int, BeforeAfter | None] | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
@@ -117,7 +123,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     model-free test shows to be wrong measurements (those judge the model; the others are reported); refit:
     (coordinates, parameters) of the least redundant part (all rows with every refitted parameter, or one
     refitted target's rows with its offset) of the re-registration on the validation rows, or None;
-    predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None."""
+    predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None; repeats:
+    (validation poses that repeat calibration poses, validation poses, the statistics of the other poses' rows
+    or None when there are none), or None when no validation pose repeats one."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -178,12 +186,25 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"every-row figure, {validation.after.rms_mm:.4g} mm RMS, counts them; without them "
                     f"{consistent.after.rms_mm:.4g} mm, the figure the verdict judges")
         validation = consistent
+    if validation is not None and repeats is not None:
+        k, n, fresh = repeats
+        same = f"repeat calibration poses (joints within {REPEAT_DEG:g} deg RMS)"
+        if fresh is None:
+            warn.append(f"all {n} validation poses {same}: the validation measures the robot's repeatability "
+                        f"there, not its accuracy elsewhere")
+        else:
+            warn.append(f"{k} of {n} validation poses {same}, where the validation measures repeatability: the "
+                        f"verdict judges the other {n - k}, {fresh.before.rms_mm:.4g} -> {fresh.after.rms_mm:.4g} mm "
+                        f"RMS ({validation.before.rms_mm:.4g} -> {validation.after.rms_mm:.4g} mm with the repeats)")
+            validation = fresh
+    where = "" if repeats is None or repeats[2] is None else \
+        f" at the {repeats[1] - repeats[0]} validation poses that are not calibration poses"
     if validation is not None and validation.after.n:
         va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
         if va > vb and va > 2 * floor:
-            failed.append(f"the validation error does not improve: {vb:.4g} mm RMS before, {va:.4g} mm after")
+            failed.append(f"the validation error does not improve{where}: {vb:.4g} mm RMS before, {va:.4g} mm after")
         elif va > VALIDATION_FAIL * max(ca, floor, predicted or 0.0):
-            failed.append(f"the calibrated model does not predict the validation rows: {va:.4g} mm RMS there, "
+            failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
@@ -315,12 +336,15 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
-def diagnose(mset: MeasurementSet, model, level: str) -> list[str]:
+def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False) -> list[str]:
     """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`readings`) of the
     calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given (and
     less than a robot can be off its model), best first; the same for the validation rows with the calibrated
     ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
-    offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it. Nothing when the nominal model already registers to the noise (no misreading to find)."""
+    offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it.
+    Nothing when the nominal model already registers to the noise (no misreading to find); only the
+    misreadings when the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say
+    where)."""
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
@@ -339,7 +363,7 @@ def diagnose(mset: MeasurementSet, model, level: str) -> list[str]:
             found = [(rms, t) for t, q, xyz in readings(mset, val)
                      if _better(rms := _rms(predict(q) - xyz[keep]), v_given, mset)]
             out = _explained(found, v_given, "the calibrated model predicts them to")
-    if out:
+    if out or explained:
         return out
     if cal.quat is not None and level != "registration":
         s = _level_sigma_hat(mset, level)
