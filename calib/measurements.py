@@ -162,6 +162,19 @@ MAX_ANGLE_SIGMA = 0.1  # rad
 MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
 
 
+def _copied_readings(pose: np.ndarray, xyz: np.ndarray) -> str | None:
+    """The first pose whose readings repeat another pose's to the last digit (no instrument reads two poses, or
+    one pose twice, to the last digit: a block copied in the file), described; None when there is none."""
+    _, first, group = np.unique(xyz, axis=0, return_index=True, return_inverse=True)
+    copied = np.flatnonzero(pose != pose[first[group.ravel()]])  # rows reading what an earlier pose read
+    if not copied.size:
+        return None
+    p, src = pose[copied[0]], pose[first[group.ravel()[copied[0]]]]
+    n = int(np.sum((pose[copied] == p) & (pose[first[group.ravel()[copied]]] == src)))
+    return (f"{n} readings of pose {str(p)!r} repeat those of pose {str(src)!r} to the last digit: a copied "
+            f"block, not a measurement of that pose?")
+
+
 def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrument: Instrument,
                       limit_margin: float = 0.0, warnings: list | None = None) -> Measurements:
     """Read and validate one poses/validation file against the model (SI result). Columns it does not read are
@@ -197,6 +210,8 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     check_limits(path, q, rownum, model.chain, L, A, limit_margin)
     if warnings is not None and (hint := radians_hint(q, model.chain, A)):
         warnings.append(f"{path}: {hint}")
+    if warnings is not None and (copied := _copied_readings(pose, xyz)):
+        warnings.append(f"{path}: {copied}")
     quat = None
     if any(c in header for c in QUATERNION):
         require_columns(path, header, QUATERNION)

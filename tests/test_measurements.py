@@ -485,3 +485,20 @@ def test_an_iso_section_is_checked_by_every_command(tmp_path):
     d = make_set(tmp_path)
     edit_cell(d, 'tcp = "T1"', 'tcp = "T9"')
     expect_error(d, "cell.toml [iso] tcp: 'T9' is not one of the [targets]")
+
+
+def test_readings_copied_from_another_pose_are_named(tmp_path):
+    # sweep 8: the UR5 export's pose 18 is pose 17's block copied, to the last digit; nothing said so
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    h = rows[0]
+    first = [r for r in rows[1:] if r[h.index("pose")] == rows[1][h.index("pose")]]
+    second = [r for r in rows[1:] if r[h.index("pose")] == rows[len(first) + 1][h.index("pose")]]
+    for a, b in zip(first, second):
+        for c in "xyz":
+            b[h.index(c)] = a[h.index(c)]
+    write_rows(d / "poses.csv", rows)
+    s = load_set(d)
+    assert any(f"{len(first)} readings of pose {second[0][h.index('pose')]!r} repeat those of pose "
+               f"{first[0][h.index('pose')]!r} to the last digit" in w for w in s.warnings), s.warnings
+    assert not any("copied" in w for w in load_set(SRC).warnings)
