@@ -8,7 +8,10 @@ and a robot at rest reads the same.
   sigma is 1.4826 x the median absolute deviation of the rows' distances, floored at the instrument's own:
   sqrt(2) x the coordinate sigma of the two rows (the difference of two independent points along their line).
   A row whose distances are mostly off is *measurement inconsistent*: a mis-tracked marker, a reflector swapped
-  or a beam break, not a model error. A row of a pose with a single target is not checked this way.
+  or a beam break, not a model error. A row of a pose with a single target is not checked this way, nor a pair
+  whose distance scatters less than ``DERIVED`` of what two independent readings of the declared sigma would
+  (the virtual points of one tracked rigid body: their distances are fixed by construction, the test cannot
+  fail).
 - **Repeated readings.** The readings of a target repeated at one pose (samples, the robot standing still) must
   agree: a reading whose position departs from their coordinate-wise median, or, for a 6-DoF probe, whose
   orientation departs from their medoid (the reading of least total angle to the others; the medoid's own
@@ -29,6 +32,7 @@ import numpy as np
 
 THRESHOLD = 5.0  # robust sigmas, the threshold of the fit's own outlier rule
 NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
+DERIVED = 0.1  # a pair whose distance scatters less than this share of two independent readings' is one body's
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,6 +85,8 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
             rows = np.flatnonzero(other[cell] >= 0)
             dev = np.abs(np.linalg.norm(xyz[rows] - centre[other[cell[rows]]], axis=1) - reference)
             floor = np.sqrt(sigma[rows] ** 2 + cell_sigma[other[cell[rows]]] ** 2)
+            if 1.4826 * np.median(dev) < DERIVED * np.median(floor):
+                continue  # points of one tracked body, not two measurements: the test cannot fail, so says nothing
             compared[rows] += 1
             off[rows] += dev > threshold * np.maximum(1.4826 * np.median(dev), floor)
             pairs.append((names[a], names[b]))

@@ -14,7 +14,7 @@ import pytest
 
 from calib.errors import InputError
 from calib.measurements import load_set
-from calib.result import INCONSISTENT
+from calib.result import INCONSISTENT, MODEL_WORD
 from calib.robots.predict import predict_positions
 from calib.workflows.identify import calibrate
 from real_sets import irb120_set, tiago_set, ur5_set
@@ -105,6 +105,9 @@ def test_tiago_four_markers_other_day(tiago, level, select, cal_m1, val_m1, val_
     assert _rms_of(cal.model, tiago.calibration, "M1") == pytest.approx(cal_m1, abs=SLACK)  # regression pin
     assert _rms_of(cal.model, tiago.validation, "M1") == pytest.approx(val_m1, abs=SLACK)  # regression pin
     assert cal.validation.after.rms_mm == pytest.approx(val_all, abs=SLACK)  # regression pin: every row
+    # the four markers are virtual points of one tracked body (their distances fixed to 0.002 mm): the
+    # rigid-body test cannot fail on them and clears no row (sweep 8: "the model errs here")
+    assert {o.kind for o in cal.outliers + cal.validation_outliers} <= {MODEL_WORD}
 
 
 @pytest.mark.parametrize("level, select, cal_m1, val_m1, published", [

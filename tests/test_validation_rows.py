@@ -47,6 +47,21 @@ def test_rigid_body_check_with_two_targets_condemns_both_and_one_target_none():
     assert not rb.checked.any() and not rb.inconsistent.any() and rb.pairs == ()
 
 
+def test_points_of_one_tracked_body_are_not_a_rigid_body_test():
+    # virtual points of one tracked body (a mocap rigid body's markers): their distances are fixed by
+    # construction, so the test cannot fail and must not clear a row (sweep 8, TIAGo's four markers)
+    pose, target, xyz, sigma = _rigid_rows()
+    assert rigid_body.check(pose, target, xyz, sigma).checked.all()  # points read one by one: a test
+    rng = np.random.default_rng(4)
+    local = rng.normal(0, 0.05, (3, 3))
+    bodies = []
+    for _ in range(12):  # each body's pose read with its error; its points placed exactly on it
+        R, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        bodies += list(local @ R.T + rng.normal(0, 1, 3))
+    rb = rigid_body.check(pose, target, np.array(bodies), sigma)
+    assert not rb.checked.any() and rb.pairs == ()
+
+
 def test_rigid_body_check_keeps_a_rigidly_moved_pose():
     pose, target, xyz, sigma = _rigid_rows()
     xyz[pose == "4"] += [0.01, -0.02, 0.005]  # the whole body elsewhere: the robot's error, not the instrument's
