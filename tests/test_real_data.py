@@ -85,6 +85,10 @@ def test_ur5_held_out_poses(tmp_path):
     assert r.validation_without_flagged.before.rms_mm == pytest.approx(1.448, abs=SLACK)  # regression pin
     assert r.validation_without_flagged.after.rms_mm == pytest.approx(0.359, abs=SLACK)  # regression pin
     assert r.status == "warning" and any("inconsistent measurements" in x for x in r.reasons)
+    # the readings share 0.108 mm per pose that no covariance term describes: far fewer than 95 % of the
+    # validation errors inside the predicted bound, said (sweep 8; regression pin)
+    assert any(f"only {r.prediction['validation_within_95']:.0%} of the 41 validation errors" in x
+               for x in r.reasons), r.reasons
 
 
 @pytest.fixture(scope="module")

@@ -285,3 +285,12 @@ def test_targets_refit_on_a_validation_measuring_some_of_them(base, tmp_path):
         f.write('\n[validation]\nframe = "refit"\ntargets = "refit"\n')
     r = calibrate(load_set(d))
     assert r.status == "ok" and r.validation.after.n == len(lines) - 1 - sum(",T3," in line for line in lines)
+
+
+def test_the_coverage_test_is_the_binomial_distribution():
+    from scipy.stats import binom
+
+    from calib.workflows.verdict import _binomial_cdf
+
+    for k, n in ((5, 10), (9, 10), (49, 62), (18, 41), (0, 3), (950, 1000), (3, 3)):
+        assert _binomial_cdf(k, n, 0.95) == pytest.approx(binom.cdf(k, n, 0.95), rel=1e-9, abs=1e-300)

@@ -348,7 +348,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      free, bounds, identified=full.estimated, consistent=consistent,
                                      n_inconsistent=len(bad), refit=refit,
                                      predicted=None if result.prediction is None
-                                     else result.prediction["validation_predicted_rms_mm"], repeats=repeats)
+                                     else result.prediction["validation_predicted_rms_mm"], repeats=repeats,
+                                     coverage=None if result.prediction is None
+                                     else (result.prediction["validation_within_95"],
+                                           result.prediction["validation_rows"]))
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
         explained = bool(np.isfinite(after.sigma_hat) and after.sigma_hat <= verdict.SIGMA_HAT_FAIL)
         reasons = verdict.diagnose(mset, calibrated, level, explained) + reasons  # the likely cause first

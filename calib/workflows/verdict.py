@@ -28,6 +28,9 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
 - Validation poses that repeat calibration poses (joints within ``REPEAT_DEG`` RMS: the same commanded posture)
   measure the robot's repeatability, not its accuracy away from the calibration: a **warning** names them and the
   validation tests below judge the other poses (all of them repeats: a warning that the validation is none).
+- **warning** when the share of validation errors inside the predicted 95 % bound (model and noise) is one a
+  correct uncertainty gives with probability below ``COVERAGE_P`` (binomial): the uncertainties describe the
+  noise, not the errors away from the calibration poses.
 - **failed** when the validation error after calibration is above the error before and above twice the noise
   floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
   more than 10 times the calibration rows' error (and the noise floor, and the error its own covariance and
@@ -60,6 +63,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from scipy.special import betainc
 
 from calib.measurements import MeasurementSet
 from calib.result import BeforeAfter
@@ -76,6 +80,7 @@ VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
 CONDITION_WARN = 1000.0
+COVERAGE_P = 1e-3  # a share inside the 95 % bound this unlikely (binomial) says the uncertainties are wrong
 REPEAT_DEG = 0.1  # RMS joint distance below which a validation pose is a calibration pose commanded again
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
@@ -115,7 +120,8 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
            free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
            refit: tuple[int, int] | None = None, predicted: float | None = None,
-           repeats: tuple[int, int, BeforeAfter | None] | None = None) -> tuple[str, list[str]]:
+           repeats: tuple[int, int, BeforeAfter | None] | None = None,
+           coverage: tuple[float, int] | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
@@ -125,7 +131,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     refitted target's rows with its offset) of the re-registration on the validation rows, or None;
     predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None; repeats:
     (validation poses that repeat calibration poses, validation poses, the statistics of the other poses' rows
-    or None when there are none), or None when no validation pose repeats one."""
+    or None when there are none), or None when no validation pose repeats one; coverage: (share of the
+    validation errors inside the predicted 95 % bound, rows), or None."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -207,6 +214,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
+    if coverage is not None and _binomial_cdf(round(coverage[0] * coverage[1]), coverage[1], 0.95) < COVERAGE_P:
+        warn.append(f"only {coverage[0]:.0%} of the {coverage[1]} validation errors lie inside the predicted 95 % "
+                    f"bound: the predicted uncertainties describe the noise, not the errors away from the "
+                    f"calibration poses (the predicted accuracy is optimistic)")
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
         warn.append(f"the validation rows' frame or targets were re-registered with {refit[1]} parameters on "
                     f"{refit[0]} coordinates (its least redundant part), fewer than {REDUNDANCY} per parameter: the "
@@ -334,6 +345,11 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     """Whether a reading explains the rows: a tenth of the error as given, and within what a robot can be off
     its model (:data:`FAR_FROM_MODEL` of its reach)."""
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
+
+
+def _binomial_cdf(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p): the regularized incomplete beta function I_(1-p)(n - k, k + 1)."""
+    return 1.0 if k >= n else float(betainc(n - k, k + 1, 1.0 - p))
 
 
 def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False) -> list[str]:
