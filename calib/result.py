@@ -7,7 +7,8 @@
      "joints"}, "instrument": {"kind", "sigma_mm", "sigma_per_m_mm"}, "counts": {"calibration_poses", "calibration_rows", "validation_poses",
      "validation_rows", "targets"}, "set", "calibration": {"before", "after"}, "validation": null or the same
      (every row), "validation_without_flagged": null or the same without the flagged validation rows, "validation_registration": null or {"frame",
-     "targets"} ("same" or "refit": re-registered on the validation rows, kinematics fixed), "notes", "parameters": [{"name", "unit", "nominal", "estimate", "std", "status"}], "identifiability":
+     "targets" ("same" or "refit": re-registered on the validation rows, kinematics fixed), "fitted_targets" (the
+     targets measured only in the validation rows, fitted on them)}, "notes", "parameters": [{"name", "unit", "nominal", "estimate", "std", "status"}], "identifiability":
      {"rank", "n_parameters", "condition_number", "tolerance", "unidentifiable": [{"name", "reason"}],
      "correlated": [{"a", "b", "rho"}]}, "correlation": {"names", "matrix"}, "outliers": [{"pose", "target",
      "row", "residual_mm", "kind"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",

@@ -52,6 +52,7 @@ def test_irb120_geometric_on_test_set_1(irb120, select, val_after, estimated):
     assert r.validation.before.rms_mm == pytest.approx(3.927, abs=SLACK)  # regression pin
     assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)  # regression pin
     assert any("P4" in n for n in r.notes)  # test set 1's own point, fitted alone
+    assert r.validation_registration["fitted_targets"] == ["P4"]  # and said where the registration is stated
     assert r.identifiability.rank == 33  # regression pin: 33 identifiable, whatever the selection then fixes
     assert sum(p.status == "estimated" for p in r.parameters) == estimated  # regression pin: selection fixes one
     assert dict(r.identifiability.unidentifiable)["j1.theta"] == "not separable from base.rz"
@@ -157,7 +158,7 @@ def test_tiago_validation_refit_frame_and_targets(tmp_path):
         text = (folder / "cell.toml").read_text().split("[validation]")[0]
         (folder / "cell.toml").write_text(text + f'[validation]\nframe = "{frame}"\ntargets = "{targets}"\n')
         r = calibrate(load_set(folder), level="geometric", select="none")
-        assert r.validation_registration == {"frame": frame, "targets": targets}
+        assert r.validation_registration == {"frame": frame, "targets": targets, "fitted_targets": []}
         figures[frame, targets] = r.validation.after.rms_mm
     # re-registering can only lower the validation rows' error (more parameters fitted to them)
     assert figures["refit", "refit"] <= figures["refit", "same"] <= figures["same", "same"] + 1e-9

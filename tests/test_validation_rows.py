@@ -217,7 +217,7 @@ def test_validation_in_another_frame_is_refitted(base, tmp_path):
     with open(d / "cell.toml", "a") as f:
         f.write('\n[validation]\nframe = "refit"\n')
     refit = calibrate(load_set(d))
-    assert refit.validation_registration == {"frame": "refit", "targets": "same"}
+    assert refit.validation_registration == {"frame": "refit", "targets": "same", "fitted_targets": []}
     assert refit.validation.after.rms_mm == pytest.approx(same.validation.after.rms_mm, rel=0.25)
     assert refit.validation.before.rms_mm < 10 * same.validation.before.rms_mm
 

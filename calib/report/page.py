@@ -78,10 +78,12 @@ def _registration_text(reg: dict | None) -> str:
     """How the validation rows were registered, for the summary table."""
     if not reg:
         return ""
+    own = reg.get("fitted_targets") or []  # targets measured only in the validation rows: fitted on them
+    own = f"; target{'s' if len(own) > 1 else ''} {', '.join(own)}, measured there only, fitted on them" if own else ""
     if reg["frame"] == "same" and reg["targets"] == "same":
-        return "; the calibration's instrument frame and targets"
+        return "; the calibration's instrument frame and targets" + own
     refit = " and ".join(w for w, k in (("instrument frame", "frame"), ("targets", "targets")) if reg[k] == "refit")
-    return f"; {refit} re-registered on the validation rows, kinematics held fixed"
+    return f"; {refit} re-registered on the validation rows, kinematics held fixed" + own
 
 
 def summary_rows(result: CalibrationResult) -> list[list]:

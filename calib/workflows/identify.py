@@ -470,8 +470,9 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         calibration=BeforeAfter(ErrorStats.of(norm(cal.before[kept])), ErrorStats.of(norm(cal.after[kept]))),
         validation=validation, validation_without_flagged=without,
         orientation=orientation,
-        validation_registration=None if val is None else {"frame": mset.validation_frame,
-                                                          "targets": mset.validation_targets},
+        validation_registration=None if val is None else {
+            "frame": mset.validation_frame, "targets": mset.validation_targets,
+            "fitted_targets": sorted(set(mset.validation.target) - set(ps.targets))},  # measured there only
         notes=tuple(dict.fromkeys(mset.warnings + notes + before.notes + after.notes)),  # each said once
         parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set(), full),
         identifiability=IdentifiabilitySummary(
