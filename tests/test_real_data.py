@@ -268,3 +268,11 @@ def test_ur5_quaternions_in_another_order_are_named_by_the_diagnosis(tmp_path):
             csv.writer(f).writerows(rows)
     r = calibrate(load_set(folder), level="geometric")
     assert r.status == "failed" and "the orientations do not" in r.reasons[0], r.reasons
+
+
+@pytest.mark.parametrize("six_dof", [True, False])
+def test_ur5_offsets_level_is_judged_on_its_positions_with_or_without_orientations(tmp_path, six_dof):
+    # sweep 8: the same 0.95 mm position residual was a warning with the probe's orientations (which fit well and
+    # diluted sigma_hat to 26.8) and failed without them (37.5)
+    r = calibrate(load_set(ur5_set(tmp_path / "u", six_dof=six_dof)), level="offsets")
+    assert r.status == "failed" and any("this robot's errors are more than its zeros" in x for x in r.reasons)

@@ -353,7 +353,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      else (result.prediction["validation_within_95"],
                                            result.prediction["validation_rows"]))
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
-        explained = bool(np.isfinite(after.sigma_hat) and after.sigma_hat <= verdict.SIGMA_HAT_FAIL)
+        s = verdict.worst_channel(problem, after)[0]
+        explained = bool(np.isfinite(s) and s <= verdict.SIGMA_HAT_FAIL)
         reasons = verdict.diagnose(mset, calibrated, level, explained) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 

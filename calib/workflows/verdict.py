@@ -8,7 +8,8 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   datasets): at every level, the registration-only one included, whose residual is otherwise the robot's
   inaccuracy and no failure.
 - **failed** when sigma_hat > 30 (levels above registration; at the registration level a **warning** from 3 on,
-  naming the nominal model's inaccuracy): the fit does not explain the data. Virtual cells give 0.9-1.2; the real
+  naming the nominal model's inaccuracy): the fit does not explain the data. For 6-DoF rows, sigma_hat of the
+  positions and of the orientations apart, the larger judged (orientations that fit must not hide positions). Virtual cells give 0.9-1.2; the real
   datasets 2-7 (their declared sigmas leave out the robot's repeatability: UR5 4.8, IRB 120 2.6, TIAGo 2.2-2.7,
   IRB 120 at level offsets 7.0); joint values in the wrong unit, swapped joint columns, shuffled rows or another
   robot's data give hundreds to tens of thousands. 30 sits a factor 4 above the worst valid case and far below
@@ -136,7 +137,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
-    s = after.sigma_hat
+    s, channel = worst_channel(problem, after)
     reach_mm = problem.chain.reach * 1e3
     if calibration.after.rms_mm is not None and calibration.after.rms_mm > FAR_FROM_MODEL * reach_mm:
         failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
@@ -148,19 +149,21 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                         f"declared sigma, the robot's inaccuracy against its nominal model (nothing is calibrated "
                         f"at this level)")
     elif not np.isfinite(s) or s > SIGMA_HAT_FAIL:
-        failed.append(f"the fit does not explain the data: the residuals are {s:.3g} times the instrument's "
-                      f"declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or column, not "
-                      f"noise)")
+        failed.append(f"the fit does not explain the data: the residuals{channel} are {s:.3g} times the "
+                      f"instrument's declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or "
+                      f"column, not noise)")
     elif s > SIGMA_HAT_WARN:
         noise = after.pose_noise
         if noise is not None and noise.within <= SIGMA_HAT_WARN:
-            text = (f"the residuals are {s:.3g} times the instrument's declared sigma, but the rows of a pose scatter "
+            text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma, but the rows of a "
+                    f"pose scatter "
                     f"only {noise.within:.3g} times it about their common error: the rest, "
                     f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
                     f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
                     f"samples or targets per pose do not average it out; the uncertainties allow for it")
         else:
-            text = (f"the residuals are {s:.3g} times the instrument's declared sigma: more than noise (the robot's "
+            text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma: more than noise (the "
+                    f"robot's "
                     f"repeatability, unmodelled errors, or too small a sigma); "
                     + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it"))
         if level in ("offsets", "geometric") and has_masses(mset.model):
@@ -345,6 +348,19 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     """Whether a reading explains the rows: a tenth of the error as given, and within what a robot can be off
     its model (:data:`FAR_FROM_MODEL` of its reach)."""
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
+
+
+def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
+    """(sigma_hat, "") of a fit; for 6-DoF rows the larger of the positions' and the orientations' sigma_hat
+    (each channel's residuals over its share of the degrees of freedom) and which (" of the positions"): the
+    orientations, often well within their sigma, must not hide positions that are not."""
+    if not problem.six_dof:
+        return fit.sigma_hat, ""
+    r = problem.residuals(fit.state, fit.weights).reshape(problem.m, 6)[fit.weights > 0]
+    share = 1.0 - len(fit.estimated) / max(r.size, 1)  # degrees of freedom per coordinate
+    out = [(float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300))), f" of the {name}")
+           for name, c in (("positions", slice(0, 3)), ("orientations", slice(3, 6)))]
+    return max(out)
 
 
 def _binomial_cdf(k: int, n: int, p: float) -> float:
