@@ -306,7 +306,7 @@ class _Sequential:
         """(candidate, gain) of the best pose to add."""
         g = np.where(self.chosen, -np.inf, self.gains(None, 1))
         if self.criterion in _SPECTRAL:
-            short = np.sort(np.argsort(-g, kind="stable")[:SHORTLIST])
+            short = _shortlist(g, SHORTLIST)
             k = int(np.argmax(self._exact(short, 1)))
             return int(short[k]), float(self._exact(short[k:k + 1], 1)[0])
         k = int(np.argmax(g))
@@ -419,6 +419,8 @@ def exchange(blocks: Blocks, design, criterion: str = "D", max_iter: int = 500, 
     for _ in range(max_iter):
         tol = rtol * max(abs(st.utility()), 1.0)
         if criterion in _SPECTRAL:
+            if st.chosen.all():  # every candidate in the design: nothing to exchange
+                break
             i, g_add = st.best_addition()
             st.move(i, 1)
             j, g_rem = st.best_removal()
@@ -427,7 +429,9 @@ def exchange(blocks: Blocks, design, criterion: str = "D", max_iter: int = 500, 
                 break
             continue
         g = np.where(st.chosen, -np.inf, st.gains(None, 1))
-        short = np.sort(np.argsort(-g, kind="stable")[:shortlist])
+        short = _shortlist(g, shortlist)
+        if not len(short):  # every candidate in the design: nothing to exchange
+            break
         S = st.swap_gains(short)
         j, k = np.unravel_index(int(np.argmax(S)), S.shape)
         if S[j, k] <= tol:
@@ -436,6 +440,13 @@ def exchange(blocks: Blocks, design, criterion: str = "D", max_iter: int = 500, 
         st.move(int(short[k]), 1)
         st.move(out, -1)
     return _selection(blocks, st.order, criterion, "exchange")
+
+
+def _shortlist(gains: np.ndarray, k: int) -> np.ndarray:
+    """The (at most) ``k`` candidates of largest gain that are not in the design (gain -inf), sorted by index: a
+    pose in the design is never offered again (its second copy would count as new information)."""
+    free = np.flatnonzero(np.isfinite(gains))
+    return np.sort(free[np.argsort(-gains[free], kind="stable")[:k]])
 
 
 def random_design(blocks: Blocks, n: int, criterion: str = "D", seed: int = 0) -> Selection:
@@ -517,7 +528,10 @@ def _cap(w: np.ndarray, n: int) -> np.ndarray:
     """Weights summing to n with none above 1: the excess spread over the others in proportion."""
     while w.max() > 1 + 1e-12:
         over = w >= 1
-        w = np.where(over, 1.0, w * (n - over.sum()) / w[~over].sum())
+        rest = w[~over].sum()
+        if rest <= 0:  # every candidate at 1 (as many candidates as poses)
+            return np.where(over, 1.0, w)
+        w = np.where(over, 1.0, w * (n - over.sum()) / rest)
     return w
 
 

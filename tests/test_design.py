@@ -156,6 +156,18 @@ def test_greedy_beats_random_and_exchange_keeps_or_improves(blocks, criterion):
     assert e.utility == pytest.approx(direct_utility(blocks, e.index, criterion))
 
 
+@pytest.mark.parametrize("criterion", ["D", "A", "E", "O2"])
+@pytest.mark.parametrize("spare", [0, 3])
+def test_no_pose_is_chosen_twice_when_few_candidates_are_left(blocks, criterion, spare):
+    # sweep 8: with fewer unchosen candidates than the exchange's shortlist, poses already in the design were
+    # offered again and chosen twice (40 poses from 80 candidates: 37 distinct), their copies counted as
+    # information; 20 of 30 for O2 even failed as "singular"
+    few = replace(blocks, J=blocks.J[:N + spare])
+    for method in ("exchange", "relaxation") if criterion != "O2" else ("exchange",):  # O2: no relaxation
+        sel = dz.select(few, N, criterion, method)
+        assert len(set(sel.index.tolist())) == N, (method, sorted(sel.index))
+
+
 def test_selection_is_deterministic(blocks):
     a, b = dz.select(blocks, N, "D", "exchange"), dz.select(blocks, N, "D", "exchange")
     assert np.array_equal(a.index, b.index)
