@@ -147,7 +147,8 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
 def compensation_csv(result, model: RobotModel) -> str:
     """``name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm[,residual_deg],dq_max[,shoulder,elbow,wrist]`` in the
     model's units, of a :class:`calib.workflows.compensate.Compensation`: dq_max is the largest joint change from
-    the nominal controller's solution (joint units), the flags the command's branch."""
+    the nominal controller's solution (joint units; empty where the nominal model does not reach the target), the
+    flags the command's branch."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
     qf = joint_factors(model.chain, L, A)
@@ -157,7 +158,7 @@ def compensation_csv(result, model: RobotModel) -> str:
         header += ["a_f", "b_f", "c_f"]
     header += ["residual_mm"] + ([] if result.position_only else ["residual_deg"]) + ["dq_max"]
     config = flag_columns(model.chain, result.q)
-    dq = np.max(np.abs(result.q - result.q_nominal) / qf, axis=1)  # joint units
+    dq = result.corrections(qf)  # joint units
     lines = [",".join(header) + config[0]]
     for k, name in enumerate(result.names):
         T = result.filtered[k]
@@ -167,7 +168,7 @@ def compensation_csv(result, model: RobotModel) -> str:
         row.append(f"{result.residual_m[k] * 1e3:.3e}")
         if not result.position_only:
             row.append(f"{np.degrees(result.residual_rad[k]):.3e}")
-        row.append(f"{dq[k]:.6f}")
+        row.append("" if np.isnan(dq[k]) else f"{dq[k]:.6f}")
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerow(row)  # a name holding a line break quoted: "\n" is special
         lines.append(buf.getvalue()[:-1] + config[k + 1])

@@ -314,3 +314,15 @@ def test_a_nominal_whose_joint_turns_the_other_way_is_not_this_calibrations(virt
     _, model, _, _, _ = virtual
     with pytest.raises(InputError, match="joint j3 is revolute, sign \\+1.*sign -1.*not the nominal"):
         nominal_for(model, "aubo_i5_paper")
+
+
+def test_a_target_only_the_calibrated_model_reaches_has_no_correction():
+    # sweep 8: the nominal IK's failed seed was taken for its solution: "largest joint correction 362 deg"
+    from calib.workflows.compensate import Compensation
+
+    q = np.zeros((2, 6))
+    q_nom = np.array([[0.01, 0, 0, 0, 0, 0], [2 * np.pi, 0, 0, 0, 0, 0.3]])
+    c = Compensation(["a", "b"], q, q_nom, np.tile(np.eye(4), (2, 1, 1)), np.zeros(2), np.zeros(2), "T", np.eye(4),
+                     False, np.array([True, False]))
+    dq = c.corrections(np.full(6, np.pi / 180))
+    assert dq[0] == pytest.approx(np.degrees(0.01)) and np.isnan(dq[1])

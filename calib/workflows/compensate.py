@@ -60,7 +60,8 @@ class Compensation:
     nominal model's own IK solutions (the seeds); filtered: (n, 4, 4) nominal FK (TCP, base frame) of ``q``;
     residual_m, residual_rad: (n,) calibrated model's remaining TCP position / rotation error at ``q``
     (rotation 0-filled in position-only mode); tcp: the TCP's name; tool: (4, 4) flange-to-TCP transform;
-    position_only: whether the orientation was free.
+    position_only: whether the orientation was free; nominal_reached: (n,) whether the nominal model reaches the
+    target (else ``q_nominal`` is no solution, only the seed the command started from).
     """
 
     names: list[str]
@@ -72,6 +73,13 @@ class Compensation:
     tcp: str
     tool: np.ndarray
     position_only: bool
+    nominal_reached: np.ndarray
+
+    def corrections(self, factors: np.ndarray) -> np.ndarray:
+        """(n,) largest joint change of each command from the nominal controller's solution, in joint units
+        (``factors``: SI per unit, per joint); NaN where the nominal model does not reach the target."""
+        dq = np.max(np.abs(self.q - self.q_nominal) / factors, axis=1)
+        return np.where(self.nominal_reached, dq, np.nan)
 
 
 def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None) -> RobotModel:
@@ -208,7 +216,8 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
             raise ReachError(f"{labels[k]}: the compliance correction did not converge (remaining "
                              f"error {res_p[k] * 1e3:.3g} mm, {np.degrees(res_r[k]):.3g} deg)")
     return Compensation(list(targets.names), q_out, q_nom, fk(nom_chain, q_out) @ tool, res_p,
-                        np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only)
+                        np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only,
+                        np.array(solved, bool))
 
 
 def _flags_of(chain, q) -> tuple | None:
@@ -221,11 +230,16 @@ def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) 
     largest residual."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
-    dq = np.abs(result.q - result.q_nominal) / joint_factors(model.chain, L, A)
+    dq = result.corrections(joint_factors(model.chain, L, A))
     shift = np.linalg.norm(result.filtered[:, :3, 3] - targets.poses[:, :3, 3], axis=1)
+    unreached = int(np.count_nonzero(~result.nominal_reached))
+    largest = (f"largest joint correction from the nominal solution {np.nanmax(dq):.4g} {model.angle_unit} "
+               f"(joint units)" if unreached < len(dq) else "no target the nominal model reaches")
+    if unreached:
+        largest += (f"; {unreached} target{'s' if unreached > 1 else ''} the nominal model does not reach (only the "
+                    f"calibrated one: no nominal solution to compare, dq_max empty)")
     return [f"TCP {result.tcp}; {len(result.names)} targets"
             + (" (position only)" if result.position_only else " (position and orientation)"),
-            f"largest joint correction from the nominal solution {dq.max():.4g} {model.angle_unit} "
-            f"(joint units); filtered targets shifted by up to {shift.max() * 1e3:.4g} mm",
+            f"{largest}; filtered targets shifted by up to {shift.max() * 1e3:.4g} mm",
             f"calibrated-model residual at the commands: max {result.residual_m.max() * 1e3:.3g} mm"
             + ("" if result.position_only else f", {np.degrees(result.residual_rad.max()):.3g} deg")]
