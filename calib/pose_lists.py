@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
+from calib.inputs import closest
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
@@ -104,6 +105,11 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     require_columns(path, header, [label, "x", "y", "z"])
     if not rows:
         raise InputError(f"{path}: no data rows")
+    known = [label, "x", "y", "z", *ORIENTATION, *(f"q{k + 1}" for k in range(model.chain.dof)), *FLAG_NAMES]
+    for name in header:  # a column meant as one of these and not read would change the commands silently
+        if name not in known and ((hint := closest(name, known)) or name.lower() in known):
+            raise InputError(f"{path}: column {name!r} is not read{hint or f' (did you mean {name.lower()!r}?)'}: "
+                             f"the targets' columns are {', '.join(known)}")
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
     present = [c for c in ORIENTATION if c in header]

@@ -11,6 +11,8 @@ measurement frame, where both robots live.
 from dataclasses import replace
 from pathlib import Path
 
+import re
+
 import numpy as np
 import pytest
 
@@ -224,6 +226,15 @@ def test_target_file_errors(virtual, tmp_path):
     bad.write_text("name,x,y,z,q1,q2\nA,1,2,3,0,0\n")
     with pytest.raises(InputError, match="q1..q6"):
         read_cartesian_targets(bad, model)
+    # sweep 8: columns meant as the branch or the orientation, not read, silently gave another branch or a
+    # position-only solve
+    for header, word in (("Shoulder,Elbow,Wrist", "'Shoulder' is not read (did you mean 'shoulder'?)"),
+                         ("A,B,C", "'A' is not read (did you mean 'a'?)")):
+        bad.write_text(f"name,x,y,z,{header}\nA,1,2,3,1,1,1\n")
+        with pytest.raises(InputError, match=re.escape(word)):
+            read_cartesian_targets(bad, model)
+    bad.write_text("name,x,y,z,comment\nA,1,2,3,left of the table\n")  # a column of its own: not read, no error
+    assert read_cartesian_targets(bad, model).names == ["A"]
 
 
 def _write_targets(path, names, p_mm, abc=None, q=None):
