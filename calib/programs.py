@@ -45,6 +45,16 @@ def _check(model: RobotModel, kind: str) -> None:
                          f"are written for those only")
 
 
+RESERVED = frozenset((  # RAPID's and KRL's reserved words (case-insensitive): no KRL DEF name
+    "alias and anin anout axis backward bool brake b_and b_exor b_not b_or case char circ connect const continue "
+    "decl def defdat default deffct delay distance div do e6axis e6pos else elseif end enddat endfct endfor endfunc "
+    "endif endloop endmodule endproc endrecord endswitch endtest endtrap endundo endwhile enum error exit exor ext "
+    "extfct false for frame from func global goto halt if import inout int interrupt is lin local loop maximum "
+    "minimum mod module noview nostepin not off on or pers pos prio proc ptp public pulse raise readonly real "
+    "record repeat resume retry return sec signal step struc switch sysmodule test then to trap trigger true "
+    "trynext undo until var viewonly wait when while with xor").split())
+
+
 def _identifier(name: str, k: int, used: set) -> str:
     """A RAPID / KRL identifier for a pose name: letters, digits and '_', starting with a letter, <= 24
     characters, unique (the comment above the move keeps the name as it is)."""
@@ -68,9 +78,10 @@ def program(kind: str, names, q: np.ndarray, model: RobotModel, title: str = "ca
     ``wait_s`` seconds at each, the whole list ``cycles`` times (a loop); ``title`` heads its comments; ``stem``:
     its file's name without the suffix (:func:`program_name`), KRL's DEF name."""
     _check(model, kind)
-    if kind == "krl" and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,23}", stem):
+    if kind == "krl" and (not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]{0,23}", stem) or stem.lower() in RESERVED):
         raise InputError(f"--program krl: the file name {stem + SUFFIX[kind]!r} is the program's DEF name, which KRL "
-                         f"wants of letters, digits and '_', starting with a letter, at most 24 characters")
+                         f"wants of letters, digits and '_', starting with a letter, at most 24 characters, and no "
+                         f"reserved word (END, PTP, ...)")
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if len(q) != len(names):
         raise ValueError("one name per pose")

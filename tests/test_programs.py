@@ -65,6 +65,10 @@ def test_program_read_back_recovers_every_pose(kind, cycles):
 def test_programs_refuse_what_they_cannot_write():
     with pytest.raises(InputError, match="not a 6-axis arm"):
         program("rapid", ["a"], np.zeros((1, 7)), _seven_axes())
+    # sweep 8: END.csv wrote "DEF END()"
+    for stem in ("END", "ptp"):
+        with pytest.raises(InputError, match="no reserved word"):
+            program("krl", ["a"], np.zeros((1, 6)), load_model("ur5"), stem=stem)
 
 
 def _seven_axes():
