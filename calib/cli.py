@@ -676,7 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(its cell.toml; the observability of its measured poses is reported too)")
     s.add_argument("--poses", type=_int(1), required=True, help="number of poses to choose")
     s.add_argument("--criterion", default="D", choices=CRITERIA,
-                   help="criterion on the kinematic parameters, frames and targets marginalised; I: predicted "
+                   help="criterion on the kinematic parameters, frames and targets marginalised (s_i the singular "
+                        "values of the scaled Jacobian): O1 (s_1...s_n)^(1/n)/sqrt(m), O2 s_min/s_max, O3 s_min, O4 "
+                        "s_min^2/s_max, O5 1/sum(1/s_i^2) (= 1/A: the same poses as A), D, A, E; I: predicted "
                         "position error over the task poses")
     s.add_argument("--method", default="exchange", choices=["greedy", "exchange", "relaxation", "random"],
                    help="greedy, exchange (exchanges from the multiplicative algorithm's rounded weights for D "
