@@ -125,3 +125,21 @@ def test_design_rejects_self_colliding_candidates_of_the_aubo_i5(tmp_path):
     rows = (out / "poses.csv").read_text().splitlines()[1:]
     q = np.radians([[float(v) for v in r.split(",")[1:]] for r in rows])
     assert len(q) == 8 and load_self_collision(urdf, [f"j{k}" for k in range(1, 7)], margin=0.02).free(q).all()
+
+
+@pytest.mark.parametrize("edit, words", [
+    (lambda t: t.replace(f'<sphere radius="{R}"/></geometry></collision></link>\n</robot>',
+                         '<sphere radius="-0.04"/></geometry></collision></link>\n</robot>'),
+     "a sphere of size -0.04 m: shapes need positive sizes"),
+    (lambda t: t.replace('<joint name="j3" type="revolute">', '<joint name="j3" type="prismatic">'),
+     "the joint matched to j3 is prismatic (JointModelPZ), the model's is revolute"),
+    (lambda t: t.split('  <joint name="j2"')[0] + "</robot>\n", "no two collision bodies that can meet"),
+])
+def test_a_collision_model_that_checks_nothing_or_another_robot_is_refused(tmp_path, edit, words):
+    # sweep 8: a negative radius rejected no candidate, a prismatic j3 was matched to a revolute one by name,
+    # and a URDF whose bodies only sit on neighbouring links was accepted with 0 pairs
+    path = tmp_path / "arm.urdf"
+    path.write_text(edit(ARM))
+    names = ["j1", "j2", "j3"] if "j3" in path.read_text() else ["j1"]
+    with pytest.raises(InputError, match=re.escape(words)):
+        load_self_collision(path, names, prismatic=[False] * len(names))

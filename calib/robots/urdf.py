@@ -255,13 +255,15 @@ def model_to_urdf(model: RobotModel, measurement_frame: bool = True) -> str:
 # ---------------------------------------------------------------------------------------------- collision
 
 
-def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()):
-    """The collision model of ``urdf`` for a chain whose joints are ``joint_names`` (in order).
+def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=(), prismatic=None):
+    """The collision model of ``urdf`` for a chain whose joints are ``joint_names`` (in order; ``prismatic``:
+    their kinds, checked against the URDF's when given).
 
     Joints are matched by name when every name is in the URDF, else by order when the URDF has exactly that
     many one-degree-of-freedom joints; other URDF joints stay at their neutral value. margin: m.
     package_dirs: folders holding the ``package://`` meshes. InputError for a missing file or mesh, no
-    collision geometry, or joints that cannot be matched. Returns a :class:`calib.robots.collision.SelfCollision`.
+    collision geometry, a shape of no or negative size, no pair of bodies that can meet, or joints that cannot
+    be matched (or are of another kind). Returns a :class:`calib.robots.collision.SelfCollision`.
     """
     import pinocchio as pin
 
@@ -288,7 +290,20 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         raise InputError(f"{path}: the URDF parser could not read all of it ({_parser_error(said[0])})")
     if geometry.ngeoms < 2:
         raise InputError(f"{path}: fewer than two collision bodies: nothing to check")
+    for obj in geometry.geometryObjects:  # a shape of no size checks nothing; a negative one, something else
+        g = obj.geometry
+        sizes = [float(getattr(g, a)) for a in ("radius", "halfLength") if hasattr(g, a)]
+        sizes += list(np.asarray(g.halfSide, float)) if hasattr(g, "halfSide") else []
+        if any(not v > 0 for v in sizes):
+            raise InputError(f"{path}: collision body {obj.name!r}: a {type(g).__name__.lower()} of size "
+                             f"{min(sizes):g} m: shapes need positive sizes")
     index = _joint_index(model, list(joint_names), path)
+    if prismatic is not None:
+        for name, j, p in zip(joint_names, index, prismatic):
+            kind = next(m.shortname() for m in model.joints if m.nq == 1 and m.idx_q == j)
+            if kind.startswith("JointModelP") != bool(p):
+                raise InputError(f"{path}: the joint matched to {name} is {'prismatic' if not p else 'revolute'} "
+                                 f"({kind}), the model's is {'prismatic' if p else 'revolute'}: not this robot")
     geometry.addAllCollisionPairs()
     for k in reversed(range(len(geometry.collisionPairs))):
         pair = geometry.collisionPairs[k]
@@ -296,6 +311,9 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         b = geometry.geometryObjects[pair.second].parentJoint
         if a == b or model.parents[a] == b or model.parents[b] == a:
             geometry.removeCollisionPair(pair)
+    if not len(geometry.collisionPairs):
+        raise InputError(f"{path}: no two collision bodies that can meet (every pair is on one link or on "
+                         f"neighbouring links): nothing to check")
     return SelfCollision(model, geometry, index, float(margin), path)
 
 
