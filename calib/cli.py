@@ -403,12 +403,18 @@ def _design(args, drawer) -> None:
     from calib.workflows.design import design, design_files
 
     inputs = [_model_file(args.source), args.cell, args.task_poses, args.collision]
+    if not args.collision and (args.collision_packages or args.collision_margin_mm is not None):
+        raise InputError("--collision-margin-mm and --collision-packages need --collision (the URDF they are for)")
+    for folder in args.collision_packages:
+        if not Path(folder).is_dir():
+            raise InputError(f"--collision-packages {folder}: no such folder")
     out = Path(args.out)
     check_output(out, inputs, args.force)
     d = design(args.source, args.poses, criterion=args.criterion, method=args.method, n_candidates=args.candidates,
                cell_path=args.cell, seed=args.seed, level=args.level, task_poses=args.task_poses,
                acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
-               collision=args.collision, collision_margin_mm=args.collision_margin_mm,
+               collision=args.collision,
+               collision_margin_mm=10.0 if args.collision_margin_mm is None else args.collision_margin_mm,
                collision_packages=args.collision_packages)
     files = design_files(d, drawer)
     if args.program:
@@ -704,8 +710,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "rows divided by the reach (dimensionless, default 0.05; 0 at a singularity)")
     s.add_argument("--collision", help="URDF with collision geometry: reject self-colliding candidates "
                    "(Pinocchio; joints matched by name, else in order)")
-    s.add_argument("--collision-margin-mm", type=_float(0.0), default=10.0,
-                   help="clearance (mm) below which two bodies count as colliding")
+    s.add_argument("--collision-margin-mm", type=_float(0.0),
+                   help="clearance (mm) below which two bodies count as colliding (default: 10)")
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
     s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "

@@ -124,3 +124,15 @@ def test_existing_output_needs_force(tmp_path, capsys):
     out.mkdir()
     assert main(["design", "aubo_i5", "--poses", "10", "--out", str(out)]) == 2
     assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--cell", "/nonexistent/cell.toml"], "--cell /nonexistent/cell.toml: no such file or folder"),
+    (["--collision-margin-mm", "50"], "need --collision"),
+    (["--collision-packages", "meshes"], "need --collision"),
+])
+def test_design_options_that_would_be_ignored_are_refused(tmp_path, capsys, extra, words):
+    # sweep 8: a margin without --collision was ignored; --cell /nonexistent said "/cell.toml: missing file"
+    assert main(["design", "ur5", "--poses", "10", "--candidates", "100", "--out", str(tmp_path / "d"), *extra]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err and not (tmp_path / "d").exists()

@@ -75,6 +75,8 @@ class Space:
 
 
 def _cell_toml(path: Path) -> Path:
+    if not path.exists():
+        raise InputError(f"--cell {path}: no such file or folder")
     folder = path if path.is_dir() else path.parent
     if path.is_file() and path.name != "cell.toml":
         raise InputError(f"--cell {path}: expected a file named cell.toml or the folder holding it")
