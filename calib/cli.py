@@ -549,7 +549,8 @@ def cmd_compensate(args) -> None:
     out = Path(args.out)
     for line in summary(result, model, targets):
         print(line)
-    print(f"wrote {out}: joint commands and filtered targets (nominal {nominal.chain.name}), model units"
+    print(f"wrote {out}: joint commands and filtered targets (nominal {nominal.chain.name}, robot base frame), "
+          f"model units"
           + (f"; {program_out}: the joint commands as a {args.program} program" if program_out else ""))
 
 
