@@ -9,11 +9,11 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   inaccuracy and no failure.
 - **failed** when sigma_hat > 30 (levels above registration; at the registration level a **warning** from 3 on,
   naming the nominal model's inaccuracy): the fit does not explain the data. For 6-DoF rows, sigma_hat of the
-  positions and of the orientations apart, the larger judged (orientations that fit must not hide positions). Virtual cells give 0.9-1.2; the real
-  datasets 2-7 (their declared sigmas leave out the robot's repeatability: UR5 4.8, IRB 120 2.6, TIAGo 2.2-2.7,
-  IRB 120 at level offsets 7.0); joint values in the wrong unit, swapped joint columns, shuffled rows or another
-  robot's data give hundreds to tens of thousands. 30 sits a factor 4 above the worst valid case and far below
-  the broken ones.
+  positions and of the orientations apart, the larger judged (orientations that fit must not hide positions).
+  Virtual cells give 0.9-1.2; the real datasets 2-7 (their declared sigmas leave out the robot's repeatability:
+  UR5 4.8, IRB 120 2.6, TIAGo 2.2-2.7, IRB 120 at level offsets 7.0); joint values in the wrong unit, swapped
+  joint columns, shuffled rows or another robot's data give hundreds to tens of thousands. 30 sits a factor 4
+  above the worst valid case and far below the broken ones.
 - **warning** when 3 < sigma_hat <= 30: the residuals are larger than the instrument's declared noise (the
   robot's repeatability, unmodelled errors, or too small a sigma): the figures hold, the uncertainties are
   scaled by sigma_hat.
@@ -141,8 +141,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     reach_mm = problem.chain.reach * 1e3
     if calibration.after.rms_mm is not None and calibration.after.rms_mm > FAR_FROM_MODEL * reach_mm:
         failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
-                      f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot against its "
-                      f"model")
+                      f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach_mm:.0f} mm): not the error of a robot "
+                      f"against its model")
     if level == "registration":  # the nominal model's residual is the robot's inaccuracy: the answer, no failure
         if s > SIGMA_HAT_WARN:  # but no fit that explains its data either
             warn.append(f"registration only: the nominal model's residuals are {s:.3g} times the instrument's "
@@ -156,15 +156,13 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         noise = after.pose_noise
         if noise is not None and noise.within <= SIGMA_HAT_WARN:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma, but the rows of a "
-                    f"pose scatter "
-                    f"only {noise.within:.3g} times it about their common error: the rest, "
+                    f"pose scatter only {noise.within:.3g} times it about their common error: the rest, "
                     f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
                     f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
                     f"samples or targets per pose do not average it out; the uncertainties allow for it")
         else:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma: more than noise (the "
-                    f"robot's "
-                    f"repeatability, unmodelled errors, or too small a sigma); "
+                    f"robot's repeatability, unmodelled errors, or too small a sigma); "
                     + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it"))
         if level in ("offsets", "geometric") and has_masses(mset.model):
             text += "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
