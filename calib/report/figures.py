@@ -76,6 +76,7 @@ def _mm(res: RowErrors):
 PER_POSE_MAX = 150  # poses drawn one bar each; beyond, per-bin quantiles and the worst poses named
 BINS = 60
 WORST = 5
+WIDE = 50.0  # errors spanning more than this times their median are binned on a log scale (one bin held them)
 NAME_GAP = 0.03  # of the poses: the worst poses nearer than this have their names stacked
 ARROWS_MAX = 400  # error vectors drawn in the 3-D figure (the largest, then evenly spread ones)
 POINTS_MAX = 2000  # rows drawn as points; beyond, a 2-D histogram
@@ -154,7 +155,11 @@ def histograms(res: RowErrors, title: str, every_row: bool) -> bytes:
     fig = Figure(figsize=(9, 3))
     axes = fig.subplots(1, 2)
     for ax, v, c, lab in ((axes[0], nb, BEFORE, "before"), (axes[1], na, AFTER, "after")):
-        ax.hist(v, bins=30, color=c, histtype="stepfilled")  # one polygon, drawn as the touching bars look
+        bins = 30
+        if len(v) and np.median(v) > 0 and v.max() > WIDE * np.median(v):  # a few rows far out: log-spaced bins
+            bins = np.geomspace(max(v.min(), 1e-6 * v.max()), v.max(), 31)
+            ax.set_xscale("log")
+        ax.hist(v, bins=bins, color=c, histtype="stepfilled")  # one polygon, drawn as the touching bars look
         rms = np.sqrt(np.mean(v ** 2))
         ax.set_xlabel(f"{lab}: position error, mm (dashed: RMS {rms:.3f})")  # no legend over the bars
         ax.set_ylabel("rows")
