@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3): a 3-D error norm's median is 1.538 sigma per coordinate
+
 
 def rot_x(angle: float) -> np.ndarray:
     """Rotation matrix (3, 3) about x by ``angle`` (rad)."""

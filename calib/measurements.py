@@ -166,11 +166,12 @@ def _copied_readings(pose: np.ndarray, xyz: np.ndarray) -> str | None:
     """The first pose whose readings repeat another pose's to the last digit (no instrument reads two poses, or
     one pose twice, to the last digit: a block copied in the file), described; None when there is none."""
     _, first, group = np.unique(xyz, axis=0, return_index=True, return_inverse=True)
-    copied = np.flatnonzero(pose != pose[first[group.ravel()]])  # rows reading what an earlier pose read
+    source = pose[first[group.ravel()]]  # each row's pose of the first reading of its numbers
+    copied = np.flatnonzero(pose != source)  # rows reading what an earlier pose read
     if not copied.size:
         return None
-    p, src = pose[copied[0]], pose[first[group.ravel()[copied[0]]]]
-    n = int(np.sum((pose[copied] == p) & (pose[first[group.ravel()[copied]]] == src)))
+    p, src = pose[copied[0]], source[copied[0]]
+    n = int(np.sum((pose[copied] == p) & (source[copied] == src)))
     return (f"{n} readings of pose {str(p)!r} repeat those of pose {str(src)!r} to the last digit: a copied "
             f"block, not a measurement of that pose?")
 

@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from calib.frames import NORM_MEDIAN
+
 THRESHOLD = 5.0  # robust sigmas, the threshold of the fit's own outlier rule
-NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
 DERIVED = 0.1  # a pair whose distance scatters less than this share of two independent readings' is one body's
 
 
@@ -85,10 +86,11 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
             rows = np.flatnonzero(other[cell] >= 0)
             dev = np.abs(np.linalg.norm(xyz[rows] - centre[other[cell[rows]]], axis=1) - reference)
             floor = np.sqrt(sigma[rows] ** 2 + cell_sigma[other[cell[rows]]] ** 2)
-            if 1.4826 * np.median(dev) < DERIVED * np.median(floor):
+            spread = 1.4826 * np.median(dev)
+            if spread < DERIVED * np.median(floor):
                 continue  # points of one tracked body, not two measurements: the test cannot fail, so says nothing
             compared[rows] += 1
-            off[rows] += dev > threshold * np.maximum(1.4826 * np.median(dev), floor)
+            off[rows] += dev > threshold * np.maximum(spread, floor)
             pairs.append((names[a], names[b]))
     checked = compared > 0
     inconsistent = checked & (2 * off > compared)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.random import default_rng
 
-from calib.frames import register_points
+from calib.frames import NORM_MEDIAN, register_points
 from identification.problem import Problem, State
 from identification.start import alternate, flange_poses, initial_state, predicted_base_points
 
@@ -34,7 +34,6 @@ ROUNDS = 2  # registration rounds of a concentration step
 CONVERGED = 0.2  # a concentration has converged when the robust sigma it sets falls by less than a tenth of
 # its own standard error, 1 / sqrt(2 h) of itself for h rows (the trimmed cost then by 0.2 / sqrt(2 h))
 SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
-NORM_MEDIAN = 1.538  # median of |z| for z ~ N(0, I_3)
 SEED = 0  # the trials are reproducible
 
 

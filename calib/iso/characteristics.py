@@ -494,10 +494,11 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
         if len(t) > 2 * step:
             d = np.linalg.norm(xyz[step:] - xyz[:-step], axis=1)
             v = d / (t[step:] - t[:-step])
-            reference = speed if speed else np.percentile(v, 90)
-            if speed and np.percentile(v, 90) < speed / TRACE_SPEED:
-                out.append(f"moves at {np.percentile(v, 90) / unit_per_m:.3g} m/s (90th percentile), "
-                           f"{speed / np.percentile(v, 90):.0f} times slower than commanded (are the times in s?)")
+            usual = np.percentile(v, 90)
+            reference = speed if speed else usual
+            if speed and usual < speed / TRACE_SPEED:
+                out.append(f"moves at {usual / unit_per_m:.3g} m/s (90th percentile), {speed / usual:.0f} times "
+                           f"slower than commanded (are the times in s?)")
             if reference > 0 and v.max() > TRACE_SPEED * reference:
                 k = int(np.argmax(v))
                 out.append(f"moves at {v[k] / unit_per_m:.3g} m/s at t = {t[k]:.3f} s, "

@@ -119,7 +119,9 @@ def _table(path: Path, required) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
-def _options(cell: dict, cell_path: Path, L: float) -> dict:
+def options(cell: dict, cell_path: Path, L: float, model: RobotModel) -> dict:
+    """The ``[iso]`` options of a cell.toml (L: m per length unit), checked: keys, values, the tcp one of the
+    model's targets."""
     t = Table(cell.get("iso", {}), f"{cell_path} [iso]", CELL_SECTIONS["iso"])
     m = cell.get("iso", {}).get("path_points", 100)
     if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= 100000:
@@ -139,20 +141,13 @@ def _options(cell: dict, cell_path: Path, L: float) -> dict:
                 raise InputError(f"{t.key('distance_pairs')}: the pair [{a!r}, {b!r}] is one pose twice; a distance "
                                  f"needs two poses")
     speed = t.number("path_speed", 0.0, 0.0, 10.0 / L, low_open=True) if "path_speed" in t else None  # <= 10 m/s
+    if "tcp" in t and t.string("tcp") not in model.targets:
+        raise InputError(f"{cell_path} [iso] tcp: {t.string('tcp')!r} is not one of the [targets] "
+                         f"({', '.join(model.targets) or 'none'})")
     return {"frame": t.string("frame", "base", ("base", "measurement")), "path_points": m, "bands_mm": bands,
             "distance_pairs": pairs, "settle_window": t.number("settle_window", 0.1, 0.0, 1e4, low_open=True),
             "path_speed": None if speed is None else speed * L,
             "tcp": t.string("tcp") if "tcp" in t else None}
-
-
-def options(cell: dict, cell_path: Path, L: float, model: RobotModel) -> dict:
-    """The ``[iso]`` options of a cell.toml (L: m per length unit), checked: keys, values, the tcp one of the
-    model's targets."""
-    opts = _options(cell, cell_path, L)
-    if opts["tcp"] is not None and opts["tcp"] not in model.targets:
-        raise InputError(f"{cell_path} [iso] tcp: {opts['tcp']!r} is not one of the [targets] "
-                         f"({', '.join(model.targets) or 'none'})")
-    return opts
 
 
 def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str = ISO_DIR) -> tuple[np.ndarray, str]:

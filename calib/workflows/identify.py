@@ -31,7 +31,7 @@ from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
-from calib.workflows.predict import Covariance, accuracy_map, nearest_distance, prediction_covariances
+from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs
 from identification.observability import criteria
@@ -339,7 +339,9 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         stats = lambda m: BeforeAfter(ErrorStats.of(np.linalg.norm(v.before[m], axis=1)),  # noqa: E731
                                       ErrorStats.of(np.linalg.norm(v.after[m], axis=1)))
         consistent = stats(keep) if bad else None
-        repeated = np.degrees(nearest_distance(mset.validation.q, np.unique(meas.q, axis=0))) < verdict.REPEAT_DEG
+        # each validation row's distance to the nearest calibration pose: the accuracy map's, by distinct pose
+        which = np.unique(mset.validation.q, axis=0, return_inverse=True)[1].ravel()
+        repeated = result.accuracy_map["validation_distance_deg"][which] < verdict.REPEAT_DEG
         if repeated.any():
             fresh = keep & ~repeated
             repeats = (len(set(mset.validation.pose[repeated])), len(set(mset.validation.pose)),

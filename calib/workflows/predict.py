@@ -132,7 +132,7 @@ MAP_SEED = 0
 EDGE_SAMPLE = 2000  # calibration poses whose nearest-neighbour distance estimates the edge
 
 
-def nearest_distance(q: np.ndarray, ref: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
+def _nearest(q: np.ndarray, ref: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
     """(n,) RMS joint distance (rad) of each row of q (n, dof) to its nearest row of ref (k, dof); ``skip``
     (n,): for each row of q, a row of ref not to count (itself, when q is drawn from ref). In blocks of rows, by
     |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: memory stays bounded for any k."""
@@ -163,11 +163,11 @@ def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: 
     q = np.random.default_rng(MAP_SEED).uniform(lo, hi, (MAP_POSES, chain.dof))
     sig = lambda qq: sigma_of(prediction_covariances(model, cov, qq, [target] * len(qq))) * 1e3
     pick = np.random.default_rng(MAP_SEED).permutation(len(q_cal))[:EDGE_SAMPLE]
-    out = {"target": target, "distance_deg": np.degrees(nearest_distance(q, q_cal)), "sigma_mm": sig(q),
+    out = {"target": target, "distance_deg": np.degrees(_nearest(q, q_cal)), "sigma_mm": sig(q),
            "calibration_sigma_mm": sig(q_cal[pick]), "edge_deg": 0.0}
     if len(q_cal) > 1:
-        out["edge_deg"] = float(np.percentile(np.degrees(nearest_distance(q_cal[pick], q_cal, skip=pick)), 95))
+        out["edge_deg"] = float(np.percentile(np.degrees(_nearest(q_cal[pick], q_cal, skip=pick)), 95))
     if q_val is not None and len(q_val):
-        out["validation_distance_deg"] = np.degrees(nearest_distance(q_val, q_cal))
+        out["validation_distance_deg"] = np.degrees(_nearest(q_val, q_cal))
         out["validation_sigma_mm"] = sig(q_val)
     return out
