@@ -23,7 +23,8 @@ from calib.workflows.compensate import compensate, nominal_for, tool_transform
 from calib.errors import InputError, ReachError
 from calib.frames import apply_transform, invert_transform, make_transform, rpy_to_matrix, so3_log
 from calib.measurements import load_set
-from calib.robots.chain import parameter_values, with_parameters
+from calib.robots.branches import flags
+from calib.robots.chain import parameter_names, parameter_values, with_parameters
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model, save_model
 from calib.robots.predict import effective_joints, predict_positions, target_transforms
@@ -337,3 +338,34 @@ def test_a_target_only_the_calibrated_model_reaches_has_no_correction():
                      False, np.array([True, False]))
     dq = c.corrections(np.full(6, np.pi / 180))
     assert dq[0] == pytest.approx(np.degrees(0.01)) and np.isnan(dq[1])
+
+
+def test_a_target_a_hair_from_a_singularity_surface_keeps_its_configuration():
+    # sweep 9 (10 000 position-only targets): the nominal wrist point 0.1 mm from the shoulder plane, the
+    # calibrated command near the nominal solution landed on the plane's other side, its flags differed, and the
+    # command was sought elsewhere on the branch (j4 turned by 185 deg, the whole list refused). Here: targets
+    # 2e-5 rad either side of the shoulder singularity, a calibration of 0.5 mm at the flange
+    nominal = load_model("aubo_i5")
+    chain = nominal.chain
+    p = parameter_values(chain)
+    p[list(parameter_names(chain)).index("flange.z")] += 5e-4
+    calibrated = replace(nominal, chain=with_parameters(chain, p))
+    q = np.radians([20.0, 0.0, 60.0, 10.0, 70.0, 30.0])
+    grid = np.linspace(-2.5, 2.5, 201)  # j2 across the shoulder singularity, then bisection to its surface
+    side = flags(chain, np.column_stack([np.tile(q[:1], 201), grid, np.tile(q[2:], (201, 1))]))[:, 0]
+    k = int(np.flatnonzero(side[:-1] != side[1:])[0])
+    a, b = grid[k], grid[k + 1]
+    for _ in range(50):
+        m = 0.5 * (a + b)
+        if flags(chain, np.r_[q[0], m, q[2:]])[0, 0] == side[k]:
+            a = m
+        else:
+            b = m
+    crossed = 0
+    for s in (-1, 1):
+        qn = np.r_[q[0], 0.5 * (a + b) + s * 2e-5, q[2:]]
+        res = compensate(calibrated, nominal, CartesianTargets(["A"], fk(chain, qn[None]), True, qn[None]))
+        assert np.degrees(np.abs(res.q - res.q_nominal).max()) < 0.1
+        assert res.residual_m.max() < 1e-9
+        crossed += int((flags(calibrated.chain, res.q) != flags(chain, res.q_nominal)).any())
+    assert crossed  # the case at issue: the command's flags are not its nominal solution's

@@ -365,15 +365,19 @@ def _newton_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, params: np.nda
 
 def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, tool=None,
                    position_only: bool = False, params=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10,
-                   **options) -> list[IKResult]:
+                   near=None, **options) -> list[IKResult]:
     """:func:`solve_ik` of each of ``targets`` (n, 4, 4) from its own seed ``seeds[k]`` (n, dof) on its branch
     ``branches[k]`` (None: any), with the local solves of all targets at once (one mapped evaluation per
     Gauss-Newton step): for a list of targets whose seeds are near (a calibrated model seeded with the nominal
     solutions), the per-target cost of a Python loop is gone. A target not solved so (not converged, a step
     leaving the limits, landed off its branch) goes through :func:`solve_ik` with its restarts.
 
-    labels: n names for errors (default ``"target k"``); options: further keyword arguments of
-    :func:`solve_ik` (max_iter, restarts, raise_on_failure). Raises :class:`ReachError` as :func:`solve_ik`,
+    labels: n names for errors (default ``"target k"``); near: (n,) or one value: a local solution with every
+    joint within this (rad / m) of its seed is kept whatever its flags (None, or negative: never): near a singularity surface a move of
+    hundredths of a degree changes them, and a solution that close is the seed's own configuration, no flip
+    (a calibrated command from the nominal solution: the nominal wrist point 0.1 mm from the shoulder plane
+    had its command sought on the far side of the branch, j4 turned by 185 deg); options: further keyword
+    arguments of :func:`solve_ik` (max_iter, restarts, raise_on_failure). Raises :class:`ReachError` as :func:`solve_ik`,
     at the first target in order that cannot be reached.
     """
     targets = np.asarray(targets, dtype=float)
@@ -392,7 +396,10 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
                                                  tol_pos, tol_rot)
     f = flags(chain, q)
     if f is not None:
-        done &= np.array([same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)], bool)
+        on = np.array([same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)], bool)
+        if near is not None:
+            on |= np.all(np.abs(q - seeds) <= np.reshape(near, (-1, 1)), axis=1)
+        done &= on
     results = []
     for k in range(n):
         if done[k]:

@@ -197,9 +197,10 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
         ref = nominal_solution.q if nominal_solution.success else seed
     n = len(targets.names)
     q_nom = np.array(q_nom).reshape(n, cal_chain.dof)
-    # the commands: every target at once, each from its nominal solution
+    # the commands: every target at once, each from its nominal solution; one within max_correction of it is its
+    # configuration, whatever the flags say a hair from a singularity surface
     q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
-                           labels=labels, **options)
+                           labels=labels, near=np.where(solved, max_correction, -1.0), **options)
     q_out = _undeflect(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), labels)
     change = np.where(np.array(solved, bool)[:, None], np.abs(q_out - q_nom), 0.0)
     if np.any(change > max_correction):
