@@ -142,3 +142,35 @@ def test_compensation_refuses_a_target_off_the_given_branch():
     with pytest.raises(ReachError, match="target 'A'"):  # the wrist-flipped pose is not A's pose on A's branch
         compensate(calibrated, nominal, CartesianTargets(["A"], fk(nominal.chain, q[1:]) @ tool, False,
                                                          config=br.flags(model.chain, q[:1])), max_correction=1e-3)
+
+
+@pytest.mark.parametrize("name", ["ur5", "aubo_i5", "abb_irb120"])
+def test_flag_quantities_against_the_joint_axes_of_fk(name):
+    # independent: each joint's axis from the flange's motion when that joint alone turns (central differences
+    # of fk): direction = the angular velocity, point = the flange position + z x v (the axis point nearest it)
+    chain = load_model(name).chain
+    q = np.random.default_rng(3).uniform(-2.5, 2.5, (5, 6))
+    quantities = br._flag_quantities(chain)
+    h = 1e-6
+    for qk in q:
+        T = fk(chain, qk)
+        o, z = [], []
+        for i in range(6):
+            dq = np.zeros(6)
+            dq[i] = h
+            dT = (fk(chain, qk + dq) - fk(chain, qk - dq)) / (2 * h)
+            W = dT[:3, :3] @ T[:3, :3].T
+            zi = np.array([W[2, 1], W[0, 2], W[1, 0]])
+            o.append(T[:3, 3] + np.cross(zi, dT[:3, 3]))
+            z.append(zi)
+
+        def closest(p1, d1, p2, d2):
+            w = p1 - p2
+            a, b, c, d, e = d1 @ d1, d1 @ d2, d2 @ d2, d1 @ w, d2 @ w
+            return p1 + (b * e - c * d) / (a * c - b * b) * d1
+
+        c, e = closest(o[4], z[4], o[5], z[5]), closest(o[3], z[3], o[4], z[4])
+        expected = [np.cross(z[0], z[1]) @ (c - o[0]), np.cross(o[2] - o[1], e - o[2]) @ z[1],
+                    np.cross(z[3], z[5]) @ z[4]]
+        np.testing.assert_allclose(quantities(qk[None])[0], expected, atol=1e-7)
+        np.testing.assert_allclose(quantities(np.vstack([qk, qk]))[1], expected, atol=1e-7)  # the batched call

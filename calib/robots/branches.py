@@ -23,8 +23,10 @@ writer maps them to its controller's (e.g. ABB's cf1, cf4, cf6, cfx) with the mo
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from calib.robots.chain import Chain
@@ -55,40 +57,59 @@ def is_6r(chain: Chain) -> bool:
     return chain.dof == 6 and bool(np.all(chain.is_revolute))
 
 
-def _axes(chain: Chain, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(points (n, dof, 3), directions (n, dof, 3)) of the joint axes at q (n, dof), base frame."""
-    pl = joint_placements(chain)
-    n = len(q)
-    R, p = np.broadcast_to(np.eye(3), (n, 3, 3)), np.zeros((n, 3))  # the motion frame of the previous joint
-    points, dirs = np.empty((n, chain.dof, 3)), np.empty((n, chain.dof, 3))
-    for i, axis in enumerate(pl.axes):
-        p = p + R @ pl.origins[i, :3, 3]
-        R = R @ pl.origins[i, :3, :3]
-        points[:, i], dirs[:, i] = p, R @ axis
-        K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-        s, c = np.sin(q[:, i])[:, None, None], np.cos(q[:, i])[:, None, None]
-        R = R @ (np.eye(3) + s * K + (1 - c) * (K @ K))  # Rodrigues: the joint's motion
-    return points, dirs
+def _skew(v):
+    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
 
 
-def _closest_point(p1, d1, p2, d2) -> np.ndarray:
-    """(n, 3) point on line 1 (p1 + t d1) closest to line 2; p1 itself where the lines are parallel."""
+def _closest_point(p1, d1, p2, d2):
+    """Point on line 1 (p1 + t d1) closest to line 2 (SX 3-vectors); p1 itself where the lines are parallel."""
     w = p1 - p2
-    a, b, c = (d1 * d1).sum(-1), (d1 * d2).sum(-1), (d2 * d2).sum(-1)
-    d, e = (d1 * w).sum(-1), (d2 * w).sum(-1)
+    a, b, c = ca.dot(d1, d1), ca.dot(d1, d2), ca.dot(d2, d2)
+    d, e = ca.dot(d1, w), ca.dot(d2, w)
     den = a * c - b * b
-    t = np.where(den > 1e-12, (b * e - c * d) / np.where(den > 1e-12, den, 1.0), 0.0)
-    return p1 + t[:, None] * d1
+    return p1 + ca.if_else(den > 1e-12, (b * e - c * d) / den, 0.0) * d1
 
 
-def _triple(a, b, c) -> np.ndarray:
-    """(n,) triple products (a x b) . c of (n, 3) rows (np.cross costs ten times more on short arrays)."""
-    return ((a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]) * c[:, 0] + (a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]) * c[:, 1]
-            + (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) * c[:, 2])
+class _FlagQuantities:
+    """q (n, dof) -> (n, 3) the shoulder, elbow and wrist quantities of the module docstring (m, m^2, 1), from
+    the joint axes at q (base frame: each joint's fixed placement, then its motion about its axis), as a CasADi
+    function: many configurations in one call, one (what an IK solve asks after each attempt) through a buffer
+    in place (20 us with the signs; numpy spent 350 on its small arrays, a converted call 100)."""
+
+    def __init__(self, chain: Chain):
+        pl = joint_placements(chain)
+        q = ca.SX.sym("q", chain.dof)
+        R, p = ca.SX.eye(3), ca.SX.zeros(3)  # the motion frame of the previous joint
+        o, z = [], []
+        for i, axis in enumerate(pl.axes):
+            p = p + R @ ca.DM(pl.origins[i, :3, 3])
+            R = R @ ca.DM(pl.origins[i, :3, :3])
+            o.append(p)
+            z.append(R @ ca.DM(axis))
+            K = _skew(ca.DM(axis))
+            R = R @ (ca.DM.eye(3) + ca.sin(q[i]) * K + (1 - ca.cos(q[i])) * (K @ K))  # Rodrigues: the motion
+        c = _closest_point(o[4], z[4], o[5], z[5])
+        e = _closest_point(o[3], z[3], o[4], z[4])
+        shoulder = ca.dot(ca.cross(z[0], z[1]), c - o[0])
+        elbow = ca.dot(ca.cross(o[2] - o[1], e - o[2]), z[1])
+        wrist = ca.dot(ca.cross(z[3], z[5]), z[4])
+        self._f = ca.Function("flag_quantities", [q], [ca.vertcat(shoulder, elbow, wrist)])
+        self._q, self._v = np.empty(chain.dof), np.empty(3)
+        self._buffer, self._evaluate = self._f.buffer()
+        self._buffer.set_arg(0, memoryview(self._q))
+        self._buffer.set_res(0, memoryview(self._v))
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        if len(q) != 1:
+            return np.asarray(self._f(q.T)).reshape(3, len(q)).T
+        self._q[:] = q[0]
+        self._evaluate()
+        return self._v[None].copy()
 
 
-def _sign(v: np.ndarray) -> np.ndarray:
-    return np.where(np.abs(v) < SINGULAR, 0, np.sign(v)).astype(int)
+@functools.lru_cache(maxsize=32)
+def _flag_quantities(chain: Chain) -> _FlagQuantities:
+    return _FlagQuantities(chain)
 
 
 def flags(chain: Chain, q) -> np.ndarray | None:
@@ -96,14 +117,8 @@ def flags(chain: Chain, q) -> np.ndarray | None:
     the chain is not 6R."""
     if not is_6r(chain):
         return None
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    o, z = _axes(chain, q)
-    c = _closest_point(o[:, 4], z[:, 4], o[:, 5], z[:, 5])
-    e = _closest_point(o[:, 3], z[:, 3], o[:, 4], z[:, 4])
-    shoulder = _triple(z[:, 0], z[:, 1], c - o[:, 0])
-    elbow = _triple(o[:, 2] - o[:, 1], e - o[:, 2], z[:, 1])
-    wrist = _triple(z[:, 3], z[:, 5], z[:, 4])
-    return np.stack([_sign(shoulder), _sign(elbow), _sign(wrist)], axis=1)
+    v = _flag_quantities(chain)(np.atleast_2d(np.asarray(q, dtype=float)))
+    return np.where(np.abs(v) < SINGULAR, 0, np.sign(v)).astype(int)
 
 
 def multi_turn(chain: Chain) -> np.ndarray:
