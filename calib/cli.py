@@ -56,7 +56,7 @@ def _int(lo: int, hi: int | None = None):
     return parse
 
 
-MAX_ROWS = 1_000_000  # poses a virtual cell simulates, candidates a design draws: beyond, hours of work and GBs
+MAX_ROWS = 1_000_000  # candidates a design draws: beyond, hours of work and GBs
 MIN_CUBE = 1e-3  # m: an ISO 9283 test cube smaller than 1 mm has its poses closer than a robot's pose errors
 
 
@@ -119,6 +119,17 @@ def _model_file(spec: str | None) -> Path | None:
     return path if path.exists() else None
 
 
+def _model_inputs(spec: str | None) -> list[Path]:
+    """The files behind a model given by name or path, inputs of the command: the model file and the URDF it
+    reads (none for a built-in; a folder, a measurement set, is one input with everything in it)."""
+    path = _model_file(spec)
+    if path is None or path.suffix != ".toml" or not path.is_file():
+        return [path] if path else []
+    from calib.robots.model_file import load_model
+
+    return [path, *(f for f in load_model(path).files if f != path)]
+
+
 # ---------------------------------------------------------------------------------------------- commands
 
 
@@ -156,26 +167,15 @@ def cmd_simulate(args) -> None:
     from calib.fileio import check_output
     from calib.virtual_cell import simulate_set
 
-    inputs = [_model_file(args.model), _model_file(args.iso_controller)]
+    inputs = [*_model_inputs(args.model), *_model_inputs(args.iso_controller)]
     check_output(args.out, inputs, args.force)
     out = Path(args.out)
-    controller = None
-    if args.iso_controller:
-        from calib.robots.model_file import load_model
-
-        if not args.iso:
-            raise InputError("--iso-controller: needs --iso (it re-runs the ISO test with that model's commands)")
-        controller = load_model(args.iso_controller)
-        robot = load_model(args.model).chain
-        if not controller.chain.same_robot(robot):
-            raise InputError(f"--iso-controller {args.iso_controller}: a model of robot {controller.chain.name!r} "
-                             f"({', '.join(controller.chain.joint_names)}), the cell's robot is {robot.name!r}")
     simulate_set(args.model, out, args.poses, args.validation, args.seed, preset=args.preset,
                  compliance=args.compliance, command=_command_line(args), force=args.force, iso=args.iso,
-                 iso_controller=controller, inputs=inputs, samples=args.samples)
+                 iso_controller=args.iso_controller, inputs=inputs, samples=args.samples)
     print(f"wrote {out} ({args.poses} calibration poses, {args.validation} validation poses, seed {args.seed}"
           + (", ISO 9283 recordings in iso/" if args.iso else "")
-          + (", compensated re-run in iso_compensated/)" if controller else ")"))
+          + (", compensated re-run in iso_compensated/)" if args.iso_controller else ")"))
 
 
 #: The options of ``calib import`` that only some formats read.
@@ -191,7 +191,7 @@ def cmd_import(args) -> None:
 
     inputs = [Path(p) for p in args.input]
     extra = [Path(p) for p in (args.validation or [])] + ([Path(args.joints)] if args.joints else [])
-    check_output(args.out, inputs + extra + [p for p in [_model_file(args.model)] if p], args.force)
+    check_output(args.out, inputs + extra + _model_inputs(args.model), args.force)
     names = lambda text: tuple(v.strip() for v in text.split(",") if v.strip()) if text else ()  # noqa: E731
     try:
         markers = tuple(int(m) for m in names(args.markers))
@@ -329,7 +329,7 @@ def cmd_predict(args) -> None:
 
     model_file = _model_file(args.model)
     result = Path(args.result) if args.result else (model_file.parent / "result.json" if model_file else None)
-    inputs = [p for p in (model_file, args.joints, result) if p is not None]
+    inputs = [p for p in (*_model_inputs(args.model), args.joints, result) if p is not None]
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target, args.limit_margin)
@@ -402,7 +402,7 @@ def _design(args, drawer) -> None:
     from calib.fileio import check_output, write_folder
     from calib.workflows.design import design, design_files
 
-    inputs = [_model_file(args.source), args.cell, args.task_poses, args.collision]
+    inputs = [*_model_inputs(args.source), args.cell, args.task_poses, args.collision]
     if not args.collision and (args.collision_packages or args.collision_margin_mm is not None):
         raise InputError("--collision-margin-mm and --collision-packages need --collision (the URDF they are for)")
     for folder in args.collision_packages:
@@ -444,7 +444,7 @@ def cmd_iso(args) -> int:
     from calib.workflows.iso import iso_results
 
     set_dir = Path(args.set)
-    inputs = [set_dir / "cell.toml", set_dir / args.recordings, _model_file(args.model)]
+    inputs = [set_dir / "cell.toml", set_dir / args.recordings, *_model_inputs(args.model)]
     default = "iso_results" if args.recordings == "iso" else f"{args.recordings}_results"
     out = Path(args.out) if args.out else set_dir / default
     check_output(out, inputs, args.force)
@@ -469,7 +469,7 @@ def cmd_iso_program(args) -> None:
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
 
-    inputs = [_model_file(args.model)]
+    inputs = _model_inputs(args.model)
     out = Path(args.out)
     check_output(out, inputs, args.force)
     model = load_model(args.model)
@@ -520,7 +520,7 @@ def cmd_compensate(args) -> None:
     from calib.robots.model_file import load_model
     from calib.workflows.compensate import compensate, nominal_for, summary
 
-    inputs = [_model_file(args.model), args.targets, _model_file(args.nominal)]
+    inputs = [*_model_inputs(args.model), args.targets, *_model_inputs(args.nominal)]
     check_output_file(args.out, inputs, args.force)
     program_out = None
     if args.program:
@@ -564,7 +564,7 @@ def cmd_export(args) -> None:
         raise InputError("--changes NOMINAL and --out CHANGES go together")
     model = load_model(args.model)
     nominal = load_model(args.changes) if args.changes else None
-    inputs = [_model_file(args.model), _model_file(args.changes)]
+    inputs = [*_model_inputs(args.model), *_model_inputs(args.changes)]
     for path in write_exports(model, urdf=args.urdf, table=args.table, changes_nominal=nominal, changes=args.out,
                               measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):
         print(f"wrote {path}")
@@ -595,8 +595,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("simulate", "write a virtual measurement set (a true robot with known errors)", cmd_simulate)
     s.add_argument("model", help="built-in model name (aubo_i5, ur5, abb_irb120, ...) or model file")
     s.add_argument("--out", required=True, help="output set folder (must not exist unless --force)")
-    s.add_argument("--poses", type=_int(1, MAX_ROWS), default=100, help="calibration poses")
-    s.add_argument("--validation", type=_int(0, MAX_ROWS), default=50, help="validation poses")
+    s.add_argument("--poses", type=_int(1), default=100, help="calibration poses (at most a million)")
+    s.add_argument("--validation", type=_int(0), default=50, help="validation poses (at most a million)")
     s.add_argument("--seed", type=_int(0), default=0, help="random seed; the same seed gives byte-identical files")
     s.add_argument("--samples", type=_int(1, 1000), default=1, help="readings of each target at each pose (a "
                    "tracker's repeated readings at rest: the robot's jitter shared, the tracker noise their own)")

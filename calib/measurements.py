@@ -121,10 +121,7 @@ class MeasurementSet:
         out = [self.path / "cell.toml"]
         out += [m.source for m in (self.calibration, self.validation) if m is not None]
         out += [self.path / d for d in ("iso", "iso_compensated") if (self.path / d).is_dir()]
-        for model in (self.model.chain.source, self.model.urdf["path"] if self.model.urdf else None):
-            if model and Path(model).is_file() and Path(model) not in out:
-                out.append(Path(model))
-        return tuple(out)
+        return tuple(out + [f for f in self.model.files if f not in out])
 
     @property
     def angle_sigma(self) -> float:

@@ -28,6 +28,7 @@ from calib.robots.predict import predict_positions
 
 DEG = math.pi / 180
 COMPENSATED = "iso_compensated"  # a re-run of the ISO test with compensated commands
+MAX_POSES = 1_000_000  # beyond, hours of work and GBs
 
 
 @dataclass(frozen=True)
@@ -199,13 +200,16 @@ def _cell_toml(model_spec: str, cell: VirtualCell, L: float) -> str:
 
 def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, seed: int,
                  preset: str = "default", compliance: bool = False, command: str = "",
-                 force: bool = False, iso: bool = False, iso_controller: RobotModel | None = None,
+                 force: bool = False, iso: bool = False, iso_controller: RobotModel | str | None = None,
                  inputs=(), samples: int = 1) -> VirtualCell:
     """Write a measurement set (cell.toml, poses.csv, validation.csv, truth.toml, README.md) into ``out``.
 
     Lengths are written in mm and angles in degrees; ``samples`` readings of each target at each pose (a
     ``sample`` column when more than 1). With ``iso``, also the ISO 9283 recordings ``iso/``
-    (:func:`calib.iso.virtual.simulate_iso`, from a generator of its own). Returns the virtual cell (the truth).
+    (:func:`calib.iso.virtual.simulate_iso`, from a generator of its own), and with ``iso_controller`` (a model
+    of the same robot, or its name or file) their re-run with that model's commands. ``inputs``: further files
+    no output may replace (the model's own files and the controller's are added). Returns the virtual cell
+    (the truth).
     """
     if preset not in PRESETS:
         raise InputError(f"--preset {preset!r}: unknown; one of {', '.join(PRESETS)}{closest(preset, PRESETS)}")
@@ -213,12 +217,24 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
         raise InputError(f"--seed {seed!r}: expected a whole number >= 0")
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or not 1 <= samples <= 1000:
         raise InputError(f"--samples {samples!r}: expected a whole number from 1 to 1000")
-    if n_poses < 1 or n_validation < 0:
-        raise InputError(f"expected at least 1 calibration pose and 0 or more validation poses, got {n_poses}, "
-                         f"{n_validation}")
+    for option, n, least in (("--poses", n_poses, 1), ("--validation", n_validation, 0)):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not least <= n <= MAX_POSES:
+            raise InputError(f"{option} {n!r}: expected a whole number from {least} to {MAX_POSES}")
     rng = np.random.default_rng(seed)
     p = PRESETS[preset]
     model = load_model(model_spec)
+    inputs = [*inputs, resolve_model_path(str(model_spec)), *model.files]
+    if iso_controller is not None:
+        if not iso:
+            raise InputError("--iso-controller: needs --iso (it re-runs the ISO test with that model's commands)")
+        named = "" if isinstance(iso_controller, RobotModel) else f" {iso_controller}"
+        if not isinstance(iso_controller, RobotModel):
+            iso_controller = load_model(iso_controller)
+        inputs += iso_controller.files
+        if not iso_controller.chain.same_robot(model.chain):
+            raise InputError(f"--iso-controller{named}: a model of robot {iso_controller.chain.name!r} "
+                             f"({', '.join(iso_controller.chain.joint_names)}), the cell's robot is "
+                             f"{model.chain.name!r}")
     if compliance:
         from calib.robots.compliance import has_mass_model
 

@@ -223,3 +223,50 @@ def test_output_files_are_written_all_or_nothing(tmp_path, monkeypatch, stage):
     monkeypatch.undo()
     fileio.write_output_files({a: "new a", b: "new b"}, force=True)
     assert (a.read_text(), b.read_text()) == ("new a", "new b") and len(list(tmp_path.iterdir())) == 2
+
+
+def _urdf_model(folder: Path) -> Path:
+    """A model file reading a URDF beside it (both inputs of any command given the model)."""
+    from calib.robots.model_file import load_model
+    from calib.robots.urdf import model_to_urdf
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "arm.urdf").write_text(model_to_urdf(load_model("aubo_i5"), measurement_frame=False))
+    (folder / "arm.toml").write_text('urdf = "arm.urdf"\nbase_link = "base_link"\ntip_link = "flange"\n'
+                                     'joints = ["j1", "j2", "j3", "j4", "j5", "j6"]\n')
+    return folder / "arm.toml"
+
+
+def test_no_output_replaces_the_urdf_a_model_file_reads(tmp_path, capsys):
+    # sweep 9: export, predict and compensate overwrote it (exit 0, the model file then broken), simulate into
+    # the folder holding it deleted it; only the model file itself was an input
+    model = _urdf_model(tmp_path / "m")
+    urdf = model.parent / "arm.urdf"
+    before = urdf.read_bytes()
+    (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,10,20,30,40,50\n")
+    (tmp_path / "t.csv").write_text("name,x,y,z\nA,300,100,400\n")
+    for argv in (["export", str(model), "--urdf", str(urdf)],
+                 ["predict", str(model), str(tmp_path / "j.csv"), "--target", "flange", "--out", str(urdf)],
+                 ["compensate", str(model), str(tmp_path / "t.csv"), "--nominal", str(model), "--out", str(urdf)],
+                 ["simulate", str(model), "--out", str(model.parent), "--poses", "5"]):
+        assert main([*argv, "--force"]) == 2
+        assert "input of this command" in capsys.readouterr().err
+        assert urdf.read_bytes() == before
+
+
+def test_the_api_simulation_keeps_its_inputs_and_checks_its_controller(tmp_path):
+    # sweep 9: calib.simulate deleted the model file it read (the CLI refused), wrote a UR5 cell's re-run with an
+    # AUBO-i5's commands, ignored a controller without iso, and took a controller's name for a model (traceback)
+    import calib
+
+    model = _urdf_model(tmp_path / "m")
+    with pytest.raises(InputError, match="holds an input"):
+        calib.simulate(str(model), model.parent, poses=5, validation=0, force=True)
+    assert model.is_file() and (model.parent / "arm.urdf").is_file()
+    with pytest.raises(InputError, match="robot 'aubo_i5'.*the cell's robot is 'ur5'"):
+        calib.simulate("ur5", tmp_path / "s", poses=5, validation=0, iso=True, iso_controller="aubo_i5")
+    with pytest.raises(InputError, match="needs --iso"):
+        calib.simulate("ur5", tmp_path / "s", poses=5, validation=0, iso_controller="ur5")
+    with pytest.raises(InputError, match="--poses 5.5"):
+        calib.simulate("ur5", tmp_path / "s", poses=5.5)
+    assert not (tmp_path / "s").exists()

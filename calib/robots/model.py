@@ -6,6 +6,7 @@ link masses). SI values; the file units are remembered for writing. File formats
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -41,3 +42,13 @@ class RobotModel:
 
     def with_chain(self, chain: Chain) -> RobotModel:
         return replace(self, chain=chain)
+
+    @property
+    def files(self) -> tuple[Path, ...]:
+        """The files the model was read from (its model file, the URDF that file reads): what no output of a
+        command reading the model may replace."""
+        out = []
+        for name in (self.chain.source, self.urdf["path"] if self.urdf else None):
+            if name and Path(name).is_file() and Path(name) not in out:
+                out.append(Path(name))
+        return tuple(out)
