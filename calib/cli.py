@@ -624,8 +624,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "parameters whose set predicts held-out poses best (cross-validation by pose), none every "
                         "identifiable one")
     s.add_argument("--keep-outliers", action="store_true", help="do not exclude outliers")
-    s.add_argument("--outlier-threshold", type=_float(0.0, above=True), default=5.0,
-                   help="normalised residual (robust sigmas, > 0) above which a row is an outlier")
+    s.add_argument("--outlier-threshold", type=_float(), default=5.0,
+                   help="normalised residual (robust sigmas, at least 3) above which a row is an outlier")
     s.add_argument("--force", action="store_true", help=force)
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 

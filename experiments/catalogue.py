@@ -450,6 +450,7 @@ def cases() -> list[Case]:
             ("identify --outlier-threshold nan", (*I, "--outlier-threshold", "nan"), ("outlier-threshold",)),
             ("identify --outlier-threshold 0", (*I, "--outlier-threshold", "0"), ("outlier-threshold",)),
             ("identify --outlier-threshold -1", (*I, "--outlier-threshold", "-1"), ("outlier-threshold",)),
+            ("identify --outlier-threshold 0.01", (*I, "--outlier-threshold", "0.01"), ("outlier-threshold", "at least 3")),
             ("identify --level bogus", (*I, "--level", "bogus"), ("level",)),
             ("design --acceptance-angle -10", ("design", "aubo_i5", "{N}", "10", "--acceptance-angle", "-10", "--out",
                                                "{out}"), ("acceptance-angle",)),

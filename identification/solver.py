@@ -24,6 +24,7 @@ from identification.robust import robust_start
 from identification.start import initial_state
 
 OUTLIER_THRESHOLD = 5.0
+MIN_OUTLIER_THRESHOLD = 3.0  # robust sigmas: a clean 3-coordinate row exceeds 3 one time in 120 (2: one in 8)
 MAX_OUTLIER_SHARE = 0.2  # more rows than this over the threshold in one round means the model is wrong
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit rests on little redundancy
 LAMBDA_INITIAL = 1e-3  # Marquardt damping, relative to the diagonal of J^T J

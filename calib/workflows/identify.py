@@ -38,7 +38,8 @@ from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
 from identification.selection import select_parameters, unjudged
-from identification.solver import MAX_OUTLIER_SHARE, OUTLIER_THRESHOLD, Fit, Priors, identify, levenberg_marquardt
+from identification.solver import (MAX_OUTLIER_SHARE, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD, Fit, Priors, identify,
+                                   levenberg_marquardt)
 from identification.start import initial_state
 from identification.threads import one_blas_thread
 from identification.uncertainty import within_bound
@@ -243,6 +244,9 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     verbose: solver progress on stderr; select: "auto" (model selection by cross-validation at the geometric
     and compliance levels, :mod:`identification.selection`) or "none" (every identifiable parameter).
     """
+    if not (isinstance(outlier_threshold, (int, float)) and MIN_OUTLIER_THRESHOLD <= outlier_threshold < np.inf):
+        raise InputError(f"--outlier-threshold {outlier_threshold!r}: expected a number of robust sigmas of at least "
+                         f"{MIN_OUTLIER_THRESHOLD:g} (below, clean rows are taken for outliers: one in 8 at 2)")
     if select not in ("auto", "none"):
         raise InputError(f"--select: expected auto or none, got {select!r}")
     if level not in LEVELS:
