@@ -150,3 +150,20 @@ def test_cli_default_orientation_is_the_tool_down_in_the_models_angle_unit(tmp_p
     rad_q = [[float(r[f"q{k}"]) for k in range(1, 7)] for r in read_csv(tmp_path / "rad" / "program.csv")]
     assert np.allclose(np.radians(deg_q), rad_q, atol=1e-6)
     assert float(read_csv(tmp_path / "rad" / "commanded.csv")[0]["a"]) == pytest.approx(math.pi)
+
+
+def test_a_compliant_models_program_reaches_the_poses_once_deflected(aubo):
+    # sweep 9: a compliance calibration's program was its rigid IK (the virtual re-run dropped the compliance):
+    # AP_p 0.0418 mm measured on the re-run against 0.0079 predicted; the commands now deflect onto the poses
+    from dataclasses import replace
+
+    from calib.robots.predict import effective_joints
+
+    model = replace(aubo, compliance={"j2": 2e-5, "j3": 2e-5, "j4": 6e-5})
+    tcp = np.array(TCP_MM) * 1e-3
+    rigid = make_program(aubo, np.array(CENTER_MM) * 1e-3, SIZE_MM * 1e-3, cycles=3, tcp=tcp)
+    compliant = make_program(model, np.array(CENTER_MM) * 1e-3, SIZE_MM * 1e-3, cycles=3, tcp=tcp)
+    np.testing.assert_allclose(effective_joints(model, compliant.q), rigid.q, atol=1e-12)
+    assert np.abs(compliant.q - rigid.q).max() > 1e-5  # the deflection is not nothing
+    reached = fk(model.chain, effective_joints(model, compliant.q)) @ tool_transform(tcp)
+    np.testing.assert_allclose(reached[:, :3, 3], compliant.xyz, atol=1e-9)

@@ -20,7 +20,8 @@ configuration ``q_ref`` (default: zeros, clipped into the limits; on the given `
 every other pose on P1's branch, seeded from the pose before it so that the moves between consecutive poses are
 the shortest on that branch. A pose the robot cannot reach on that branch raises
 :class:`calib.errors.ReachError` naming it and the branches it is reachable on. ``program.csv`` and
-``path_program.csv`` give the branch flags beside the joints.
+``path_program.csv`` give the branch flags beside the joints. A model with joint compliances gets the commands
+whose gravity-deflected joints are those solutions (:func:`calib.robots.predict.commanded_joints`).
 
 The TCP is a point in the flange frame (the orientation of the TCP frame is the flange's): by default the
 model's first target, else the flange origin.
@@ -43,6 +44,7 @@ from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flag_columns, flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
+from calib.robots.predict import commanded_joints
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.
@@ -179,6 +181,7 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
         q = np.vstack([_solve(model, xyz[k], abc[k], tool, seeds[k], labels[k], unit, L,
                               None if seed_flags is None else tuple(int(v) for v in seed_flags[k]))
                        for k in range(len(labels))])
+    q = commanded_joints(model, q, labels)  # with compliances: the commands the deflected joints reach the poses from
     index = {name: k for k, name in enumerate(labels)}
     paths, path_q = {}, {}
     for a, b in pairs:

@@ -48,7 +48,7 @@ from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, 
 from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flags
 from calib.robots.ik import solve_ik
-from calib.robots.predict import predict_positions
+from calib.robots.predict import commanded_joints, effective_joints, predict_positions
 
 DEG = math.pi / 180
 
@@ -153,13 +153,14 @@ def _path_joints(cell, program: IsoProgram, name: str, settings: IsoSettings):
     knots = np.linspace(0.0, length, max(2, int(math.ceil(length / settings.spline_step)) + 1))
     tool = tool_transform(program.tcp)
     abc = program.abc[0]
-    q = [program.path_q[name][0]]
+    labels = [f"path {name} at s = {s * 1e3:.1f} mm" for s in knots]
+    q = [effective_joints(cell.nominal, program.path_q[name][:1])[0]]  # the IK's joints: deflected, when compliant
     branch = _branch(cell.nominal.chain, q[0])
-    for s in knots[1:]:
+    for s, label in zip(knots[1:], labels[1:]):
         p = start + (end - start) * s / length
-        q.append(solve_ik(cell.nominal.chain, transform_from_xyz_rpy(p, abc), q[-1], tool=tool,
-                          label=f"path {name} at s = {s * 1e3:.1f} mm", branch=branch).q)
-    return CubicSpline(knots, np.array(q), axis=0), length
+        q.append(solve_ik(cell.nominal.chain, transform_from_xyz_rpy(p, abc), q[-1], tool=tool, label=label,
+                          branch=branch).q)
+    return CubicSpline(knots, commanded_joints(cell.nominal, np.array(q), labels), axis=0), length
 
 
 def _branch(chain, q) -> tuple | None:
@@ -240,7 +241,7 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
         seeds = _program(cell.nominal, cube, settings).q
         # a controller model without [targets] (a nominal model file) keeps the cell's TCP
         targets = controller.targets or cell.nominal.targets
-        cell = replace(cell, nominal=replace(controller, compliance={}, targets=targets))
+        cell = replace(cell, nominal=replace(controller, targets=targets))
     nominal = cell.nominal
     names = list(nominal.targets)
     tcp_name = names[0]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.errors import InputError
+from calib.errors import InputError, ReachError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -19,6 +19,35 @@ def effective_joints(model: RobotModel, q) -> np.ndarray:
 
     k = np.array([model.compliance.get(n, 0.0) for n in model.chain.joint_names])
     return q + k * gravity_torques(model, q)
+
+
+#: Fixed-point iterations of :func:`commanded_joints`, and its stop (rad / m).
+COMMAND_ITERATIONS = 50
+COMMAND_TOL = 1e-14
+
+
+def commanded_joints(model: RobotModel, q_eff, labels) -> np.ndarray:
+    """Joint commands q (n, dof) whose deflected joints are ``q_eff`` (n, dof): ``q + k * tau_g(q) = q_eff``
+    (fixed point, every row at once; ``k * tau`` is ~1e-4 rad and varies slowly, so a few iterations reach
+    1e-15 rad); ``q_eff`` itself without compliances. Checked within the joint limits: the ReachError names
+    the first row of ``labels`` (n names) beyond them."""
+    q_eff = np.atleast_2d(np.asarray(q_eff, dtype=float))
+    if not model.compliance:
+        return q_eff
+    q = q_eff.copy()
+    for _ in range(COMMAND_ITERATIONS):
+        q_new = q_eff - (effective_joints(model, q) - q)
+        step = np.max(np.abs(q_new - q), initial=0.0)
+        q = q_new
+        if step < COMMAND_TOL:
+            break
+    c = model.chain
+    beyond = np.maximum(c.lower - q, q - c.upper)
+    if np.any(beyond > 1e-12):
+        i, k = np.unravel_index(int(np.argmax(beyond > 1e-12)), q.shape)
+        raise ReachError(f"{labels[i]}: {c.name} reaches it only with {c.joints[k].name} beyond its limits "
+                         f"once the compliance deflection is compensated")
+    return np.clip(q, c.lower, c.upper)
 
 
 def target_transforms(model: RobotModel, target_names) -> np.ndarray:

@@ -38,13 +38,10 @@ from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
 from calib.robots.model_file import builtin_names, load_model
-from calib.robots.predict import effective_joints, target_transforms
+from calib.robots.predict import commanded_joints, effective_joints, target_transforms
 from calib.units import angle_factor, joint_factors, length_factor
 
 FLANGE = "flange"
-#: Fixed-point iterations of the compliance correction, and its stop (rad / m).
-_COMPLIANCE_ITERATIONS = 50
-_COMPLIANCE_TOL = 1e-14
 #: Largest remaining error (m, rad) accepted after the compliance correction.
 _COMPLIANCE_ACCEPT = 1e-6
 #: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
@@ -133,27 +130,6 @@ def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndar
     return np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1), np.linalg.norm(so3_log(R), axis=-1)
 
 
-def _undeflect(model: RobotModel, q_eff: np.ndarray, labels: list[str]) -> np.ndarray:
-    """Commanded joints q (n, dof) with ``q + k * tau(q) = q_eff`` (n, dof) (fixed point, every row at once),
-    checked within the joint limits (the error names the first target of ``labels`` beyond them)."""
-    if not model.compliance:
-        return q_eff
-    q = q_eff.copy()
-    for _ in range(_COMPLIANCE_ITERATIONS):
-        q_new = q_eff - (effective_joints(model, q) - q)
-        step = np.max(np.abs(q_new - q), initial=0.0)
-        q = q_new
-        if step < _COMPLIANCE_TOL:
-            break
-    c = model.chain
-    beyond = np.maximum(c.lower - q, q - c.upper)
-    if np.any(beyond > 1e-12):
-        i, k = np.unravel_index(int(np.argmax(beyond > 1e-12)), q.shape)
-        raise ReachError(f"{labels[i]}: {c.name} reaches it only with {c.joints[k].name} beyond its limits "
-                         f"once the compliance deflection is compensated")
-    return np.clip(q, c.lower, c.upper)
-
-
 def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTargets, *, tcp: str | None = None,
                q_ref=None, branch=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10,
                max_correction: float = MAX_CORRECTION) -> Compensation:
@@ -201,7 +177,7 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     # configuration, whatever the flags say a hair from a singularity surface
     q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
                            labels=labels, near=np.where(solved, max_correction, -1.0), **options)
-    q_out = _undeflect(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), labels)
+    q_out = commanded_joints(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), labels)
     change = np.where(np.array(solved, bool)[:, None], np.abs(q_out - q_nom), 0.0)
     if np.any(change > max_correction):
         i = int(np.argmax(np.any(change > max_correction, axis=1)))  # the first such target, its largest change
