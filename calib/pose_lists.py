@@ -12,6 +12,7 @@ Angles a, b, c are the ISO 9283 convention of :mod:`calib.frames`: ``R = Rz(c) R
 from __future__ import annotations
 
 import csv
+import math
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +29,7 @@ from calib.tables import (check_unique, csv_rows, has_joint_columns, numeric_col
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
+NANOMETRE = 1e-9  # m: the resolution predicted positions are written to
 
 
 def read_joint_list(path, model: RobotModel, target: str | None = None,
@@ -56,11 +58,12 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
 def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel, sigma: np.ndarray | None = None) -> str:
     """``pose,target,x,y,z`` of predicted positions xyz (n, 3) m, in the model's length unit, and ``sigma`` when
     given: the predicted 1-sigma uncertainty of each position (n,) m, the RMS of its 3-D error, the model's own
-    (without the instrument's noise)."""
+    (without the instrument's noise). Written to 1 nm whatever the unit (6 decimals of mm, 9 of m)."""
     f = LENGTH[model.length_unit]
     extra = np.zeros((len(xyz), 0)) if sigma is None else np.asarray(sigma)[:, None]
     header = ",".join(["pose", "target", "x", "y", "z"] + ([] if sigma is None else ["sigma"]))
-    return "\n".join([header] + csv_rows([poses, targets], np.hstack([xyz, extra]) / f)) + "\n"
+    digits = math.ceil(round(math.log10(f / NANOMETRE), 9))
+    return "\n".join([header] + csv_rows([poses, targets], np.hstack([xyz, extra]) / f, digits)) + "\n"
 
 
 def read_task_poses(path: Path, model: RobotModel) -> np.ndarray:

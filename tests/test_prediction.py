@@ -135,3 +135,18 @@ def test_predictions_csv_is_what_the_csv_module_writes(with_sigma):
     for p, t, v, s in zip(poses, targets, xyz, sigma):
         w.writerow([p, t] + [f"{c / f:.6f}" for c in v] + ([f"{s / f:.6f}"] if with_sigma else []))
     assert predictions_csv(poses, targets, xyz, model, sigma if with_sigma else None) == buf.getvalue()
+
+
+def test_predictions_are_written_to_a_nanometre_in_either_unit():
+    # sweep 9: a model in metres had its predictions rounded to 1 um (sigma 9.678e-6 m written 0.000010)
+    from dataclasses import replace
+
+    from calib.pose_lists import predictions_csv
+    from calib.robots.model_file import load_model
+
+    model = load_model("ur5")
+    xyz, sigma = np.array([[0.1234567891, -0.5, 0.25]]), np.array([9.678e-6])
+    mm = predictions_csv(["P"], ["T"], xyz, replace(model, length_unit="mm"), sigma).splitlines()[1]
+    m = predictions_csv(["P"], ["T"], xyz, replace(model, length_unit="m"), sigma).splitlines()[1]
+    assert mm == "P,T,123.456789,-500.000000,250.000000,0.009678"
+    assert m == "P,T,0.123456789,-0.500000000,0.250000000,0.000009678"
