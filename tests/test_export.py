@@ -330,3 +330,25 @@ def test_cli_export_end_to_end(calibrated_aubo, tmp_path, capsys):
     assert main(["export", str(tmp_path / "k.toml"), "--urdf", str(tmp_path / "k.urdf")]) == 0
     err = capsys.readouterr().err
     assert "warning: the model's joint compliance ([compliance]: j2)" in err
+
+
+def test_changes_of_a_urdf_chain_show_its_placements_turns(tmp_path):
+    # sweep 9: every roll, pitch and yaw of a URDF chain's changes table was 0 (the parameter vector holds turns
+    # from the chain's own placement); now the turn from the nominal placement, about the placement's own axes
+    from calib.robots.chain import parameter_names
+
+    (tmp_path / "arm.urdf").write_text(model_to_urdf(load_model("aubo_i5"), measurement_frame=False))
+    (tmp_path / "arm.toml").write_text('urdf = "arm.urdf"\nbase_link = "base_link"\ntip_link = "flange"\n'
+                                       'joints = ["j1", "j2", "j3", "j4", "j5", "j6"]\n')
+    nominal = load_model(tmp_path / "arm.toml")
+    names = parameter_names(nominal.chain)
+    values = parameter_values(nominal.chain)
+    turn = {"j3.roll": 0.002, "j4.pitch": -0.0017, "j5.yaw": 0.0009}
+    for name, v in turn.items():
+        values[names.index(name)] = v
+    calibrated = replace(nominal, chain=with_parameters(nominal.chain, values))
+    np.testing.assert_allclose(parameter_values(calibrated.chain, nominal.chain), values, atol=1e-15)
+    rows = {r["parameter"]: r for r in csv.DictReader(changes_table(calibrated, nominal)[0].splitlines())}
+    for name in names:
+        if name.rsplit(".", 1)[1] in ("roll", "pitch", "yaw"):
+            assert float(rows[name]["change"]) == pytest.approx(math.degrees(turn.get(name, 0.0)), abs=1e-6)

@@ -112,14 +112,17 @@ def parameter_names(chain: Chain) -> list[str]:
     return names + [f"flange.{p}" for p in FLANGE_PARAMETERS]
 
 
-def parameter_values(chain: Chain) -> np.ndarray:
+def parameter_values(chain: Chain, reference: Chain | None = None) -> np.ndarray:
     """The chain's kinematic parameters as a vector (m, rad), ordered as :func:`parameter_names`. URDF
-    placements give ``x, y, z, 0, 0, 0, offset``: their rotation parameters are increments about the
-    placement's own axes (module docstring)."""
+    placements give ``x, y, z, roll, pitch, yaw, offset``, the rotation an increment about the placement's own
+    axes (module docstring) from ``reference``'s placement (a chain of the same joints; default the chain
+    itself: 0, 0, 0), so that ``with_parameters(reference, parameter_values(chain, reference))`` is the chain."""
     vals = []
-    for j in chain.joints:
+    for i, j in enumerate(chain.joints):
         if chain.convention == "urdf":
-            vals += [*j.origin[:3], 0.0, 0.0, 0.0, j.offset]
+            turn = np.zeros(3) if reference is None else matrix_to_rpy(
+                rpy_to_matrix(reference.joints[i].origin[3:]).T @ rpy_to_matrix(j.origin[3:]))
+            vals += [*j.origin[:3], *turn, j.offset]
         else:
             vals += [getattr(j, p) for p in JOINT_PARAMETERS[chain.convention]]
     return np.array(vals + list(chain.flange), dtype=float)

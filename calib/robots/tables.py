@@ -127,8 +127,8 @@ def changes_table(calibrated: RobotModel, nominal: RobotModel) -> tuple[str, str
         raise ModelError(f"changes: joint {turned[0]} turns the other way (its sign or axis) in {cc.name} than in "
                          f"{nc.name}: a change of the model's structure, which no parameter row can show")
     entries = []  # (name, nominal SI or None, calibrated SI or None, kind: length / angle / compliance)
-    for name, n, c, length in zip(parameter_names(cc), parameter_values(nc), parameter_values(cc),
-                                  length_parameters(cc)):
+    for name, n, c, length in zip(parameter_names(cc), parameter_values(nc), parameter_values(cc, nc),
+                                  length_parameters(cc)):  # a URDF placement's turn from the nominal one
         entries.append((name, n, c, "length" if length else "angle"))
     cal_base = _pose_entries("base", calibrated.measurement_to_base)
     nom_base = _pose_entries("base", nominal.measurement_to_base) or {}

@@ -101,7 +101,7 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
                              f"in the calibrated model {b.kind}, sign {b.sign:+d}, axis {b.axis}: not the nominal of "
                              f"this calibration")
     names = parameter_names(nominal.chain)
-    moved = np.abs(parameter_values(calibrated.chain) - parameter_values(nominal.chain))
+    moved = np.abs(parameter_values(calibrated.chain, nominal.chain) - parameter_values(nominal.chain))
     lengths = length_parameters(nominal.chain)
     if moved[lengths].max(initial=0.0) > LENGTH_CHANGE_FAIL * nominal.chain.reach:
         k = int(np.flatnonzero(lengths)[np.argmax(moved[lengths])])
