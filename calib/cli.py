@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -787,10 +788,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _negative_values_attached(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """argv with each option's value that starts with a minus sign and a digit attached (``--config=-1,+1,+1``):
+    argparse takes ``--config -1,+1,+1`` or ``--q-ref -10,20,30,0,40,0`` for two options and names neither."""
+    valued = {o for action in parser._actions if isinstance(action, argparse._SubParsersAction)
+              for sub in action.choices.values() for a in sub._actions if a.nargs != 0 for o in a.option_strings}
+    out, i = [], 0
+    while i < len(argv):
+        if argv[i] in valued and i + 1 < len(argv) and re.match(r"-\.?\d", argv[i + 1]):
+            out.append(f"{argv[i]}={argv[i + 1]}")
+            i += 2
+        else:
+            out.append(argv[i])
+            i += 1
+    return out
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = parser.parse_args(argv)
+    args = parser.parse_args(_negative_values_attached(parser, argv))
     args.argv = argv
     try:
         return args.func(args) or 0

@@ -441,3 +441,16 @@ def test_out_of_memory_is_one_line_and_nothing_written(tmp_path, capsys, monkeyp
     assert main(["design", "aubo_i5", "--poses", "10", "--out", str(tmp_path / "d")]) == 2
     line = one_error_line(capsys.readouterr().err, "design")
     assert "out of memory (Unable to allocate 1.53 GiB" in line and not (tmp_path / "d").exists()
+
+
+def test_option_values_that_start_with_a_minus_sign_are_read():
+    # sweep 9: --config -1,+1,+1 and --q-ref -10,20,... gave argparse's "expected one argument"
+    from calib.cli import _negative_values_attached, build_parser
+
+    parser = build_parser()
+    argv = ["compensate", "m.toml", "t.csv", "--out", "o.csv", "--config", "-1,+1,+1", "--q-ref", "-10,20,30,0,40,0"]
+    args = parser.parse_args(_negative_values_attached(parser, argv))
+    assert args.config == "-1,+1,+1" and args.q_ref == "-10,20,30,0,40,0"
+    args = parser.parse_args(_negative_values_attached(parser, ["iso-program", "ur5", "--cube-center", "-.4,0,.4",
+                                                                "--cube-size", "300", "--out", "d", "--force"]))
+    assert args.cube_center == "-.4,0,.4" and args.force
