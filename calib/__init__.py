@@ -67,6 +67,8 @@ def predict(model, q, targets):
         raise InputError(f"q: row {bad[0]}, joint {model.chain.joints[bad[1]].name}: {q[bad]:.6g} (rad / m) is "
                          f"outside its limits")
     names = [targets] * len(q) if isinstance(targets, str) else list(targets)
+    if len(names) != len(q):
+        raise InputError(f"targets: {len(names)} names for {len(q)} rows of q (one name per row, or one for all)")
     return predict_positions(model, q, names)
 
 

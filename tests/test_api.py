@@ -35,3 +35,5 @@ def test_predict_checks_its_joint_values(identified):
         calib.predict(model, np.full((1, 6), np.nan), "T1")
     with pytest.raises(InputError, match="row 0, joint j1: 100 .* outside its limits"):
         calib.predict(model, np.array([[100.0, 0, 0, 0, 0, 0]]), "T1")
+    with pytest.raises(InputError, match="2 names for 1 rows"):  # sweep 9: numpy's broadcast error
+        calib.predict(model, np.zeros((1, 6)), ["T1", "T1"])
