@@ -283,10 +283,10 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     dof = m - len(estimated)
     rss = float(ev.r @ ev.r)
     sigma_hat = float(np.sqrt(rss / dof)) if dof > 0 else float("nan")
-    noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
     _, Jp = _prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
     P = Jp.T @ Jp
     try:
+        noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
         if noise is None:
             cov = np.linalg.inv(info / (sigma_hat ** 2 if dof > 0 else 1.0) + P)
         else:  # H^-1 (...) H^-1 multiplied through by s^4: no division by s

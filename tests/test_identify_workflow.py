@@ -194,3 +194,22 @@ def test_priors_and_bounds_of_parameters_not_estimated_are_noted(base, tmp_path)
                                               '\n[bounds]\n"j2.k" = [0.0, 1.0]\n'))
     assert any(n.startswith("cell.toml [priors] j1.d: not estimated") for n in r.notes), r.notes
     assert any(n.startswith("cell.toml [bounds] j2.k: not estimated") for n in r.notes), r.notes
+
+
+def test_a_singular_fit_is_a_one_line_error_not_a_traceback(tmp_path):
+    # sweep 9: a UR5 set with joint 6's sign flipped ended in LinAlgError from the pose-noise split of the
+    # covariance (only the inverse after it was guarded)
+    import csv
+
+    from calib.errors import FitError
+
+    simulate_set("ur5", tmp_path / "s", 30, 20, seed=14)
+    for name in ("poses.csv", "validation.csv"):
+        path = tmp_path / "s" / name
+        rows = list(csv.reader(path.read_text().splitlines()))
+        k = rows[0].index("q6")
+        for r in rows[1:]:
+            r[k] = f"{-float(r[k]):.8f}"
+        path.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    with pytest.raises(FitError, match="singular"):
+        calibrate(load_set(tmp_path / "s"))
