@@ -322,8 +322,9 @@ class Evaluation:
         """R (k, p) with R^T R = (J diag(scale))^T (J diag(scale)) on the ``columns`` (indices, k of them; default
         all; the other columns of R zero): what the identifiability analysis needs of J (column norms, angles,
         least-squares fits, singular values), from the normal equations without forming J. R = L^(1/2) V^T of
-        the eigen-decomposition V L V^T of the scaled information matrix: its rounding (1e-8 of a column's norm)
-        is far below the analysis's tolerance (1e-5); a column with no effect at all (zero in J) stays zero."""
+        the eigen-decomposition V L V^T of the scaled information matrix (:func:`gram_root`): its rounding (1e-8
+        of each column's norm) is far below the analysis's tolerance (1e-5); a column with no effect at all (zero
+        in J) stays zero."""
         p = len(scale)
         cols = np.arange(p) if columns is None else np.asarray(columns, dtype=int)
         A = self.normal_equations(cols)[0] * np.outer(scale[cols], scale[cols])
@@ -334,11 +335,16 @@ class Evaluation:
 
 def gram_root(A: np.ndarray) -> np.ndarray:
     """R (p, p) with R^T R = A for a Gram matrix A = J^T J (p, p): ``L^(1/2) V^T`` of its eigen-decomposition
-    ``V L V^T`` (negative rounding clipped), a column with no effect at all (zero diagonal) kept zero; an
-    equivalent J for what depends on J only through J^T J (:meth:`Evaluation.gram_factor`)."""
-    lam, V = np.linalg.eigh(A)
-    R = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T
-    R[:, np.diag(A) == 0.0] = 0.0
+    ``V L V^T`` (negative rounding clipped) after scaling A to a unit diagonal, so that the rounding of each
+    column is 1e-8 of its own norm (without the scaling, of the largest column's: a column 1e-4 of it, a single
+    target 0.08 mm from the last joint's axis making that joint's zero, looked independent of the target's
+    position it is a copy of), a column with no effect at all (zero diagonal) kept zero; an equivalent J for
+    what depends on J only through J^T J (:meth:`Evaluation.gram_factor`)."""
+    d = np.sqrt(np.clip(np.diag(A), 0.0, None))
+    s = np.where(d > 0, d, 1.0)
+    lam, V = np.linalg.eigh(A / np.outer(s, s))  # unit diagonal: the rounding is relative to each column's norm
+    R = np.sqrt(np.clip(lam, 0.0, None))[:, None] * V.T * s
+    R[:, d == 0.0] = 0.0
     return R
 
 

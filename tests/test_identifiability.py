@@ -208,3 +208,25 @@ def test_factor_of_the_free_columns_gives_the_analysis_of_the_whole_jacobian(lev
     Js = pb.residuals_and_jacobian(st)[1][:, free] * pb.ps.scale[free]
     assert R[:, free].T @ R[:, free] == pytest.approx(Js.T @ Js, rel=1e-9, abs=1e-9 * np.abs(Js.T @ Js).max())
     assert not R[:, ~free].any()
+
+
+@pytest.mark.parametrize("level", ["offsets", "geometric"])
+def test_one_target_near_the_last_axis_leaves_its_zero_to_the_target(tmp_path, level):
+    # sweep 9: a single target 0.08 mm from joint 6's axis (its registered position): the Gram root's rounding,
+    # 1e-8 of the largest column, made j6.theta's column (1e-4 of it, an exact copy of the target's x, y) look
+    # independent: kept, condition 6e7 to 3e8, negative variances, a clean set failed; 9 of 12 seeds before
+    import re
+
+    from calib.measurements import load_set
+    from calib.virtual_cell import simulate_set
+    from calib.workflows.identify import calibrate
+
+    f = tmp_path / "s"
+    simulate_set("aubo_i5", f, 30, 20, 0)
+    for name in ("poses.csv", "validation.csv"):  # T1 (on the axis, nominally) alone
+        lines = (f / name).read_text().splitlines()
+        (f / name).write_text("\n".join([lines[0]] + [x for x in lines[1:] if x.split(",")[1] == "T1"]) + "\n")
+    (f / "cell.toml").write_text(re.sub(r"^T[23] = .*\n", "", (f / "cell.toml").read_text(), flags=re.M))
+    r = calibrate(load_set(f), level=level)
+    assert "j6.theta" in {n for n, _ in r.identifiability.unidentifiable}
+    assert r.identifiability.condition_number < 1e4  # 6.3e7 (offsets), 8.4e7 (geometric) before
