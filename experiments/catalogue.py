@@ -467,7 +467,7 @@ def cases() -> list[Case]:
                                       "--out", "{out}"), ("--markers", "twice")),
             ("iso-program --cycles 10**8 (hours, GBs)", ("iso-program", "aubo_i5", "--cycles", "100000000", "--out",
                                                          "{out}"), ("cycles", "<= 1000")),
-            ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "<= 1000000"))]:
+            ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "from 1 to 1000000"))]:
         C.append(Case(name, "accepted", args, words=words))
     C.append(Case("predict --out a folder", "traceback", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out",
                                                           "{tmp}/d"),

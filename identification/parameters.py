@@ -91,6 +91,16 @@ def parameter_set(chain: Chain, targets: dict[str, np.ndarray], target_dim: int)
                         tuple(targets), target_dim)
 
 
+def within_half_a_turn(ps: ParameterSet, x: np.ndarray) -> np.ndarray:
+    """``x`` (p,) with every kinematic angle (a rotation about one axis: a DH angle, a URDF placement's roll,
+    pitch or yaw, a revolute joint's zero) moved by whole turns to within half a turn of its nominal value: the
+    same model (a fit that wandered a turn away left a joint zero of -360 deg in model.toml)."""
+    k = np.flatnonzero(np.array(ps.units[:ps.n_kin]) == "rad")
+    out = np.array(x, dtype=float)
+    out[k] = ps.nominal[k] + np.remainder(out[k] - ps.nominal[k] + np.pi, 2 * np.pi) - np.pi
+    return out
+
+
 def free_mask(chain: Chain, ps: ParameterSet, level: str) -> np.ndarray:
     """(p,) mask of the parameters a level frees (before identifiability removes the redundant ones).
 

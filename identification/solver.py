@@ -22,6 +22,7 @@ from identification.identifiability import Identifiability, analyse
 from identification.problem import Problem, State
 from identification.robust import robust_start
 from identification.start import initial_state
+from identification.parameters import within_half_a_turn
 
 OUTLIER_THRESHOLD = 5.0
 MIN_OUTLIER_THRESHOLD = 3.0  # robust sigmas: a clean 3-coordinate row exceeds 3 one time in 120 (2: one in 8)
@@ -381,6 +382,8 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             history.append(readmitted)
             state, weights, outliers = readmitted.state, problem.row_weights(), np.zeros(problem.m, bool)
             total_it += readmitted.iterations
+    if not np.array_equal(x := within_half_a_turn(problem.ps, state.x), state.x):
+        state = replace(state, x=x)
     cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
     last = history[-1]
     return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,

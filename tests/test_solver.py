@@ -258,3 +258,28 @@ def test_underdetermined_fit_is_refused(clean):
     few = Problem(pb.chain, pb.ps, Data(d.q[:3], d.xyz[:3], d.sigma[:3], d.target[:3]), pb.fun)  # one pose
     with pytest.raises(FitError, match="underdetermined"):
         identify(few, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"))
+
+
+def test_a_fit_a_whole_turn_away_is_reported_within_half_a_turn():
+    # sweep 9: a UR5 fit with joint 1's sign flipped found the equivalent model with j3.alpha at -360 deg and
+    # j4.theta, j5.theta at +360 deg: "angles moved more than 10 deg", and model.toml kept them
+    from calib.robots.chain import with_parameters
+    from calib.robots.kinematics import fk
+    from calib.robots.model_file import load_model
+    from identification.parameters import parameter_set, within_half_a_turn
+
+    chain = load_model("ur5").chain
+    ps = parameter_set(chain, {"T1": np.zeros(3)}, 3)
+    x = ps.nominal.copy()
+    turned = {"j3.alpha": -2 * np.pi + 1e-3, "j4.theta": 2 * np.pi - 2e-3, "j5.theta": 4 * np.pi, "j2.a": 7.0,
+              "base.rz": 2 * np.pi + 0.1}
+    for name, dx in turned.items():
+        x[ps.index(name)] += dx
+    y = within_half_a_turn(ps, x)
+    change = dict(zip(ps.names, y - ps.nominal))
+    assert change["j3.alpha"] == pytest.approx(1e-3) and change["j4.theta"] == pytest.approx(-2e-3)
+    assert change["j5.theta"] == pytest.approx(0.0, abs=1e-12)
+    assert change["j2.a"] == 7.0 and change["base.rz"] == 2 * np.pi + 0.1  # lengths and the frame untouched
+    q = np.random.default_rng(0).uniform(-2, 2, (5, 6))
+    np.testing.assert_allclose(fk(with_parameters(chain, y[:ps.n_kin]), q), fk(with_parameters(chain, x[:ps.n_kin]), q),
+                               atol=1e-9)
