@@ -357,7 +357,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      else result.prediction["validation_predicted_rms_mm"], repeats=repeats,
                                      coverage=None if result.prediction is None
                                      else (result.prediction["validation_within_95"],
-                                           result.prediction["validation_rows"]))
+                                           result.prediction["validation_rows"], len(set(mset.validation.pose))))
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
         s = verdict.worst_channel(problem, after)[0]
         explained = bool(np.isfinite(s) and s <= verdict.SIGMA_HAT_FAIL)

@@ -30,8 +30,9 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   measure the robot's repeatability, not its accuracy away from the calibration: a **warning** names them and the
   validation tests below judge the other poses (all of them repeats: a warning that the validation is none).
 - **warning** when the share of validation errors inside the predicted 95 % bound (model and noise) is one a
-  correct uncertainty gives with probability below ``COVERAGE_P`` (binomial): the uncertainties describe the
-  noise, not the errors away from the calibration poses.
+  correct uncertainty gives with probability below ``COVERAGE_P`` (binomial, one trial per validation pose: the
+  rows of a pose share the robot's error there, and as independent rows 15 readings of 20 poses warned in a
+  sixth of clean cells): the uncertainties describe the noise, not the errors away from the calibration poses.
 - **failed** when the validation error after calibration is above the error before and above twice the noise
   floor (sqrt(3) sigma per point): the calibration made the robot worse where it was checked; and when it is
   more than 10 times the calibration rows' error (and the noise floor, and the error its own covariance and
@@ -133,7 +134,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None; repeats:
     (validation poses that repeat calibration poses, validation poses, the statistics of the other poses' rows
     or None when there are none), or None when no validation pose repeats one; coverage: (share of the
-    validation errors inside the predicted 95 % bound, rows), or None."""
+    validation errors inside the predicted 95 % bound, rows, poses), or None."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -159,11 +160,14 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"pose scatter only {noise.within:.3g} times it about their common error: the rest, "
                     f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
                     f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
-                    f"samples or targets per pose do not average it out; the uncertainties allow for it")
+                    f"samples or targets per pose do not average it out; the uncertainties allow for it as noise "
+                    f"(an error the model lacks is not: away from the calibration poses they may be optimistic)")
         else:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma: more than noise (the "
                     f"robot's repeatability, unmodelled errors, or too small a sigma); "
-                    + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it"))
+                    + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it")
+                    + " as noise (an error the model lacks is not: away from the calibration poses they may be "
+                      "optimistic)")
         if level in ("offsets", "geometric") and has_masses(mset.model):
             text += "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
         warn.append(text)
@@ -215,7 +219,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
-    if coverage is not None and _binomial_cdf(round(coverage[0] * coverage[1]), coverage[1], 0.95) < COVERAGE_P:
+    if coverage is not None and _binomial_cdf(round(coverage[0] * coverage[2]), coverage[2], 0.95) < COVERAGE_P:
         warn.append(f"only {coverage[0]:.0%} of the {coverage[1]} validation errors lie inside the predicted 95 % "
                     f"bound: the predicted uncertainties describe the noise, not the errors away from the "
                     f"calibration poses (the predicted accuracy is optimistic)")
