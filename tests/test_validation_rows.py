@@ -294,3 +294,13 @@ def test_the_coverage_test_is_the_binomial_distribution():
 
     for k, n in ((5, 10), (9, 10), (49, 62), (18, 41), (0, 3), (950, 1000), (3, 3)):
         assert _binomial_cdf(k, n, 0.95) == pytest.approx(binom.cdf(k, n, 0.95), rel=1e-9, abs=1e-300)
+
+
+def test_the_coverage_test_counts_poses_not_rows():
+    # sweep 9: 5 readings of 3 targets at 20 poses (300 rows sharing 20 poses' errors): 85-90 % inside warned in
+    # a sixth of clean cells, the rows taken for 300 independent trials
+    from calib.workflows.verdict import coverage_warning
+
+    assert coverage_warning(0.88, 300, 20) is None
+    assert coverage_warning(0.88, 300, 300) is not None
+    assert "only 44% of the 41 validation errors" in coverage_warning(0.44, 41, 14)

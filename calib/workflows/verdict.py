@@ -219,10 +219,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
-    if coverage is not None and _binomial_cdf(round(coverage[0] * coverage[2]), coverage[2], 0.95) < COVERAGE_P:
-        warn.append(f"only {coverage[0]:.0%} of the {coverage[1]} validation errors lie inside the predicted 95 % "
-                    f"bound: the predicted uncertainties describe the noise, not the errors away from the "
-                    f"calibration poses (the predicted accuracy is optimistic)")
+    if coverage is not None and (text := coverage_warning(*coverage)):
+        warn.append(text)
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
         warn.append(f"the validation rows' frame or targets were re-registered with {refit[1]} parameters on "
                     f"{refit[0]} coordinates (its least redundant part), fewer than {REDUNDANCY} per parameter: the "
@@ -363,6 +361,17 @@ def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
     out = [(float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300))), f" of the {name}")
            for name, c in (("positions", slice(0, 3)), ("orientations", slice(3, 6)))]
     return max(out)
+
+
+def coverage_warning(share: float, rows: int, poses: int) -> str | None:
+    """The warning when a ``share`` of the validation ``rows`` inside the predicted 95 % bound is one a correct
+    uncertainty gives with probability below ``COVERAGE_P``, one binomial trial per validation pose (its rows
+    share the robot's error there); None otherwise."""
+    if _binomial_cdf(round(share * poses), poses, 0.95) >= COVERAGE_P:
+        return None
+    return (f"only {share:.0%} of the {rows} validation errors lie inside the predicted 95 % bound: the predicted "
+            f"uncertainties describe the noise, not the errors away from the calibration poses (the predicted "
+            f"accuracy is optimistic)")
 
 
 def _binomial_cdf(k: int, n: int, p: float) -> float:
