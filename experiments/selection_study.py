@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -55,11 +55,22 @@ def _middle(cell, n: int, rng) -> np.ndarray:
     return out[:n]
 
 
-def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hidden: int = 300,
-        variants: dict = VARIANTS) -> dict:
-    """One virtual calibration with and without selection (each grouping of the folds): hidden-pose RMS errors
-    (mm, hidden poses over the whole joint ranges), kept count, and the fits' actual / Cramer-Rao-predicted RMS
-    ratio."""
+@dataclass
+class Case:
+    """One virtual calibration: the problem of its rows, the registration and full geometric fits, the
+    candidates of the selection, and noiseless hidden poses (their problem and true positions)."""
+
+    pb: Problem
+    before: object
+    full: object
+    free: np.ndarray
+    candidates: np.ndarray
+    hidden: Problem
+    n_hidden_rows: int
+
+
+def case(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hidden: int = 300) -> Case:
+    """The virtual calibration of a robot, size, seed, error case and training region (module docstring)."""
     rng = np.random.default_rng(seed)
     model = load_model(name)
     cell = make_cell(model, rng, replace(PRESETS["default"], repeatability=0.0))
@@ -88,20 +99,37 @@ def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hi
     tnames = list(cell.nominal.targets)
     rows, tv = np.repeat(qv, len(tnames), axis=0), np.tile(tnames, n_hidden)
     y = predict_positions(cell.truth, cyclic(rows), tv)
-    pv = Problem(chain, ps, cell_data(cell, rows, y, tv, sigma=np.ones(len(y))))
+    return Case(pb, before, full, free, cand, Problem(chain, ps, cell_data(cell, rows, y, tv, sigma=np.ones(len(y)))),
+                len(y))
 
-    def rms_and_efficiency(fit):
-        r, J = pv.residuals_and_jacobian(fit.state)
-        Jv = J[:, fit.estimated]
-        predicted = float(np.einsum("ij,jk,ik->", Jv, fit.cov, Jv)) / len(y)
-        actual = float(r @ r) / len(y)
-        return np.sqrt(actual) * 1e3, np.sqrt(actual / predicted)
 
-    out = dict(zip(("full_mm", "efficiency_full"), rms_and_efficiency(full)))
+def hidden_errors(c: Case, fit, cov=None, cols=None) -> tuple[float, float]:
+    """(actual RMS mm, actual / predicted RMS) of a fit at the hidden poses; the prediction from ``cov`` over
+    the parameters ``cols`` (default the fit's own covariance and estimated parameters)."""
+    cov, cols = (fit.cov, fit.estimated) if cov is None else (cov, cols)
+    r, J = c.hidden.residuals_and_jacobian(fit.state)
+    Jv = J[:, cols]
+    predicted = float(np.einsum("ij,jk,ik->", Jv, cov, Jv)) / c.n_hidden_rows
+    actual = float(r @ r) / c.n_hidden_rows
+    return np.sqrt(actual) * 1e3, np.sqrt(actual / predicted)
+
+
+def selected(c: Case, grouping: str = "pose", rule: str = "least"):
+    """(selection, the fit of the parameters it keeps from the same registration)."""
+    sel = select_parameters(c.pb, c.full, c.pb.ps.nominal, c.candidates, grouping=grouping, rule=rule)
+    return sel, identify(c.pb, c.before.state, c.free & sel.keep, c.before.weights, start=False)
+
+
+def run(name: str, n_cal: int, seed: int, errors: str, region: str = "all", n_hidden: int = 300,
+        variants: dict = VARIANTS) -> dict:
+    """One virtual calibration with and without selection (each grouping of the folds): hidden-pose RMS errors
+    (mm, hidden poses over the whole joint ranges), kept count, and the fits' actual / Cramer-Rao-predicted RMS
+    ratio."""
+    c = case(name, n_cal, seed, errors, region, n_hidden)
+    out = dict(zip(("full_mm", "efficiency_full"), hidden_errors(c, c.full)))
     for label, (grouping, rule) in variants.items():
-        sel = select_parameters(pb, full, ps.nominal, cand, grouping=grouping, rule=rule)
-        chosen = identify(pb, before.state, free & sel.keep, before.weights, start=False)
-        out.update(zip((f"{label}_mm", f"efficiency_{label}"), rms_and_efficiency(chosen)))
+        sel, chosen = selected(c, grouping, rule)
+        out.update(zip((f"{label}_mm", f"efficiency_{label}"), hidden_errors(c, chosen)))
         out[f"kept_{label}"], out["of"] = len(sel.kept), len(sel.kept) + len(sel.fixed)
     return out
 

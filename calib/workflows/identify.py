@@ -322,6 +322,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     if skipped is not None:
         notes.append(f"model selection skipped ({skipped}): every identifiable parameter estimated, as with "
                      f"--select none")
+    elif selection is not None and selection.fixed:
+        notes.append(f"model selection left {len(selection.fixed)} parameters at nominal: the kept ones are the "
+                     f"reduced model's values, which absorb the left-out ones' errors; their 1-sigma is that "
+                     f"model's (its predictions), not the robot's physical parameters' (those: --select none)")
     if model.measurement_to_base is not None:
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
     notes += _unused(mset, ps, after)
