@@ -155,6 +155,10 @@ def leica_tscan(export: Path, joints: Path, dof: int, probe_angles: str | None, 
             row = [str(k), "T", *q[k], *(v[c] for c in "XYZ")]
             if six:
                 rx, ry, rz = (float(v[c]) * f for c in ("RotX", "RotY", "RotZ"))
+                for c, a in zip(("RotX", "RotY", "RotZ"), (rx, ry, rz)):
+                    if abs(a) > 2 * math.pi:  # an export's angles are within a turn: another unit, or a misreading
+                        raise InputError(f"{export}: pose {k}, sample {s + 1}: {c} = {v[c]} is more than a turn "
+                                         f"in {probe_angles} (--probe-angles {probe_angles}: is that the unit?)")
                 R = turn @ rot_z(rz) @ rot_y(ry) @ rot_x(rx)
                 row += [f"{c:.12f}" for c in matrix_to_quat(R)]
             which = "validation" if hold_out_every and k % hold_out_every == 0 else "calibration"

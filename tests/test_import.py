@@ -194,3 +194,15 @@ def test_an_imported_set_that_does_not_load_is_not_written(tmp_path, capsys):
                  "--out", str(tmp_path / "set")]) == 2
     line = one_error_line(capsys.readouterr().err, "import")
     assert str(tmp_path / "cal.csv") in line and "poses.csv: row" in line and not (tmp_path / "set").exists()
+
+
+def test_leica_tscan_probe_angles_beyond_a_turn_are_refused(tmp_path, capsys):
+    # sweep 9: RotX = 1000 (or 1e300) was imported, the orientation garbage
+    export, joints = _leica(tmp_path)
+    export.write_text(export.read_text().replace("RotX=    0.100", "RotX= 1000.000", 1))
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set"), "--probe-angles", "rad"]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert "pose 1, sample 1: RotX = 1000.000 is more than a turn in rad" in line, line
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set")]) == 0  # without --probe-angles the angles are not read
