@@ -120,6 +120,16 @@ def _model_file(spec: str | None) -> Path | None:
     return path if path.exists() else None
 
 
+def _warn_if_failed(result: Path | None) -> None:
+    """A warning on stderr when ``result`` is the result.json of a failed identification (its model.toml is
+    the model a command was given)."""
+    from calib.workflows.predict import failed_identification
+
+    if result is not None and (reason := failed_identification(result)):
+        print(f"warning: {result}: the identification that wrote this model failed ({reason}): its predictions "
+              f"are not to be trusted", file=sys.stderr)
+
+
 def _model_inputs(spec: str | None) -> list[Path]:
     """The files behind a model given by name or path, inputs of the command: the model file and the URDF it
     reads (none for a built-in; a folder, a measurement set, is one input with everything in it)."""
@@ -333,6 +343,7 @@ def cmd_predict(args) -> None:
     inputs = [p for p in (*_model_inputs(args.model), args.joints, result) if p is not None]
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
+    _warn_if_failed(result)
     poses, targets, q = read_joint_list(Path(args.joints), model, args.target, args.limit_margin)
     if hint := radians_hint(q, model.chain, ANGLE[model.angle_unit]):
         print(f"warning: {args.joints}: {hint}", file=sys.stderr)
@@ -533,6 +544,8 @@ def cmd_compensate(args) -> None:
                              f"--out's with {program_out.suffix}); give --out another suffix, e.g. .csv")
         check_output_file(program_out, inputs, args.force)
     model = load_model(args.model)
+    model_file = _model_file(args.model)
+    _warn_if_failed(model_file.parent / "result.json" if model_file else None)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")

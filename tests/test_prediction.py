@@ -3,6 +3,7 @@
 hidden poses, against a finite-difference propagation, and through `calib predict`."""
 
 import csv
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -150,3 +151,19 @@ def test_predictions_are_written_to_a_nanometre_in_either_unit():
     m = predictions_csv(["P"], ["T"], xyz, replace(model, length_unit="m"), sigma).splitlines()[1]
     assert mm == "P,T,123.456789,-500.000000,250.000000,0.009678"
     assert m == "P,T,0.123456789,-0.500000000,0.250000000,0.000009678"
+
+
+def test_a_failed_identifications_model_is_used_with_a_warning(tmp_path, capsys):
+    # sweep 9: predict and compensate took a failed fit's model.toml without a word (its sigmas 3.6x optimistic)
+    import json
+
+    from calib.cli import main
+    from calib.robots.model_file import load_model, save_model
+
+    save_model(replace(load_model("ur5"), targets={"T1": np.array([0.0, 0.0, 0.1])}), tmp_path / "model.toml")
+    (tmp_path / "result.json").write_text(json.dumps({"status": "failed", "reasons": ["the fit does not explain"]}))
+    (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-90,90,0,90,0\n")
+    assert main(["predict", str(tmp_path / "model.toml"), str(tmp_path / "j.csv"), "--target", "T1",
+                 "--out", str(tmp_path / "p.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "result.json: the identification that wrote this model failed (the fit does not explain)" in err, err

@@ -125,6 +125,21 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
     return Covariance(names, matrix)
 
 
+def failed_identification(path) -> str | None:
+    """The first reason of a failed identification when ``path`` is a result.json of status "failed" (the
+    model.toml beside it is that fit's), else None (no such file, another status, not a result.json)."""
+    import json
+
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(d, dict) or d.get("status") != "failed":
+        return None
+    reasons = d.get("reasons")
+    return str(reasons[0]) if isinstance(reasons, list) and reasons else "no reason recorded"
+
+
 MAP_POSES = 300  # joint configurations drawn over the joint limits for the accuracy map
 MAP_SEED = 0
 
