@@ -416,6 +416,7 @@ REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")
 
 ROTATION_UNDETERMINED = np.radians(1.0)  # a frame's rotation known no better than this is no registration: 1 deg
 # is 17 mm at 1 m, more than any error a calibration corrects
+MIRROR_P = 1e-3  # a reflection that explains the points this much better than a rotation is not chance (F-test)
 RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
 
 
@@ -440,7 +441,17 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if abs(ratio - 1) > RIGID:
         raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "
                          f"rigid motion maps one set on the other (are both in one length unit?)")
+    from scipy.special import fdtri  # 0.2 s to import: only where points are registered
+
     left = apply_transform(register_points(base, meas), base) - meas  # (n, 3) residuals, m
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    mirrored = apply_transform(register_points(base @ mirror, meas), base @ mirror) - meas
+    ss, ss_mirrored, dof = float(np.sum(left ** 2)), float(np.sum(mirrored ** 2)), 3 * len(base) - 6
+    if ss_mirrored * fdtri(dof, dof, 1 - MIRROR_P) < ss:  # F-test: a reflection explains them, not chance
+        raise InputError(f"{path}: a mirrored (left-handed) frame maps the base-frame points on the measured ones "
+                         f"far better than any rigid motion ({np.sqrt(ss_mirrored / len(base)) * 1e3:.3g} against "
+                         f"{np.sqrt(ss / len(base)) * 1e3:.3g} mm RMS): is an axis of one frame flipped (the "
+                         f"instrument export's handedness)?")
     res = np.linalg.norm(left, axis=1)
     if np.sqrt(np.mean(res ** 2)) > RIGID * size(base):
         worst = int(np.argmax(res))

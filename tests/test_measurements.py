@@ -502,3 +502,18 @@ def test_readings_copied_from_another_pose_are_named(tmp_path):
     assert any(f"{len(first)} readings of pose {second[0][h.index('pose')]!r} repeat those of pose "
                f"{first[0][h.index('pose')]!r} to the last digit" in w for w in s.warnings), s.warnings
     assert not any("copied" in w for w in load_set(SRC).warnings)
+
+
+def test_read_registration_refuses_a_mirrored_frame_the_points_cannot_hide(tmp_path):
+    # sweep 9: a table-top of 4 taught points (2 mm of relief over 300 x 500 mm) seen in a left-handed export:
+    # registered at 1.5 mm RMS (pendant-like) and 180 deg off; a reflection fits them to the noise
+    from calib.frames import apply_transform, rpy_to_matrix, make_transform
+
+    base = np.array([[400.0, -250, 300], [400, 250, 302], [700, 250, 300], [700, -250, 301]])
+    T = make_transform(rpy_to_matrix(np.radians([10, 20, 30])), np.array([1000.0, 2000, 300]))
+    meas = apply_transform(T, base) + np.random.default_rng(0).normal(0, 0.02, base.shape)
+    write_points(tmp_path / "pts.csv", base, meas)
+    assert read_registration(tmp_path / "pts.csv", 1e-3)[0] == ["P1", "P2", "P3", "P4"]
+    write_points(tmp_path / "pts.csv", base, meas * [-1, 1, 1])
+    with pytest.raises(InputError, match="a mirrored .left-handed. frame maps .* far better than any rigid motion"):
+        read_registration(tmp_path / "pts.csv", 1e-3)
