@@ -323,7 +323,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         notes.append(f"model selection skipped ({skipped}): every identifiable parameter estimated, as with "
                      f"--select none")
     elif selection is not None and selection.fixed:
-        notes.append(f"model selection left {len(selection.fixed)} parameters at nominal: the kept ones are the "
+        n = len(selection.fixed)
+        notes.append(f"model selection left {n} parameter{'s' if n > 1 else ''} at nominal: the kept ones are the "
                      f"reduced model's values, which absorb the left-out ones' errors; their 1-sigma is that "
                      f"model's (its predictions), not the robot's physical parameters' (those: --select none)")
     if model.measurement_to_base is not None:
