@@ -373,12 +373,12 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
     leaving the limits, landed off its branch) goes through :func:`solve_ik` with its restarts.
 
     labels: n names for errors (default ``"target k"``); near: (n,) or one value: a local solution with every
-    joint within this (rad / m) of its seed is kept whatever its flags (None, or negative: never): near a singularity surface a move of
-    hundredths of a degree changes them, and a solution that close is the seed's own configuration, no flip
-    (a calibrated command from the nominal solution: the nominal wrist point 0.1 mm from the shoulder plane
-    had its command sought on the far side of the branch, j4 turned by 185 deg); options: further keyword
-    arguments of :func:`solve_ik` (max_iter, restarts, raise_on_failure). Raises :class:`ReachError` as :func:`solve_ik`,
-    at the first target in order that cannot be reached.
+    joint within this (rad / m) of its seed is kept whatever its flags (None, or negative: never): near a
+    singularity surface a move of hundredths of a degree changes them, and a solution that close is the seed's
+    own configuration, no flip (a calibrated command from the nominal solution: the nominal wrist point 0.1 mm
+    from the shoulder plane had its command sought on the far side of the branch, j4 turned by 185 deg);
+    options: further keyword arguments of :func:`solve_ik` (max_iter, restarts, raise_on_failure). Raises
+    :class:`ReachError` as :func:`solve_ik`, at the first target in order that cannot be reached.
     """
     targets = np.asarray(targets, dtype=float)
     n = len(targets)
