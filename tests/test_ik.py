@@ -199,3 +199,22 @@ def test_pose_functions_built_once_per_chain(monkeypatch):
     assert built == ["aubo_i5"]
     solve_ik(ur5, fk(ur5, np.full(6, 0.3)), np.full(6, 0.4))
     assert built == ["aubo_i5", "ur5"]
+
+
+def test_a_solution_on_a_joint_limit_is_reached():
+    # sweep 9: a calibrated model's pose reached with joint 6 exactly at its limit, from the nominal model's
+    # solution: the Newton step overshot the limit, bounded least squares stalled at 6e-9 m (tolerance 1e-10)
+    # on the limit, and the restarts found other branches; the stalled end point is now polished (2 of 10 before)
+    chain = chain_of("aubo_i5")
+    rng = np.random.default_rng(1)
+    solved = []
+    for _ in range(20):
+        params = parameter_values(chain) + rng.normal(0, 3e-4, len(parameter_values(chain)))
+        q = np.radians([10, 30, 40, 20, 50, 0.0]) + rng.uniform(-0.3, 0.3, 6)
+        q[5] = chain.lower[5]
+        target = fk(chain, q, params) @ TOOL
+        seed = solve_ik(chain, target, q, tool=TOOL, raise_on_failure=False)  # what the nominal controller does
+        if seed.success and np.abs(seed.q - q).max() < np.radians(1):
+            r = solve_ik(chain, target, seed.q, tool=TOOL, params=params, raise_on_failure=False, restarts=0)
+            solved.append(r.success and np.allclose(r.q, q, atol=1e-7))
+    assert len(solved) == 10 and all(solved)

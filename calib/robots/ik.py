@@ -16,7 +16,9 @@ a few evaluations of one compiled function per target: the seed of a list of nea
 solution, and this local solve is what a long list costs. When it does not reach the tolerance in
 ``NEWTON_ITERATIONS`` steps, or a step would leave the joint limits, the same seed goes to bounded least
 squares (:func:`scipy.optimize.least_squares`: trust-region reflective for the pose, dogbox for the position;
-every iterate stays within the joint limits; needs SciPy >= 1.16 for the stop at tolerance). The first seed is
+every iterate stays within the joint limits; needs SciPy >= 1.16 for the stop at tolerance; an end point short
+of the tolerance, as on a joint limit where trust-region reflective stalls, is polished by Gauss-Newton steps
+cut back to the limits). The first seed is
 the reference configuration ``q_ref``, which lands on the solution of ``q_ref``'s branch (the nearest one for
 any reasonable seed). Only when that fails are ``restarts`` further seeds tried, drawn uniformly within the
 limits by a fixed generator (reproducible); the converged solution nearest to ``q_ref`` (Euclidean norm in joint
@@ -157,10 +159,12 @@ def _outside(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
     return np.any(q < lower, axis=-1) | np.any(q > upper, axis=-1) | ~np.all(np.isfinite(q), axis=-1)
 
 
-def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, tol_pos: float, tol_rot: float):
+def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, tol_pos: float, tol_rot: float,
+                 clip: bool = False):
     """Damped Gauss-Newton from ``seed`` (module docstring): (q, evaluations) once the first ``rows`` residuals
     are within tolerance, or None (not there in ``NEWTON_ITERATIONS`` steps, a step leaving the limits, a
-    residual not finite)."""
+    residual not finite). ``clip``: a step leaving the limits is cut back to them instead (the polish of a
+    bounded least-squares end point on a limit)."""
     lower, upper = bounds
     if rows > len(seed):
         return None  # more equations than joints: a least-squares problem, not a root
@@ -178,6 +182,8 @@ def _newton_from(evaluation: _Evaluation, seed: np.ndarray, bounds, rows: int, t
             q = q + _step(J[None], e[None])[0]
         except np.linalg.LinAlgError:
             return None
+        if clip:
+            q = np.clip(q, lower, upper)
         if _outside(q, lower, upper):
             return None
     return None
@@ -211,6 +217,10 @@ def _solve_from(evaluation: _Evaluation, seed, bounds, rows: int, tol_pos: float
     from scipy.optimize import least_squares
     sol = least_squares(residual, seed, jac=jacobian, bounds=bounds, method="dogbox" if rows == 3 else "trf",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=max_iter, callback=stop_within_tolerance)
+    if not _within(sol.fun, rows, tol_pos, tol_rot):  # a solution on a limit, where trf stalls (6e-9 m left)
+        polished = _newton_from(evaluation, sol.x, bounds, rows, tol_pos, tol_rot, clip=True)
+        if polished is not None:
+            return polished[0], sol.nfev + polished[1]
     return sol.x, sol.nfev
 
 
