@@ -45,7 +45,13 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
+    try:
+        q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
+    except InputError as exc:
+        if margin or "outside the joint limits" not in str(exc):
+            raise
+        raise InputError(f"{exc} (a reading at an end stop, as a set read with a [robot] limit_margin holds? "
+                         f"--limit-margin M accepts joints up to M beyond)") from None
     poses = list(text_column(path, header, rows, "pose"))
     targets = list(text_column(path, header, rows, "target")) if "target" in header else [target] * len(rows)
     for i, t in enumerate(targets):

@@ -167,3 +167,20 @@ def test_a_failed_identifications_model_is_used_with_a_warning(tmp_path, capsys)
                  "--out", str(tmp_path / "p.csv")]) == 0
     err = capsys.readouterr().err
     assert "result.json: the identification that wrote this model failed (the fit does not explain)" in err, err
+
+
+def test_joints_at_an_end_stop_point_to_the_limit_margin(tmp_path, capsys):
+    # sweep 9: TIAGo's validation rows (read with a [robot] limit_margin) were refused by predict, no hint given
+    from calib.cli import main
+    from calib.robots.model_file import save_model
+
+    model = replace(load_model("ur5"), targets={"T1": np.array([0.0, 0.0, 0.1])})
+    save_model(model, tmp_path / "model.toml")
+    beyond = np.degrees(model.chain.upper[0]) + 0.01
+    (tmp_path / "j.csv").write_text(f"pose,q1,q2,q3,q4,q5,q6\nA,{beyond},-90,90,0,90,0\n")
+    argv = ["predict", str(tmp_path / "model.toml"), str(tmp_path / "j.csv"), "--target", "T1", "--out",
+            str(tmp_path / "p.csv")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "outside the joint limits" in err and "--limit-margin M accepts joints up to M beyond" in err, err
+    assert main(argv + ["--limit-margin", "0.1"]) == 0
