@@ -288,8 +288,9 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     P = Jp.T @ Jp
     try:
         noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
-        if noise is None:
-            cov = np.linalg.inv(info / (sigma_hat ** 2 if dof > 0 else 1.0) + P)
+        if noise is None:  # (A / s^2 + P)^-1 multiplied through by s^2: exact rows (s = 0) give 0, not NaN
+            s2 = sigma_hat ** 2 if dof > 0 else 1.0
+            cov = s2 * np.linalg.inv(info + s2 * P)
         else:  # H^-1 (...) H^-1 multiplied through by s^4: no division by s
             s2 = noise.within ** 2
             H_inv = np.linalg.inv(info + s2 * P)

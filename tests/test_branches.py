@@ -174,3 +174,16 @@ def test_flag_quantities_against_the_joint_axes_of_fk(name):
                     np.cross(z[3], z[5]) @ z[4]]
         np.testing.assert_allclose(quantities(qk[None])[0], expected, atol=1e-7)
         np.testing.assert_allclose(quantities(np.vstack([qk, qk]))[1], expected, atol=1e-7)  # the batched call
+
+
+def test_flags_of_no_configuration_and_from_threads():
+    # sweep 10: the in-place buffer of one configuration's flags was shared by threads (9 wrong of 4000 under 4
+    # threads), and no configuration at all raised a reshape error
+    from concurrent.futures import ThreadPoolExecutor
+
+    chain = load_model("ur5").chain
+    assert br.flags(chain, np.zeros((0, 6))).shape == (0, 3)
+    q = np.random.default_rng(1).uniform(-3, 3, (2000, 6))
+    with ThreadPoolExecutor(4) as pool:
+        one_by_one = list(pool.map(lambda row: br.flags(chain, row[None])[0], q))
+    assert np.array_equal(np.array(one_by_one), br.flags(chain, q))

@@ -167,3 +167,16 @@ def test_a_compliant_models_program_reaches_the_poses_once_deflected(aubo):
     assert np.abs(compliant.q - rigid.q).max() > 1e-5  # the deflection is not nothing
     reached = fk(model.chain, effective_joints(model, compliant.q)) @ tool_transform(tcp)
     np.testing.assert_allclose(reached[:, :3, 3], compliant.xyz, atol=1e-9)
+
+
+def test_commands_that_cannot_deflect_onto_their_joints_are_refused(aubo):
+    # sweep 10: compliances the model file accepts (0.05 rad/(N m)) have no fixed point: the commands were
+    # returned 2.26 rad off, and an ISO program put the TCP 0.4-1 m from its poses, exit 0
+    from dataclasses import replace
+
+    from calib.robots.predict import commanded_joints
+
+    q_eff = np.array([[0.0, 0.3, -1.2, 0.4, 1.5, 0.0]])
+    assert commanded_joints(replace(aubo, compliance={"j2": 1e-5, "j3": 1e-5}), q_eff, ["P1"]).shape == (1, 6)
+    with pytest.raises(ReachError, match="P1: no joint command deflects onto it"):
+        commanded_joints(replace(aubo, compliance={"j2": 0.05, "j3": 0.05}), q_eff, ["P1"])

@@ -283,3 +283,20 @@ def test_a_fit_a_whole_turn_away_is_reported_within_half_a_turn():
     q = np.random.default_rng(0).uniform(-2, 2, (5, 6))
     np.testing.assert_allclose(fk(with_parameters(chain, y[:ps.n_kin]), q), fk(with_parameters(chain, x[:ps.n_kin]), q),
                                atol=1e-9)
+
+
+def test_exact_rows_give_a_zero_covariance_not_nan():
+    # sweep 10: a fit of the nominal model's own positions (rss 0) divided the information by sigma_hat^2 = 0
+    import warnings
+
+    chain = load_model("aubo_i5").chain
+    ps = parameter_set(chain, {"T1": np.array([0.0, 0.0, 0.1])}, 3)
+    q = np.random.default_rng(0).uniform(-1.0, 1.0, size=(30, chain.dof))
+    xyz = Problem(chain, ps, Data.from_rows(q, np.zeros((30, 3)), 1e-5, ["T1"] * 30, ["T1"])).predict(
+        State(ps.nominal.copy()))[0]
+    pb = Problem(chain, ps, Data.from_rows(q, xyz, 1e-5, ["T1"] * 30, ["T1"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "registration"), outlier_threshold=None,
+                       start=False)
+    assert fit.sigma_hat < 1e-6 and np.isfinite(fit.cov).all() and np.abs(fit.cov).max() < 1e-20

@@ -41,7 +41,7 @@ import numpy as np
 from calib.errors import InputError, ReachError
 from calib.frames import transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
-from calib.robots.branches import flag_columns, flags
+from calib.robots.branches import flag_columns, flag_tuple, flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints
@@ -127,8 +127,7 @@ def _on_one_branch(model: RobotModel, xyz, abc, tool, q_ref, labels, unit: str, 
     chain = model.chain
 
     def follow(q1) -> np.ndarray:
-        f = flags(chain, q1)
-        ref = None if f is None else tuple(int(v) for v in f[0])
+        ref = flag_tuple(chain, q1)
         q = [q1]
         for k in range(1, len(labels)):
             q.append(_solve(model, xyz[k], abc[k], tool, q[-1], labels[k], unit, L, ref))
@@ -138,11 +137,11 @@ def _on_one_branch(model: RobotModel, xyz, abc, tool, q_ref, labels, unit: str, 
     try:
         return follow(q1)
     except ReachError as exc:
-        if branch is not None or flags(chain, q1) is None:
+        if branch is not None or flag_tuple(chain, q1) is None:
             raise
-        first_error, tried = exc, flags(chain, q1)[0].tolist()
+        first_error, tried = exc, flag_tuple(chain, q1)
     for r in solve_ik_branches(chain, transform_from_xyz_rpy(xyz[0], abc[0]), q_ref, tool=tool):
-        if flags(chain, r.q)[0].tolist() == tried:
+        if flag_tuple(chain, r.q) == tried:
             continue
         try:
             return follow(r.q)

@@ -46,7 +46,7 @@ from scipy.interpolate import CubicSpline
 from calib.frames import matrix_to_rpy, register_points, transform_from_xyz_rpy
 from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program, tool_transform
 from calib.robots.chain import PRISMATIC
-from calib.robots.branches import flags
+from calib.robots.branches import flag_tuple
 from calib.robots.ik import solve_ik
 from calib.robots.predict import commanded_joints, effective_joints, predict_positions
 
@@ -138,7 +138,7 @@ def _registration(cell, program: IsoProgram, rng, tcp_name: str):
     for k, (p, yaw) in enumerate(zip(corners, headings)):  # on the program's branch, each from the one before
         target = transform_from_xyz_rpy(p, [TOOL_DOWN[0], TOOL_DOWN[1], yaw])
         q.append(solve_ik(cell.nominal.chain, target, q[-1], tool=tool, label=f"registration point R{k + 1}",
-                          branch=_branch(cell.nominal.chain, program.q[0])).q)
+                          branch=flag_tuple(cell.nominal.chain, program.q[0])).q)
     q = np.array(q[1:])
     base = predict_positions(replace(cell.nominal, measurement_to_base=None), q, [tcp_name] * len(q))
     measured = _observe(cell, q, [tcp_name], rng)[:, 0]
@@ -155,18 +155,12 @@ def _path_joints(cell, program: IsoProgram, name: str, settings: IsoSettings):
     abc = program.abc[0]
     labels = [f"path {name} at s = {s * 1e3:.1f} mm" for s in knots]
     q = [effective_joints(cell.nominal, program.path_q[name][:1])[0]]  # the IK's joints: deflected, when compliant
-    branch = _branch(cell.nominal.chain, q[0])
+    branch = flag_tuple(cell.nominal.chain, q[0])
     for s, label in zip(knots[1:], labels[1:]):
         p = start + (end - start) * s / length
         q.append(solve_ik(cell.nominal.chain, transform_from_xyz_rpy(p, abc), q[-1], tool=tool, label=label,
                           branch=branch).q)
     return CubicSpline(knots, commanded_joints(cell.nominal, np.array(q), labels), axis=0), length
-
-
-def _branch(chain, q) -> tuple | None:
-    """The flags of one joint vector (None for a chain that is not 6R): the branch a motion stays on."""
-    f = flags(chain, q)
-    return None if f is None else tuple(int(v) for v in f[0])
 
 
 def _traces(cell, program: IsoProgram, name: str, settings: IsoSettings, lags: np.ndarray, rng, tcp_name: str):

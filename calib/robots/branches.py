@@ -24,6 +24,7 @@ writer maps them to its controller's (e.g. ABB's cf1, cf4, cf6, cfx) with the mo
 from __future__ import annotations
 
 import functools
+import threading
 from dataclasses import dataclass
 
 import casadi as ca
@@ -98,13 +99,15 @@ class _FlagQuantities:
         self._buffer, self._evaluate = self._f.buffer()
         self._buffer.set_arg(0, memoryview(self._q))
         self._buffer.set_res(0, memoryview(self._v))
+        self._lock = threading.Lock()
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         if len(q) != 1:
-            return np.asarray(self._f(q.T)).reshape(3, len(q)).T
-        self._q[:] = q[0]
-        self._evaluate()
-        return self._v[None].copy()
+            return np.asarray(self._f(q.T)).reshape(3, len(q)).T if len(q) else np.zeros((0, 3))
+        with self._lock:  # one buffer per chain: threads take turns
+            self._q[:] = q[0]
+            self._evaluate()
+            return self._v[None].copy()
 
 
 @functools.lru_cache(maxsize=32)
@@ -132,10 +135,16 @@ def turns(chain: Chain, q) -> np.ndarray:
     return np.where(multi_turn(chain), np.round(q / (2 * np.pi)), 0).astype(int)
 
 
+def flag_tuple(chain: Chain, q) -> tuple[int, int, int] | None:
+    """The flags (shoulder, elbow, wrist) of one joint vector q (dof,) as a tuple (None when the chain is not
+    6R): the branch a motion or a list of targets stays on."""
+    f = flags(chain, q)
+    return None if f is None else tuple(int(v) for v in f[0])
+
+
 def branch(chain: Chain, q) -> Branch:
     """The :class:`Branch` of one joint vector q (dof,)."""
-    f = flags(chain, q)
-    return Branch(None if f is None else tuple(int(v) for v in f[0]), tuple(int(v) for v in turns(chain, q)[0]))
+    return Branch(flag_tuple(chain, q), tuple(int(v) for v in turns(chain, q)[0]))
 
 
 def same_flags(a, b) -> bool:

@@ -36,7 +36,7 @@ import casadi as ca
 import numpy as np
 
 from calib.errors import ReachError
-from calib.robots.branches import Branch, flags, same_flags, unwrap
+from calib.robots.branches import Branch, flag_tuple, flags, same_flags, unwrap
 from calib.robots.chain import Chain, parameter_values
 from calib.robots.kinematics import fk, fk_symbolic
 
@@ -284,12 +284,8 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
         success = pos_err <= tol_pos and (position_only or rot_err <= tol_rot)
         return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
 
-    def flags_of(q) -> tuple | None:
-        f = flags(chain, q)
-        return None if f is None else tuple(int(v) for v in f[0])
-
     def on_branch(r: IKResult | None) -> bool:
-        return r is not None and r.success and (branch is None or same_flags(flags_of(r.q), branch))
+        return r is not None and r.success and (branch is None or same_flags(flag_tuple(chain, r.q), branch))
 
     def unwrapped(r: IKResult) -> IKResult:
         return replace(r, q=unwrap(chain, r.q, q_ref))
@@ -309,7 +305,7 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     solved = [unwrapped(r) for r in tried if on_branch(r)]
     if solved:
         return min(solved, key=lambda r: np.linalg.norm(r.q - q_ref))
-    elsewhere = sorted({Branch(flags_of(r.q), ()).label() for r in tried if r.success})
+    elsewhere = sorted({Branch(flag_tuple(chain, r.q), ()).label() for r in tried if r.success})
     if elsewhere and branch is not None:
         raise ReachError(f"{label}: {chain.name} reaches it within its joint limits only on other branches "
                          f"(shoulder, elbow, wrist {', '.join(elsewhere)}), not on {Branch(tuple(branch), ()).label()}")
@@ -337,8 +333,7 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
             found.append(replace(r, q=unwrap(chain, r.q, np.asarray(q_ref, dtype=float))))
     best = {}
     for r in found:
-        f = flags(chain, r.q)
-        key = None if f is None else tuple(int(v) for v in f[0])
+        key = flag_tuple(chain, r.q)
         if key not in best or np.linalg.norm(r.q - q_ref) < np.linalg.norm(best[key].q - q_ref):
             best[key] = r
     return sorted(best.values(), key=lambda r: np.linalg.norm(r.q - q_ref))

@@ -24,13 +24,14 @@ def effective_joints(model: RobotModel, q) -> np.ndarray:
 #: Fixed-point iterations of :func:`commanded_joints`, and its stop (rad / m).
 COMMAND_ITERATIONS = 50
 COMMAND_TOL = 1e-14
+COMMAND_ACCEPT = 1e-9  # rad / m: the deflected command's largest miss accepted
 
 
 def commanded_joints(model: RobotModel, q_eff, labels) -> np.ndarray:
     """Joint commands q (n, dof) whose deflected joints are ``q_eff`` (n, dof): ``q + k * tau_g(q) = q_eff``
     (fixed point, every row at once; ``k * tau`` is ~1e-4 rad and varies slowly, so a few iterations reach
-    1e-15 rad); ``q_eff`` itself without compliances. Checked within the joint limits: the ReachError names
-    the first row of ``labels`` (n names) beyond them."""
+    1e-15 rad); ``q_eff`` itself without compliances. Checked to converge and within the joint limits: the
+    ReachError names the first row of ``labels`` (n names) that does not."""
     q_eff = np.atleast_2d(np.asarray(q_eff, dtype=float))
     if not model.compliance:
         return q_eff
@@ -42,6 +43,12 @@ def commanded_joints(model: RobotModel, q_eff, labels) -> np.ndarray:
         if step < COMMAND_TOL:
             break
     c = model.chain
+    left = np.abs(effective_joints(model, q) - q_eff).max(axis=1)
+    if np.any(left > COMMAND_ACCEPT):  # compliances so large that the deflection has no fixed point near q_eff
+        i = int(np.argmax(left > COMMAND_ACCEPT))
+        raise ReachError(f"{labels[i]}: no joint command deflects onto it (the compliance correction does not "
+                         f"converge: {left[i]:.3g} rad / m left after {COMMAND_ITERATIONS} iterations; are the "
+                         f"model's compliances, rad/(N m), plausible?)")
     beyond = np.maximum(c.lower - q, q - c.upper)
     if np.any(beyond > 1e-12):
         i, k = np.unravel_index(int(np.argmax(beyond > 1e-12)), q.shape)

@@ -32,7 +32,7 @@ import numpy as np
 from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
-from calib.robots.branches import flags
+from calib.robots.branches import flag_tuple
 from calib.robots.chain import LENGTH_CHANGE_FAIL, length_parameters, parameter_names, parameter_values
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
@@ -42,8 +42,6 @@ from calib.robots.predict import commanded_joints, effective_joints, target_tran
 from calib.units import angle_factor, joint_factors, length_factor
 
 FLANGE = "flange"
-#: Largest remaining error (m, rad) accepted after the compliance correction.
-_COMPLIANCE_ACCEPT = 1e-6
 #: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
 #: correct tenths of a degree; more means a singularity is near, where a small error turns a joint far.
 MAX_CORRECTION = np.radians(5.0)
@@ -161,11 +159,11 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
         if targets.config is not None:
             want = tuple(int(v) for v in targets.config[i])
         elif targets.q_ref is not None:
-            want = _flags_of(nom_chain, targets.q_ref[i])
+            want = flag_tuple(nom_chain, targets.q_ref[i])
         nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want, label=label,
                                     **options)
         if fixed is None and want is None and i == 0 and nominal_solution.success:
-            fixed = _flags_of(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
+            fixed = flag_tuple(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
         q_nom.append(nominal_solution.q)
         starts.append(nominal_solution.q if nominal_solution.success else seed)
         wants.append(fixed if want is None else want)
@@ -186,20 +184,9 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
                          f"{np.degrees(change[i, k]):.3g} deg from the nominal controller's solution, more than the "
                          f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
     res_p, res_r = _tcp_errors(fk(cal_chain, effective_joints(calibrated, q_out)) @ tool, targets.poses)
-    if calibrated.compliance:
-        bad = np.flatnonzero((res_p > _COMPLIANCE_ACCEPT) | ((res_r > _COMPLIANCE_ACCEPT) & (not position_only)))
-        if len(bad):
-            k = bad[0]
-            raise ReachError(f"{labels[k]}: the compliance correction did not converge (remaining "
-                             f"error {res_p[k] * 1e3:.3g} mm, {np.degrees(res_r[k]):.3g} deg)")
     return Compensation(list(targets.names), q_out, q_nom, fk(nom_chain, q_out) @ tool, res_p,
                         np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only,
                         np.array(solved, bool))
-
-
-def _flags_of(chain, q) -> tuple | None:
-    f = flags(chain, q)
-    return None if f is None else tuple(int(v) for v in f[0])
 
 
 def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) -> list[str]:

@@ -95,6 +95,8 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
         raise InputError(f"{path}: not a result.json written by calib identify ({exc})") from None
     if block is None:
         return None
+    if not isinstance(robot, dict):
+        raise InputError(f"{path}: robot: expected a table of name and joints, got {robot!r}")
     chain = model.chain
     if robot.get("name") != chain.name or robot.get("joints") != chain.joint_names:
         raise InputError(f"{path}: the identification of robot {robot.get('name')!r} (joints "
