@@ -538,6 +538,19 @@ def test_stabilization_of_a_robot_still_moving():
     with pytest.raises(NotSettled, match=r"still moving in the settle window \(0.2 across its 0.1 s\)"):
         stabilization(t, creep, [0.15], settle_window=0.1)
     assert stabilization(t, 0.05 * creep, [0.1], settle_window=0.1)[0.1] == {"t_s": 0.0, "OV": 0.0}
+    noisy = creep + np.random.default_rng(0).normal(0, 0.005, creep.shape)  # a creep in a tracker's noise
+    with pytest.raises(NotSettled, match="still moving"):
+        stabilization(t, noisy, [0.15], settle_window=0.1)
+
+
+def test_a_vibration_inside_the_band_has_settled():
+    # sweep 10: 0.06 mm at 10 Hz after 0.05 s (inside the 0.1 band from then on) tilts the window's line by 1.9
+    # amplitudes: "still moving", the stabilization table dropped; a line that does not explain the motion is no creep
+    t = np.arange(0.0, 0.5, 0.001)
+    x = np.where(t < 0.05, 0.3, 0.06 * np.sin(2 * np.pi * 10 * t))
+    xyz = np.column_stack([x, np.zeros((len(t), 2))])
+    for phase in (0.0, 0.013, 0.037):  # whatever part of the period the window starts in
+        assert stabilization(t + phase, xyz, [0.1], settle_window=0.1)[0.1] == {"t_s": 0.0, "OV": 0.0}
 
 
 def test_stabilization_summary():

@@ -527,6 +527,8 @@ class NotSettled(InputError):
     (the robot did not settle), not a malformed file; the stabilization part then cannot be scored."""
 
 
+TREND = 5.0  # a window's drift is a creep when at least this many times the scatter about its line (an oscillation
+# of a period or more in the window: at most 4.2)
 WINDOW_SAMPLES = 3  # samples the settle window must hold: a mean, and motion within it, need a few
 
 
@@ -564,7 +566,9 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     - The robot must be at rest in the settle window: a sample there outside the band, or a drift across the
       window (its least-squares straight line) of b or more (at that speed it leaves the band within half a
       window of the end), means it has not settled (:class:`NotSettled`); the window must hold at least
-      ``WINDOW_SAMPLES`` samples.
+      ``WINDOW_SAMPLES`` samples. A drift counts when the line explains the motion (``TREND`` times the
+      scatter about it): a vibration inside the band with a period or more in the window tilts the line too
+      (up to 1.9 amplitudes across it) but settles.
 
     Args:
         times: (k,) sample times (s), any order, k >= 2.
@@ -594,7 +598,12 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     stable = x[last].mean(axis=0)
     d = np.linalg.norm(x - stable, axis=1)
     tw = t[last] - t[last].mean()
-    drift = float(np.linalg.norm(tw @ (x[last] - stable)) / (tw @ tw) * (t[-1] - t[last][0])) if tw.any() else 0.0
+    drift = 0.0
+    if tw.any():  # the window's straight line: a creep if it explains the motion, not an oscillation about it
+        slope = tw @ (x[last] - stable) / (tw @ tw)
+        scatter = np.sqrt(np.mean(np.sum((x[last] - stable - np.outer(tw, slope)) ** 2, axis=1)))
+        drift = float(np.linalg.norm(slope) * (t[-1] - t[last][0]))
+        drift = drift if drift >= TREND * scatter else 0.0
     return {
         float(b): _band_stabilization(t, d, _positive(b, label, "band"), window, drift, label) for b in bands
     }
