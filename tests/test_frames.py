@@ -322,3 +322,16 @@ def test_registration_rotation_sigma_matches_the_scatter_of_noisy_registrations(
     # the estimate from each registration's own residuals (3 degrees of freedom) scatters; its RMS is sigma's
     ratio = np.std(turns) / np.sqrt(np.mean(np.square(predicted)))
     assert 0.9 < ratio < 1.1
+
+
+def test_rpy_nearest_is_the_same_rotation_nearest_the_reference():
+    from calib.frames import matrix_to_rpy, rpy_nearest, rpy_to_matrix
+
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(-np.pi, np.pi, (200, 3))
+    ref[:, 1] = rng.uniform(-np.pi, np.pi, 200)  # pitches beyond +-90 deg too
+    attained = ref + rng.normal(0, 0.01, ref.shape)
+    got = rpy_nearest(matrix_to_rpy(rpy_to_matrix(attained)), ref)
+    np.testing.assert_allclose(rpy_to_matrix(got), rpy_to_matrix(attained), atol=1e-12)  # the same rotations
+    far = np.abs(np.cos(ref[:, 1])) > 0.1  # away from gimbal lock: the triple written as the reference is
+    np.testing.assert_allclose(got[far], attained[far], atol=1e-9)

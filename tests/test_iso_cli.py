@@ -412,3 +412,35 @@ def test_identify_says_why_recordings_it_could_not_score_are_missing(sim, tmp_pa
     assert "ISO 9283 section left out of the report" in first and "has no ISO 9283 recordings" not in first
     assert main(["report", str(out)]) == 0
     assert (out / "report.md").read_text() == first
+
+
+def test_orientation_results_do_not_depend_on_how_the_commanded_angles_are_written(sim, scored, tmp_path):
+    # sweep 10: a commanded pitch beyond +-90 deg (iso-program --orientation 0,120,0) was compared component by
+    # component with attained angles re-expressed with the pitch within +-90: AP_b -60, AP_c 180, RP_a 549 deg.
+    # The same rotations written the other way, (a + 180, 180 - b, c + 180), must score the same (the pitch's
+    # deviation changes sign with its direction, 180 - b)
+    d = copy_set(sim, tmp_path / "set")
+    rows = rows_of(d / "iso" / "commanded.csv")
+    k = [rows[0].index(c) for c in "abc"]
+    for r in rows[1:]:
+        a, b, c = (float(r[i]) for i in k)
+        r[k[0]], r[k[1]], r[k[2]] = f"{a + 180:.6f}", f"{180 - b:.6f}", f"{c + 180:.6f}"
+    write_rows(d / "iso" / "commanded.csv", rows)
+    assert main(["iso", str(d), "--out", str(tmp_path / "res")]) == 0
+    again = json.loads((tmp_path / "res" / "iso.json").read_text())
+    for pose, values in scored[1]["pose"].items():
+        for key, v in values.items():
+            assert again["pose"][pose][key] == pytest.approx(-v if key == "AP_b" else v, abs=1e-6), (pose, key)
+
+
+def test_a_commanded_pitch_at_gimbal_lock_is_said():
+    # sweep 10: commanded (0, 90, 0) with 0.01 deg of noise scored RP_a 314 deg, exit 0, no word
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from calib.iso.tables import _shortfalls
+
+    commanded = {"P1": (np.zeros(3), np.radians([0.0, 88.0, 0.0])), "P2": (np.zeros(3), np.radians([180.0, 0, 0]))}
+    poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P2"] * 30), abc=np.zeros((60, 3)))
+    out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
+    assert len(out) == 1 and "pose P1 at a pitch b near +-90 deg" in out[0], out

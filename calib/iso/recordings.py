@@ -36,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_to_matrix, so3_log
+from calib.frames import (apply_transform, invert_transform, matrix_to_rpy, register_points, rpy_nearest,
+                          rpy_to_matrix, so3_log)
 from calib.inputs import Table, present, vector
 from calib.measurements import CELL_SECTIONS, load_cell, read_registration
 from calib.robots.chain import FAR_FROM_MODEL_TURN
@@ -205,7 +206,7 @@ def _poses(path: Path, commanded: dict, model: RobotModel, L: float, A: float, t
         if missing:
             raise InputError(f"{path}: attained angles a,b,c are given but commanded.csv has none for pose {missing[0]!r}")
         R = to_base[:3, :3] @ rpy_to_matrix(abc)
-        abc = matrix_to_rpy(R)
+        abc = rpy_nearest(matrix_to_rpy(R), np.array([commanded[n][1] for n in pose]))  # as commanded, in turn
     return PoseRecords(path, cycle, pose, apply_transform(to_base, xyz_rec), xyz_rec, np.arange(2, len(rows) + 2),
                        abc, direction, q)
 

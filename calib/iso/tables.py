@@ -190,11 +190,12 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
 
 
 ISO_CYCLES = 30  # ISO 9283: each pose attained 30 times
+GIMBAL_GAIN = 10.0  # 1 / cos(b) beyond which the angle components a and c of a pose are said to be ill-defined
 
 
 def _shortfalls(iso: IsoSet) -> list[str]:
     """How the recorded pose test falls short of the standard's protocol: fewer than 30 cycles, commanded poses
-    never recorded."""
+    never recorded, commanded pitches at gimbal lock (the angle components meaningless there)."""
     rec, out = iso.poses, []
     counts = {name: int(np.sum(rec.pose == name)) for name in iso.commanded}
     fewest = min((n for n in counts.values() if n), default=0)
@@ -205,6 +206,12 @@ def _shortfalls(iso: IsoSet) -> list[str]:
     if missing:
         out.append(f"{rec.source.name}: commanded pose{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
                    f"never recorded: left out of the tables")
+    locked = [name for name, (_, abc) in iso.commanded.items()
+              if abc is not None and abs(np.cos(abc[1])) < 1.0 / GIMBAL_GAIN]
+    if locked and rec.abc is not None:
+        out.append(f"commanded.csv: pose{'s' if len(locked) > 1 else ''} {', '.join(locked)} at a pitch b near "
+                   f"+-90 deg, where the angles a and c are nearly one rotation: their errors are amplified more "
+                   f"than {GIMBAL_GAIN:g} times (AP_a, AP_c, RP_a, RP_c there are not the robot's)")
     return out
 
 
