@@ -313,6 +313,9 @@ def _print_iso_summary(iso: dict) -> None:
         line += f"; distance accuracy max |AD_p| {worst(iso['distance']):.4g} mm" + (
             f" -> {worst(after['distance']):.4g} mm predicted" if after.get("distance") else "")
     print(line)
+    for part, label in ((iso, "iso/"), (comp, "iso_compensated/")):  # what the tables leave out, or warn of
+        for reason in part.get("reasons") or []:
+            print(f"ISO 9283 ({label}) {part.get('status', 'warning')}: {reason}")
 
 
 def cmd_report(args) -> None:

@@ -444,3 +444,17 @@ def test_a_commanded_pitch_at_gimbal_lock_is_said():
     poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P2"] * 30), abc=np.zeros((60, 3)))
     out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
     assert len(out) == 1 and "pose P1 at a pitch b near +-90 deg" in out[0], out
+
+
+def test_pooled_approach_directions_are_said():
+    # sweep 10: with a direction column a pose's AP and RP pool every direction (RP_l 25 times a direction's own)
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from calib.iso.tables import _shortfalls
+
+    commanded = {"P1": (np.zeros(3), None), "P2": (np.zeros(3), None)}
+    poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P1", "P2", "P2"] * 30),
+                            direction=np.array(["+x", "-x", "+x", "+x"] * 30), abc=None)
+    out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
+    assert len(out) == 1 and "the AP and RP of pose P1 pool 2 approach directions" in out[0], out

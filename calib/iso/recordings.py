@@ -4,7 +4,8 @@ Files (lengths and angles in the units of ``cell.toml``, times in s; only ``cell
 
 - ``iso/commanded.csv``: ``pose,x,y,z[,a,b,c]``, the commanded poses (robot base frame, as sent to the controller);
 - ``iso/pose.csv``: ``cycle,pose,x,y,z[,a,b,c][,direction][,q1..qN]``, attained poses, one row per cycle and pose
-  (and direction, when given): ``direction`` labels the approach direction (multi-directional variation vAP),
+  (and direction, when given): ``direction`` labels the approach direction (multi-directional variation vAP;
+  a pose's AP and RP then pool its directions, said as a warning: ISO 9283 scores one direction at a time),
   the joint columns let a calibrated model re-score the test (``calib iso --model``);
 - ``iso/path_commanded.csv``: ``path,x,y,z``, the vertices of each commanded path (a polyline, in order, base
   frame); ``iso/path.csv``: ``path,trace,t,x,y,z``, the samples of each repeated trace;

@@ -195,7 +195,8 @@ GIMBAL_GAIN = 10.0  # 1 / cos(b) beyond which the angle components a and c of a 
 
 def _shortfalls(iso: IsoSet) -> list[str]:
     """How the recorded pose test falls short of the standard's protocol: fewer than 30 cycles, commanded poses
-    never recorded, commanded pitches at gimbal lock (the angle components meaningless there)."""
+    never recorded, approach directions pooled, commanded pitches at gimbal lock (the angle components
+    meaningless there)."""
     rec, out = iso.poses, []
     counts = {name: int(np.sum(rec.pose == name)) for name in iso.commanded}
     fewest = min((n for n in counts.values() if n), default=0)
@@ -206,6 +207,12 @@ def _shortfalls(iso: IsoSet) -> list[str]:
     if missing:
         out.append(f"{rec.source.name}: commanded pose{'s' if len(missing) > 1 else ''} {', '.join(missing)} "
                    f"never recorded: left out of the tables")
+    if rec.direction is not None:
+        pooled = [name for name in iso.commanded if len(set(rec.direction[rec.pose == name])) >= 2]
+        if pooled:
+            out.append(f"{rec.source.name}: the AP and RP of pose{'s' if len(pooled) > 1 else ''} "
+                       f"{', '.join(pooled)} pool {len(set(rec.direction))} approach directions (ISO 9283 scores "
+                       f"one direction at a time; vAP compares them): a direction's own RP is smaller")
     locked = [name for name, (_, abc) in iso.commanded.items()
               if abc is not None and abs(np.cos(abc[1])) < 1.0 / GIMBAL_GAIN]
     if locked and rec.abc is not None:
