@@ -441,7 +441,8 @@ def test_a_commanded_pitch_at_gimbal_lock_is_said():
     from calib.iso.tables import _shortfalls
 
     commanded = {"P1": (np.zeros(3), np.radians([0.0, 88.0, 0.0])), "P2": (np.zeros(3), np.radians([180.0, 0, 0]))}
-    poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P2"] * 30), abc=np.zeros((60, 3)))
+    poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P2"] * 30), abc=np.zeros((60, 3)),
+                            direction=None)
     out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
     assert len(out) == 1 and "pose P1 at a pitch b near +-90 deg" in out[0], out
 
