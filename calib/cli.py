@@ -809,9 +809,11 @@ def _negative_values_attached(parser: argparse.ArgumentParser, argv: list[str]) 
     argparse takes ``--config -1,+1,+1`` or ``--q-ref -10,20,30,0,40,0`` for two options and names neither."""
     valued = {o for action in parser._actions if isinstance(action, argparse._SubParsersAction)
               for sub in action.choices.values() for a in sub._actions if a.nargs != 0 for o in a.option_strings}
+    takes_value = lambda arg: arg in valued or (arg.startswith("--") and any(  # noqa: E731 - or its abbreviation
+        o.startswith(arg) for o in valued))
     out, i = [], 0
     while i < len(argv):
-        if argv[i] in valued and i + 1 < len(argv) and re.match(r"-\.?\d", argv[i + 1]):
+        if takes_value(argv[i]) and i + 1 < len(argv) and re.match(r"-\.?\d", argv[i + 1]):
             out.append(f"{argv[i]}={argv[i + 1]}")
             i += 2
         else:

@@ -209,6 +209,14 @@ class Evaluation:
             self._sums = S
         return self._sums
 
+    def _gamma(self) -> np.ndarray:
+        """(n_targets, 6, 3) ``Gamma_j = [I; [t_j]x]``: a flange twist's effect on target j's position is
+        ``Gamma_j^T`` of it (flange frame)."""
+        G = np.zeros((len(self.targets), 6, 3))
+        G[:, [0, 1, 2], [0, 1, 2]] = 1.0
+        G[:, 3:] = _skew(self.targets)
+        return G
+
     def normal_equations(self, cols, poses=None) -> tuple[np.ndarray, np.ndarray]:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
@@ -219,9 +227,7 @@ class Evaluation:
         plan = self.problem._columns(cols)
         S = self._cell_sums() if poses is None else self._cell_sums()[poses]
         n_p, n = len(S), len(plan.twist)
-        G = np.zeros((nt, 6, 3))  # Gamma_j = [I; [t_j]x]: L_j = ws Gamma_j^T on the position rows
-        G[:, [0, 1, 2], [0, 1, 2]] = 1.0
-        G[:, 3:] = _skew(self.targets)
+        G = self._gamma()  # L_j = ws Gamma_j^T on the position rows
         # N_k = sum_j ws^2 Gamma_j Gamma_j^T (+ wa^2 on the rotation block), b_k = sum_j Gamma_j (ws rho)_kj (+ wa rho_w)
         N = (S[:, :, 0] @ (G @ G.transpose(0, 2, 1)).reshape(nt, 36)).reshape(n_p, 6, 6)
         b = S[:, :, 1:4].reshape(n_p, 3 * nt) @ G.transpose(0, 2, 1).reshape(3 * nt, 6)
@@ -266,9 +272,7 @@ class Evaluation:
         nt = len(ps.targets)
         plan = pb._columns(cols)
         c = pb._cell_sums(self.ws[:, None])[:, :, 0]  # (n_poses, n_targets)
-        G = np.zeros((nt, 6, 3))  # Gamma_j = [I; [t_j]x]
-        G[:, [0, 1, 2], [0, 1, 2]] = 1.0
-        G[:, 3:] = _skew(self.targets)
+        G = self._gamma()
         H = (c @ G.reshape(nt, 18)).reshape(-1, 6, 3)
         F = np.take(self.F, plan.twist_source, axis=2)
         n = F.shape[2]

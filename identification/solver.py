@@ -3,8 +3,10 @@
 The solver works on the weighted residuals of :class:`identification.problem.Problem` (each coordinate
 divided by its sigma), in scaled variables (parameter / scale), with Marquardt's diagonal damping. Priors
 add rows ``(x - mean) / sigma``; bounds clip the steps. After convergence, rows whose normalised residual
-exceeds a threshold are excluded and the fit repeated. The covariance of the estimates is
-``sigma_hat^2 (J^T J)^-1`` with ``sigma_hat^2 = weighted RSS / (m - p)``.
+exceeds a threshold are excluded and the fit repeated; the fitted angles are reported within half a turn of
+nominal. The covariance of the estimates is ``sigma_hat^2 (J^T J)^-1`` with ``sigma_hat^2 = weighted RSS /
+(m - p)`` when every pose has one row, and the least-squares estimate's under an error each pose's rows share
+when poses have several (:func:`covariance`).
 
 Every function is a pure function of its arguments: row weights (m,) (0 excludes a row) are passed in and
 returned in the :class:`Fit`, never stored on the problem.
@@ -96,8 +98,8 @@ def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weight
                         priors: Priors | None = None, bounds: tuple[np.ndarray, np.ndarray] | None = None,
                         max_iter: int = 100, ftol: float = 1e-12, xtol: float = 1e-10,
                         progress: Callable[[int, float, float], None] | None = None) -> LMResult:
-    """Minimise 0.5 |r|^2 over the parameters ``cols`` (an index array), from ``state``, with row ``weights``
-    (m,) (None: ones).
+    """Minimise 0.5 |r|^2 (the priors' rows included) over the parameters ``cols`` (an index array), from
+    ``state``, with row ``weights`` (m,) (None: ones).
 
     Converged when the relative cost decrease of an accepted step is below ``ftol``, when the undamped
     Gauss-Newton model predicts a relative decrease below ``ftol`` (no trial step is evaluated then: near the
@@ -166,20 +168,23 @@ def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weight
     return LMResult(state, it, status, message, cost0, cost)
 
 
+def robust_scores(r: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+    """(m,) largest |coordinate| of each row of r (m, k) in robust sigmas: divided by 1.4826 x the median
+    |coordinate| over the ``active`` rows ((m,) mask; None: every row), the scale of a normal variable's median
+    absolute value, so that 5 means "5 robust sigmas"."""
+    r = np.abs(r)
+    active = np.ones(len(r), bool) if active is None else active
+    s = 1.4826 * np.median(r[active]) if active.any() else 1.0
+    return r.max(axis=1) / max(s, 1e-300)
+
+
 def normalised_residuals(problem: Problem, state: State, weights=None) -> np.ndarray:
-    """(m,) largest |coordinate residual| / sigma of each row, each channel (position; orientation for 6-DoF
-    rows) divided by its robust scale over the active rows (nonzero ``weights``; None: every row) (1.4826 x
-    median absolute normalised residual), so that 5 means "5 robust sigmas"."""
-    r = np.abs(problem.residuals(state).reshape(problem.m, problem.n_res))
+    """(m,) :func:`robust_scores` of each row's normalised residuals, the largest of its channels (position;
+    orientation for 6-DoF rows), each scaled over the active rows (nonzero ``weights``; None: every row)."""
+    r = problem.residuals(state).reshape(problem.m, problem.n_res)
     active = problem.row_weights(weights) > 0
-    out = np.zeros(problem.m)
-    for cols in (slice(0, 3), slice(3, problem.n_res)):
-        block = r[:, cols]
-        if block.shape[1] == 0:
-            continue
-        s = 1.4826 * np.median(block[active]) if active.any() else 1.0
-        out = np.maximum(out, block.max(axis=1) / max(s, 1e-300))
-    return out
+    channels = [r[:, :3]] + ([r[:, 3:]] if problem.n_res > 3 else [])
+    return np.max([robust_scores(block, active) for block in channels], axis=0)
 
 
 @dataclass(frozen=True)
@@ -383,7 +388,10 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             history.append(readmitted)
             state, weights, outliers = readmitted.state, problem.row_weights(), np.zeros(problem.m, bool)
             total_it += readmitted.iterations
-    if not np.array_equal(x := within_half_a_turn(problem.ps, state.x), state.x):
+    x = within_half_a_turn(problem.ps, state.x)
+    if bounds is not None:  # a turn away only where the bounds allow it
+        x = np.where((x >= bounds[0]) & (x <= bounds[1]), x, state.x)
+    if not np.array_equal(x, state.x):
         state = replace(state, x=x)
     cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
     last = history[-1]

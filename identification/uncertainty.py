@@ -2,8 +2,9 @@
 the target positions it predicts.
 
 For a row at joints q, ``C = J Cov J^T`` (3 x 3, m^2), J the Jacobian of the predicted position with respect to
-the estimated parameters at the solution and Cov their covariance (``sigma_hat^2 (J^T J)^-1`` of the fit, so
-that a fit worse than its declared noise widens it). This is the model's uncertainty, without the instrument's
+the estimated parameters at the solution and Cov their covariance (the fit's, :func:`identification.solver.
+covariance`: ``sigma_hat^2 (J^T J)^-1`` with one row per pose, so that a fit worse than its declared noise widens
+it, and the error a pose's rows share allowed for with several). This is the model's uncertainty, without the instrument's
 noise; ``sqrt(trace C)`` is the expected RMS of the 3-D position error.
 """
 

@@ -454,3 +454,7 @@ def test_option_values_that_start_with_a_minus_sign_are_read():
     args = parser.parse_args(_negative_values_attached(parser, ["iso-program", "ur5", "--cube-center", "-.4,0,.4",
                                                                 "--cube-size", "300", "--out", "d", "--force"]))
     assert args.cube_center == "-.4,0,.4" and args.force
+    args = parser.parse_args(_negative_values_attached(parser, ["iso-program", "ur5", "--cube-center", "0,0,0",
+                                                                "--cube-size", "300", "--q-r", "-10,0,0,0,0,0",
+                                                                "--out", "d"]))
+    assert args.q_ref == "-10,0,0,0,0,0"  # an abbreviation, as argparse accepts

@@ -14,6 +14,7 @@ and the grippers).
 
 from __future__ import annotations
 
+import os
 from functools import lru_cache
 
 import numpy as np
@@ -45,10 +46,14 @@ def _pinocchio_model(chain: Chain, masses: tuple) -> pin.Model:
     return model
 
 
-@lru_cache(maxsize=8)
 def _urdf_model(path: str, joints: tuple[str, ...]):
     """(Pinocchio model of a URDF, neutral q, positions in q, number of q entries (2 for a continuous joint:
-    cos, sin) and positions in v of the chain's joints)."""
+    cos, sin) and positions in v of the chain's joints), read again when the file changes."""
+    return _read_urdf_model(path, joints, os.stat(path).st_mtime_ns)
+
+
+@lru_cache(maxsize=8)
+def _read_urdf_model(path: str, joints: tuple[str, ...], _stamp: int):
     model = pin.buildModelFromUrdf(path)
     ids = [model.getJointId(name) for name in joints]
     missing = [name for name, i in zip(joints, ids) if i >= model.njoints]

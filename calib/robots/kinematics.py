@@ -54,11 +54,6 @@ class CasadiOps:
         return ca.mtimes(A, B)
 
 
-def _rx(o, t):
-    c, s = o.cos(t), o.sin(t)
-    return o.mat([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1]])
-
-
 def _ry(o, t):
     c, s = o.cos(t), o.sin(t)
     return o.mat([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1]])

@@ -39,7 +39,7 @@ from identification.parameters import LEVELS, ParameterSet, free_mask, parameter
 from identification.problem import Problem, State
 from identification.selection import select_parameters, unjudged
 from identification.solver import (MAX_OUTLIER_SHARE, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD, Fit, Priors, identify,
-                                   levenberg_marquardt)
+                                   levenberg_marquardt, robust_scores)
 from identification.start import initial_state
 from identification.threads import one_blas_thread
 from identification.uncertainty import within_bound
@@ -146,12 +146,11 @@ def row_errors(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray |
 
 def validation_outliers(meas: Measurements, err: np.ndarray, threshold: float | None) -> np.ndarray:
     """(m,) mask of validation rows whose largest |coordinate error| / sigma exceeds ``threshold`` robust
-    sigmas (1.4826 x median over the rows), the rule the fit applies to calibration rows; none when None."""
+    sigmas (:func:`identification.solver.robust_scores`, the rule the fit applies to calibration rows); none
+    when None."""
     if threshold is None or len(meas) == 0:
         return np.zeros(len(meas), bool)
-    r = np.abs(err) / meas.sigma[:, None]
-    scale = 1.4826 * np.median(r)
-    out = r.max(axis=1) > threshold * max(scale, 1e-300)
+    out = robust_scores(err / meas.sigma[:, None]) > threshold
     return out if out.sum() <= MAX_OUTLIER_SHARE * len(meas) else np.zeros(len(meas), bool)
 
 

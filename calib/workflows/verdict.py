@@ -88,8 +88,6 @@ NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration w
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 AT_BOUND = "sits at a bound of [bounds]"
 OK, WARNING, FAILED = "ok", "warning", "failed"
-#: Exit status of ``calib identify`` for a failed fit (its files are written all the same).
-EXIT_FAILED = 3
 
 
 def has_masses(model) -> bool:
@@ -123,7 +121,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
            free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
            refit: tuple[int, int] | None = None, predicted: float | None = None,
            repeats: tuple[int, int, BeforeAfter | None] | None = None,
-           coverage: tuple[float, int] | None = None) -> tuple[str, list[str]]:
+           coverage: tuple[float, int, int] | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
@@ -365,8 +363,9 @@ def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
 
 def coverage_warning(share: float, rows: int, poses: int) -> str | None:
     """The warning when a ``share`` of the validation ``rows`` inside the predicted 95 % bound is one a correct
-    uncertainty gives with probability below ``COVERAGE_P``, one binomial trial per validation pose (its rows
-    share the robot's error there); None otherwise."""
+    uncertainty gives with probability below ``COVERAGE_P``; None otherwise. Its rows share the robot's error
+    at a pose, so they are not ``rows`` independent trials: the share is tested as if over ``poses`` (the
+    effective number of trials when a pose's rows move together; the test is then conservative)."""
     if _binomial_cdf(round(share * poses), poses, 0.95) >= COVERAGE_P:
         return None
     return (f"only {share:.0%} of the {rows} validation errors lie inside the predicted 95 % bound: the predicted "
