@@ -53,6 +53,11 @@ def test_irb120_geometric_on_test_set_1(irb120, select, val_after, estimated):
     assert r.calibration.after.rms_mm == pytest.approx(0.213, abs=SLACK)  # regression pin
     assert any("P4" in n for n in r.notes)  # test set 1's own point, fitted alone
     assert r.validation_registration["fitted_targets"] == ["P4"]  # and said where the registration is stated
+    # and kept in the calibrated model: predict re-predicts test set 1 to the validation figure (sweep 9)
+    v = irb120.validation
+    got = predict_positions(r.model, v.q, list(v.target))
+    assert np.sqrt(np.mean(np.sum((got - v.xyz) ** 2, axis=1))) * 1e3 == pytest.approx(r.validation.after.rms_mm,
+                                                                                       abs=1e-6)
     assert r.identifiability.rank == 33  # regression pin: 33 identifiable, whatever the selection then fixes
     assert sum(p.status == "estimated" for p in r.parameters) == estimated  # regression pin: selection fixes one
     assert dict(r.identifiability.unidentifiable)["j1.theta"] == "not separable from base.rz"

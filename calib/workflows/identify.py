@@ -81,8 +81,9 @@ def _model_from_state(nominal: RobotModel, ps: ParameterSet, state: State) -> Ro
 
 
 def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet, compliance: bool):
-    """Validation errors (m, 3) with the fitted kinematics, notes, and (coordinates, parameters) of the
-    re-registration on the validation rows (None without one).
+    """Validation errors (m, 3) with the fitted kinematics, notes, (coordinates, parameters) of the
+    re-registration on the validation rows (None without one), and the targets fitted there ({name: (3,) or
+    (6,)}, as a model file holds them: those measured only in the validation rows).
 
     The instrument frame and the targets are the calibration's unless the set's [validation] section says
     "refit": then they are re-registered on the validation rows (closed-form start, then least squares) with the
@@ -130,8 +131,9 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
         state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
     if new:
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "
-                     f"fitted alone on the validation rows, everything else held fixed")
-    return row_errors(problem, state), notes, refit
+                     f"fitted alone on the validation rows, everything else held fixed (in model.toml's [targets])")
+    fitted = {t: state.target_vector(vps, len(targets) + i) for i, t in enumerate(new)}
+    return row_errors(problem, state), notes, refit, fitted
 
 
 def row_errors(problem: Problem, state: State) -> tuple[np.ndarray, np.ndarray | None]:
@@ -314,8 +316,9 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                        outlier, calibrated)}
     notes, refit = [], None
     if mset.validation is not None:
-        vb, _, _ = _validation_errors(mset, before.state, ps, compliance)
-        va, notes, refit = _validation_errors(mset, after.state, ps, compliance)
+        vb = _validation_errors(mset, before.state, ps, compliance)[0]
+        va, notes, refit, fitted = _validation_errors(mset, after.state, ps, compliance)
+        calibrated = replace(calibrated, targets={**calibrated.targets, **fitted})  # predict can use them too
         rows["validation"] = _row_errors(mset.validation, vb, va,
                                          validation_outliers(mset.validation, va[0], threshold), calibrated)
     if skipped is not None:
