@@ -451,7 +451,7 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
         raise InputError(f"{path}: a mirrored (left-handed) frame maps the base-frame points on the measured ones "
                          f"far better than any rigid motion ({np.sqrt(ss_mirrored / len(base)) * 1e3:.3g} against "
                          f"{np.sqrt(ss / len(base)) * 1e3:.3g} mm RMS): is an axis of one frame flipped (the "
-                         f"instrument export's handedness)?")
+                         f"instrument export's handedness), or are points swapped (a swap can mirror them)?")
     res = np.linalg.norm(left, axis=1)
     if np.sqrt(np.mean(res ** 2)) > RIGID * size(base):
         worst = int(np.argmax(res))

@@ -531,10 +531,10 @@ def cases() -> list[Case]:
              ("r.csv", "no rigid motion")),
             ("register: two points' base coordinates swapped", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0,100,0,101,2,3\nR3,100,0,0,1,102,3\n"
-                         "R4,0,0,100,1,2,103\n"), ("r.csv", "no rigid motion", "swapped")),
+                         "R4,0,0,100,1,2,103\n"), ("r.csv", "mirrored", "swapped")),
             ("register: a mirrored instrument frame", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,0,0,0\nR2,100,0,0,-100,0,0\nR3,0,100,0,0,100,0\n"
-                         "R4,0,0,100,0,0,100\n"), ("r.csv", "no rigid motion", "mirrored")),
+                         "R4,0,0,100,0,0,100\n"), ("r.csv", "mirrored", "flipped")),
             ("iso: attained positions in m under mm", iso, _rows("iso/pose.csv", _map_xyz(lambda x: x / 1000)),
              ("pose.csv", "row 2", "[units] length")),
             ("iso: attained angles in radians under deg", iso, _rows("iso/pose.csv", _map_abc(lambda a: a * 0.017453292519943295)),
