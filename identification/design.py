@@ -400,7 +400,9 @@ def greedy(blocks: Blocks, n: int, criterion: str = "D", start=()) -> Selection:
 
 def exchange(blocks: Blocks, design, criterion: str = "D", max_iter: int = 500, rtol: float = 1e-9,
              pool=None, shortlist: int = SWAP_SHORTLIST) -> Selection:
-    """Exchanges from ``design`` while one improves the utility by more than ``rtol`` (relative).
+    """Exchanges from ``design`` while one improves the utility by more than ``rtol`` (relative: of the value
+    for A, O5 and I, whose utilities are in their own units, of the log's for the others; an absolute stop left
+    I, in m^2, at greedy's design: every gain is below 1e-9 m^2).
 
     D, A, I (and O1, O5): Fedorov's exchange restricted to a shortlist: the best pair (pose out, candidate in)
     among the design and the ``shortlist`` candidates of largest gain, in closed form. Spectral criteria:
@@ -417,7 +419,8 @@ def exchange(blocks: Blocks, design, criterion: str = "D", max_iter: int = 500, 
     _check(criterion, len(design), blocks)
     st = _Sequential(blocks, criterion, design, _ridge(blocks))
     for _ in range(max_iter):
-        tol = rtol * max(abs(st.utility()), 1.0)
+        u = st.utility()  # a log (D, O1, spectral: relative changes of the value) or a value (A, O5: 1 / info;
+        tol = rtol * (max(abs(u), 1.0) if criterion in _LOGDET or criterion in _SPECTRAL else abs(u))  # I: m^2)
         if criterion in _SPECTRAL:
             if st.chosen.all():  # every candidate in the design: nothing to exchange
                 break

@@ -288,3 +288,11 @@ def test_travel_order_is_a_permutation_shorter_than_the_given_order():
     D = np.max(np.abs(q[:, None] - q[None]), axis=2)
     length = lambda o: D[o[:-1], o[1:]].sum()  # noqa: E731
     assert length(order) < length(np.arange(40))
+
+
+def test_exchange_on_the_task_variance_improves_on_greedy(blocks):
+    # sweep 10: the stop was rtol * max(|utility|, 1): I's utility is in m^2 (1e-10), so no exchange ever
+    # counted and the design stayed greedy's (a single swap improved a small case by 24 %)
+    g = dz.greedy(blocks, N, "I")
+    e = dz.exchange(blocks, g.index, "I")
+    assert e.utility > g.utility + 0.05 * abs(g.utility)  # measured: 14.5 % smaller task variance
