@@ -52,7 +52,7 @@ def test_design_for_a_set_reports_the_measured_poses(tmp_path):
     assert main(["design", str(SET), "--poses", "20", "--candidates", "1500", "--method", "greedy", "--criterion", "A",
                  "--out", str(out)]) == 0
     d = check_folder(out, 20, load_model("aubo_i5"))
-    assert d["measured"]["n_poses"] == 100 and d["measured"]["n_rows"] == 300
+    assert d["measured"]["n_poses"] == 100 and d["measured"]["n_rows"] == 300 == d["measured"]["n_rows_used"]
     assert d["frame"].startswith("registered")
     assert d["measured"]["O3"] > 0 and d["chosen"]["A"] < d["random"]["A"]
 
@@ -136,3 +136,26 @@ def test_design_options_that_would_be_ignored_are_refused(tmp_path, capsys, extr
     assert main(["design", "ur5", "--poses", "10", "--candidates", "100", "--out", str(tmp_path / "d"), *extra]) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err and not (tmp_path / "d").exists()
+
+
+def test_repeated_readings_add_no_information_to_the_measured_poses(tmp_path):
+    # sweep 10: a UR5 set of 27 poses read 5 times each was credited with 5 times their information (D 30561
+    # against 6342 for one reading each), and looked better than the new design
+    import csv
+    import json
+    import shutil
+
+    twice = tmp_path / "twice"
+    shutil.copytree(SET, twice, ignore=shutil.ignore_patterns("iso*"))
+    rows = list(csv.reader((SET / "poses.csv").read_text().splitlines()))
+    out = [rows[0] + ["sample"]]
+    for r in rows[1:]:
+        out += [r + ["1"], r[:-3] + [f"{float(v) + 0.004:.6f}" for v in r[-3:]] + ["2"]]
+    (twice / "poses.csv").write_text("\n".join(",".join(r) for r in out) + "\n")
+    got = {}
+    for name, folder in (("once", SET), ("twice", twice)):
+        assert main(["design", str(folder), "--poses", "20", "--candidates", "600", "--method", "greedy",
+                     "--out", str(tmp_path / f"d_{name}")]) == 0
+        got[name] = json.loads((tmp_path / f"d_{name}" / "design.json").read_text())["measured"]
+    assert got["twice"]["n_rows"] == 2 * got["once"]["n_rows"] and got["twice"]["n_rows_used"] == got["once"]["n_rows"]
+    assert got["twice"]["D"] == pytest.approx(got["once"]["D"], rel=1e-6)

@@ -187,9 +187,15 @@ def design_criteria(space: Space, M: np.ndarray, m: int) -> dict:
 
 def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
     """(M (p, p), rows) of the rows already measured, on the design's parameters: their positions (the design is
-    of position measurements; a 6-DoF probe's orientations are left out)."""
+    of position measurements; a 6-DoF probe's orientations are left out), one reading of each target at each
+    pose (repeated readings share the robot's error at the pose, which they do not average out: counted as
+    independent, a UR5 set of 27 poses read 5 times each looked better than a design of 20)."""
     meas, model, ps = cell.measured, cell.model, space.ps
-    data = meas.data(list(model.targets), orientations=False)
+    _, first = np.unique(np.stack([meas.pose.astype(str), meas.target.astype(str)], axis=1), axis=0,
+                         return_index=True)
+    keep = np.zeros(len(meas), bool)
+    keep[first] = True
+    data = meas.subset(keep).data(list(model.targets), orientations=False)
     _, J = Problem(model.chain, ps, data).residuals_and_jacobian(space.state)
     Js = (J * ps.scale)[:, space.ident.estimated]
     return Js.T @ Js, len(Js)
@@ -279,8 +285,8 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         result["relaxation_bound"] = _finite({criterion: value * (1e6 if criterion == "I" else 1.0)})
     if cell.measured is not None:
         M, m = measured_information(space, cell)
-        result["measured"] = {"n_poses": len(set(cell.measured.pose)), "n_rows": int(len(cell.measured))} | \
-            design_criteria(space, M, m)
+        result["measured"] = {"n_poses": len(set(cell.measured.pose)), "n_rows": int(len(cell.measured)),
+                              "n_rows_used": int(m // 3)} | design_criteria(space, M, m)  # one per pose, target
     result["units"] = {"O1..O5": "singular values of the scaled Jacobian (rows / sigma, columns x 1 mm or 1 mrad)",
                        "D, E": "eigenvalues of the marginal information (same scaling)", "A": "its inverse",
                        "I": "mm^2", "predicted_rms_mm": "mm: RMS position error from the parameter uncertainty "
