@@ -53,7 +53,7 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import json_number, json_object, json_string, json_texts, number_text, read_json, read_text
+from calib.inputs import closest, json_number, json_object, json_string, json_texts, number_text, read_json, read_text
 from calib.robots.model import RobotModel
 from calib.tables import csv_rows, numeric_column
 from identification.parameters import LEVELS
@@ -387,18 +387,28 @@ RESULT_OBJECTS = {  # result.json's objects with the keys the report reads of th
     "statistics": {}, "solver": {},
 }
 OPTIONAL_OBJECTS = ("prediction", "validation_registration")  # null when there are no validation rows
+RESULT_KEYS = ("accuracy_map", "calibration", "correlation", "counts", "covariance", "identifiability", "instrument",
+               "level", "notes", "observability", "orientation", "outliers", "parameters", "prediction",
+               "provenance", "reasons", "robot", "selection", "set", "solver", "statistics", "status", "timing",
+               "validation", "validation_outliers", "validation_registration", "validation_without_flagged")
 
 
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
     """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
     if not isinstance(d, dict):
         raise InputError(f"{path}: not a result.json written by calib identify (expected an object)")
+    for key in d:  # a key mistyped by hand would be ignored, its content lost without a word
+        if key not in RESULT_KEYS:
+            raise InputError(f"{path}: unknown key {key!r}{closest(key, RESULT_KEYS)}")
     for key, fields in RESULT_OBJECTS.items():  # the parts a report reads, checked before it reads them
         if key in OPTIONAL_OBJECTS and d.get(key) is None:
             continue
         json_object(d.get(key), f"{path}: {key}", fields)
     for key in ("reasons", "notes"):
         json_texts(d.get(key, []), f"{path}: {key}")
+    if d.get("validation") is None and (d["counts"].get("validation_rows") or 0) > 0:
+        raise InputError(f"{path}: validation: missing, while counts has {d['counts']['validation_rows']} "
+                         f"validation rows")
     try:
         ident = d["identifiability"]
         corr = d["correlation"]

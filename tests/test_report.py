@@ -351,6 +351,9 @@ def _selection_path_broken(folder):
     (lambda f: _json_edit(f, ["prediction"], "x"), "prediction: expected an object, got 'x'"),
     (lambda f: _json_edit(f, ["calibration", "before", "rms_mm"], "x"), "calibration.before.rms_mm: expected a number"),
     (lambda f: _json_edit(f, ["notes"], "x"), "notes: expected a list of texts"),
+    # sweep 10: a key mistyped, and the validation figures deleted (the verdict line then quoted calibration)
+    (lambda f: _json_edit(f, ["validatoin"], {}), "unknown key 'validatoin' (did you mean 'validation'?)"),
+    (lambda f: _json_edit(f, ["validation"], None), "validation: missing, while counts has"),
 ])
 def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, edit, message):
     folder = tmp_path / "copy"
