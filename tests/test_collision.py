@@ -143,3 +143,19 @@ def test_a_collision_model_that_checks_nothing_or_another_robot_is_refused(tmp_p
     names = ["j1", "j2", "j3"] if "j3" in path.read_text() else ["j1"]
     with pytest.raises(InputError, match=re.escape(words)):
         load_self_collision(path, names, prismatic=[False] * len(names))
+
+
+@pytest.mark.parametrize("robot", ["ur5", "abb_irb120", "aubo_i5_paper"])
+def test_another_robots_urdf_is_refused_for_collision(tmp_path, robot):
+    # sweep 10: the UR5, the IRB 120 and the paper's AUBO-i5 (joint 3 turning the other way) were checked with
+    # AUBO's collision URDF, joints mapped in order: a pose 15.5 mm into collision passed as 11.7 mm clear
+    if not AUBO_URDF.is_file():
+        pytest.skip(f"AUBO URDF not found at {AUBO_URDF} (shared datasets folder missing)")
+    from calib.robots.model_file import load_model
+
+    urdf = tmp_path / "aubo_spheres.urdf"
+    urdf.write_text(re.sub(r"<mesh [^>]*/>", '<sphere radius="0.05"/>', AUBO_URDF.read_text()))
+    names = [f"j{k}" for k in range(1, 7)]
+    assert load_self_collision(urdf, names, chain=load_model("aubo_i5").chain)  # its own robot: accepted
+    with pytest.raises(InputError, match="the axes of the joints matched to j2 and j3 are 180 deg and 408 mm apart"):
+        load_self_collision(urdf, names, chain=load_model(robot).chain)

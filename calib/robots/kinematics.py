@@ -200,3 +200,18 @@ def joint_placements(chain: Chain) -> Placements:
     for a in arrays:
         a.flags.writeable = False
     return Placements(*arrays)
+
+
+def joint_axes(chain: Chain) -> tuple[np.ndarray, np.ndarray]:
+    """(points (dof, 3) m, unit directions (dof, 3)) of the joint axes at q = 0, base frame: a point of each
+    axis and its direction (the sign with which the joint turns). The angle and distance between consecutive
+    axes do not depend on q: they are what a model and a URDF of one robot must share."""
+    pl = joint_placements(chain)
+    R, p = np.eye(3), np.zeros(3)
+    points, dirs = [], []
+    for origin, axis in zip(pl.origins, pl.axes):
+        p = p + R @ origin[:3, 3]
+        R = R @ origin[:3, :3]
+        points.append(p)
+        dirs.append(R @ axis)
+    return np.array(points), np.array(dirs)

@@ -47,7 +47,7 @@ from calib.errors import InputError, ModelError
 from calib.frames import make_transform, matrix_to_rpy, rpy_to_matrix
 from calib.inputs import decode, number_text
 from calib.robots.chain import PRISMATIC, REVOLUTE, Chain, Joint
-from calib.robots.kinematics import joint_placements
+from calib.robots.kinematics import joint_axes, joint_placements
 from calib.robots.model import RobotModel
 
 #: Revolute limits beyond this (rad, 16 turns; a model file's bound too) are not a joint's.
@@ -255,9 +255,10 @@ def model_to_urdf(model: RobotModel, measurement_frame: bool = True) -> str:
 # ---------------------------------------------------------------------------------------------- collision
 
 
-def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=(), prismatic=None):
+def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=(), prismatic=None, chain=None):
     """The collision model of ``urdf`` for a chain whose joints are ``joint_names`` (in order; ``prismatic``:
-    their kinds, checked against the URDF's when given).
+    their kinds, checked against the URDF's when given; ``chain``: the model, whose consecutive joint axes
+    must lie as the URDF's do, :func:`_check_axes`, when given).
 
     Joints are matched by name when every name is in the URDF, else by order when the URDF has exactly that
     many one-degree-of-freedom joints; other URDF joints stay at their neutral value. margin: m.
@@ -304,6 +305,8 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
             if kind.startswith("JointModelP") != bool(p):
                 raise InputError(f"{path}: the joint matched to {name} is {'prismatic' if not p else 'revolute'} "
                                  f"({kind}), the model's is {'prismatic' if p else 'revolute'}: not this robot")
+    if chain is not None:
+        _check_axes(model, index, chain, path)
     geometry.addAllCollisionPairs()
     for k in reversed(range(len(geometry.collisionPairs))):
         pair = geometry.collisionPairs[k]
@@ -315,6 +318,59 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         raise InputError(f"{path}: no two collision bodies that can meet (every pair is on one link or on "
                          f"neighbouring links): nothing to check")
     return SelfCollision(model, geometry, index, float(margin), path)
+
+
+AXES_ANGLE = np.radians(2.0)  # consecutive axes' angle, and their distance, that tell two robots apart: a
+AXES_DISTANCE = 0.005  # m: calibration moves them tenths of a degree, tenths of a mm; another arm, centimetres
+
+
+def _check_axes(model, index: np.ndarray, chain: Chain, path: Path) -> None:
+    """InputError unless each pair of consecutive joints of ``chain`` has the angle (its directions' signs
+    included: a joint turning the other way) and, for revolute joints, the distance between its axes that the
+    URDF's matched joints (positions ``index`` in its q) have: collision checked on another robot's geometry,
+    or with a joint turned the other way, is no check of this one."""
+    import pinocchio as pin
+
+    data = model.createData()
+    q0 = pin.neutral(model)
+    pin.forwardKinematics(model, data, q0)
+    ids = [next(j for j in range(1, model.njoints) if model.joints[j].nq == 1 and model.joints[j].idx_q == i)
+           for i in index]
+    points, dirs = [], []
+    for jid, i in zip(ids, index):  # the axis: the joint frame's origin, its rotation (or shift) per unit of q
+        q1 = q0.copy()
+        q1[i] += 0.1
+        moved = model.createData()
+        pin.forwardKinematics(model, moved, q1)
+        R0 = data.oMi[jid].rotation
+        turn = R0 @ pin.log3(R0.T @ moved.oMi[jid].rotation) / 0.1  # exact for a rotation about a fixed axis
+        shift = (moved.oMi[jid].translation - data.oMi[jid].translation) / 0.1
+        dirs.append(turn / np.linalg.norm(turn) if np.linalg.norm(turn) > 0.5 else shift / np.linalg.norm(shift))
+        points.append(data.oMi[jid].translation)
+    ours = joint_axes(chain)
+    for k in range(chain.dof - 1):
+        a, b = chain.joints[k], chain.joints[k + 1]
+        got = [_pair(np.array(points)[[k, k + 1]], np.array(dirs)[[k, k + 1]]), _pair(ours[0][[k, k + 1]],
+                                                                                     ours[1][[k, k + 1]])]
+        (ang_u, dist_u), (ang_m, dist_m) = got
+        revolute = a.kind != PRISMATIC and b.kind != PRISMATIC
+        if abs(ang_u - ang_m) > AXES_ANGLE or (revolute and abs(dist_u - dist_m) > AXES_DISTANCE):
+            raise InputError(f"{path}: the axes of the joints matched to {a.name} and {b.name} are "
+                             f"{np.degrees(ang_u):.4g} deg and {dist_u * 1e3:.4g} mm apart, the model's "
+                             f"{np.degrees(ang_m):.4g} deg and {dist_m * 1e3:.4g} mm: not this robot's URDF (or a "
+                             f"joint turns the other way in one of them)")
+
+
+def _pair(points: np.ndarray, dirs: np.ndarray) -> tuple[float, float]:
+    """(angle rad, distance m) between two axes (points (2, 3), unit directions (2, 3)): the common
+    perpendicular's length, or for axes within ``AXES_ANGLE`` of parallel (whose common perpendicular may be far
+    from the robot) the distance of the second axis's point from the first axis."""
+    cross = np.cross(dirs[0], dirs[1])
+    angle = float(np.arctan2(np.linalg.norm(cross), dirs[0] @ dirs[1]))
+    w = points[1] - points[0]
+    if np.linalg.norm(cross) < np.sin(AXES_ANGLE):  # (nearly) parallel, as a URDF's rpy of 3.1416 leaves them:
+        return angle, float(np.linalg.norm(np.cross(w, dirs[0])))  # the distance of one axis's point from the other
+    return angle, float(abs(w @ cross) / np.linalg.norm(cross))
 
 
 @contextmanager

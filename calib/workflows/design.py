@@ -239,7 +239,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
 
         names = [j.name for j in model.chain.joints]
         self_collision = load_self_collision(collision, names, collision_margin_mm * 1e-3, collision_packages,
-                                             [not r for r in model.chain.is_revolute])
+                                             [not r for r in model.chain.is_revolute], model.chain)
     ws = cz.Workspace(acceptance=math.radians(acceptance_deg), collision=self_collision, **(workspace or {}))
     if task_poses:
         task_q, task_src = read_task_poses(Path(task_poses), model), str(task_poses)
