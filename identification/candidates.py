@@ -19,7 +19,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.robots.chain import Chain, parameter_values
-from calib.robots.kinematics import fk, fk_symbolic
+from calib.robots.kinematics import fk, fk_symbolic, joint_axes
 from calib.robots.model import RobotModel
 from calib.robots.predict import effective_joints, target_transforms
 from calib.robots.collision import SelfCollision
@@ -29,8 +29,9 @@ from calib.robots.collision import SelfCollision
 class Workspace:
     """Where a pose can be measured (SI: m, rad).
 
-    box_min, box_max: (3,) every target inside this box of the measurement frame; floor: every target this
-    far above the robot's mounting plane (base-frame z); min_distance, max_distance: the instrument's range;
+    box_min, box_max: (3,) every target inside this box of the measurement frame; floor: every target, and
+    the arm (its joint axes' points from the third joint on, the elbow and wrist, and the flange), this far
+    above the robot's mounting plane (base-frame z); min_distance, max_distance: the instrument's range;
     acceptance: half-angle of the SMR's acceptance cone; axis: the SMR's axis in the target frame (the flange
     frame for position-only targets); min_singular: smallest singular value of the flange's geometric
     Jacobian with its linear rows divided by the robot's reach (dimensionless; 0 at a singularity);
@@ -94,9 +95,12 @@ def measurable(model: RobotModel, q: np.ndarray, ws: Workspace) -> dict[str, np.
     a_flange = np.einsum("kij,j->ki", T_ft[:, :3, :3], np.asarray(ws.axis, float) / np.linalg.norm(ws.axis))
     axis = np.einsum("ij,njl,kl->nki", R_mb, T_bf[:, :3, :3], a_flange)
     cos_view = -np.einsum("nki,nki->nk", axis, p) / dist  # line of sight: target -> instrument at the origin
+    arm = joint_axes(model.chain, effective_joints(model, q))[0][:, 2:, 2]  # (n, dof - 2) heights of the joints
+    # that move up and down (the first two, base and shoulder, stand where the robot is built)
     tests = {
         "box": np.all((p >= ws.box_min) & (p <= ws.box_max), axis=(1, 2)),
-        "floor": np.all(p_base[:, :, 2] > ws.floor, axis=1),
+        "floor": np.all(p_base[:, :, 2] > ws.floor, axis=1) & np.all(arm > ws.floor, axis=1)
+        & (T_bf[:, 2, 3] > ws.floor),  # the arm too: an elbow under the table is no pose a robot can take
         "range": np.all((dist >= ws.min_distance) & (dist <= ws.max_distance), axis=1),
         "cone": np.all(cos_view >= math.cos(ws.acceptance), axis=1),
     }

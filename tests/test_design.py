@@ -296,3 +296,13 @@ def test_exchange_on_the_task_variance_improves_on_greedy(blocks):
     g = dz.greedy(blocks, N, "I")
     e = dz.exchange(blocks, g.index, "I")
     assert e.utility > g.utility + 0.05 * abs(g.utility)  # measured: 14.5 % smaller task variance
+
+
+def test_candidates_keep_the_arm_above_the_floor(cell, space):
+    # sweep 10: only the targets were kept above the mounting plane: 9 of 20 default AUBO-i5 poses put the elbow
+    # or wrist under it (down to -266 mm), no pose a table-mounted robot can take
+    from calib.robots.kinematics import joint_axes
+
+    floor = cz.Workspace().floor
+    points = joint_axes(cell.model.chain, space.q)[0]
+    assert (points[:, 2:, 2] > floor).all() and (fk(cell.model.chain, space.q)[:, 2, 3] > floor).all()

@@ -31,7 +31,7 @@ import casadi as ca
 import numpy as np
 
 from calib.robots.chain import Chain
-from calib.robots.kinematics import joint_placements
+from calib.robots.kinematics import joint_axes_symbolic
 
 FLAG_NAMES = ("shoulder", "elbow", "wrist")
 #: Below this (m for the position quantities, rad for the wrist), a flag is 0: at a singularity, no branch.
@@ -58,10 +58,6 @@ def is_6r(chain: Chain) -> bool:
     return chain.dof == 6 and bool(np.all(chain.is_revolute))
 
 
-def _skew(v):
-    return ca.vertcat(ca.horzcat(0, -v[2], v[1]), ca.horzcat(v[2], 0, -v[0]), ca.horzcat(-v[1], v[0], 0))
-
-
 def _closest_point(p1, d1, p2, d2):
     """Point on line 1 (p1 + t d1) closest to line 2 (SX 3-vectors); p1 itself where the lines are parallel."""
     w = p1 - p2
@@ -78,17 +74,8 @@ class _FlagQuantities:
     in place (20 us with the signs; numpy spent 350 on its small arrays, a converted call 100)."""
 
     def __init__(self, chain: Chain):
-        pl = joint_placements(chain)
         q = ca.SX.sym("q", chain.dof)
-        R, p = ca.SX.eye(3), ca.SX.zeros(3)  # the motion frame of the previous joint
-        o, z = [], []
-        for i, axis in enumerate(pl.axes):
-            p = p + R @ ca.DM(pl.origins[i, :3, 3])
-            R = R @ ca.DM(pl.origins[i, :3, :3])
-            o.append(p)
-            z.append(R @ ca.DM(axis))
-            K = _skew(ca.DM(axis))
-            R = R @ (ca.DM.eye(3) + ca.sin(q[i]) * K + (1 - ca.cos(q[i])) * (K @ K))  # Rodrigues: the motion
+        o, z = joint_axes_symbolic(chain, q)
         c = _closest_point(o[4], z[4], o[5], z[5])
         e = _closest_point(o[3], z[3], o[4], z[4])
         shoulder = ca.dot(ca.cross(z[0], z[1]), c - o[0])

@@ -202,16 +202,42 @@ def joint_placements(chain: Chain) -> Placements:
     return Placements(*arrays)
 
 
-def joint_axes(chain: Chain) -> tuple[np.ndarray, np.ndarray]:
-    """(points (dof, 3) m, unit directions (dof, 3)) of the joint axes at q = 0, base frame: a point of each
-    axis and its direction (the sign with which the joint turns). The angle and distance between consecutive
-    axes do not depend on q: they are what a model and a URDF of one robot must share."""
+
+def joint_axes_symbolic(chain: Chain, q) -> tuple[list, list]:
+    """(points, directions): two lists of dof CasADi 3-vectors, a point of each joint axis and its direction
+    (the sign with which the joint turns) at joint values q (an SX or DM (dof,)), base frame: each joint's
+    fixed placement, then its motion (a rotation about its axis, Rodrigues' formula; a prismatic joint's
+    translation does not turn the frames after it)."""
     pl = joint_placements(chain)
-    R, p = np.eye(3), np.zeros(3)
+    R, p = ca.DM.eye(3), ca.DM.zeros(3)  # the motion frame of the previous joint
     points, dirs = [], []
-    for origin, axis in zip(pl.origins, pl.axes):
-        p = p + R @ origin[:3, 3]
-        R = R @ origin[:3, :3]
+    for i, (axis, kind) in enumerate(zip(pl.axes, [j.kind for j in chain.joints])):
+        p = p + R @ ca.DM(pl.origins[i, :3, 3])
+        R = R @ ca.DM(pl.origins[i, :3, :3])
         points.append(p)
-        dirs.append(R @ axis)
-    return np.array(points), np.array(dirs)
+        dirs.append(R @ ca.DM(axis))
+        if kind == PRISMATIC:
+            p = p + R @ ca.DM(axis) * q[i]
+        else:
+            K = ca.DM([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            R = R @ (ca.DM.eye(3) + ca.sin(q[i]) * K + (1 - ca.cos(q[i])) * (K @ K))
+    return points, dirs
+
+
+@functools.lru_cache(maxsize=32)
+def _axis_points_function(chain: Chain) -> ca.Function:
+    q = ca.SX.sym("q", chain.dof)
+    points, dirs = joint_axes_symbolic(chain, q)
+    return ca.Function("joint_axes", [q], [ca.horzcat(*points), ca.horzcat(*dirs)])
+
+
+def joint_axes(chain: Chain, q=None) -> tuple[np.ndarray, np.ndarray]:
+    """(points, unit directions) of the joint axes, base frame, m: (dof, 3) each at q = 0 (default), or
+    (n, dof, 3) at joint values q (n, dof) (rad / m). The angle and distance between consecutive axes do not
+    depend on q: they are what a model and a URDF of one robot must share."""
+    if q is None:
+        P, D = _axis_points_function(chain)(np.zeros(chain.dof))
+        return np.asarray(P).T, np.asarray(D).T
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    P, D = (np.asarray(a).reshape(3, len(q), chain.dof).transpose(1, 2, 0) for a in _axis_points_function(chain)(q.T))
+    return P, D
