@@ -722,8 +722,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "unbounded; write --box-mm=-500,... when it starts with '-')")
     s.add_argument("--range-m", metavar="MIN,MAX", help="instrument range (m) from the measurement-frame origin "
                    "(default 1,30)")
-    s.add_argument("--floor-mm", type=_float(), help="every target this far above the robot's mounting plane (mm, "
-                   "default 50)")
+    s.add_argument("--floor-mm", type=_float(), help="every target, and the arm's elbow, wrist and flange, this far "
+                   "above the robot's mounting plane (mm, default 50)")
     s.add_argument("--min-singular", type=_float(0.0), help="smallest singular value of the flange Jacobian, linear "
                    "rows divided by the reach (dimensionless, default 0.05; 0 at a singularity)")
     s.add_argument("--collision", help="URDF with collision geometry: reject self-colliding candidates "
