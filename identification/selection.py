@@ -80,7 +80,9 @@ def _visibility_order(A: np.ndarray, scale: np.ndarray, cand: np.ndarray) -> lis
 @dataclass(frozen=True)
 class Step:
     """One point of the path: the parameters estimated (k candidates added so far, the last one named), the
-    cross-validated RMS position error (m, per 3-D point) and its standard error over the folds."""
+    cross-validated RMS position error (m, per 3-D point) and its standard error over the folds. With 6-DoF
+    rows the criterion counts every coordinate in its own sigmas, and this figure is its RMS over all six times
+    the position sigma: an orientation residual of one angle sigma counts as one position sigma."""
 
     k: int
     added: str | None
