@@ -88,6 +88,8 @@ NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration w
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 AT_BOUND = "sits at a bound of [bounds]"
 OK, WARNING, FAILED = "ok", "warning", "failed"
+AS_NOISE = (" as noise (an error the model lacks is not: away from the calibration poses they may be "
+            "optimistic)")  # what scaling the uncertainties by the residuals does and does not cover
 
 
 def has_masses(model) -> bool:
@@ -158,14 +160,12 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"pose scatter only {noise.within:.3g} times it about their common error: the rest, "
                     f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
                     f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
-                    f"samples or targets per pose do not average it out; the uncertainties allow for it as noise "
-                    f"(an error the model lacks is not: away from the calibration poses they may be optimistic)")
+                    f"samples or targets per pose do not average it out; the uncertainties allow for it{AS_NOISE}")
         else:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma: more than noise (the "
                     f"robot's repeatability, unmodelled errors, or too small a sigma); "
                     + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it")
-                    + " as noise (an error the model lacks is not: away from the calibration poses they may be "
-                      "optimistic)")
+                    + AS_NOISE)
         if level in ("offsets", "geometric") and has_masses(mset.model):
             text += "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
         warn.append(text)
