@@ -541,6 +541,14 @@ def test_stabilization_of_a_robot_still_moving():
     noisy = creep + np.random.default_rng(0).normal(0, 0.005, creep.shape)  # a creep in a tracker's noise
     with pytest.raises(NotSettled, match="still moving"):
         stabilization(t, noisy, [0.15], settle_window=0.1)
+    # sweep 11: 1.2 bands a second across a 1 s window at 100 Hz, in noise of a quarter band: the drift is 1.2 / 0.25
+    # times the scatter (no trend by that rule) but 14 standard errors of its slope
+    t2 = np.linspace(0, 3.0, 301)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        x = np.column_stack([np.where(t2 > 0.5, (t2 - 0.5) * 1.2 * 0.1, 0.0), np.zeros((301, 2))])
+        with pytest.raises(NotSettled, match="still moving"):
+            stabilization(t2, x + rng.normal(0, 0.025 / np.sqrt(3), x.shape), [0.1], settle_window=1.0)
 
 
 def test_a_vibration_inside_the_band_has_settled():

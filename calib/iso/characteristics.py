@@ -527,8 +527,8 @@ class NotSettled(InputError):
     (the robot did not settle), not a malformed file; the stabilization part then cannot be scored."""
 
 
-TREND = 5.0  # a window's drift is a creep when at least this many times the scatter about its line (an oscillation
-# of a period or more in the window: at most 4.2)
+TREND = 5.0  # a window's drift is a creep at this many standard errors of its slope (noise about the line) or
+# times the scatter about it (an oscillation of a period or more in the window: at most 4.2)
 WINDOW_SAMPLES = 3  # samples the settle window must hold: a mean, and motion within it, need a few
 
 
@@ -566,9 +566,10 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     - The robot must be at rest in the settle window: a sample there outside the band, or a drift across the
       window (its least-squares straight line) of b or more (at that speed it leaves the band within half a
       window of the end), means it has not settled (:class:`NotSettled`); the window must hold at least
-      ``WINDOW_SAMPLES`` samples. A drift counts when the line explains the motion (``TREND`` times the
-      scatter about it): a vibration inside the band with a period or more in the window tilts the line too
-      (up to 1.9 amplitudes across it) but settles.
+      ``WINDOW_SAMPLES`` samples. A drift counts when it is a trend: with noise about the line (lag-1
+      autocorrelation of the residuals below 0.5), a slope ``TREND`` times its standard error; with a smooth
+      motion about it, a line that explains it (drift ``TREND`` times the scatter): a vibration inside the band
+      with a period or more in the window tilts the line too (up to 1.9 amplitudes across it) but settles.
 
     Args:
         times: (k,) sample times (s), any order, k >= 2.
@@ -599,11 +600,16 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     d = np.linalg.norm(x - stable, axis=1)
     tw = t[last] - t[last].mean()
     drift = 0.0
-    if tw.any():  # the window's straight line: a creep if it explains the motion, not an oscillation about it
+    if tw.any():  # the window's straight line: a creep, unless the motion about it is an oscillation
         slope = tw @ (x[last] - stable) / (tw @ tw)
-        scatter = np.sqrt(np.mean(np.sum((x[last] - stable - np.outer(tw, slope)) ** 2, axis=1)))
+        res = x[last] - stable - np.outer(tw, slope)
+        scatter = np.sqrt(np.mean(np.sum(res ** 2, axis=1)))
         drift = float(np.linalg.norm(slope) * (t[-1] - t[last][0]))
-        drift = drift if drift >= TREND * scatter else 0.0
+        smooth = np.sum(res[1:] * res[:-1]) > 0.5 * np.sum(res * res)  # lag-1 autocorrelation: not noise
+        if smooth:  # an oscillation tilts the line by up to 1.9 amplitudes: the line must explain the motion
+            drift = drift if drift >= TREND * scatter else 0.0
+        else:  # noise about the line: the slope must stand out of its own standard error
+            drift = drift if np.linalg.norm(slope) >= TREND * scatter / np.sqrt(3 * (tw @ tw)) else 0.0
     return {
         float(b): _band_stabilization(t, d, _positive(b, label, "band"), window, drift, label) for b in bands
     }
