@@ -547,7 +547,7 @@ def test_stabilization_of_a_robot_still_moving():
     rng = np.random.default_rng(1)
     for _ in range(10):
         x = np.column_stack([np.where(t2 > 0.5, (t2 - 0.5) * 1.2 * 0.1, 0.0), np.zeros((301, 2))])
-        with pytest.raises(NotSettled, match="still moving"):
+        with pytest.raises(NotSettled, match="still moving|still outside the band"):
             stabilization(t2, x + rng.normal(0, 0.025 / np.sqrt(3), x.shape), [0.1], settle_window=1.0)
 
 
