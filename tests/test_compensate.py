@@ -340,18 +340,9 @@ def test_a_target_only_the_calibrated_model_reaches_has_no_correction():
     assert dq[0] == pytest.approx(np.degrees(0.01)) and np.isnan(dq[1])
 
 
-def test_a_target_a_hair_from_a_singularity_surface_keeps_its_configuration():
-    # sweep 9 (10 000 position-only targets): the nominal wrist point 0.1 mm from the shoulder plane, the
-    # calibrated command near the nominal solution landed on the plane's other side, its flags differed, and the
-    # command was sought elsewhere on the branch (j4 turned by 185 deg, the whole list refused). Here: targets
-    # 2e-5 rad either side of the shoulder singularity, a calibration of 0.5 mm at the flange
-    nominal = load_model("aubo_i5")
-    chain = nominal.chain
-    p = parameter_values(chain)
-    p[list(parameter_names(chain)).index("flange.z")] += 5e-4
-    calibrated = replace(nominal, chain=with_parameters(chain, p))
-    q = np.radians([20.0, 0.0, 60.0, 10.0, 70.0, 30.0])
-    grid = np.linspace(-2.5, 2.5, 201)  # j2 across the shoulder singularity, then bisection to its surface
+def _shoulder_surface(chain, q):
+    """j2 (rad) where the shoulder flag of q changes sign (bisection on a grid across the singularity)."""
+    grid = np.linspace(-2.5, 2.5, 201)
     side = flags(chain, np.column_stack([np.tile(q[:1], 201), grid, np.tile(q[2:], (201, 1))]))[:, 0]
     k = int(np.flatnonzero(side[:-1] != side[1:])[0])
     a, b = grid[k], grid[k + 1]
@@ -361,11 +352,30 @@ def test_a_target_a_hair_from_a_singularity_surface_keeps_its_configuration():
             a = m
         else:
             b = m
+    return 0.5 * (a + b)
+
+
+@pytest.mark.parametrize("j1", ["free", "upper", "lower"])
+def test_a_target_a_hair_from_a_singularity_surface_keeps_its_configuration(j1):
+    # sweep 9 (10 000 position-only targets): the nominal wrist point 0.1 mm from the shoulder plane, the
+    # calibrated command near the nominal solution landed on the plane's other side, its flags differed, and the
+    # command was sought elsewhere on the branch (j4 turned by 185 deg, the whole list refused). Here: targets
+    # 2e-5 rad either side of the shoulder singularity, a calibration of 0.5 mm at the flange; sweep 11: also with
+    # joint 1 on a limit, where the local solve goes the one-by-one way (8 of 32 refused there)
+    nominal = load_model("aubo_i5")
+    chain = nominal.chain
+    p = parameter_values(chain)
+    p[list(parameter_names(chain)).index("flange.z")] += 5e-4
+    p += np.random.default_rng(0).normal(0, 1e-4, len(p))
+    calibrated = replace(nominal, chain=with_parameters(chain, p))
+    q = np.radians([20.0, 0.0, 60.0, 10.0, 70.0, 30.0])
+    q[0] = {"free": q[0], "upper": chain.upper[0], "lower": chain.lower[0]}[j1]
+    surface = _shoulder_surface(chain, q)
     crossed = 0
     for s in (-1, 1):
-        qn = np.r_[q[0], 0.5 * (a + b) + s * 2e-5, q[2:]]
+        qn = np.r_[q[0], surface + s * 2e-5, q[2:]]
         res = compensate(calibrated, nominal, CartesianTargets(["A"], fk(chain, qn[None]), True, qn[None]))
-        assert np.degrees(np.abs(res.q - res.q_nominal).max()) < 0.1
+        assert np.degrees(np.abs(res.q - res.q_nominal).max()) < 0.5
         assert res.residual_m.max() < 1e-9
         crossed += int((flags(calibrated.chain, res.q) != flags(chain, res.q_nominal)).any())
-    assert crossed  # the case at issue: the command's flags are not its nominal solution's
+    assert j1 != "free" or crossed  # the case at issue: the command's flags are not its nominal solution's

@@ -249,7 +249,7 @@ def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int, branch=None, target=
 
 def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = False, params=None,
              tol_pos: float = 1e-10, tol_rot: float = 1e-10, max_iter: int = 100, restarts: int = 8,
-             label: str = "target", raise_on_failure: bool = True, branch=None) -> IKResult:
+             label: str = "target", raise_on_failure: bool = True, branch=None, near=None) -> IKResult:
     """Joint values placing the TCP at ``target``, within the joint limits, nearest to ``q_ref``.
 
     chain: the robot; target: (4, 4) TCP pose in the base frame (m); q_ref: (dof,) reference and first seed
@@ -260,8 +260,9 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     restarts: extra seeds tried when ``q_ref`` fails (see module docstring); label: names the pose in errors;
     branch: the flags (shoulder, elbow, wrist) the solution must have (:mod:`calib.robots.branches`; None: any):
     a solution on another branch counts as a failure, and at least ``BRANCH_RESTARTS`` seeds are tried before
-    the error names the branches the pose is reachable on. Joints of more than one turn of travel come back at
-    the value nearest to ``q_ref`` (the shortest move on the branch).
+    the error names the branches the pose is reachable on; near (rad / m, or None): a solution with every joint
+    within it of ``q_ref`` counts as on the branch whatever its flags (:func:`solve_ik_batch`). Joints of more
+    than one turn of travel come back at the value nearest to ``q_ref`` (the shortest move on the branch).
 
     Raises :class:`ReachError` naming ``label`` when no seed reaches the tolerance, unless
     ``raise_on_failure`` is False: the best attempt (smallest sum of position and rotation errors) is then
@@ -285,7 +286,11 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
         return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
 
     def on_branch(r: IKResult | None) -> bool:
-        return r is not None and r.success and (branch is None or same_flags(flag_tuple(chain, r.q), branch))
+        if r is None or not r.success:
+            return False
+        if branch is None or same_flags(flag_tuple(chain, r.q), branch):
+            return True
+        return near is not None and bool(np.all(np.abs(unwrap(chain, r.q, q_ref) - q_ref) <= near))
 
     def unwrapped(r: IKResult) -> IKResult:
         return replace(r, q=unwrap(chain, r.q, q_ref))
@@ -413,7 +418,8 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
         else:
             results.append(solve_ik(chain, targets[k], refs[k], tool=tool, position_only=position_only,
                                     params=params, tol_pos=tol_pos, tol_rot=tol_rot, label=labels[k],
-                                    branch=branches[k], **options))
+                                    branch=branches[k], near=None if near is None else np.broadcast_to(near, (n,))[k],
+                                    **options))
     return results
 
 
