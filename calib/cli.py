@@ -354,6 +354,11 @@ def cmd_predict(args) -> None:
     if args.result and cov is None:
         raise InputError(f"{result}: no covariance (missing file, or written by an older calib identify)")
     sigma = None if cov is None else sigma_of(prediction_covariances(model, cov, q, targets))
+    if cov is not None and (bare := sorted({t for t in targets if f"{t}.x" not in cov.names})):
+        one = len(bare) == 1
+        print(f"warning: {result}: the covariance has no offset of target{'' if one else 's'} {', '.join(bare)} "
+              f"(fitted on the validation rows, or not at all): {'its' if one else 'their'} sigma leaves out the "
+              f"uncertainty of {'its' if one else 'their'} own offset", file=sys.stderr)
     write_file(args.out, predictions_csv(poses, targets, predict_positions(model, q, targets), model, sigma),
                args.force, inputs)
     out = Path(args.out)

@@ -281,3 +281,16 @@ def test_ur5_offsets_level_is_judged_on_its_positions_with_or_without_orientatio
     # diluted sigma_hat to 26.8) and failed without them (37.5)
     r = calibrate(load_set(ur5_set(tmp_path / "u", six_dof=six_dof)), level="offsets")
     assert r.status == "failed" and any("this robot's errors are more than its zeros" in x for x in r.reasons)
+
+
+def test_predicting_a_validation_only_target_says_its_offset_is_not_in_the_covariance(tmp_path, capsys):
+    # sweep 11: P4, fitted on test set 1 and now in model.toml, had a sigma leaving out its own offset's
+    # uncertainty (0.096 mm, below P1's 0.103 at the same joints), without a word
+    from calib.cli import main
+
+    folder = irb120_set(tmp_path / "set")
+    assert main(["identify", str(folder), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(folder / "validation.csv"), "--out",
+                 str(tmp_path / "p.csv")]) == 0
+    assert "the covariance has no offset of target P4" in capsys.readouterr().err

@@ -328,7 +328,8 @@ def _check_axes(model, index: np.ndarray, chain: Chain, path: Path) -> None:
     """InputError unless each pair of consecutive joints of ``chain`` has the angle (its directions' signs
     included: a joint turning the other way) and, for revolute joints, the distance between its axes that the
     URDF's matched joints (positions ``index`` in its q) have: collision checked on another robot's geometry,
-    or with a joint turned the other way, is no check of this one."""
+    or with a joint turned the other way, is no check of this one. A joint turned the other way whose axis meets
+    both neighbours at right angles leaves this geometry as it was (a wrist's j5, say): that one passes."""
     import pinocchio as pin
 
     data = model.createData()
