@@ -513,7 +513,7 @@ def cmd_iso_program(args) -> None:
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
-    branch = None if args.config is None else parse_flags(args.config, "--config")
+    branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle, branch=branch)
     files = program_files(program, model, command=_command_line(args))
@@ -557,7 +557,7 @@ def cmd_compensate(args) -> None:
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
-    branch = None if args.config is None else parse_flags(args.config, "--config")
+    branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     columns = "shoulder,elbow,wrist" if targets.config is not None else "q1..qN" if targets.q_ref is not None else None
     option = "--config" if branch is not None else "--q-ref" if q_ref is not None else None
     if columns and option:  # the file's columns would win, the option be ignored

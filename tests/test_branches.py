@@ -187,3 +187,21 @@ def test_flags_of_no_configuration_and_from_threads():
     with ThreadPoolExecutor(4) as pool:
         one_by_one = list(pool.map(lambda row: br.flags(chain, row[None])[0], q))
     assert np.array_equal(np.array(one_by_one), br.flags(chain, q))
+
+
+def test_branch_flags_are_refused_for_an_arm_that_has_none():
+    # sweep 11: --config 1,1,1 on TIAGo's 8-joint chain was taken (no flags: every solution on the branch), and
+    # the first restart that reached the target replaced the one nearest the reference (P1's torso 81 -> 245 mm)
+    from calib.errors import InputError
+    from calib.iso.program import make_program
+
+    model = load_model("ur5")
+    five = replace(model, chain=replace(model.chain, joints=model.chain.joints[:5]))
+    with pytest.raises(InputError, match="--config: ur5 is not a 6-axis arm of revolute joints"):
+        br.parse_flags("+1,+1,+1", "--config", five.chain)
+    assert br.parse_flags("+1,-1,+1", "--config", model.chain) == (1, -1, 1)
+    with pytest.raises(InputError, match="branch: ur5 is not a 6-axis arm"):
+        make_program(five, np.array([0.3, 0.0, 0.3]), 0.1, branch=(1, 1, 1))
+    targets = CartesianTargets(["A"], fk(five.chain, np.zeros((1, 5))), True)
+    with pytest.raises(InputError, match="branch: ur5 is not a 6-axis arm"):
+        compensate(five, five, targets, branch=(1, 1, 1))

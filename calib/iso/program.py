@@ -164,6 +164,9 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     if isinstance(cycles, bool) or not isinstance(cycles, (int, np.integer)) or cycles < 2:
         raise InputError(f"cycles must be an integer >= 2 (repeatability needs two), got {cycles!r}")
     chain = model.chain
+    if branch is not None and flags(chain, np.zeros(chain.dof)) is None:
+        raise InputError(f"branch: {chain.name} is not a 6-axis arm of revolute joints: it has no shoulder, elbow "
+                         f"and wrist flags (give a reference configuration instead)")
     L = length_factor(model.length_unit, "model units")
     unit = model.length_unit
     labels, xyz = cube_poses(center, size)

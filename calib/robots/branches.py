@@ -155,10 +155,14 @@ def unwrap(chain: Chain, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return q
 
 
-def parse_flags(text: str, where: str) -> tuple[int, int, int]:
-    """``"+1,-1,+1"`` (or ``"+1 -1 +1"``) -> the flags; InputError naming ``where`` otherwise."""
+def parse_flags(text: str, where: str, chain: Chain | None = None) -> tuple[int, int, int]:
+    """``"+1,-1,+1"`` (or ``"+1 -1 +1"``) -> the flags; InputError naming ``where`` otherwise, and when
+    ``chain`` is given and is not 6R (no such flags: any solution would count as on the branch)."""
     from calib.errors import InputError
 
+    if chain is not None and not is_6r(chain):
+        raise InputError(f"{where}: {chain.name} is not a 6-axis arm of revolute joints: it has no shoulder, elbow "
+                         f"and wrist flags (give reference joints instead)")
     parts = text.replace(",", " ").split()
     try:
         vals = tuple(int(p) for p in parts)
