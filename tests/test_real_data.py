@@ -294,3 +294,13 @@ def test_predicting_a_validation_only_target_says_its_offset_is_not_in_the_covar
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(folder / "validation.csv"), "--out",
                  str(tmp_path / "p.csv")]) == 0
     assert "the covariance has no offset of target P4" in capsys.readouterr().err
+
+
+def test_an_iso_program_for_tiagos_redundant_arm_is_found(tmp_path):
+    # sweep 11: P5 of a 0.2 m cube was declared out of reach after 9 seeds; 25 of 300 random seeds reach it
+    from calib.cli import main
+
+    folder = tiago_set(tmp_path / "set")
+    assert main(["identify", str(folder), "--out", str(tmp_path / "cal"), "--quiet"]) in (0, 3)
+    assert main(["iso-program", str(tmp_path / "cal" / "model.toml"), "--cube-center", "0.6,0.0,0.8", "--cube-size",
+                 "0.2", "--out", str(tmp_path / "prog")]) == 0

@@ -46,6 +46,9 @@ _SMALL_SIN2 = 1e-8
 _UNBOUNDED_HALF_WIDTH = np.pi
 #: Seeds tried before a pose is declared unreachable on a required branch.
 BRANCH_RESTARTS = 64
+#: Seeds tried at least for a chain with more joints than a pose has coordinates (TIAGo's 8 joints: 25 of 300
+#: random seeds reached a pose inside its limits; 8 restarts declared it out of reach).
+REDUNDANT_RESTARTS = 64
 #: Restart seeds are the best of this many uniform draws per seed.
 _POOL = 32
 #: Damped Gauss-Newton steps tried from a seed before bounded least squares takes over.
@@ -299,6 +302,8 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     if on_branch(first):
         return unwrapped(first)
     n = restarts if branch is None else max(restarts, BRANCH_RESTARTS)
+    if chain.dof > 6 and restarts:  # a redundant arm: a limits-bound solution set few random seeds find
+        n = max(n, REDUNDANT_RESTARTS)
     seeds = _restart_seeds(chain, q_ref, n, branch, target, None if tool is None else np.asarray(tool, float), p)
     tried = [first] if first is not None else []
     for seed in seeds:
