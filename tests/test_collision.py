@@ -159,3 +159,23 @@ def test_another_robots_urdf_is_refused_for_collision(tmp_path, robot):
     assert load_self_collision(urdf, names, chain=load_model("aubo_i5").chain)  # its own robot: accepted
     with pytest.raises(InputError, match="the axes of the joints matched to j2 and j3 are 180 deg and 408 mm apart"):
         load_self_collision(urdf, names, chain=load_model(robot).chain)
+
+
+def test_bodies_no_chain_joint_moves_apart_are_not_checked(tmp_path, arm):
+    # sweep 11: TIAGo's two gripper fingers, off the chain and held at 0 m (below their 2 mm limit), always
+    # collided: every candidate of 8.4 million was rejected after 2 minutes
+    fingers = "".join(f"""
+  <joint name="f{k}" type="prismatic"><parent link="l3"/><child link="finger{k}"/><origin xyz="0.3 0 0"/>
+    <axis xyz="0 {s} 0"/><limit lower="0.002" upper="0.04" effort="1" velocity="1"/></joint>
+  <link name="finger{k}"><collision><geometry><sphere radius="0.02"/></geometry></collision></link>"""
+                      for k, s in ((1, 1), (2, -1)))
+    path = tmp_path / "gripper.urdf"
+    path.write_text(ARM.replace("</robot>", fingers + "\n</robot>"))
+    sc = load_self_collision(path, ["j1", "j2", "j3"])
+    objects = sc.geometry.geometryObjects
+    checked = {frozenset((objects[p.first].name, objects[p.second].name)) for p in sc.geometry.collisionPairs}
+    assert not any(all("finger" in name for name in pair) for pair in checked)  # the fingers' own pair: dropped
+    assert any(any("finger" in name for name in pair) for pair in checked)  # a finger against the arm: checked
+    q = np.random.default_rng(2).uniform(-3, 3, (200, 3))
+    plain = load_self_collision(arm, ["j1", "j2", "j3"]).free(q)
+    assert sc.free(q)[plain].mean() > 0.5  # poses the arm alone allows are not all rejected

@@ -3,7 +3,9 @@ read by :func:`calib.robots.urdf.load_self_collision`).
 
 A candidate pose is kept when no two collision bodies of the robot come closer than a margin, leaving out the
 pairs that touch by construction: bodies on the same joint (links welded by fixed joints are merged into it)
-and bodies on a joint and its parent. Joint values are the robot's own joint readings, in the URDF's
+and bodies on a joint and its parent, and the pairs no joint of the chain moves relative to each other (a
+gripper's fingers: what they do is not the pose's). The URDF's other joints rest at their neutral values, within
+their limits. Joint values are the robot's own joint readings, in the URDF's
 convention (for the built-in AUBO-i5 model, the same as AUBO's URDF).
 """
 
@@ -40,6 +42,7 @@ class SelfCollision:
         data, gdata = self.model.createData(), pin.GeometryData(self.geometry)
         for request in gdata.collisionRequests:
             request.security_margin = self.margin
-        full = np.tile(pin.neutral(self.model), (len(q), 1))
+        rest = np.clip(pin.neutral(self.model), self.model.lowerPositionLimit, self.model.upperPositionLimit)
+        full = np.tile(rest, (len(q), 1))  # the joints off the chain at rest, within their limits
         full[:, self.index] = q
         return np.array([not pin.computeCollisions(self.model, data, self.geometry, gdata, x, True) for x in full])

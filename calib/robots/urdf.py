@@ -307,12 +307,23 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
                                  f"({kind}), the model's is {'prismatic' if p else 'revolute'}: not this robot")
     if chain is not None:
         _check_axes(model, index, chain, path)
+    moved = set(_joint_ids(model, index))
+
+    def ancestors(j: int) -> set[int]:
+        out = set()
+        while j:
+            out.add(j)
+            j = model.parents[j]
+        return out
+
     geometry.addAllCollisionPairs()
     for k in reversed(range(len(geometry.collisionPairs))):
         pair = geometry.collisionPairs[k]
         a = geometry.geometryObjects[pair.first].parentJoint
         b = geometry.geometryObjects[pair.second].parentJoint
-        if a == b or model.parents[a] == b or model.parents[b] == a:
+        # touching by construction (one joint, or a joint and its parent), or placed relative to each other by
+        # no joint of the chain (a gripper's two fingers): not a property of the pose
+        if a == b or model.parents[a] == b or model.parents[b] == a or not (ancestors(a) ^ ancestors(b)) & moved:
             geometry.removeCollisionPair(pair)
     if not len(geometry.collisionPairs):
         raise InputError(f"{path}: no two collision bodies that can meet (every pair is on one link or on "
@@ -335,8 +346,7 @@ def _check_axes(model, index: np.ndarray, chain: Chain, path: Path) -> None:
     data = model.createData()
     q0 = pin.neutral(model)
     pin.forwardKinematics(model, data, q0)
-    ids = [next(j for j in range(1, model.njoints) if model.joints[j].nq == 1 and model.joints[j].idx_q == i)
-           for i in index]
+    ids = _joint_ids(model, index)
     points, dirs = [], []
     for jid, i in zip(ids, index):  # the axis: the joint frame's origin, its rotation (or shift) per unit of q
         q1 = q0.copy()
@@ -360,6 +370,12 @@ def _check_axes(model, index: np.ndarray, chain: Chain, path: Path) -> None:
                              f"{np.degrees(ang_u):.4g} deg and {dist_u * 1e3:.4g} mm apart, the model's "
                              f"{np.degrees(ang_m):.4g} deg and {dist_m * 1e3:.4g} mm: not this robot's URDF (or a "
                              f"joint turns the other way in one of them)")
+
+
+def _joint_ids(model, index: np.ndarray) -> list[int]:
+    """The Pinocchio joint ids of the one-value joints at positions ``index`` in q."""
+    return [next(j for j in range(1, model.njoints) if model.joints[j].nq == 1 and model.joints[j].idx_q == i)
+            for i in index]
 
 
 def _pair(points: np.ndarray, dirs: np.ndarray) -> tuple[float, float]:
