@@ -179,3 +179,12 @@ def test_bodies_no_chain_joint_moves_apart_are_not_checked(tmp_path, arm):
     q = np.random.default_rng(2).uniform(-3, 3, (200, 3))
     plain = load_self_collision(arm, ["j1", "j2", "j3"]).free(q)
     assert sc.free(q)[plain].mean() > 0.5  # poses the arm alone allows are not all rejected
+
+
+def test_a_continuous_joint_is_named_as_such(tmp_path):
+    # sweep 11: "arm_7_joint not found, and it has 13 one-axis joints" for a joint that is in the URDF,
+    # continuous (two coordinates in Pinocchio)
+    path = tmp_path / "cont.urdf"
+    path.write_text(ARM.replace('<joint name="j3" type="revolute">', '<joint name="j3" type="continuous">'))
+    with pytest.raises(InputError, match="joint j3 is continuous in the URDF"):
+        load_self_collision(path, ["j1", "j2", "j3"])

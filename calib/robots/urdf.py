@@ -421,5 +421,9 @@ def _joint_index(model, names: list[str], path: Path) -> np.ndarray:
     if len(one_dof) == len(names):
         return np.array([model.joints[j].idx_q for j in one_dof])
     missing = [n for n in names if n not in by_name]
+    continuous = [n for n in missing if n in model.names and model.joints[model.getJointId(n)].nq == 2]
+    if continuous:  # Pinocchio's continuous joint holds (cos, sin): not one value to set from a joint reading
+        raise InputError(f"{path}: joint {continuous[0]} is continuous in the URDF: the collision check does not "
+                         f"handle continuous joints (give it limits, type revolute, in a copy of the URDF)")
     raise InputError(f"{path}: its joints ({', '.join(by_name)}) do not match the model's: "
                      f"{', '.join(missing)} not found, and it has {len(one_dof)} one-axis joints, not {len(names)}")
