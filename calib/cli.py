@@ -799,7 +799,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = command("export", "export a model as URDF, as a DH/MDH table, or as a table of changes", cmd_export)
     s.add_argument("model", help="model file (e.g. a calibrated model.toml)")
-    s.add_argument("--urdf", metavar="OUT.urdf", help="URDF with joints j1..jN (controller values), links "
+    s.add_argument("--urdf", metavar="OUT.urdf", help="URDF with the model's joints (controller values), links "
                    "base_link, flange and one per target, rooted at 'measurement' when the model has [frames]")
     s.add_argument("--no-measurement-frame", action="store_true", help="URDF rooted at base_link")
     s.add_argument("--table", metavar="OUT", help="parameter table OUT.csv and OUT.md (mm, deg)")
