@@ -24,8 +24,8 @@ USAGE = """Robot kinematic calibration with a laser tracker.
 Lengths and angles in files are in the units the file declares ([units] in cell.toml or the model file);
 reports give mm and degrees. Exit status: 0 done, 2 input error, 3 identification failed (files written),
 130 interrupted."""
-LEVELS = ("registration", "offsets", "geometric", "compliance")
-CRITERIA = ("O1", "O2", "O3", "O4", "O5", "D", "A", "E", "I")
+LEVELS = ("registration", "offsets", "geometric", "compliance")  # identification.parameters.LEVELS (tested)
+CRITERIA = ("O1", "O2", "O3", "O4", "O5", "D", "A", "E", "I")  # observability.CRITERIA (tested)
 EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 2, 3, 130
 
 

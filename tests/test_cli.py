@@ -458,3 +458,13 @@ def test_option_values_that_start_with_a_minus_sign_are_read():
                                                                 "--cube-size", "300", "--q-r", "-10,0,0,0,0,0",
                                                                 "--out", "d"]))
     assert args.q_ref == "-10,0,0,0,0,0"  # an abbreviation, as argparse accepts
+
+
+def test_the_command_lines_choices_are_the_engines():
+    # the CLI keeps its own copies of the levels and criteria so that `calib --help` imports nothing heavy
+    # (sweep 10: two definitions can drift): they must be the engine's
+    from calib import cli
+    from identification.observability import CRITERIA
+    from identification.parameters import LEVELS
+
+    assert cli.LEVELS == LEVELS and cli.CRITERIA == CRITERIA
