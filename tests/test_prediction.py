@@ -184,3 +184,17 @@ def test_joints_at_an_end_stop_point_to_the_limit_margin(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "outside the joint limits" in err and "--limit-margin M accepts joints up to M beyond" in err, err
     assert main(argv + ["--limit-margin", "0.1"]) == 0
+
+
+def test_joint_distances_count_a_prismatic_joints_travel_as_a_turn_at_the_reach():
+    # sweep 11: TIAGo's torso metres were added to radians (1 mm as 0.057 deg) in the repeat-pose test's distances
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+    from calib.robots.model import RobotModel
+    from calib.workflows.predict import Covariance, accuracy_map
+
+    joints = (Joint("lift", kind=PRISMATIC, lower=0.0, upper=0.5), Joint("turn", a=0.4, lower=-3.0, upper=3.0))
+    model = RobotModel(Chain("slide", "dh", joints), targets={"T": np.zeros(3)})
+    q_cal = np.array([[0.1, 0.0], [0.2, 1.0]])
+    out = accuracy_map(model, Covariance((), np.zeros((0, 0))), q_cal, "T", q_val=np.array([[0.1 + 0.004, 0.0]]))
+    # 4 mm of lift at a reach of 0.4 m: 0.01 rad, RMS over the 2 joints
+    assert out["validation_distance_deg"][0] == pytest.approx(np.degrees(0.01 / np.sqrt(2)), rel=1e-9)

@@ -169,7 +169,8 @@ def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: 
                  q_val: np.ndarray | None = None) -> dict:
     """The predicted accuracy over the joint space, for the report: for ``MAP_POSES`` configurations drawn
     uniformly within the joint limits (seeded) and for the validation poses ``q_val``, the RMS joint distance to
-    the nearest calibration pose (deg) and the model's predicted 1-sigma (mm) at ``target``; the same 1-sigma at
+    the nearest calibration pose (deg; a prismatic joint's travel counts as the turn that moves a point at the
+    robot's reach as far) and the model's predicted 1-sigma (mm) at ``target``; the same 1-sigma at
     up to ``EDGE_SAMPLE`` calibration poses; ``edge_deg``: the 95th percentile of their distances to their
     nearest neighbour among the calibration poses, where extrapolation begins."""
     from identification.uncertainty import sigma_of
@@ -180,11 +181,14 @@ def accuracy_map(model: RobotModel, cov: Covariance, q_cal: np.ndarray, target: 
     q = np.random.default_rng(MAP_SEED).uniform(lo, hi, (MAP_POSES, chain.dof))
     sig = lambda qq: sigma_of(prediction_covariances(model, cov, qq, [target] * len(qq))) * 1e3
     pick = np.random.default_rng(MAP_SEED).permutation(len(q_cal))[:EDGE_SAMPLE]
-    out = {"target": target, "distance_deg": np.degrees(_nearest(q, q_cal)), "sigma_mm": sig(q),
+    # rad per joint unit: a prismatic joint's travel counts as the turn that moves a point at the reach as far
+    turn = np.where(chain.is_revolute, 1.0, 1.0 / chain.reach)
+    deg = lambda a, b, skip=None: np.degrees(_nearest(a * turn, b * turn, skip))  # noqa: E731
+    out = {"target": target, "distance_deg": deg(q, q_cal), "sigma_mm": sig(q),
            "calibration_sigma_mm": sig(q_cal[pick]), "edge_deg": 0.0}
     if len(q_cal) > 1:
-        out["edge_deg"] = float(np.percentile(np.degrees(_nearest(q_cal[pick], q_cal, skip=pick)), 95))
+        out["edge_deg"] = float(np.percentile(deg(q_cal[pick], q_cal, pick), 95))
     if q_val is not None and len(q_val):
-        out["validation_distance_deg"] = np.degrees(_nearest(q_val, q_cal))
+        out["validation_distance_deg"] = deg(q_val, q_cal)
         out["validation_sigma_mm"] = sig(q_val)
     return out
