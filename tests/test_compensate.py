@@ -379,3 +379,19 @@ def test_a_target_a_hair_from_a_singularity_surface_keeps_its_configuration(j1):
         assert res.residual_m.max() < 1e-9
         crossed += int((flags(calibrated.chain, res.q) != flags(chain, res.q_nominal)).any())
     assert j1 != "free" or crossed  # the case at issue: the command's flags are not its nominal solution's
+
+
+def test_the_largest_correction_is_said_per_kind_of_joint():
+    # sweep 11: a prismatic torso's metres and the arm's radians were one "largest joint correction (joint units)"
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+    from calib.robots.model import RobotModel
+    from calib.workflows.compensate import Compensation, summary
+
+    chain = Chain("slide", "dh", (Joint("lift", kind=PRISMATIC, lower=0.0, upper=0.5), Joint("turn", a=0.4)))
+    model = RobotModel(chain, length_unit="mm", angle_unit="deg")
+    q_nom = np.array([[0.1, 0.5], [0.2, 1.0]])
+    q = q_nom + [[0.0003, np.radians(0.02)], [0.0001, np.radians(0.05)]]
+    res = Compensation(["a", "b"], q, q_nom, np.tile(np.eye(4), (2, 1, 1)), np.zeros(2), np.zeros(2), "T",
+                       np.eye(4), True, np.array([True, True]))
+    line = summary(res, model, CartesianTargets(["a", "b"], np.tile(np.eye(4), (2, 1, 1)), True))[1]
+    assert "largest joint correction from the nominal solution 0.05 deg and 0.3 mm (revolute, prismatic)" in line

@@ -39,7 +39,7 @@ from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
 from calib.robots.model_file import builtin_names, load_model
 from calib.robots.predict import commanded_joints, effective_joints, target_transforms
-from calib.units import angle_factor, joint_factors, length_factor
+from calib.units import angle_factor, length_factor
 
 FLANGE = "flange"
 #: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
@@ -198,11 +198,15 @@ def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) 
     largest residual."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
-    dq = result.corrections(joint_factors(model.chain, L, A))
+    rev = model.chain.is_revolute
+    change = np.abs(result.q - result.q_nominal)[result.nominal_reached]  # SI, the targets with a nominal solution
+    parts = [f"{change[:, k].max() / f:.4g} {unit}" for k, f, unit in ((rev, A, model.angle_unit),
+                                                                       (~rev, L, model.length_unit)) if k.any()]
     shift = np.linalg.norm(result.filtered[:, :3, 3] - targets.poses[:, :3, 3], axis=1)
     unreached = int(np.count_nonzero(~result.nominal_reached))
-    largest = (f"largest joint correction from the nominal solution {np.nanmax(dq):.4g} {model.angle_unit} "
-               f"(joint units)" if unreached < len(dq) else "no target the nominal model reaches")
+    largest = (f"largest joint correction from the nominal solution {' and '.join(parts)}"
+               + (" (revolute, prismatic)" if len(parts) > 1 else "") if len(change) else
+               "no target the nominal model reaches")
     if unreached:
         largest += (f"; {unreached} target{'s' if unreached > 1 else ''} the nominal model does not reach (only the "
                     f"calibrated one: no nominal solution to compare, dq_max empty)")
