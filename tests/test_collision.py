@@ -188,3 +188,17 @@ def test_a_continuous_joint_is_named_as_such(tmp_path):
     path.write_text(ARM.replace('<joint name="j3" type="revolute">', '<joint name="j3" type="continuous">'))
     with pytest.raises(InputError, match="joint j3 is continuous in the URDF"):
         load_self_collision(path, ["j1", "j2", "j3"])
+
+
+def test_an_empty_or_missing_mesh_is_named(tmp_path):
+    # sweep 10: "cannot load its collision geometry (From file: /project/src/mesh_loader/assimp.cpp)"
+    (tmp_path / "pkg" / "meshes").mkdir(parents=True)
+    (tmp_path / "pkg" / "meshes" / "l1.stl").write_bytes(b"")
+    text = ARM.replace(f'<collision><origin xyz="0.15 0 0"/><geometry><sphere radius="{R}"/></geometry></collision>',
+                       '<collision><geometry><mesh filename="package://pkg/meshes/l1.stl"/></geometry></collision>', 1)
+    path = tmp_path / "mesh.urdf"
+    path.write_text(text)
+    with pytest.raises(InputError, match="mesh package://pkg/meshes/l1.stl: empty"):
+        load_self_collision(path, ["j1", "j2", "j3"], package_dirs=[tmp_path])
+    with pytest.raises(InputError, match="mesh package://pkg/meshes/l1.stl: missing"):
+        load_self_collision(path, ["j1", "j2", "j3"], package_dirs=[tmp_path / "elsewhere"])

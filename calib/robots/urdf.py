@@ -285,7 +285,8 @@ def load_self_collision(urdf, joint_names, margin: float = 0.01, package_dirs=()
         if _parser_error(said[0]):
             raise InputError(f"{path}: the URDF parser could not read it ({_parser_error(said[0])})") from None
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(f"{path}: cannot load its collision geometry ({first}); give the folder holding its "
+        bad = _unreadable_mesh(path, package_dirs)
+        raise InputError(f"{path}: cannot load its collision geometry ({bad or first}); give the folder holding its "
                          f"meshes (--collision-packages) or a URDF with primitive shapes") from None
     if _parser_error(said[0]):  # parsed on past an element it could not read: not the robot the file describes
         raise InputError(f"{path}: the URDF parser could not read all of it ({_parser_error(said[0])})")
@@ -370,6 +371,33 @@ def _check_axes(model, index: np.ndarray, chain: Chain, path: Path) -> None:
                              f"{np.degrees(ang_u):.4g} deg and {dist_u * 1e3:.4g} mm apart, the model's "
                              f"{np.degrees(ang_m):.4g} deg and {dist_m * 1e3:.4g} mm: not this robot's URDF (or a "
                              f"joint turns the other way in one of them)")
+
+
+def _unreadable_mesh(path: Path, package_dirs) -> str | None:
+    """The first collision mesh of the URDF at ``path`` that is missing or empty ("mesh FILE: missing" or
+    "empty"), its ``package://`` resolved in ``package_dirs``; None when every one is there (the loader's own
+    message then stands)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return None
+    for mesh in root.iterfind(".//collision/geometry/mesh"):
+        name = mesh.get("filename", "")
+        if name.startswith("package://"):
+            rel = name[len("package://"):]  # <dir>/<package>/<file>, or the package folder itself given
+            places = [Path(d) / r for d in package_dirs for r in (rel, rel.split("/", 1)[-1])]
+            target = next((p for p in places if p.is_file()), None)
+        else:
+            target = Path(name[len("file://"):] if name.startswith("file://") else name)
+            target = target if target.is_absolute() else path.parent / target
+            target = target if target.is_file() else None
+        if target is None:
+            return f"mesh {name}: missing"
+        if target.stat().st_size == 0:
+            return f"mesh {name}: empty ({target})"
+    return None
 
 
 def _joint_ids(model, index: np.ndarray) -> list[int]:
