@@ -95,16 +95,18 @@ def measurable(model: RobotModel, q: np.ndarray, ws: Workspace) -> dict[str, np.
     a_flange = np.einsum("kij,j->ki", T_ft[:, :3, :3], np.asarray(ws.axis, float) / np.linalg.norm(ws.axis))
     axis = np.einsum("ij,njl,kl->nki", R_mb, T_bf[:, :3, :3], a_flange)
     cos_view = -np.einsum("nki,nki->nk", axis, p) / dist  # line of sight: target -> instrument at the origin
-    arm = joint_axes(model.chain, effective_joints(model, q))[0][:, 2:, 2]  # (n, dof - 2) heights of the joints
-    # that move up and down (the first two, base and shoulder, stand where the robot is built)
     tests = {
         "box": np.all((p >= ws.box_min) & (p <= ws.box_max), axis=(1, 2)),
-        "floor": np.all(p_base[:, :, 2] > ws.floor, axis=1) & np.all(arm > ws.floor, axis=1)
-        & (T_bf[:, 2, 3] > ws.floor),  # the arm too: an elbow under the table is no pose a robot can take
+        "floor": np.all(p_base[:, :, 2] > ws.floor, axis=1) & (T_bf[:, 2, 3] > ws.floor),
         "range": np.all((dist >= ws.min_distance) & (dist <= ws.max_distance), axis=1),
         "cone": np.all(cos_view >= math.cos(ws.acceptance), axis=1),
     }
     ok = np.logical_and.reduce(list(tests.values()))
+    if ok.any():  # the arm too, on the poses the cheap tests pass (0.1 s a batch): an elbow under the table is no
+        # pose a robot can take; the joints that move up and down (the first two stand where the robot is built)
+        arm = joint_axes(model.chain, effective_joints(model, q[ok]))[0][:, 2:, 2]
+        tests["floor"][np.flatnonzero(ok)[~np.all(arm > ws.floor, axis=1)]] = False
+        ok = np.logical_and.reduce(list(tests.values()))
     singular = np.zeros(len(q), bool)
     if ok.any():
         singular[ok] = min_singular_values(model.chain, effective_joints(model, q[ok])) >= ws.min_singular
