@@ -371,7 +371,8 @@ def cmd_predict(args) -> None:
 def cmd_register(args) -> None:
     import numpy as np
 
-    from calib.frames import apply_transform, register_points, registration_rotation_sigma, xyz_rpy_from_transform
+    from calib.frames import (apply_transform, odd_point, register_points, registration_rotation_sigma,
+                              xyz_rpy_from_transform)
     from calib.measurements import read_registration
     from calib.units import LENGTH
 
@@ -389,6 +390,11 @@ def cmd_register(args) -> None:
     print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:10.4f}")
     print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res)):.3g} deg (1 sigma from the "
           f"residuals, about its weakest axis)")
+    if (odd := odd_point(base, meas)) is not None:
+        k, miss, rest = odd
+        print(f"warning: {args.points}: point {labels[k]} is {miss / f:.4g} {args.unit} from where the other points "
+              f"put it (they register to {rest / f:.3g} {args.unit} RMS): a point taught or measured wrongly?",
+              file=sys.stderr)
 
 
 def _workspace_options(args) -> dict:

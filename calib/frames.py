@@ -196,6 +196,30 @@ def apply_transform(T, points) -> np.ndarray:
     return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
 
+def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3) -> tuple[int, float, float] | None:
+    """The one paired point a rigid registration of the others does not explain: (index, its distance from
+    where the registration of the others puts it, those others' RMS residual), when that distance is one the
+    others' scatter gives with probability below ``p`` (F-test: 3 coordinates against their 3 (n - 1) - 6
+    degrees of freedom); None otherwise, and with fewer than 5 points (any 3 register exactly: which of 4 is off
+    cannot be told). Any length unit, the same for both (n, 3) arrays."""
+    from scipy.special import fdtri  # 0.2 s to import: only where points are registered
+
+    n = len(source)
+    if n < 5:
+        return None
+    dof = 3 * (n - 1) - 6
+    worst = None
+    for k in range(n):
+        rest = np.arange(n) != k
+        T = register_points(source[rest], target[rest])
+        left = source[rest] @ T[:3, :3].T + T[:3, 3] - target[rest]
+        s2 = float(np.sum(left ** 2)) / dof
+        miss = float(np.linalg.norm(source[k] @ T[:3, :3].T + T[:3, 3] - target[k]))
+        if miss ** 2 / 3 > fdtri(3, dof, 1 - p) * max(s2, 1e-300) and (worst is None or miss > worst[1]):
+            worst = (k, miss, float(np.sqrt(np.sum(left ** 2) / (n - 1))))
+    return worst
+
+
 def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray) -> float:
     """Largest 1-sigma (rad) of the rotation of a rigid registration of n >= 3 points ``source`` (n, 3) with
     ``residuals`` (n, 3) (any length unit, the same for both): the noise per coordinate estimated from the

@@ -335,3 +335,21 @@ def test_rpy_nearest_is_the_same_rotation_nearest_the_reference():
     np.testing.assert_allclose(rpy_to_matrix(got), rpy_to_matrix(attained), atol=1e-12)  # the same rotations
     far = np.abs(np.cos(ref[:, 1])) > 0.1  # away from gimbal lock: the triple written as the reference is
     np.testing.assert_allclose(got[far], attained[far], atol=1e-9)
+
+
+def test_odd_point_names_the_one_point_the_others_do_not_explain():
+    # sweep 10: one of 6 taught points 25 mm off was registered at 8.3 mm RMS without a word
+    from calib.frames import apply_transform, make_transform, odd_point, rpy_to_matrix
+
+    rng = np.random.default_rng(11)
+    T = make_transform(rpy_to_matrix([0.2, -0.3, 2.4]), np.array([2.5, -1.2, 0.3]))
+    alarms = 0
+    for _ in range(100):  # clean points: a false alarm at most about 6 x 1e-3 of the time
+        base = rng.uniform(-0.5, 0.5, (6, 3))
+        meas = apply_transform(T, base) + rng.normal(0, 1e-5, (6, 3))
+        alarms += odd_point(base, meas) is not None
+    assert alarms <= 3
+    meas[2] += [0.025, 0.0, 0.0]
+    k, miss, rest = odd_point(base, meas)
+    assert k == 2 and miss == pytest.approx(0.025, rel=0.05) and rest < 1e-4
+    assert odd_point(base[:4], meas[:4]) is None  # any 3 register exactly: which of 4 is off cannot be told
