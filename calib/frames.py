@@ -67,6 +67,11 @@ def matrix_to_rpy(R) -> np.ndarray:
     return np.stack([roll, pitch, yaw], axis=-1)
 
 
+def wrap_angle(a):
+    """Angles ``a`` (rad, scalar or array) wrapped to the interval (-pi, pi]; same shape."""
+    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
+
+
 def rpy_nearest(rpy, ref) -> np.ndarray:
     """The angles (..., 3) rad of the same rotations as ``rpy`` that are nearest to ``ref`` (..., 3): of a
     rotation's two triples, ``(a, b, c)`` and ``(a + pi, pi - b, c + pi)``, the one whose wrapped differences
@@ -75,9 +80,9 @@ def rpy_nearest(rpy, ref) -> np.ndarray:
     rpy = np.asarray(rpy, dtype=float)
     other = np.stack([rpy[..., 0] + np.pi, np.pi - rpy[..., 1], rpy[..., 2] + np.pi], axis=-1)
     ref = np.broadcast_to(np.asarray(ref, dtype=float), rpy.shape)
-    far = lambda v: np.sum((np.pi - np.mod(np.pi - (v - ref), 2 * np.pi)) ** 2, axis=-1)  # noqa: E731
+    far = lambda v: np.sum(wrap_angle(v - ref) ** 2, axis=-1)  # noqa: E731
     out = np.where((far(other) < far(rpy))[..., None], other, rpy)
-    return ref + (np.pi - np.mod(np.pi - (out - ref), 2 * np.pi))  # each angle within half a turn of ref
+    return ref + wrap_angle(out - ref)  # each angle within half a turn of ref
 
 
 def quat_to_matrix(q) -> np.ndarray:

@@ -15,6 +15,7 @@ from functools import cached_property
 
 import numpy as np
 
+from calib.frames import wrap_angle
 from calib.robots.chain import (GEOMETRIC, PRISMATIC, ZERO, Chain, length_parameters, parameter_names, parameter_roles,
                                 parameter_values)
 
@@ -97,7 +98,7 @@ def within_half_a_turn(ps: ParameterSet, x: np.ndarray) -> np.ndarray:
     same model (a fit that wandered a turn away left a joint zero of -360 deg in model.toml)."""
     k = np.flatnonzero(np.array(ps.units[:ps.n_kin]) == "rad")
     out = np.array(x, dtype=float)
-    out[k] = ps.nominal[k] + np.remainder(out[k] - ps.nominal[k] + np.pi, 2 * np.pi) - np.pi
+    out[k] = ps.nominal[k] + wrap_angle(out[k] - ps.nominal[k])
     return out
 
 

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 import numpy as np
 
 from calib.errors import InputError
+from calib.frames import wrap_angle
 from calib.inputs import json_number, json_object, json_texts
 
 # ----------------------------------------------------------------------------------------------
@@ -87,11 +88,6 @@ def _mean_plus_3s(values: np.ndarray, axis: int | None = None) -> np.ndarray:
 def _unit(v: np.ndarray) -> np.ndarray:
     """Rows of ``v`` (..., 3) scaled to unit length."""
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def wrap_angle(a):
-    """Angles ``a`` (rad, scalar or array) wrapped to the interval (-pi, pi]; same shape."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
 
 
 # ----------------------------------------------------------------------------------------------

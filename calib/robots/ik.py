@@ -403,6 +403,7 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
     seeds = np.clip(refs, chain.lower, chain.upper)
     branches = [None] * n if branches is None else list(branches)
     labels = [f"target {k}" for k in range(n)] if labels is None else list(labels)
+    near = [None] * n if near is None else np.broadcast_to(np.asarray(near, dtype=float), (n,))
     fns = _pose_functions(chain)
     p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
     tool_m = np.eye(4) if tool is None else np.asarray(tool, dtype=float)
@@ -411,10 +412,8 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
                                                  tol_pos, tol_rot)
     f = flags(chain, q)
     if f is not None:
-        on = np.array([same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)], bool)
-        if near is not None:
-            on |= np.all(np.abs(q - seeds) <= np.reshape(near, (-1, 1)), axis=1)
-        done &= on
+        close = [near[k] is not None and bool(np.all(np.abs(q[k] - seeds[k]) <= near[k])) for k in range(n)]
+        done &= np.array([close[k] or same_flags(tuple(int(v) for v in f[k]), b) for k, b in enumerate(branches)])
     results = []
     for k in range(n):
         if done[k]:
@@ -423,8 +422,7 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
         else:
             results.append(solve_ik(chain, targets[k], refs[k], tool=tool, position_only=position_only,
                                     params=params, tol_pos=tol_pos, tol_rot=tol_rot, label=labels[k],
-                                    branch=branches[k], near=None if near is None else np.broadcast_to(near, (n,))[k],
-                                    **options))
+                                    branch=branches[k], near=near[k], **options))
     return results
 
 
