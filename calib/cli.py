@@ -240,7 +240,10 @@ def _mm(v: float) -> str:
 def _print_summary(result) -> None:
     """The end of ``calib identify`` on the terminal: rank, error table, outliers, notes, verdict."""
     ident = result.identifiability
-    print(f"level {result.level}: {ident.rank} parameters estimated (condition number {ident.condition_number:.3g})")
+    n = result.n_estimated
+    print(f"level {result.level}: {n} parameters estimated" + (f" of {ident.rank} identifiable (model selection)"
+                                                              if n < ident.rank else "")
+          + f" (condition number {ident.condition_number:.3g})")
     print(f"{'position error, mm':<20}{'':>6}{'RMS':>10}{'mean':>10}{'p95':>10}{'max':>10}{'n':>7}")
     for label, block in (("calibration", result.calibration), ("validation", result.validation),
                          ("  without flagged", result.validation_without_flagged)):

@@ -232,6 +232,11 @@ class CalibrationResult:
         raise KeyError(name)
 
     @property
+    def n_estimated(self) -> int:
+        """The parameters the final fit estimated: the identifiable ones less those a model selection fixed."""
+        return len(self.correlation_names)
+
+    @property
     def headline(self) -> BeforeAfter:
         """The figures the verdict quotes: validation when there is one, else calibration."""
         return self.validation or self.calibration

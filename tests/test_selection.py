@@ -122,6 +122,9 @@ def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
     unidentifiable = {n for n, s in status.items() if s == "unidentifiable"}
     assert {n for n, _ in none.identifiability.unidentifiable} <= unidentifiable
     assert {n for n, s in status.items() if s == "not selected"} == set(auto.selection["fixed"])
+    # the count the terminal and the report give as estimated is the final fit's, not the rank
+    assert auto.n_estimated == auto.identifiability.rank - len(auto.selection["fixed"]) == len(auto.covariance["names"])
+    assert none.n_estimated == none.identifiability.rank
 
 
 def test_too_few_coordinates_per_parameter_skip_the_selection(tmp_path):

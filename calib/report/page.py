@@ -341,8 +341,8 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
                 "rotation (0 at the nominal origin); model.toml holds the resulting origin rpy.")
         h.append(f"<p>{html.escape(note)}</p>")
         md += [note, ""]
-    obs = [["rank (estimated)", ident.rank], ["free candidates", ident.n_parameters],
-           ["condition number (scaled)", ident.condition_number]]
+    obs = [["identifiable (rank)", ident.rank], ["estimated", result.n_estimated],
+           ["free candidates", ident.n_parameters], ["condition number (scaled)", ident.condition_number]]
     obs += [[k, v] for k, v in result.observability.items()]
     h.append(_table(["identifiability", ""], obs, "facts"))
     md += [_md_table(["identifiability", ""], obs), ""]
