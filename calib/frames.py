@@ -162,6 +162,46 @@ def so3_log(R) -> np.ndarray:
     return w.reshape(R.shape[:-2] + (3,))
 
 
+def rotation_mean(R: np.ndarray, trials: int = 10, steps: int = 20) -> np.ndarray:
+    """(3, 3) a mean of rotations R (n, 3, 3) that a minority of wrong ones cannot move: the chordal mean (the
+    rotation nearest the sum, by SVD) of the half of them nearest it, by the concentration steps of least
+    trimmed squares on the chordal distance (keep the nearest half, re-average, until the half no longer
+    changes), from the chordal mean of all and from ``trials`` of the rotations themselves (seeded); the one
+    whose half is nearest wins. One or two rotations: their chordal mean."""
+    R = np.asarray(R, dtype=float)
+    n = len(R)
+    h = n // 2 + 1
+
+    def chordal(S):
+        U, _, Vt = np.linalg.svd(S)
+        return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+    M = chordal(R.sum(axis=0))
+    if n <= 2:
+        return M
+    rng = np.random.default_rng(0)
+    starts = [M] + list(R[rng.choice(n, min(trials, n), replace=False)])
+    best, best_cost = M, np.inf
+    for M in starts:
+        near = None
+        for _ in range(steps):
+            d = 3.0 - np.einsum("ij,nij->n", M, R)  # half the squared chordal distance: 1 - cos(angle), x2
+            new = np.sort(np.argpartition(d, h - 1)[:h])
+            if near is not None and np.array_equal(new, near):
+                break
+            near, M = new, chordal(R[new].sum(axis=0))
+        cost = float(np.sum(3.0 - np.einsum("ij,nij->n", M, R[near])))
+        if cost < best_cost:
+            best, best_cost = M, cost
+    return best
+
+
+def rotation_angle(R) -> np.ndarray:
+    """Angles (rad, in [0, pi]) of rotations R (..., 3, 3)."""
+    c = (np.trace(np.asarray(R, dtype=float), axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
 def make_transform(R, p) -> np.ndarray:
     """Homogeneous transform (4, 4) from a rotation (3, 3) and a translation (3,), or a stack (..., 4, 4) from
     stacks (..., 3, 3) and (..., 3)."""

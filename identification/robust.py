@@ -14,7 +14,9 @@ steps, the rows it trims already chosen). All trials are concentrated together, 
 Rows whose error norm exceeds ``threshold`` robust sigmas of that fit start excluded; the robust sigma of a
 coordinate is the median error norm / 1.538 (the median of the norm of an isotropic normal 3-vector). The
 outlier rounds of :func:`identification.solver.identify` re-admit a row once the fitted model explains it.
-Only positions enter: an orientation row of a 6-DoF probe is flagged by those rounds.
+Only positions enter the registration; a 6-DoF probe's orientation rows are then judged by the same rule, their
+angle to the targets' start rotation (a robust mean, :func:`calib.frames.rotation_mean`) in robust sigmas of
+that angle (3 of 40 rows turned 90 deg pulled a plain mean 7 deg, and the registration with it).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.random import default_rng
 
-from calib.frames import NORM_MEDIAN, register_points
+from calib.frames import NORM_MEDIAN, register_points, rotation_angle
 from identification.problem import Problem, State
 from identification.start import alternate, flange_poses, initial_state, predicted_base_points
 
@@ -111,4 +113,8 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     x[ps.base] = np.concatenate([t[b], np.zeros(3)])
     for i in range(nt):
         x[ps.target(i).start:ps.target(i).start + 3] = tg[b, i]
-    return initial_state(problem, State(x, R[b], state.R0t), keep, flange=flange), problem.row_weights(keep)
+    start = initial_state(problem, State(x, R[b], state.R0t), keep, flange=flange)
+    if problem.six_dof:  # the probe's orientation rows by the same rule, about the targets' robust mean rotation
+        angle = rotation_angle(np.swapaxes(problem.predict(start)[1], 1, 2) @ d.R)
+        keep &= angle <= threshold * max(np.median(angle[keep]) / NORM_MEDIAN, 1e-300)
+    return start, problem.row_weights(keep)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.frames import kabsch, make_transform
+from calib.frames import kabsch, make_transform, rotation_mean
 from identification.problem import Problem, State
 
 
@@ -38,9 +38,9 @@ def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5,
     if ps.target_dim == 6:
         R_loc = np.einsum("nji,njk->nik", F[:, :3, :3], T[:3, :3].T @ d.R[rows])  # probe orientation, flange
         R0t = []
-        for i in range(len(ps.targets)):
-            U, _, Vt = np.linalg.svd(R_loc[target == i].sum(axis=0))  # chordal mean of rotations
-            R0t.append(U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt)
+        for i in range(len(ps.targets)):  # a few wrong probe orientations must not turn every row's start
+            R0t.append(rotation_mean(R_loc[target == i]) if (target == i).any()
+                       else state.R0t[i] if i < len(state.R0t) else np.eye(3))
             x[ps.target(i).start + 3:ps.target(i).stop] = 0.0
         R0t = tuple(R0t)
     return State(x, T[:3, :3], R0t)

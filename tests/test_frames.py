@@ -353,3 +353,19 @@ def test_odd_point_names_the_one_point_the_others_do_not_explain():
     k, miss, rest = odd_point(base, meas)
     assert k == 2 and miss == pytest.approx(0.025, rel=0.05) and rest < 1e-4
     assert odd_point(base[:4], meas[:4]) is None  # any 3 register exactly: which of 4 is off cannot be told
+
+
+def test_rotation_mean_ignores_a_minority_of_wrong_rotations():
+    from calib.frames import rotation_angle, rotation_mean, so3_exp
+
+    rng = np.random.default_rng(3)
+    M = so3_exp(np.array([0.3, -1.2, 2.0]))
+    R = np.array([M @ so3_exp(1e-3 * rng.standard_normal(3)) for _ in range(50)])
+    U, _, Vt = np.linalg.svd(R.sum(axis=0))
+    plain = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    assert rotation_angle(plain.T @ M) < 5e-4  # the chordal mean of clean rotations: the mean
+    wrong = R.copy()
+    wrong[:15] = wrong[:15] @ so3_exp(np.array([np.pi / 2, 0, 0]))  # 30 % turned 90 deg
+    wrong[15:20] = [so3_exp(v) for v in rng.normal(0, 2, (5, 3))]  # and 10 % anywhere
+    assert rotation_angle(rotation_mean(wrong).T @ M) < 1e-3
+    assert np.allclose(rotation_angle(np.array([np.eye(3), so3_exp(np.array([0, 0, 0.5]))])), [0, 0.5])

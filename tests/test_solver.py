@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
-from calib.frames import rpy_to_matrix, so3_exp
+from calib.frames import rot_x, rpy_to_matrix, so3_exp
 from calib.robots.chain import parameter_values
 from calib.robots.model_file import load_model
 from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
@@ -197,9 +197,9 @@ def test_bounds_clip(clean):
     assert fit.cost_final > ref.cost_final
 
 
-def test_six_dof_identification():
-    """6-DoF probe data generated from a perturbed model: identified within the error bars."""
-    pb3, cell = _virtual(n_poses=25, seed=4)
+def _six_dof(n_poses: int = 25, seed: int = 4, angle_sigma: float = 5e-5):
+    """(problem with 6-DoF rows, true parameter vector, true state) of a virtual cell's probe data."""
+    pb3, cell = _virtual(n_poses=n_poses, seed=seed)
     chain = pb3.chain
     ps = parameter_set(chain, cell.nominal.targets, 6)
     fun = flange_functions(chain)
@@ -215,10 +215,15 @@ def test_six_dof_identification():
     st_true = State(truth, T[:3, :3], tuple(R0t))
     d = pb3.data
     p, R = Problem(chain, ps, Data(d.q, d.xyz, d.sigma, d.target), fun).predict(st_true)
-    angle_sigma = 5e-5
     p = p + d.sigma[:, None] * rng.standard_normal(p.shape)
     R = np.array([Ri @ so3_exp(angle_sigma * rng.standard_normal(3)) for Ri in R])
-    pb = Problem(chain, ps, Data(d.q, p, d.sigma, d.target, R=R, angle_sigma=angle_sigma), fun)
+    return Problem(chain, ps, Data(d.q, p, d.sigma, d.target, R=R, angle_sigma=angle_sigma), fun), truth, st_true
+
+
+def test_six_dof_identification():
+    """6-DoF probe data generated from a perturbed model: identified within the error bars."""
+    pb, truth, _ = _six_dof()
+    chain, ps = pb.chain, pb.ps
     start = State(ps.nominal.copy(), np.eye(3), tuple(np.eye(3) for _ in ps.targets))
     fit = identify(pb, start, free_mask(chain, ps, "geometric"))
     assert fit.status == "converged" and len(fit.outliers) == 0
@@ -230,6 +235,32 @@ def test_six_dof_identification():
     for i in range(len(ps.targets)):
         Rt = fit.state.R0t[i] @ rpy_to_matrix(fit.state.x[ps.target(i)][3:])
         assert np.linalg.norm(Rt - rpy_to_matrix(truth[ps.target(i)][3:])) < 1e-3
+
+
+@pytest.mark.parametrize("level", ["registration", "geometric"])
+@pytest.mark.parametrize("fraction", [0.1, 0.25, 0.4])
+def test_wrong_probe_orientations_are_found_and_do_not_turn_the_start(level, fraction):
+    # sweep 12A: 3 of 40 rows turned 90 deg (positions right) pulled the start's target rotation (a plain mean)
+    # 7 deg; every row then exceeded the threshold, none was excluded, and the registration-only fit (the
+    # "before" figures) read 5 mm / 6.7 deg against 0.59 mm / 0.08 deg clean
+    pb, _, _ = _six_dof(n_poses=40)
+    rng = np.random.default_rng(7)
+    bad = np.sort(rng.choice(pb.m, int(round(fraction * pb.m)), replace=False))
+    R = pb.data.R.copy()
+    turns = [rot_x(np.pi / 2), so3_exp(np.array([0.0, 0.4, 0.0]))]  # 90 deg about x, 23 deg about y
+    R[bad] = R[bad] @ np.array([turns[k % 2] for k in range(len(bad))])
+    d = pb.data
+    wrong = Problem(pb.chain, pb.ps, Data(d.q, d.xyz, d.sigma, d.target, R=R, angle_sigma=d.angle_sigma), pb.fun)
+    start = State(pb.ps.nominal.copy(), np.eye(3), tuple(np.eye(3) for _ in pb.ps.targets))
+    free = free_mask(pb.chain, pb.ps, level)
+    clean, fit = identify(pb, start, free), identify(wrong, start, free)
+    np.testing.assert_array_equal(fit.outliers, bad)
+    good = np.setdiff1d(np.arange(pb.m), bad)
+    # the fit of the good rows: the same as the clean set's fit without those rows, to its own precision
+    ref = identify(pb, start, free, weights=np.isin(np.arange(pb.m), good).astype(float), outlier_threshold=None)
+    assert np.abs(fit.state.x - ref.state.x)[fit.estimated].max() < 1e-6 + 1e-3 * np.abs(clean.std).max()
+    Rt = lambda st: st.R0t[0] @ rpy_to_matrix(st.x[pb.ps.target(0)][3:])  # noqa: E731
+    assert np.degrees(np.arccos(np.clip((np.trace(Rt(fit.state).T @ Rt(ref.state)) - 1) / 2, -1, 1))) < 1e-4
 
 
 def test_identify_is_a_pure_function_of_its_arguments(corrupted):
