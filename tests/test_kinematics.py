@@ -521,3 +521,18 @@ def test_urdf_chains_refuse_what_they_cannot_model(tmp_path, edit, message):
     with pytest.raises(ModelError, match=message):
         load_urdf_chain(path, "base_link", "flange", ["j1", "j2", "j4", "j5", "j6"] if "mimic" in message
                         else ["j1", "j2", "j3", "j4", "j5", "j6"])
+
+
+@pytest.mark.parametrize("name", ["aubo_i5", "aubo_i5_paper", "abb_irb120", "ur5"])
+def test_a_calibrated_model_keeps_the_nominal_parameters_of_its_near_parallel_axes(name):
+    # sweep 12C: a calibrated IRB 120 (alpha2 -0.017 deg) taken as the nominal of a new campaign or a design was no
+    # longer a Hayati pair (|sin alpha| < 1e-6): d estimated on near-parallel axes, j2.beta lost
+    from calib.robots.chain import hayati_joints, parameter_roles
+    from calib.virtual_cell import PRESETS, make_cell
+
+    nominal = load_model(name)
+    truth = make_cell(nominal, np.random.default_rng(0), PRESETS["default"]).truth.chain
+    assert any(abs(a.alpha - b.alpha) > 1e-5 for a, b in zip(truth.joints, nominal.chain.joints))
+    assert hayati_joints(truth) == hayati_joints(nominal.chain)
+    assert parameter_roles(truth) == parameter_roles(nominal.chain)
+    assert any(hayati_joints(nominal.chain))

@@ -186,8 +186,15 @@ def parameter_roles(chain: Chain) -> list[str]:
     return roles + [HELD] * len(FLANGE_PARAMETERS)
 
 
-def hayati_joints(chain: Chain, tol: float = 1e-6) -> list[bool]:
-    """For each joint, whether its twist ``beta`` is the Hayati parameter of a nominally parallel axis pair.
+#: Consecutive axes within this angle (deg) of parallel are a Hayati pair: a calibrated model's twists, off
+#: parallel by hundredths of a degree, keep the nominal model's parameters (with 1e-6 rad, a calibrated IRB 120
+#: taken as the nominal of a new campaign estimated d on its near-parallel axes, and lost j2.beta).
+PARALLEL_DEG = 1.0
+
+
+def hayati_joints(chain: Chain, tol: float = math.sin(math.radians(PARALLEL_DEG))) -> list[bool]:
+    """For each joint, whether its twist ``beta`` is the Hayati parameter of a nominally parallel axis pair
+    (``|sin alpha| < tol``: within :data:`PARALLEL_DEG` of parallel or anti-parallel).
 
     MDH joint i (i > 1) carries ``alpha_{i-1}``: when it is 0 (mod pi), axes i-1 and i are parallel and
     ``beta_i`` takes the misalignment while ``d_i`` (redundant with ``d_{i-1}`` along the common axis
