@@ -159,3 +159,31 @@ def test_repeated_readings_add_no_information_to_the_measured_poses(tmp_path):
         got[name] = json.loads((tmp_path / f"d_{name}" / "design.json").read_text())["measured"]
     assert got["twice"]["n_rows"] == 2 * got["once"]["n_rows"] and got["twice"]["n_rows_used"] == got["once"]["n_rows"]
     assert got["twice"]["D"] == pytest.approx(got["once"]["D"], rel=1e-6)
+
+
+def test_a_calibrated_model_designs_with_its_own_targets_and_frame(tmp_path):
+    # sweep 12C: `calib design CAL.toml --cell SET` took the imported cell.toml's placeholder target (the flange
+    # origin, a probe 370 mm away), and CAL.toml alone the virtual tracker's T1..T3: designs for another tool
+    from calib.workflows.design import load_design_cell
+    from calib.measurements import load_set
+    from calib.robots.model_file import model_to_toml
+    from calib.virtual_cell import simulate_set
+    from calib.workflows.identify import calibrate
+
+    simulate_set("ur5", tmp_path / "s", 30, 5, 2)
+    result = calibrate(load_set(tmp_path / "s"))
+    model_toml = tmp_path / "model.toml"
+    model_toml.write_text(model_to_toml(result.model))
+    cal = load_model(model_toml)
+    cell = tmp_path / "cell.toml"
+    text = (tmp_path / "s" / "cell.toml").read_text()
+    placeholder = "\n".join(f"{k} = [0.0, 0.0, 0.0]" if k in cal.targets else line
+                            for line in text.splitlines() for k in [line.split("=")[0].strip()])
+    cell.write_text(placeholder + "\n")
+    for c in (load_design_cell(str(model_toml)), load_design_cell(str(model_toml), str(cell))):
+        assert set(c.model.targets) == set(cal.targets)
+        for k, v in cal.targets.items():
+            np.testing.assert_array_equal(c.model.targets[k], v)
+        np.testing.assert_array_equal(c.model.measurement_to_base, cal.measurement_to_base)
+        assert c.frame == f"{model_toml} [frames]" and c.targets_from == {k: str(model_toml) for k in cal.targets}
+    assert load_design_cell("ur5").targets_from == {"T1": "default", "T2": "default", "T3": "default"}

@@ -2,9 +2,11 @@
 
 Glue between the files and :mod:`identification.design`. The cell comes from a measurement set (its
 cell.toml; the frame registered on its measured poses when cell.toml says "estimate"), from a MODEL with
-``--cell`` (the model's robot with that cell's instrument, targets and frame), or from a MODEL alone (the
-virtual tracker of :mod:`calib.virtual_cell`: the robot 3 m from the instrument, facing it, targets T1..T3,
-sigma 8 um + 0.4 um/m). A cell without a known frame gets that default frame.
+``--cell`` (the model's robot with that cell's instrument and targets, the targets at the model's offsets
+where it has them, a calibrated model.toml; the cell's frame, else the model's), or from a MODEL alone (the
+virtual tracker of :mod:`calib.virtual_cell`, sigma 8 um + 0.4 um/m, with the model's targets and frame when it
+has them, else the robot 3 m from the instrument, facing it, and targets T1..T3). A cell without a known frame
+gets that default frame; design.json's ``targets_from`` says where each target's offset comes from.
 
 Writes ``poses.csv`` (pose,q1..qN in the model's units, in travel order), ``design.json`` (the criteria of
 the chosen poses, of a random set of the same size and, for a set, of the poses already measured) and
@@ -57,6 +59,7 @@ class Cell:
     sigma_per_m: float
     frame: str
     measured: Measurements | None = None
+    targets_from: dict | None = None  # target -> where its offset comes from (None: the set's cell.toml)
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,18 +110,33 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
             model, frame = replace(model, measurement_to_base=DEFAULT_FRAME), "default (3 m from the instrument)"
         return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, s.calibration)
     model = load_model(source)
+    own = model.measurement_to_base  # a calibrated model.toml's [frames]
     if cell:
         _, cmodel, inst, _, _ = load_cell(_cell_toml(Path(cell)))
         if not cmodel.chain.same_robot(model.chain):
             raise InputError(f"--cell {cell}: a cell of robot {cmodel.chain.name!r}, the design is for "
                              f"{model.chain.name!r}: its targets and frame belong to another robot")
-        frame = "cell.toml [frames]" if cmodel.measurement_to_base is not None else "default (3 m from the instrument)"
-        T = cmodel.measurement_to_base if cmodel.measurement_to_base is not None else DEFAULT_FRAME
-        return Cell(replace(model, targets=cmodel.targets, measurement_to_base=T), inst.sigma, inst.sigma_per_m, frame)
+        # the cell's targets, at the model's calibrated offsets where it has them (an imported cell.toml often
+        # holds placeholders: a probe 370 mm from the flange designed for as if at the flange)
+        targets = {k: model.targets.get(k, v) for k, v in cmodel.targets.items()}
+        frame, T = (("cell.toml [frames]", cmodel.measurement_to_base) if cmodel.measurement_to_base is not None
+                    else (f"{source} [frames]", own) if own is not None
+                    else ("default (3 m from the instrument)", DEFAULT_FRAME))
+        return Cell(replace(model, targets=targets, measurement_to_base=T), inst.sigma, inst.sigma_per_m, frame,
+                    targets_from=_targets_from(targets, model.targets, str(source), "cell.toml"))
     tr = Tracker()
+    if model.targets:  # a calibrated model: its targets and frame
+        return Cell(replace(model, measurement_to_base=DEFAULT_FRAME if own is None else own), tr.a, tr.b,
+                    "default (3 m from the instrument)" if own is None else f"{source} [frames]",
+                    targets_from={k: str(source) for k in model.targets})
     targets = {k: np.array(v, float) for k, v in DEFAULT_TARGETS.items()}
     return Cell(replace(model, targets=targets, measurement_to_base=DEFAULT_FRAME, compliance={}), tr.a, tr.b,
-                "default (3 m from the instrument)")
+                "default (3 m from the instrument)", targets_from={k: "default" for k in targets})
+
+
+def _targets_from(targets: dict, calibrated: dict, model: str, cell: str) -> dict:
+    """Where each target's offset comes from: the model (calibrated) or the cell."""
+    return {k: model if k in calibrated else cell for k in targets}
 
 
 def _tau(model: RobotModel, q: np.ndarray, level: str) -> np.ndarray | None:
@@ -267,6 +285,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     result = {
         "robot": model.chain.name, "source": str(source), "level": level, "criterion": criterion, "method": method,
         "n_poses": n, "seed": seed, "frame": cell.frame,
+        "targets_from": cell.targets_from or {k: "cell.toml" for k in model.targets},
         "instrument": {"sigma_mm": cell.sigma * 1e3, "sigma_per_m_mm": cell.sigma_per_m * 1e3},
         "candidates": {"n": blocks.n, "drawn": space.report["drawn"], "rejected": space.report["rejected"],
                        "workspace": _workspace_json(ws)},
