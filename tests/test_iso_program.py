@@ -50,7 +50,7 @@ def test_bad_cube_size_is_an_input_error():
 
 
 def test_ik_solutions_reproduce_commanded_poses(aubo, program):
-    tool = tool_transform(program.tcp)
+    tool = program.tool
     chain = aubo.chain
     T = fk(chain, program.q) @ tool
     assert np.max(np.linalg.norm(T[:, :3, 3] - program.xyz, axis=1)) * 1e3 < 1e-6  # mm
@@ -180,3 +180,24 @@ def test_commands_that_cannot_deflect_onto_their_joints_are_refused(aubo):
     assert commanded_joints(replace(aubo, compliance={"j2": 1e-5, "j3": 1e-5}), q_eff, ["P1"]).shape == (1, 6)
     with pytest.raises(ReachError, match="P1: no joint command deflects onto it"):
         commanded_joints(replace(aubo, compliance={"j2": 0.05, "j3": 0.05}), q_eff, ["P1"])
+
+
+def test_a_probe_target_commands_the_probe_frame_as_compensate_does():
+    # sweep 12C: iso-program took the first target's position only: on a UR5 with a 6-DoF probe the commanded
+    # a, b, c were the flange's, 136.7 deg from the TCP frame that calib compensate (and the probe) measure
+    from dataclasses import replace as with_
+
+    from calib.iso.virtual import default_cube
+    from calib.robots.predict import target_transforms
+
+    base = load_model("ur5")
+    model = with_(base, targets={"P": np.array([0.01, 0.02, 0.12, 0.3, -0.2, 1.0])})
+    program = make_program(model, *default_cube(model), cycles=2)
+    tool = target_transforms(model, ["P"])[0]
+    np.testing.assert_allclose(program.tool, tool)
+    T = fk(model.chain, program.q) @ tool
+    assert np.max(np.linalg.norm(T[:, :3, 3] - program.xyz, axis=1)) < 1e-9
+    for k in range(5):
+        assert np.linalg.norm(so3_log(rpy_to_matrix(program.abc[k]).T @ T[k, :3, :3])) < 1e-9
+    point = make_program(model, *default_cube(model), cycles=2, tcp=[0.01, 0.02, 0.12])  # --tcp: the flange's axes
+    np.testing.assert_allclose(point.tool, tool_transform([0.01, 0.02, 0.12]))

@@ -39,12 +39,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib.errors import InputError, ReachError
-from calib.frames import transform_from_xyz_rpy
+from calib.frames import matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flag_columns, flag_tuple, flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
-from calib.robots.predict import commanded_joints
+from calib.robots.predict import commanded_joints, target_transforms
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.
@@ -78,7 +78,8 @@ class IsoProgram:
 
     labels: pose names; xyz (p, 3), abc (p, 3): commanded TCP positions and angles; q (p, dof): joint solutions;
     cycles: number of cycles; paths: name -> (k, 3) commanded vertices; path_q: name -> (k, dof) joints at the
-    vertices; tcp (3,): TCP in the flange frame; center (3,), size: the cube.
+    vertices; tcp (3,): TCP in the flange frame; tool (4, 4): the flange-to-TCP transform (the TCP frame's
+    orientation is the one commanded by abc); center (3,), size: the cube.
     """
 
     labels: list[str]
@@ -89,6 +90,7 @@ class IsoProgram:
     paths: dict[str, np.ndarray]
     path_q: dict[str, np.ndarray]
     tcp: np.ndarray
+    tool: np.ndarray
     center: np.ndarray
     size: float
     pairs: tuple = field(default=PAPER_PAIRS)
@@ -101,11 +103,12 @@ class IsoProgram:
         return transform_from_xyz_rpy(self.xyz[k], self.abc[k])
 
 
-def default_tcp(model: RobotModel) -> np.ndarray:
-    """The model's first target (flange frame, m), else the flange origin."""
+def default_tool(model: RobotModel) -> np.ndarray:
+    """(4, 4) flange-to-TCP transform: the model's first target, with its rotation when it has one (a 6-DoF
+    probe's frame, as ``calib compensate`` takes it), else the flange."""
     if model.targets:
-        return np.asarray(next(iter(model.targets.values()))[:3], dtype=float)
-    return np.zeros(3)
+        return target_transforms(model, [next(iter(model.targets))])[0]
+    return np.eye(4)
 
 
 def tool_transform(tcp) -> np.ndarray:
@@ -155,7 +158,7 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     """The ISO 9283 test program of ``model`` for a cube (``center`` (3,) m, ``size`` m; see module docstring).
 
     orientation: (3,) commanded angles a, b, c (rad); cycles: >= 2; tcp: (3,) TCP in the flange frame (m), default
-    :func:`default_tcp`; q_ref: (dof,) reference configuration for ``P1`` (rad / m), default zeros;
+    :func:`default_tool` (the first target, with its rotation); q_ref: (dof,) reference configuration for ``P1`` (rad / m), default zeros;
     pairs: the straight path lines; rectangle: add the rectangle path ``R1``; seeds: (5, dof) IK seed per
     pose (e.g. the nominal program's joints, so that a calibrated program keeps the same branches), default:
     P1 from ``q_ref``, the others from P1.
@@ -171,8 +174,7 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     unit = model.length_unit
     labels, xyz = cube_poses(center, size)
     abc = np.tile(np.asarray(orientation, dtype=float), (len(labels), 1))
-    tcp = default_tcp(model) if tcp is None else np.asarray(tcp, dtype=float)
-    tool = tool_transform(tcp)
+    tool = default_tool(model) if tcp is None else tool_transform(tcp)
     q_ref = np.zeros(chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     if q_ref.shape != (chain.dof,):
         raise InputError(f"the reference configuration needs {chain.dof} joint values, got {q_ref.size}")
@@ -196,8 +198,8 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
         order = [1, 2, 3, 4, 1]
         paths["R1"] = xyz[order]
         path_q["R1"] = q[order]
-    return IsoProgram(labels, xyz, abc, q, int(cycles), paths, path_q, tcp, np.asarray(center, dtype=float),
-                      float(size), tuple(pairs))
+    return IsoProgram(labels, xyz, abc, q, int(cycles), paths, path_q, tool[:3, 3].copy(), tool,
+                      np.asarray(center, dtype=float), float(size), tuple(pairs))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -255,6 +257,9 @@ def _readme(program: IsoProgram, model: RobotModel, command: str, L: float, A: f
     c = ", ".join(f"{v / L:.6g}" for v in program.center)
     o = ", ".join(f"{v / A:.6g}" for v in program.abc[0])
     t = ", ".join(f"{v / L:.6g}" for v in program.tcp)
+    if not np.allclose(program.tool[:3, :3], np.eye(3)):  # a probe's frame: the orientation commanded is its own
+        t += "; its frame turned rpy (" + ", ".join(f"{v / A:.6g}" for v in matrix_to_rpy(program.tool[:3, :3])) \
+             + f") {au} from the flange's"
     cmd = f"\n    {command}\n" if command else ""
     return (
         f"# ISO 9283 test program ({model.chain.name})\n{cmd}\n"

@@ -44,7 +44,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from calib.frames import matrix_to_rpy, register_points, transform_from_xyz_rpy
-from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program, tool_transform
+from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program
 from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flag_tuple
 from calib.robots.ik import solve_ik
@@ -133,7 +133,7 @@ def _registration(cell, program: IsoProgram, rng, tcp_name: str):
     """4 taught points round the cube with different tool headings: (base (4, 3) nominal, measured (4, 3))."""
     corners = program.center + 0.5 * program.size * np.array([[1, 1, -1], [1, -1, 1], [-1, 1, 1], [-1, -1, -1]])
     headings = np.array([-90.0, -45.0, 0.0, 45.0]) * DEG
-    tool = tool_transform(program.tcp)
+    tool = program.tool
     q = [program.q[0]]
     for k, (p, yaw) in enumerate(zip(corners, headings)):  # on the program's branch, each from the one before
         target = transform_from_xyz_rpy(p, [TOOL_DOWN[0], TOOL_DOWN[1], yaw])
@@ -151,7 +151,7 @@ def _path_joints(cell, program: IsoProgram, name: str, settings: IsoSettings):
     start, end = vertices[0], vertices[-1]
     length = float(np.linalg.norm(end - start))
     knots = np.linspace(0.0, length, max(2, int(math.ceil(length / settings.spline_step)) + 1))
-    tool = tool_transform(program.tcp)
+    tool = program.tool
     abc = program.abc[0]
     labels = [f"path {name} at s = {s * 1e3:.1f} mm" for s in knots]
     q = [effective_joints(cell.nominal, program.path_q[name][:1])[0]]  # the IK's joints: deflected, when compliant
