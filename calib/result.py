@@ -420,7 +420,9 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
         flagged = lambda rows: tuple(FlaggedRow(str(r["pose"]), str(r["target"]), int(r["row"]),
                                                 float(r["residual_mm"]), str(r.get("kind", MODEL_WORD)))
                                      for r in rows)
-        status = d.get("status", "ok")
+        if "status" not in d:  # never taken for "ok": a failed fit's file with it deleted read as a good one
+            raise InputError(f"{path}: missing key 'status' (ok, warning or failed)")
+        status = d["status"]
         if status not in ("ok", "warning", "failed"):
             raise InputError(f"{path}: status {status!r} is not ok, warning or failed")
         if d["level"] not in LEVELS:

@@ -588,7 +588,8 @@ def test_iso_json_is_checked_before_a_report_reads_it():
     "-", an Avg of 5.0 over rows of mean 0.79 printed as is)."""
     pose = {"P1": {"AP_p": 0.7, "RP_l": 0.04, "n": 30}, "P2": {"AP_p": 0.9, "RP_l": 0.05, "n": 30}}
     good = {"pose": {**pose, "Avg": average_row(pose)}, "stabilization": {"P1": {"0.1": {"t_s": 0.06, "t_max_s": 0.09,
-            "OV": 0.18}}}, "after": {"pose": {**pose, "Avg": average_row(pose)}}, "reasons": [], "status": "ok"}
+            "OV": 0.18}}}, "after": {"pose": {**pose, "Avg": average_row(pose)}}, "reasons": [], "status": "ok",
+            "info": {}}
     assert check_results(good, "iso.json") is good
     bad = [
         (lambda d: d["pose"]["P1"].pop("RP_l"), "iso.json: pose.P1: missing 'RP_l'"),
@@ -598,6 +599,10 @@ def test_iso_json_is_checked_before_a_report_reads_it():
         (lambda d: d["stabilization"]["P1"]["0.1"].pop("OV"), "stabilization.P1.0.1: missing key 'OV'"),
         (lambda d: d.update(status="fine"), "status 'fine'"),
         (lambda d: d.update(reasons="x"), "reasons: expected a list of texts"),
+        # sweep 12B: {} and a mistyped key were taken, the report's ISO section gone without a word
+        (lambda d: d.clear(), "iso.json: missing key 'info'"),
+        (lambda d: d.update(distnace={}), "iso.json: unknown key 'distnace' (did you mean 'distance'?)"),
+        (lambda d: d["after"].update(foo=1), "iso.json: after: unknown key 'foo'"),
     ]
     for edit, message in bad:
         d = json.loads(json.dumps(good))

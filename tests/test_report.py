@@ -307,13 +307,20 @@ def _residual_cell(folder, column, value):
     (folder / "residuals.csv").write_text("".join(lines))
 
 
+DELETE = object()
+
+
 def _json_edit(folder, keys, value):
-    """result.json with the value at ``keys`` replaced (sweep 7: 13 such edits gave tracebacks)."""
+    """result.json with the value at ``keys`` replaced, or deleted (``DELETE``) (sweep 7: 13 such edits gave
+    tracebacks)."""
     d = json.loads((folder / "result.json").read_text())
     inner = d
     for k in keys[:-1]:
         inner = inner[k]
-    inner[keys[-1]] = value
+    if value is DELETE:
+        del inner[keys[-1]]
+    else:
+        inner[keys[-1]] = value
     (folder / "result.json").write_text(json.dumps(d))
 
 
@@ -354,6 +361,8 @@ def _selection_path_broken(folder):
     # sweep 10: a key mistyped, and the validation figures deleted (the verdict line then quoted calibration)
     (lambda f: _json_edit(f, ["validatoin"], {}), "unknown key 'validatoin' (did you mean 'validation'?)"),
     (lambda f: _json_edit(f, ["validation"], None), "validation: missing, while counts has"),
+    # sweep 12B: a failed fit's status deleted was reported "ok"
+    (lambda f: _json_edit(f, ["status"], DELETE), "missing key 'status'"),
 ])
 def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, edit, message):
     folder = tmp_path / "copy"

@@ -20,7 +20,7 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import wrap_angle
-from calib.inputs import json_number, json_object, json_texts
+from calib.inputs import closest, json_number, json_object, json_texts
 
 # ----------------------------------------------------------------------------------------------
 # validation and statistics helpers
@@ -671,6 +671,10 @@ ROW_TABLES = ("pose", "distance", "path")  # {row: {column: number or null}}, wi
 STATUSES = ("ok", "warning", "failed")
 
 
+ISO_KEYS = ("info", "pose", "vAP", "distance", "path", "stabilization", "status", "reasons", "flagged_traces",
+            "after", "compensated")  # what calib.iso.tables.evaluate writes
+
+
 def check_results(d, where: str) -> dict:
     """``iso.json`` content as :func:`calib.iso.tables.evaluate` writes it (its "after" and "compensated" parts
     alike), checked: each table an object of rows of numbers (null where calib wrote a non-finite value), every
@@ -678,6 +682,8 @@ def check_results(d, where: str) -> dict:
     t_max_s, OV}}}; reasons a list of texts, status ok, warning or failed. An InputError names ``where`` and the
     key."""
     _check_part(d, where)
+    if "info" not in d:  # {} read as an ISO part with nothing in it, the report's ISO section silently gone
+        raise InputError(f"{where}: missing key 'info': not an iso.json written by calib iso or calib identify")
     for part in ("after", "compensated"):
         if d.get(part) is not None:
             _check_part(d[part], f"{where}: {part}")
@@ -686,6 +692,9 @@ def check_results(d, where: str) -> dict:
 
 def _check_part(d, where: str) -> None:
     json_object(d, where)
+    for key in d:  # a key mistyped by hand would be ignored, its table lost from the report without a word
+        if key not in ISO_KEYS:
+            raise InputError(f"{where}: unknown key {key!r}{closest(key, ISO_KEYS)}")
     for name in ROW_TABLES:
         if name in d:
             _check_rows(json_object(d[name], f"{where}: {name}"), f"{where}: {name}")
