@@ -154,6 +154,8 @@ CELL_SECTIONS = {
     "iso": ("frame", "distance_pairs", "path_points", "bands", "settle_window", "path_speed", "tcp"),
 }
 MAX_SIGMA = 0.1  # m: a coordinate uncertainty beyond 10 cm is not a calibration instrument
+MIN_SIGMA = 1e-9  # m, and rad for angle_sigma: below 1 nm no instrument measures, and weights of 1e300 break the
+# arithmetic (sigma = 1e-300: an eigen-decomposition that did not converge, a traceback)
 MAX_SIGMA_PER_M = 0.01  # m/m
 MAX_ANGLE_SIGMA = 0.1  # rad
 MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
@@ -221,9 +223,10 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     t = numeric_column(path, header, rows, "t") if "t" in header else None
     if "sigma" in header:
         sigma = numeric_column(path, header, rows, "sigma") * L
-        if (bad := np.nonzero((sigma <= 0) | (sigma > MAX_SIGMA))[0]).size:
-            raise InputError(f"{path}: row {bad[0] + 2}, column 'sigma': expected a number > 0 and <= "
-                             f"{MAX_SIGMA / L:g} ({MAX_SIGMA * 1e3:g} mm), got {sigma[bad[0]] / L:g}")
+        if (bad := np.nonzero((sigma < MIN_SIGMA) | (sigma > MAX_SIGMA))[0]).size:
+            raise InputError(f"{path}: row {bad[0] + 2}, column 'sigma': expected a number >= {MIN_SIGMA / L:g} "
+                             f"({MIN_SIGMA * 1e9:g} nm) and <= {MAX_SIGMA / L:g} ({MAX_SIGMA * 1e3:g} mm), got "
+                             f"{sigma[bad[0]] / L:g}")
     else:
         sigma = instrument.coordinate_sigma(xyz)
     return Measurements(path, pose, target, q, xyz, sigma, rownum, quat, t)
@@ -263,9 +266,9 @@ def _robot_model(robot: Table, cell_path: Path) -> RobotModel:
 def _instrument(inst: Table, L: float, A: float) -> Instrument:
     if "sigma" not in inst:
         raise InputError(f"{inst.where}: missing key 'sigma' (1-sigma coordinate uncertainty in [units].length)")
-    angle = inst.number("angle_sigma", 0.0, 0.0, MAX_ANGLE_SIGMA / A, low_open=True) if "angle_sigma" in inst else None
-    return Instrument(kind=inst.string("kind", "unknown"), sigma=inst.number("sigma", None, 0.0, MAX_SIGMA / L,
-                                                                          low_open=True) * L,
+    angle = inst.number("angle_sigma", 0.0, MIN_SIGMA / A, MAX_ANGLE_SIGMA / A) if "angle_sigma" in inst else None
+    return Instrument(kind=inst.string("kind", "unknown"), sigma=inst.number("sigma", None, MIN_SIGMA / L,
+                                                                          MAX_SIGMA / L) * L,
                       sigma_per_m=inst.number("sigma_per_m", 0.0, 0.0, MAX_SIGMA_PER_M / L) * L,
                       angle_sigma=None if angle is None else angle * A)
 

@@ -517,3 +517,19 @@ def test_read_registration_refuses_a_mirrored_frame_the_points_cannot_hide(tmp_p
     write_points(tmp_path / "pts.csv", base, meas * [-1, 1, 1])
     with pytest.raises(InputError, match="a mirrored .left-handed. frame maps .* far better than any rigid motion"):
         read_registration(tmp_path / "pts.csv", 1e-3)
+
+
+@pytest.mark.parametrize("where", ["cell", "row"])
+def test_a_sigma_below_a_nanometre_is_refused(tmp_path, where):
+    # sweep 12B: sigma = 1e-300 loaded, and calib identify died in an eigen-decomposition (a traceback)
+    d = make_set(tmp_path)
+    if where == "cell":
+        edit_cell(d, "sigma = 0.008000", "sigma = 1e-300")
+        expect_error(d, "[instrument] sigma", ">= 1e-06")
+    else:
+        rows = read_rows(d / "poses.csv")
+        rows[0].append("sigma")
+        for i, r in enumerate(rows[1:]):
+            r.append("1e-300" if i == 2 else "0.01")
+        write_rows(d / "poses.csv", rows)
+        expect_error(d, str(d / "poses.csv"), "row 4", "column 'sigma'", ">= 1e-06 (1 nm)")
