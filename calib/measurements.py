@@ -421,6 +421,8 @@ ROTATION_UNDETERMINED = np.radians(1.0)  # a frame's rotation known no better th
 # is 17 mm at 1 m, more than any error a calibration corrects
 MIRROR_P = 1e-3  # a reflection that explains the points this much better than a rotation is not chance (F-test)
 RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
+SPREAD = (0.01, 50.0)  # m: the RMS distance of taught registration points from their centre, a workspace's; metre
+# points read as mm spread 0.25 "mm" (and registered without a word), mm points read as m 250 "m"
 
 
 def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -440,6 +442,10 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if np.linalg.svd(centred, compute_uv=False)[1] < 1e-6 * max(np.abs(centred).max(), 1e-12):
         raise InputError(f"{path}: the base-frame points are collinear: the rotation about their line is undefined")
     size = lambda p: np.sqrt(np.mean(np.sum((p - p.mean(axis=0)) ** 2, axis=1)))  # noqa: E731
+    if not SPREAD[0] <= size(base) <= SPREAD[1]:
+        raise InputError(f"{path}: the base-frame points lie {size(base) / L:.4g} (in the file's unit) from their "
+                         f"centre (RMS): taught points span a robot's workspace, {SPREAD[0] / L:g} to "
+                         f"{SPREAD[1] / L:g} in that unit: are they in another length unit (--unit)?")
     ratio = size(meas) / size(base)
     if abs(ratio - 1) > RIGID:
         raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "

@@ -389,16 +389,22 @@ def _edited_points(tmp_path, edit):
     return path
 
 
-def _base_in_metres(rows):
+def _base_in_metres(rows, columns=("x_base", "y_base", "z_base")):
     for r in rows:
-        for c in ("x_base", "y_base", "z_base"):
+        for c in columns:
             r[c] = f"{float(r[c]) / 1000:.9f}"
+
+
+def _all_in_metres(rows):
+    _base_in_metres(rows, ("x_base", "y_base", "z_base", "x", "y", "z"))
 
 
 @pytest.mark.parametrize("edit, unit, words", [
     (lambda rows: rows[2].update(point="P1"), "mm", ["row 4, column 'point'", "'P1' is given twice"]),
     (lambda rows: rows[0].update(point=" "), "mm", ["row 2, column 'point': empty label"]),
-    (_base_in_metres, "mm", ["no rigid motion", "one length unit"]),
+    (_base_in_metres, "mm", ["lie 0.", "from their centre", "another length unit (--unit)"]),
+    # sweep 12B: every point in metres read as mm registered without a word (xyz 1000 times too small)
+    (_all_in_metres, "mm", ["lie 0.", "from their centre", "another length unit (--unit)"]),
     (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument"]),  # mm read as m
     (lambda rows: rows[1].update(x="1e300"), "mm", ["row 3", "more than 1000 m from the instrument"]),
 ])
