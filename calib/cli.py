@@ -547,7 +547,8 @@ def cmd_compensate(args) -> None:
     from calib.pose_lists import compensation_csv, read_cartesian_targets
     from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
-    from calib.workflows.compensate import compensate, nominal_for, summary
+    from calib.robots.model_file import nominal_for
+    from calib.workflows.compensate import compensate, summary
 
     inputs = [*_model_inputs(args.model), args.targets, *_model_inputs(args.nominal)]
     check_output_file(args.out, inputs, args.force)
@@ -586,7 +587,7 @@ def cmd_compensate(args) -> None:
 
 
 def cmd_export(args) -> None:
-    from calib.robots.model_file import load_model
+    from calib.robots.model_file import load_model, nominal_for
     from calib.workflows.export import write_exports
 
     if not (args.urdf or args.table or args.changes):
@@ -594,7 +595,7 @@ def cmd_export(args) -> None:
     if bool(args.changes) != bool(args.out):
         raise InputError("--changes NOMINAL and --out CHANGES go together")
     model = load_model(args.model)
-    nominal = load_model(args.changes) if args.changes else None
+    nominal = nominal_for(model, args.changes) if args.changes else None
     inputs = [*_model_inputs(args.model), *_model_inputs(args.changes)]
     for path in write_exports(model, urdf=args.urdf, table=args.table, changes_nominal=nominal, changes=args.out,
                               measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):

@@ -19,7 +19,8 @@ import pytest
 from calib.workflows.identify import calibrate
 from calib.cli import main
 from calib.pose_lists import CartesianTargets, read_cartesian_targets
-from calib.workflows.compensate import compensate, nominal_for, tool_transform
+from calib.robots.model_file import nominal_for
+from calib.workflows.compensate import compensate, tool_transform
 from calib.errors import InputError, ReachError
 from calib.frames import apply_transform, invert_transform, make_transform, rpy_to_matrix, so3_log
 from calib.measurements import load_set

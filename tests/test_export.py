@@ -352,3 +352,15 @@ def test_changes_of_a_urdf_chain_show_its_placements_turns(tmp_path):
     for name in names:
         if name.rsplit(".", 1)[1] in ("roll", "pitch", "yaw"):
             assert float(rows[name]["change"]) == pytest.approx(math.degrees(turn.get(name, 0.0)), abs=1e-6)
+
+
+def test_changes_from_another_robots_nominal_are_refused(tmp_path, capsys):
+    # sweep 12B: a UR5 calibration's changes from abb_irb120 were written (j2.a -694.6 mm, twists 180 deg): now
+    # the nominal model is checked as calib compensate --nominal checks it
+    model = tmp_path / "ur5.toml"
+    save_model(load_model("ur5"), model)
+    assert main(["export", str(model), "--changes", "abb_irb120", "--out", str(tmp_path / "changes")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not the nominal of this calibration" in err[0], err
+    assert not list(tmp_path.glob("changes*"))
+    assert main(["export", str(model), "--changes", "ur5", "--out", str(tmp_path / "changes")]) == 0

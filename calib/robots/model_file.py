@@ -18,7 +18,8 @@ import numpy as np
 from calib.errors import InputError, ModelError
 from calib.frames import transform_from_xyz_rpy, xyz_rpy_from_transform
 from calib.inputs import Table, check_keys, closest, finite, read_toml, toml_key, toml_string, vector
-from calib.robots.chain import CONVENTIONS, PRISMATIC, REVOLUTE, Chain, Joint
+from calib.robots.chain import (CONVENTIONS, LENGTH_CHANGE_FAIL, PRISMATIC, REVOLUTE, Chain, Joint,
+                                length_parameters, parameter_names, parameter_values)
 from calib.robots.model import LinkMass, RobotModel
 from calib.robots.urdf import load_urdf_chain
 from calib.units import ANGLE, LENGTH, angle_factor, length_factor
@@ -292,3 +293,35 @@ def model_to_toml(model: RobotModel) -> str:
 def save_model(model: RobotModel, path: Path) -> None:
     """Write the model file."""
     Path(path).write_text(model_to_toml(model))
+
+
+def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None) -> RobotModel:
+    """The nominal model: ``spec`` (built-in name or path), default the built-in named like the calibrated
+    model's chain; checked to have the same joints."""
+    if spec is None:
+        name = calibrated.chain.name
+        if name not in builtin_names():
+            raise InputError(f"no built-in model named {name!r} (the calibrated model's name): give the nominal "
+                             f"model with --nominal NAME|PATH (built-ins: {', '.join(builtin_names())})")
+        spec = name
+    nominal = load_model(spec, base_dir)
+    if nominal.chain.joint_names != calibrated.chain.joint_names:
+        raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
+                         f"model's {calibrated.chain.joint_names}")
+    if nominal.chain.convention != calibrated.chain.convention:
+        raise InputError(f"nominal model {spec!r}: convention {nominal.chain.convention!r}, the calibrated model's "
+                         f"is {calibrated.chain.convention!r}: not the nominal of this calibration")
+    for a, b in zip(nominal.chain.joints, calibrated.chain.joints):  # a calibration moves no joint's direction
+        if (a.kind, a.sign, a.axis) != (b.kind, b.sign, b.axis):
+            raise InputError(f"nominal model {spec!r}: joint {a.name} is {a.kind}, sign {a.sign:+d}, axis {a.axis}; "
+                             f"in the calibrated model {b.kind}, sign {b.sign:+d}, axis {b.axis}: not the nominal of "
+                             f"this calibration")
+    names = parameter_names(nominal.chain)
+    moved = np.abs(parameter_values(calibrated.chain, nominal.chain) - parameter_values(nominal.chain))
+    lengths = length_parameters(nominal.chain)
+    if moved[lengths].max(initial=0.0) > LENGTH_CHANGE_FAIL * nominal.chain.reach:
+        k = int(np.flatnonzero(lengths)[np.argmax(moved[lengths])])
+        raise InputError(f"nominal model {spec!r}: {names[k]} differs from the calibrated model's by "
+                         f"{moved[k] * 1e3:.4g} mm, more than {LENGTH_CHANGE_FAIL:.0%} of the robot's reach: not the "
+                         f"nominal of this calibration (another robot's model?)")
+    return nominal

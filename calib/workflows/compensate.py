@@ -25,7 +25,6 @@ Angles a, b, c are the ISO 9283 convention of :mod:`calib.frames`: ``R = Rz(c) R
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -33,11 +32,9 @@ from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flag_tuple, is_6r
-from calib.robots.chain import LENGTH_CHANGE_FAIL, length_parameters, parameter_names, parameter_values
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
-from calib.robots.model_file import builtin_names, load_model
 from calib.robots.predict import commanded_joints, effective_joints, target_transforms
 from calib.units import angle_factor, length_factor
 
@@ -75,38 +72,6 @@ class Compensation:
         (``factors``: SI per unit, per joint); NaN where the nominal model does not reach the target."""
         dq = np.max(np.abs(self.q - self.q_nominal) / factors, axis=1)
         return np.where(self.nominal_reached, dq, np.nan)
-
-
-def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None) -> RobotModel:
-    """The nominal model: ``spec`` (built-in name or path), default the built-in named like the calibrated
-    model's chain; checked to have the same joints."""
-    if spec is None:
-        name = calibrated.chain.name
-        if name not in builtin_names():
-            raise InputError(f"no built-in model named {name!r} (the calibrated model's name): give the nominal "
-                             f"model with --nominal NAME|PATH (built-ins: {', '.join(builtin_names())})")
-        spec = name
-    nominal = load_model(spec, base_dir)
-    if nominal.chain.joint_names != calibrated.chain.joint_names:
-        raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
-                         f"model's {calibrated.chain.joint_names}")
-    if nominal.chain.convention != calibrated.chain.convention:
-        raise InputError(f"nominal model {spec!r}: convention {nominal.chain.convention!r}, the calibrated model's "
-                         f"is {calibrated.chain.convention!r}: not the nominal of this calibration")
-    for a, b in zip(nominal.chain.joints, calibrated.chain.joints):  # a calibration moves no joint's direction
-        if (a.kind, a.sign, a.axis) != (b.kind, b.sign, b.axis):
-            raise InputError(f"nominal model {spec!r}: joint {a.name} is {a.kind}, sign {a.sign:+d}, axis {a.axis}; "
-                             f"in the calibrated model {b.kind}, sign {b.sign:+d}, axis {b.axis}: not the nominal of "
-                             f"this calibration")
-    names = parameter_names(nominal.chain)
-    moved = np.abs(parameter_values(calibrated.chain, nominal.chain) - parameter_values(nominal.chain))
-    lengths = length_parameters(nominal.chain)
-    if moved[lengths].max(initial=0.0) > LENGTH_CHANGE_FAIL * nominal.chain.reach:
-        k = int(np.flatnonzero(lengths)[np.argmax(moved[lengths])])
-        raise InputError(f"nominal model {spec!r}: {names[k]} differs from the calibrated model's by "
-                         f"{moved[k] * 1e3:.4g} mm, more than {LENGTH_CHANGE_FAIL:.0%} of the robot's reach: not the "
-                         f"nominal of this calibration (another robot's model?)")
-    return nominal
 
 
 def tool_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.ndarray]:
