@@ -3,6 +3,8 @@
 hidden poses, against a finite-difference propagation, and through `calib predict`."""
 
 import csv
+import re
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -114,6 +116,17 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
                  str(tmp_path / "p4.csv"), "--result", str(tmp_path / "reg" / "result.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "is not this model's" in err[0] and "base.tx" in err[0], err
+    # a model.toml whose kinematics were edited after the identification (sweep 12B: j2's a by 5 mm, the
+    # identification's sigma given for it)
+    edited = tmp_path / "edited"
+    shutil.copytree(tmp_path / "cal", edited)
+    text = (edited / "model.toml").read_text()
+    a2 = re.findall(r"(?m)^a = (-4[0-9.]+)$", text)[0]
+    (edited / "model.toml").write_text(text.replace(f"a = {a2}\n", f"a = {float(a2) - 5}\n", 1))
+    assert main(["predict", str(edited / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(tmp_path / "p5.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "is not this model's" in err[0] and "j2.a" in err[0], err
 
 
 @pytest.mark.parametrize("with_sigma", [False, True])

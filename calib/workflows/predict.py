@@ -11,7 +11,9 @@ import numpy as np
 from calib.errors import InputError
 from calib.inputs import read_text
 from calib.robots.model import RobotModel
-from calib.units import LENGTH
+from calib.frames import wrap_angle
+from calib.robots.chain import length_parameters, parameter_names, parameter_values
+from calib.units import ANGLE, LENGTH
 from identification.flange import flange_functions
 from identification.parameters import parameter_set
 from identification.problem import Data, Problem, State
@@ -58,18 +60,26 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
 
 
 def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
-    """The first estimate of result.json's ``parameters`` rows (targets, instrument-to-base translation) that is
-    not ``model``'s value (to 1 nm: both files hold the fit's numbers in full), described; None if all agree."""
+    """The first estimate of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
+    translation) that is not ``model``'s value (to 1 nm, 1 nrad: both files hold the fit's numbers in full; a
+    URDF placement's lengths only, its rotations being turns from an origin model.toml does not keep),
+    described; None if all agree."""
     values = {f"{t}.{c}": v for t, p in model.targets.items() for c, v in zip("xyz", p[:3])}
     if model.measurement_to_base is not None:
         values |= {f"base.t{c}": v for c, v in zip("xyz", model.measurement_to_base[:3, 3])}
+    chain = model.chain
+    lengths = length_parameters(chain)
+    values |= {n: v for n, v, is_length in zip(parameter_names(chain), parameter_values(chain), lengths)
+               if is_length or chain.convention != "urdf"}
+    values |= {f"{joint}.k": v for joint, v in model.compliance.items()}
+    factors = {**LENGTH, **ANGLE, "rad/(N m)": 1.0, "m/N": 1.0}  # compliances: SI in result.json
     try:
         for row in parameters:
             name, unit = str(row["name"]), row["unit"]
-            if name in values and unit in LENGTH and row["status"] == "estimated":
-                got = float(row["estimate"]) * LENGTH[unit]
-                if abs(got - values[name]) > 1e-9 + 1e-12 * abs(values[name]):
-                    return f"{name} ({row['estimate']} {unit}, the model {values[name] / LENGTH[unit]})"
+            if name in values and row["status"] == "estimated" and unit in factors:
+                off = float(row["estimate"]) * factors[unit] - values[name]
+                if abs(wrap_angle(off) if unit in ANGLE else off) > 1e-9 + 1e-12 * abs(values[name]):
+                    return f"{name} ({row['estimate']} {unit}, the model {values[name] / factors[unit]})"
     except (KeyError, TypeError, ValueError) as exc:
         raise InputError(f"{path}: parameters: expected [{{name, unit, estimate, status}}, ...] "
                          f"({type(exc).__name__}: {exc})") from None
