@@ -18,8 +18,8 @@ from calib.inputs import Table, closest, present, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import (MAX_DISTANCE, check_limits, check_unique, degrees_hint, numeric_column, positions,
-                          radians_hint, read_joints, read_table, require_columns, text_column)
+from calib.tables import (MAX_DISTANCE, check_limits, check_pose_joints, check_unique, degrees_hint, numeric_column,
+                          positions, radians_hint, read_joints, read_table, require_columns, text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
@@ -201,12 +201,7 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
                          f"is far outside the joint limits: not a joint reading (beyond {MAX_JOINT:g} rad / m)"
                          f"{degrees_hint(q, model.chain, A)}")
     xyz = positions(path, header, rows, ("x", "y", "z"), L, "the instrument", "not a measurement in [units] length")
-    _, first, which = np.unique(pose, return_index=True, return_inverse=True)
-    differ = np.abs(q - q[first[which.ravel()]]).max(axis=1) > 1e-12  # each row against its pose's first row
-    if (bad := np.flatnonzero(differ)).size:
-        i, j = bad[0], first[which.ravel()[bad[0]]]
-        raise InputError(f"{path}: row {i + 2}: pose {str(pose[i])!r} has joint values that disagree with row "
-                         f"{j + 2}")
+    check_pose_joints(path, pose, q)
     check_limits(path, q, rownum, model.chain, L, A, limit_margin)
     if warnings is not None and (hint := radians_hint(q, model.chain, A)):
         warnings.append(f"{path}: {hint}")

@@ -24,8 +24,8 @@ from calib.inputs import closest
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
-from calib.tables import (check_unique, csv_rows, has_joint_columns, numeric_column, positions, read_joints, read_table,
-                          require_columns, text_column)
+from calib.tables import (check_pose_joints, check_unique, csv_rows, has_joint_columns, numeric_column, positions,
+                          read_joints, read_table, require_columns, text_column)
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
@@ -53,6 +53,7 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{exc} (a reading at an end stop, as a set read with a [robot] limit_margin holds? "
                          f"--limit-margin M accepts joints up to M beyond)") from None
     poses = list(text_column(path, header, rows, "pose"))
+    check_pose_joints(path, poses, q)
     targets = list(text_column(path, header, rows, "target")) if "target" in header else [target] * len(rows)
     for i, t in enumerate(targets):
         if t not in model.targets:

@@ -200,6 +200,17 @@ def check_unique(path: Path, labels: list[str], column: str) -> None:
             raise InputError(f"{path}: row {i + 2}, column {column!r}: {label!r} is given twice (row {first[label] + 2})")
 
 
+def check_pose_joints(path, pose, q: np.ndarray) -> None:
+    """InputError naming the first row whose joints q (n, dof) differ from those of its pose label's first row
+    (a pose is one configuration, its rows the targets or readings measured there)."""
+    _, first, which = np.unique(np.asarray(pose), return_index=True, return_inverse=True)
+    differ = np.abs(q - q[first[which.ravel()]]).max(axis=1, initial=0.0) > 1e-12  # against the pose's first row
+    if (bad := np.flatnonzero(differ)).size:
+        i, j = bad[0], first[which.ravel()[bad[0]]]
+        raise InputError(f"{path}: row {i + 2}: pose {str(pose[i])!r} has joint values that disagree with row "
+                         f"{j + 2}")
+
+
 def read_joints(path: Path, header: list[str], rows: list[list[str]], chain: Chain, L: float, A: float,
                 margin: float | None = 0.0) -> np.ndarray:
     """(n, dof) joint values (SI) of the columns q1..qN, given in the file's units (L m and A rad per unit

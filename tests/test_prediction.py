@@ -211,3 +211,16 @@ def test_joint_distances_count_a_prismatic_joints_travel_as_a_turn_at_the_reach(
     out = accuracy_map(model, Covariance((), np.zeros((0, 0))), q_cal, "T", q_val=np.array([[0.1 + 0.004, 0.0]]))
     # 4 mm of lift at a reach of 0.4 m: 0.01 rad, RMS over the 2 joints
     assert out["validation_distance_deg"][0] == pytest.approx(np.degrees(0.01 / np.sqrt(2)), rel=1e-9)
+
+
+def test_a_pose_label_with_two_configurations_is_refused(tmp_path, capsys):
+    # sweep 12B: predict wrote two rows of pose A at different joints (poses.csv refuses the same)
+    model = tmp_path / "ur5.toml"
+    (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-90,60,0,45,0\nB,0,-80,60,0,45,0\nA,0,-80,60,0,45,0\n")
+    from calib.robots.model_file import save_model
+    from dataclasses import replace as with_
+
+    save_model(with_(load_model("ur5"), targets={"T1": np.array([0.0, 0.0, 0.1])}), model)
+    assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1", "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "row 4: pose 'A' has joint values that disagree with row 2" in err[0], err
