@@ -42,10 +42,19 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
         if lines and max(map(len, lines)) > MAX_FIELD:
             big = next(i for i, line in enumerate(lines) if len(line) > MAX_FIELD)
             raise InputError(f"{path}: line {big + 1}: over {MAX_FIELD} characters: not a table of measurements")
+        rows, reader, line = [], csv.reader(io.StringIO(text, newline="")), 0
         try:
-            rows = list(csv.reader(io.StringIO(text, newline="")))
+            for row in reader:
+                if reader.line_num > line + 1 and any("\n" in f or "\r" in f for f in row):
+                    raise InputError(f"{path}: line {line + 1}: a quoted field runs over {reader.line_num - line} "
+                                     f"lines (an unmatched '\"'?): a table of measurements has one row per line")
+                rows.append(row)
+                line = reader.line_num
         except csv.Error as exc:
             raise InputError(f"{path}: not a valid CSV file: {exc}") from None
+    for i, r in enumerate(rows):  # an .xlsx cell, or a CSV field the line check let through
+        if r and max(map(len, r)) > MAX_FIELD:
+            raise InputError(f"{path}: row {i + 1}: a field over {MAX_FIELD} characters: not a table of measurements")
     while rows and not "".join(rows[-1]).strip():
         rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
     if not rows:
@@ -131,7 +140,9 @@ def require_columns(path: Path, header: list[str], names) -> None:
     """Error naming the first of ``names`` missing from ``header``."""
     for name in names:
         if name not in header:
-            raise InputError(f"{path}: missing column {name!r} (columns: {', '.join(header)})")
+            shown = [h if len(h) <= 30 else h[:27] + "..." for h in header[:12]]
+            raise InputError(f"{path}: missing column {name!r} (columns: {', '.join(shown)}"
+                             f"{f', ... {len(header)} in all' if len(header) > 12 else ''})")
 
 
 def has_joint_columns(header: list[str]) -> bool:

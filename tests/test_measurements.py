@@ -248,6 +248,30 @@ def test_xlsx_equivalent_to_csv(tmp_path):
     ws.cell(row=5, column=rows[0].index("q3") + 1, value="n/a")  # row numbering as in the csv
     wb.save(d / "poses.xlsx")
     expect_error(d, str(d / "poses.xlsx"), "row 5", "column 'q3'", "not a number")
+    ws.cell(row=5, column=rows[0].index("q3") + 1, value=float(rows[4][rows[0].index("q3")]))
+    ws.cell(row=7, column=1, value="P" * 70000)  # sweep 12B: the CSV rule on field length, not applied here
+    wb.save(d / "poses.xlsx")
+    expect_error(d, str(d / "poses.xlsx"), "row 7", "a field over 65536 characters")
+
+
+@pytest.mark.parametrize("line", [1, 5])
+def test_an_unmatched_quote_is_named_on_one_line(tmp_path, line):
+    # sweep 12B: the quoted field ran to the end of the file, and the missing-column error echoed all of it
+    d = make_set(tmp_path)
+    lines = (d / "poses.csv").read_text().splitlines(True)
+    lines[line - 1] = '"' + lines[line - 1]
+    (d / "poses.csv").write_text("".join(lines))
+    msg = expect_error(d, str(d / "poses.csv"), f"line {line}: a quoted field runs over", "unmatched")
+    assert len(msg) < 300
+
+
+def test_a_missing_column_lists_a_long_header_shortly(tmp_path):
+    d = make_set(tmp_path)
+    lines = (d / "poses.csv").read_text().splitlines(True)
+    lines[0] = lines[0].replace("pose,", "p0se,").rstrip("\n") + "".join(f",extra{k}_{'x' * 40}" for k in range(50)) + "\n"
+    (d / "poses.csv").write_text("".join(lines))
+    msg = expect_error(d, "missing column 'pose'", "... 61 in all")
+    assert len(msg) < 600
 
 
 def test_extra_columns_ignored(tmp_path):
