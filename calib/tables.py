@@ -52,9 +52,6 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
                 line = reader.line_num
         except csv.Error as exc:
             raise InputError(f"{path}: not a valid CSV file: {exc}") from None
-    for i, r in enumerate(rows):  # a CSV field the line check let through (an .xlsx cell holds 32767 at most)
-        if r and max(map(len, r)) > MAX_FIELD:
-            raise InputError(f"{path}: row {i + 1}: a field over {MAX_FIELD} characters: not a table of measurements")
     while rows and not "".join(rows[-1]).strip():
         rows.pop()  # trailing blank lines; interior ones are errors so that row numbers stay the file's
     if not rows:
