@@ -213,3 +213,21 @@ def test_a_singular_fit_is_a_one_line_error_not_a_traceback(tmp_path):
         path.write_text("\n".join(",".join(r) for r in rows) + "\n")
     with pytest.raises(FitError, match="singular"):
         calibrate(load_set(tmp_path / "s"))
+
+
+def test_a_negative_compliance_is_named(tmp_path, monkeypatch):
+    # sweep 12C: TIAGo's arm_5_joint.k came out negative (a joint stiffer than rigid) without a word; here a
+    # virtual AUBO-i5 whose j2 really bends the wrong way, -1e-4 rad/(N m), as an error the compliance absorbs
+    import calib.virtual_cell as vc
+
+    make = vc.make_cell
+
+    def negative(*args, **kwargs):
+        cell = make(*args, **kwargs)
+        return replace(cell, truth=replace(cell.truth, compliance={**cell.truth.compliance, "j2": -1e-4}))
+
+    monkeypatch.setattr(vc, "make_cell", negative)
+    simulate_set("aubo_i5", tmp_path / "s", 40, 0, seed=2, compliance=True)
+    r = calibrate(load_set(tmp_path / "s"), level="compliance")
+    assert r.status == "warning"
+    assert [x for x in r.reasons if "negative by" in x] == [next(x for x in r.reasons if x.startswith("j2.k = -"))]

@@ -50,7 +50,8 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
 - **warning** when an estimated kinematic parameter's standard deviation exceeds 1 mm or 1 mrad (the data
   determine it worse than the errors a calibration corrects), when the scaled condition number exceeds 1000
   (columns of 1 mm / 1 mrad, rows / sigma: the weakest combination is known 1000x worse than the strongest),
-  when a compliance's standard deviation is as large as its estimate (it is not determined), when an estimate
+  when a compliance's standard deviation is as large as its estimate (it is not determined) or it is negative by
+  more than 2 standard deviations (no joint is stiffer than rigid: it absorbs other errors), when an estimate
   sits at a bound of [bounds], when there are fewer than 3 measured coordinates per estimated parameter (a fit
   with fewer measurements than parameters, and one more to estimate the noise, is refused by the solver), when
   more than 10 % of the calibration rows were excluded as gross errors (the robust start finds up to just under
@@ -78,6 +79,7 @@ from identification.solver import REDUNDANCY, Fit, identifiability, identify
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
 SIGMA_HAT_LOW = 0.3
+NEGATIVE_SIGMAS = 2.0  # a compliance this many sigmas below zero is not a joint's (a stiff one's is there 2 % of the time)
 VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
@@ -250,9 +252,16 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(f"poorly conditioned: scaled condition number {cond:.3g} (above {CONDITION_WARN:g}); more "
                     f"varied poses, or fewer parameters, would determine the estimates better")
     for k, i in enumerate(after.estimated):
-        if ps.compliance.start <= i < ps.compliance.stop and std[k] >= abs(after.state.x[i]):
-            warn.append(f"{ps.names[i]} = {after.state.x[i]:.3g} +- {std[k]:.2g} {ps.units[i]}: not determined by "
-                        f"these poses (its uncertainty is as large as the estimate)")
+        if not ps.compliance.start <= i < ps.compliance.stop:
+            continue
+        x = after.state.x[i]
+        if std[k] >= abs(x):
+            warn.append(f"{ps.names[i]} = {x:.3g} +- {std[k]:.2g} {ps.units[i]}: not determined by these poses (its "
+                        f"uncertainty is as large as the estimate)")
+        elif x + NEGATIVE_SIGMAS * std[k] < 0:
+            warn.append(f"{ps.names[i]} = {x:.3g} +- {std[k]:.2g} {ps.units[i]}: negative by {-x / std[k]:.2g} sigma, "
+                        f"a joint stiffer than rigid: the compliance absorbs other errors (the mass model, the "
+                        f"geometry), not the joint's deflection")
     at_bound = []
     if bounds is not None:
         lo, hi = bounds
