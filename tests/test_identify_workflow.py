@@ -231,3 +231,46 @@ def test_a_negative_compliance_is_named(tmp_path, monkeypatch):
     r = calibrate(load_set(tmp_path / "s"), level="compliance")
     assert r.status == "warning"
     assert [x for x in r.reasons if "negative by" in x] == [next(x for x in r.reasons if x.startswith("j2.k = -"))]
+
+
+def _six_dof_set(tmp_path, angle_sigma: str, seed: int = 4):
+    """A virtual UR5 set with a 6-DoF probe's orientations (0.005 deg noise per axis) and cell.toml's
+    [instrument] angle_sigma as written (in [units] angle, deg)."""
+    import csv
+    import io
+
+    from calib.frames import matrix_to_quat, so3_exp
+    from calib.robots.model_file import load_model
+    from calib.robots.predict import predict_poses
+
+    d = tmp_path / "six"
+    simulate_set("ur5", d, 30, 0, seed=seed)
+    truth = load_model(d / "truth.toml")
+    rows = list(csv.reader(io.StringIO((d / "poses.csv").read_text())))
+    header, body = rows[0], rows[1:]
+    q = np.radians([[float(r[header.index(f"q{k}")]) for k in range(1, 7)] for r in body])
+    truth_poses = predict_poses(truth, q, [r[header.index("target")] for r in body])
+    rng = np.random.default_rng(seed)
+    R = np.array([T[:3, :3] @ so3_exp(np.radians(0.005) * rng.standard_normal(3)) for T in truth_poses])
+    quat = matrix_to_quat(R)
+    out = [header + ["qw", "qx", "qy", "qz"]] + [r + [f"{v:.12f}" for v in qt] for r, qt in zip(body, quat)]
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(out)
+    (d / "poses.csv").write_text(buf.getvalue())
+    text = (d / "cell.toml").read_text()
+    (d / "cell.toml").write_text(text.replace("[instrument]\n", f"[instrument]\nangle_sigma = {angle_sigma}\n", 1))
+    return load_set(d)
+
+
+@pytest.mark.parametrize("written, status, words", [
+    ("0.005", "ok", None),  # as declared: orientations at their noise
+    ("0.5", "warning", "the residuals of the orientations are only"),  # declared 100x too large (sweep 12A)
+    ("8.72665e-05", "failed", "is it written in rad?"),  # 0.005 deg written in rad under deg (sweep 12A)
+])
+def test_the_orientations_are_judged_against_their_own_sigma(tmp_path, written, status, words):
+    # sweep 12A: an angle_sigma 100 times too large (orientations 0.1 sigma, worse after than before) passed as
+    # ok, the positions' sigma_hat hiding it; one written in the other unit failed with a hint to the quaternions
+    r = calibrate(_six_dof_set(tmp_path, written), select="none")
+    assert r.status == status, r.reasons
+    if words:
+        assert words in r.reasons[0], r.reasons

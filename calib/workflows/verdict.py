@@ -71,6 +71,7 @@ from scipy.special import betainc
 from calib.measurements import MeasurementSet
 from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
+from calib.units import ANGLE
 from identification.candidates import joint_box
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
@@ -174,6 +175,12 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
+    low_angles = [c for c in channels(problem, after) if c[1] == f" of the {ORIENTATIONS}" and c[0] < SIGMA_HAT_LOW]
+    if level != "registration" and low_angles and s >= SIGMA_HAT_LOW:  # the positions fine: the orientations alone
+        a = low_angles[0][0]
+        warn.append(angle_sigma_hint(mset, a) or
+                    f"the residuals of the orientations are only {a:.2g} times the declared angle_sigma: it is too "
+                    f"large (the orientations then weigh too little in the fit), or not in [units] angle")
     excluded = len(after.outliers)
     if excluded > EXCLUDED_WARN * problem.m:
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
@@ -357,17 +364,41 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
-def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
-    """(sigma_hat, "") of a fit; for 6-DoF rows the larger of the positions' and the orientations' sigma_hat
-    (each channel's residuals over its share of the degrees of freedom) and which (" of the positions"): the
-    orientations, often well within their sigma, must not hide positions that are not."""
+def channels(problem: Problem, fit: Fit) -> list[tuple[float, str]]:
+    """[(sigma_hat, "")] of a fit; for 6-DoF rows the positions' and the orientations' sigma_hat (each channel's
+    residuals over its share of the degrees of freedom) and which (" of the positions", " of the orientations")."""
     if not problem.six_dof:
-        return fit.sigma_hat, ""
+        return [(fit.sigma_hat, "")]
     r = problem.residuals(fit.state, fit.weights).reshape(problem.m, 6)[fit.weights > 0]
     share = 1.0 - len(fit.estimated) / max(r.size, 1)  # degrees of freedom per coordinate
-    out = [(float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300))), f" of the {name}")
-           for name, c in (("positions", slice(0, 3)), ("orientations", slice(3, 6)))]
-    return max(out)
+    return [(float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300))), f" of the {name}")
+            for name, c in (("positions", slice(0, 3)), (ORIENTATIONS, slice(3, 6)))]
+
+
+ORIENTATIONS = "orientations"
+
+
+def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
+    """The larger of :func:`channels`: the orientations, often well within their sigma, must not hide positions
+    that are not."""
+    return max(channels(problem, fit))
+
+
+def angle_sigma_hint(mset: MeasurementSet, s: float) -> str | None:
+    """When the orientations fit to ``s`` times a declared [instrument] angle_sigma, far from 1, and to a plausible
+    multiple of it read in the other angle unit (a value in rad written under deg, or the reverse): the
+    sentence that says so; None otherwise."""
+    declared = mset.instrument.angle_sigma
+    if declared is None or not np.isfinite(s):
+        return None
+    value, unit = declared / ANGLE[mset.angle_unit], mset.angle_unit
+    for other, factor in ANGLE.items():
+        read = s * ANGLE[unit] / factor  # the same residuals against the value read in the other unit
+        if other != unit and SIGMA_HAT_LOW <= read <= SIGMA_HAT_WARN:
+            return (f"{mset.path / 'cell.toml'} [instrument] angle_sigma = {value:g} ([units] angle {unit}): the "
+                    f"orientations fit to {s:.3g} times it, to {read:.3g} times it read in {other}: is it written "
+                    f"in {other}?")
+    return None
 
 
 def coverage_warning(share: float, rows: int, poses: int) -> str | None:
@@ -387,12 +418,15 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
     return 1.0 if k >= n else float(betainc(n - k, k + 1, 1.0 - p))
 
 
-def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False) -> list[str]:
+def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
+             orientations: float | None = None) -> list[str]:
     """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`readings`) of the
     calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given (and
     less than a robot can be off its model), best first; the same for the validation rows with the calibrated
     ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
     offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it.
+    ``orientations``: the fit's orientation sigma_hat (6-DoF rows), for :func:`angle_sigma_hint` (before a
+    misread orientation is suggested).
     Nothing when the nominal model already registers to the noise (no misreading to find); only the
     misreadings when the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say
     where)."""
@@ -417,6 +451,8 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False) -
     if out or explained:
         return out
     if cal.quat is not None and level != "registration":
+        if orientations is not None and (hint := angle_sigma_hint(mset, orientations)):
+            return [hint]
         s = _level_sigma_hat(mset, level)
         if s <= SIGMA_HAT_FAIL:
             return [f"{cal.source.name}: the positions alone fit at this level to {s:.3g} times the declared "
