@@ -253,6 +253,7 @@ def _print_summary(result) -> None:
             print(f"{label:<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm))
                   + f"{b.n:7d}")
     for label, block in (result.orientation or {}).items():
+        label = {"validation_without_flagged": "  unflagged"}.get(label, label)  # the rows not flagged
         for when, b in (("before", block.before), ("after", block.after)):
             print(f"{label + ' deg':<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_deg, b.mean_deg, b.p95_deg,
                                                                                b.max_deg)) + f"{b.n:7d}")

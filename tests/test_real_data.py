@@ -91,6 +91,13 @@ def test_ur5_held_out_poses(tmp_path):
     assert r.validation_without_flagged.before.rms_mm == pytest.approx(1.448, abs=SLACK)  # regression pin
     assert r.validation_without_flagged.after.rms_mm == pytest.approx(0.359, abs=SLACK)  # regression pin
     assert r.status == "warning" and any("inconsistent measurements" in x for x in r.reasons)
+    # the orientations too (sweep 12A: only the every-row 29.2 deg was given, pose 18's)
+    angles = r.orientation["validation_without_flagged"]
+    assert angles.after.n == r.validation_without_flagged.after.n == 35
+    assert angles.after.rms_deg < 0.1 < 20 < r.orientation["validation"].after.rms_deg  # regression pin: 0.054
+    from calib.report.page import improvement_text
+
+    assert improvement_text(r, 1.0) == "1.00x better (validation, every row); 4.03x better without the flagged rows"
     # the readings share 0.108 mm per pose that no covariance term describes: far fewer than 95 % of the
     # validation errors inside the predicted bound, said (sweep 8; regression pin)
     assert any(f"only {r.prediction['validation_within_95']:.0%} of the 41 validation errors" in x

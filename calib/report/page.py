@@ -98,6 +98,20 @@ def summary_rows(result: CalibrationResult) -> list[list]:
     return rows
 
 
+ORIENTATION_ROWS = {"calibration": "calibration", "validation": "validation (every row)",
+                    "validation_without_flagged": "validation without the flagged rows"}
+
+
+def improvement_text(result: CalibrationResult, factor: float) -> str:
+    """The summary's improvement factor, saying which rows it is over (every validation row, or the calibration
+    rows), and without the flagged validation rows when some are flagged."""
+    text = change_text(factor) + (" (validation, every row)" if result.validation else " (calibration rows)")
+    w = result.validation_without_flagged if result.validation else None
+    if w is not None and w.after.rms_mm:
+        text += f"; {change_text(w.before.rms_mm / w.after.rms_mm)} without the flagged rows"
+    return text
+
+
 def change_text(factor: float) -> str:
     """An improvement factor (before / after) in words: "20x better", "4.03x better", "1.04x worse"."""
     x = factor if factor >= 1 else 1 / factor
@@ -265,7 +279,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
              ["calibration", f"{counts['calibration_poses']} poses, {counts['calibration_rows']} target measurements"],
              ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"
               + _registration_text(result.validation_registration)],
-             ["level", result.level], ["improvement factor", change_text(factor)]]
+             ["level", result.level], ["improvement factor", improvement_text(result, factor)]]
     noise = result.statistics.get("pose_noise")
     if noise:
         facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's "
@@ -278,7 +292,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     md += ["## 1. Summary", "", _md_table(["", ""], facts), "", _md_table(header, summary_rows(result)), ""]
     if result.orientation:
         oh = ["6-DoF probe orientation", "", "RMS deg", "mean deg", "p95 deg", "max deg", "n"]
-        orows = [[name, when, b.rms_deg, b.mean_deg, b.p95_deg, b.max_deg, b.n]
+        orows = [[ORIENTATION_ROWS.get(name, name), when, b.rms_deg, b.mean_deg, b.p95_deg, b.max_deg, b.n]
                  for name, block in result.orientation.items() for when, b in (("before", block.before),
                                                                                ("after", block.after))]
         h.append(_table(oh, orows, "summary"))

@@ -469,6 +469,9 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
                                                   AngleStats.of(cal.angle_after[kept]))}
         if val is not None and val.angle_after is not None:  # a validation file with orientations
             orientation["validation"] = BeforeAfter(AngleStats.of(val.angle_before), AngleStats.of(val.angle_after))
+            if val.outlier.any():  # secondary, as for the positions
+                orientation["validation_without_flagged"] = BeforeAfter(
+                    AngleStats.of(val.angle_before[~val.outlier]), AngleStats.of(val.angle_after[~val.outlier]))
     est_names = [ps.names[i] for i in after.estimated]
     std = after.std
     model, meas = mset.model, mset.calibration
