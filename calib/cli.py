@@ -589,7 +589,7 @@ def cmd_compensate(args) -> None:
 
 def cmd_export(args) -> None:
     from calib.robots.model_file import load_model, nominal_for
-    from calib.workflows.export import write_exports
+    from calib.workflows.export import DEFLECTION_POSES, deflection_left_out, write_exports
 
     if not (args.urdf or args.table or args.changes):
         raise InputError("nothing to do; give --urdf OUT.urdf, --table OUT and/or --changes NOMINAL --out OUT")
@@ -602,9 +602,13 @@ def cmd_export(args) -> None:
                               measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):
         print(f"wrote {path}")
     if model.compliance and (args.urdf or args.table):
+        rms, worst = deflection_left_out(model)
+        L = 1e-3 if model.length_unit == "mm" else 1.0
         print(f"warning: the model's joint compliance ([compliance]: {', '.join(model.compliance)}) is in neither "
               f"a URDF nor a DH table: the exported kinematics are the calibrated model without its gravity "
-              f"deflection (calib predict and calib compensate include it)", file=sys.stderr)
+              f"deflection, {rms / L:.3g} {model.length_unit} RMS ({worst / L:.3g} max) from the model over "
+              f"{DEFLECTION_POSES} random poses within the joint limits (calib predict and calib compensate "
+              f"include it)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------------- parser

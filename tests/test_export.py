@@ -364,3 +364,23 @@ def test_changes_from_another_robots_nominal_are_refused(tmp_path, capsys):
     assert len(err) == 1 and "not the nominal of this calibration" in err[0], err
     assert not list(tmp_path.glob("changes*"))
     assert main(["export", str(model), "--changes", "ur5", "--out", str(tmp_path / "changes")]) == 0
+
+
+def test_an_export_without_the_compliance_says_how_far_it_is_from_the_model(tmp_path, capsys):
+    # sweep 12C: TIAGo's compliance-level URDF was 10.9 mm RMS from the measurements (the model 3.6): the warning
+    # now says how far the exported kinematics are from the model, measured on random poses
+    from calib.robots.predict import effective_joints
+    from calib.workflows.export import DEFLECTION_POSES, deflection_left_out
+
+    model = replace(load_model("aubo_i5"), compliance={"j2": 3e-5, "j3": 2e-5})
+    rms, worst = deflection_left_out(model)
+    lo, hi = model.chain.lower, model.chain.upper
+    q = np.random.default_rng(0).uniform(lo, hi, (DEFLECTION_POSES, 6))
+    d = np.linalg.norm(fk(model.chain, effective_joints(model, q))[:, :3, 3] - fk(model.chain, q)[:, :3, 3], axis=1)
+    assert rms == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-9) and worst == pytest.approx(d.max(), rel=1e-9)
+    assert 1e-5 < rms < 1e-3  # m: tenths of a mm for compliances of a cobot's order
+    path = tmp_path / "soft.toml"
+    save_model(model, path)
+    assert main(["export", str(path), "--urdf", str(tmp_path / "soft.urdf")]) == 0
+    err = capsys.readouterr().err
+    assert f"{rms * 1e3:.3g} mm RMS ({worst * 1e3:.3g} max) from the model over 1000 random poses" in err

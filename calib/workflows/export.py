@@ -4,13 +4,38 @@ table and as a table of changes from a nominal model (:mod:`calib.robots.tables`
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from calib.errors import InputError
 from calib.fileio import write_output_files
 from calib.robots.model import RobotModel
 from calib.robots.tables import changes_table, parameter_table
 from calib.robots.urdf import model_to_urdf
+
+
+DEFLECTION_POSES = 1000  # random poses within the joint limits the left-out deflection is measured over
+
+
+def deflection_left_out(model: RobotModel, n: int = DEFLECTION_POSES) -> tuple[float, float]:
+    """(RMS, max) in m of how far the model's first target (the flange without targets) moves, over ``n`` seeded
+    random poses within the joint limits (+- pi where there are none), when its gravity deflection (``[compliance]``)
+    is left out: what an exported URDF or DH table, which hold no compliance, lose against the model itself."""
+    from calib.robots.predict import predict_positions
+
+    chain = model.chain
+    lo = np.where(np.isfinite(chain.lower), chain.lower, -np.pi)
+    hi = np.where(np.isfinite(chain.upper), chain.upper, np.pi)
+    q = np.random.default_rng(0).uniform(lo, hi, (n, chain.dof))
+    target = next(iter(model.targets), None)
+    points = replace(model, targets={target: model.targets[target]} if target else {"flange": np.zeros(3)},
+                     measurement_to_base=None)
+    name = [target or "flange"] * n
+    d = np.linalg.norm(predict_positions(points, q, name) - predict_positions(replace(points, compliance={}), q, name),
+                       axis=1)
+    return float(np.sqrt(np.mean(d ** 2))), float(d.max())
 
 
 def table_paths(out) -> tuple[Path, Path]:
