@@ -352,6 +352,8 @@ def test_changes_of_a_urdf_chain_show_its_placements_turns(tmp_path):
     for name in names:
         if name.rsplit(".", 1)[1] in ("roll", "pitch", "yaw"):
             assert float(rows[name]["change"]) == pytest.approx(math.degrees(turn.get(name, 0.0)), abs=1e-6)
+    # sweep 12C: the roll/pitch/yaw rows, 0 at the nominal model, read as the URDF's rpy (-90 deg there)
+    assert "turn from the nominal origin rotation" in changes_table(calibrated, nominal)[1]
 
 
 def test_changes_from_another_robots_nominal_are_refused(tmp_path, capsys):

@@ -52,6 +52,9 @@ def _markdown(header, rows) -> list[str]:
     return out + ["| " + " | ".join(r) + " |" for r in rows]
 
 
+URDF_TURNS = (" A placement's roll, pitch, yaw here are its turn from the nominal origin rotation (0 in the nominal "
+              "model, whatever its URDF rpy), about the placement's own axes after that rotation; the model's "
+              "parameter table gives the resulting origin rpy.")
 _CONVENTION_TEXT = {
     "mdh": "modified DH (Craig) with the Hayati twist: T(i-1,i) = Rx(alpha) Tx(a) Ry(beta) Rz(theta) Tz(d); "
            "alpha, a of row i are alpha_{i-1}, a_{i-1}",
@@ -154,5 +157,5 @@ def changes_table(calibrated: RobotModel, nominal: RobotModel) -> tuple[str, str
         rows.append([name, _fmt(nv, digits), _fmt(cv, digits), _fmt(ch, digits), unit])
     md = [f"# {cc.name}: calibrated parameters against the nominal {nc.name}", "",
           f"Convention: {_CONVENTION_TEXT[cc.convention]}. Change = calibrated - nominal (angles wrapped into "
-          f"[-180, 180) deg).", ""] + _markdown(header, rows)
+          f"[-180, 180) deg)." + (URDF_TURNS if cc.convention == "urdf" else ""), ""] + _markdown(header, rows)
     return _csv(header, rows), "\n".join(md) + "\n"
