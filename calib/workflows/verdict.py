@@ -461,9 +461,9 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
     if level == "offsets":
         s = _level_sigma_hat(mset, "geometric")
         if s <= SIGMA_HAT_FAIL:
-            return [f"the offsets level estimates the joint zeros only; at --level geometric (link lengths and "
-                    f"twists too) the residuals are {s:.3g} times the declared sigma: this robot's errors are "
-                    f"more than its zeros"]
+            return [f"the offsets level estimates the joint zeros only; a geometric fit (link lengths and twists "
+                    f"too; every row, the positions only) leaves {s:.3g} times the declared sigma: this robot's "
+                    f"errors are more than its zeros (--level geometric)"]
     return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns) explains the "
             f"data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): are the rows in "
             f"order, and is this the robot's data and model?"]
