@@ -264,7 +264,8 @@ def test_an_unmatched_quote_is_named_on_one_line(tmp_path, line):
 def test_a_missing_column_lists_a_long_header_shortly(tmp_path):
     d = make_set(tmp_path)
     lines = (d / "poses.csv").read_text().splitlines(True)
-    lines[0] = lines[0].replace("pose,", "p0se,").rstrip("\n") + "".join(f",extra{k}_{'x' * 40}" for k in range(50)) + "\n"
+    extra = "".join(f",extra{k}_{'x' * 40}" for k in range(50))
+    lines[0] = lines[0].replace("pose,", "p0se,").rstrip("\n") + extra + "\n"
     (d / "poses.csv").write_text("".join(lines))
     msg = expect_error(d, "missing column 'pose'", "... 61 in all")
     assert len(msg) < 600

@@ -221,6 +221,7 @@ def test_a_pose_label_with_two_configurations_is_refused(tmp_path, capsys):
     from dataclasses import replace as with_
 
     save_model(with_(load_model("ur5"), targets={"T1": np.array([0.0, 0.0, 0.1])}), model)
-    assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1", "--out", str(tmp_path / "p.csv")]) == 2
+    assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1",
+                 "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "row 4: pose 'A' has joint values that disagree with row 2" in err[0], err

@@ -255,7 +255,8 @@ def model_to_toml(model: RobotModel) -> str:
     c = model.chain
     out = [f"name = {toml_string(c.name)}", f'convention = "{c.convention}"']
     if model.urdf is not None:
-        out.append(f"# joint placements below are this model's own (they replace the URDF's); source URDF: {model.urdf['path']}")
+        out.append(f"# joint placements below are this model's own (they replace the URDF's); source URDF: "
+                   f"{model.urdf['path']}")
         if model.compliance:  # its gravity torques come from the URDF's inertials
             out.append(f"gravity_urdf = {{ path = {toml_string(model.urdf['path'])}, joints = "
                        f"[{', '.join(toml_string(j) for j in model.urdf['joints'])}] }}")

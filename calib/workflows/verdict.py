@@ -80,7 +80,7 @@ from identification.solver import REDUNDANCY, Fit, identifiability, identify
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
 SIGMA_HAT_LOW = 0.3
-NEGATIVE_SIGMAS = 2.0  # a compliance this many sigmas below zero is not a joint's (a stiff one's is there 2 % of the time)
+NEGATIVE_SIGMAS = 2.0  # a compliance this many sigmas below zero is not a joint's (a stiff one's: 2 % of the time)
 VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
 EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above which the recording is suspect
