@@ -347,6 +347,8 @@ def cmd_predict(args) -> None:
 
     model_file = _model_file(args.model)
     result = Path(args.result) if args.result else (model_file.parent / "result.json" if model_file else None)
+    if result is not None and result.is_dir():  # the identification's folder: its result.json
+        result = result / "result.json"
     inputs = [p for p in (*_model_inputs(args.model), args.joints, result) if p is not None]
     check_output_file(args.out, inputs, args.force)
     model = load_model(args.model)
@@ -676,8 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--limit-margin", type=_float(0.0, 1e3), default=0.0, metavar="M",
                    help="accept joint values up to M beyond the model's limits, in its joint units (as the set's "
                         "[robot] limit_margin: readings of a joint at its end stop)")
-    s.add_argument("--result", help="result.json whose covariance gives each position's predicted 1-sigma "
-                   "uncertainty (default: result.json beside MODEL, when there is one)")
+    s.add_argument("--result", help="result.json (or its folder) whose covariance gives each position's predicted "
+                   "1-sigma uncertainty (default: result.json beside MODEL, when there is one)")
     s.add_argument("--out", required=True, help="output CSV: pose,target,x,y,z[,sigma] in the model's length unit "
                    "(sigma: the calibrated model's predicted 1-sigma uncertainty, RMS of the 3-D error)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")

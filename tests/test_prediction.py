@@ -101,6 +101,10 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(tmp_path / "p3.csv"), "--result", str(tmp_path / "none.json")]) == 2
     assert "no covariance" in capsys.readouterr().err
+    # the identification's folder for its result.json (sweep 12B: "no covariance")
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(tmp_path / "p6.csv"), "--result", str(tmp_path / "cal")]) == 0
+    assert (tmp_path / "p6.csv").read_text() == out.read_text()
     # a reading just past a joint limit: refused, accepted within --limit-margin (the set's limit_margin)
     upper = np.degrees(load_model("ur5").chain.upper[1])
     (tmp_path / "edge.csv").write_text(f"pose,q1,q2,q3,q4,q5,q6\nA,0,{upper + 0.01},60,0,45,0\n")
