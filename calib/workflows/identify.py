@@ -157,8 +157,10 @@ def validation_outliers(meas: Measurements, err: np.ndarray, threshold: float | 
 
 
 def _observability(problem: Problem, fit: Fit) -> dict:
-    """O1..O5 and the D, A, E criteria of the calibration poses: scaled Jacobian of the estimated parameters at
-    the solution, kinematic parameters after marginalising the base frame and targets (see
+    """O1..O5 and the D, A, E criteria of the calibration poses: scaled Jacobian of the parameters ``fit``
+    estimated (the fit of every identifiable one: the pose set's figures, whatever a model selection keeps, on
+    the basis ``calib design`` uses) at its solution, kinematic parameters after marginalising the base frame and
+    targets (see
     :mod:`identification.observability`), from the normal equations (the Jacobian is not formed)."""
     est = fit.estimated
     if not np.any(est < problem.ps.n_kin):
@@ -333,7 +335,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
     notes += _unused(mset, ps, after)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
-                     command, _observability(problem, after), calibrated, _model_from_state(model, ps, before.state),
+                     command, _observability(problem, full), calibrated, _model_from_state(model, ps, before.state),
                      _selection_json(selection), full)
     cov = Covariance(tuple(result.correlation_names), after.cov)
     if mset.validation is not None:
