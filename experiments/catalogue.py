@@ -528,7 +528,7 @@ def cases() -> list[Case]:
                                               "-240", "--out", "{out}"), None, ("--cube-size", "'-240'")),
             ("register: mm and m points", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0.1,0,0,101,2,3\nR3,0,0.1,0,1,102,3\n"),
-             ("r.csv", "no rigid motion")),
+             ("r.csv", "another length unit")),
             ("register: two points' base coordinates swapped", ("register", "{tmp}/r.csv"), _write_in(
                 "r.csv", "point,x_base,y_base,z_base,x,y,z\nR1,0,0,0,1,2,3\nR2,0,100,0,101,2,3\nR3,100,0,0,1,102,3\n"
                          "R4,0,0,100,1,2,103\n"), ("r.csv", "mirrored", "swapped")),
