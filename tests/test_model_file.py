@@ -363,3 +363,10 @@ def test_a_bare_urdf_is_refused_with_the_model_file_that_would_name_its_chain(tm
     (tmp_path / "arm.toml").write_text('urdf = "arm.urdf"\nbase_link = "base_link"\ntip_link = "flange"\n'
                                        'joints = ["j1", "j2", "j3", "j4", "j5", "j6"]\n')
     assert load_model(tmp_path / "arm.toml").chain.joint_names == ["j1", "j2", "j3", "j4", "j5", "j6"]
+
+
+def test_a_cell_toml_given_as_the_model_is_named(tmp_path):
+    # sweep 12B: [robot] model = "cell.toml" gave "unknown key 'robot'"
+    cell = Path(__file__).resolve().parents[1] / "data" / "aubo_i5" / "cell.toml"
+    with pytest.raises(CalibError, match="a cell.toml .*not a robot model file"):
+        load_model(str(cell))

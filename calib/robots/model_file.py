@@ -170,6 +170,9 @@ def _joint(jt, convention: str, L: float, A: float, where: str) -> Joint:
 def model_from_table(table: dict, path: Path) -> RobotModel:
     """Validate a parsed model file; ``path`` names it in errors and anchors relative paths."""
     where = str(path)
+    if {"robot", "instrument"} <= set(table):  # sweep 12B: "unknown key 'robot'" did not say what was wrong
+        raise InputError(f"{where}: a cell.toml ([robot], [instrument]), not a robot model file (a DH/MDH table, "
+                         f"or urdf with base_link, tip_link, joints): name the model in its [robot] model")
     check_keys(table, TOP_KEYS, where)
     lu, au, L, A = read_units(table, where)
     urdf_info = None
