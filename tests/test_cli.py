@@ -474,3 +474,11 @@ def test_the_command_lines_choices_are_the_engines():
     from identification.parameters import LEVELS
 
     assert cli.LEVELS == LEVELS and cli.CRITERIA == CRITERIA
+
+
+def test_an_error_before_any_iteration_is_alone_on_stderr(tmp_path, capsys):
+    # sweep 12B: one pose printed "before: registration only (nominal kinematics)" above its one-line error
+    assert main(["simulate", "ur5", "--out", str(tmp_path / "s"), "--poses", "1", "--validation", "0"]) == 0
+    capsys.readouterr()
+    assert main(["identify", str(tmp_path / "s"), "--out", str(tmp_path / "o")]) == 2
+    assert "underdetermined" in one_error_line(capsys.readouterr().err, "identify")

@@ -277,20 +277,25 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     free = free_mask(model.chain, ps, level)
     threshold = None if keep_outliers else outlier_threshold
 
+    headings = []  # printed with the first iteration after them: an input error before any stays alone on stderr
+
+    def heading(text):
+        if verbose:
+            headings.append(text)
+
     def progress(it, cost, lam):
         if verbose:
-            print(f"  iteration {it:3d}  cost {cost:.6g}  lambda {lam:.2g}", file=sys.stderr)
+            print(*headings, f"  iteration {it:3d}  cost {cost:.6g}  lambda {lam:.2g}", sep="\n", file=sys.stderr)
+            headings.clear()
 
     t1 = time.perf_counter()
-    if verbose:
-        print("before: registration only (nominal kinematics)", file=sys.stderr)
+    heading("before: registration only (nominal kinematics)")
     with _named(meas.source):  # a fit the rows cannot carry names the file
         before = identify(problem, state0, free_mask(model.chain, ps, "registration"), outlier_threshold=threshold,
                           progress=progress)
         # the after fit starts without the rows the registration fit rejected (gross errors would pull a
         # kinematic fit into a wrong minimum); further outliers may be found
-        if verbose:
-            print(f"after: level {level}", file=sys.stderr)
+        heading(f"after: level {level}")
         priors, bounds = _priors(mset, ps), _bounds(mset, ps)
         start = before.state if bounds is None else replace(before.state, x=np.clip(before.state.x, *bounds))
         after = identify(problem, start, free, before.weights, priors=priors, bounds=bounds,
@@ -303,9 +308,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
             candidates[ps.compliance] = True
             selection = select_parameters(problem, after, ps.nominal, candidates, priors)
             if selection.fixed:
-                if verbose:
-                    print(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
-                          f"parameters kept by cross-validation", file=sys.stderr)
+                heading(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
+                        f"parameters kept by cross-validation")
                 after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
                                  bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
     solve_s = time.perf_counter() - t1
