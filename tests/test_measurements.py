@@ -196,13 +196,18 @@ def test_trailing_blank_lines_and_row_numbers(tmp_path):
     assert list(s.calibration.row[:3]) == [2, 3, 4] and s.calibration.row[-1] == 301
 
 
-def test_non_positive_row_sigma(tmp_path):
-    d = make_set(tmp_path)
+def with_row_sigma(d: Path, row: int, value: str) -> None:
+    """poses.csv given a sigma column of 0.01, ``value`` at ``row`` (the file's numbering, header = 1)."""
     rows = read_rows(d / "poses.csv")
     rows[0].append("sigma")
     for i, r in enumerate(rows[1:]):
-        r.append("0" if i == 4 else "0.01")
+        r.append(value if i + 2 == row else "0.01")
     write_rows(d / "poses.csv", rows)
+
+
+def test_non_positive_row_sigma(tmp_path):
+    d = make_set(tmp_path)
+    with_row_sigma(d, 6, "0")
     expect_error(d, str(d / "poses.csv"), "row 6", "column 'sigma'", "positive")
 
 
@@ -548,9 +553,5 @@ def test_a_sigma_below_a_nanometre_is_refused(tmp_path, where):
         edit_cell(d, "sigma = 0.008000", "sigma = 1e-300")
         expect_error(d, "[instrument] sigma", ">= 1e-06")
     else:
-        rows = read_rows(d / "poses.csv")
-        rows[0].append("sigma")
-        for i, r in enumerate(rows[1:]):
-            r.append("1e-300" if i == 2 else "0.01")
-        write_rows(d / "poses.csv", rows)
+        with_row_sigma(d, 4, "1e-300")
         expect_error(d, str(d / "poses.csv"), "row 4", "column 'sigma'", ">= 1e-06 (1 nm)")
