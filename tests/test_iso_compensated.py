@@ -41,3 +41,32 @@ def test_report_shows_the_measured_and_the_predicted_after_side_by_side(rerun):
     iso = json.loads((cal / "iso.json").read_text())
     assert (f"| Avg | {iso['pose']['Avg']['AP_p']:.4f} | {iso['after']['pose']['Avg']['AP_p']:.4f} | "
             f"{iso['compensated']['pose']['Avg']['AP_p']:.4f} |") in md
+
+
+def test_a_rerun_reduces_the_orientations_with_the_cells_tool_definition(tmp_path):
+    # sweep 13C: the re-run's a, b, c were fitted to the markers with the controller's (calibrated) offsets, the
+    # first run's with the cell's: 1.5 mm between them read as a 1.7 deg orientation error corrected. Here a
+    # controller whose TCP (T1) is the cell's and T2 is 2 mm off: the same commands, the same robot, and the
+    # orientations must come out as in the first run (within the noise), as the tracker's software reduces both
+    from dataclasses import replace
+
+    import numpy as np
+
+    from calib.measurements import load_set
+    from calib.robots.model_file import load_model, save_model
+
+    s = tmp_path / "set"
+    args = ["aubo_i5", "--poses", "5", "--validation", "0", "--seed", "3", "--iso"]
+    assert main(["simulate", *args, "--out", str(s)]) == 0
+    targets = dict(load_set(s).model.targets)
+    targets["T2"] = targets["T2"] + np.array([0.002, 0.0, 0.0])
+    controller = tmp_path / "controller.toml"
+    save_model(replace(load_model("aubo_i5"), targets=targets), controller)
+    assert main(["simulate", *args, "--out", str(s), "--force", "--iso-controller", str(controller)]) == 0
+
+    def mean_abc(folder):
+        rows = [line.split(",") for line in (s / folder / "pose.csv").read_text().splitlines()]
+        k = rows[0].index("a")
+        return np.array([[float(v) for v in r[k:k + 3]] for r in rows[1:]]).mean(axis=0)
+
+    assert np.abs(mean_abc("iso_compensated") - mean_abc("iso")).max() < 0.02  # deg; 0.63 with the controller's

@@ -231,6 +231,10 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     rng = np.random.default_rng([seed, 9283] if controller is None else [seed, 9283, 1])
     seeds = None
     cube = default_cube(cell.nominal)
+    # the tracker's tool definition (the targets' offsets its software fits the orientation with) is the cell's,
+    # in a re-run too: a before/after pair reduced the same way (with the controller's calibrated offsets, a
+    # 1.5 mm difference read as a 1.7 deg orientation error "corrected", sweep 13C)
+    tool_definition = {n: np.asarray(v[:3], dtype=float) for n, v in cell.nominal.targets.items()}
     if controller is not None:  # the nominal program's joints seed the controller's, keeping the same branches
         seeds = _program(cell.nominal, cube, settings).q
         # a controller model without [targets] (a nominal model file) keeps the cell's TCP
@@ -259,7 +263,7 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     n_pose = len(program.labels)
     visits = np.tile(program.q, (settings.cycles, 1))
     seen = _observe(cell, visits, names, rng)
-    nominal_offsets = np.array([nominal.targets[n][:3] for n in names])
+    nominal_offsets = np.array([tool_definition[n] for n in names])
     pose = ["cycle,pose,x,y,z" + (",a,b,c" if len(names) >= 3 else "") + f",{qcols}"]
     for i, xyz in enumerate(seen):
         cycle, k = divmod(i, n_pose)
