@@ -536,3 +536,15 @@ def test_a_calibrated_model_keeps_the_nominal_parameters_of_its_near_parallel_ax
     assert hayati_joints(truth) == hayati_joints(nominal.chain)
     assert parameter_roles(truth) == parameter_roles(nominal.chain)
     assert any(hayati_joints(nominal.chain))
+
+
+def test_a_gantrys_reach_counts_its_axes_strokes():
+    # sweep 13B: a P P P R gantry with 2 x 1.5 x 0.8 m of travel had a reach of 0.15 m (its wrist's d), and a
+    # correct set in metres was refused as "far beyond the robot's reach"
+    axes = [Joint(n, PRISMATIC, -math.pi / 2, 0.0, 0.0, t, lower=0.0, upper=u)
+            for n, t, u in (("x", -math.pi / 2, 2.0), ("y", -math.pi / 2, 1.5), ("z", 0.0, 0.8))]
+    wrist = Joint("c", REVOLUTE, 0.0, 0.0, 0.15, 0.0, lower=-math.pi, upper=math.pi)
+    gantry = Chain("gantry", "mdh", tuple(axes + [wrist]))
+    assert gantry.reach == pytest.approx(2.0 + 1.5 + 0.8 + 0.15)
+    q = np.array([[2.0, 1.5, 0.8, 0.0]])
+    assert np.linalg.norm(fk(gantry, q)[0, :3, 3]) <= gantry.reach

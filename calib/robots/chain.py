@@ -95,9 +95,12 @@ class Chain:
 
     @property
     def reach(self) -> float:
-        """An upper bound (m) of the distance from the base to the flange: the sum of the link lengths."""
+        """An upper bound (m) of the distance from the base to the flange: the sum of the link lengths and of the
+        prismatic joints' strokes (the larger end of a finite travel: a gantry's reach is its axes')."""
+        stroke = sum(max(abs(j.lower), abs(j.upper)) for j in self.joints
+                     if j.kind == PRISMATIC and np.isfinite(j.lower) and np.isfinite(j.upper))
         return float(sum(abs(j.a) + abs(j.d) + np.linalg.norm(j.origin[:3]) for j in self.joints)
-                     + np.linalg.norm(self.flange[:3]))
+                     + np.linalg.norm(self.flange[:3]) + stroke)
 
 
 FAR_FROM_MODEL = 0.02  # of the reach: a robot is never this far (RMS) from its model; data that are come from
