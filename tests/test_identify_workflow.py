@@ -274,3 +274,55 @@ def test_the_orientations_are_judged_against_their_own_sigma(tmp_path, written, 
     assert r.status == status, r.reasons
     if words:
         assert words in r.reasons[0], r.reasons
+
+
+SCARA = """name = "scara"
+convention = "mdh"
+[units]
+length = "mm"
+angle = "deg"
+[[joints]]
+name = "j1"
+alpha = 0.0
+a = 0.0
+d = 400.0
+theta = 0.0
+lower = -160.0
+upper = 160.0
+[[joints]]
+name = "j2"
+alpha = 0.0
+a = 400.0
+d = 0.0
+theta = 0.0
+lower = -145.0
+upper = 145.0
+[[joints]]
+name = "j3"
+type = "prismatic"
+alpha = 180.0
+a = 250.0
+d = 0.0
+theta = 0.0
+lower = 0.0
+upper = 200.0
+[[joints]]
+name = "j4"
+alpha = 0.0
+a = 0.0
+d = 50.0
+theta = 0.0
+lower = -360.0
+upper = 360.0
+"""
+
+
+def test_a_scara_is_not_warned_of_a_rank_its_structure_cannot_give(tmp_path):
+    # sweep 13B: every SCARA was warned "these poses identify 23 parameters where varied poses identify 24"
+    # (T3.z): the data's rank taken at the start (axes parallel), the generic one at the fit (tilts of 3e-4 rad)
+    model = tmp_path / "scara.toml"
+    model.write_text(SCARA)
+    simulate_set(str(model), tmp_path / "s", 60, 20, seed=1)
+    r = calibrate(load_set(tmp_path / "s"), select="none")
+    assert not any("these poses identify" in x for x in r.reasons), r.reasons
+    assert r.validation.after.rms_mm < 0.05

@@ -194,7 +194,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             failed.append(f"these poses identify none of the {level} level's kinematic parameters (every pose at "
                           f"one configuration, or the joints do not move)")
         else:
-            n_generic, names = generic_rank(problem, after.state, free, mset.model, max(30, ps.size))
+            # at the state the data's rank was taken at (the after fit's start): fitted tilts of a SCARA's parallel
+            # axes lift a structural degeneracy (the targets' z against base.tz) just over the tolerance
+            n_generic, names = generic_rank(problem, before.state, free, mset.model, max(30, ps.size))
             if len(identified) < n_generic:
                 lost = sorted(set(names) - {ps.names[i] for i in identified})
                 warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
