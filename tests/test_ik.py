@@ -218,3 +218,23 @@ def test_a_solution_on_a_joint_limit_is_reached():
             r = solve_ik(chain, target, seed.q, tool=TOOL, params=params, raise_on_failure=False, restarts=0)
             solved.append(r.success and np.allclose(r.q, q, atol=1e-7))
     assert len(solved) == 10 and all(solved)
+
+
+def test_a_pose_a_four_joint_arm_cannot_hold_says_why():
+    # sweep 13B: a calibrated SCARA's pose targets were "cannot reach the pose within its joint limits" (0.001 mm,
+    # 0.04 deg off): 4 joints cannot hold an arbitrary orientation; a position-only failure quoted a rotation error
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+
+    deg = np.pi / 180
+    scara = Chain("scara", "mdh", (
+        Joint("j1", alpha=0.0, a=0.0, d=0.4, lower=-160 * deg, upper=160 * deg),
+        Joint("j2", alpha=0.0, a=0.4, d=0.0, lower=-145 * deg, upper=145 * deg),
+        Joint("j3", kind=PRISMATIC, alpha=np.pi, a=0.25, d=0.0, lower=0.0, upper=0.2),
+        Joint("j4", alpha=0.0, a=0.0, d=0.05, lower=-2 * np.pi, upper=2 * np.pi)))
+    tilted = transform_from_xyz_rpy(np.array([0.4, 0.0, 0.25]), np.array([np.pi, 0.01, 0.0]))
+    with pytest.raises(ReachError, match="4 joints cannot hold an arbitrary orientation"):
+        solve_ik(scara, tilted, np.zeros(4), restarts=2)
+    far = transform_from_xyz_rpy(np.array([3.0, 0.0, 0.25]), np.zeros(3))
+    with pytest.raises(ReachError) as info:
+        solve_ik(scara, far, np.zeros(4), position_only=True, restarts=2)
+    assert "rotation" not in str(info.value) and "cannot hold" not in str(info.value)

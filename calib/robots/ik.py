@@ -324,10 +324,14 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     best = min(tried, key=lambda r: r.position_error_m + (0.0 if position_only else r.rotation_error_rad))
     if raise_on_failure:
         what = "position" if position_only else "pose"
+        rotation = "" if position_only else f", rotation error {np.degrees(best.rotation_error_rad):.4g} deg"
+        few = ("" if position_only or chain.dof >= 6 else
+               f"; {chain.dof} joints cannot hold an arbitrary orientation (a pose asks 6 coordinates of them, a "
+               f"calibrated model's tilted axes allow none but their own)")
         raise ReachError(
             f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
-            f"{best.position_error_m * 1e3:.4g} mm, rotation error {np.degrees(best.rotation_error_rad):.4g} deg "
-            f"(tolerances {tol_pos:.3g} m, {tol_rot:.3g} rad; {1 + n} seeds)")
+            f"{best.position_error_m * 1e3:.4g} mm{rotation} (tolerances {tol_pos:.3g} m"
+            f"{'' if position_only else f', {tol_rot:.3g} rad'}; {1 + n} seeds){few}")
     return best
 
 
