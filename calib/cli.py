@@ -405,6 +405,8 @@ def cmd_register(args) -> None:
 
 def _workspace_options(args) -> dict:
     """The candidate tests given on the command line, in SI (see identification.candidates.Workspace)."""
+    import numpy as np
+
     out = {}
     if args.box_mm:
         box = _numbers(args.box_mm, 6, "--box-mm") * 1e-3
@@ -420,6 +422,11 @@ def _workspace_options(args) -> dict:
         out["floor"] = args.floor_mm * 1e-3
     if args.min_singular is not None:
         out["min_singular"] = args.min_singular
+    if args.smr_axis:
+        axis = _numbers(args.smr_axis, 3, "--smr-axis")
+        if not np.linalg.norm(axis) > 0:
+            raise InputError(f"--smr-axis: expected a direction (not zero), got {args.smr_axis!r}")
+        out["axis"] = tuple(float(v) for v in axis / np.linalg.norm(axis))
     return out
 
 
@@ -738,7 +745,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--task-poses", help="CSV pose,q1..qN (model units) for the I criterion (default 1000 random "
                    "poses within the joint limits)")
     s.add_argument("--acceptance-angle", type=_float(0.0, 90.0, above=True), default=30.0,
-                   help="half-angle (deg) of the SMR's acceptance cone about the flange z axis")
+                   help="half-angle (deg) of the SMR's acceptance cone about its axis (--smr-axis)")
+    s.add_argument("--smr-axis", metavar="X,Y,Z", help="the direction the SMRs face, in the flange frame for "
+                   "position-only targets (default 0,0,1: the flange z axis; a SCARA's or a gantry's tool points "
+                   "down, its SMRs sideways: 1,0,0)")
     s.add_argument("--box-mm", metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="keep candidates whose targets are inside this box of the measurement frame (mm; default "
                    "unbounded; write --box-mm=-500,... when it starts with '-')")

@@ -120,6 +120,11 @@ def measurable(model: RobotModel, q: np.ndarray, ws: Workspace) -> dict[str, np.
     return tests
 
 
+TEST_OPTIONS = {"box": "--box-mm", "floor": "--floor-mm", "range": "--range-m",
+                "cone": "--acceptance-angle, --smr-axis", "singularity": "--min-singular",
+                "collision": "--collision-margin-mm"}  # calib design's option for each test
+
+
 def candidate_poses(model: RobotModel, ws: Workspace, n: int, seed: int, batch: int = 2 ** 14,
                     max_draws: int = 2 ** 23) -> tuple[np.ndarray, dict]:
     """n measurable joint vectors (n, dof) from a scrambled Sobol sequence (seeded) over the joint limits.
@@ -133,8 +138,11 @@ def candidate_poses(model: RobotModel, ws: Workspace, n: int, seed: int, batch: 
     sobol = qmc.Sobol(model.chain.dof, scramble=True, rng=np.random.default_rng(seed))
     kept, drawn, rejected, alone = [], 0, {}, {}
     while sum(map(len, kept)) < n:
-        if drawn >= max_draws:  # the tests that turn away poses every other test lets through: widen those
-            gates = ", ".join(f"'{k}' {v}" for k, v in sorted(alone.items(), key=lambda kv: -kv[1]) if v)
+        # none passing yet: fewer than 3 in ``drawn`` pass (95 %), so that n would need more than max_draws
+        hopeless = drawn and not sum(map(len, kept)) and n * drawn / 3 > max_draws
+        if drawn >= max_draws or hopeless:  # the tests that turn away poses every other test lets through
+            gates = ", ".join(f"'{k}' ({TEST_OPTIONS[k]}) {v}" for k, v in sorted(alone.items(), key=lambda kv: -kv[1])
+                              if v)
             raise InputError(f"only {sum(map(len, kept))} of {drawn} candidate poses are measurable, {n} asked "
                              f"for; the poses only one test rejects, by test: {gates or 'none'}: widen those")
         q = lo + sobol.random(batch) * (hi - lo)

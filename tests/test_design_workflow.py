@@ -187,3 +187,23 @@ def test_a_calibrated_model_designs_with_its_own_targets_and_frame(tmp_path):
         np.testing.assert_array_equal(c.model.measurement_to_base, cal.measurement_to_base)
         assert c.frame == f"{model_toml} [frames]" and c.targets_from == {k: str(model_toml) for k in cal.targets}
     assert load_design_cell("ur5").targets_from == {"T1": "default", "T2": "default", "T3": "default"}
+
+
+def test_a_tool_down_robot_fails_early_and_designs_with_a_sideways_smr(tmp_path, capsys):
+    # sweep 13B: a SCARA (its flange z always down, the tracker above) drew 8 million candidates for 25 s before
+    # refusing, with no way to say that its SMRs face sideways; now it stops at the first batch none passes,
+    # names the options, and --smr-axis turns the SMRs
+    from models import SCARA
+
+    model = tmp_path / "scara.toml"
+    model.write_text(SCARA)
+    out = tmp_path / "d"
+    assert main(["design", str(model), "--poses", "20", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "only 0 of 16384 candidate poses" in err and "'cone' (--acceptance-angle, --smr-axis)" in err
+    assert main(["design", str(model), "--poses", "30", "--smr-axis", "1,0,0", "--acceptance-angle", "60",
+                 "--out", str(out)]) == 0
+    d = json.loads((out / "design.json").read_text())
+    assert d["candidates"]["workspace"]["axis"] == [1.0, 0.0, 0.0] and d["chosen"]["D"] > d["random"]["D"]
+    assert main(["design", str(model), "--poses", "30", "--smr-axis", "0,0,0", "--out", str(out), "--force"]) == 2
+    assert "--smr-axis: expected a direction" in capsys.readouterr().err

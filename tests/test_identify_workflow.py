@@ -11,6 +11,7 @@ from calib.errors import InputError
 from calib.measurements import load_set
 from calib.robots.predict import predict_positions
 from calib.virtual_cell import simulate_set
+from models import SCARA
 
 
 @pytest.fixture(scope="module")
@@ -274,47 +275,6 @@ def test_the_orientations_are_judged_against_their_own_sigma(tmp_path, written, 
     assert r.status == status, r.reasons
     if words:
         assert words in r.reasons[0], r.reasons
-
-
-SCARA = """name = "scara"
-convention = "mdh"
-[units]
-length = "mm"
-angle = "deg"
-[[joints]]
-name = "j1"
-alpha = 0.0
-a = 0.0
-d = 400.0
-theta = 0.0
-lower = -160.0
-upper = 160.0
-[[joints]]
-name = "j2"
-alpha = 0.0
-a = 400.0
-d = 0.0
-theta = 0.0
-lower = -145.0
-upper = 145.0
-[[joints]]
-name = "j3"
-type = "prismatic"
-alpha = 180.0
-a = 250.0
-d = 0.0
-theta = 0.0
-lower = 0.0
-upper = 200.0
-[[joints]]
-name = "j4"
-alpha = 0.0
-a = 0.0
-d = 50.0
-theta = 0.0
-lower = -360.0
-upper = 360.0
-"""
 
 
 def test_a_scara_is_not_warned_of_a_rank_its_structure_cannot_give(tmp_path):
