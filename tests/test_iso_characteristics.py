@@ -10,6 +10,7 @@ import pytest
 from calib.errors import InputError
 from calib.iso.characteristics import (
     NotSettled,
+    Unscorable,
     average_row,
     check_results,
     calculation_points,
@@ -501,6 +502,19 @@ def test_stabilization_underdamped_second_order():
         assert r[b]["OV"] == pytest.approx(A * math.exp(-sigma * math.pi / wd), rel=1e-3)
         assert (r[b]["t_s"], r[b]["OV"]) == pytest.approx(brute_force_stabilization(t, xyz, b, 1.0), rel=1e-12)
     assert r[0.1]["t_s"] > r[1.0]["t_s"] > 0.5
+
+
+def test_a_gap_in_a_stabilization_record_is_not_read_as_settled():
+    # sweep 13C: 32 ms without samples across the last excursion read as "settled at once" (t_s 0, OV 0)
+    A, zeta, wn = 10.0, 0.1, 2 * math.pi * 4.0
+    sigma, wd = zeta * wn, wn * math.sqrt(1 - zeta**2)
+    t = np.arange(0.0, 4.0, 0.001)
+    xyz = np.zeros((len(t), 3))
+    xyz[:, 0] = A * np.exp(-sigma * t) * (np.cos(wd * t) + sigma / wd * np.sin(wd * t))
+    kept = (t < 0.5) | (t > 0.8)
+    with pytest.raises(Unscorable, match=r"no sample for 0.302 s after t = 0.499 s \(302 times the median"):
+        stabilization(t[kept], xyz[kept], [1.0], settle_window=1.0)
+    assert not issubclass(Unscorable, NotSettled) and issubclass(NotSettled, Unscorable)
 
 
 def test_stabilization_errors():

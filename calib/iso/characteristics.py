@@ -518,7 +518,12 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
 # pose stabilization
 
 
-class NotSettled(InputError):
+class Unscorable(InputError):
+    """A stabilization trial whose record cannot give its characteristics (a gap in its samples): the
+    stabilization part then cannot be scored; the other parts can."""
+
+
+class NotSettled(Unscorable):
     """A stabilization trial that does not settle within a band by the end of its record: a measured outcome
     (the robot did not settle), not a malformed file; the stabilization part then cannot be scored."""
 
@@ -562,7 +567,8 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     - The robot must be at rest in the settle window: a sample there outside the band, or a drift across the
       window (its least-squares straight line) of b or more (at that speed it leaves the band within half a
       window of the end), means it has not settled (:class:`NotSettled`); the window must hold at least
-      ``WINDOW_SAMPLES`` samples. A drift counts when it is a trend: with noise about the line (lag-1
+      ``WINDOW_SAMPLES`` samples; a gap in the samples over ``TRACE_GAP`` times their median interval hides
+      when the robot settled (:class:`Unscorable`). A drift counts when it is a trend: with noise about the line (lag-1
       autocorrelation of the residuals below 0.5), a slope ``TREND`` times its standard error; with a smooth
       motion about it, a line that explains it (drift ``TREND`` times the scatter): a vibration inside the band
       with a period or more in the window tilts the line too (up to 1.9 amplitudes across it) but settles.
@@ -587,6 +593,12 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     if t[-1] - t[0] <= window:
         raise InputError(f"{label}: the samples span {t[-1] - t[0]:.4g} s, no more than the settle window "
                          f"({window:g} s) that defines the stable position: record until the robot has settled")
+    steps = np.diff(t)
+    gap, dt = int(np.argmax(steps)), max(float(np.median(steps)), 1e-300)
+    if steps[gap] > TRACE_GAP * dt:
+        raise Unscorable(f"{label}: no sample for {steps[gap]:.4g} s after t = {t[gap]:g} s ({steps[gap] / dt:.3g} "
+                         f"times the median interval): where the robot was then is unknown, and with it when it "
+                         f"settled (a tracker dropout)")
     last = t >= t[-1] - window
     if last.sum() < WINDOW_SAMPLES:
         raise InputError(f"{label}: the settle window ({window:g} s) holds {last.sum()} sample(s) (median interval "

@@ -35,9 +35,9 @@ import numpy as np
 
 from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform
-from calib.iso.characteristics import (NotSettled, average_row, distance_characteristics, multidirectional_variation,
-                                       path_characteristics, pose_characteristics, stabilization,
-                                       stabilization_summary, trace_problems)
+from calib.iso.characteristics import (NotSettled, Unscorable, average_row, distance_characteristics,
+                                       multidirectional_variation, path_characteristics, pose_characteristics,
+                                       stabilization, stabilization_summary, trace_problems)
 from calib.iso.recordings import IsoSet
 from calib.robots.branches import branch_changes
 from calib.robots.chain import FAR_FROM_MODEL
@@ -257,10 +257,10 @@ def evaluate(iso: IsoSet, model: RobotModel | None = None, model_label: str | No
     if iso.stabilization:
         try:
             out["stabilization"] = _stabilization_table(iso)
-        except NotSettled as exc:  # the other parts are scored; this one cannot be
+        except Unscorable as exc:  # the other parts are scored; this one cannot be
             out["status"] = "failed"
-            out["reasons"] = out.get("reasons", []) + [f"{exc}: the stabilization part is left out (the robot "
-                                                       f"did not settle within the record)"]
+            why = " (the robot did not settle within the record)" if isinstance(exc, NotSettled) else ""
+            out["reasons"] = out.get("reasons", []) + [f"{exc}: the stabilization part is left out{why}"]
         info["bands_mm"] = iso.bands_mm
         info["settle_window_s"] = iso.settle_window
     if model is not None:
