@@ -102,3 +102,14 @@ def test_the_identification_report_shows_the_iso_warning(recordings):
     assert main(["identify", str(recordings), "--out", str(recordings.parent / "cal"), "--quiet"]) == 0
     page = (recordings.parent / "cal" / "report.html").read_text()
     assert "ISO recordings: warning" in page and "trace 3 left out" in page
+
+
+def test_a_trace_cut_short_is_flagged_not_fatal():
+    # sweep 13C: a trace whose record stopped at 60 % of the path made calib iso exit 2 with nothing scored (and
+    # identify's report drop its whole ISO section): it is now a flagged trace, left out like a jump
+    line = np.array([[0.0, 0, 0], [200.0, 0, 0]])
+    t = np.linspace(0, 1, 101)
+    xyz = np.column_stack([t * 200.0, 0 * t, 0 * t])
+    assert trace_problems(t[:61], xyz[:61], line, speed=200.0, points=10) == [
+        "does not reach 4 of the path's 10 calculation points (from point 6: the record stops short of the path, "
+        "or starts after it)"]

@@ -468,7 +468,7 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
     t: (k,) s, sorted; xyz: (k, 3) attained positions and vertices: (v, 3) the commanded polyline, in a length
     unit of ``unit_per_m`` per metre (mm by default); speed: the commanded path speed (that unit / s) or None;
     points: the path's calculation points m (a trace sampled more coarsely than they are spaced, the path's
-    length / m, cannot be scored at them), or None.
+    length / m, or that does not cross the normal plane of each, cannot be scored at them), or None.
     """
     t = np.asarray(t, dtype=float)
     xyz = np.asarray(xyz, dtype=float)
@@ -511,6 +511,12 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
     limit = TRACE_DISTANCE * unit_per_m / 1e3
     if far > limit:
         out.append(f"strays {far:.4g} from the commanded path (over {limit:g})")
+    if points and len(xyz) >= 2:  # a trace cut short (a lost lock at its end) cannot be scored at every point
+        plane_points, tangents = calculation_points(vertices, points, "path")
+        missed = [i for i in range(points) if _plane_crossing(xyz, plane_points[i], tangents[i]) is None]
+        if missed:
+            out.append(f"does not reach {len(missed)} of the path's {points} calculation points (from point "
+                       f"{missed[0]}: the record stops short of the path, or starts after it)")
     return out
 
 
