@@ -503,7 +503,7 @@ def cmd_iso_program(args) -> None:
     import numpy as np
 
     from calib.fileio import check_output, write_folder
-    from calib.iso.program import make_program, program_files
+    from calib.iso.program import make_program, program_files, tcp_text
     from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
@@ -543,8 +543,8 @@ def cmd_iso_program(args) -> None:
             args.program, program.labels, program.q, model, cycles=args.cycles, stem="program",
             title=f"ISO 9283 pose cycles (program.csv): {_command_line(args)}")
     write_folder(out, files, force=args.force, inputs=inputs)
-    print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); TCP "
-          f"({', '.join(f'{v / L:.6g}' for v in program.tcp)}) {model.length_unit} in the flange frame")
+    print(f"ISO 9283 test program for {model.chain.name} ({model.length_unit}, {model.angle_unit}); "
+          f"{tcp_text(program, model)}")
     for name, p, q in zip(program.labels, program.xyz, program.q):
         print(f"  {name}  xyz ({', '.join(f'{v / L:9.3f}' for v in p)})   q ({', '.join(f'{v:8.3f}' for v in q / qf)})")
     print(f"wrote {out}: commanded.csv, program.csv ({args.cycles} cycles), path_commanded.csv "

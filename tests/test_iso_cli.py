@@ -218,14 +218,18 @@ def test_nan_in_pose_file_names_file_row_and_column(sim, tmp_path, capsys):
     assert not (s / "iso_results").exists()
 
 
-def test_trace_that_misses_a_plane_names_path_and_trace(sim, tmp_path, capsys):
+def test_trace_that_misses_a_plane_is_left_out_and_named(sim, tmp_path, capsys):
+    # sweep 13C: it was an input error (exit 2) that left every other part unscored
     s = copy_set(sim, tmp_path / "s")
     rows = rows_of(s / "iso" / "path.csv")
     trace = [k for k, row in enumerate(rows) if row[:2] == ["P2-P4", "3"]]
     del rows[trace[len(trace) // 2]:trace[-1] + 1]  # trace 3 of P2-P4 stops half way
     write_rows(s / "iso" / "path.csv", rows)
-    err = run_error(capsys, ["iso", str(s)])
-    assert "iso/path.csv: path P2-P4: trace '3' does not cross the normal plane at calculation point" in err
+    assert main(["iso", str(s), "--out", str(tmp_path / "out")]) == 0
+    r = json.loads((tmp_path / "out" / "iso.json").read_text())
+    assert r["status"] == "warning" and r["pose"] and r["path"]["P2-P4"]["n"] == 9  # of its 10 traces
+    assert [(f["path"], f["trace"]) for f in r["flagged_traces"]] == [("P2-P4", "3")]
+    assert "does not reach" in r["flagged_traces"][0]["problems"][0]
 
 
 def test_single_cycle_is_an_error(sim, tmp_path, capsys):

@@ -253,22 +253,28 @@ def program_files(program: IsoProgram, model: RobotModel, command: str = "") -> 
     }
 
 
+def tcp_text(program: IsoProgram, model: RobotModel) -> str:
+    """"TCP (x, y, z) mm in the flange frame", and its frame's turn from the flange's when it has one (a 6-DoF
+    probe's frame: the orientation commanded is its own), in the model's units."""
+    L, A = length_factor(model.length_unit, "model units"), angle_factor(model.angle_unit, "model units")
+    text = f"TCP ({', '.join(f'{v / L:.6g}' for v in program.tcp)}) {model.length_unit} in the flange frame"
+    if not np.allclose(program.tool[:3, :3], np.eye(3)):
+        text += (f", its frame turned rpy ({', '.join(f'{v / A:.6g}' for v in matrix_to_rpy(program.tool[:3, :3]))})"
+                 f" {model.angle_unit} from the flange's")
+    return text
+
+
 def _readme(program: IsoProgram, model: RobotModel, command: str, L: float, A: float) -> str:
     lu, au = model.length_unit, model.angle_unit
     c = ", ".join(f"{v / L:.6g}" for v in program.center)
     o = ", ".join(f"{v / A:.6g}" for v in program.abc[0])
-    t = ", ".join(f"{v / L:.6g}" for v in program.tcp)
-    if not np.allclose(program.tool[:3, :3], np.eye(3)):  # a probe's frame: the orientation commanded is its own
-        t += "; its frame turned rpy (" + ", ".join(f"{v / A:.6g}" for v in matrix_to_rpy(program.tool[:3, :3])) \
-             + f") {au} from the flange's"
     cmd = f"\n    {command}\n" if command else ""
     return (
         f"# ISO 9283 test program ({model.chain.name})\n{cmd}\n"
         f"- Test cube: centre ({c}) {lu}, edge {program.size / L:.6g} {lu}, axis-aligned in the robot base frame.\n"
         f"- P1 at the centre; P2..P5 on the diagonals of the measuring plane (through the cube edges parallel to x at "
         f"y = z = -L/2 and y = z = +L/2) at 10 % of the diagonal from its corners.\n"
-        f"- Orientation a, b, c = ({o}) {au} (R = Rz(c) Ry(b) Rx(a)) at every pose; TCP ({t}) {lu} in the flange "
-        f"frame.\n"
+        f"- Orientation a, b, c = ({o}) {au} (R = Rz(c) Ry(b) Rx(a)) at every pose; {tcp_text(program, model)}.\n"
         f"- Cycle P1 -> P2 -> P3 -> P4 -> P5, {program.cycles} times: `program.csv` (step,cycle,pose,q1..qN, "
         f"joints in {au}{' / ' + lu if any(j.kind == PRISMATIC for j in model.chain.joints) else ''}).\n"
         f"- Paths (straight lines, orientation held; a polyline per path in `path_commanded.csv`, the joints at its "

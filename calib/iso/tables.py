@@ -88,7 +88,9 @@ def _pose_tables(iso: IsoSet, xyz: np.ndarray, abc: np.ndarray | None) -> dict:
                 have, lack = (a, b) if k in rows_a else (b, a)
                 row = rows_a.get(k, rows_b.get(k)) + 2
                 raise InputError(f"{src}: row {row}: cycle {k[0]!r}" + ("" if k[1] is None else f", direction {k[1]!r}")
-                                 + f" has pose {have!r} but no {lack!r} (distance pair {a}-{b})")
+                                 + f" has pose {have!r} but no {lack!r} (distance pair {a}-{b}): the pair's "
+                                 f"distances are per cycle; remove that cycle's rows, or the pair from [iso] "
+                                 f"distance_pairs")
         common = list(rows_a)
         ia, ib = [rows_a[k] for k in common], [rows_b[k] for k in common]
         distance[f"{a}-{b}"] = distance_characteristics(xyz[ia] * MM, xyz[ib] * MM, iso.commanded[a][0] * MM,
