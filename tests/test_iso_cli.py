@@ -446,7 +446,7 @@ def test_a_commanded_pitch_at_gimbal_lock_is_said():
 
     commanded = {"P1": (np.zeros(3), np.radians([0.0, 88.0, 0.0])), "P2": (np.zeros(3), np.radians([180.0, 0, 0]))}
     poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P2"] * 30), abc=np.zeros((60, 3)),
-                            direction=None)
+                            direction=None, xyz=np.random.default_rng(0).normal(0.0, 1e-5, (60, 3)))
     out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
     assert len(out) == 1 and "pose P1 at a pitch b near +-90 deg" in out[0], out
 
@@ -460,6 +460,23 @@ def test_pooled_approach_directions_are_said():
 
     commanded = {"P1": (np.zeros(3), None), "P2": (np.zeros(3), None)}
     poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1", "P1", "P2", "P2"] * 30),
-                            direction=np.array(["+x", "-x", "+x", "+x"] * 30), abc=None)
+                            direction=np.array(["+x", "-x", "+x", "+x"] * 30), abc=None,
+                            xyz=np.random.default_rng(0).normal(0.0, 1e-5, (120, 3)))
     out = _shortfalls(SimpleNamespace(poses=poses, commanded=commanded))
     assert len(out) == 1 and "the AP and RP of pose P1 pool 2 approach directions" in out[0], out
+
+
+def test_positions_that_drift_with_the_cycles_are_named(sim, tmp_path):
+    # sweep 13C: x += 0.2 mm over the 30 cycles made RP_l 14 times larger without a word
+    out = tmp_path / "out"
+    assert main(["iso", str(sim), "--out", str(out)]) == 0
+    assert not any("drift" in r for r in json.loads((out / "iso.json").read_text()).get("reasons", []))
+    s = copy_set(sim, tmp_path / "s")
+    rows = rows_of(s / "iso" / "pose.csv")
+    x, cycle = rows[0].index("x"), rows[0].index("cycle")
+    for row in rows[1:]:
+        row[x] = f"{float(row[x]) + 0.2 * (int(row[cycle]) - 1) / 29:.6f}"
+    write_rows(s / "iso" / "pose.csv", rows)
+    assert main(["iso", str(s), "--out", str(out), "--force"]) == 0
+    r = json.loads((out / "iso.json").read_text())
+    assert r["status"] == "warning" and any("drift with the cycles (0.2" in x and "mm over the test" in x for x in r["reasons"])

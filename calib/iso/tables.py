@@ -195,10 +195,14 @@ ISO_CYCLES = 30  # ISO 9283: each pose attained 30 times
 GIMBAL_GAIN = 10.0  # 1 / cos(b) beyond which the angle components a and c of a pose are said to be ill-defined
 
 
+DRIFT_TREND = 5.0  # standard errors of its slope over the cycles beyond which a pose's attained positions drift
+
+
 def _shortfalls(iso: IsoSet) -> list[str]:
     """How the recorded pose test falls short of the standard's protocol: fewer than 30 cycles, commanded poses
-    never recorded, approach directions pooled, commanded pitches at gimbal lock (the angle components
-    meaningless there)."""
+    never recorded, approach directions pooled, attained positions that drift with the cycles (a least-squares
+    line over the recording order whose slope stands ``DRIFT_TREND`` standard errors out), commanded pitches at
+    gimbal lock (the angle components meaningless there)."""
     rec, out = iso.poses, []
     counts = {name: int(np.sum(rec.pose == name)) for name in iso.commanded}
     fewest = min((n for n in counts.values() if n), default=0)
@@ -215,6 +219,22 @@ def _shortfalls(iso: IsoSet) -> list[str]:
             out.append(f"{rec.source.name}: the AP and RP of pose{'s' if len(pooled) > 1 else ''} "
                        f"{', '.join(pooled)} pool {len(set(rec.direction))} approach directions (ISO 9283 scores "
                        f"one direction at a time; vAP compares them): a direction's own RP is smaller")
+    drifting = []
+    for name in iso.commanded:  # rows in recording order: a trend over the cycles is a drift, not scatter
+        X = rec.xyz[rec.pose == name]
+        if len(X) >= 5:
+            k = np.arange(len(X)) - (len(X) - 1) / 2
+            slope = k @ (X - X.mean(axis=0)) / (k @ k)
+            res = X - X.mean(axis=0) - np.outer(k, slope)
+            se = np.sqrt(np.sum(res ** 2) / (3 * (len(X) - 2)) / (k @ k))  # of each coordinate's slope
+            if np.linalg.norm(slope) > DRIFT_TREND * se:
+                drifting.append((float(np.linalg.norm(slope)) * (len(X) - 1), name))
+    if drifting:
+        mm, name = max(drifting)
+        out.append(f"{rec.source.name}: the attained positions of pose{'s' if len(drifting) > 1 else ''} "
+                   f"{', '.join(n for _, n in drifting)} drift with the cycles ({mm * MM:.3g} mm over the test at "
+                   f"{name}, a trend beyond {DRIFT_TREND:g} standard errors): RP_l counts the drift as scatter "
+                   f"(warm-up? ISO 9283 measures drift apart, over hours)")
     locked = [name for name, (_, abc) in iso.commanded.items()
               if abc is not None and abs(np.cos(abc[1])) < 1.0 / GIMBAL_GAIN]
     if locked and rec.abc is not None:
