@@ -265,6 +265,19 @@ def test_design_from_a_six_dof_set_counts_its_positions(tmp_path):
     assert six["D"] == pytest.approx(plain["D"], rel=1e-9)
 
 
+def test_design_from_a_real_set_registers_its_measured_targets(tmp_path):
+    # sweep 13A: the UR5 probe (370 mm from its [0, 0, 0] placeholder) was registered by the closed-form start
+    # alone, 55.6 mm RMS off (the dataset's nominal model: 1.40 mm, SOURCE.md); the IRB 120's validation-only P4
+    # was designed for as a fourth target at the flange origin (D 3006 against 1670 without it)
+    from calib.workflows.design import load_design_cell
+
+    ur5 = load_design_cell(str(ur5_set(tmp_path / "ur5")))
+    assert "(1.409 mm RMS with the nominal kinematics)" in ur5.frame  # regression pin (published: 1.40 mm)
+    assert ur5.model.targets["T"][2] == pytest.approx(0.369, abs=0.005)  # m: the probe's offset, regression pin
+    irb = load_design_cell(str(irb120_set(tmp_path / "irb")))
+    assert list(irb.model.targets) == ["P1", "P2", "P3"] and set(irb.targets_from.values()) == {"registered"}
+
+
 def test_ur5_quaternions_in_another_order_are_named_by_the_diagnosis(tmp_path):
     # x,y,z,w written under the qw,qx,qy,qz header: the positions still fit, the orientations do not; the
     # diagnosis names the orientations (sweep 3: "is this the robot's data and model?")

@@ -38,7 +38,7 @@ from identification.identifiability import Identifiability, analyse
 from identification.observability import criteria
 from identification.parameters import ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State, gram_root
-from identification.start import initial_state
+from identification.solver import identify
 from identification.threads import one_blas_thread
 
 #: Pose of the robot base in the default measurement frame: 3 m along the instrument's x axis, facing it.
@@ -86,13 +86,22 @@ def _cell_toml(path: Path) -> Path:
     return folder
 
 
-def _register(model: RobotModel, meas: Measurements) -> RobotModel:
-    """The frame and targets registered on measured rows with the nominal kinematics (the solver's start)."""
+def _register(model: RobotModel, meas: Measurements) -> tuple[RobotModel, float]:
+    """(model, RMS m of the rows the fit kept): the frame and the targets registered on measured rows with the
+    nominal kinematics, as ``calib identify``'s registration-only fit (robust start, Levenberg-Marquardt, outlier
+    rounds), from cell.toml's frame when it gives one (its closed-form start alone left a UR5 probe 370 mm from
+    its placeholder 55.6 mm RMS off, against 1.41 fitted)."""
     ps = parameter_set(model.chain, model.targets, 3)
-    st = initial_state(Problem(model.chain, ps, meas.data(list(model.targets), orientations=False)),
-                       State(ps.nominal.copy()))
-    return replace(model, measurement_to_base=st.base_transform(ps),
-                   targets={t: st.target_vector(ps, i) for i, t in enumerate(ps.targets)})
+    problem = Problem(model.chain, ps, meas.data(list(model.targets), orientations=False))
+    x0, R0 = ps.nominal.copy(), np.eye(3)
+    if model.measurement_to_base is not None:
+        x0[ps.base] = np.concatenate([model.measurement_to_base[:3, 3], np.zeros(3)])
+        R0 = model.measurement_to_base[:3, :3].copy()
+    fit = identify(problem, State(x0, R0), free_mask(model.chain, ps, "registration"))
+    kept = fit.weights > 0
+    rms = float(np.sqrt(np.mean(np.sum((problem.predict(fit.state)[0] - meas.xyz)[kept] ** 2, axis=1))))
+    return replace(model, measurement_to_base=fit.state.base_transform(ps),
+                   targets={t: fit.state.target_vector(ps, i) for i, t in enumerate(ps.targets)}), rms
 
 
 def load_design_cell(source: str, cell: str | None = None) -> Cell:
@@ -104,11 +113,14 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
                              f"with a MODEL")
         s = load_set(path, require_poses=False)
         model, frame = s.model, "cell.toml [frames]"
-        if model.measurement_to_base is None and s.calibration is not None:
-            model, frame = _register(model, s.calibration), f"registered on the {len(s.calibration)} measured rows"
+        if s.calibration is not None:  # the targets the rows measure (a validation-only one has no offset here)
+            model, rms = _register(replace(model, targets={t: model.targets[t] for t in s.targets}), s.calibration)
+            frame = (f"registered on the {len(s.calibration)} measured rows ({rms * 1e3:.4g} mm RMS with the nominal "
+                     f"kinematics)")
         elif model.measurement_to_base is None:
             model, frame = replace(model, measurement_to_base=DEFAULT_FRAME), "default (3 m from the instrument)"
-        return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, s.calibration)
+        return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, s.calibration,
+                    targets_from={t: "registered" if s.calibration is not None else "cell.toml" for t in model.targets})
     model = load_model(source)
     own = model.measurement_to_base  # a calibrated model.toml's [frames]
     if cell:
