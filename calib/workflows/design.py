@@ -44,6 +44,10 @@ from identification.threads import one_blas_thread
 #: Pose of the robot base in the default measurement frame: 3 m along the instrument's x axis, facing it.
 DEFAULT_FRAME = transform_from_xyz_rpy(np.array([3.0, 0.0, 0.0]), np.array([0.0, 0.0, math.pi]))
 N_TASK = 1000
+PREDICTED_RMS = ("mm: RMS position error at the task poses from the parameter uncertainty of a calibration whose "
+                 "rows' only error is the instrument's sigma (its own noise not included); the robot's repeatability "
+                 "(shared by a pose's readings) and errors the model lacks add to that error: on virtual cells with "
+                 "1e-5 rad of joint jitter the actual error was 1.4-2 times this figure")
 BASIS = ("O1..O5, D, A, E: the kinematic parameters, with the base frame and the targets marginalised (Schur "
          "complement of the information of every identifiable parameter); I: every identifiable parameter, "
          "through the task points as the instrument sees them")
@@ -320,8 +324,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
                               "n_rows_used": int(m // 3)} | design_criteria(space, M, m)  # one per pose, target
     result["units"] = {"O1..O5": "singular values of the scaled Jacobian (rows / sigma, columns x 1 mm or 1 mrad)",
                        "D, E": "eigenvalues of the marginal information (same scaling)", "A": "its inverse",
-                       "I": "mm^2", "predicted_rms_mm": "mm: RMS position error from the parameter uncertainty "
-                                                      "(instrument noise and unmodelled errors not included)"}
+                       "I": "mm^2", "predicted_rms_mm": PREDICTED_RMS}
     result["provenance"] = {"version": __version__, "command": command, "seconds": round(time.perf_counter() - t0, 3)}
     return Design(result, space.q[order], order, space, model)
 
