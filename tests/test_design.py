@@ -64,7 +64,8 @@ def test_candidates_pass_every_test_and_are_deterministic(cell, space):
 def test_no_measurable_candidate_names_the_tests_that_alone_reject_poses(cell):
     # an impossible --min-singular: "the test rejecting most is 'cone'" was the message (sweep 5), the cone
     # counting poses the other tests reject too; now the poses each test alone turns away, the singularity among
-    with pytest.raises(InputError, match=r"only 0 of 4096 candidate poses are measurable.*'singularity' \(--min-singular\) [1-9]"):
+    with pytest.raises(InputError, match=r"only 0 of 4096 candidate poses are measurable.*"
+                                         r"'singularity' \(--min-singular\) [1-9]"):
         cz.candidate_poses(cell.model, cz.Workspace(min_singular=2.0), 10, 0, batch=4096, max_draws=4096)
 
 

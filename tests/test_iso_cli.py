@@ -479,4 +479,5 @@ def test_positions_that_drift_with_the_cycles_are_named(sim, tmp_path):
     write_rows(s / "iso" / "pose.csv", rows)
     assert main(["iso", str(s), "--out", str(out), "--force"]) == 0
     r = json.loads((out / "iso.json").read_text())
-    assert r["status"] == "warning" and any("drift with the cycles (0.2" in x and "mm over the test" in x for x in r["reasons"])
+    assert r["status"] == "warning"
+    assert any("drift with the cycles (0.2" in x and "mm over the test" in x for x in r["reasons"])
