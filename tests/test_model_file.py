@@ -273,7 +273,7 @@ def test_default_units_are_mm_deg():
 
 def test_a_robot_of_implausible_size_is_refused_naming_the_units():
     # SI values without [units] read as mm: a robot 1 mm across, refused with the reason (a unit mistake)
-    with pytest.raises(CalibError, match=r"reaches 0.85\d* mm.*no length unit: mm is assumed"):
+    with pytest.raises(CalibError, match=r"reaches 1.25\d* mm.*no length unit: mm is assumed"):
         model_from_table(tomllib.loads(SI_TEXT.replace('length = "m"\nangle = "rad"\n', "")), Path("d.toml"))
 
 

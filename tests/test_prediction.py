@@ -213,8 +213,9 @@ def test_joint_distances_count_a_prismatic_joints_travel_as_a_turn_at_the_reach(
     model = RobotModel(Chain("slide", "dh", joints), targets={"T": np.zeros(3)})
     q_cal = np.array([[0.1, 0.0], [0.2, 1.0]])
     out = accuracy_map(model, Covariance((), np.zeros((0, 0))), q_cal, "T", q_val=np.array([[0.1 + 0.004, 0.0]]))
-    # 4 mm of lift at a reach of 0.4 m: 0.01 rad, RMS over the 2 joints
-    assert out["validation_distance_deg"][0] == pytest.approx(np.degrees(0.01 / np.sqrt(2)), rel=1e-9)
+    # 4 mm of lift at a reach of 0.9 m (the 0.4 m link and the 0.5 m stroke): 0.004 / 0.9 rad, RMS over 2 joints
+    assert model.chain.reach == pytest.approx(0.9)
+    assert out["validation_distance_deg"][0] == pytest.approx(np.degrees(0.004 / 0.9 / np.sqrt(2)), rel=1e-9)
 
 
 def test_a_pose_label_with_two_configurations_is_refused(tmp_path, capsys):

@@ -134,7 +134,7 @@ def chain_from_urdf_spec(spec: dict, base_dir: Path, where: str) -> tuple[Chain,
     chain = load_urdf_chain(urdf_path, base_link, tip_link, list(joints), name=None if name is None else str(name))
     if not REACH[0] <= chain.reach <= REACH[1]:
         raise ModelError(f"{urdf_path}: the chain {base_link} -> {tip_link} reaches {chain.reach:.4g} m (the sum of "
-                         f"its link lengths): no robot arm; URDF lengths are metres "
+                         f"its link lengths and strokes): no robot arm; URDF lengths are metres "
                          + ("(these look like millimetres)" if chain.reach > REACH[1] else "(these look too small)"))
     info = {"path": str(urdf_path.resolve()), "base_link": base_link, "tip_link": tip_link, "joints": list(joints)}
     return chain, info
@@ -199,7 +199,7 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
         chain = Chain(name=name, convention=convention, joints=joints, flange=flange, source=where)
         if not REACH[0] <= chain.reach <= REACH[1]:
             raise ModelError(f"{where}: the robot reaches {chain.reach / L:.4g} {lu} ({chain.reach:.4g} m, the sum of "
-                             f"its link lengths): no robot arm; are the lengths in the [units] length ({lu})"
+                             f"its link lengths and strokes): no robot arm; are the lengths in the [units] length ({lu})"
                              + ("? The file gives no length unit: mm is assumed"
                                 if "length" not in (table.get("units") or {}) else "?"))
     if "gravity_urdf" in table:
