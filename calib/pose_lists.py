@@ -32,6 +32,15 @@ ORIENTATION = ("a", "b", "c")
 NANOMETRE = 1e-9  # m: the resolution predicted positions are written to
 
 
+def refuse_misnamed(path, header: list[str], known: list[str], columns: str) -> None:
+    """InputError naming a column of ``header`` that is not read but close to one of ``known`` (``sigam``,
+    ``Q1``); ``columns`` (a format with one ``{}``) lists the columns read."""
+    for name in header:
+        if name not in known and ((hint := closest(name, known)) or name.lower() in known):
+            raise InputError(f"{path}: column {name!r} is not read{hint or f' (did you mean {name.lower()!r}?)'}: "
+                             + columns.format(", ".join(known)))
+
+
 def read_joint_list(path, model: RobotModel, target: str | None = None,
                     margin: float = 0.0) -> tuple[list[str], list[str], np.ndarray]:
     """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row) in the model's units:
@@ -44,6 +53,9 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
+    # a column meant as one of these and not read would predict other rows without a word
+    refuse_misnamed(path, header, ["pose", "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
+                    "the joint list's columns are {} (others, as x,y,z, are ignored)")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
     try:
         q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
@@ -116,10 +128,8 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     if not rows:
         raise InputError(f"{path}: no data rows")
     known = [label, "x", "y", "z", *ORIENTATION, *(f"q{k + 1}" for k in range(model.chain.dof)), *FLAG_NAMES]
-    for name in header:  # a column meant as one of these and not read would change the commands silently
-        if name not in known and ((hint := closest(name, known)) or name.lower() in known):
-            raise InputError(f"{path}: column {name!r} is not read{hint or f' (did you mean {name.lower()!r}?)'}: "
-                             f"the targets' columns are {', '.join(known)}")
+    # a column meant as one of these and not read would change the commands silently
+    refuse_misnamed(path, header, known, "the targets' columns are {}")
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
     present = [c for c in ORIENTATION if c in header]

@@ -230,3 +230,19 @@ def test_a_pose_label_with_two_configurations_is_refused(tmp_path, capsys):
                  "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "row 4: pose 'A' has joint values that disagree with row 2" in err[0], err
+
+
+def test_a_misnamed_joint_list_column_is_refused(tmp_path, capsys):
+    # sweep 12B: predict ignored columns without a word (poses.csv warns, compensate refuses)
+    from calib.robots.model_file import save_model
+    from dataclasses import replace as with_
+
+    model = tmp_path / "ur5.toml"
+    save_model(with_(load_model("ur5"), targets={"T1": np.array([0.0, 0.0, 0.1])}), model)
+    (tmp_path / "j.csv").write_text("pose,targt,q1,q2,q3,q4,q5,q6\nA,T1,0,-90,60,0,45,0\n")
+    assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1",
+                 "--out", str(tmp_path / "p.csv")]) == 2
+    assert "column 'targt' is not read (did you mean 'target'?)" in capsys.readouterr().err
+    (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6,x,y,z\nA,0,-90,60,0,45,0,1,2,3\n")  # a poses.csv's
+    assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1",
+                 "--out", str(tmp_path / "p.csv")]) == 0
