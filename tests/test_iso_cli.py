@@ -481,3 +481,24 @@ def test_positions_that_drift_with_the_cycles_are_named(sim, tmp_path):
     r = json.loads((out / "iso.json").read_text())
     assert r["status"] == "warning"
     assert any("drift with the cycles (0.2" in x and "mm over the test" in x for x in r["reasons"])
+
+
+def test_directions_recorded_in_blocks_are_no_drift():
+    # review: 30 "+x" cycles then 30 "-x", 0.05 mm apart (vAP's business), read as a 0.07 mm drift; and scatter
+    # ten times larger along one axis raised false drifts (0.4-0.7 % per pose): each direction and coordinate apart
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from calib.iso.tables import _shortfalls
+
+    rng = np.random.default_rng(1)
+    xyz = rng.normal(0.0, 1e-5, (60, 3)) * [1.0, 0.1, 0.1]
+    xyz[30:, 0] += 5e-5
+    poses = SimpleNamespace(source=Path("pose.csv"), pose=np.array(["P1"] * 60), abc=None, xyz=xyz,
+                            direction=np.array(["+x"] * 30 + ["-x"] * 30))
+    out = _shortfalls(SimpleNamespace(poses=poses, commanded={"P1": (np.zeros(3), None)}))
+    assert not any("drift" in x for x in out), out
+    trials = [_shortfalls(SimpleNamespace(commanded={"P1": (np.zeros(3), None)}, poses=SimpleNamespace(
+        source=Path("pose.csv"), pose=np.array(["P1"] * 30), abc=None, direction=None,
+        xyz=rng.normal(0.0, 1e-5, (30, 3)) * [1.0, 0.1, 0.1]))) for _ in range(300)]
+    assert sum(any("drift" in x for x in t) for t in trials) <= 1  # clean, anisotropic: about 1e-4 per pose

@@ -201,7 +201,8 @@ DRIFT_TREND = 5.0  # standard errors of its slope over the cycles beyond which a
 def _shortfalls(iso: IsoSet) -> list[str]:
     """How the recorded pose test falls short of the standard's protocol: fewer than 30 cycles, commanded poses
     never recorded, approach directions pooled, attained positions that drift with the cycles (a least-squares
-    line over the recording order whose slope stands ``DRIFT_TREND`` standard errors out), commanded pitches at
+    line over the recording order, per approach direction, a coordinate of whose slope stands ``DRIFT_TREND`` of
+    its standard errors out: 1e-4 per pose on clean data), commanded pitches at
     gimbal lock (the angle components meaningless there)."""
     rec, out = iso.poses, []
     counts = {name: int(np.sum(rec.pose == name)) for name in iso.commanded}
@@ -220,21 +221,24 @@ def _shortfalls(iso: IsoSet) -> list[str]:
                        f"{', '.join(pooled)} pool {len(set(rec.direction))} approach directions (ISO 9283 scores "
                        f"one direction at a time; vAP compares them): a direction's own RP is smaller")
     drifting = []
-    for name in iso.commanded:  # rows in recording order: a trend over the cycles is a drift, not scatter
-        X = rec.xyz[rec.pose == name]
-        if len(X) >= 5:
-            k = np.arange(len(X)) - (len(X) - 1) / 2
-            slope = k @ (X - X.mean(axis=0)) / (k @ k)
-            res = X - X.mean(axis=0) - np.outer(k, slope)
-            se = np.sqrt(np.sum(res ** 2) / (3 * (len(X) - 2)) / (k @ k))  # of each coordinate's slope
-            if np.linalg.norm(slope) > DRIFT_TREND * se:
-                drifting.append((float(np.linalg.norm(slope)) * (len(X) - 1), name))
+    directions = rec.direction if rec.direction is not None else np.full(len(rec.pose), "")
+    for name in iso.commanded:  # each approach direction apart (their difference is vAP's, not a drift)
+        for direction in dict.fromkeys(directions[rec.pose == name]):
+            X = rec.xyz[(rec.pose == name) & (directions == direction)]  # in recording order
+            if len(X) >= 5:
+                k = np.arange(len(X)) - (len(X) - 1) / 2
+                slope = k @ (X - X.mean(axis=0)) / (k @ k)
+                res = X - X.mean(axis=0) - np.outer(k, slope)
+                se = np.sqrt(np.sum(res ** 2, axis=0) / (len(X) - 2) / (k @ k))  # each coordinate's own
+                if np.any(np.abs(slope) > DRIFT_TREND * np.maximum(se, 1e-300)):
+                    drifting.append((float(np.linalg.norm(slope)) * (len(X) - 1), name))
     if drifting:
-        mm, name = max(drifting)
-        out.append(f"{rec.source.name}: the attained positions of pose{'s' if len(drifting) > 1 else ''} "
-                   f"{', '.join(n for _, n in drifting)} drift with the cycles ({mm * MM:.3g} mm over the test at "
-                   f"{name}, a trend beyond {DRIFT_TREND:g} standard errors): RP_l counts the drift as scatter "
-                   f"(warm-up? ISO 9283 measures drift apart, over hours)")
+        metres, name = max(drifting)
+        names = ", ".join(dict.fromkeys(n for _, n in drifting))
+        out.append(f"{rec.source.name}: the attained positions of pose{'s' if ', ' in names else ''} {names} drift "
+                   f"with the cycles ({metres * MM:.3g} mm over the test at {name}, a trend beyond {DRIFT_TREND:g} "
+                   f"standard errors): RP_l counts the drift as scatter (warm-up? ISO 9283 measures drift apart, "
+                   f"over hours)")
     locked = [name for name, (_, abc) in iso.commanded.items()
               if abc is not None and abs(np.cos(abc[1])) < 1.0 / GIMBAL_GAIN]
     if locked and rec.abc is not None:
