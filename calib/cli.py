@@ -465,7 +465,8 @@ def _design(args, drawer) -> None:
     write_folder(out, files, force=args.force, inputs=inputs)
     r = d.result
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
-          f"({len(r['parameters']['of_interest'])} parameters of interest)")
+          f"({len(r['parameters']['of_interest'])} parameters of interest); frame: {r['frame']}; targets: "
+          + ", ".join(f"{t} ({src})" for t, src in r["targets_from"].items()))
     print(f"{'':<10}" + "".join(f"{k:>11}" for k in ("O1", "O3", "D", "A", "E", "RMS mm")))
     for label in ("chosen", "random", "measured"):
         if label in r:

@@ -154,7 +154,8 @@ def context(study: Study) -> Context:
         model = load_model(study.robot)
         targets = {k: np.array(v, float) for k, v in preset.targets.items()}
         cell = Cell(replace(model, targets=targets, measurement_to_base=DEFAULT_FRAME, compliance={}),
-                    preset.tracker.a, preset.tracker.b, "default (3 m from the instrument)")
+                    preset.tracker.a, preset.tracker.b, "default (3 m from the instrument)",
+                    {k: "default" for k in targets})
         ws = workspace(study)
         task_design = task_poses(cell.model, ws, study.n_task, [study.seed, 1])
         space = design_space(cell, "geometric", ws, study.candidates, study.seed, task_design)

@@ -185,7 +185,7 @@ def test_a_calibrated_model_designs_with_its_own_targets_and_frame(tmp_path):
         for k, v in cal.targets.items():
             np.testing.assert_array_equal(c.model.targets[k], v)
         np.testing.assert_array_equal(c.model.measurement_to_base, cal.measurement_to_base)
-        assert c.frame == f"{model_toml} [frames]" and c.targets_from == {k: str(model_toml) for k in cal.targets}
+        assert c.frame == f"{model_toml} [frames]" and c.targets_from == {k: "model" for k in cal.targets}
     assert load_design_cell("ur5").targets_from == {"T1": "default", "T2": "default", "T3": "default"}
 
 
@@ -207,3 +207,12 @@ def test_a_tool_down_robot_fails_early_and_designs_with_a_sideways_smr(tmp_path,
     assert d["candidates"]["workspace"]["axis"] == [1.0, 0.0, 0.0] and d["chosen"]["D"] > d["random"]["D"]
     assert main(["design", str(model), "--poses", "30", "--smr-axis", "0,0,0", "--out", str(out), "--force"]) == 2
     assert "--smr-axis: expected a direction" in capsys.readouterr().err
+
+
+def test_a_set_too_small_to_register_is_a_one_line_error(tmp_path, capsys):
+    # review: one pose (9 coordinates for 9 frame and target parameters) died in the solver's "underdetermined"
+    assert main(["simulate", "ur5", "--out", str(tmp_path / "s"), "--poses", "1", "--validation", "0"]) == 0
+    capsys.readouterr()
+    assert main(["design", str(tmp_path / "s"), "--poses", "20", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot be registered on its 3 rows for the design" in err[0], err

@@ -1,7 +1,8 @@
 """``calib design``: the poses of the next measurement campaign, chosen for observability.
 
 Glue between the files and :mod:`identification.design`. The cell comes from a measurement set (its
-cell.toml; the frame registered on its measured poses when cell.toml says "estimate"), from a MODEL with
+cell.toml; the frame, from cell.toml's when it gives one, and the targets the rows measure registered on them
+with the nominal kinematics), from a MODEL with
 ``--cell`` (the model's robot with that cell's instrument and targets, the targets at the model's offsets
 where it has them, a calibrated model.toml; the cell's frame, else the model's), or from a MODEL alone (the
 virtual tracker of :mod:`calib.virtual_cell`, sigma 8 um + 0.4 um/m, with the model's targets and frame when it
@@ -23,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from calib import __version__
-from calib.errors import InputError
+from calib.errors import FitError, InputError
 from calib.frames import apply_transform, invert_transform, transform_from_xyz_rpy
 from calib.measurements import Measurements, load_cell, load_set
 from calib.pose_lists import poses_csv, read_task_poses
@@ -53,17 +54,22 @@ BASIS = ("O1..O5, D, A, E: the kinematic parameters, with the base frame and the
          "through the task points as the instrument sees them")
 
 
+TARGET_SOURCES = ("registered", "model", "cell.toml", "default")  # design.json targets_from: fitted to the set's
+# rows, the (calibrated) model file's, cell.toml's as written, the virtual tracker's T1..T3
+
+
 @dataclass(frozen=True, eq=False)
 class Cell:
     """What a design needs of the measurement cell (SI): the model with its targets and measurement frame,
-    the instrument's sigma ``a + b * distance`` (m, m/m), the source of the frame, the rows already measured."""
+    the instrument's sigma ``a + b * distance`` (m, m/m), the source of the frame, where each target's offset
+    comes from (target -> one of ``TARGET_SOURCES``), the rows already measured."""
 
     model: RobotModel
     sigma: float
     sigma_per_m: float
     frame: str
+    targets_from: dict
     measured: Measurements | None = None
-    targets_from: dict | None = None  # target -> where its offset comes from (None: the set's cell.toml)
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,10 +97,11 @@ def _cell_toml(path: Path) -> Path:
 
 
 def _register(model: RobotModel, meas: Measurements) -> tuple[RobotModel, float]:
-    """(model, RMS m of the rows the fit kept): the frame and the targets registered on measured rows with the
-    nominal kinematics, as ``calib identify``'s registration-only fit (robust start, Levenberg-Marquardt, outlier
-    rounds), from cell.toml's frame when it gives one (its closed-form start alone left a UR5 probe 370 mm from
-    its placeholder 55.6 mm RMS off, against 1.41 fitted)."""
+    """(model, RMS m of the rows the fit kept): the frame and the targets' positions registered on measured rows
+    with the nominal kinematics, as ``calib identify``'s registration-only fit (robust start, Levenberg-Marquardt,
+    outlier rounds), from cell.toml's frame when it gives one (its closed-form start alone left a UR5 probe 370 mm
+    from its placeholder 55.6 mm RMS off, against 1.41 fitted); a 6-DoF target keeps its rotation. FitError when
+    the rows cannot register them (fewer coordinates than parameters)."""
     ps = parameter_set(model.chain, model.targets, 3)
     problem = Problem(model.chain, ps, meas.data(list(model.targets), orientations=False))
     x0, R0 = ps.nominal.copy(), np.eye(3)
@@ -104,8 +111,9 @@ def _register(model: RobotModel, meas: Measurements) -> tuple[RobotModel, float]
     fit = identify(problem, State(x0, R0), free_mask(model.chain, ps, "registration"))
     kept = fit.weights > 0
     rms = float(np.sqrt(np.mean(np.sum((problem.predict(fit.state)[0] - meas.xyz)[kept] ** 2, axis=1))))
-    return replace(model, measurement_to_base=fit.state.base_transform(ps),
-                   targets={t: fit.state.target_vector(ps, i) for i, t in enumerate(ps.targets)}), rms
+    targets = {t: np.concatenate([fit.state.target_vector(ps, i), model.targets[t][3:]])
+               for i, t in enumerate(ps.targets)}
+    return replace(model, measurement_to_base=fit.state.base_transform(ps), targets=targets), rms
 
 
 def load_design_cell(source: str, cell: str | None = None) -> Cell:
@@ -116,15 +124,24 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
             raise InputError(f"--cell: {source} is a measurement set with its own cell.toml; give --cell only "
                              f"with a MODEL")
         s = load_set(path, require_poses=False)
-        model, frame = s.model, "cell.toml [frames]"
+        model, frame, origin = s.model, "cell.toml [frames]", "cell.toml"
         if s.calibration is not None:  # the targets the rows measure (a validation-only one has no offset here)
-            model, rms = _register(replace(model, targets={t: model.targets[t] for t in s.targets}), s.calibration)
-            frame = (f"registered on the {len(s.calibration)} measured rows ({rms * 1e3:.4g} mm RMS with the nominal "
-                     f"kinematics)")
-        elif model.measurement_to_base is None:
+            measured = replace(model, targets={t: model.targets[t] for t in s.targets})
+            try:
+                model, rms = _register(measured, s.calibration)
+                frame, origin = (f"registered on the {len(s.calibration)} measured rows ({rms * 1e3:.4g} mm RMS "
+                                 f"with the nominal kinematics)", "registered")
+            except FitError as exc:
+                if model.measurement_to_base is None:
+                    raise InputError(f"{path}: the frame and targets cannot be registered on its "
+                                     f"{len(s.calibration)} rows for the design ({exc}): give the frame in "
+                                     f"cell.toml [frames], or measure more poses") from None
+                model = measured
+                frame = f"cell.toml [frames] ({len(s.calibration)} rows too few to register it)"
+        if model.measurement_to_base is None:
             model, frame = replace(model, measurement_to_base=DEFAULT_FRAME), "default (3 m from the instrument)"
-        return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, s.calibration,
-                    targets_from={t: "registered" if s.calibration is not None else "cell.toml" for t in model.targets})
+        return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, {t: origin for t in model.targets},
+                    s.calibration)
     model = load_model(source)
     own = model.measurement_to_base  # a calibrated model.toml's [frames]
     if cell:
@@ -139,20 +156,15 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
                     else (f"{source} [frames]", own) if own is not None
                     else ("default (3 m from the instrument)", DEFAULT_FRAME))
         return Cell(replace(model, targets=targets, measurement_to_base=T), inst.sigma, inst.sigma_per_m, frame,
-                    targets_from=_targets_from(targets, model.targets, str(source), "cell.toml"))
+                    {k: "model" if k in model.targets else "cell.toml" for k in targets})
     tr = Tracker()
     if model.targets:  # a calibrated model: its targets and frame
         return Cell(replace(model, measurement_to_base=DEFAULT_FRAME if own is None else own), tr.a, tr.b,
                     "default (3 m from the instrument)" if own is None else f"{source} [frames]",
-                    targets_from={k: str(source) for k in model.targets})
+                    {k: "model" for k in model.targets})
     targets = {k: np.array(v, float) for k, v in DEFAULT_TARGETS.items()}
     return Cell(replace(model, targets=targets, measurement_to_base=DEFAULT_FRAME, compliance={}), tr.a, tr.b,
-                "default (3 m from the instrument)", targets_from={k: "default" for k in targets})
-
-
-def _targets_from(targets: dict, calibrated: dict, model: str, cell: str) -> dict:
-    """Where each target's offset comes from: the model (calibrated) or the cell."""
-    return {k: model if k in calibrated else cell for k in targets}
+                "default (3 m from the instrument)", {k: "default" for k in targets})
 
 
 def _tau(model: RobotModel, q: np.ndarray, level: str) -> np.ndarray | None:
@@ -301,7 +313,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     result = {
         "robot": model.chain.name, "source": str(source), "level": level, "criterion": criterion, "method": method,
         "n_poses": n, "seed": seed, "frame": cell.frame,
-        "targets_from": cell.targets_from or {k: "cell.toml" for k in model.targets},
+        "targets_from": cell.targets_from,
         "instrument": {"sigma_mm": cell.sigma * 1e3, "sigma_per_m_mm": cell.sigma_per_m * 1e3},
         "candidates": {"n": blocks.n, "drawn": space.report["drawn"], "rejected": space.report["rejected"],
                        "workspace": _workspace_json(ws)},
