@@ -17,12 +17,15 @@
      rest, unit weight and mm; the covariance then allows for the shared part)}, "solver": {"iterations",
      "status", "message", "cost_initial", "cost_final",
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},
-     "provenance": {"inputs", "version", "command", "date"}, "observability": {...}, "covariance": {"names",
+     "provenance": {"inputs", "version", "command", "date"}, "observability": {O1..O5, D, A, E} (of the
+     calibration poses, over every identifiable kinematic parameter, whatever a model selection keeps: the
+     basis ``calib design`` uses), "covariance": {"names",
      "matrix"} (the estimates' covariance, SI: m, rad, rad/(N m)), "prediction": null or {"noise_sigma_mm",
      "validation_within_95", "validation_rows", "validation_predicted_rms_mm" (model and noise),
      "validation_model_sigma_rms_mm" (the model's alone), "validation_actual_rms_mm"},
      "orientation": null or
-     {"calibration": {"before", "after"}, "validation": null or the same} (6-DoF sets; blocks {"rms_deg",
+     {"calibration": {"before", "after"}, "validation": null or the same, "validation_without_flagged": absent or
+     the same without the flagged validation rows} (6-DoF sets; blocks {"rms_deg",
      "mean_deg", "max_deg", "p95_deg", "n"}), "selection": null or
      {"method", "folds", "chosen", "kept", "fixed", "path": [{"k", "added", "cv_rms_mm", "cv_se_mm"}]},
      "accuracy_map": null or {"target", "edge_deg", "distance_deg", "sigma_mm", "calibration_sigma_mm",
