@@ -50,7 +50,8 @@ class Workspace:
 
 
 def joint_box(chain: Chain) -> tuple[np.ndarray, np.ndarray]:
-    """(lower, upper) (dof,) joint limits; unbounded revolute joints are taken over [-pi, pi]."""
+    """(lower, upper) (dof,) joint limits; unbounded joints are taken over [-pi, pi] (rad, or m for a prismatic
+    one: a loader refuses values beyond 100)."""
     lo = np.where(np.isfinite(chain.lower), chain.lower, -math.pi)
     hi = np.where(np.isfinite(chain.upper), chain.upper, math.pi)
     return lo, hi

@@ -376,8 +376,7 @@ def test_an_export_without_the_compliance_says_how_far_it_is_from_the_model(tmp_
 
     model = replace(load_model("aubo_i5"), compliance={"j2": 3e-5, "j3": 2e-5})
     rms, worst = deflection_left_out(model)
-    lo, hi = model.chain.lower, model.chain.upper
-    q = np.random.default_rng(0).uniform(lo, hi, (DEFLECTION_POSES, 6))
+    q = np.random.default_rng(0).uniform(model.chain.lower, model.chain.upper, (DEFLECTION_POSES, 6))  # finite
     d = np.linalg.norm(fk(model.chain, effective_joints(model, q))[:, :3, 3] - fk(model.chain, q)[:, :3, 3], axis=1)
     assert rms == pytest.approx(np.sqrt(np.mean(d ** 2)), rel=1e-9) and worst == pytest.approx(d.max(), rel=1e-9)
     assert 1e-5 < rms < 1e-3  # m: tenths of a mm for compliances of a cobot's order

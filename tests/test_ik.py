@@ -232,9 +232,13 @@ def test_a_pose_a_four_joint_arm_cannot_hold_says_why():
         Joint("j3", kind=PRISMATIC, alpha=np.pi, a=0.25, d=0.0, lower=0.0, upper=0.2),
         Joint("j4", alpha=0.0, a=0.0, d=0.05, lower=-2 * np.pi, upper=2 * np.pi)))
     tilted = transform_from_xyz_rpy(np.array([0.4, 0.0, 0.25]), np.array([np.pi, 0.01, 0.0]))
-    with pytest.raises(ReachError, match="4 joints cannot hold an arbitrary orientation"):
+    with pytest.raises(ReachError, match="4 joints hold 4 of a pose's 6 coordinates: only the orientations"):
         solve_ik(scara, tilted, np.zeros(4), restarts=2)
     far = transform_from_xyz_rpy(np.array([3.0, 0.0, 0.25]), np.zeros(3))
     with pytest.raises(ReachError) as info:
         solve_ik(scara, far, np.zeros(4), position_only=True, restarts=2)
-    assert "rotation" not in str(info.value) and "cannot hold" not in str(info.value)
+    assert "rotation" not in str(info.value) and "coordinates" not in str(info.value)
+    with pytest.raises(ReachError) as info:  # out of reach, at an orientation it could hold: the position fails
+        solve_ik(scara, transform_from_xyz_rpy(np.array([3.0, 0.0, 0.25]), np.array([np.pi, 0.0, 0.0])),
+                 np.zeros(4), restarts=2)
+    assert "coordinates" not in str(info.value)

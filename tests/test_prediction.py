@@ -246,3 +246,20 @@ def test_a_misnamed_joint_list_column_is_refused(tmp_path, capsys):
     (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6,x,y,z\nA,0,-90,60,0,45,0,1,2,3\n")  # a poses.csv's
     assert main(["predict", str(model), str(tmp_path / "j.csv"), "--target", "T1",
                  "--out", str(tmp_path / "p.csv")]) == 0
+
+
+def test_a_model_without_the_compliances_its_result_estimated_is_refused(tmp_path, capsys):
+    # review: the identification's sigma was given for a model.toml whose [compliance] had been deleted
+    s = tmp_path / "set"
+    assert main(["simulate", "aubo_i5", "--out", str(s), "--poses", "30", "--validation", "0", "--compliance"]) == 0
+    assert main(["identify", str(s), "--out", str(tmp_path / "cal"), "--level", "compliance", "--quiet"]) in (0, 3)
+    text = (tmp_path / "cal" / "model.toml").read_text()
+    start = text.index("[compliance]")
+    end = text.find("\n[", start + 1)
+    (tmp_path / "cal" / "model.toml").write_text(text[:start] + (text[end + 1:] if end >= 0 else ""))
+    (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-30,60,0,45,0\n")
+    capsys.readouterr()
+    assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(tmp_path / "j.csv"), "--target", "T1",
+                 "--out", str(tmp_path / "p.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "is not this model's" in err and "the model has no [compliance] for it" in err, err

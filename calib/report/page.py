@@ -107,7 +107,7 @@ def improvement_text(result: CalibrationResult, factor: float) -> str:
     rows), and without the flagged validation rows when some are flagged."""
     text = change_text(factor) + (" (validation, every row)" if result.validation else " (calibration rows)")
     w = result.validation_without_flagged if result.validation else None
-    if w is not None and w.after.rms_mm:
+    if w is not None and w.before.rms_mm and w.after.rms_mm:
         text += f"; {change_text(w.before.rms_mm / w.after.rms_mm)} without the flagged rows"
     return text
 

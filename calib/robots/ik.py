@@ -325,9 +325,10 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     if raise_on_failure:
         what = "position" if position_only else "pose"
         rotation = "" if position_only else f", rotation error {np.degrees(best.rotation_error_rad):.4g} deg"
-        few = ("" if position_only or chain.dof >= 6 else
-               f"; {chain.dof} joints cannot hold an arbitrary orientation (a pose asks 6 coordinates of them, a "
-               f"calibrated model's tilted axes allow none but their own)")
+        held = best.position_error_m <= 1e-3 * chain.reach  # the position nearly reached: the orientation fails
+        few = ("" if position_only or chain.dof >= 6 or not held else
+               f"; {chain.dof} joints hold {chain.dof} of a pose's 6 coordinates: only the orientations their axes "
+               f"allow there can be reached")
         raise ReachError(
             f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
             f"{best.position_error_m * 1e3:.4g} mm{rotation} (tolerances {tol_pos:.3g} m"

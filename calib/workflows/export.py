@@ -21,14 +21,14 @@ DEFLECTION_POSES = 1000  # random poses within the joint limits the left-out def
 
 def deflection_left_out(model: RobotModel, n: int = DEFLECTION_POSES) -> tuple[float, float]:
     """(RMS, max) in m of how far the model's first target (the flange without targets) moves, over ``n`` seeded
-    random poses within the joint limits (+- pi where there are none), when its gravity deflection (``[compliance]``)
-    is left out: what an exported URDF or DH table, which hold no compliance, lose against the model itself."""
+    random poses within the joint limits (:func:`identification.candidates.joint_box`), when its gravity
+    deflection (``[compliance]``) is left out: what an exported URDF or DH table, which hold no compliance, lose
+    against the model itself."""
     from calib.robots.predict import predict_positions
 
-    chain = model.chain
-    lo = np.where(np.isfinite(chain.lower), chain.lower, -np.pi)
-    hi = np.where(np.isfinite(chain.upper), chain.upper, np.pi)
-    q = np.random.default_rng(0).uniform(lo, hi, (n, chain.dof))
+    from identification.candidates import joint_box
+
+    q = np.random.default_rng(0).uniform(*joint_box(model.chain), (n, model.chain.dof))
     target = next(iter(model.targets), None)
     points = replace(model, targets={target: model.targets[target]} if target else {"flange": np.zeros(3)},
                      measurement_to_base=None)

@@ -61,8 +61,9 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
 
 def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
     """The first estimate of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
-    translation) that is not ``model``'s value (to 1 nm, 1 nrad: both files hold the fit's numbers in full; a
-    URDF placement's lengths only, its rotations being turns from an origin model.toml does not keep),
+    translation) that is not ``model``'s value, or an estimated compliance the model lacks (to 1 nm, 1 nrad: both
+    files hold the fit's numbers in full; a URDF placement's lengths and joint offset only, its rotations being
+    turns from an origin model.toml does not keep),
     described; None if all agree."""
     values = {f"{t}.{c}": v for t, p in model.targets.items() for c, v in zip("xyz", p[:3])}
     if model.measurement_to_base is not None:
@@ -70,12 +71,14 @@ def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
     chain = model.chain
     lengths = length_parameters(chain)
     values |= {n: v for n, v, is_length in zip(parameter_names(chain), parameter_values(chain), lengths)
-               if is_length or chain.convention != "urdf"}
+               if is_length or chain.convention != "urdf" or n.endswith(".offset")}
     values |= {f"{joint}.k": v for joint, v in model.compliance.items()}
     factors = {**LENGTH, **ANGLE, "rad/(N m)": 1.0, "m/N": 1.0}  # compliances: SI in result.json
     try:
         for row in parameters:
             name, unit = str(row["name"]), row["unit"]
+            if name.endswith(".k") and name not in values and row["status"] == "estimated":
+                return f"{name} (estimated {row['estimate']} {unit}; the model has no [compliance] for it)"
             if name in values and row["status"] == "estimated" and unit in factors:
                 off = float(row["estimate"]) * factors[unit] - values[name]
                 if abs(wrap_angle(off) if unit in ANGLE else off) > 1e-9 + 1e-12 * abs(values[name]):

@@ -68,7 +68,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.special import betainc
 
-from calib.measurements import MeasurementSet
+from calib.measurements import DEFAULT_ANGLE_SIGMA, MeasurementSet
 from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from calib.units import ANGLE
@@ -176,11 +176,13 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
     low_angles = [c for c in channels(problem, after) if c[1] == f" of the {ORIENTATIONS}" and c[0] < SIGMA_HAT_LOW]
-    if level != "registration" and low_angles and s >= SIGMA_HAT_LOW:  # the positions fine: the orientations alone
+    if level != "registration" and low_angles and s >= SIGMA_HAT_LOW:  # the positions not low: not said above
         a = low_angles[0][0]
+        what = ("the declared angle_sigma" if mset.instrument.angle_sigma else
+                f"the default angle_sigma ({DEFAULT_ANGLE_SIGMA:g} rad: none in [instrument])")
         warn.append(angle_sigma_hint(mset, a) or
-                    f"the residuals of the orientations are only {a:.2g} times the declared angle_sigma: it is too "
-                    f"large (the orientations then weigh too little in the fit), or not in [units] angle")
+                    f"the residuals of the orientations are only {a:.2g} times {what}: it is too large (the "
+                    f"orientations then weigh too little in the fit), or not in [units] angle")
     excluded = len(after.outliers)
     if excluded > EXCLUDED_WARN * problem.m:
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
