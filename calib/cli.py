@@ -244,18 +244,18 @@ def _print_summary(result) -> None:
     print(f"level {result.level}: {n} parameters estimated" + (f" of {ident.rank} identifiable (model selection)"
                                                               if n < ident.rank else "")
           + f" (condition number {ident.condition_number:.3g})")
-    print(f"{'position error, mm':<20}{'':>6}{'RMS':>10}{'mean':>10}{'p95':>10}{'max':>10}{'n':>7}")
+    print(f"{'position error, mm':<22}{'':>6}{'RMS':>10}{'mean':>10}{'p95':>10}{'max':>10}{'n':>7}")
     for label, block in (("calibration", result.calibration), ("validation", result.validation),
                          ("  without flagged", result.validation_without_flagged)):
         if block is None:
             continue
         for when, b in (("before", block.before), ("after", block.after)):
-            print(f"{label:<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm))
+            print(f"{label:<22}{when:>6}" + "".join(_mm(v) for v in (b.rms_mm, b.mean_mm, b.p95_mm, b.max_mm))
                   + f"{b.n:7d}")
     for label, block in (result.orientation or {}).items():
-        label = {"validation_without_flagged": "  unflagged"}.get(label, label)  # the rows not flagged
+        label = {"validation_without_flagged": "  without flagged"}.get(label, label)
         for when, b in (("before", block.before), ("after", block.after)):
-            print(f"{label + ' deg':<20}{when:>6}" + "".join(_mm(v) for v in (b.rms_deg, b.mean_deg, b.p95_deg,
+            print(f"{label + ' deg':<22}{when:>6}" + "".join(_mm(v) for v in (b.rms_deg, b.mean_deg, b.p95_deg,
                                                                                b.max_deg)) + f"{b.n:7d}")
     for label, rows in (("calibration rows excluded", result.outliers),
                         ("validation rows flagged (counted in the validation figures)", result.validation_outliers)):

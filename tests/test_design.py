@@ -307,3 +307,9 @@ def test_candidates_keep_the_arm_above_the_floor(cell, space):
     floor = cz.Workspace().floor
     points = joint_axes(cell.model.chain, space.q)[0]
     assert (points[:, 2:, 2] > floor).all() and (fk(cell.model.chain, space.q)[:, 2, 3] > floor).all()
+
+
+def test_every_candidate_test_names_its_option(cell):
+    # review: a test without an entry would make the refusal's message a KeyError traceback
+    q = np.random.default_rng(0).uniform(*cz.joint_box(cell.model.chain), size=(50, 6))
+    assert set(cz.measurable(cell.model, q, cz.Workspace())) <= set(cz.TEST_OPTIONS)

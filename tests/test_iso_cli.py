@@ -502,3 +502,20 @@ def test_directions_recorded_in_blocks_are_no_drift():
         source=Path("pose.csv"), pose=np.array(["P1"] * 30), abc=None, direction=None,
         xyz=rng.normal(0.0, 1e-5, (30, 3)) * [1.0, 0.1, 0.1]))) for _ in range(300)]
     assert sum(any("drift" in x for x in t) for t in trials) <= 1  # clean, anisotropic: about 1e-4 per pose
+
+
+def test_a_dropout_in_a_stabilization_trial_leaves_that_part_out(sim, tmp_path):
+    # sweep 13C: 32 ms without samples read as settled at once; now exit 3, the others scored
+    s = copy_set(sim, tmp_path / "s")
+    rows = rows_of(s / "iso" / "stabilization.csv")
+    t, trial = rows[0].index("t"), rows[0].index("trial")
+    first = [k for k, row in enumerate(rows[1:], 1) if row[trial] == rows[1][trial]]
+    times = [float(rows[k][t]) for k in first]
+    gap = [k for k, v in zip(first, times) if times[0] + 0.2 * (times[-1] - times[0]) < v < times[0] + 0.4 *
+           (times[-1] - times[0])]
+    write_rows(s / "iso" / "stabilization.csv", [row for k, row in enumerate(rows) if k not in set(gap)])
+    assert main(["iso", str(s), "--out", str(tmp_path / "out")]) == 3
+    r = json.loads((tmp_path / "out" / "iso.json").read_text())
+    assert r["status"] == "failed" and r["pose"] and "stabilization" not in r
+    reason = next(x for x in r["reasons"] if "no sample for" in x)
+    assert "tracker dropout" in reason and "did not settle" not in reason

@@ -208,7 +208,7 @@ def with_row_sigma(d: Path, row: int, value: str) -> None:
 def test_non_positive_row_sigma(tmp_path):
     d = make_set(tmp_path)
     with_row_sigma(d, 6, "0")
-    expect_error(d, str(d / "poses.csv"), "row 6", "column 'sigma'", "positive")
+    expect_error(d, str(d / "poses.csv"), "row 6", "column 'sigma'", ">= 1e-06 (1 nm)", "got 0")
 
 
 # ---------------------------------------------------------------- good sets

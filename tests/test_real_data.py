@@ -81,6 +81,19 @@ def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):
     np.testing.assert_allclose([rows[f"T.r{c}"] for c in "xyz"], r.model.targets["T"][3:], atol=1e-9)
 
 
+def test_ur5_terminal_summary_gives_the_orientations_without_the_flagged_rows(tmp_path, capsys):
+    from calib.cli import main
+
+    folder = ur5_set(tmp_path / "split")
+    capsys.readouterr()
+    assert main(["identify", str(folder), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [line.split()[:4] for line in out if line.startswith("  without flagged")] == [
+        ["without", "flagged", "before", "1.4476"], ["without", "flagged", "after", "0.3588"],
+        ["without", "flagged", "deg", "before"], ["without", "flagged", "deg", "after"]]  # regression pins
+    assert out[0].startswith("level geometric: 30 parameters estimated (condition number")
+
+
 def test_ur5_held_out_poses(tmp_path):
     # every third pose held out; pose 18 falls in the validation file: flagged there, and counted
     s = load_set(ur5_set(tmp_path / "split"))
@@ -95,9 +108,10 @@ def test_ur5_held_out_poses(tmp_path):
     angles = r.orientation["validation_without_flagged"]
     assert angles.after.n == r.validation_without_flagged.after.n == 35
     assert angles.after.rms_deg < 0.1 < 20 < r.orientation["validation"].after.rms_deg  # regression pin: 0.054
-    from calib.report.page import improvement_text
+    from calib.report.page import improvement_text, verdict
 
-    assert improvement_text(r, 1.0) == "1.00x better (validation, every row); 4.03x better without the flagged rows"
+    factor = verdict(r.headline, "validation", r.instrument["sigma_mm"], None, r.validation_without_flagged)[0]
+    assert improvement_text(r, factor) == "1.00x better (validation, every row); 4.03x better without the flagged rows"
     # the readings share 0.108 mm per pose that no covariance term describes: far fewer than 95 % of the
     # validation errors inside the predicted bound, said (sweep 8; regression pin)
     assert any(f"only {r.prediction['validation_within_95']:.0%} of the 41 validation errors" in x

@@ -105,7 +105,7 @@ def test_workspace_folds_hold_whole_poses_and_cover_every_row():
         _folds(pb, active, "cluster")
 
 
-def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
+def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path, capsys):
     # sweep 7: once the selection fixed a parameter, the unidentifiable ones (j1.*, j6.d, ...) were listed as
     # plain "fixed", the report lost its table of them and the rank counted the selected parameters
     from calib.measurements import load_set
@@ -125,6 +125,11 @@ def test_a_selection_reports_the_identifiability_of_every_parameter(tmp_path):
     # the count the terminal and the report give as estimated is the final fit's, not the rank
     assert auto.n_estimated == auto.identifiability.rank - len(auto.selection["fixed"]) == len(auto.covariance["names"])
     assert none.n_estimated == none.identifiability.rank
+    from calib.cli import _print_summary
+
+    _print_summary(auto)
+    assert (f"level geometric: {auto.n_estimated} parameters estimated of {auto.identifiability.rank} identifiable "
+            f"(model selection)") in capsys.readouterr().out
 
 
 def test_too_few_coordinates_per_parameter_skip_the_selection(tmp_path):

@@ -313,6 +313,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                 after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
                                  bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
     solve_s = time.perf_counter() - t1
+    if headings:  # a fit that took no iteration: its heading still said, once the solve has succeeded
+        print(*headings, sep="\n", file=sys.stderr)
     if not np.isfinite(after.cost_final):
         raise FitError(f"{mset.path}: the fit diverged (non-finite cost)")
     calibrated = _model_from_state(model, ps, after.state)
