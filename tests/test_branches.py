@@ -14,7 +14,8 @@ from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 from calib.virtual_cell import PRESETS, make_cell, random_poses
-from calib.workflows.compensate import MAX_CORRECTION, compensate, tool_transform
+from calib.robots.predict import tcp_transform
+from calib.workflows.compensate import MAX_CORRECTION, compensate
 from identification.candidates import min_singular_values
 
 ROBOTS = ("aubo_i5", "aubo_i5_paper", "abb_irb120", "ur5")
@@ -59,7 +60,7 @@ def test_a_pose_off_the_required_branch_is_an_error_naming_it():
     model = load_model("ur5")
     cell = make_cell(model, np.random.default_rng(0), PRESETS["default"])
     program = _program(cell.nominal, default_cube(cell.nominal), IsoSettings())
-    _, tool = tool_transform(cell.nominal)
+    _, tool = tcp_transform(cell.nominal)
     target = program.target(3) @ np.linalg.inv(tool) @ tool  # P4, the pose a UR reaches on some branches only
     tool = np.eye(4)
     tool[:3, 3] = program.tcp
@@ -108,7 +109,7 @@ def test_compensation_keeps_the_nominal_controllers_branch(name):
     cell = make_cell(model, np.random.default_rng(3), PRESETS["default"])
     calibrated = replace(cell.truth, measurement_to_base=None)
     nominal = replace(model, targets=cell.nominal.targets)
-    _, tool = tool_transform(calibrated)
+    _, tool = tcp_transform(calibrated)
     program = _program(cell.nominal, default_cube(cell.nominal), IsoSettings())
     cube = CartesianTargets(program.labels, np.array([program.target(k) for k in range(5)]), False)
     res = compensate(calibrated, nominal, cube, q_ref=program.q[0])
@@ -134,7 +135,7 @@ def test_compensation_refuses_a_target_off_the_given_branch():
     model = load_model("abb_irb120")
     cell = make_cell(model, np.random.default_rng(3), PRESETS["default"])
     calibrated, nominal = replace(cell.truth, measurement_to_base=None), replace(model, targets=cell.nominal.targets)
-    _, tool = tool_transform(calibrated)
+    _, tool = tcp_transform(calibrated)
     q = np.radians([[10, 20, 10, 30, 40, 50], [10, 20, 10, 30 + 180, -40, 50 + 180]])  # the second: wrist flipped
     targets = CartesianTargets(["A", "B"], fk(nominal.chain, q) @ tool, False, config=br.flags(model.chain, q))
     res = compensate(calibrated, nominal, targets)  # each on its own given branch

@@ -20,7 +20,8 @@ from calib.workflows.identify import calibrate
 from calib.cli import main
 from calib.pose_lists import CartesianTargets, read_cartesian_targets
 from calib.robots.model_file import nominal_for
-from calib.workflows.compensate import compensate, tool_transform
+from calib.robots.predict import tcp_transform
+from calib.workflows.compensate import compensate
 from calib.errors import InputError, ReachError
 from calib.frames import apply_transform, invert_transform, make_transform, rpy_to_matrix, so3_log
 from calib.measurements import load_set
@@ -183,12 +184,12 @@ def test_unreachable_target_is_named(virtual):
 
 def test_tcp_and_nominal_choices(virtual, tmp_path):
     _, model, nominal, _, p_meas = virtual
-    assert tool_transform(model)[0] == "T1"
-    name, T = tool_transform(model, "T2")
+    assert tcp_transform(model)[0] == "T1"
+    name, T = tcp_transform(model, "T2")
     np.testing.assert_allclose(T[:3, 3], model.targets["T2"])
-    assert tool_transform(model, "flange") == ("flange", pytest.approx(np.eye(4)))
+    assert tcp_transform(model, "flange") == ("flange", pytest.approx(np.eye(4)))
     with pytest.raises(InputError, match="--tcp 'T9'"):
-        tool_transform(model, "T9")
+        tcp_transform(model, "T9")
     with pytest.raises(InputError, match="--nominal"):
         nominal_for(replace(model, chain=replace(model.chain, name="my_robot")))
     two = tmp_path / "two.toml"

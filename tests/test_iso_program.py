@@ -9,7 +9,7 @@ import pytest
 from calib.cli import main
 from calib.errors import InputError, ReachError
 from calib.frames import rpy_to_matrix, so3_log
-from calib.iso.program import PAPER_PAIRS, cube_corners, cube_poses, make_program, tool_transform
+from calib.iso.program import PAPER_PAIRS, cube_corners, cube_poses, make_program, point_tool
 from calib.robots.kinematics import fk
 from calib.robots.model_file import load_model
 
@@ -98,7 +98,7 @@ def test_cli_writes_program_files_in_model_units(tmp_path, aubo, capsys):
     assert [r["cycle"] for r in steps[4:6]] == ["1", "2"] and steps[-1]["step"] == "20"
     # the joints as written (degrees) reproduce the commanded positions to 1e-6 mm
     q = np.radians([[float(r[f"q{k}"]) for k in range(1, 7)] for r in steps[:5]])
-    xyz = (fk(aubo.chain, q) @ tool_transform([0.0, 0.0, 0.06]))[:, :3, 3] * 1e3
+    xyz = (fk(aubo.chain, q) @ point_tool([0.0, 0.0, 0.06]))[:, :3, 3] * 1e3
     target = [[float(r[c]) for c in "xyz"] for r in commanded]
     assert np.max(np.abs(xyz - target)) < 1e-6
     paths = read_csv(out / "path_commanded.csv")
@@ -165,7 +165,7 @@ def test_a_compliant_models_program_reaches_the_poses_once_deflected(aubo):
     compliant = make_program(model, np.array(CENTER_MM) * 1e-3, SIZE_MM * 1e-3, cycles=3, tcp=tcp)
     np.testing.assert_allclose(effective_joints(model, compliant.q), rigid.q, atol=1e-12)
     assert np.abs(compliant.q - rigid.q).max() > 1e-5  # the deflection is not nothing
-    reached = fk(model.chain, effective_joints(model, compliant.q)) @ tool_transform(tcp)
+    reached = fk(model.chain, effective_joints(model, compliant.q)) @ point_tool(tcp)
     np.testing.assert_allclose(reached[:, :3, 3], compliant.xyz, atol=1e-9)
 
 
@@ -200,4 +200,4 @@ def test_a_probe_target_commands_the_probe_frame_as_compensate_does():
     for k in range(5):
         assert np.linalg.norm(so3_log(rpy_to_matrix(program.abc[k]).T @ T[k, :3, :3])) < 1e-9
     point = make_program(model, *default_cube(model), cycles=2, tcp=[0.01, 0.02, 0.12])  # --tcp: the flange's axes
-    np.testing.assert_allclose(point.tool, tool_transform([0.01, 0.02, 0.12]))
+    np.testing.assert_allclose(point.tool, point_tool([0.01, 0.02, 0.12]))

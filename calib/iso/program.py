@@ -44,7 +44,7 @@ from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flag_columns, flag_tuple, flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
-from calib.robots.predict import commanded_joints, target_transforms
+from calib.robots.predict import commanded_joints, tcp_transform
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.
@@ -103,15 +103,7 @@ class IsoProgram:
         return transform_from_xyz_rpy(self.xyz[k], self.abc[k])
 
 
-def default_tool(model: RobotModel) -> np.ndarray:
-    """(4, 4) flange-to-TCP transform: the model's first target, with its rotation when it has one (a 6-DoF
-    probe's frame, as ``calib compensate`` takes it), else the flange."""
-    if model.targets:
-        return target_transforms(model, [next(iter(model.targets))])[0]
-    return np.eye(4)
-
-
-def tool_transform(tcp) -> np.ndarray:
+def point_tool(tcp) -> np.ndarray:
     """(4, 4) flange-to-TCP transform of a TCP point (orientation of the flange)."""
     return transform_from_xyz_rpy(np.asarray(tcp, dtype=float), np.zeros(3))
 
@@ -158,7 +150,7 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     """The ISO 9283 test program of ``model`` for a cube (``center`` (3,) m, ``size`` m; see module docstring).
 
     orientation: (3,) commanded angles a, b, c (rad); cycles: >= 2; tcp: (3,) TCP in the flange frame (m), default
-    :func:`default_tool` (the first target, with its rotation); q_ref: (dof,) reference configuration for ``P1``
+    :func:`calib.robots.predict.tcp_transform` (the first target, with its rotation); q_ref: (dof,) reference configuration for ``P1``
     (rad / m), default zeros;
     pairs: the straight path lines; rectangle: add the rectangle path ``R1``; seeds: (5, dof) IK seed per
     pose (e.g. the nominal program's joints, so that a calibrated program keeps the same branches), default:
@@ -175,7 +167,7 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     unit = model.length_unit
     labels, xyz = cube_poses(center, size)
     abc = np.tile(np.asarray(orientation, dtype=float), (len(labels), 1))
-    tool = default_tool(model) if tcp is None else tool_transform(tcp)
+    tool = tcp_transform(model)[1] if tcp is None else point_tool(tcp)
     q_ref = np.zeros(chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     if q_ref.shape != (chain.dof,):
         raise InputError(f"the reference configuration needs {chain.dof} joint values, got {q_ref.size}")

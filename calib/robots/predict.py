@@ -83,3 +83,19 @@ def predict_poses(model: RobotModel, q, target_names) -> np.ndarray:
 def predict_positions(model: RobotModel, q, target_names) -> np.ndarray:
     """(n, 3) target positions (m) in the measurement frame; see :func:`predict_poses`."""
     return predict_poses(model, q, target_names)[:, :3, 3]
+
+
+FLANGE = "flange"  # the TCP name of the flange itself
+
+
+def tcp_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.ndarray]:
+    """(name, (4, 4) flange-to-TCP transform) of the TCP: a target of the model (default the first), or
+    ``"flange"`` (identity; also the default when the model has no targets)."""
+    if tcp is None:
+        tcp = next(iter(model.targets), FLANGE)
+    if tcp == FLANGE and FLANGE not in model.targets:
+        return FLANGE, np.eye(4)
+    if tcp not in model.targets:
+        raise InputError(f"--tcp {tcp!r}: not a target of the model ({', '.join(model.targets) or 'none'}) "
+                         f"nor 'flange'")
+    return tcp, target_transforms(model, [tcp])[0]

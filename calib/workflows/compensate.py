@@ -35,10 +35,9 @@ from calib.robots.branches import flag_tuple, is_6r
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
-from calib.robots.predict import commanded_joints, effective_joints, target_transforms
+from calib.robots.predict import commanded_joints, effective_joints, tcp_transform
 from calib.units import angle_factor, length_factor
 
-FLANGE = "flange"
 #: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
 #: correct tenths of a degree; more means a singularity is near, where a small error turns a joint far.
 MAX_CORRECTION = np.radians(5.0)
@@ -74,19 +73,6 @@ class Compensation:
         return np.where(self.nominal_reached, dq, np.nan)
 
 
-def tool_transform(model: RobotModel, tcp: str | None = None) -> tuple[str, np.ndarray]:
-    """(name, (4, 4) flange-to-TCP transform) of the TCP: a target of the model (default the first), or
-    ``"flange"`` (identity; also the default when the model has no targets)."""
-    if tcp is None:
-        tcp = next(iter(model.targets), FLANGE)
-    if tcp == FLANGE and FLANGE not in model.targets:
-        return FLANGE, np.eye(4)
-    if tcp not in model.targets:
-        raise InputError(f"--tcp {tcp!r}: not a target of the model ({', '.join(model.targets) or 'none'}) "
-                         f"nor 'flange'")
-    return tcp, target_transforms(model, [tcp])[0]
-
-
 def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(position error (n,) m, rotation angle (n,) rad) of TCP poses T (n, 4, 4) against targets (n, 4, 4)."""
     R = np.einsum("nji,njk->nik", targets[:, :3, :3], T[:, :3, :3])
@@ -99,7 +85,7 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     """Joint commands for the calibrated robot and filtered targets for the nominal controller (module docstring).
 
     calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`;
-    tcp: the TCP (see :func:`tool_transform`); q_ref: (dof,) reference of the first target when ``targets.q_ref``
+    tcp: the TCP (see :func:`calib.robots.predict.tcp_transform`); q_ref: (dof,) reference of the first target when ``targets.q_ref``
     is None (default zeros clipped into the limits); branch: the flags (shoulder, elbow, wrist) of every target
     (:mod:`calib.robots.branches`; default: the branch of the first target's nominal solution, or each target's
     own ``targets.config`` or the branch of its ``targets.q_ref``). Every target is solved on its branch, from the
@@ -107,7 +93,7 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     within ``max_correction`` (rad, or m for a prismatic joint) of it. Raises :class:`ReachError` naming the first
     target that cannot be reached so, and why.
     """
-    tcp, tool = tool_transform(calibrated, tcp)
+    tcp, tool = tcp_transform(calibrated, tcp)
     cal_chain, nom_chain = calibrated.chain, nominal.chain
     if nom_chain.dof != cal_chain.dof:
         raise InputError(f"nominal model {nom_chain.name}: {nom_chain.dof} joints, the calibrated model has {cal_chain.dof}")
