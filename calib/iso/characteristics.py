@@ -418,9 +418,8 @@ def path_characteristics(
     if (times is None) != (speed is None):
         raise InputError(f"{label}: give both times and speed for the velocity characteristics, or neither")
     hits = np.empty((len(traces), m, 3))
-    for j, trace in enumerate(traces):
-        for i in range(m):
-            crossing = _plane_crossing(trace, points[i], tangents[i])
+    for j, trace in enumerate(traces):  # calib iso leaves such a trace out first (trace_problems)
+        for i, crossing in enumerate(_crossings(trace, points, tangents)):
             if crossing is None:
                 raise InputError(
                     f"{label}: trace {j} does not cross the normal plane at calculation point {i} "
@@ -460,6 +459,22 @@ TRACE_GAP = 5.0
 TRACE_DISTANCE = 10.0  # mm
 
 
+def _crossings(trace: np.ndarray, points: np.ndarray, tangents: np.ndarray) -> list:
+    """:func:`_plane_crossing` of a trace (n, 3) with the normal plane of each calculation point (m, 3), its
+    tangent (m, 3): m results, None where the trace does not cross."""
+    return [_plane_crossing(trace, p, t) for p, t in zip(points, tangents)]
+
+
+def largest_gap(t) -> tuple[int, float, float] | None:
+    """(k, t[k + 1] - t[k], median interval) of the longest interval between sorted sample times t (s) when it
+    exceeds ``TRACE_GAP`` times their (positive) median interval; None otherwise."""
+    dt = np.diff(np.asarray(t, dtype=float))
+    if not len(dt) or not np.median(dt) > 0:
+        return None
+    k = int(np.argmax(dt))
+    return (k, float(dt[k]), float(np.median(dt))) if dt[k] > TRACE_GAP * np.median(dt) else None
+
+
 def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: float = 1e3,
                    points: int | None = None) -> list[str]:
     """Why a recorded trace cannot be a robot following its path (see TRACE_*), or cannot resolve it: [] when
@@ -480,12 +495,10 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
             out.append(f"sampled every {np.median(steps):.4g} along a path of {length:.4g}, more coarsely than its "
                        f"{points} calculation points are spaced")
     dt = np.diff(t)
+    if (gap := largest_gap(t)) is not None:
+        k, step, median = gap
+        out.append(f"a gap of {step:.3g} s in the samples at t = {t[k]:.3f} s (median interval {median:.3g} s)")
     if len(dt) and np.median(dt) > 0:
-        big = np.flatnonzero(dt > TRACE_GAP * np.median(dt))
-        if big.size:
-            k = int(big[np.argmax(dt[big])])
-            out.append(f"a gap of {dt[k]:.3g} s in the samples at t = {t[k]:.3f} s (median interval "
-                       f"{np.median(dt):.3g} s)")
         step = max(1, int(np.ceil(TRACE_WINDOW / np.median(dt))))
         if len(t) > 2 * step:
             d = np.linalg.norm(xyz[step:] - xyz[:-step], axis=1)
@@ -512,8 +525,7 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
     if far > limit:
         out.append(f"strays {far:.4g} from the commanded path (over {limit:g})")
     if points and len(xyz) >= 2:  # a trace cut short (a lost lock at its end) cannot be scored at every point
-        plane_points, tangents = calculation_points(vertices, points, "path")
-        missed = [i for i in range(points) if _plane_crossing(xyz, plane_points[i], tangents[i]) is None]
+        missed = [i for i, c in enumerate(_crossings(xyz, *calculation_points(vertices, points, "path"))) if c is None]
         if missed:
             out.append(f"does not reach {len(missed)} of the path's {points} calculation points (from point "
                        f"{missed[0]}: the record stops short of the path, or starts after it)")
@@ -599,12 +611,11 @@ def stabilization(times, xyz, bands: Iterable[float], settle_window: float, labe
     if t[-1] - t[0] <= window:
         raise InputError(f"{label}: the samples span {t[-1] - t[0]:.4g} s, no more than the settle window "
                          f"({window:g} s) that defines the stable position: record until the robot has settled")
-    steps = np.diff(t)
-    gap, dt = int(np.argmax(steps)), max(float(np.median(steps)), 1e-300)
-    if steps[gap] > TRACE_GAP * dt:
-        raise Unscorable(f"{label}: no sample for {steps[gap]:.4g} s after t = {t[gap]:g} s ({steps[gap] / dt:.3g} "
-                         f"times the median interval): where the robot was then is unknown, and with it when it "
-                         f"settled (a tracker dropout)")
+    if (gap := largest_gap(t)) is not None:
+        k, step, median = gap
+        raise Unscorable(f"{label}: no sample for {step:.4g} s after t = {t[k]:g} s ({step / median:.3g} times the "
+                         f"median interval): where the robot was then is unknown, and with it when it settled (a "
+                         f"tracker dropout)")
     last = t >= t[-1] - window
     if last.sum() < WINDOW_SAMPLES:
         raise InputError(f"{label}: the settle window ({window:g} s) holds {last.sum()} sample(s) (median interval "
