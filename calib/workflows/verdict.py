@@ -175,9 +175,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
-    low_angles = [c for c in channels(problem, after) if c[1] == f" of the {ORIENTATIONS}" and c[0] < SIGMA_HAT_LOW]
-    if level != "registration" and low_angles and s >= SIGMA_HAT_LOW:  # the positions not low: not said above
-        a = low_angles[0][0]
+    a = channels(problem, after).get("orientations")
+    if level != "registration" and a is not None and a < SIGMA_HAT_LOW <= s:  # the positions not low: not said above
         what = ("the declared angle_sigma" if mset.instrument.angle_sigma else
                 f"the default angle_sigma ({DEFAULT_ANGLE_SIGMA:g} rad: none in [instrument])")
         warn.append(angle_sigma_hint(mset, a) or
@@ -368,24 +367,22 @@ def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
     return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
-def channels(problem: Problem, fit: Fit) -> list[tuple[float, str]]:
-    """[(sigma_hat, "")] of a fit; for 6-DoF rows the positions' and the orientations' sigma_hat (each channel's
-    residuals over its share of the degrees of freedom) and which (" of the positions", " of the orientations")."""
+def channels(problem: Problem, fit: Fit) -> dict[str, float]:
+    """{"": sigma_hat} of a fit; for 6-DoF rows {"positions": .., "orientations": ..}, each channel's sigma_hat
+    (its residuals over its share of the degrees of freedom)."""
     if not problem.six_dof:
-        return [(fit.sigma_hat, "")]
+        return {"": fit.sigma_hat}
     r = problem.residuals(fit.state, fit.weights).reshape(problem.m, 6)[fit.weights > 0]
     share = 1.0 - len(fit.estimated) / max(r.size, 1)  # degrees of freedom per coordinate
-    return [(float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300))), f" of the {name}")
-            for name, c in (("positions", slice(0, 3)), (ORIENTATIONS, slice(3, 6)))]
-
-
-ORIENTATIONS = "orientations"
+    return {name: float(np.sqrt(np.sum(r[:, c] ** 2) / max(share * r[:, c].size, 1e-300)))
+            for name, c in (("positions", slice(0, 3)), ("orientations", slice(3, 6)))}
 
 
 def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
-    """The larger of :func:`channels`: the orientations, often well within their sigma, must not hide positions
-    that are not."""
-    return max(channels(problem, fit))
+    """(sigma_hat, " of the positions" or " of the orientations", "" for position rows) of the larger of
+    :func:`channels`: the orientations, often well within their sigma, must not hide positions that are not."""
+    s, name = max((v, k) for k, v in channels(problem, fit).items())
+    return s, f" of the {name}" if name else ""
 
 
 def angle_sigma_hint(mset: MeasurementSet, s: float) -> str | None:
