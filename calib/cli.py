@@ -599,6 +599,7 @@ def cmd_compensate(args) -> None:
 
 def cmd_export(args) -> None:
     from calib.robots.model_file import load_model, nominal_for
+    from calib.units import length_factor
     from calib.workflows.export import DEFLECTION_POSES, deflection_left_out, write_exports
 
     if not (args.urdf or args.table or args.changes):
@@ -613,7 +614,7 @@ def cmd_export(args) -> None:
         print(f"wrote {path}")
     if model.compliance and (args.urdf or args.table):
         rms, worst = deflection_left_out(model)
-        L = 1e-3 if model.length_unit == "mm" else 1.0
+        L = length_factor(model.length_unit, "model units")
         print(f"warning: the model's joint compliance ([compliance]: {', '.join(model.compliance)}) is in neither "
               f"a URDF nor a DH table: the exported kinematics are the calibrated model without its gravity "
               f"deflection, {rms / L:.3g} {model.length_unit} RMS ({worst / L:.3g} max) from the model over "
@@ -791,8 +792,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="TCP angles a,b,c, R = Rz(c) Ry(b) Rx(a), in the model's angle unit (default: the tool "
                         "pointing down, 180,0,0 in degrees, 3.14159,0,0 in radians)")
     s.add_argument("--cycles", type=_int(2, 1000), default=30, help="cycles P1->P2->P3->P4->P5 (ISO 9283: 30)")
-    s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame, in the model's length unit (default: "
-                   "the model's first target, else the flange origin)")
+    s.add_argument("--tcp", metavar="X,Y,Z", help="TCP in the flange frame, in the model's length unit, with the "
+                   "flange's axes (default: the model's first target with its rotation, the orientation commanded "
+                   "then being the target frame's; else the flange)")
     s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference configuration, in the model's joint units: P1's "
                    "joint solution is the one nearest to it (default zeros), the other poses nearest to P1's")
     s.add_argument("--config", metavar="S,E,W", help="the branch of every pose: shoulder, elbow, wrist flags, +1 or "

@@ -150,8 +150,8 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     """The ISO 9283 test program of ``model`` for a cube (``center`` (3,) m, ``size`` m; see module docstring).
 
     orientation: (3,) commanded angles a, b, c (rad); cycles: >= 2; tcp: (3,) TCP in the flange frame (m), default
-    :func:`calib.robots.predict.tcp_transform` (the first target, with its rotation); q_ref: (dof,) reference configuration for ``P1``
-    (rad / m), default zeros;
+    :func:`calib.robots.predict.tcp_transform` (the first target, with its rotation); q_ref: (dof,) reference
+    configuration for ``P1`` (rad / m), default zeros;
     pairs: the straight path lines; rectangle: add the rectangle path ``R1``; seeds: (5, dof) IK seed per
     pose (e.g. the nominal program's joints, so that a calibrated program keeps the same branches), default:
     P1 from ``q_ref``, the others from P1.

@@ -16,7 +16,7 @@ from pathlib import Path
 from string import Template
 
 from calib.report import drawing
-from calib.iso.characteristics import check_results
+from calib.iso.characteristics import ISO_KEYS, ROW_TABLES, check_results
 from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult, read_json
 from calib.units import ANGLE, LENGTH
 
@@ -183,7 +183,7 @@ def stabilization_rows(before: dict, afters: list[tuple[str, dict]]) -> tuple[li
 def iso_block(results: dict) -> dict:
     """The report's ISO input from iso.json content: "before" measured; "afters" [(label, results)]: the
     calibrated model's prediction and the measured re-run with compensated commands, whichever exist."""
-    meta = ("after", "info", "compensated", "status", "reasons", "flagged_traces")
+    meta = set(ISO_KEYS) - set(ROW_TABLES) - {"vAP", "stabilization"}  # the keys that hold no table
     measured = results.get("compensated")
     reasons = list(results.get("reasons", [])) + [f"re-run: {r}" for r in (measured or {}).get("reasons", [])]
     afters = []

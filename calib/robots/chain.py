@@ -96,7 +96,8 @@ class Chain:
     @property
     def reach(self) -> float:
         """An upper bound (m) of the distance from the base to the flange: the sum of the link lengths and of the
-        prismatic joints' strokes (the larger end of a finite travel: a gantry's reach is its axes')."""
+        prismatic joints' strokes (the larger end of a finite travel: a gantry's reach is its axes'; a prismatic
+        joint without limits adds nothing, an underestimate)."""
         stroke = sum(max(abs(j.lower), abs(j.upper)) for j in self.joints
                      if j.kind == PRISMATIC and np.isfinite(j.lower) and np.isfinite(j.upper))
         return float(sum(abs(j.a) + abs(j.d) + np.linalg.norm(j.origin[:3]) for j in self.joints)

@@ -199,7 +199,8 @@ def model_from_table(table: dict, path: Path) -> RobotModel:
         chain = Chain(name=name, convention=convention, joints=joints, flange=flange, source=where)
         if not REACH[0] <= chain.reach <= REACH[1]:
             raise ModelError(f"{where}: the robot reaches {chain.reach / L:.4g} {lu} ({chain.reach:.4g} m, the sum of "
-                             f"its link lengths and strokes): no robot arm; are the lengths in the [units] length ({lu})"
+                             f"its link lengths and strokes): no robot arm; are the lengths in the [units] length "
+                             f"({lu})"
                              + ("? The file gives no length unit: mm is assumed"
                                 if "length" not in (table.get("units") or {}) else "?"))
     if "gravity_urdf" in table:
