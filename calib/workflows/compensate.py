@@ -85,13 +85,13 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     """Joint commands for the calibrated robot and filtered targets for the nominal controller (module docstring).
 
     calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`;
-    tcp: the TCP (see :func:`calib.robots.predict.tcp_transform`); q_ref: (dof,) reference of the first target
-    when ``targets.q_ref`` is None (default zeros clipped into the limits); branch: the flags (shoulder, elbow,
-    wrist) of every target (:mod:`calib.robots.branches`; default: the branch of the first target's nominal solution, or each target's
-    own ``targets.config`` or the branch of its ``targets.q_ref``). Every target is solved on its branch, from the
-    previous nominal solution (the shortest move there); the command stays on the nominal solution's branch and
-    within ``max_correction`` (rad, or m for a prismatic joint) of it. Raises :class:`ReachError` naming the first
-    target that cannot be reached so, and why.
+    tcp: the TCP (see :func:`calib.robots.predict.tcp_transform`); q_ref: (dof,) reference of the first target when
+    ``targets.q_ref`` is None (default zeros clipped into the limits); branch: the flags (shoulder, elbow, wrist) of
+    every target (:mod:`calib.robots.branches`; default: the branch of the first target's nominal solution, or each
+    target's own ``targets.config`` or the branch of its ``targets.q_ref``). Every target is solved on its branch,
+    from the previous nominal solution (the shortest move there); the command stays on the nominal solution's branch
+    and within ``max_correction`` (rad, or m for a prismatic joint) of it. Raises :class:`ReachError` naming the
+    first target that cannot be reached so, and why.
     """
     tcp, tool = tcp_transform(calibrated, tcp)
     cal_chain, nom_chain = calibrated.chain, nominal.chain
