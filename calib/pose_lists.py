@@ -53,9 +53,6 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
-    # a column meant as one of these and not read would predict other rows without a word
-    refuse_misnamed(path, header, ["pose", "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
-                    "the joint list's columns are {} (others, as x,y,z, are ignored)")
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
     try:
         q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
@@ -64,6 +61,10 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
             raise
         raise InputError(f"{exc} (a reading at an end stop, as a set read with a [robot] limit_margin holds? "
                          f"--limit-margin M accepts joints up to M beyond)") from None
+    # a column meant as one of these and not read would predict other rows without a word (after the joints'
+    # own check, which names a q01 more precisely)
+    refuse_misnamed(path, header, ["pose", "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
+                    "the joint list's columns are {} (others, as x,y,z, are ignored)")
     poses = list(text_column(path, header, rows, "pose"))
     check_pose_joints(path, poses, q)
     targets = list(text_column(path, header, rows, "target")) if "target" in header else [target] * len(rows)
