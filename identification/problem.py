@@ -441,6 +441,13 @@ class Problem:
         kept = counts[counts >= 2]
         return rows[np.repeat(counts >= 2, counts)], np.cumsum(kept) - kept
 
+    def distinct_coordinates(self, weights=None) -> int:
+        """The measured coordinates of the rows of nonzero ``weights`` (None: every row), a target's repeated
+        readings at one pose counted once: what the model is fitted to (the readings' mean), for the redundancy
+        rules (6 poses read 5 times each are 6 poses, not 30)."""
+        active = self.row_weights(weights) > 0
+        return int(len(np.unique(self._cell[active]))) * self.n_res
+
     def row_weights(self, weights=None) -> np.ndarray:
         """(m,) read-only row weights: ``weights`` checked and frozen, or ones when None."""
         if weights is None:

@@ -202,7 +202,7 @@ def unjudged(problem: Problem, fit: Fit, priors: Priors | None = None) -> str | 
     models far more than it would degrade the fit of every pose, and the criterion prefers models smaller than
     the data support (virtual cells of 6 poses, 1.6 coordinates per parameter: the selected model predicted
     hidden poses 3-4 times worse than the full set)."""
-    coords = int(np.count_nonzero(fit.weights)) * problem.n_res
+    coords = problem.distinct_coordinates(fit.weights)
     coords += 0 if priors is None else int(np.isin(priors.index, fit.estimated).sum())
     if coords >= REDUNDANCY * len(fit.estimated):
         return None

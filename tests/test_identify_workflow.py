@@ -286,3 +286,33 @@ def test_a_scara_is_not_warned_of_a_rank_its_structure_cannot_give(tmp_path):
     r = calibrate(load_set(tmp_path / "s"), select="none")
     assert not any("these poses identify" in x for x in r.reasons), r.reasons
     assert r.validation.after.rms_mm < 0.05
+
+
+def test_repeated_readings_do_not_count_as_redundancy(tmp_path):
+    # sweep 14A: 6 poses read 5 times each (30 rows of 3 targets) lost the "fewer than 3 coordinates per parameter"
+    # warning that the same poses read once give, and ran the model selection on them
+    simulate_set("aubo_i5", tmp_path / "s", 6, 10, seed=2, samples=5)
+    s = load_set(tmp_path / "s")
+    assert len(s.calibration) == 6 * 3 * 5
+    r = calibrate(s)
+    assert any("54 measured coordinates (a target's repeated readings at a pose counted once)" in x
+               for x in r.reasons), r.reasons
+    assert r.selection is None and any("model selection skipped" in n for n in r.notes)
+
+
+def test_positions_25_4_times_too_large_are_named(tmp_path):
+    # sweep 14A: "the positions look like mm, not inches, cell.toml [units] length says mm": nothing to change
+    import csv
+    import io
+
+    simulate_set("ur5", tmp_path / "s", 30, 0, seed=1)
+    rows = list(csv.reader(io.StringIO((tmp_path / "s" / "poses.csv").read_text())))
+    k = [rows[0].index(c) for c in "xyz"]
+    for r in rows[1:]:
+        for i in k:
+            r[i] = f"{float(r[i]) * 25.4:.6f}"
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(rows)
+    (tmp_path / "s" / "poses.csv").write_text(buf.getvalue())
+    r = calibrate(load_set(tmp_path / "s"))
+    assert r.status == "failed" and "positions look 25.4 times too large" in r.reasons[0], r.reasons

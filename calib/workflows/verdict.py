@@ -281,10 +281,11 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     np.isfinite(hi[i]) and abs(x - hi[i]) <= 1e-9 * max(1.0, abs(hi[i])):
                 at_bound.append(f"{ps.names[i]} {AT_BOUND}: the data want it beyond")
     warn += at_bound
-    m = int(np.count_nonzero(after.weights)) * problem.n_res
+    m = problem.distinct_coordinates(after.weights)
     if m < REDUNDANCY * len(after.estimated):
-        warn.append(f"{m} measured coordinates for {len(after.estimated)} estimated parameters, fewer than "
-                    f"{REDUNDANCY} per parameter: the estimates and their uncertainties rest on little redundancy")
+        warn.append(f"{m} measured coordinates (a target's repeated readings at a pose counted once) for "
+                    f"{len(after.estimated)} estimated parameters, fewer than {REDUNDANCY} per parameter: the "
+                    f"estimates and their uncertainties rest on little redundancy")
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:
@@ -342,11 +343,13 @@ def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarr
     else:
         out = [(f"{name}: the joint values look like degrees, cell.toml [units] angle says rad",
                 np.where(rev, meas.q * deg, meas.q), meas.xyz)]
-    for factor, unit in ((1e-3, "mm"), (1e3, "m"), (25.4, "inches"), (1 / 25.4, "mm, not inches")):
-        if unit == mset.length_unit:
-            continue
-        out.append((f"{name}: the positions look like {unit}, cell.toml [units] length says {mset.length_unit}",
-                    meas.q, meas.xyz * factor))
+    said = f"cell.toml [units] length says {mset.length_unit}"
+    for factor, unit, text in ((1e-3, "mm", f"look like mm, {said}"), (1e3, "m", f"look like m, {said}"),
+                               (25.4, "inches", f"look like inches, {said}"),
+                               (1 / 25.4, None, "look 25.4 times too large (multiplied by 25.4 once too often, as "
+                                                "inches to mm?)")):
+        if unit != mset.length_unit:
+            out.append((f"{name}: the positions {text}", meas.q, meas.xyz * factor))
     for k in range(chain.dof - 1):
         q = meas.q.copy()
         q[:, [k, k + 1]] = q[:, [k + 1, k]]
