@@ -214,6 +214,9 @@ def test_validation_in_another_frame_is_refitted(base, tmp_path):
     (d / "validation.csv").write_text("\n".join(lines) + "\n")
     moved = calibrate(load_set(d))
     assert moved.validation.after.rms_mm > 100
+    # sweep 14A: the failure said only "does not improve: 250 mm before, 250 after": now where to look
+    assert moved.status == "failed" and any('[validation] frame = "refit" re-registers them' in x
+                                            for x in moved.reasons), moved.reasons
     with open(d / "cell.toml", "a") as f:
         f.write('\n[validation]\nframe = "refit"\n')
     refit = calibrate(load_set(d))

@@ -80,6 +80,8 @@ from identification.solver import REDUNDANCY, Fit, identifiability, identify
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
 SIGMA_HAT_LOW = 0.3
+OTHER_FRAME = 10.0  # validation rows this many times farther from the nominal model than the calibration rows
+# (both registered in the calibration's frame): another frame, or the targets placed anew
 NEGATIVE_SIGMAS = 2.0  # a compliance this many sigmas below zero is not a joint's (a stiff one's: 2 % of the time)
 VALIDATION_FAIL = 10.0
 ANGLE_CHANGE_WARN = np.radians(10.0)
@@ -223,12 +225,19 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         f" at the {repeats[1] - repeats[0]} validation poses that are not calibration poses"
     if validation is not None and validation.after.n:
         va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
+        cb = calibration.before.rms_mm
+        elsewhere = ("" if mset.validation_frame != "same" or not vb > OTHER_FRAME * max(cb, floor) else
+                     f"; registered in the calibration's frame the validation rows are {vb:.4g} mm from the nominal "
+                     f"model, its own rows {cb:.4g} mm: recorded in another frame, or with the targets placed "
+                     f"anew? ([validation] frame = \"refit\" re-registers them)")
         if va > vb and va > 2 * floor:
-            failed.append(f"the validation error does not improve{where}: {vb:.4g} mm RMS before, {va:.4g} mm after")
+            failed.append(f"the validation error does not improve{where}: {vb:.4g} mm RMS before, {va:.4g} mm "
+                          f"after{elsewhere}")
         elif va > VALIDATION_FAIL * max(ca, floor, predicted or 0.0):
             failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
-                          + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty"))
+                          + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty")
+                          + elsewhere)
     if coverage is not None and (text := coverage_warning(*coverage)):
         warn.append(text)
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
