@@ -116,6 +116,19 @@ def _lock(out: Path):
         os.close(fd)
 
 
+def _remove_folder(folder: Path) -> None:
+    """Remove a folder calib wrote, its marker last: a removal cut short (a killed run) leaves a folder still
+    known as calib's, which the next run removes in turn (``shutil.rmtree`` alone took the marker first at
+    times, and the next run refused the rest as not calib's)."""
+    for child in folder.iterdir():
+        if child.name != MARKER:
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    shutil.rmtree(folder)
+
+
 def _recover(out: Path, notice) -> None:
     """Clean up after a run that was killed while replacing ``out`` (see the module docstring)."""
     old, partial = out.with_name(out.name + ".old"), out.with_name(out.name + ".partial")
@@ -129,10 +142,10 @@ def _recover(out: Path, notice) -> None:
             old.rename(out)
             notice(f"restored {out} from {old.name}, left by an interrupted run")
         else:
-            shutil.rmtree(old)
+            _remove_folder(old)
             notice(f"removed {old}, left by an interrupted run")
     if partial.is_dir():
-        shutil.rmtree(partial)
+        _remove_folder(partial)
         notice(f"removed {partial}, left by an interrupted run")
 
 
@@ -167,7 +180,7 @@ def write_folder(out, files: dict[str, str | bytes], force: bool = False, inputs
         if out.exists():
             out.rename(old)
             partial.rename(out)
-            shutil.rmtree(old)
+            _remove_folder(old)
         else:
             partial.rename(out)
 

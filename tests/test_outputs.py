@@ -270,3 +270,26 @@ def test_the_api_simulation_keeps_its_inputs_and_checks_its_controller(tmp_path)
     with pytest.raises(InputError, match="--poses 5.5"):
         calib.simulate("ur5", tmp_path / "s", poses=5.5)
     assert not (tmp_path / "s").exists()
+
+
+def test_a_removal_cut_short_keeps_the_folder_calibs(tmp_path, monkeypatch):
+    # CI: a run killed while removing OUT.old (shutil.rmtree took the marker first) left a folder the next run
+    # refused as "not written by calib"; the marker now goes last
+    from pathlib import Path
+
+    folder = tmp_path / "out.old"
+    fileio.write_folder(folder, {f"f{k}.txt": "x\n" for k in range(5)})
+    unlink = Path.unlink
+    calls = []
+
+    def killed(self, *args, **kwargs):
+        calls.append(self.name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return unlink(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "unlink", killed)
+    with pytest.raises(KeyboardInterrupt):
+        fileio._remove_folder(folder)
+    monkeypatch.undo()
+    assert fileio.MARKER not in calls and fileio.is_calib_folder(folder)
