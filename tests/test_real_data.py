@@ -219,6 +219,8 @@ def test_tiago_default_calibration_fails_at_the_validation_poses_it_was_not_trai
     assert any("does not improve at the 25 validation poses that are not calibration poses: 6.011 mm RMS before, "
                "6.647 mm after" in x for x in r.reasons), r.reasons  # regression pin
     assert r.validation.after.rms_mm == pytest.approx(4.677, abs=SLACK)  # the headline counts every row
+    # the failure first, then the warnings that help read it (sweep 14A: a failed status dropped them)
+    assert "does not improve" in r.reasons[0] and any(x.startswith("poorly determined") for x in r.reasons[1:])
 
 
 @pytest.mark.parametrize("name, edit, diagnosis", [

@@ -1,5 +1,6 @@
-"""The verdict on an identification: ``ok``, ``warning`` or ``failed``, with reasons in plain language, and the
-diagnosis of the usual mistakes when a fit does not explain its data.
+"""The verdict on an identification: ``ok``, ``warning`` or ``failed``, with reasons in plain language (a failed
+one's failures first, then its warnings), and the diagnosis of the usual mistakes when a fit does not explain its
+data.
 
 Thresholds, and why (sigma_hat is the RMS of the residuals in units of the declared instrument sigma):
 
@@ -297,8 +298,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"estimates and their uncertainties rest on little redundancy")
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
-    if failed:
-        return FAILED, at_bound + failed  # a bound the data push against is the likely why: first
+    if failed:  # a bound the data push against is the likely why: first; the warnings after (rows excluded, few
+        # coordinates: often the cause a failure does not name)
+        return FAILED, at_bound + failed + [w for w in warn if w not in at_bound]
     return (WARNING, warn) if warn else (OK, [])
 
 
