@@ -196,12 +196,6 @@ def rotation_mean(R: np.ndarray, trials: int = 10, steps: int = 20) -> np.ndarra
     return best
 
 
-def rotation_angle(R) -> np.ndarray:
-    """Angles (rad, in [0, pi]) of rotations R (..., 3, 3)."""
-    c = (np.trace(np.asarray(R, dtype=float), axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.arccos(np.clip(c, -1.0, 1.0))
-
-
 def make_transform(R, p) -> np.ndarray:
     """Homogeneous transform (4, 4) from a rotation (3, 3) and a translation (3,), or a stack (..., 4, 4) from
     stacks (..., 3, 3) and (..., 3)."""

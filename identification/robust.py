@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.random import default_rng
 
-from calib.frames import NORM_MEDIAN, register_points, rotation_angle
+from calib.frames import NORM_MEDIAN, register_points, so3_log
 from identification.problem import Problem, State
 from identification.start import alternate, flange_poses, initial_state, predicted_base_points
 
@@ -115,6 +115,6 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
         x[ps.target(i).start:ps.target(i).start + 3] = tg[b, i]
     start = initial_state(problem, State(x, R[b], state.R0t), keep, flange=flange)
     if problem.six_dof:  # the probe's orientation rows by the same rule, about the targets' robust mean rotation
-        angle = rotation_angle(np.swapaxes(problem.predict(start)[1], 1, 2) @ d.R)
+        angle = np.linalg.norm(so3_log(np.swapaxes(problem.predict(start)[1], 1, 2) @ d.R), axis=-1)
         keep &= angle <= threshold * max(np.median(angle[keep]) / NORM_MEDIAN, 1e-300)
     return start, problem.row_weights(keep)

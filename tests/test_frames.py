@@ -356,7 +356,10 @@ def test_odd_point_names_the_one_point_the_others_do_not_explain():
 
 
 def test_rotation_mean_ignores_a_minority_of_wrong_rotations():
-    from calib.frames import rotation_angle, rotation_mean, so3_exp
+    from calib.frames import rotation_mean, so3_exp, so3_log
+
+    def rotation_angle(R):
+        return np.linalg.norm(so3_log(R), axis=-1)
 
     rng = np.random.default_rng(3)
     M = so3_exp(np.array([0.3, -1.2, 2.0]))

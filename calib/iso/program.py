@@ -41,7 +41,7 @@ import numpy as np
 from calib.errors import InputError, ReachError
 from calib.frames import matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
-from calib.robots.branches import flag_columns, flag_tuple, flags
+from calib.robots.branches import flag_columns, flag_tuple, flags, require_flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, tcp_transform
@@ -160,9 +160,8 @@ def make_program(model: RobotModel, center, size: float, orientation=TOOL_DOWN, 
     if isinstance(cycles, bool) or not isinstance(cycles, (int, np.integer)) or cycles < 2:
         raise InputError(f"cycles must be an integer >= 2 (repeatability needs two), got {cycles!r}")
     chain = model.chain
-    if branch is not None and flags(chain, np.zeros(chain.dof)) is None:
-        raise InputError(f"branch: {chain.name} is not a 6-axis arm of revolute joints: it has no shoulder, elbow "
-                         f"and wrist flags (give a reference configuration instead)")
+    if branch is not None:
+        require_flags(chain, "branch")
     L = length_factor(model.length_unit, "model units")
     unit = model.length_unit
     labels, xyz = cube_poses(center, size)

@@ -155,14 +155,23 @@ def unwrap(chain: Chain, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return q
 
 
-def parse_flags(text: str, where: str, chain: Chain | None = None) -> tuple[int, int, int]:
-    """``"+1,-1,+1"`` (or ``"+1 -1 +1"``) -> the flags; InputError naming ``where`` otherwise, and when
-    ``chain`` is given and is not 6R (no such flags: any solution would count as on the branch)."""
+def require_flags(chain: Chain, where: str) -> None:
+    """InputError naming ``where`` unless ``chain`` is 6R: other chains have no shoulder, elbow and wrist flags,
+    and any solution would count as on a branch given for them."""
     from calib.errors import InputError
 
-    if chain is not None and not is_6r(chain):
+    if not is_6r(chain):
         raise InputError(f"{where}: {chain.name} is not a 6-axis arm of revolute joints: it has no shoulder, elbow "
                          f"and wrist flags (give reference joints instead)")
+
+
+def parse_flags(text: str, where: str, chain: Chain | None = None) -> tuple[int, int, int]:
+    """``"+1,-1,+1"`` (or ``"+1 -1 +1"``) -> the flags; InputError naming ``where`` otherwise, and when
+    ``chain`` is given and is not 6R (:func:`require_flags`)."""
+    from calib.errors import InputError
+
+    if chain is not None:
+        require_flags(chain, where)
     parts = text.replace(",", " ").split()
     try:
         vals = tuple(int(p) for p in parts)

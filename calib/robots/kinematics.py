@@ -202,7 +202,6 @@ def joint_placements(chain: Chain) -> Placements:
     return Placements(*arrays)
 
 
-
 def joint_axes_symbolic(chain: Chain, q) -> tuple[list, list]:
     """(points, directions): two lists of dof CasADi 3-vectors, a point of each joint axis and its direction
     (the sign with which the joint turns) at joint values q (an SX or DM (dof,)), base frame: each joint's

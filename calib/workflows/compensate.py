@@ -31,7 +31,7 @@ import numpy as np
 from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
-from calib.robots.branches import flag_tuple, is_6r
+from calib.robots.branches import flag_tuple, require_flags
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -98,10 +98,9 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     if nom_chain.dof != cal_chain.dof:
         raise InputError(f"nominal model {nom_chain.name}: {nom_chain.dof} joints, the calibrated model has {cal_chain.dof}")
     position_only = targets.position_only
-    if (targets.config is not None or branch is not None) and not is_6r(cal_chain):
-        where = "branch" if targets.config is None else f"{targets.source or 'targets'}: columns shoulder, elbow, wrist"
-        raise InputError(f"{where}: {cal_chain.name} is not a 6-axis arm of revolute joints: it has no such flags "
-                         f"(give reference joints instead)")
+    if targets.config is not None or branch is not None:
+        require_flags(cal_chain, "branch" if targets.config is None else
+                      f"{targets.source or 'targets'}: columns shoulder, elbow, wrist")
     ref = np.zeros(cal_chain.dof) if q_ref is None else np.asarray(q_ref, dtype=float)
     fixed = None if branch is None else tuple(branch)
     options = {"tool": tool, "position_only": position_only, "tol_pos": tol_pos, "tol_rot": tol_rot}
