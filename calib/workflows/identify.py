@@ -374,9 +374,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      else (result.prediction["validation_within_95"],
                                            result.prediction["validation_rows"], len(set(mset.validation.pose))))
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
-        s = verdict.worst_channel(problem, after)[0]
+        fits = verdict.channels(problem, after)
+        s = verdict.worst_channel(fits)[0]
         explained = bool(np.isfinite(s) and s <= verdict.SIGMA_HAT_FAIL)
-        angles = verdict.channels(problem, after).get("orientations")
+        angles = fits.get("orientations")
         reasons = verdict.diagnose(mset, calibrated, level, explained, angles) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 

@@ -144,7 +144,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
-    s, channel = worst_channel(problem, after)
+    fits = channels(problem, after)
+    s, channel = worst_channel(fits)
     reach_mm = problem.chain.reach * 1e3
     if calibration.after.rms_mm is not None and calibration.after.rms_mm > FAR_FROM_MODEL * reach_mm:
         failed.append(f"the model is {calibration.after.rms_mm:.4g} mm RMS from the data, more than "
@@ -178,7 +179,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     elif s < SIGMA_HAT_LOW:
         warn.append(f"the residuals are only {s:.2g} times the instrument's declared sigma: the declared sigma is "
                     f"too large, or the positions are not in the declared length unit")
-    a = channels(problem, after).get("orientations")
+    a = fits.get("orientations")
     if level != "registration" and a is not None and a < SIGMA_HAT_LOW <= s:  # the positions not low: not said above
         what = ("the declared angle_sigma" if mset.instrument.angle_sigma else
                 f"the default angle_sigma ({DEFAULT_ANGLE_SIGMA:g} rad: none in [instrument])")
@@ -392,10 +393,11 @@ def channels(problem: Problem, fit: Fit) -> dict[str, float]:
             for name, c in (("positions", slice(0, 3)), ("orientations", slice(3, 6)))}
 
 
-def worst_channel(problem: Problem, fit: Fit) -> tuple[float, str]:
+def worst_channel(fits: dict[str, float]) -> tuple[float, str]:
     """(sigma_hat, " of the positions" or " of the orientations", "" for position rows) of the larger of
-    :func:`channels`: the orientations, often well within their sigma, must not hide positions that are not."""
-    s, name = max((v, k) for k, v in channels(problem, fit).items())
+    :func:`channels`' ``fits``: the orientations, often well within their sigma, must not hide positions that
+    are not."""
+    s, name = max((v, k) for k, v in fits.items())
     return s, f" of the {name}" if name else ""
 
 
