@@ -419,7 +419,8 @@ def path_characteristics(
         raise InputError(f"{label}: give both times and speed for the velocity characteristics, or neither")
     hits = np.empty((len(traces), m, 3))
     for j, trace in enumerate(traces):  # calib iso leaves such a trace out first (trace_problems)
-        for i, crossing in enumerate(_crossings(trace, points, tangents)):
+        for i in range(m):
+            crossing = _plane_crossing(trace, points[i], tangents[i])
             if crossing is None:
                 raise InputError(
                     f"{label}: trace {j} does not cross the normal plane at calculation point {i} "
@@ -459,10 +460,12 @@ TRACE_GAP = 5.0
 TRACE_DISTANCE = 10.0  # mm
 
 
-def _crossings(trace: np.ndarray, points: np.ndarray, tangents: np.ndarray) -> list:
-    """:func:`_plane_crossing` of a trace (n, 3) with the normal plane of each calculation point (m, 3), its
-    tangent (m, 3): m results, None where the trace does not cross."""
-    return [_plane_crossing(trace, p, t) for p, t in zip(points, tangents)]
+def _reaches(trace: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(m,) whether the polyline ``trace`` (n, 3) crosses each plane through ``points`` (m, 3) with ``normals``
+    (m, 3): where :func:`_plane_crossing` finds a crossing, for every plane in one product."""
+    d = trace @ normals.T - np.einsum("mk,mk->m", points, normals)  # (n, m) signed distances
+    before, after = d[:-1], d[1:]
+    return np.any((np.sign(before) * np.sign(after) <= 0) & (before != after), axis=0)
 
 
 def largest_gap(t) -> tuple[int, float, float] | None:
@@ -525,8 +528,8 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
     if far > limit:
         out.append(f"strays {far:.4g} from the commanded path (over {limit:g})")
     if points and len(xyz) >= 2:  # a trace cut short (a lost lock at its end) cannot be scored at every point
-        missed = [i for i, c in enumerate(_crossings(xyz, *calculation_points(vertices, points, "path"))) if c is None]
-        if missed:
+        missed = np.flatnonzero(~_reaches(xyz, *calculation_points(vertices, points, "path")))
+        if missed.size:
             out.append(f"does not reach {len(missed)} of the path's {points} calculation points (from point "
                        f"{missed[0]}: the record stops short of the path, or starts after it)")
     return out
