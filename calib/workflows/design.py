@@ -54,15 +54,12 @@ BASIS = ("O1..O5, D, A, E: the kinematic parameters, with the base frame and the
          "through the task points as the instrument sees them")
 
 
-TARGET_SOURCES = ("registered", "model", "cell.toml", "default")  # design.json targets_from: fitted to the set's
-# rows, the (calibrated) model file's, cell.toml's as written, the virtual tracker's T1..T3
-
-
 @dataclass(frozen=True, eq=False)
 class Cell:
     """What a design needs of the measurement cell (SI): the model with its targets and measurement frame,
     the instrument's sigma ``a + b * distance`` (m, m/m), the source of the frame, where each target's offset
-    comes from (target -> one of ``TARGET_SOURCES``), the rows already measured."""
+    comes from (target -> "registered" on the set's rows, "model" the (calibrated) model file's, "cell.toml" as
+    written there, "default" the virtual tracker's T1..T3), the rows already measured."""
 
     model: RobotModel
     sigma: float
