@@ -454,7 +454,7 @@ def _design(args, drawer) -> None:
                acceptance_deg=args.acceptance_angle, workspace=_workspace_options(args), command=_command_line(args),
                collision=args.collision,
                collision_margin_mm=10.0 if args.collision_margin_mm is None else args.collision_margin_mm,
-               collision_packages=args.collision_packages)
+               collision_packages=args.collision_packages, repeatability_mm=args.repeatability_mm)
     files = design_files(d, drawer)
     if args.program:
         from calib.programs import program, program_name
@@ -467,11 +467,14 @@ def _design(args, drawer) -> None:
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
           f"({len(r['parameters']['of_interest'])} parameters of interest); frame: {r['frame']}; targets: "
           + ", ".join(f"{t} ({src})" for t, src in r["targets_from"].items()))
-    print(f"{'':<10}" + "".join(f"{k:>11}" for k in ("O1", "O3", "D", "A", "E", "RMS mm")))
+    with_rp = "repeatability" in r
+    print(f"{'':<10}" + "".join(f"{k:>11}" for k in ("O1", "O3", "D", "A", "E", "RMS mm"))
+          + (f"{'with RP':>11}" if with_rp else ""))
     for label in ("chosen", "random", "measured"):
         if label in r:
             c = r[label]
             vals = [c["O1"], c["O3"], c["D"], c["A"], c["E"], c.get("predicted_rms_mm")]
+            vals += [c.get("predicted_rms_with_repeatability_mm")] if with_rp else []
             print(f"{label:<10}" + "".join(f"{v:11.4g}" if v is not None else f"{'-':>11}" for v in vals))
     print(f"wrote {out}/: " + ", ".join(sorted(files)))
 
@@ -766,6 +769,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clearance (mm) below which two bodies count as colliding (default: 10)")
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
+    s.add_argument("--repeatability-mm", type=_float(0.0, above=True), metavar="RP",
+                   help="the robot's pose repeatability, ISO 9283 RP_l (mm: a datasheet's +/- figure, or calib iso's "
+                   "RP_l): design.json's predicted_rms_with_repeatability_mm counts it, an isotropic normal error "
+                   "a pose's targets share (RP_l / 3.616 per coordinate), beside predicted_rms_mm's instrument "
+                   "alone; the choice of poses is the same")
     s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
                    "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
     s.add_argument("--out", required=True, help="output folder: poses.csv, design.json, design.png")

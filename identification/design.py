@@ -124,6 +124,17 @@ class Blocks:
         return (rows * np.repeat(w[i], self.J.shape[1])[:, None]).T @ rows
 
 
+def shared_information(rows: np.ndarray, sigma: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Q (p, p) = sum_k K_k^T K_k, the information of an error the rows of a pose share (the robot's
+    repeatability, :func:`identification.observability.task_variance`): K_k (3, p) the sum of pose k's rows
+    (m, 3, p) (divided by their sigma, as in :class:`Blocks`) each divided once more by its sigma (m,) (m), so
+    that an error u_k (m) of pose k adds ``K_k u_k`` to its weighted residuals; pose (m,) the rows' pose index."""
+    K = np.zeros((int(pose.max(initial=-1)) + 1, 3, rows.shape[2]))
+    np.add.at(K, pose, rows / sigma[:, None, None])
+    K = K.reshape(-1, rows.shape[2])
+    return K.T @ K
+
+
 def task_factor(J_task: np.ndarray) -> np.ndarray:
     """F (p, w) with ``F F^T = J_task^T J_task / n_task`` for a task Jacobian (3 n_task, p)."""
     lam, V = np.linalg.eigh(J_task.T @ J_task / (len(J_task) / 3))

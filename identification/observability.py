@@ -24,6 +24,11 @@ values ``s_1 >= ... >= s_p`` of the marginalised Jacobian (``s_i^2`` the eigenva
   criterion of Klimchik et al. and Jost et al.). ``J_task`` (3 n_task, p) is the unweighted position Jacobian
   (m per scaled unit) of the task points as the instrument sees them, so the uncertainty of the frame and the
   targets counts here: it is what a validation measures.
+- I with repeatability: the same, the rows' errors being the instrument's noise (unit weight) and the robot's
+  repeatability, an error ``u_k`` (t per coordinate, isotropic) that the rows of pose k share, the least-squares
+  estimate's covariance then ``M^-1 + t^2 M^-1 Q M^-1`` with ``Q = sum_k K_k^T K_k``, K_k the sum of pose k's
+  rows each divided once more by its sigma (:func:`identification.design.shared_rows`): the covariance
+  :func:`identification.solver.covariance` reports for the same error model.
 
 A parameter that the design cannot see makes ``S`` singular: O1..O5, D and E are then 0, A and I infinite.
 """
@@ -77,14 +82,20 @@ def information_criteria(lam: np.ndarray) -> dict[str, float]:
             "E": float(lam.min())}
 
 
-def task_variance(M: np.ndarray, J_task: np.ndarray) -> float:
-    """I (m^2): ``trace(J_task M^-1 J_task^T) / n_task`` for J_task (3 n_task, p), M (p, p); inf if M is singular."""
+def task_variance(M: np.ndarray, J_task: np.ndarray, Q: np.ndarray | None = None, shared: float = 0.0) -> float:
+    """I (m^2): ``trace(J_task C J_task^T) / n_task`` for J_task (3 n_task, p), M (p, p), with C = M^-1, or
+    ``M^-1 + shared^2 M^-1 Q M^-1`` for an error of ``shared`` (m per coordinate) each pose's rows share, Q (p, p)
+    its information (module docstring); inf if M is singular."""
     try:
         c = np.linalg.cholesky(M)
     except np.linalg.LinAlgError:
         return float("inf")
     X = np.linalg.solve(c, J_task.T)
-    return float(np.sum(X ** 2) / (len(J_task) / 3))
+    total = float(np.sum(X ** 2))
+    if Q is not None and shared > 0:
+        Y = np.linalg.solve(c.T, X)  # M^-1 J_task^T
+        total += shared ** 2 * float(np.sum(Y * (Q @ Y)))
+    return total / (len(J_task) / 3)
 
 
 def criteria(M: np.ndarray, keep: np.ndarray, m: int, J_task: np.ndarray | None = None) -> dict[str, float]:

@@ -47,6 +47,31 @@ def test_design_for_a_model_alone(tmp_path):
     assert "j1.theta" in [u["name"] for u in d["parameters"]["unidentifiable"]]  # the base frame absorbs it
 
 
+def test_the_robots_repeatability_adds_to_the_predicted_error_not_to_the_choice(tmp_path):
+    """--repeatability-mm: the predicted error with the robot's repeatability beside the instrument-only one,
+    for the chosen, the random and the measured poses; the same poses chosen."""
+    args = ["design", str(SET), "--poses", "20", "--candidates", "1500", "--method", "greedy"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--repeatability-mm", "0.03", "--out", str(tmp_path / "b")]) == 0
+    a, b = (json.loads((tmp_path / x / "design.json").read_text()) for x in "ab")
+    assert (tmp_path / "a" / "poses.csv").read_text() == (tmp_path / "b" / "poses.csv").read_text()
+    assert "repeatability" not in a and "predicted_rms_with_repeatability_mm" not in a["chosen"]
+    assert b["repeatability"]["RP_l_mm"] == 0.03
+    assert b["repeatability"]["sigma_mm"] == pytest.approx(0.03 / 3.6161, rel=1e-4)
+    for label in ("chosen", "random", "measured"):
+        assert b[label]["predicted_rms_mm"] == a[label]["predicted_rms_mm"]
+        assert b[label]["predicted_rms_with_repeatability_mm"] > b[label]["predicted_rms_mm"]
+    assert "predicted_rms_with_repeatability_mm" in b["units"]
+
+
+@pytest.mark.parametrize("value", ["0", "-0.02", "nan", "x"])
+def test_a_repeatability_not_above_zero_is_refused(tmp_path, value, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["design", "aubo_i5", "--poses", "20", f"--repeatability-mm={value}", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2 and "--repeatability-mm" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
 def test_design_for_a_set_reports_the_measured_poses(tmp_path):
     out = tmp_path / "next"
     assert main(["design", str(SET), "--poses", "20", "--candidates", "1500", "--method", "greedy", "--criterion", "A",

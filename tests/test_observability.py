@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from identification.design import shared_information
 from identification.observability import (criteria, eigenvalues, indices, information_criteria, jacobian_criteria,
                                           marginal_information, task_variance)
 
@@ -91,6 +92,31 @@ def test_task_variance_is_the_mean_predicted_position_variance():
     per_point = [np.trace(J_task[3 * i:3 * i + 3] @ cov @ J_task[3 * i:3 * i + 3].T) for i in range(7)]
     assert task_variance(J.T @ J, J_task) == pytest.approx(np.mean(per_point))
     assert task_variance(np.zeros((5, 5)), J_task) == math.inf
+
+
+def test_task_variance_with_an_error_each_pose_shares_is_the_sandwich_of_the_dense_covariance():
+    """The least-squares estimate's covariance (J^T J)^-1 J^T Sigma J (J^T J)^-1, Sigma formed whole: unit
+    weight for each coordinate's own noise, plus t^2 / (sigma_i sigma_j) between coordinates of rows i, j of one
+    pose (a displacement u of the pose, t per coordinate, seen by each row divided by its sigma)."""
+    rng = np.random.default_rng(5)
+    poses, k, p, t = 12, 3, 6, 2e-5  # 3 targets per pose; t in m
+    J = rng.standard_normal((poses, k, 3, p))  # rows already divided by their sigma
+    sigma = rng.uniform(5e-6, 2e-5, (poses, k))
+    J_task = rng.standard_normal((3 * 7, p))
+    Jd = J.reshape(-1, p)
+    B = np.zeros((poses * k * 3, poses, 3))  # d(weighted residuals) / d(u_k)
+    for a in range(poses):
+        for b in range(k):
+            B[(a * k + b) * 3:(a * k + b) * 3 + 3, a] = np.eye(3) / sigma[a, b]
+    B = B.reshape(len(Jd), -1)
+    Sigma = np.eye(len(Jd)) + t ** 2 * B @ B.T
+    Ai = np.linalg.inv(Jd.T @ Jd)
+    cov = Ai @ Jd.T @ Sigma @ Jd @ Ai
+    dense = np.mean([np.trace(J_task[3 * i:3 * i + 3] @ cov @ J_task[3 * i:3 * i + 3].T) for i in range(7)])
+    Q = shared_information(J.reshape(-1, 3, p), sigma.ravel(), np.repeat(np.arange(poses), k))
+    assert task_variance(Jd.T @ Jd, J_task, Q, t) == pytest.approx(dense, rel=1e-10)
+    assert task_variance(Jd.T @ Jd, J_task, Q, t) > task_variance(Jd.T @ Jd, J_task)
+    assert task_variance(Jd.T @ Jd, J_task, Q, 0.0) == pytest.approx(task_variance(Jd.T @ Jd, J_task), rel=1e-12)
 
 
 def test_eigenvalues_below_numerical_rank_are_zero():

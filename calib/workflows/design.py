@@ -36,7 +36,7 @@ from calib.virtual_cell import DEFAULT_TARGETS, Tracker
 from identification import candidates as cz
 from identification import design as dz
 from identification.identifiability import Identifiability, analyse
-from identification.observability import criteria
+from identification.observability import criteria, task_variance
 from identification.parameters import ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State, gram_root
 from identification.solver import identify
@@ -48,10 +48,17 @@ N_TASK = 1000
 PREDICTED_RMS = ("mm: RMS position error at the task poses from the parameter uncertainty of a calibration whose "
                  "rows' only error is the instrument's sigma (its own noise not included); the robot's repeatability "
                  "(shared by a pose's readings) and errors the model lacks add to that error: on virtual cells with "
-                 "1e-5 rad of joint jitter the actual error was 1.4-2 times this figure")
+                 "1-2e-5 rad of joint jitter the actual error was 1.1-2.6 times this figure (--repeatability-mm: "
+                 "predicted_rms_with_repeatability_mm counts the repeatability)")
 BASIS = ("O1..O5, D, A, E: the kinematic parameters, with the base frame and the targets marginalised (Schur "
          "complement of the information of every identifiable parameter); I: every identifiable parameter, "
          "through the task points as the instrument sees them")
+#: ISO 9283's RP_l (mean + 3 S of the distances to the barycentre) of an isotropic normal error, in its sigma
+#: per coordinate: 2 sqrt(2 / pi) + 3 sqrt(3 - 8 / pi) = 3.616
+RP_PER_SIGMA = 2 * math.sqrt(2 / math.pi) + 3 * math.sqrt(3 - 8 / math.pi)
+PREDICTED_WITH_REPEATABILITY = ("mm: as predicted_rms_mm, the rows' errors being the instrument's sigma and the "
+                                "robot's repeatability (--repeatability-mm, ISO 9283 RP_l), taken as an isotropic "
+                                "normal error a pose's targets share, RP_l / 3.616 per coordinate")
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,10 +79,12 @@ class Cell:
 @dataclass(frozen=True, eq=False)
 class Space:
     """The candidate poses and their information: q (n, dof), target positions (n, k, 3) in the measurement
-    frame, blocks, the parameter set, the identifiable parameters, the candidate report."""
+    frame and their sigma (n, k) (m), blocks, the parameter set, the identifiable parameters, the candidate
+    report."""
 
     q: np.ndarray
     xyz: np.ndarray
+    sigma: np.ndarray
     blocks: dz.Blocks
     ps: ParameterSet
     ident: Identifiability
@@ -201,7 +210,7 @@ def design_space(cell: Cell, level: str, ws: cz.Workspace, n_candidates: int, se
         _, Jt = dz.pose_rows(model.chain, ps, state, task_q, _tau(model, task_q, level))
         J_task = (Jt * ps.scale)[:, :, est].reshape(-1, len(est))
     blocks = dz.Blocks(Jw[:, :, est] * ps.scale[est], keep, None if J_task is None else dz.task_factor(J_task))
-    return Space(q, xyz, blocks, ps, ident, state, report, J_task)
+    return Space(q, xyz, sigma, blocks, ps, ident, state, report, J_task)
 
 
 def _workspace_json(ws: cz.Workspace) -> dict:
@@ -219,20 +228,32 @@ def _finite(d: dict) -> dict:
     return {k: (v if math.isfinite(v) else None) for k, v in d.items()}
 
 
-def design_criteria(space: Space, M: np.ndarray, m: int) -> dict:
-    """Every criterion of information M (p, p) from m rows; I in mm^2 and the predicted RMS error in mm."""
+def design_criteria(space: Space, M: np.ndarray, m: int, Q: np.ndarray | None = None, shared: float = 0.0) -> dict:
+    """Every criterion of information M (p, p) from m rows; I in mm^2 and the predicted RMS error in mm; with
+    an error of ``shared`` (m per coordinate) each pose's rows share, of information Q (p, p)
+    (:func:`identification.design.shared_information`), that error too."""
     c = criteria(M, space.blocks.keep, m, space.J_task)
     if "I" in c:
         c["I"] *= 1e6
         c["predicted_rms_mm"] = math.sqrt(c["I"])
+        if shared > 0:
+            c["predicted_rms_with_repeatability_mm"] = math.sqrt(task_variance(M, space.J_task, Q, shared)) * 1e3
     return _finite(c)
 
 
-def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
-    """(M (p, p), rows) of the rows already measured, on the design's parameters: their positions (the design is
-    of position measurements; a 6-DoF probe's orientations are left out), one reading of each target at each
-    pose (repeated readings share the robot's error at the pose, which they do not average out: counted as
-    independent, a UR5 set of 27 poses read 5 times each looked better than a design of 20)."""
+def pose_set_information(space: Space, index: np.ndarray) -> np.ndarray:
+    """Q (p, p) of the candidates ``index``: the information of an error their targets share at each pose."""
+    J, k = space.blocks.J[index], space.sigma.shape[1]
+    return dz.shared_information(J.reshape(-1, 3, J.shape[2]), space.sigma[index].ravel(),
+                                 np.repeat(np.arange(len(index)), k))
+
+
+def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int, np.ndarray]:
+    """(M (p, p), rows, Q (p, p)) of the rows already measured, on the design's parameters: their positions (the
+    design is of position measurements; a 6-DoF probe's orientations are left out), one reading of each target
+    at each pose (repeated readings share the robot's error at the pose, which they do not average out: counted
+    as independent, a UR5 set of 27 poses read 5 times each looked better than a design of 20); Q the
+    information of an error each pose's rows share (:func:`pose_set_information`)."""
     meas, model, ps = cell.measured, cell.model, space.ps
     _, first = np.unique(np.stack([meas.pose.astype(str), meas.target.astype(str)], axis=1), axis=0,
                          return_index=True)
@@ -241,7 +262,9 @@ def measured_information(space: Space, cell: Cell) -> tuple[np.ndarray, int]:
     data = meas.subset(keep).data(list(model.targets), orientations=False)
     _, J = Problem(model.chain, ps, data).residuals_and_jacobian(space.state)
     Js = (J * ps.scale)[:, space.ident.estimated]
-    return Js.T @ Js, len(Js)
+    pose = np.unique(meas.pose[keep].astype(str), return_inverse=True)[1].ravel()
+    Q = dz.shared_information(Js.reshape(-1, 3, Js.shape[1]), data.sigma, pose)
+    return Js.T @ Js, len(Js), Q
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,7 +283,8 @@ class Design:
 def design(source: str, n: int, criterion: str = "D", method: str = "exchange", n_candidates: int = 10000,
            cell_path: str | None = None, seed: int = 0, level: str = "geometric", task_poses: str | None = None,
            acceptance_deg: float = 30.0, command: str = "", collision: str | None = None,
-           collision_margin_mm: float = 10.0, collision_packages=(), workspace: dict | None = None) -> Design:
+           collision_margin_mm: float = 10.0, collision_packages=(), workspace: dict | None = None,
+           repeatability_mm: float | None = None) -> Design:
     """Design n poses for ``source`` (a model name or file, or a measurement set; see :func:`load_design_cell`).
 
     criterion, method: :mod:`identification.design`; n_candidates: measurable candidates drawn; seed:
@@ -268,7 +292,8 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     ``pose,q1..qN`` for the I criterion (default 1000 random poses within the limits); acceptance_deg: the
     SMR's cone half-angle (deg); collision: a URDF whose collision geometry rejects self-colliding candidates
     (clearance ``collision_margin_mm``, mm); workspace: other fields of
-    :class:`identification.candidates.Workspace` (SI).
+    :class:`identification.candidates.Workspace` (SI); repeatability_mm: the robot's ISO 9283 RP_l (mm), for
+    the predicted error with it (``predicted_rms_with_repeatability_mm``; the choice of poses is the same).
     """
     dz.check_choice(criterion, method)
     if n_candidates < n:
@@ -302,7 +327,9 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     order = sel.index[dz.travel_order(space.q[sel.index])]
     blocks, r = space.blocks, space.blocks.J.shape[1]
     ps, est = space.ps, space.ident.estimated
-    chosen = design_criteria(space, blocks.information(sel.index), n * r)
+    shared = 0.0 if not repeatability_mm else repeatability_mm * 1e-3 / RP_PER_SIGMA
+    chosen = design_criteria(space, blocks.information(sel.index), n * r, pose_set_information(space, sel.index),
+                             shared)
     if not chosen.get("D"):  # singular: enough coordinates in number, not in what they see
         raise InputError(f"--poses {n}: the best {n} poses found leave the information of the "
                          f"{int(blocks.keep.sum())} parameters of interest singular (so few poses do not separate "
@@ -321,19 +348,24 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         "criteria_basis": BASIS,
         "task_poses": task_src,
         "chosen": chosen,
-        "random": design_criteria(space, blocks.information(rand.index), n * r),
+        "random": design_criteria(space, blocks.information(rand.index), n * r,
+                                  pose_set_information(space, rand.index), shared),
     }
+    if shared:
+        result["repeatability"] = {"RP_l_mm": repeatability_mm, "sigma_mm": shared * 1e3}
     if sel.bound is not None:
         p = int(blocks.keep.sum())
         value = dz.criterion_value(sel.bound, criterion, p, n * r)
         result["relaxation_bound"] = _finite({criterion: value * (1e6 if criterion == "I" else 1.0)})
     if cell.measured is not None:
-        M, m = measured_information(space, cell)
+        M, m, Q = measured_information(space, cell)
         result["measured"] = {"n_poses": len(set(cell.measured.pose)), "n_rows": int(len(cell.measured)),
-                              "n_rows_used": int(m // 3)} | design_criteria(space, M, m)  # one per pose, target
+                              "n_rows_used": int(m // 3)} | design_criteria(space, M, m, Q, shared)
     result["units"] = {"O1..O5": "singular values of the scaled Jacobian (rows / sigma, columns x 1 mm or 1 mrad)",
                        "D, E": "eigenvalues of the marginal information (same scaling)", "A": "its inverse",
                        "I": "mm^2", "predicted_rms_mm": PREDICTED_RMS}
+    if shared:
+        result["units"]["predicted_rms_with_repeatability_mm"] = PREDICTED_WITH_REPEATABILITY
     result["provenance"] = {"version": __version__, "command": command, "seconds": round(time.perf_counter() - t0, 3)}
     return Design(result, space.q[order], order, space, model)
 
