@@ -60,6 +60,13 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   own rows (``[validation] frame = "refit"``, or targets) has fewer than 3 coordinates per refitted parameter
   (the refit absorbs the error the figure should show; fewer coordinates than parameters are refused), and
   when the solver stopped before converging.
+- **warning** when the measured positions drift from the model with the order of the recording (levels above
+  registration; :func:`drift_warning`): a line through each pose's mean residual against its time (poses.csv's
+  ``t``, else the row order) beyond ``DRIFT_TREND`` = 5 standard errors (the value of the ISO drift tests;
+  serial correlation allowed for) and beyond a point's noise (sqrt 3 sigma) over the recording. Chosen before
+  looking at data; the real datasets give at most 2.2 standard errors (TIAGo; IRB 120 0.5, UR5 0.4, the
+  bundled set 1.4), virtual cells with their poses sorted by a joint and an unmodelled compliance none, a
+  tracker creeping 0.05 mm over 60 poses 10-16.
 """
 
 from __future__ import annotations
@@ -74,6 +81,7 @@ from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from calib.units import ANGLE
 from identification.candidates import joint_box
+from identification.drift import order_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
 from identification.solver import REDUNDANCY, Fit, identifiability, identify
@@ -90,6 +98,8 @@ EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above 
 CONDITION_WARN = 1000.0
 COVERAGE_P = 1e-3  # a share inside the 95 % bound this unlikely (binomial) says the uncertainties are wrong
 REPEAT_DEG = 0.1  # RMS joint distance below which a validation pose is a calibration pose commanded again
+DRIFT_TREND = 5.0  # standard errors of a residual trend with the recording's order beyond which it is a drift
+FOLLOWS_ORDER = 0.9  # |correlation| of a joint with the recording's order beyond which a trend may be its error
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
 AT_BOUND = "sits at a bound of [bounds]"
@@ -297,12 +307,44 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(f"{m} measured coordinates (a target's repeated readings at a pose counted once) for "
                     f"{len(after.estimated)} estimated parameters, fewer than {REDUNDANCY} per parameter: the "
                     f"estimates and their uncertainties rest on little redundancy")
+    if level != "registration" and (text := drift_warning(mset, problem, after)):
+        warn.append(text)
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:  # a bound the data push against is the likely why: first; the warnings after (rows excluded, few
         # coordinates: often the cause a failure does not name)
         return FAILED, at_bound + failed + [w for w in warn if w not in at_bound]
     return (WARNING, warn) if warn else (OK, [])
+
+
+def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | None:
+    """A warning when the calibration rows' residuals (measurement frame) drift with the order of the recording
+    (:func:`identification.drift.order_trend`: the rows' ``t`` when the file has it, else their row numbers) by
+    more than ``DRIFT_TREND`` standard errors and more than a point's noise (sqrt 3 sigma) from the first pose to
+    the last; it names a joint that follows that order (an error the model lacks that grows with it would look
+    the same). None otherwise."""
+    meas, kept = mset.calibration, fit.weights > 0
+    e = (problem.data.xyz - problem.predict(fit.state)[0])[kept]  # measured - modelled
+    time = (meas.row if meas.t is None else meas.t)[kept].astype(float)
+    trend = order_trend(e, time, meas.pose[kept])
+    floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
+    if trend is None or trend.z.max() <= DRIFT_TREND or np.linalg.norm(trend.drift) <= floor:
+        return None
+    axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", trend.drift))
+    _, first = np.unique(meas.pose[kept], return_index=True)
+    q, t = meas.q[kept][first], time[first]
+    moving = np.ptp(q, axis=0) > 0
+    r = np.zeros(q.shape[1])
+    r[moving] = [abs(np.corrcoef(t, q[:, j])[0, 1]) for j in np.flatnonzero(moving)]
+    j = int(np.argmax(r))
+    follows = (f"; {mset.model.chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): "
+               f"an error the model lacks that grows with it would look the same" if r[j] > FOLLOWS_ORDER else "")
+    return (f"the measured positions drift from the model with the order of the recording "
+            f"({'t' if meas.t is not None else 'row number'}): {np.linalg.norm(trend.drift) * 1e3:.3g} mm from the "
+            f"first of {trend.poses} poses to the last ({axes} mm; {trend.z.max():.3g} standard errors, serial "
+            f"correlation allowed for): the instrument or the "
+            f"robot moved during the recording (a tracker's stand, the robot warming up), which no kinematic "
+            f"parameter explains; check the tracker's reference points before and after{follows}")
 
 
 def _listed(items: list[str], most: int = 6) -> str:
