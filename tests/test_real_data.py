@@ -227,6 +227,8 @@ def test_tiago_default_calibration_fails_at_the_validation_poses_it_was_not_trai
     ("radians under deg", catalogue._map_q(lambda q: [np.radians(v) for v in q]), "look like radians"),
     ("inches under mm", catalogue._map_xyz(lambda x: x / 25.4), "look like inches"),
     ("q2 and q3 swapped", catalogue._swap_q(2, 3), "q2 and q3 look swapped"),
+    ("q2 reversed", catalogue._map_q(lambda q: [-v if k == 1 else v for k, v in enumerate(q)]), "q2 looks reversed"),
+    ("q5 reversed", catalogue._map_q(lambda q: [-v if k == 4 else v for k, v in enumerate(q)]), "q5 looks reversed"),
     ("shuffled", catalogue._shuffle_poses, "none of the usual mistakes"),
 ])
 def test_broken_irb120_sets_fail_with_the_right_diagnosis(tmp_path, name, edit, diagnosis):

@@ -408,6 +408,11 @@ def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarr
         q = meas.q.copy()
         q[:, [k, k + 1]] = q[:, [k + 1, k]]
         out.append((f"{name}: the joint columns q{k + 1} and q{k + 2} look swapped", q, meas.xyz))
+    for k in range(chain.dof):
+        q = meas.q.copy()
+        q[:, k] = -q[:, k]
+        out.append((f"{name}: joint q{k + 1} looks reversed (the controller counts it the other way from the "
+                    f"model's axis: a sign convention)", q, meas.xyz))
     return out
 
 
@@ -523,6 +528,7 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
             return [f"the offsets level estimates the joint zeros only; a geometric fit (link lengths and twists "
                     f"too; every row, the positions only) leaves {s:.3g} times the declared sigma: this robot's "
                     f"errors are more than its zeros (--level geometric)"]
-    return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns) explains the "
-            f"data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): are the rows in "
+    return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns, a reversed "
+            f"joint) explains the data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): "
+            f"are the rows in "
             f"order, and is this the robot's data and model?"]
