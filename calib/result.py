@@ -132,7 +132,7 @@ class ParameterRow:
 
 INCONSISTENT = "measurement inconsistent"  # a model-free test (calib.rigid_body) condemns the row too
 MODEL_ERRS = "the model errs here"  # the model-free test finds the measurement consistent
-MODEL_WORD = "the model's word only"  # no model-free test possible (one target per pose)
+MODEL_WORD = "the model's word only"  # no model-free test possible (one target per pose, or one tracked body's points)
 FLAG_KINDS = (INCONSISTENT, MODEL_ERRS, MODEL_WORD)
 
 

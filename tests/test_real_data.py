@@ -236,6 +236,9 @@ def test_broken_irb120_sets_fail_with_the_right_diagnosis(tmp_path, name, edit, 
     catalogue._rows("poses.csv", edit)(folder, tmp_path)
     r = calibrate(load_set(folder), level="geometric")
     assert r.status == "failed" and diagnosis in r.reasons[0], r.reasons
+    # one misreading named: others that register ten times worse than it are no explanation (sweep 15B: radians
+    # as degrees, 0.31 mm, was followed by "25.4 times too large", 23 mm)
+    assert sum("read that way" in x for x in r.reasons) <= 1, r.reasons
 
 
 def test_ur5_joints_in_degrees_under_rad_are_named_by_the_reader(tmp_path):

@@ -110,6 +110,10 @@ def test_verdict_says_worse_and_quotes_the_rows_without_the_flagged():
     _, line = verdict(BeforeAfter(stats(226.9), stats(226.2)), "validation", 0.01, None,
                       BeforeAfter(stats(1.448, 9), stats(0.359, 9)))
     assert "(1.00x better), without the 1 flagged row 1.448 mm -> 0.359 mm" in line
+    # sweep 15B: "13059.4x the instrument's noise floor" alone, of the every-row figure the gross error makes
+    floor = np.sqrt(3) * 0.01
+    assert (f"{226.2 / floor:.1f}x (without the flagged rows {0.359 / floor:.1f}x) the instrument's noise floor"
+            in line)
 
 
 def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):

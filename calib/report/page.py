@@ -57,7 +57,8 @@ FLAG_TEXT = ("Rows beyond 5 robust sigmas of the calibrated model's residuals. W
              "targets, their mutual distances (fixed on a rigid body) test each row without the model, and a "
              "target's repeated readings at one pose must agree: \u201cmeasurement inconsistent\u201d rows fail a "
              "test, \u201cthe model errs here\u201d rows pass the distances; \u201cthe model's word only\u201d rows "
-             "could not be tested that way (one target per pose) and were flagged on the model's word.")
+             "could not be tested that way (one target at their pose, or points of one tracked body, whose "
+             "distances the instrument fixes) and were flagged on the model's word.")
 
 
 def prediction_text(result: CalibrationResult) -> str:
@@ -128,14 +129,18 @@ def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm
     factor = before / after if after else math.inf
     floor = math.sqrt(3) * sigma_mm
     parts = [f"{which} RMS error {before:.3f} mm -> {after:.3f} mm ({change_text(factor)})"]
+    a = None
     if without_flagged is not None:
         b, a = without_flagged.before.rms_mm, without_flagged.after.rms_mm
         k = headline.after.n - without_flagged.after.n
         parts[0] += f", without the {k} flagged row{'s' if k != 1 else ''} {b:.3f} mm -> {a:.3f} mm"
+
+    def times(ref: float) -> str:  # the after figure in multiples of ref, without the flagged rows beside it
+        return f"{after / ref:.1f}x" + ("" if a is None else f" (without the flagged rows {a / ref:.1f}x)")
     if repeatability_mm:
-        parts.append(f"accuracy after calibration is {after / repeatability_mm:.1f}x the measured repeatability "
+        parts.append(f"accuracy after calibration is {times(repeatability_mm)} the measured repeatability "
                      f"(RP_l {repeatability_mm:.3f} mm)")
-    parts.append(f"{after / floor:.1f}x the instrument's noise floor ({floor:.3f} mm RMS per point)")
+    parts.append(f"{times(floor)} the instrument's noise floor ({floor:.3f} mm RMS per point)")
     return factor, "; ".join(parts) + "."
 
 

@@ -102,6 +102,7 @@ DRIFT_TREND = 5.0  # standard errors of a residual trend with the recording's or
 FOLLOWS_ORDER = 0.9  # |correlation| of a joint with the recording's order beyond which a trend may be its error
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
+EXPLAINS = 0.1  # a misreading explains the rows when it leaves this share of their error (and of the best's)
 AT_BOUND = "sits at a bound of [bounds]"
 OK, WARNING, FAILED = "ok", "warning", "failed"
 AS_NOISE = (" as noise (an error the model lacks is not: away from the calibration poses they may be "
@@ -417,16 +418,21 @@ def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarr
 
 
 def _explained(found: list, given: float, what: str) -> list[str]:
-    if found:
-        return [f"{t} (read that way, {what} {rms * 1e3:.3g} mm RMS; as given, {given * 1e3:.3g} mm)"
-                for rms, t in sorted(found)]
-    return []
+    """The readings ``found`` (rms m, text) that explain the rows, best first: those within ``EXPLAINS`` of the
+    best (a radians set read as degrees registers to 0.31 mm, scaled by 1 / 25.4 to 23 mm: the second is no
+    explanation beside the first)."""
+    best = min((rms for rms, _ in found), default=0.0)
+    return [f"{t} (read that way, {what} {rms * 1e3:.3g} mm RMS; as given, {given * 1e3:.3g} mm)"
+            for rms, t in sorted(found) if rms * EXPLAINS <= best]
 
 
-def _better(rms: float, given: float, mset: MeasurementSet) -> bool:
-    """Whether a reading explains the rows: a tenth of the error as given, and within what a robot can be off
-    its model (:data:`FAR_FROM_MODEL` of its reach)."""
-    return rms < 0.1 * given and rms < FAR_FROM_MODEL * mset.model.chain.reach
+def _better(rms: float, given: float, mset: MeasurementSet, xyz: np.ndarray) -> bool:
+    """Whether a reading explains the rows: ``EXPLAINS`` of the error as given and of the spread of its positions
+    xyz (m, 3) about their mean (joints read as radians leave the robot near one posture: its points, scaled
+    down too, register to a few mm, as well as the right reading, without explaining any motion), and within
+    what a robot can be off its model (:data:`FAR_FROM_MODEL` of its reach)."""
+    spread = float(np.sqrt(np.mean(np.sum((xyz - xyz.mean(axis=0)) ** 2, axis=1))))
+    return rms < EXPLAINS * min(given, spread) and rms < FAR_FROM_MODEL * mset.model.chain.reach
 
 
 def channels(problem: Problem, fit: Fit) -> dict[str, float]:
@@ -499,7 +505,7 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
         return []
     found = [(rms, t) for t, q, xyz in readings(mset, cal)
-             if _better(rms := _registration_rms(mset, q, xyz), given, mset)]
+             if _better(rms := _registration_rms(mset, q, xyz), given, mset, xyz)]
     out = _explained(found, given, "the nominal model registers to")
     val = mset.validation
     if val is not None and not out:
@@ -510,7 +516,7 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
             predict = lambda q: predict_positions(model, q[keep], val.target[keep])
             v_given = _rms(predict(val.q) - val.xyz[keep])
             found = [(rms, t) for t, q, xyz in readings(mset, val)
-                     if _better(rms := _rms(predict(q) - xyz[keep]), v_given, mset)]
+                     if _better(rms := _rms(predict(q) - xyz[keep]), v_given, mset, xyz[keep])]
             out = _explained(found, v_given, "the calibrated model predicts them to")
     if out or explained:
         return out
