@@ -37,11 +37,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Help with the description as written and every option's default (unless its help says it already)."""
+    """Help with the description as written and every option's default, unless its help says it already or it
+    has none to show (a required option, a flag, or one whose default the help describes: None is none)."""
 
     def _get_help_string(self, action):
         text = action.help or ""
-        return text if "(default:" in text else super()._get_help_string(action)
+        if "default" in text or action.default is None or action.required or action.nargs == 0:
+            return text
+        return super()._get_help_string(action)
 
 
 def _int(lo: int, hi: int | None = None):

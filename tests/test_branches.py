@@ -206,3 +206,24 @@ def test_branch_flags_are_refused_for_an_arm_that_has_none():
     targets = CartesianTargets(["A"], fk(five.chain, np.zeros((1, 5))), True)
     with pytest.raises(InputError, match="branch: ur5 is not a 6-axis arm"):
         compensate(five, five, targets, branch=(1, 1, 1))
+
+
+def test_every_branch_reachable_within_the_limits_is_found():
+    """sweep 15C: random seeds alone left branches of small basin unfound (AUBO-i5: 7 of 56 on 10 poses, 6 poses
+    incomplete): every flag triple that solve_ik reaches on that branch is among solve_ik_branches' solutions."""
+    chain = load_model("aubo_i5").chain
+    rng = np.random.default_rng(3)
+    lo, hi = np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi)
+    triples = [(a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)]
+    for q in rng.uniform(lo, hi, (4, 6)):
+        T = fk(chain, q)
+        found = {br.branch(chain, s.q).flags for s in solve_ik_branches(chain, T, q)}
+        reachable = set()
+        for f in triples:
+            try:
+                r = solve_ik(chain, T, q, branch=f, raise_on_failure=False)
+            except ReachError:
+                continue
+            if r.success and np.allclose(fk(chain, r.q), T, atol=1e-8):
+                reachable.add(br.branch(chain, r.q).flags)
+        assert reachable <= found, (np.round(q, 3), reachable - found)

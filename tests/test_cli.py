@@ -93,6 +93,16 @@ def test_help(command, capsys):
         assert word in text, word
 
 
+@pytest.mark.parametrize("command", ["info", "simulate", "identify", "report", "predict", "import", "register", "iso",
+                                     "iso-program", "design", "compensate", "export"])
+def test_every_default_is_stated_once_and_none_is_none(command, capsys):
+    """sweep 15B: "(mm, default 50) (default: None)", the help's own default and argparse's None after it."""
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: None)" not in text and "default: False" not in text
+
+
 def test_help_subprocess():
     rc, out, err = run("--help")
     assert rc == 0 and err == ""

@@ -338,7 +338,10 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
 
 def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
     """One solution of ``target`` per branch reachable within the limits (:func:`solve_ik` options), each the
-    nearest to ``q_ref`` of its branch, nearest first; [] when none is found in ``BRANCH_RESTARTS`` seeds."""
+    nearest to ``q_ref`` of its branch, nearest first; [] when none is found. From ``q_ref`` and
+    ``BRANCH_RESTARTS`` random seeds; for a 6R arm then each of the 8 flag triples none of them reached, sought
+    by :func:`solve_ik` on that branch (random seeds left a branch of small basin unfound: 16 of 160 on a PUMA-like
+    arm, 7 of 56 on the AUBO-i5)."""
     options = {k: v for k, v in options.items() if k not in ("branch", "raise_on_failure", "restarts")}
     first = solve_ik(chain, target, q_ref, raise_on_failure=False, restarts=0, **options)
     found = [first] if first.success else []
@@ -346,6 +349,17 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
         r = solve_ik(chain, target, seed, raise_on_failure=False, restarts=0, **options)
         if r.success:
             found.append(replace(r, q=unwrap(chain, r.q, np.asarray(q_ref, dtype=float))))
+    if flag_tuple(chain, q_ref) is not None:
+        seen = [flag_tuple(chain, r.q) for r in found]
+        for f in ((a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)):
+            if any(same_flags(f, g) for g in seen):
+                continue
+            try:
+                r = solve_ik(chain, target, q_ref, raise_on_failure=False, branch=f, **options)
+            except ReachError:  # reachable on other branches only
+                continue
+            if r.success and same_flags(flag_tuple(chain, r.q), f):
+                found.append(r)
     best = {}
     for r in found:
         key = flag_tuple(chain, r.q)
