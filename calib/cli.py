@@ -2,7 +2,8 @@
 
 Exit statuses: 0 done (status ok or warning); 2 an error in the input or the options, one line on stderr
 naming the file, the row or key and the problem, nothing written; 3 ``calib identify`` ran but the fit failed
-(its verdict names why; its files are written so that they can be looked at); 130 interrupted (Ctrl-C),
+(its verdict names why; its files are written so that they can be looked at), or ``calib iso`` could not score
+a part of the test (the others scored); 130 interrupted (Ctrl-C),
 nothing left behind. Each command imports what it needs when it runs, so that ``calib --help`` answers at once.
 """
 
@@ -22,8 +23,8 @@ from calib.errors import CalibError, InputError
 USAGE = """Robot kinematic calibration with a laser tracker.
 
 Lengths and angles in files are in the units the file declares ([units] in cell.toml or the model file);
-reports give mm and degrees. Exit status: 0 done, 2 input error, 3 identification failed (files written),
-130 interrupted."""
+reports give mm and degrees. Exit status: 0 done, 2 input error, 3 identification failed (files written) or an
+ISO 9283 part that cannot be scored (the rest scored), 130 interrupted."""
 LEVELS = ("registration", "offsets", "geometric", "compliance")  # identification.parameters.LEVELS (tested)
 CRITERIA = ("O1", "O2", "O3", "O4", "O5", "D", "A", "E", "I")  # observability.CRITERIA (tested)
 EXIT_INPUT, EXIT_FAILED, EXIT_INTERRUPTED = 2, 3, 130
@@ -825,8 +826,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "shoulder,elbow,wrist: the branch (+1/-1)")
     s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
                    "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
-    s.add_argument("--out", required=True, help="output CSV: name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm,dq_max,"
-                   "shoulder,elbow,wrist")
+    s.add_argument("--out", required=True, help="output CSV: name,q1..qN,x_f,y_f,z_f[,a_f,b_f,c_f],residual_mm"
+                   "[,residual_deg],dq_max,shoulder,elbow,wrist (the bracketed columns for targets with a,b,c)")
     s.add_argument("--tcp", help="TCP: a target of the model, or 'flange' (default: the model's first target)")
     s.add_argument("--nominal", help="the controller's nominal model, built-in name or file (default: the "
                    "built-in named like the calibrated model); it gets the calibrated TCP offset")

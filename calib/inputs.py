@@ -139,7 +139,7 @@ def _finite_float(text: str) -> float:
 def json_kind(v) -> str:
     """How a JSON value reads in an error message."""
     return "null" if v is None else "a list" if isinstance(v, list) else "an object" if isinstance(v, dict) \
-        else repr(v)[:40]
+        else str(v).lower() if isinstance(v, bool) else repr(v)[:40]
 
 
 def json_object(v, where: str, keys: dict | None = None) -> dict:
@@ -192,8 +192,8 @@ def number_text(text: str, where: str, error=InputError) -> float:
 
 def finite(v, where: str, lo: float = -math.inf, hi: float = math.inf, *, low_open: bool = False) -> float:
     """``v`` as a finite float within [lo, hi] (``low_open``: > lo); InputError naming ``where`` otherwise."""
-    if not is_number(v):
-        raise InputError(f"{where}: expected a number, got {v!r}")
+    if not is_number(v):  # a TOML value as TOML writes it: true, not True
+        raise InputError(f"{where}: expected a number, got {str(v).lower() if isinstance(v, bool) else repr(v)}")
     try:
         x = float(v)
     except OverflowError:

@@ -431,8 +431,9 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
         raise InputError(f"{path}: {len(rows)} points; a rigid registration needs at least 3 (the paper uses 4)")
     labels = list(text_column(path, header, rows, "point"))
     check_unique(path, labels, "point")
-    base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", "not a point in --unit")
-    meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", "not a point in --unit")
+    hint = f"not a position in the length unit --unit gives ({'m' if L == 1.0 else 'mm' if L == 1e-3 else f'{L:g} m'})"
+    base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", hint)
+    meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", hint)
     centred = base - base.mean(axis=0)
     if np.linalg.svd(centred, compute_uv=False)[1] < 1e-6 * max(np.abs(centred).max(), 1e-12):
         raise InputError(f"{path}: the base-frame points are collinear: the rotation about their line is undefined")

@@ -184,6 +184,19 @@ def test_identify_writes_model_and_result(sim, cal):
     assert model.measurement_to_base is not None and list(model.targets) == ["T1", "T2", "T3"]
 
 
+def test_provenance_hashes_the_iso_recordings_the_report_scores(tmp_path):
+    """sweep 15B: the report's ISO tables come from iso/ and iso_compensated/, whose files were not hashed."""
+    from calib.measurements import load_set
+    from calib.workflows.identify import calibrate
+
+    bundled = REPO / "data" / "aubo_i5"
+    inputs = calibrate(load_set(bundled)).provenance["inputs"]
+    on_disk = hashes(bundled)
+    assert {"cell.toml", "poses.csv", "validation.csv", "iso/pose.csv", "iso_compensated/pose.csv"} <= inputs.keys()
+    assert all(inputs[k] == on_disk[k] for k in inputs)
+    assert not any(k.startswith("calibration/") for k in inputs)
+
+
 def test_identify_provenance_command_in_process(cal):
     r = json.loads((cal[0] / "result.json").read_text())
     assert r["provenance"]["command"].startswith("calib identify ")
@@ -415,7 +428,8 @@ def _all_in_metres(rows):
     (_base_in_metres, "mm", ["lie 0.", "from their centre", "another length unit (--unit)"]),
     # sweep 12B: every point in metres read as mm registered without a word (xyz 1000 times too small)
     (_all_in_metres, "mm", ["lie 0.", "from their centre", "another length unit (--unit)"]),
-    (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument"]),  # mm read as m
+    (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument",  # mm read as m
+                              "not a position in the length unit --unit gives (m)"]),  # sweep 15B: was cut off
     (lambda rows: rows[1].update(x="1e300"), "mm", ["row 3", "more than 1000 m from the instrument"]),
 ])
 def test_register_refuses_points_no_rigid_motion_relates(tmp_path, capsys, edit, unit, words):

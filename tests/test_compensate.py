@@ -397,3 +397,12 @@ def test_the_largest_correction_is_said_per_kind_of_joint():
                        np.eye(4), True, np.array([True, True]))
     line = summary(res, model, CartesianTargets(["a", "b"], np.tile(np.eye(4), (2, 1, 1)), True))[1]
     assert "largest joint correction from the nominal solution 0.05 deg and 0.3 mm (revolute, prismatic)" in line
+
+
+def test_a_default_nominal_with_other_joint_names_says_to_give_the_nominal():
+    """sweep 15B: a model calibrated from AUBO's URDF is named aubo_i5 like the built-in, with the URDF's joint
+    names: the default nominal (the built-in) does not fit it, and the error says how to give the right one."""
+    model = load_model("aubo_i5")
+    chain = replace(model.chain, joints=tuple(replace(j, name=f"urdf_{j.name}") for j in model.chain.joints))
+    with pytest.raises(InputError, match=r"differ from the calibrated model's .*--nominal NAME\|PATH"):
+        nominal_for(replace(model, chain=chain))

@@ -314,7 +314,8 @@ def test_error_missing_joint_name(tmp_path):
 
 def test_error_non_numeric_value(tmp_path):
     _expect_error(tmp_path, SI_TEXT.replace("d = 0.25", 'd = "0.25"'), "#1 d: expected a number")
-    _expect_error(tmp_path, SI_TEXT.replace("theta = -1.2", "theta = true"), "theta: expected a number")
+    # a TOML value as TOML writes it (sweep 15B: "got True")
+    _expect_error(tmp_path, SI_TEXT.replace("theta = -1.2", "theta = true"), "theta: expected a number, got true")
     _expect_error(tmp_path, SI_TEXT.replace("xyz = [0.01, 0.02, 0.3]", 'xyz = [0.01, "x", 0.3]'), "xyz")
 
 

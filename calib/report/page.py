@@ -280,7 +280,9 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     md += [f"**{title}**", ""] + [f"- {r}" for r in result.reasons] + ([""] if result.reasons else [])
     h.append("<h2>1. Summary</h2>")
     facts = [["robot", f"{robot['name']} ({robot['convention']}, {robot['dof']} joints)"],
-             ["instrument", f"{inst['kind']}, sigma {inst['sigma_mm']:.4g} mm per coordinate"],
+             ["instrument", f"{inst['kind']}, sigma {inst['sigma_mm']:.4g} mm"
+              + (f" + {inst['sigma_per_m_mm']:.4g} mm/m of distance" if inst.get("sigma_per_m_mm") else "")
+              + " per coordinate"],
              ["calibration", f"{counts['calibration_poses']} poses, {counts['calibration_rows']} target measurements"],
              ["validation", f"{counts['validation_poses']} poses, {counts['validation_rows']} target measurements"
               + _registration_text(result.validation_registration)],

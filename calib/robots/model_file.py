@@ -303,16 +303,19 @@ def save_model(model: RobotModel, path: Path) -> None:
 def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None) -> RobotModel:
     """The nominal model: ``spec`` (built-in name or path), default the built-in named like the calibrated
     model's chain; checked to have the same joints."""
+    hint = ""
     if spec is None:
         name = calibrated.chain.name
         if name not in builtin_names():
             raise InputError(f"no built-in model named {name!r} (the calibrated model's name): give the nominal "
                              f"model with --nominal NAME|PATH (built-ins: {', '.join(builtin_names())})")
         spec = name
+        hint = (" (the built-in named like the calibrated model, taken by default: give the model the calibration "
+                "started from, e.g. its URDF's model file, with --nominal NAME|PATH)")
     nominal = load_model(spec, base_dir)
     if nominal.chain.joint_names != calibrated.chain.joint_names:
         raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
-                         f"model's {calibrated.chain.joint_names}")
+                         f"model's {calibrated.chain.joint_names}{hint}")
     if nominal.chain.convention != calibrated.chain.convention:
         raise InputError(f"nominal model {spec!r}: convention {nominal.chain.convention!r}, the calibrated model's "
                          f"is {calibrated.chain.convention!r}: not the nominal of this calibration")

@@ -30,6 +30,8 @@ from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN, with_paramet
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.workflows import verdict
+from calib.iso.recordings import ISO_DIR
+from calib.virtual_cell import COMPENSATED
 from calib.workflows.iso import identification_iso
 from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions
@@ -228,12 +230,13 @@ def _flagged(rows: RowErrors, meas: Measurements, index, reach: float, angle_sig
 
 
 def _inputs(mset: MeasurementSet) -> dict:
-    out = {}
-    for name in ("cell.toml", mset.calibration.source.name, "validation.csv"):
-        p = mset.path / name
-        if p.is_file():
-            out[name] = hashlib.sha256(p.read_bytes()).hexdigest()
-    return out
+    """SHA-256 of every file the identification read: cell.toml, the calibration and validation rows, and the ISO
+    recordings its ISO section scores (iso/, iso_compensated/), by their path in the set."""
+    files = [mset.path / "cell.toml", mset.calibration.source, mset.path / "validation.csv"]
+    for folder in (ISO_DIR, COMPENSATED):
+        files += sorted(p for p in (mset.path / folder).rglob("*") if p.is_file())
+    return {p.relative_to(mset.path).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in files if p.is_file()}
 
 
 @one_blas_thread
