@@ -21,6 +21,7 @@ from calib.errors import FitError, InputError
 from calib.frames import apply_transform, invert_transform, matrix_to_rpy, quat_to_matrix, rpy_to_matrix, so3_log
 from calib.measurements import MeasurementSet, Measurements
 from calib import rigid_body
+from calib.iso.recordings import ISO_DIR
 from calib.report import page as report
 from calib.report.drawing import Drawers
 from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
@@ -29,9 +30,8 @@ from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, Befo
 from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN, with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
-from calib.workflows import verdict
-from calib.iso.recordings import ISO_DIR
 from calib.virtual_cell import COMPENSATED
+from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
 from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions

@@ -343,9 +343,9 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
     return (f"the measured positions drift from the model with the order of the recording "
             f"({'t' if meas.t is not None else 'row number'}): {np.linalg.norm(trend.drift) * 1e3:.3g} mm from the "
             f"first of {trend.poses} poses to the last ({axes} mm; {trend.z.max():.3g} standard errors, serial "
-            f"correlation allowed for): the instrument or the "
-            f"robot moved during the recording (a tracker's stand, the robot warming up), which no kinematic "
-            f"parameter explains; check the tracker's reference points before and after{follows}")
+            f"correlation allowed for): the instrument or the robot moved during the recording (a tracker's stand, "
+            f"the robot warming up), which no kinematic parameter explains; check the tracker's reference points "
+            f"before and after{follows}")
 
 
 def _listed(items: list[str], most: int = 6) -> str:
@@ -418,9 +418,9 @@ def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarr
 
 
 def _explained(found: list, given: float, what: str) -> list[str]:
-    """The readings ``found`` (rms m, text) that explain the rows, best first: those within ``EXPLAINS`` of the
-    best (a radians set read as degrees registers to 0.31 mm, scaled by 1 / 25.4 to 23 mm: the second is no
-    explanation beside the first)."""
+    """The readings ``found`` (rms m, text) that explain the rows, best first: those whose error is at most 1 /
+    ``EXPLAINS`` times the best's (a radians set read as degrees registers to 0.31 mm, scaled by 1 / 25.4 to 23 mm:
+    the second is no explanation beside the first)."""
     best = min((rms for rms, _ in found), default=0.0)
     return [f"{t} (read that way, {what} {rms * 1e3:.3g} mm RMS; as given, {given * 1e3:.3g} mm)"
             for rms, t in sorted(found) if rms * EXPLAINS <= best]
@@ -536,5 +536,4 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
                     f"errors are more than its zeros (--level geometric)"]
     return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns, a reversed "
             f"joint) explains the data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): "
-            f"are the rows in "
-            f"order, and is this the robot's data and model?"]
+            f"are the rows in order, and is this the robot's data and model?"]
