@@ -41,14 +41,25 @@ def refuse_misnamed(path, header: list[str], known: list[str], columns: str) -> 
                              + columns.format(", ".join(known)))
 
 
+def label_column(path, header, preferred: str = "pose") -> str:
+    """The column naming each row: ``preferred`` ("pose" or "name"), else the other one (``calib compensate``
+    writes ``name``, ``calib design`` and ``calib predict`` ``pose``: each reads the others' lists); an error
+    naming the file when neither is there."""
+    other = "name" if preferred == "pose" else "pose"
+    label = preferred if preferred in header or other not in header else other
+    require_columns(path, header, [label])
+    return label
+
+
 def read_joint_list(path, model: RobotModel, target: str | None = None,
                     margin: float = 0.0) -> tuple[list[str], list[str], np.ndarray]:
-    """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row) in the model's units:
-    (poses, target names, joints (n, dof) SI); joints within the limits widened by ``margin`` (the model's joint
-    units, as a cell.toml's limit_margin), targets checked against the model's."""
+    """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row; the label column may be ``name``,
+    as ``calib compensate`` writes it) in the model's units: (poses, target names, joints (n, dof) SI); joints
+    within the limits widened by ``margin`` (the model's joint units, as a cell.toml's limit_margin), targets
+    checked against the model's."""
     path = Path(path)
     header, rows = read_table(path)
-    require_columns(path, header, ["pose"])
+    label = label_column(path, header)
     if "target" not in header and not target:
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     if "target" in header and target:
@@ -63,9 +74,9 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
                          f"--limit-margin M accepts joints up to M beyond)") from None
     # a column meant as one of these and not read would predict other rows without a word (after the joints'
     # own check, which names a q01 more precisely)
-    refuse_misnamed(path, header, ["pose", "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
+    refuse_misnamed(path, header, [label, "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
                     "the joint list's columns are {} (others, as x,y,z, are ignored)")
-    poses = list(text_column(path, header, rows, "pose"))
+    poses = list(text_column(path, header, rows, label))
     check_pose_joints(path, poses, q)
     targets = list(text_column(path, header, rows, "target")) if "target" in header else [target] * len(rows)
     for i, t in enumerate(targets):
@@ -87,19 +98,23 @@ def predictions_csv(poses, targets, xyz: np.ndarray, model: RobotModel, sigma: n
 
 
 def read_task_poses(path: Path, model: RobotModel) -> np.ndarray:
-    """Joint values (n, dof) (SI) of a CSV ``pose,q1..qN`` in the model's units."""
+    """Joint values (n, dof) (SI) of a CSV ``pose,q1..qN`` (or ``name,q1..qN``) in the model's units."""
     header, rows = read_table(path)
-    require_columns(path, header, ["pose"])
+    label_column(path, header)
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
     return read_joints(path, header, rows, model.chain, L, A)
 
 
 def poses_csv(q: np.ndarray, model: RobotModel) -> str:
-    """``pose,q1..qN`` rows (D001, ...) in the model's joint units."""
+    """``pose,q1..qN`` rows (D001, ...) in the model's joint units, to 2e-8 rad and 1 nm whatever the unit (6
+    decimals of deg or mm, 8 of rad, 9 of m: a robot program from the same joints agrees with it)."""
     L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    qf = q / joint_factors(model.chain, L, A)
+    factors = joint_factors(model.chain, L, A)
+    resolution = np.where(model.chain.is_revolute, 2e-8, NANOMETRE)  # rad, m
+    digits = [max(0, math.ceil(round(math.log10(f / r), 9))) for f, r in zip(factors, resolution)]
     lines = ["pose," + ",".join(f"q{k + 1}" for k in range(q.shape[1]))]
-    lines += [f"D{i + 1:03d}," + ",".join(f"{v:.6f}" for v in row) for i, row in enumerate(qf)]
+    lines += [f"D{i + 1:03d}," + ",".join(f"{v:.{d}f}" for v, d in zip(row, digits))
+              for i, row in enumerate(q / factors)]
     return "\n".join(lines) + "\n"
 
 
@@ -114,21 +129,24 @@ class CartesianTargets:
     q_ref: np.ndarray | None = None
     config: np.ndarray | None = None  # (n, 3) branch flags shoulder, elbow, wrist (+1 / -1), when given
     source: Path | None = None  # the file, when read from one (errors name its row)
+    target: list[str] | None = None  # (n,) the target (TCP) each row is a position of, when a column says it
 
 
 def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
-    """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist]`` in the model's units (the label column may
-    be ``pose`` instead of ``name``, as ``calib iso-program``'s commanded.csv and ``calib design`` write it);
+    """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist][,target]`` in the model's units (the label column
+    may be ``pose`` instead of ``name``, as ``calib iso-program``'s commanded.csv and ``calib design`` write it);
     ``frame`` "base" or "measurement" (mapped to the base frame through the model's ``measurement_to_base``).
     q1..qN, when present, are reference joints; shoulder, elbow, wrist (+1 or -1 each) the branch of each target
-    (:mod:`calib.robots.branches`)."""
+    (:mod:`calib.robots.branches`); target, the TCP each row is a position of (``calib predict``'s output has it;
+    the compensation checks it against its TCP)."""
     path = Path(path)
     header, rows = read_table(path)
-    label = "pose" if "pose" in header and "name" not in header else "name"
-    require_columns(path, header, [label, "x", "y", "z"])
+    label = label_column(path, header, "name")
+    require_columns(path, header, ["x", "y", "z"])
     if not rows:
         raise InputError(f"{path}: no data rows")
-    known = [label, "x", "y", "z", *ORIENTATION, *(f"q{k + 1}" for k in range(model.chain.dof)), *FLAG_NAMES]
+    known = [label, "x", "y", "z", *ORIENTATION, *(f"q{k + 1}" for k in range(model.chain.dof)), *FLAG_NAMES,
+             "target"]
     # a column meant as one of these and not read would change the commands silently
     refuse_misnamed(path, header, known, "the targets' columns are {}")
     L = length_factor(model.length_unit, "model units")
@@ -168,7 +186,8 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
             i, k = bad[0]
             raise InputError(f"{path}: row {i + 2}, column {FLAG_NAMES[k]!r}: expected +1 or -1, got {config[i, k]:g}")
         config = config.astype(int)
-    return CartesianTargets(names, poses, not present, q_ref, config, path)
+    target = list(text_column(path, header, rows, "target")) if "target" in header else None
+    return CartesianTargets(names, poses, not present, q_ref, config, path, target)
 
 
 def compensation_csv(result, model: RobotModel) -> str:

@@ -28,6 +28,7 @@ from calib.robots.predict import predict_positions
 
 DEG = math.pi / 180
 COMPENSATED = "iso_compensated"  # a re-run of the ISO test with compensated commands
+CONTROLLER = "controller.toml"  # in it, the model whose commands the re-run used
 MAX_POSES = 1_000_000  # beyond, hours of work and GBs
 
 
@@ -262,7 +263,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
         if iso_controller is not None:
             for name, text in simulate_iso(cell, seed, controller=iso_controller, folder=COMPENSATED).items():
                 files[name] = files.get(name, "") + text
-            files[f"{COMPENSATED}/controller.toml"] = model_to_toml(iso_controller)
+            files[f"{COMPENSATED}/{CONTROLLER}"] = model_to_toml(iso_controller)
     write_folder(out, files, force=force, inputs=inputs)
     return cell
 

@@ -406,3 +406,22 @@ def test_a_default_nominal_with_other_joint_names_says_to_give_the_nominal():
     chain = replace(model.chain, joints=tuple(replace(j, name=f"urdf_{j.name}") for j in model.chain.joints))
     with pytest.raises(InputError, match=r"differ from the calibrated model's .*--nominal NAME\|PATH"):
         nominal_for(replace(model, chain=chain))
+
+
+def test_a_predicted_positions_file_is_compensated_for_the_target_it_names(virtual, tmp_path, capsys):
+    """sweep 16B: calib predict's pose,target,x,y,z,sigma rows of T2, compensated, were reached with T1 (the
+    model's first target) without a word: the true robot's T2 55 mm off. The column is checked against the TCP."""
+    cell, model, _, q_true, _ = virtual
+    model_path = tmp_path / "model.toml"
+    save_model(model, model_path)
+    p = predict_positions(cell.truth, q_true[:6], ["T2"] * 6) * 1e3  # true positions of T2, measurement frame
+    path = tmp_path / "t2.csv"
+    path.write_text("pose,target,x,y,z,sigma\n" + "".join(f"V{k},T2,{x:.6f},{y:.6f},{z:.6f},0.01\n"
+                                                         for k, (x, y, z) in enumerate(p)))
+    args = ["compensate", str(model_path), str(path), "--frame", "measurement", "--out", str(tmp_path / "j.csv")]
+    assert main(args) == 2
+    assert "row 2: column 'target' says 'T2', the TCP reached is 'T1'" in capsys.readouterr().err
+    assert not (tmp_path / "j.csv").exists()
+    assert main(args + ["--tcp", "T2"]) == 0
+    q = np.array([[float(r[f"q{k}"]) for k in range(1, 7)] for r in _read_csv(tmp_path / "j.csv")]) * DEG
+    assert rms(true_errors_mm(cell, q, p * 1e-3, tcp="T2")) < 0.05

@@ -9,6 +9,7 @@ import pytest
 from calib.workflows.identify import calibrate
 from calib.errors import InputError
 from calib.measurements import load_set
+from calib.robots.model_file import model_to_toml
 from calib.robots.predict import predict_positions
 from calib.virtual_cell import simulate_set
 from models import SCARA
@@ -130,7 +131,14 @@ def test_a_given_frame_is_the_start_and_the_notes_say_how_far_it_moved(base, tmp
     T = r.model.measurement_to_base
     note = [n for n in r.notes if n.startswith("[frames] measurement_to_base")]
     assert len(note) == 1 and f"{np.linalg.norm(T[:3, 3]) * 1e3:.4g} mm" in note[0]
+    assert "measurement_to_base of cell.toml was the start" in note[0]
     assert r.status == "ok"  # a start far from the frame still converges (closed-form registration)
+    # sweep 16B: a calibrated model.toml as the nominal, cell.toml's frame left to be estimated: the model's frame
+    # was the start, and the note said cell.toml's
+    (d / "nominal.toml").write_text(model_to_toml(r.model))
+    (d / "cell.toml").write_text(text.replace('model = "aubo_i5"', 'model = "nominal.toml"'))
+    note = [n for n in calibrate(load_set(d)).notes if n.startswith("[frames] measurement_to_base")]
+    assert len(note) == 1 and "measurement_to_base of the robot model 'nominal.toml' was the start" in note[0]
 
 
 def test_before_and_after_count_the_same_calibration_rows(base, monkeypatch):

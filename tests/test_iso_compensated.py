@@ -1,6 +1,7 @@
 """The ISO 9283 test re-run with compensated commands on the virtual AUBO-i5: the measured 'after'."""
 
 import json
+import shutil
 
 import pytest
 
@@ -70,3 +71,24 @@ def test_a_rerun_reduces_the_orientations_with_the_cells_tool_definition(tmp_pat
         return np.array([[float(v) for v in r[k:k + 3]] for r in rows[1:]]).mean(axis=0)
 
     assert np.abs(mean_abc("iso_compensated") - mean_abc("iso")).max() < 0.02  # deg; 0.63 with the controller's
+
+
+def test_a_rerun_commanded_by_another_model_is_said_to_be_that_models(rerun, tmp_path, capsys):
+    """sweep 16B: a re-run made with another model's commands was reported as this calibration's measured after;
+    the identification that wrote the controller says nothing (the same model), another one names the gap."""
+    s, cal = rerun
+    assert not any("commanded by its controller.toml" in n for n in json.loads((cal / "result.json").read_text())
+                   ["notes"])
+    other = tmp_path / "other"  # the rows calibrated again without their last 10 poses: another model
+    other.mkdir()
+    (other / "cell.toml").write_text((s / "cell.toml").read_text())
+    rows = (s / "poses.csv").read_text().splitlines(keepends=True)
+    (other / "poses.csv").write_text("".join(rows[:1 + 30 * 3]))
+    for folder in ("iso", "iso_compensated"):
+        shutil.copytree(s / folder, other / folder)
+    capsys.readouterr()
+    assert main(["identify", str(other), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
+    notes = json.loads((tmp_path / "cal" / "result.json").read_text())["notes"]
+    said = [n for n in notes if "commanded by its controller.toml, not by the model this identification wrote" in n]
+    assert len(said) == 1 and "mm apart at the re-run's joints" in said[0]
+    assert said[0] in capsys.readouterr().err and said[0] in (tmp_path / "cal" / "report.md").read_text()

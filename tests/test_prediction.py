@@ -263,3 +263,33 @@ def test_a_model_without_the_compliances_its_result_estimated_is_refused(tmp_pat
                  "--out", str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err
     assert "is not this model's" in err and "the model has no [compliance] for it" in err, err
+
+
+def test_designed_joints_are_written_to_a_robot_programs_precision_in_either_unit():
+    """sweep 16B: a model in rad had its designed joints written to 6 decimals of rad (3e-5 deg off the RAPID
+    program of the same poses, written in deg from the unrounded joints): 2e-8 rad and 1 nm in any unit."""
+    from calib.pose_lists import poses_csv
+
+    model = load_model("ur5")
+    q = np.array([[-1.2898765432109, 0.1, 0.2, 0.3, 0.4, 0.5]])
+    deg = poses_csv(q, model).splitlines()[1].split(",")
+    rad = poses_csv(q, replace(model, angle_unit="rad")).splitlines()[1].split(",")
+    assert deg[1] == f"{np.degrees(q[0, 0]):.6f}" and rad[1] == "-1.28987654"
+    assert abs(float(rad[1]) - q[0, 0]) < 1e-8
+
+
+def test_compensates_output_is_a_joint_list_for_predict(tmp_path, capsys):
+    """sweep 16B: compensate names its rows in a 'name' column; predict (and design's --task-poses) read 'pose'
+    only and refused it: the commands' lists are each other's inputs."""
+    from calib.pose_lists import read_joint_list, read_task_poses
+
+    model = load_model("ur5")
+    path = tmp_path / "joints.csv"
+    path.write_text("name,q1,q2,q3,q4,q5,q6,x_f,y_f,z_f\nA,10,-80,90,-90,-90,0,1,2,3\nB,20,-70,80,-90,-90,0,1,2,3\n")
+    poses, targets, q = read_joint_list(path, replace(model, targets={"T1": np.zeros(3)}), "T1")
+    assert poses == ["A", "B"] and targets == ["T1", "T1"]
+    np.testing.assert_allclose(q[1, :3], np.radians([20, -70, 80]))
+    np.testing.assert_allclose(read_task_poses(path, model), q)
+    path.write_text("label,q1,q2,q3,q4,q5,q6\nA,10,-80,90,-90,-90,0\n")
+    with pytest.raises(Exception, match="missing column 'pose'"):
+        read_task_poses(path, model)

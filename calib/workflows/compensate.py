@@ -94,6 +94,11 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     first target that cannot be reached so, and why.
     """
     tcp, tool = tcp_transform(calibrated, tcp)
+    if targets.target is not None and (off := [i for i, t in enumerate(targets.target) if t != tcp]):
+        i = off[0]
+        where = f"{targets.source}: row {i + 2}" if targets.source is not None else f"target {targets.names[i]!r}"
+        raise InputError(f"{where}: column 'target' says {targets.target[i]!r}, the TCP reached is {tcp!r}: each run "
+                         f"reaches one TCP (--tcp {targets.target[i]} for that target's rows)")
     cal_chain, nom_chain = calibrated.chain, nominal.chain
     if nom_chain.dof != cal_chain.dof:
         raise InputError(f"nominal model {nom_chain.name}: {nom_chain.dof} joints, the calibrated model has {cal_chain.dof}")

@@ -341,7 +341,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                      f"reduced model's values, which absorb the left-out ones' errors; their 1-sigma is that "
                      f"model's (its predictions), not the robot's physical parameters' (those: --select none)")
     if model.measurement_to_base is not None:
-        notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base))
+        notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base, _frame_source(mset)))
     notes += _unused(mset, ps, after)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, full), calibrated, _model_from_state(model, ps, before.state),
@@ -407,13 +407,20 @@ def _unused(mset: MeasurementSet, ps: ParameterSet, fit: Fit) -> list[str]:
     return out
 
 
-def _frame_moved(given: np.ndarray, fitted: np.ndarray) -> str:
-    """The note on a measurement_to_base given in cell.toml: the start of its estimate, and how far the fit
-    moved it (mm, deg)."""
+def _frame_moved(given: np.ndarray, fitted: np.ndarray, source: str) -> str:
+    """The note on a measurement_to_base given in ``source`` (cell.toml, or the robot model file when cell.toml
+    leaves it to be estimated): the start of its estimate, and how far the fit moved it (mm, deg)."""
     d = np.linalg.norm(fitted[:3, 3] - given[:3, 3]) * 1e3
     turn = np.linalg.norm(so3_log(given[:3, :3].T @ fitted[:3, :3]))
-    return (f"[frames] measurement_to_base of cell.toml was the start of the frame's estimate (it is always "
+    return (f"[frames] measurement_to_base of {source} was the start of the frame's estimate (it is always "
             f"estimated): the fitted frame is {d:.4g} mm and {np.degrees(turn):.4g} deg from it")
+
+
+def _frame_source(mset: MeasurementSet) -> str:
+    """Where the set's measurement_to_base comes from: cell.toml's [frames], else the robot model file's."""
+    if isinstance(mset.cell.get("frames", {}).get("measurement_to_base"), dict):
+        return "cell.toml"
+    return f"the robot model {mset.cell.get('robot', {}).get('model', 'file')!r}"
 
 
 def _noise_scale(fit: Fit) -> float:

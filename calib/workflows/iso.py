@@ -6,12 +6,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from calib.errors import CalibError
 from calib.iso.recordings import ISO_DIR, load_iso
 from calib.iso.tables import evaluate
 from calib.result import ISO_LEFT_OUT
+from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
-from calib.virtual_cell import COMPENSATED
+from calib.robots.model_file import load_model
+from calib.robots.predict import effective_joints, tcp_transform
+from calib.virtual_cell import COMPENSATED, CONTROLLER
+
+SAME_MODEL = 1e-6  # m: two models placing the TCP within this of each other at the re-run's joints are one
 
 
 def iso_results(set_dir, recordings: str = ISO_DIR, model: RobotModel | None = None,
@@ -38,7 +45,33 @@ def identification_iso(set_dir, model: RobotModel) -> tuple[dict | None, str | N
         except CalibError as exc:  # the calibrated model cannot predict them (a failed fit): measured only
             results, warning = evaluate(iso), f"ISO 9283 predicted after calibration left out: {exc}"
         if (set_dir / COMPENSATED).is_dir():
-            results["compensated"] = evaluate(load_iso(set_dir, COMPENSATED))
+            rerun = load_iso(set_dir, COMPENSATED)
+            results["compensated"] = evaluate(rerun)
+            other = other_controller(set_dir / COMPENSATED / CONTROLLER, model, rerun)
+            warning = other if warning is None else f"{warning}; {other}" if other else warning
     except CalibError as exc:
         return None, f"{ISO_LEFT_OUT}: {exc}"
     return results, warning
+
+
+def other_controller(path: Path, model: RobotModel, rerun) -> str | None:
+    """A note when the re-run's commands came from another model than ``model`` (the one this identification
+    wrote): its ``controller.toml`` places the TCP (its first target, else the flange) more than ``SAME_MODEL``
+    from where ``model`` does at the re-run's recorded joints, in the base frame (where the commands were
+    computed); None when they agree or the re-run keeps no controller or joints."""
+    if not path.is_file() or rerun.poses is None or rerun.poses.q is None:
+        return None
+    controller = load_model(path)
+    name = f"{COMPENSATED}/{CONTROLLER}"
+    if not controller.chain.same_robot(model.chain):
+        return f"{name}: the re-run was commanded by a model of another robot ({controller.chain.name})"
+    q = np.unique(rerun.poses.q, axis=0)
+    tcp, tool = tcp_transform(controller)
+    at = lambda m, T: (fk(m.chain, effective_joints(m, q)) @ T)[:, :3, 3]  # noqa: E731 - base frame
+    own = tool if tcp == "flange" or tcp not in model.targets else tcp_transform(model, tcp)[1]
+    d = float(np.max(np.linalg.norm(at(controller, tool) - at(model, own), axis=1)))
+    if d <= SAME_MODEL:
+        return None
+    return (f"the compensated re-run ({COMPENSATED}/) was commanded by its {CONTROLLER}, not by the model this "
+            f"identification wrote: the two place the TCP ({tcp}) up to {d * 1e3:.3g} mm apart at the re-run's "
+            f"joints; its figures are that controller's")
