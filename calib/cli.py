@@ -346,7 +346,7 @@ def cmd_predict(args) -> None:
     from calib.robots.predict import predict_positions
     from calib.tables import radians_hint
     from calib.units import ANGLE, LENGTH
-    from calib.workflows.predict import prediction_covariances, read_covariance
+    from calib.workflows.predict import beyond_noise, failed_identification, prediction_covariances, read_covariance
     from identification.uncertainty import sigma_of
 
     model_file = _model_file(args.model)
@@ -364,6 +364,10 @@ def cmd_predict(args) -> None:
     if args.result and cov is None:
         raise InputError(f"{result}: no covariance (missing file, or written by an older calib identify)")
     sigma = None if cov is None else sigma_of(prediction_covariances(model, cov, q, targets))
+    if sigma is not None and (s := beyond_noise(result)) and not failed_identification(result):
+        print(f"warning: {result}: the fit's residuals are {s:.3g} times the declared sigma: the sigma column is "
+              f"the parameters' uncertainty with that excess taken as noise; an error the model lacks is not in "
+              f"it, and away from the calibration poses the errors may be several times larger", file=sys.stderr)
     if cov is not None and (bare := sorted({t for t in targets if f"{t}.x" not in cov.names})):
         one = len(bare) == 1
         print(f"warning: {result}: the covariance has no offset of target{'' if one else 's'} {', '.join(bare)} "

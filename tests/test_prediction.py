@@ -3,6 +3,7 @@
 hidden poses, against a finite-difference propagation, and through `calib predict`."""
 
 import csv
+import json
 import re
 import shutil
 from dataclasses import replace
@@ -93,7 +94,19 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     out = tmp_path / "pred.csv"
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(out)]) == 0
-    assert "predicted 1-sigma" in capsys.readouterr().out
+    said = capsys.readouterr()
+    assert "predicted 1-sigma" in said.out and "times the declared sigma" not in said.err
+    # a fit whose residuals are beyond the noise (sweep 15A: an unmodelled error, the sigma 2.4-3.2 times too
+    # small at hidden poses, with a warning status and nothing said): predict says what its sigma leaves out
+    loud = tmp_path / "loud"
+    shutil.copytree(tmp_path / "cal", loud)
+    r = json.loads((loud / "result.json").read_text())
+    r["statistics"]["sigma_hat"] = 7.5
+    (loud / "result.json").write_text(json.dumps(r))
+    assert main(["predict", str(loud / "model.toml"), str(joints), "--target", "T1", "--out",
+                 str(tmp_path / "p7.csv")]) == 0
+    err = capsys.readouterr().err
+    assert "the fit's residuals are 7.5 times the declared sigma" in err and "an error the model lacks" in err
     rows = list(csv.DictReader(out.open()))
     assert list(rows[0]) == ["pose", "target", "x", "y", "z", "sigma"]
     assert all(0 < float(r["sigma"]) < 0.1 for r in rows)  # mm: tens of micrometres

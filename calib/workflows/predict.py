@@ -140,19 +140,36 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
     return Covariance(names, matrix)
 
 
-def failed_identification(path) -> str | None:
-    """The first reason of a failed identification when ``path`` is a result.json of status "failed" (the
-    model.toml beside it is that fit's), else None (no such file, another status, not a result.json)."""
+def _result_dict(path) -> dict | None:
     import json
 
     try:
         d = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if not isinstance(d, dict) or d.get("status") != "failed":
+    return d if isinstance(d, dict) else None
+
+
+def failed_identification(path) -> str | None:
+    """The first reason of a failed identification when ``path`` is a result.json of status "failed" (the
+    model.toml beside it is that fit's), else None (no such file, another status, not a result.json)."""
+    d = _result_dict(path)
+    if d is None or d.get("status") != "failed":
         return None
     reasons = d.get("reasons")
     return str(reasons[0]) if isinstance(reasons, list) and reasons else "no reason recorded"
+
+
+def beyond_noise(path) -> float | None:
+    """The residuals' sigma_hat (in declared sigmas) of the identification whose result.json is ``path`` when
+    it is above the verdict's ``SIGMA_HAT_WARN``: the fit left more than noise, and its predicted sigma (the
+    parameters' uncertainty, scaled by it as noise) leaves out whatever error the model lacks; None otherwise
+    (virtual cells with an unmodelled error: actual / predicted 2.4-3.2 at hidden poses, sweep 15A)."""
+    from calib.workflows.verdict import SIGMA_HAT_WARN
+
+    d = _result_dict(path)
+    s = (d or {}).get("statistics", {}).get("sigma_hat") if isinstance((d or {}).get("statistics"), dict) else None
+    return float(s) if isinstance(s, (int, float)) and s > SIGMA_HAT_WARN else None
 
 
 MAP_POSES = 300  # joint configurations drawn over the joint limits for the accuracy map
