@@ -279,7 +279,7 @@ class Evaluation:
         a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
         fa = a * factor[:, None, None]
         A = np.zeros((n + 3 * nt, n + 3 * nt))
-        A[:n, :n] = fa.reshape(-1, n).T @ a.reshape(-1, n)
+        A[:n, :n] = fa.reshape(3 * len(fa), n).T @ a.reshape(3 * len(a), n)  # n may be 0: targets only
         A[:n, n:] = np.einsum("kj,kan->nja", c, fa).reshape(n, 3 * nt)
         A[n:, :n] = A[:n, n:].T
         A[n:, n:] = np.kron(c.T @ (c * factor[:, None]), np.eye(3))

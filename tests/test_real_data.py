@@ -81,6 +81,23 @@ def test_ur5_pose_18_is_flagged_without_being_named(tmp_path):
     np.testing.assert_allclose([rows[f"T.r{c}"] for c in "xyz"], r.model.targets["T"][3:], atol=1e-9)
 
 
+@pytest.mark.parametrize("section", ['frame = "refit"', 'targets = "refit"'])
+def test_ur5_validation_refit_keeps_the_gross_error_out(tmp_path, section):
+    """sweep 16A: re-registered on the validation rows by plain least squares, the frame (or the probe's offset)
+    followed pose 18, 591 mm off: 143 / 209 mm RMS, failed, and pose 18 no longer flagged. Robustly: flagged,
+    measurement inconsistent, and the other rows judged."""
+    folder = ur5_set(tmp_path / "split")
+    with open(folder / "cell.toml", "a") as f:
+        f.write(f"[validation]\n{section}\n")
+    r = calibrate(load_set(folder), level="geometric")
+    assert {o.pose for o in r.validation_outliers} == {"18"} and {o.kind for o in r.validation_outliers} == {
+        INCONSISTENT}
+    assert r.status == "warning", r.reasons
+    assert r.validation_without_flagged.after.rms_mm < 0.5  # re-registered: no larger than in the same frame
+    assert r.validation_without_flagged.after.rms_mm == pytest.approx(
+        0.2989 if "frame" in section else 0.3269, abs=SLACK)  # regression pins
+
+
 def test_ur5_terminal_summary_gives_the_orientations_without_the_flagged_rows(tmp_path, capsys):
     from calib.cli import main
 
@@ -189,8 +206,10 @@ def test_tiago_validation_refit_frame_and_targets(tmp_path):
     # re-registering can only lower the validation rows' error (more parameters fitted to them)
     assert figures["refit", "refit"] <= figures["refit", "same"] <= figures["same", "same"] + 1e-9
     assert figures["same", "same"] == pytest.approx(4.172, abs=SLACK)  # regression pin
-    assert figures["refit", "same"] == pytest.approx(3.813, abs=SLACK)  # regression pin
-    assert figures["refit", "refit"] == pytest.approx(3.515, abs=SLACK)  # regression pin
+    # the re-registration robust (sweep 16A), the rows its own fit flags left out of it: 3.813 / 3.515 with every
+    # row in a least-squares re-registration
+    assert figures["refit", "same"] == pytest.approx(3.850, abs=SLACK)  # regression pin
+    assert figures["refit", "refit"] == pytest.approx(3.635, abs=SLACK)  # regression pin
 
 
 # ---------------------------------------------------------------- verdicts on real data, valid and broken

@@ -102,3 +102,16 @@ def test_pose_sums_from_sums_match_the_rows(samples, targets, monkeypatch):
     np.testing.assert_allclose(ev.pose_information(est, np.ones(pb.n_poses)), Q, rtol=1e-9, atol=1e-9 * abs(Q).max())
     np.testing.assert_allclose(ev.pose_information(est, 1.0 / np.maximum(n_k, 1)), Qn, rtol=1e-9,
                                atol=1e-9 * abs(Qn).max())
+
+
+def test_pose_sums_of_the_targets_alone():
+    """sweep 16A: a validation re-registration of the targets alone (no twist column) crashed in pose_information
+    ("cannot reshape array of size 0"): its sums against the Jacobian rows, target columns only."""
+    from identification.solver import _pose_sums_by_rows
+
+    _, pb, _, _, fit, _ = _fit("aubo_i5", 3)
+    cols = np.concatenate([np.arange(pb.ps.target(i).start, pb.ps.target(i).stop) for i in range(len(pb.ps.targets))])
+    ev = pb.evaluate(fit.state)
+    rows, starts = pb.pose_groups()
+    Q, _ = _pose_sums_by_rows(pb, ev, cols, rows, starts, ev.normal_equations(cols)[0])
+    np.testing.assert_allclose(ev.pose_information(cols, np.ones(pb.n_poses)), Q, rtol=1e-9, atol=1e-9 * abs(Q).max())

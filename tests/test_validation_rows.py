@@ -307,3 +307,18 @@ def test_the_coverage_test_counts_poses_not_rows():
     assert coverage_warning(0.88, 300, 20) is None
     assert coverage_warning(0.88, 300, 300) is not None
     assert "only 44% of the 41 validation errors" in coverage_warning(0.44, 41, 14)
+
+
+def test_a_validation_recorded_anew_is_failed_with_the_way_to_say_so(base, tmp_path):
+    """sweep 16A: targets re-mounted 0.6-0.8 mm for the validation failed "does not predict" with no word of the
+    re-registration that would have judged the robot (the hint came only for a frame 10 times farther off); with
+    [validation] frame and targets "refit" the same rows judge the calibrated model."""
+    n = len((base / "validation.csv").read_text().splitlines())
+    moved = {i: (0.5, -0.4, 0.3) for i in range(2, n + 1)}  # every row: the instrument moved 0.7 mm
+    r = calibrate(_edited(base, tmp_path, moved))
+    assert r.status == "failed"
+    assert 'if the validation rows were recorded anew (the instrument moved, the targets re-mounted), [validation] ' \
+           'frame = "refit"' in r.reasons[0], r.reasons
+    shutil.rmtree(tmp_path / "set")
+    refit = calibrate(_edited(base, tmp_path, moved, '\n[validation]\nframe = "refit"\ntargets = "refit"\n'))
+    assert refit.status != "failed" and refit.validation.after.rms_mm < 0.1, refit.reasons

@@ -39,10 +39,10 @@ from identification.identifiability import correlated_pairs
 from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
+from identification.robust import robust_start
 from identification.selection import select_parameters, unjudged
 from identification.solver import (MAX_OUTLIER_SHARE, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD, Fit, Priors, identify,
-                                   levenberg_marquardt, robust_scores)
-from identification.start import initial_state
+                                   robust_scores)
 from identification.threads import one_blas_thread
 from identification.uncertainty import within_bound
 
@@ -88,8 +88,11 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     (6,)}, as a model file holds them: those measured only in the validation rows).
 
     The instrument frame and the targets are the calibration's unless the set's [validation] section says
-    "refit": then they are re-registered on the validation rows (closed-form start, then least squares) with the
-    kinematics held fixed. A target not in the calibration set always gets its own offset fitted that way.
+    "refit": then they are re-registered on the validation rows with the kinematics held fixed, robustly (the
+    robust start's least-trimmed-squares registration finds the gross errors and starts the frame; least squares
+    with outlier rounds on the rest: the UR5's mis-tracked pose 18, 591 mm off, pulled a plain least-squares
+    refit to 143 mm RMS and hid itself); the errors are of every row. A target not in the calibration set always
+    gets its own offset fitted that way.
     """
     val = mset.validation
     notes = []
@@ -109,8 +112,9 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
     refitted = [i for i, t in enumerate(all_targets)
                 if t in seen and (t in new or mset.validation_targets == "refit")]
     cols = [np.arange(vps.target(i).start, vps.target(i).stop) for i in refitted]
-    if mset.validation_frame == "refit":
-        start = initial_state(problem, state)  # a frame hundreds of mm away needs a closed-form start
+    start, weights = robust_start(problem, state, None, OUTLIER_THRESHOLD) if cols or \
+        mset.validation_frame == "refit" else (state, None)
+    if mset.validation_frame == "refit":  # a frame hundreds of mm away needs the registration's start
         keep = np.ones(vps.size, bool)
         keep[vps.base] = False
         for c in cols:
@@ -130,7 +134,9 @@ def _validation_errors(mset: MeasurementSet, fit_state: State, ps: ParameterSet,
             raise InputError(f"{val.source}: {what} ({n} coordinates) cannot re-register the {k} parameters the "
                              f"validation refits with them (they would be fitted exactly): more rows are needed{hint}")
         refit = (n, k)
-        state = levenberg_marquardt(problem, state, np.sort(np.concatenate(cols))).state
+        free = np.zeros(vps.size, bool)
+        free[np.concatenate(cols)] = True
+        state = identify(problem, state, free, weights, start=False).state
     if new:
         notes.append(f"validation target(s) {', '.join(new)} not in the calibration set: their offsets were "
                      f"fitted alone on the validation rows, everything else held fixed (in model.toml's [targets])")

@@ -239,10 +239,14 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     if validation is not None and validation.after.n:
         va, vb, ca = validation.after.rms_mm, validation.before.rms_mm, calibration.after.rms_mm
         cb = calibration.before.rms_mm
-        elsewhere = ("" if mset.validation_frame != "same" or not vb > OTHER_FRAME * max(cb, floor) else
-                     f"; registered in the calibration's frame the validation rows are {vb:.4g} mm from the nominal "
-                     f"model, its own rows {cb:.4g} mm: recorded in another frame, or with the targets placed "
-                     f"anew? ([validation] frame = \"refit\" re-registers them)")
+        elsewhere = ""  # a validation recorded anew is judged in the calibration's frame unless told otherwise
+        if mset.validation_frame == "same" and vb > OTHER_FRAME * max(cb, floor):
+            elsewhere = (f"; registered in the calibration's frame the validation rows are {vb:.4g} mm from the "
+                         f"nominal model, its own rows {cb:.4g} mm: recorded in another frame, or with the targets "
+                         f"placed anew? ([validation] frame = \"refit\" re-registers them)")
+        elif mset.validation_frame == "same" and mset.validation_targets == "same":  # sweep 16A: re-mounted targets
+            elsewhere = ("; if the validation rows were recorded anew (the instrument moved, the targets re-mounted), "
+                         "[validation] frame = \"refit\" (and targets = \"refit\") re-registers them")
         if va > vb and va > 2 * floor:
             failed.append(f"the validation error does not improve{where}: {vb:.4g} mm RMS before, {va:.4g} mm "
                           f"after{elsewhere}")
