@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from calib.frames import NORM_MEDIAN
+from identification.drift import MIN_PART, order_step, per_pose
 
 THRESHOLD = 5.0  # robust sigmas, the threshold of the fit's own outlier rule
 DERIVED = 0.1  # a pair whose distance scatters less than this share of two independent readings' is one body's
@@ -59,19 +60,10 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     pose, target = np.asarray(pose).astype(str), np.asarray(target).astype(str)
     xyz, sigma = np.asarray(xyz, float), np.asarray(sigma, float)
     m = len(pose)
-    names = sorted(set(target.tolist()))
-    poses, pose_index = np.unique(pose, return_inverse=True)
-    t_index = np.searchsorted(names, target)
-    cells, cell = np.unique(pose_index.ravel() * len(names) + t_index, return_inverse=True)
-    cell = cell.ravel()
-    groups = _groups(cell, len(cells))
-    centre = np.empty((len(cells), 3))  # each (pose, target)'s position: the median of its readings
-    for rows in groups:
-        centre[cell[rows[:, 0]]] = np.median(xyz[rows], axis=1)
-    cell_sigma = np.zeros(len(cells))
+    c = _cells(pose, target, xyz)
+    names, cell, groups, centre, at = c.names, c.cell, c.groups, c.centre, c.at
+    cell_sigma = np.zeros(len(centre))
     np.maximum.at(cell_sigma, cell, sigma)
-    at = np.full((len(poses), len(names)), -1)  # the (pose, target) cell; -1 where not measured
-    at[cells // len(names), cells % len(names)] = np.arange(len(cells))
     off, compared = np.zeros(m, int), np.zeros(m, int)
     pairs = []
     for a in range(len(names)):
@@ -81,7 +73,7 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
                 continue
             ca, cb = at[both, a], at[both, b]
             reference = np.median(np.linalg.norm(centre[ca] - centre[cb], axis=1))
-            other = np.full(len(cells), -1)  # each cell of a or b: the other target's cell at its pose
+            other = np.full(len(centre), -1)  # each cell of a or b: the other target's cell at its pose
             other[ca], other[cb] = cb, ca
             rows = np.flatnonzero(other[cell] >= 0)
             dev = np.abs(np.linalg.norm(xyz[rows] - centre[other[cell[rows]]], axis=1) - reference)
@@ -96,6 +88,73 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     inconsistent = checked & (2 * off > compared)
     inconsistent |= _repeats_disagree(groups, xyz, sigma, R, angle_sigma, threshold)
     return RigidBodyCheck(checked, inconsistent, tuple(pairs))
+
+
+@dataclass(frozen=True)
+class DistanceStep:
+    """A step in the distance between two targets over the recording: the pair, the first pose after it, the
+    change (m) and its size in standard errors (:func:`identification.drift.order_step`)."""
+
+    pair: tuple[str, str]
+    pose: str
+    shift: float
+    z: float
+
+
+def distance_steps(pose, target, xyz, sigma, time, threshold: float = THRESHOLD) -> list[DistanceStep]:
+    """The target pairs whose distance (between the median readings of each target at each pose they share)
+    steps during the recording by more than ``threshold`` standard errors and more than the noise of a distance
+    (sqrt(2) x the coordinate sigma): a reflector re-seated or knocked in its nest, a marker moved on its body;
+    model-free, as the distances of targets on one rigid body do not depend on the kinematics. Rows labelled
+    ``pose``, ``target`` (m,), positions xyz (m, 3) m, coordinate sigmas (m,) m, ``time`` (m,) (s or row numbers).
+    Pairs of one tracked body's points (their distances fixed by the instrument, :data:`DERIVED`) are left out."""
+    pose, target = np.asarray(pose).astype(str), np.asarray(target).astype(str)
+    c = _cells(pose, target, np.asarray(xyz, float))
+    t_pose = np.bincount(c.pose_index, np.asarray(time, float)) / np.bincount(c.pose_index)
+    noise = float(np.sqrt(2) * np.median(sigma))
+    out = []
+    for a in range(len(c.names)):
+        for b in range(a + 1, len(c.names)):
+            both = (c.at[:, a] >= 0) & (c.at[:, b] >= 0)
+            d = np.linalg.norm(c.centre[c.at[both, a]] - c.centre[c.at[both, b]], axis=1)
+            if len(d) < 2 * MIN_PART or 1.4826 * np.median(np.abs(d - np.median(d))) < DERIVED * noise:
+                continue  # too few poses, or one tracked body's points: the distance cannot step
+            series = per_pose(d[:, None], t_pose[both], c.poses[both])
+            step = None if series is None else order_step(series[0], series[1])
+            if step is not None and step.z[0] > threshold and abs(step.shift[0]) > noise:
+                out.append(DistanceStep((c.names[a], c.names[b]), str(series[2][step.at]), float(step.shift[0]),
+                                        float(step.z[0])))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Cells:
+    """The rows of each (pose, target): pose labels (P,), target names (T,), each row's pose index (m,) and cell
+    index (m,), the cells' rows (:func:`_groups`), each cell's position (cells, 3) (the median of its readings),
+    and ``at`` (P, T) the cell of each pose and target (-1 where not measured)."""
+
+    poses: np.ndarray
+    names: list
+    pose_index: np.ndarray
+    cell: np.ndarray
+    groups: list
+    centre: np.ndarray
+    at: np.ndarray
+
+
+def _cells(pose: np.ndarray, target: np.ndarray, xyz: np.ndarray) -> _Cells:
+    names = sorted(set(target.tolist()))
+    poses, pose_index = np.unique(pose, return_inverse=True)
+    pose_index = pose_index.ravel()
+    cells, cell = np.unique(pose_index * len(names) + np.searchsorted(names, target), return_inverse=True)
+    cell = cell.ravel()
+    groups = _groups(cell, len(cells))
+    centre = np.empty((len(cells), 3))
+    for rows in groups:
+        centre[cell[rows[:, 0]]] = np.median(xyz[rows], axis=1)
+    at = np.full((len(poses), len(names)), -1)
+    at[cells // len(names), cells % len(names)] = np.arange(len(cells))
+    return _Cells(poses, names, pose_index, cell, groups, centre, at)
 
 
 def _groups(cell: np.ndarray, n_cells: int) -> list[np.ndarray]:

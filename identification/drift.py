@@ -1,4 +1,4 @@
-"""Residuals that drift with the order of the recording: the instrument or the robot moving during it.
+"""Residuals that drift or jump with the order of the recording: the instrument or the robot moving during it.
 
 A kinematic model explains errors that depend on the pose; a tracker whose stand creeps, or a robot warming up
 over an hour, adds an error that depends on *when* a row was measured. The fit absorbs what of it resembles a
@@ -10,6 +10,12 @@ designed set is in travel order, and an error the model lacks then varies smooth
 error allows for the lag-1 serial correlation of the scatter about the line, ``(1 + rho) / (1 - rho)`` times
 the variance of independent scatter (Bartlett's AR(1) factor), so that a smooth unmodelled error, strongly
 correlated from pose to pose, does not pass for a trend.
+
+A tracker bumped, a reflector re-seated in its nest, is a step rather than a line: :func:`order_step` finds the
+split of the poses into a first and a last part (at least ``MIN_PART`` poses each) whose means differ most in
+standard errors of their difference (the scatter about the two means, the same serial correlation allowed
+for). The largest of the n splits is larger than one split's statistic would be by chance; the thresholds the
+callers set (5 standard errors) are far above it (about 3.5 for 60 poses of independent noise).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 MIN_POSES = 10  # fewer poses than this: no trend is judged
+MIN_PART = 5  # poses on either side of a step
 
 
 @dataclass(frozen=True)
@@ -33,29 +40,78 @@ class Trend:
     poses: int
 
 
+def per_pose(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(means (n, d), times (n,), labels (n,)) of the rows e (m, d) of each of the n poses (labels ``pose``
+    (m,), rows at ``time`` (m,)), in the order of their mean time; None with fewer than ``MIN_POSES`` poses or no
+    time span."""
+    labels, inverse = np.unique(pose, return_inverse=True)
+    inverse = inverse.ravel()
+    if len(labels) < MIN_POSES:
+        return None
+    n = np.bincount(inverse, minlength=len(labels)).astype(float)
+    E = np.stack([np.bincount(inverse, e[:, c], len(labels)) for c in range(e.shape[1])], axis=1) / n[:, None]
+    t = np.bincount(inverse, time, len(labels)) / n
+    order = np.argsort(t, kind="stable")
+    return (E[order], t[order], labels[order]) if t.max() > t.min() else None
+
+
+def _inflation(u: np.ndarray) -> tuple[float, float]:
+    """(lag-1 serial correlation rho of the scatter u (n, d), pooled over its columns, and Bartlett's AR(1)
+    variance factor (1 + rho) / (1 - rho), 1 for rho <= 0)."""
+    rho = float(np.sum(u[1:] * u[:-1]) / max(np.sum(u * u), 1e-300))
+    return rho, (1 + rho) / (1 - rho) if 0 < rho < 1 else (np.inf if rho >= 1 else 1.0)
+
+
+def _z(value: np.ndarray, se: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):  # no scatter at all: an infinite z
+        return np.where(se > 0, np.abs(value) / se, np.where(value != 0, np.inf, 0.0))
+
+
 def order_trend(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> Trend | None:
     """The :class:`Trend` of residuals e (m, 3) measured at ``time`` (m,) (s, or row numbers), rows of a pose
     sharing ``pose`` (m,) labels; None with fewer than ``MIN_POSES`` poses or when every pose has one time."""
-    labels, inverse = np.unique(pose, return_inverse=True)
-    inverse = inverse.ravel()
-    n = np.bincount(inverse, minlength=len(labels)).astype(float)
-    if len(labels) < MIN_POSES:
+    series = per_pose(e, time, pose)
+    if series is None:
         return None
-    E = np.stack([np.bincount(inverse, e[:, c], len(labels)) for c in range(3)], axis=1) / n[:, None]
-    t = np.bincount(inverse, time, len(labels)) / n
-    order = np.argsort(t, kind="stable")
-    E, t = E[order], t[order]
-    span = t[-1] - t[0]
-    if span <= 0:
-        return None
-    tau = (t - t.mean()) / span
+    E, t, _ = series
+    tau = (t - t.mean()) / (t[-1] - t[0])
     sxx = float(tau @ tau)
     slope = tau @ (E - E.mean(axis=0)) / sxx  # (3,), per span: the change from the first pose to the last
     u = E - E.mean(axis=0) - np.outer(tau, slope)  # the scatter about the line
-    rho = float(np.sum(u[1:] * u[:-1]) / max(np.sum(u * u), 1e-300))
-    inflation = (1 + rho) / (1 - rho) if 0 < rho < 1 else (np.inf if rho >= 1 else 1.0)
+    rho, inflation = _inflation(u)
     s2 = np.sum(u * u, axis=0) / (len(t) - 2)
-    se = np.sqrt(inflation * s2 / sxx)
-    with np.errstate(divide="ignore", invalid="ignore"):  # a line through every pose: an infinite z
-        z = np.where(se > 0, np.abs(slope) / se, np.where(slope != 0, np.inf, 0.0))
-    return Trend(slope, z, rho, len(t))
+    return Trend(slope, _z(slope, np.sqrt(inflation * s2 / sxx)), rho, len(t))
+
+
+@dataclass(frozen=True)
+class Step:
+    """The largest step in a series of pose means: the first pose after it (``at``, its index in time order, and
+    ``time``), the ``shift`` (d,) of the later poses' mean from the earlier ones', each coordinate's shift in
+    standard errors ``z`` (d,), the serial correlation ``rho`` of the scatter about the two means, and the number
+    of poses."""
+
+    at: int
+    time: float
+    shift: np.ndarray
+    z: np.ndarray
+    rho: float
+    poses: int
+
+
+def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
+    """The :class:`Step` of pose means E (n, d) at times t (n,) (:func:`per_pose`) of largest total z^2 over the
+    splits with ``MIN_PART`` poses on either side; None when there are fewer than twice that."""
+    n = len(E)
+    if n < 2 * MIN_PART:
+        return None
+    k = np.arange(MIN_PART, n - MIN_PART + 1)  # the first pose after the step
+    c, c2 = np.cumsum(E, axis=0), np.cumsum(E * E, axis=0)
+    before, after = c[k - 1] / k[:, None], (c[-1] - c[k - 1]) / (n - k)[:, None]
+    sse = c2[-1] - k[:, None] * before ** 2 - (n - k)[:, None] * after ** 2  # (splits, d) about the two means
+    se = np.sqrt(np.maximum(sse, 0.0) / (n - 2) * (1 / k + 1 / (n - k))[:, None])
+    z = _z(after - before, se)
+    best = int(np.argmax(np.sum(np.where(np.isfinite(z), z, 1e300) ** 2, axis=1)))
+    at = int(k[best])
+    u = E - np.where(np.arange(n)[:, None] < at, before[best], after[best])
+    rho, inflation = _inflation(u)
+    return Step(at, float(t[at]), after[best] - before[best], z[best] / np.sqrt(inflation), rho, n)

@@ -2,6 +2,7 @@
 cells whose tracker moves during the recording."""
 
 import csv
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,7 +10,7 @@ import pytest
 from calib.measurements import load_set
 from calib.virtual_cell import simulate_set
 from calib.workflows.identify import calibrate
-from identification.drift import MIN_POSES, order_trend
+from identification.drift import MIN_PART, MIN_POSES, order_step, order_trend
 
 
 def test_a_line_through_independent_noise_is_recovered_with_its_standard_error():
@@ -108,3 +109,71 @@ def test_the_rows_timestamps_order_the_recording_when_the_file_has_them(tmp_path
         w.writerows(rows)
     said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "drift from the model" in x]
     assert len(said) == 1 and "recording (t)" in said[0]
+
+
+def test_a_step_is_found_where_it_is_with_its_size():
+    """A shift of 0.05 from pose 42 of 60 in unit-0.01 noise: the split, the shift and its z as a two-sample
+    comparison of the means gives them (independent scatter: no inflation); pure noise stays far below 5."""
+    rng = np.random.default_rng(7)
+    E = 0.01 * rng.standard_normal((60, 3))
+    E[42:, 1] += 0.05
+    step = order_step(E, np.arange(60.0))
+    assert step.at == 42 and step.poses == 60
+    a, b = E[:42], E[42:]
+    assert step.shift == pytest.approx(b.mean(axis=0) - a.mean(axis=0), rel=1e-12)
+    sse = np.sum((a - a.mean(axis=0)) ** 2, axis=0) + np.sum((b - b.mean(axis=0)) ** 2, axis=0)
+    se = np.sqrt(sse / 58 * (1 / 42 + 1 / 18))
+    inflation = (1 + step.rho) / (1 - step.rho) if step.rho > 0 else 1.0
+    assert step.z == pytest.approx(np.abs(step.shift) / se / np.sqrt(inflation), rel=1e-10)
+    assert step.z[1] > 10
+    assert max(order_step(0.01 * rng.standard_normal((60, 3)), np.arange(60.0)).z.max() for _ in range(20)) < 5
+    assert order_step(E[:2 * MIN_PART - 1], np.arange(2 * MIN_PART - 1.0)) is None
+
+
+def _moved_target(folder, target, delta, first_pose):
+    """poses.csv with ``target``'s offset in the flange frame moved by delta (m) from pose ``first_pose`` on
+    (the true robot's positions of the moved offset, the noise kept): a reflector re-seated in its nest."""
+    from calib.robots.model_file import load_model
+    from calib.robots.predict import predict_positions
+
+    truth = load_model(folder / "truth.toml")
+    moved = replace(truth, targets={**truth.targets, target: truth.targets[target] + np.r_[delta, np.zeros(
+        len(truth.targets[target]) - 3)]})
+    path = folder / "poses.csv"
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        if r["target"] == target and int(r["pose"][1:]) >= first_pose:
+            q = np.radians([[float(r[f"q{k}"]) for k in range(1, 7)]])
+            d = (predict_positions(moved, q, [target]) - predict_positions(truth, q, [target]))[0] * 1e3
+            for c, v in zip("xyz", d):
+                r[c] = f"{float(r[c]) + v:.6f}"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_a_reflector_re_seated_during_the_recording_is_named_without_the_model(tmp_path):
+    """sweep 16A: T2 re-seated 0.2 mm from pose 31 of 60 was blamed on the robot's repeatability, or its first
+    30 rows (the seat the validation also used) excluded as "the model errs here"; now its distances to T1 and
+    T3 name it, and where."""
+    simulate_set("aubo_i5", tmp_path / "s", 60, 0, seed=1)
+    _moved_target(tmp_path / "s", "T2", [0.15e-3, 0.1e-3, -0.1e-3], 31)
+    said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "distances to the other targets" in x]
+    assert len(said) == 1 and "target T2's" in said[0] and "from pose P031 on" in said[0], said
+
+
+def test_a_tracker_bumped_during_the_recording_is_a_jump_at_its_pose(tmp_path):
+    """sweep 16A: 0.3 mm from pose 43 of 60 read as the robot's repeatability (8 sigma), no step named."""
+    simulate_set("aubo_i5", tmp_path / "s", 60, 0, seed=1)
+    path = tmp_path / "s" / "poses.csv"
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        if int(r["pose"][1:]) >= 43:
+            r["x"] = f"{float(r['x']) + 0.3:.6f}"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "jump from the model" in x]
+    assert len(said) == 1 and "at pose P043" in said[0] and "the 18 poses from it on" in said[0], said

@@ -66,7 +66,13 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   serial correlation allowed for) and beyond a point's noise (sqrt 3 sigma) over the recording. Chosen before
   looking at data; the real datasets give at most 2.2 standard errors (TIAGo; IRB 120 0.5, UR5 0.4, the
   bundled set 1.4), virtual cells with their poses sorted by a joint and an unmodelled compliance none, a
-  tracker creeping 0.05 mm over 60 poses 10-16.
+  tracker creeping 0.05 mm over 60 poses 10-16. The same for a jump between a first and a last part of the
+  poses (a tracker bumped: 0.3 mm from pose 43 of 60, 51 standard errors; the sweep's clean virtual and real
+  sets none).
+- **warning** when the distance between two targets steps during the recording (:func:`distance_step_warnings`,
+  model-free: :func:`calib.rigid_body.distance_steps`, beyond 5 standard errors and a distance's noise): a
+  reflector re-seated or knocked in its nest (T2 0.05-0.5 mm from pose 31 of 60: 12-46 standard errors; it was
+  read as the robot's repeatability, or the rows of the other seat excluded on the model's word).
 """
 
 from __future__ import annotations
@@ -81,7 +87,8 @@ from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
 from calib.units import ANGLE
 from identification.candidates import joint_box
-from identification.drift import order_trend
+from calib.rigid_body import distance_steps
+from identification.drift import Trend, order_step, order_trend, per_pose
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
 from identification.solver import REDUNDANCY, Fit, identifiability, identify
@@ -314,6 +321,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"estimates and their uncertainties rest on little redundancy")
     if level != "registration" and (text := drift_warning(mset, problem, after)):
         warn.append(text)
+    warn += distance_step_warnings(mset.calibration)
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:  # a bound the data push against is the likely why: first; the warnings after (rows excluded, few
@@ -323,19 +331,24 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
 
 
 def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | None:
-    """A warning when the calibration rows' residuals (measurement frame) drift with the order of the recording
-    (:func:`identification.drift.order_trend`: the rows' ``t`` when the file has it, else their row numbers) by
-    more than ``DRIFT_TREND`` standard errors and more than a point's noise (sqrt 3 sigma) from the first pose to
-    the last; it names a joint that follows that order (an error the model lacks that grows with it would look
-    the same). None otherwise."""
+    """A warning when the calibration rows' residuals (measured - modelled, measurement frame) drift or jump with
+    the order of the recording (:mod:`identification.drift`: the rows' ``t`` when the file has it, else their row
+    numbers): a line, or a step between a first and a last part of the poses, beyond ``DRIFT_TREND`` standard
+    errors and beyond a point's noise (sqrt 3 sigma), the larger in standard errors said; it names a joint that
+    follows that order (an error the model lacks that grows with it would look the same). None otherwise."""
     meas, kept = mset.calibration, fit.weights > 0
-    e = (problem.data.xyz - problem.predict(fit.state)[0])[kept]  # measured - modelled
+    e = (problem.data.xyz - problem.predict(fit.state)[0])[kept]
     time = (meas.row if meas.t is None else meas.t)[kept].astype(float)
-    trend = order_trend(e, time, meas.pose[kept])
     floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
-    if trend is None or trend.z.max() <= DRIFT_TREND or np.linalg.norm(trend.drift) <= floor:
+    series = per_pose(e, time, meas.pose[kept])
+    if series is None:
         return None
-    axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", trend.drift))
+    trend, step = order_trend(e, time, meas.pose[kept]), order_step(series[0], series[1])
+    found = [(x.z.max(), x) for x, size in ((trend, trend.drift), (step, None if step is None else step.shift))
+             if x is not None and x.z.max() > DRIFT_TREND and np.linalg.norm(size) > floor]
+    if not found:
+        return None
+    z, x = max(found, key=lambda f: f[0])
     _, first = np.unique(meas.pose[kept], return_index=True)
     q, t = meas.q[kept][first], time[first]
     moving = np.ptp(q, axis=0) > 0
@@ -344,12 +357,48 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
     j = int(np.argmax(r))
     follows = (f"; {mset.model.chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): "
                f"an error the model lacks that grows with it would look the same" if r[j] > FOLLOWS_ORDER else "")
-    return (f"the measured positions drift from the model with the order of the recording "
-            f"({'t' if meas.t is not None else 'row number'}): {np.linalg.norm(trend.drift) * 1e3:.3g} mm from the "
-            f"first of {trend.poses} poses to the last ({axes} mm; {trend.z.max():.3g} standard errors, serial "
-            f"correlation allowed for): the instrument or the robot moved during the recording (a tracker's stand, "
-            f"the robot warming up), which no kinematic parameter explains; check the tracker's reference points "
-            f"before and after{follows}")
+    order = "t" if meas.t is not None else "row number"
+    size = x.drift if isinstance(x, Trend) else x.shift
+    axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", size))
+    if isinstance(x, Trend):
+        what = (f"the measured positions drift from the model with the order of the recording ({order}): "
+                f"{np.linalg.norm(size) * 1e3:.3g} mm from the first of {x.poses} poses to the last")
+        cause = "the instrument or the robot moved during the recording (a tracker's stand, the robot warming up)"
+    else:
+        what = (f"the measured positions jump from the model at pose {series[2][x.at]} (in {order} order): the "
+                f"{x.poses - x.at} poses from it on are {np.linalg.norm(size) * 1e3:.3g} mm off the {x.at} before")
+        cause = ("the instrument moved during the recording (a tracker bumped, its stand settling) or the robot was "
+                 "re-homed; the fitted frame sits between the two parts")
+    return (f"{what} ({axes} mm; {z:.3g} standard errors, serial correlation allowed for): {cause}, which no "
+            f"kinematic parameter explains; check the tracker's reference points before and after{follows}")
+
+
+def distance_step_warnings(meas) -> list[str]:
+    """Warnings for targets whose mutual distances step during the recording (:func:`calib.rigid_body.
+    distance_steps`, model-free): a target whose distances to every other step together is named, else each pair."""
+    steps = distance_steps(meas.pose, meas.target, meas.xyz, meas.sigma, meas.row if meas.t is None else meas.t,
+                           DRIFT_TREND)
+    if not steps:
+        return []
+    names = sorted(set(meas.target.astype(str).tolist()))
+    out, said = [], set()
+    for name in names:
+        mine = [s for s in steps if name in s.pair]
+        if len(names) > 2 and len(mine) == len(names) - 1:  # every distance of this target stepped
+            others = ", ".join(f"{s.pair[1] if s.pair[0] == name else s.pair[0]} {s.shift * 1e3:+.3g}" for s in mine)
+            out.append(f"{meas.source.name}: target {name}'s distances to the other targets change during the "
+                       f"recording ({others} mm, from pose {mine[0].pose} on; {min(s.z for s in mine):.3g} standard "
+                       f"errors or more): {name} re-seated or knocked in its nest, or moved on the tool; the rows "
+                       f"before and after measure two offsets (model-free: targets on one tool keep their "
+                       f"distances)")
+            said.update(s.pair for s in mine)
+    for s in steps:
+        if s.pair not in said:
+            out.append(f"{meas.source.name}: the distance between {s.pair[0]} and {s.pair[1]} changes by "
+                       f"{s.shift * 1e3:+.3g} mm from pose {s.pose} on ({s.z:.3g} standard errors): a target re-seated "
+                       f"or knocked in its nest during the recording (model-free: targets on one tool keep their "
+                       f"distances)")
+    return out
 
 
 def _listed(items: list[str], most: int = 6) -> str:
