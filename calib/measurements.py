@@ -161,14 +161,23 @@ MAX_ANGLE_SIGMA = 0.1  # rad
 MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
 
 
-def _copied_readings(pose: np.ndarray, xyz: np.ndarray) -> str | None:
+def _copied_readings(pose: np.ndarray, xyz: np.ndarray, row: np.ndarray) -> str | None:
     """The first pose whose readings repeat another pose's to the last digit (no instrument reads two poses, or
-    one pose twice, to the last digit: a block copied in the file), described; None when there is none."""
+    one pose twice, to the last digit: a block copied in the file), else the rows that repeat an earlier row of
+    their own pose (a row written twice), described with their file row numbers ``row`` (m,); None when there is
+    none."""
     _, first, group = np.unique(xyz, axis=0, return_index=True, return_inverse=True)
     source = pose[first[group.ravel()]]  # each row's pose of the first reading of its numbers
     copied = np.flatnonzero(pose != source)  # rows reading what an earlier pose read
     if not copied.size:
-        return None
+        again = np.flatnonzero(np.arange(len(pose)) != first[group.ravel()])  # a reading of its own pose again
+        if not again.size:
+            return None
+        k = again[0]
+        return (f"{len(again)} row{'s' if len(again) > 1 else ''} repeat{'' if len(again) > 1 else 's'} an earlier "
+                f"row of {'their' if len(again) > 1 else 'its'} pose to the last digit (first: pose {str(pose[k])!r}, "
+                f"row {row[k]} repeats row {row[first[group.ravel()][k]]}): a row written twice, counted twice in "
+                f"the fit?")
     p, src = pose[copied[0]], source[copied[0]]
     n = int(np.sum((pose[copied] == p) & (source[copied] == src)))
     return (f"{n} readings of pose {str(p)!r} repeat those of pose {str(src)!r} to the last digit: a copied "
@@ -205,7 +214,7 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
     check_limits(path, q, rownum, model.chain, L, A, limit_margin)
     if warnings is not None and (hint := radians_hint(q, model.chain, A)):
         warnings.append(f"{path}: {hint}")
-    if warnings is not None and (copied := _copied_readings(pose, xyz)):
+    if warnings is not None and (copied := _copied_readings(pose, xyz, rownum)):
         warnings.append(f"{path}: {copied}")
     quat = None
     if any(c in header for c in QUATERNION):

@@ -530,6 +530,16 @@ def test_readings_copied_from_another_pose_are_named(tmp_path):
     assert not any("copied" in w for w in load_set(SRC).warnings)
 
 
+def test_a_row_written_twice_is_named(tmp_path):
+    # sweep 16A: rows repeated under their own pose label were counted twice in the fit without a word
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    write_rows(d / "poses.csv", rows[:4] + [rows[2]] + rows[4:])  # data row 2 again after row 3 (file row 5)
+    said = [w for w in load_set(d).warnings if "written twice" in w]
+    assert len(said) == 1 and "1 row repeats an earlier row of its pose" in said[0] and "row 5 repeats row 3" in said[0]
+    assert not any("written twice" in w for w in load_set(SRC).warnings)
+
+
 def test_read_registration_refuses_a_mirrored_frame_the_points_cannot_hide(tmp_path):
     # sweep 9: a table-top of 4 taught points (2 mm of relief over 300 x 500 mm) seen in a left-handed export:
     # registered at 1.5 mm RMS (pendant-like) and 180 deg off; a reflection fits them to the noise
