@@ -87,8 +87,10 @@ def order_trend(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> Trend | No
 class Step:
     """The largest step in a series of pose means: the first pose after it (``at``, its index in time order, and
     ``time``), the ``shift`` (d,) of the later poses' mean from the earlier ones', each coordinate's shift in
-    standard errors ``z`` (d,), the serial correlation ``rho`` of the scatter about the two means, and the number
-    of poses."""
+    standard errors ``z`` (d,), the serial correlation ``rho`` of the scatter about the two means, the number
+    of poses, and ``versus_line`` (d,): each coordinate's sum of squares about the two means over that about
+    the least-squares line in time (below 1: a step fits the series better than a line; a smooth variation, as
+    an unmodelled error along poses ordered by a joint, fits a line as well or better)."""
 
     at: int
     time: float
@@ -96,6 +98,7 @@ class Step:
     z: np.ndarray
     rho: float
     poses: int
+    versus_line: np.ndarray
 
 
 def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
@@ -105,13 +108,19 @@ def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
     if n < 2 * MIN_PART:
         return None
     k = np.arange(MIN_PART, n - MIN_PART + 1)  # the first pose after the step
+    E = E - E.mean(axis=0)  # centred: the running sums' squares cancel less
     c, c2 = np.cumsum(E, axis=0), np.cumsum(E * E, axis=0)
     before, after = c[k - 1] / k[:, None], (c[-1] - c[k - 1]) / (n - k)[:, None]
     sse = c2[-1] - k[:, None] * before ** 2 - (n - k)[:, None] * after ** 2  # (splits, d) about the two means
     se = np.sqrt(np.maximum(sse, 0.0) / (n - 2) * (1 / k + 1 / (n - k))[:, None])
     z = _z(after - before, se)
-    best = int(np.argmax(np.sum(np.where(np.isfinite(z), z, 1e300) ** 2, axis=1)))
+    best = int(np.argmax(np.sum(np.minimum(z, 1e150) ** 2, axis=1)))  # an exact step (no scatter) first
     at = int(k[best])
     u = E - np.where(np.arange(n)[:, None] < at, before[best], after[best])
     rho, inflation = _inflation(u)
-    return Step(at, float(t[at]), after[best] - before[best], z[best] / np.sqrt(inflation), rho, n)
+    tau = t - t.mean()
+    line = E - E.mean(axis=0) - np.outer(tau, tau @ (E - E.mean(axis=0)) / max(float(tau @ tau), 1e-300))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        versus = np.sum(u * u, axis=0) / np.sum(line * line, axis=0)
+    return Step(at, float(t[at]), after[best] - before[best], z[best] / np.sqrt(inflation), rho, n,
+                np.where(np.isfinite(versus), versus, 1.0))

@@ -177,3 +177,22 @@ def test_a_tracker_bumped_during_the_recording_is_a_jump_at_its_pose(tmp_path):
         w.writerows(rows)
     said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "jump from the model" in x]
     assert len(said) == 1 and "at pose P043" in said[0] and "the 18 poses from it on" in said[0], said
+
+
+def test_a_joint_re_homed_during_the_recording_is_named_with_its_pose(tmp_path):
+    """sweep 16A: q2's zero 0.05 deg off from pose 31 of 60 read as the robot's repeatability (12-14 sigma),
+    nothing named (the residuals' mean does not move: their direction changes with the pose)."""
+    simulate_set("aubo_i5", tmp_path / "s", 60, 0, seed=1)
+    path = tmp_path / "s" / "poses.csv"
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        if int(r["pose"][1:]) >= 31:
+            r["q2"] = f"{float(r['q2']) + 0.05:.8f}"
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "zero (" in x]
+    assert len(said) == 1 and "joint j2's zero (j2.theta) steps at pose P031" in said[0], said
+    size = float(said[0].split("order): ")[1].split(" deg")[0])
+    assert 0.03 < abs(size) < 0.07

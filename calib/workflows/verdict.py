@@ -68,7 +68,10 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   bundled set 1.4), virtual cells with their poses sorted by a joint and an unmodelled compliance none, a
   tracker creeping 0.05 mm over 60 poses 10-16. The same for a jump between a first and a last part of the
   poses (a tracker bumped: 0.3 mm from pose 43 of 60, 51 standard errors; the sweep's clean virtual and real
-  sets none).
+  sets none), and for a step of one joint's zero, each pose's own zero correction of each joint as the series
+  (a joint re-homed: q2 0.05 deg from pose 31 of 60, 16-22 standard errors on three robots; the step must fit
+  better than a line, and a joint that follows the recording's order is named as the other explanation: poses
+  sorted by q2 with an unmodelled compliance gave a 7-9 standard error "step" of q3's zero).
 - **warning** when the distance between two targets steps during the recording (:func:`distance_step_warnings`,
   model-free: :func:`calib.rigid_body.distance_steps`, beyond 5 standard errors and a distance's noise): a
   reflector re-seated or knocked in its nest (T2 0.05-0.5 mm from pose 31 of 60: 12-46 standard errors; it was
@@ -84,7 +87,7 @@ from scipy.special import betainc
 
 from calib.measurements import DEFAULT_ANGLE_SIGMA, MeasurementSet
 from calib.result import BeforeAfter
-from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL
+from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
 from calib.units import ANGLE
 from identification.candidates import joint_box
 from calib.rigid_body import distance_steps
@@ -105,6 +108,7 @@ EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above 
 CONDITION_WARN = 1000.0
 COVERAGE_P = 1e-3  # a share inside the 95 % bound this unlikely (binomial) says the uncertainties are wrong
 REPEAT_DEG = 0.1  # RMS joint distance below which a validation pose is a calibration pose commanded again
+JACOBIAN_ROWS = 20000  # rows whose Jacobian is formed at once by the joint-zero step test
 DRIFT_TREND = 5.0  # standard errors of a residual trend with the recording's order beyond which it is a drift
 FOLLOWS_ORDER = 0.9  # |correlation| of a joint with the recording's order beyond which a trend may be its error
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
@@ -334,43 +338,107 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
     """A warning when the calibration rows' residuals (measured - modelled, measurement frame) drift or jump with
     the order of the recording (:mod:`identification.drift`: the rows' ``t`` when the file has it, else their row
     numbers): a line, or a step between a first and a last part of the poses, beyond ``DRIFT_TREND`` standard
-    errors and beyond a point's noise (sqrt 3 sigma), the larger in standard errors said; it names a joint that
-    follows that order (an error the model lacks that grows with it would look the same). None otherwise."""
+    errors and beyond a point's noise (sqrt 3 sigma), or a step of one joint's zero (:func:`_zero_step`); the
+    largest in standard errors is said, with a joint that follows that order (an error the model lacks that
+    grows with it would look the same). None otherwise."""
     meas, kept = mset.calibration, fit.weights > 0
     e = (problem.data.xyz - problem.predict(fit.state)[0])[kept]
     time = (meas.row if meas.t is None else meas.t)[kept].astype(float)
-    floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
-    series = per_pose(e, time, meas.pose[kept])
+    labels = meas.pose[kept]
+    series = per_pose(e, time, labels)
     if series is None:
         return None
-    trend, step = order_trend(e, time, meas.pose[kept]), order_step(series[0], series[1])
+    floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
+    trend, step = order_trend(e, time, labels), order_step(series[0], series[1])
     found = [(x.z.max(), x) for x, size in ((trend, trend.drift), (step, None if step is None else step.shift))
              if x is not None and x.z.max() > DRIFT_TREND and np.linalg.norm(size) > floor]
+    if (zero := _zero_step(problem, fit, time, labels)) is not None:
+        found.append((zero[0].z[zero[1]], zero))  # (step, its column, the parameter, the pose labels)
     if not found:
         return None
     z, x = max(found, key=lambda f: f[0])
-    _, first = np.unique(meas.pose[kept], return_index=True)
-    q, t = meas.q[kept][first], time[first]
+    order = "t" if meas.t is not None else "row number"
+    sized = f"{z:.3g} standard errors, serial correlation allowed for"
+    if isinstance(x, tuple):  # a joint's zero
+        st, c, k, names = x
+        name, joint = problem.ps.names[k], problem.ps.names[k].rsplit(".", 1)[0]
+        shift = (f"{np.degrees(st.shift[c]):+.3g} deg" if problem.ps.units[k] == "rad" else
+                 f"{st.shift[c] * 1e3:+.3g} mm")
+        text = (f"joint {joint}'s zero ({name}) steps at pose {names[st.at]} (in {order} order): {shift} between the "
+                f"{st.at} poses before and the {st.poses - st.at} from it on ({sized}): the robot re-homed, or an "
+                f"encoder slipped, during the recording"
+                + (" (or the instrument turned about the first axis)" if joint == problem.chain.joints[0].name else "")
+                + "; the model holds one zero per joint, and the fit sits between the two")
+    else:
+        size = x.drift if isinstance(x, Trend) else x.shift
+        axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", size))
+        if isinstance(x, Trend):
+            what = (f"the measured positions drift from the model with the order of the recording ({order}): "
+                    f"{np.linalg.norm(size) * 1e3:.3g} mm from the first of {x.poses} poses to the last")
+            cause = "the instrument or the robot moved during the recording (a tracker's stand, the robot warming up)"
+        else:
+            what = (f"the measured positions jump from the model at pose {series[2][x.at]} (in {order} order): the "
+                    f"{x.poses - x.at} poses from it on are {np.linalg.norm(size) * 1e3:.3g} mm off the {x.at} "
+                    f"before")
+            cause = ("the instrument moved during the recording (a tracker bumped, its stand settling) or the robot "
+                     "was re-homed; the fitted frame sits between the two parts")
+        text = (f"{what} ({axes} mm; {sized}): {cause}, which no kinematic parameter explains; check the tracker's "
+                f"reference points before and after")
+    return text + _follows_order(mset.model.chain, meas.q[kept], time, labels)
+
+
+def _follows_order(chain, q: np.ndarray, time: np.ndarray, labels: np.ndarray) -> str:
+    """The clause naming a joint whose values follow the order of the recording (|correlation| with the poses'
+    times above ``FOLLOWS_ORDER``): poses swept along it, where an error the model lacks that grows with the joint
+    looks like a drift or a step; "" when none does. q (m, dof), time (m,), labels (m,): the rows'."""
+    _, first = np.unique(labels, return_index=True)
+    q, t = q[first], time[first]
     moving = np.ptp(q, axis=0) > 0
     r = np.zeros(q.shape[1])
     r[moving] = [abs(np.corrcoef(t, q[:, j])[0, 1]) for j in np.flatnonzero(moving)]
     j = int(np.argmax(r))
-    follows = (f"; {mset.model.chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): "
-               f"an error the model lacks that grows with it would look the same" if r[j] > FOLLOWS_ORDER else "")
-    order = "t" if meas.t is not None else "row number"
-    size = x.drift if isinstance(x, Trend) else x.shift
-    axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", size))
-    if isinstance(x, Trend):
-        what = (f"the measured positions drift from the model with the order of the recording ({order}): "
-                f"{np.linalg.norm(size) * 1e3:.3g} mm from the first of {x.poses} poses to the last")
-        cause = "the instrument or the robot moved during the recording (a tracker's stand, the robot warming up)"
-    else:
-        what = (f"the measured positions jump from the model at pose {series[2][x.at]} (in {order} order): the "
-                f"{x.poses - x.at} poses from it on are {np.linalg.norm(size) * 1e3:.3g} mm off the {x.at} before")
-        cause = ("the instrument moved during the recording (a tracker bumped, its stand settling) or the robot was "
-                 "re-homed; the fitted frame sits between the two parts")
-    return (f"{what} ({axes} mm; {z:.3g} standard errors, serial correlation allowed for): {cause}, which no "
-            f"kinematic parameter explains; check the tracker's reference points before and after{follows}")
+    if r[j] <= FOLLOWS_ORDER:
+        return ""
+    return (f"; {chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): an error the "
+            f"model lacks that grows with it would look the same")
+
+
+def _zero_step(problem: Problem, fit: Fit, time: np.ndarray, labels: np.ndarray):
+    """(Step, its column, the zero's parameter index, pose labels) of the largest step in any joint's zero over
+    the recording, when it is beyond
+    ``DRIFT_TREND`` standard errors, beyond what one pose determines (1 sigma of its own estimate) and a better
+    fit than a line in time (a smooth unmodelled error along poses ordered by a joint is no re-homing), else None.
+    Each pose's zero correction of each joint alone, ``-sum J_j^T r / sum J_j^T J_j`` over its rows (weighted
+    residuals and the joint zero's Jacobian column at the fit), is the series (:func:`identification.drift.
+    order_step`): a joint re-homed mid-recording moves the residuals in a direction that changes with the pose,
+    which their mean does not show. time, labels: those of the rows the fit kept."""
+    kept = np.flatnonzero(fit.weights > 0)
+    cols = np.flatnonzero(np.array(parameter_roles(problem.chain)) == ZERO)
+    ev = problem.evaluate(fit.state, fit.weights)
+    r = ev.r.reshape(problem.m, problem.n_res)[kept, :3]
+    b, a = np.empty((len(kept), len(cols))), np.empty((len(kept), len(cols)))
+    for lo in range(0, len(kept), JACOBIAN_ROWS):  # a chunk of rows' Jacobian at a time: memory bounded
+        rows = kept[lo:lo + JACOBIAN_ROWS]
+        J = ev.jacobian_rows(rows).reshape(len(rows), problem.n_res, -1)[:, :3, cols]
+        b[lo:lo + len(rows)] = np.einsum("mic,mi->mc", J, r[lo:lo + len(rows)])
+        a[lo:lo + len(rows)] = np.einsum("mic,mic->mc", J, J)
+    series = per_pose(np.hstack([b, a]), time, labels)
+    if series is None:
+        return None
+    means, t, labels = series
+    rows_per_pose = np.bincount(np.unique(labels, return_inverse=True)[1].ravel())
+    B, A = means[:, :len(cols)], means[:, len(cols):]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(A > 0, -B / A, 0.0)
+        own = np.median(1 / np.sqrt(A * np.median(rows_per_pose)), axis=0)  # one pose's 1 sigma, per joint
+    step = order_step(delta, t)
+    if step is None:
+        return None
+    big = (step.z > DRIFT_TREND) & (np.abs(step.shift) > own) & (step.versus_line < 1)  # a step, not a slope
+    if not big.any():
+        return None
+    c = int(np.argmax(np.where(big, step.z, -np.inf)))
+    return step, c, int(cols[c]), labels
 
 
 def distance_step_warnings(meas) -> list[str]:
