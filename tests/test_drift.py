@@ -1,5 +1,5 @@
-"""Residuals that drift with the recording's order: the trend statistics, and the verdict's warning on virtual
-cells whose tracker moves during the recording."""
+"""Residuals that drift or jump with the recording's order, a target re-seated, a joint re-homed, rows from a
+second instrument station: the statistics, and the verdict's warnings on virtual cells with those faults."""
 
 import csv
 from dataclasses import replace
@@ -196,3 +196,26 @@ def test_a_joint_re_homed_during_the_recording_is_named_with_its_pose(tmp_path):
     assert len(said) == 1 and "joint j2's zero (j2.theta) steps at pose P031" in said[0], said
     size = float(said[0].split("order): ")[1].split(" deg")[0])
     assert 0.03 < abs(size) < 0.07
+
+
+def test_rows_from_a_second_instrument_station_are_said_to_be_one(tmp_path):
+    """sweep 16A: the last 40 % of the poses measured from another tracker position (turned 40 deg about z,
+    moved 1.2 m), not said: excluded as gross errors, "mis-tracked markers, a swapped reflector"; now the
+    excluded rows are shown to fit one other frame."""
+    from calib.frames import apply_transform, transform_from_xyz_rpy
+
+    simulate_set("aubo_i5", tmp_path / "s", 60, 0, seed=1)
+    T = transform_from_xyz_rpy(np.array([1.2, 0.3, 0.0]), np.radians([0.0, 0.0, 40.0]))
+    path = tmp_path / "s" / "poses.csv"
+    rows = list(csv.DictReader(path.open()))
+    for r in rows:
+        if int(r["pose"][1:]) >= 37:
+            p = apply_transform(T, np.array([[float(r[c]) * 1e-3 for c in "xyz"]]))[0] * 1e3
+            r.update({c: f"{v:.6f}" for c, v in zip("xyz", p)})
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "excluded as gross errors" in x]
+    assert len(said) == 1 and "the 72 excluded rows (24 poses, P037 to P060) agree with the model among " \
+                               "themselves in another instrument frame" in said[0] and "40 deg" in said[0], said

@@ -56,8 +56,10 @@ Thresholds, and why (sigma_hat is the RMS of the residuals in units of the decla
   sits at a bound of [bounds], when there are fewer than 3 measured coordinates per estimated parameter (a fit
   with fewer measurements than parameters, and one more to estimate the noise, is refused by the solver), when
   more than 10 % of the calibration rows were excluded as gross errors (the robust start finds up to just under
-  half; a recording with that many is suspect even when the rest fits), when a validation re-registered on its
-  own rows (``[validation] frame = "refit"``, or targets) has fewer than 3 coordinates per refitted parameter
+  half; a recording with that many is suspect even when the rest fits; when the excluded rows fit the model in
+  one other instrument frame, within 3 times the kept rows' error, it says so: a second station), when a
+  validation re-registered on its own rows (``[validation] frame = "refit"``, or targets) has fewer than 3
+  coordinates per refitted parameter
   (the refit absorbs the error the figure should show; fewer coordinates than parameters are refused), and
   when the solver stopped before converging.
 - **warning** when the measured positions drift from the model with the order of the recording (levels above
@@ -85,6 +87,7 @@ from dataclasses import replace
 import numpy as np
 from scipy.special import betainc
 
+from calib.frames import apply_transform, register_points, so3_log
 from calib.measurements import DEFAULT_ANGLE_SIGMA, MeasurementSet
 from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
@@ -108,6 +111,7 @@ EXCLUDED_WARN = 0.1  # share of the calibration rows excluded as outliers above 
 CONDITION_WARN = 1000.0
 COVERAGE_P = 1e-3  # a share inside the 95 % bound this unlikely (binomial) says the uncertainties are wrong
 REPEAT_DEG = 0.1  # RMS joint distance below which a validation pose is a calibration pose commanded again
+MIN_OTHER_FRAME = 6  # excluded rows: fewer say nothing of a frame of their own
 JACOBIAN_ROWS = 20000  # rows whose Jacobian is formed at once by the joint-zero step test
 DRIFT_TREND = 5.0  # standard errors of a residual trend with the recording's order beyond which it is a drift
 FOLLOWS_ORDER = 0.9  # |correlation| of a joint with the recording's order beyond which a trend may be its error
@@ -212,7 +216,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     if excluded > EXCLUDED_WARN * problem.m:
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
                     f"errors: the fit rests on the rest; check the recording (mis-tracked markers, a swapped "
-                    f"reflector, wrong rows) before trusting it")
+                    f"reflector, wrong rows) before trusting it" + _another_frame(mset, problem, after))
     # what the poses identify first: a pose set that identifies nothing explains the failures that follow
     kin_free = free[:ps.n_kin].any()
     kin_est = identified[identified < ps.n_kin]
@@ -385,6 +389,34 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
         text = (f"{what} ({axes} mm; {sized}): {cause}, which no kinematic parameter explains; check the tracker's "
                 f"reference points before and after")
     return text + _follows_order(mset.model.chain, meas.q[kept], time, labels)
+
+
+def _another_frame(mset: MeasurementSet, problem: Problem, fit: Fit) -> str:
+    """The clause saying that the rows the fit excluded agree with the model among themselves in another
+    instrument frame (their own rigid registration onto the model's positions leaves them within 3 times the
+    kept rows' RMS error, or the noise): a second station, the tracker moved between parts of the recording;
+    "" when they do not (or are too few, or in one line, to say)."""
+    out = fit.outliers
+    if len(out) < MIN_OTHER_FRAME:
+        return ""
+    model_xyz = problem.predict(fit.state)[0]
+    P, Q = model_xyz[out], problem.data.xyz[out]
+    if np.linalg.svd(P - P.mean(axis=0), compute_uv=False)[1] < 1e-3 * problem.chain.reach:
+        return ""
+    T = register_points(P, Q)
+    rms = float(np.sqrt(np.mean(np.sum((Q - apply_transform(T, P)) ** 2, axis=1))))
+    kept = fit.weights > 0
+    own = float(np.sqrt(np.mean(np.sum((problem.data.xyz[kept] - model_xyz[kept]) ** 2, axis=1))))
+    floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
+    if rms > 3 * max(own, floor):
+        return ""
+    angle = float(np.degrees(np.linalg.norm(so3_log(T[:3, :3]))))
+    poses = sorted(set(mset.calibration.pose[out].tolist()), key=list(mset.calibration.pose).index)
+    return (f"; the {len(out)} excluded rows ({len(poses)} poses, {poses[0]} to {poses[-1]}) agree with the model "
+            f"among themselves in another instrument frame ({np.linalg.norm(T[:3, 3]) * 1e3:.4g} mm and {angle:.3g} "
+            f"deg from the fitted one; {rms * 1e3:.3g} mm RMS in it): a second instrument station, or the tracker "
+            f"moved between parts of the recording, rather than gross errors (measure the stations' common "
+            f"reference points to join them)")
 
 
 def _follows_order(chain, q: np.ndarray, time: np.ndarray, labels: np.ndarray) -> str:
