@@ -15,7 +15,8 @@ A tracker bumped, a reflector re-seated in its nest, is a step rather than a lin
 split of the poses into a first and a last part (at least ``MIN_PART`` poses each) whose means differ most in
 standard errors of their difference (the scatter about the two means, the same serial correlation allowed
 for). The largest of the n splits is larger than one split's statistic would be by chance; the thresholds the
-callers set (5 standard errors) are far above it (about 3.5 for 60 poses of independent noise).
+callers set (5 standard errors) are far above it for independent noise (99 % quantile 3.9 over 60 poses) and
+above it for correlated errors up to a pose-to-pose correlation of about 0.8 (:func:`_inflation`).
 """
 
 from __future__ import annotations
@@ -55,10 +56,22 @@ def per_pose(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> tuple[np.ndar
     return (E[order], t[order], labels[order]) if t.max() > t.min() else None
 
 
-def _inflation(u: np.ndarray) -> tuple[float, float]:
-    """(lag-1 serial correlation rho of the scatter u (n, d), pooled over its columns, and Bartlett's AR(1)
-    variance factor (1 + rho) / (1 - rho), 1 for rho <= 0)."""
-    rho = float(np.sum(u[1:] * u[:-1]) / max(np.sum(u * u), 1e-300))
+def _inflation(u: np.ndarray, E: np.ndarray) -> tuple[float, float]:
+    """(lag-1 serial correlation rho of the series E (n, d) about its fitted model, u (n, d), pooled over the
+    columns, and Bartlett's AR(1) variance factor (1 + rho) / (1 - rho), 1 for rho <= 0). rho from the von
+    Neumann ratio, ``1 - var(diff E) / (2 var(u))``, with a robust (median absolute deviation) variance of the
+    successive differences of E itself: a step is one large difference among n - 1 and barely moves it. The fitted
+    step or line absorbs part of the slow wander of strongly correlated errors, so rho still reads them somewhat
+    low: measured null rates of z > 5 (2000 AR(1) series of 60 poses) 0.7 % / 2.1 % / 10 % for the step at phi =
+    0.5 / 0.8 / 0.95 (with the plain lag-1 correlation of u: 0.6 / 2.6 / 18 %), 0.1 / 0.5 / 6.9 % for the line;
+    over 200 poses at most 3 %. (rho taken about the series' mean instead brings them to 0.1 % but caps a step's z
+    near sqrt(n / 2), whatever its size: 5.5 for 60 poses.)"""
+    var_u = float(np.mean(np.sum(u * u, axis=1)))
+    if var_u == 0:  # the model through every point: no scatter to be correlated
+        return 0.0, 1.0
+    d = np.diff(E, axis=0)
+    var_d = np.sum((1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)) ** 2)
+    rho = float(np.clip(1 - var_d / (2 * var_u), -1.0, 1.0))
     return rho, (1 + rho) / (1 - rho) if 0 < rho < 1 else (np.inf if rho >= 1 else 1.0)
 
 
@@ -78,7 +91,7 @@ def order_trend(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> Trend | No
     sxx = float(tau @ tau)
     slope = tau @ (E - E.mean(axis=0)) / sxx  # (3,), per span: the change from the first pose to the last
     u = E - E.mean(axis=0) - np.outer(tau, slope)  # the scatter about the line
-    rho, inflation = _inflation(u)
+    rho, inflation = _inflation(u, E)
     s2 = np.sum(u * u, axis=0) / (len(t) - 2)
     return Trend(slope, _z(slope, np.sqrt(inflation * s2 / sxx)), rho, len(t))
 
@@ -117,7 +130,7 @@ def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
     best = int(np.argmax(np.sum(np.minimum(z, 1e150) ** 2, axis=1)))  # an exact step (no scatter) first
     at = int(k[best])
     u = E - np.where(np.arange(n)[:, None] < at, before[best], after[best])
-    rho, inflation = _inflation(u)
+    rho, inflation = _inflation(u, E)
     tau = t - t.mean()
     line = E - E.mean(axis=0) - np.outer(tau, tau @ (E - E.mean(axis=0)) / max(float(tau @ tau), 1e-300))
     with np.errstate(divide="ignore", invalid="ignore"):

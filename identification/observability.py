@@ -27,7 +27,7 @@ values ``s_1 >= ... >= s_p`` of the marginalised Jacobian (``s_i^2`` the eigenva
 - I with repeatability: the same, the rows' errors being the instrument's noise (unit weight) and the robot's
   repeatability, an error ``u_k`` (t per coordinate, isotropic) that the rows of pose k share, the least-squares
   estimate's covariance then ``M^-1 + t^2 M^-1 Q M^-1`` with ``Q = sum_k K_k^T K_k``, K_k the sum of pose k's
-  rows each divided once more by its sigma (:func:`identification.design.shared_rows`): the covariance
+  rows each divided once more by its sigma (:func:`identification.design.shared_information`): the covariance
   :func:`identification.solver.covariance` reports for the same error model.
 
 A parameter that the design cannot see makes ``S`` singular: O1..O5, D and E are then 0, A and I infinite.

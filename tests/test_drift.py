@@ -179,23 +179,32 @@ def test_a_tracker_bumped_during_the_recording_is_a_jump_at_its_pose(tmp_path):
     assert len(said) == 1 and "at pose P043" in said[0] and "the 18 poses from it on" in said[0], said
 
 
-def test_a_joint_re_homed_during_the_recording_is_named_with_its_pose(tmp_path):
-    """sweep 16A: q2's zero 0.05 deg off from pose 31 of 60 read as the robot's repeatability (12-14 sigma),
-    nothing named (the residuals' mean does not move: their direction changes with the pose)."""
-    simulate_set("aubo_i5", tmp_path / "s", 60, 0, seed=1)
-    path = tmp_path / "s" / "poses.csv"
+def _shifted_joint(folder, column: str, delta: float, first_pose: int):
+    """poses.csv with ``column`` (a joint, deg) moved by delta from pose ``first_pose`` on: the joint re-homed."""
+    path = folder / "poses.csv"
     rows = list(csv.DictReader(path.open()))
     for r in rows:
-        if int(r["pose"][1:]) >= 31:
-            r["q2"] = f"{float(r['q2']) + 0.05:.8f}"
+        if int(r["pose"][1:]) >= first_pose:
+            r[column] = f"{float(r[column]) + delta:.8f}"
     with path.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+@pytest.mark.parametrize("poses, samples, delta", [(60, 1, 0.05), (200, 10, 0.0015)])
+def test_a_joint_re_homed_during_the_recording_is_named_with_its_pose(tmp_path, poses, samples, delta):
+    """sweep 16A: q2's zero 0.05 deg off from pose 31 of 60 read as the robot's repeatability (12-14 sigma),
+    nothing named (the residuals' mean does not move: their direction changes with the pose). With 30 rows a
+    pose (3 targets, 10 samples) a step of 0.0015 deg is seen (review: one pose's sigma of the zero was taken as
+    one row's, sqrt 30 too large, and smaller steps beyond 5 standard errors passed)."""
+    simulate_set("aubo_i5", tmp_path / "s", poses, 0, seed=1, samples=samples)
+    _shifted_joint(tmp_path / "s", "q2", delta, poses // 2 + 1)
     said = [x for x in calibrate(load_set(tmp_path / "s")).reasons if "zero (" in x]
-    assert len(said) == 1 and "joint j2's zero (j2.theta) steps at pose P031" in said[0], said
+    assert len(said) == 1 and ("zero (j2.theta)" in said[0] or "zero (j3.theta)" in said[0]), said  # parallel axes
+    assert poses != 60 or "joint j2's zero (j2.theta) steps at pose P031" in said[0]
     size = float(said[0].split("order): ")[1].split(" deg")[0])
-    assert 0.03 < abs(size) < 0.07
+    assert 0.6 * delta < abs(size) < 1.4 * delta
 
 
 def test_rows_from_a_second_instrument_station_are_said_to_be_one(tmp_path):

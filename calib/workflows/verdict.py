@@ -327,7 +327,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(f"{m} measured coordinates (a target's repeated readings at a pose counted once) for "
                     f"{len(after.estimated)} estimated parameters, fewer than {REDUNDANCY} per parameter: the "
                     f"estimates and their uncertainties rest on little redundancy")
-    if level != "registration" and (text := drift_warning(mset, problem, after)):
+    if level != "registration" and (text := drift_warning(mset, problem, after, level)):
         warn.append(text)
     warn += distance_step_warnings(mset.calibration)
     if after.status != "converged" and after.status != "stalled":
@@ -338,7 +338,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     return (WARNING, warn) if warn else (OK, [])
 
 
-def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | None:
+def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit, level: str = "geometric") -> str | None:
     """A warning when the calibration rows' residuals (measured - modelled, measurement frame) drift or jump with
     the order of the recording (:mod:`identification.drift`: the rows' ``t`` when the file has it, else their row
     numbers): a line, or a step between a first and a last part of the poses, beyond ``DRIFT_TREND`` standard
@@ -363,16 +363,17 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
     z, x = max(found, key=lambda f: f[0])
     order = "t" if meas.t is not None else "row number"
     sized = f"{z:.3g} standard errors, serial correlation allowed for"
+    follows = _follows_order(mset.model.chain, meas.q[kept], time, labels)
     if isinstance(x, tuple):  # a joint's zero
-        st, c, k, names = x
+        st, c, k, poses = x
         name, joint = problem.ps.names[k], problem.ps.names[k].rsplit(".", 1)[0]
         shift = (f"{np.degrees(st.shift[c]):+.3g} deg" if problem.ps.units[k] == "rad" else
                  f"{st.shift[c] * 1e3:+.3g} mm")
-        text = (f"joint {joint}'s zero ({name}) steps at pose {names[st.at]} (in {order} order): {shift} between the "
-                f"{st.at} poses before and the {st.poses - st.at} from it on ({sized}): the robot re-homed, or an "
-                f"encoder slipped, during the recording"
-                + (" (or the instrument turned about the first axis)" if joint == problem.chain.joints[0].name else "")
-                + "; the model holds one zero per joint, and the fit sits between the two")
+        what = (f"joint {joint}'s zero ({name}) steps at pose {poses[st.at]} (in {order} order): {shift} between the "
+                f"{st.at} poses before and the {st.poses - st.at} from it on ({sized})")
+        cause = ("the robot re-homed, or an encoder slipped, during the recording"
+                 + (" (or the instrument turned about the first axis)" if joint == problem.chain.joints[0].name else "")
+                 + "; the model holds one zero per joint, and the fit sits between the two")
     else:
         size = x.drift if isinstance(x, Trend) else x.shift
         axes = ", ".join(f"{a} {d * 1e3:+.3g}" for a, d in zip("xyz", size))
@@ -386,9 +387,14 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit) -> str | Non
                     f"before")
             cause = ("the instrument moved during the recording (a tracker bumped, its stand settling) or the robot "
                      "was re-homed; the fitted frame sits between the two parts")
-        text = (f"{what} ({axes} mm; {sized}): {cause}, which no kinematic parameter explains; check the tracker's "
-                f"reference points before and after")
-    return text + _follows_order(mset.model.chain, meas.q[kept], time, labels)
+        what = f"{what} ({axes} mm; {sized})"
+        cause += (", which no parameter of this level explains (--level geometric, which frees more, may: it is "
+                  "worth a try first)" if level in ("registration", "offsets") else
+                  ", which no kinematic parameter explains")
+        cause += "; check the tracker's reference points before and after"
+    if follows:  # the poses swept along a joint: an error the model lacks is the first suspect
+        return f"{what}: {follows}; or {cause}"
+    return f"{what}: {cause}"
 
 
 def _another_frame(mset: MeasurementSet, problem: Problem, fit: Fit) -> str:
@@ -422,7 +428,8 @@ def _another_frame(mset: MeasurementSet, problem: Problem, fit: Fit) -> str:
 def _follows_order(chain, q: np.ndarray, time: np.ndarray, labels: np.ndarray) -> str:
     """The clause naming a joint whose values follow the order of the recording (|correlation| with the poses'
     times above ``FOLLOWS_ORDER``): poses swept along it, where an error the model lacks that grows with the joint
-    looks like a drift or a step; "" when none does. q (m, dof), time (m,), labels (m,): the rows'."""
+    looks like a drift or a step (the first suspect then); "" when none does. q (m, dof), time (m,), labels (m,):
+    the rows'."""
     _, first = np.unique(labels, return_index=True)
     q, t = q[first], time[first]
     moving = np.ptp(q, axis=0) > 0
@@ -431,8 +438,8 @@ def _follows_order(chain, q: np.ndarray, time: np.ndarray, labels: np.ndarray) -
     j = int(np.argmax(r))
     if r[j] <= FOLLOWS_ORDER:
         return ""
-    return (f"; {chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): an error the "
-            f"model lacks that grows with it would look the same")
+    return (f"{chain.joints[j].name} follows the order of the recording (correlation {r[j]:.2f}): an error the "
+            f"model lacks that grows with it looks the same")
 
 
 def _zero_step(problem: Problem, fit: Fit, time: np.ndarray, labels: np.ndarray):
@@ -454,11 +461,11 @@ def _zero_step(problem: Problem, fit: Fit, time: np.ndarray, labels: np.ndarray)
         J = ev.jacobian_rows(rows).reshape(len(rows), problem.n_res, -1)[:, :3, cols]
         b[lo:lo + len(rows)] = np.einsum("mic,mi->mc", J, r[lo:lo + len(rows)])
         a[lo:lo + len(rows)] = np.einsum("mic,mic->mc", J, J)
+    rows_per_pose = np.bincount(np.unique(labels, return_inverse=True)[1].ravel())  # before they are the poses'
     series = per_pose(np.hstack([b, a]), time, labels)
     if series is None:
         return None
-    means, t, labels = series
-    rows_per_pose = np.bincount(np.unique(labels, return_inverse=True)[1].ravel())
+    means, t, poses = series
     B, A = means[:, :len(cols)], means[:, len(cols):]
     with np.errstate(divide="ignore", invalid="ignore"):
         delta = np.where(A > 0, -B / A, 0.0)
@@ -470,7 +477,7 @@ def _zero_step(problem: Problem, fit: Fit, time: np.ndarray, labels: np.ndarray)
     if not big.any():
         return None
     c = int(np.argmax(np.where(big, step.z, -np.inf)))
-    return step, c, int(cols[c]), labels
+    return step, c, int(cols[c]), poses
 
 
 def distance_step_warnings(meas) -> list[str]:
