@@ -212,6 +212,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         warn.append(angle_sigma_hint(mset, a) or
                     f"the residuals of the orientations are only {a:.2g} times {what}: it is too large (the "
                     f"orientations then weigh too little in the fit), or not in [units] angle")
+    warn += distance_step_warnings(mset.calibration)  # model-free: before the exclusions it often explains
     excluded = len(after.outliers)
     if excluded > EXCLUDED_WARN * problem.m:
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
@@ -329,7 +330,6 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"estimates and their uncertainties rest on little redundancy")
     if level != "registration" and (text := drift_warning(mset, problem, after, level)):
         warn.append(text)
-    warn += distance_step_warnings(mset.calibration)
     if after.status != "converged" and after.status != "stalled":
         warn.append(f"the solver stopped before converging ({after.message})")
     if failed:  # a bound the data push against is the likely why: first; the warnings after (rows excluded, few
