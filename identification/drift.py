@@ -84,9 +84,11 @@ def order_trend(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> Trend | No
     """The :class:`Trend` of residuals e (m, 3) measured at ``time`` (m,) (s, or row numbers), rows of a pose
     sharing ``pose`` (m,) labels; None with fewer than ``MIN_POSES`` poses or when every pose has one time."""
     series = per_pose(e, time, pose)
-    if series is None:
-        return None
-    E, t, _ = series
+    return None if series is None else series_trend(series[0], series[1])
+
+
+def series_trend(E: np.ndarray, t: np.ndarray) -> Trend:
+    """The :class:`Trend` of pose means E (n, d) at times t (n,), in time order (:func:`per_pose`)."""
     tau = (t - t.mean()) / (t[-1] - t[0])
     sxx = float(tau @ tau)
     slope = tau @ (E - E.mean(axis=0)) / sxx  # (3,), per span: the change from the first pose to the last
@@ -98,15 +100,14 @@ def order_trend(e: np.ndarray, time: np.ndarray, pose: np.ndarray) -> Trend | No
 
 @dataclass(frozen=True)
 class Step:
-    """The largest step in a series of pose means: the first pose after it (``at``, its index in time order, and
-    ``time``), the ``shift`` (d,) of the later poses' mean from the earlier ones', each coordinate's shift in
+    """The largest step in a series of pose means: the first pose after it (``at``, its index in time order), the
+    ``shift`` (d,) of the later poses' mean from the earlier ones', each coordinate's shift in
     standard errors ``z`` (d,), the serial correlation ``rho`` of the scatter about the two means, the number
     of poses, and ``versus_line`` (d,): each coordinate's sum of squares about the two means over that about
     the least-squares line in time (below 1: a step fits the series better than a line; a smooth variation, as
     an unmodelled error along poses ordered by a joint, fits a line as well or better)."""
 
     at: int
-    time: float
     shift: np.ndarray
     z: np.ndarray
     rho: float
@@ -135,5 +136,5 @@ def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
     line = E - E.mean(axis=0) - np.outer(tau, tau @ (E - E.mean(axis=0)) / max(float(tau @ tau), 1e-300))
     with np.errstate(divide="ignore", invalid="ignore"):
         versus = np.sum(u * u, axis=0) / np.sum(line * line, axis=0)
-    return Step(at, float(t[at]), after[best] - before[best], z[best] / np.sqrt(inflation), rho, n,
+    return Step(at, after[best] - before[best], z[best] / np.sqrt(inflation), rho, n,
                 np.where(np.isfinite(versus), versus, 1.0))

@@ -328,8 +328,8 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     blocks, r = space.blocks, space.blocks.J.shape[1]
     ps, est = space.ps, space.ident.estimated
     shared = 0.0 if not repeatability_mm else repeatability_mm * 1e-3 / RP_PER_SIGMA
-    chosen = design_criteria(space, blocks.information(sel.index), n * r, pose_set_information(space, sel.index),
-                             shared)
+    shared_of = (lambda index: pose_set_information(space, index) if shared else None)  # noqa: E731 - when asked
+    chosen = design_criteria(space, blocks.information(sel.index), n * r, shared_of(sel.index), shared)
     if not chosen.get("D"):  # singular: enough coordinates in number, not in what they see
         raise InputError(f"--poses {n}: the best {n} poses found leave the information of the "
                          f"{int(blocks.keep.sum())} parameters of interest singular (so few poses do not separate "
@@ -348,8 +348,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         "criteria_basis": BASIS,
         "task_poses": task_src,
         "chosen": chosen,
-        "random": design_criteria(space, blocks.information(rand.index), n * r,
-                                  pose_set_information(space, rand.index), shared),
+        "random": design_criteria(space, blocks.information(rand.index), n * r, shared_of(rand.index), shared),
     }
     if shared:
         result["repeatability"] = {"RP_l_mm": repeatability_mm, "sigma_mm": shared * 1e3}

@@ -167,8 +167,8 @@ def beyond_noise(path) -> float | None:
     (virtual cells with an unmodelled error: actual / predicted 2.4-3.2 at hidden poses, sweep 15A)."""
     from calib.workflows.verdict import SIGMA_HAT_WARN
 
-    d = _result_dict(path)
-    s = (d or {}).get("statistics", {}).get("sigma_hat") if isinstance((d or {}).get("statistics"), dict) else None
+    statistics = (_result_dict(path) or {}).get("statistics")
+    s = statistics.get("sigma_hat") if isinstance(statistics, dict) else None
     return float(s) if isinstance(s, (int, float)) and s > SIGMA_HAT_WARN else None
 
 

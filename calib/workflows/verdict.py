@@ -94,7 +94,7 @@ from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, paramet
 from calib.units import ANGLE
 from identification.candidates import joint_box
 from calib.rigid_body import distance_steps
-from identification.drift import Trend, order_step, order_trend, per_pose
+from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
 from identification.solver import REDUNDANCY, Fit, identifiability, identify
@@ -353,7 +353,7 @@ def drift_warning(mset: MeasurementSet, problem: Problem, fit: Fit, level: str =
     if series is None:
         return None
     floor = float(np.sqrt(3) * np.median(problem.data.sigma[kept]))
-    trend, step = order_trend(e, time, labels), order_step(series[0], series[1])
+    trend, step = series_trend(series[0], series[1]), order_step(series[0], series[1])
     found = [(x.z.max(), x) for x, size in ((trend, trend.drift), (step, None if step is None else step.shift))
              if x is not None and x.z.max() > DRIFT_TREND and np.linalg.norm(size) > floor]
     if (zero := _zero_step(problem, fit, time, labels)) is not None:
