@@ -294,7 +294,8 @@ def kabsch(H, cp, cq) -> np.ndarray:
     cross-covariance H = sum_i w_i (p_i - cp)(q_i - cq)^T (..., 3, 3) (weights summing to 1) and the weighted
     centroids cp, cq (..., 3); the reflection guard keeps det(R) = +1."""
     U, _, Vt = np.linalg.svd(H)
-    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
-    d = np.sign(np.linalg.det(V @ Ut))
-    R = (V * np.stack([np.ones_like(d), np.ones_like(d), np.where(d == 0, 1.0, d)], axis=-1)[..., None, :]) @ Ut
-    return make_transform(R, cq - np.einsum("...ij,...j->...i", R, cp))
+    R = np.swapaxes(U @ Vt, -1, -2)  # V U^T
+    flip = np.linalg.det(R) < 0  # a reflection: V diag(1, 1, -1) U^T = V U^T - 2 v3 u3^T
+    if np.any(flip):
+        R = np.where(flip[..., None, None], R - 2 * Vt[..., 2, :, None] * U[..., None, :, 2], R)
+    return make_transform(R, cq - (R @ np.asarray(cp, dtype=float)[..., None])[..., 0])

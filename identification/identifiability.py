@@ -46,14 +46,12 @@ def _pivoted_qr_order(A: np.ndarray, norms0: np.ndarray, tol: float) -> tuple[li
     kept = []
     while remaining:
         res = np.linalg.norm(R[:, remaining], axis=0)
-        rel = res / norms0[remaining]
-        for j, r in zip(list(remaining), rel):
-            if r < tol:
-                dropped.append(j)
-                remaining.remove(j)
+        low = res < tol * norms0[remaining]
+        if low.any():
+            dropped += [j for j, x in zip(remaining, low) if x]
+            remaining, res = [j for j, x in zip(remaining, low) if not x], res[~low]
         if not remaining:
             break
-        res = np.linalg.norm(R[:, remaining], axis=0)
         best = res.max()
         pick = next(j for j, r in zip(remaining, res) if r >= best * (1 - TIE))
         v = R[:, pick] / np.linalg.norm(R[:, pick])
@@ -71,16 +69,23 @@ def _triangular_factor(A: np.ndarray, chunk: int = 2048) -> np.ndarray:
     return np.linalg.qr(A, mode="r")
 
 
-def _reason(col: np.ndarray, basis: np.ndarray, names: list[str]) -> str:
-    """Name the parameters whose columns explain most of ``col`` (least-squares coefficients x column norms)."""
-    if np.linalg.norm(col) <= ZERO * np.linalg.norm(basis, axis=0).max(initial=0.0):
-        return "no effect on the measurements"
-    coef, *_ = np.linalg.lstsq(basis, col, rcond=None)
-    contrib = np.abs(coef) * np.linalg.norm(basis, axis=0)
-    order = np.argsort(-contrib, kind="stable")
-    share = contrib[order] / contrib.sum()
-    top = [names[k] for k, s in zip(order[:3], share[:3]) if s > 0.15] or [names[order[0]]]
-    return "not separable from " + ", ".join(top)
+def _reasons(cols: np.ndarray, basis: np.ndarray, names: list[str]) -> list[str]:
+    """For each column of ``cols`` (n, k), the parameters whose columns of ``basis`` (n, b) explain most of it
+    (least-squares coefficients x column norms; one solve for all k)."""
+    norms = np.linalg.norm(basis, axis=0)
+    coef = (np.linalg.lstsq(basis, cols, rcond=None)[0] if cols.shape[1] and basis.shape[1]
+            else np.zeros((basis.shape[1], cols.shape[1])))
+    out = []
+    for col, c in zip(cols.T, coef.T):
+        if np.linalg.norm(col) <= ZERO * norms.max(initial=0.0):
+            out.append("no effect on the measurements")
+            continue
+        contrib = np.abs(c) * norms
+        order = np.argsort(-contrib, kind="stable")
+        share = contrib[order] / contrib.sum()
+        top = [names[k] for k, s in zip(order[:3], share[:3]) if s > 0.15] or [names[order[0]]]
+        out.append("not separable from " + ", ".join(top))
+    return out
 
 
 def analyse(J: np.ndarray, scale: np.ndarray, names, free: np.ndarray, always: np.ndarray,
@@ -107,13 +112,10 @@ def analyse(J: np.ndarray, scale: np.ndarray, names, free: np.ndarray, always: n
     kept_local, dropped_local = _pivoted_qr_order(proj, np.linalg.norm(Js[:, cand], axis=0), tol)
     kept = [int(cand[k]) for k in kept_local]
     unident = []
-    for k in dropped_f:
-        j = int(forced_all[k])
-        unident.append((j, _reason(Js[:, j], Js[:, forced], [names[i] for i in forced])))
-    basis_idx = list(forced) + kept
-    for k in dropped_local:
-        j = int(cand[k])
-        unident.append((j, _reason(Js[:, j], Js[:, basis_idx], [names[i] for i in basis_idx])))
+    for dropped, basis in ((forced_all[np.array(dropped_f, dtype=int)], list(forced)),
+                           (cand[np.array(dropped_local, dtype=int)], list(forced) + kept)):
+        why = _reasons(Js[:, dropped], Js[:, basis], [names[i] for i in basis])
+        unident += [(int(j), w) for j, w in zip(dropped, why)]
     estimated = np.array(sorted(list(forced) + kept), dtype=int)
     s = np.linalg.svd(Js[:, estimated], compute_uv=False) if len(estimated) else np.array([1.0])
     return Identifiability(estimated, sorted(unident), float(s[0] / s[-1]) if s[-1] > 0 else np.inf, tol)

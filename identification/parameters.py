@@ -98,7 +98,8 @@ def within_half_a_turn(ps: ParameterSet, x: np.ndarray) -> np.ndarray:
     same model (a fit that wandered a turn away left a joint zero of -360 deg in model.toml)."""
     k = np.flatnonzero(np.array(ps.units[:ps.n_kin]) == "rad")
     out = np.array(x, dtype=float)
-    out[k] = ps.nominal[k] + wrap_angle(out[k] - ps.nominal[k])
+    away = k[np.abs(out[k] - ps.nominal[k]) > np.pi]  # the others keep their bits (the evaluation kept for them)
+    out[away] = ps.nominal[away] + wrap_angle(out[away] - ps.nominal[away])
     return out
 
 

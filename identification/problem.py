@@ -167,18 +167,19 @@ class Evaluation:
         pb, ps = problem, problem.ps
         self.problem, self.state, self.weights = pb, state, weights
         x = np.asarray(state.x, dtype=float)
-        self.R_f, p_f, self._F = pb._flange(state, jacobian)
+        self.R_f, self.p_f, self._F = pb._flange(state, jacobian)
         self.R_b = _base_rotation(ps, state)
         self.ws, self.wa = pb._scaled_weights(weights)
         self.targets = pb._target_positions(state)
-        c, B = pb._targets_in_base(state, self.R_f, p_f, rotations=pb.six_dof)
-        self.r = pb._residuals(state, c, B, self.R_b, weights)
+        self.c, self.B = pb._targets_in_base(state, self.R_f, self.p_f, rotations=pb.six_dof)
+        self.r = pb._residuals(state, self.c, self.B, self.R_b, weights)
         self.r.flags.writeable = False
         if pb.six_dof:  # the targets' rotations Rt_j and the body rates Wt_j of their rpy
             self.Rt = pb._target_rotations(state)
             self.Wt = np.array([_rpy_rates(x[ps.target(i)][3:]) for i in range(len(ps.targets))]).reshape(-1, 3, 3)
         self._sums = None
         self._J = None
+        self._normal = []  # (cols, A, g) of the normal equations formed on all poses, newest last
 
     @property
     def F(self) -> np.ndarray:
@@ -187,6 +188,23 @@ class Evaluation:
         if self._F is None:
             self._F = self.problem._flange(self.state, jacobian=True)[2]
         return self._F
+
+    def twists(self, source: np.ndarray, poses=None) -> np.ndarray:
+        """(n, 6, len(source)) the columns ``source`` of :attr:`F` at the ``poses`` (indices; None: all). When the
+        flange Jacobians have not been evaluated and only the base's columns are asked for (a registration),
+        those are formed here from the flange poses: translation ``(R_k^T R_b^T, 0)``, rotation ``(-R_k^T [p_k]x
+        Wb, R_k^T Wb)`` (Wb: body rates of the base's rpy increments), as the flange functions form them."""
+        nk = self.problem.ps.n_kin
+        if self._F is not None or not np.all((source >= nk) & (source < nk + 6)):
+            return np.take(self.F if poses is None else self.F[poses], source, axis=2)
+        R, p = (self.R_f, self.p_f) if poses is None else (self.R_f[poses], self.p_f[poses])
+        Rt = np.swapaxes(R, 1, 2)
+        Wb = _rpy_rates(np.asarray(self.state.x, dtype=float)[self.problem.ps.base][3:])
+        T = np.zeros((len(R), 6, 6))
+        T[:, :3, :3] = Rt @ self.R_b.T
+        T[:, :3, 3:] = -Rt @ (_skew(p) @ Wb)
+        T[:, 3:, 3:] = Rt @ Wb
+        return T[:, :, source - nk]
 
     def _cell_sums(self) -> np.ndarray:
         """(n_poses, n_targets, d) sums over the rows of each (pose, target) of: ws^2, ws rho (3) (rho: the
@@ -221,7 +239,23 @@ class Evaluation:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
         ``L_j^T r_i`` over the pose's rows, ``sum_k F_k^T L_j^T T_j`` by target, ``sum_i T_j^T [T_j | r_i]``.
-        poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all."""
+        poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all. On all
+        poses, the columns of equations formed before on a superset of ``cols`` are taken from them (an
+        identifiability analysis, the fit's iterations and its covariance ask at the same state in turn)."""
+        if poses is None:
+            cols = np.asarray(cols, dtype=int)
+            for done, A, g in reversed(self._normal):
+                at = np.searchsorted(done, cols)
+                if np.all(at < len(done)) and np.array_equal(done[np.minimum(at, len(done) - 1)], cols):
+                    return A[np.ix_(at, at)], g[at]
+            if np.all(np.diff(cols) > 0):  # sorted columns: kept for later requests
+                A, g = self._normal_equations(cols, None)
+                self._normal.append((cols, A, g))
+                return A.copy(), g.copy()
+        return self._normal_equations(cols, poses)
+
+    def _normal_equations(self, cols, poses) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`normal_equations` formed anew."""
         ps = self.problem.ps
         nt, td = len(ps.targets), ps.target_dim
         plan = self.problem._columns(cols)
@@ -234,7 +268,7 @@ class Evaluation:
         if td == 6:
             N[:, [3, 4, 5], [3, 4, 5]] += S[:, :, 4].sum(axis=1)[:, None]
             b[:, 3:] += S[:, :, 5:8].sum(axis=1)
-        F = np.take(self.F if poses is None else self.F[poses], plan.twist_source, axis=2)
+        F = self.twists(plan.twist_source, poses)
         Y = np.empty((n_p, 6, n + 1))  # [N_k F_k | b_k]
         np.matmul(N, F, out=Y[:, :, :n])
         Y[:, :, n] = b
@@ -274,7 +308,7 @@ class Evaluation:
         c = pb._cell_sums(self.ws[:, None])[:, :, 0]  # (n_poses, n_targets)
         G = self._gamma()
         H = (c @ G.reshape(nt, 18)).reshape(-1, 6, 3)
-        F = np.take(self.F, plan.twist_source, axis=2)
+        F = self.twists(plan.twist_source)
         n = F.shape[2]
         a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
         fa = a * factor[:, None, None]
@@ -406,6 +440,13 @@ class Problem:
                                         np.flatnonzero(tgt), cols[tgt] - t0)
         return self._plans[key]
 
+    def moves_joints(self, cols) -> bool:
+        """Whether any of the parameters ``cols`` (indices) is a kinematic or compliance one: their Jacobian needs
+        the flange functions' (the base's and the targets' columns do not, :meth:`Evaluation.twists`)."""
+        cols = np.asarray(cols, dtype=int)
+        c = self.ps.compliance
+        return bool(np.any((cols < self.ps.n_kin) | ((cols >= c.start) & (cols < c.stop))))
+
     def _cell_sums(self, X: np.ndarray) -> np.ndarray:
         """(n_poses, n_targets, d): sums of the row quantities X (m, d) over the rows of each (pose, target)."""
         S = np.zeros((self.n_poses * len(self.ps.targets), X.shape[1]))
@@ -503,9 +544,12 @@ class Problem:
 
     def residuals(self, state: State, weights=None) -> np.ndarray:
         """(m * n_res,) weighted residuals, row-major (row 0's x, y, z, [rx, ry, rz], then row 1 ...);
-        weights (m,) or None for ones."""
-        R, p, _ = self._flange(state, jacobian=False)
-        c, B = self._targets_in_base(state, R, p, rotations=self.six_dof)
+        weights (m,) or None for ones (the rows' targets of the evaluation kept, at the same state, reused)."""
+        ev = self._cache[1] if self._cache is not None else None
+        if ev is not None and self._key(state, ev.weights)[:3] == self._cache[0][:3]:
+            c, B = ev.c, ev.B
+        else:
+            c, B = self._targets_in_base(state, *self._flange(state, jacobian=False)[:2], rotations=self.six_dof)
         return self._residuals(state, c, B, _base_rotation(self.ps, state), self.row_weights(weights))
 
     @staticmethod

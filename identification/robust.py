@@ -9,7 +9,10 @@ from random triples of rows (current targets, Kabsch) and from the plain least-s
 steps (refit on the h best rows, repeat) from each, ranked on a subsample of the rows when there are many, the
 best few carried to convergence: until the trimmed cost falls by less than the noise of the scale it sets (a
 tenth of the robust sigma's standard error; with kinematic errors not yet fitted it falls slowly for many
-steps, the rows it trims already chosen). All trials are concentrated together, as stacks of frames.
+steps, the rows it trims already chosen). All trials are concentrated together, as stacks of frames. On a set
+of more than ``SUBSET`` rows, the trials and their convergence use a seeded subsample of that many, and every
+row is then judged by the best (that frame only decides which rows start excluded, at ``threshold`` robust
+sigmas; the start is then registered on every row kept).
 
 Rows whose error norm exceeds ``threshold`` robust sigmas of that fit start excluded; the robust sigma of a
 coordinate is the median error norm / 1.538 (the median of the norm of an isotropic normal 3-vector). The
@@ -42,32 +45,33 @@ SEED = 0  # the trials are reproducible
 def robust_start(problem: Problem, state: State, weights, threshold: float) -> tuple[State, np.ndarray]:
     """(start state, row weights (m,)) for the frame and targets from the current kinematics, the rows beyond
     ``threshold`` robust sigmas of the least-trimmed-squares registration weighted 0 (see the module
-    docstring); rows of weight 0 in ``weights`` stay out. The trials are ranked on a seeded subsample of at most
-    ``SUBSET`` rows, the best carried to convergence on every row; all trials are concentrated together, as
-    stacks of frames and targets."""
+    docstring); rows of weight 0 in ``weights`` stay out. The trials are ranked and carried to convergence on a
+    seeded subsample of at most ``SUBSET`` rows, every row then judged by the best; all trials are concentrated
+    together, as stacks of frames and targets."""
     ps, d = problem.ps, problem.data
     active = problem.row_weights(weights) > 0
     idx = np.flatnonzero(active)
     flange = flange_poses(problem, state.x)
     p = 6 + ps.target_dim * len(ps.targets)  # frame and target parameters
     coverage = lambda n: (n + int(np.ceil(p / 3)) + 1) // 2  # noqa: E731 - LTS: just over half of the rows
-    plain = initial_state(problem, state, active, flange=flange)
     if coverage(len(idx)) >= len(idx):
-        return plain, problem.row_weights(active)
+        return initial_state(problem, state, active, flange=flange), problem.row_weights(active)
     rng = default_rng(SEED)
     FR, Fp, nt = flange[:, :3, :3], flange[:, :3, 3], len(ps.targets)
     targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 
     def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows for B frames and target sets
-        pts = np.empty((len(R), len(rows), 3))
-        FRr, tr = FR[rows], d.target[rows]
+        # |R p + t - y| = |R^T (y - t) - p|, formed in the layout (row, coordinate, stack) so that every
+        # product is one matrix product over the B stacks
+        B, tr = len(R), d.target[rows]
+        E = (d.xyz[rows] @ R.transpose(1, 2, 0).reshape(3, 3 * B)).reshape(len(rows), 3, B)  # R^T y
+        E -= np.einsum("bki,bk->ib", R, t)
+        E -= Fp[rows][:, :, None]
+        FRr = FR[rows]
         for j in range(nt):  # the rows of a target against its B positions: one product
-            mine = tr == j
-            pts[:, mine] = np.moveaxis((FRr[mine].reshape(-1, 3) @ tg[:, j].T).reshape(-1, 3, len(R)), 2, 0)
-        pts += Fp[rows]
-        e = pts @ np.swapaxes(R, 1, 2)
-        e += t[:, None] - d.xyz[rows]
-        return np.sqrt(np.einsum("bni,bni->bn", e, e)) / d.sigma[rows]
+            mine = np.flatnonzero(tr == j)
+            E[mine] -= (FRr[mine].reshape(-1, 3) @ tg[:, j].T).reshape(-1, 3, B)
+        return np.sqrt(np.einsum("nib,nib->bn", E, E)) / d.sigma[rows]
 
     def trimmed(R, t, tg, rows, h):  # (trimmed costs (B,), the h rows of least error (B, h))
         E = error(R, t, tg, rows)
@@ -91,6 +95,7 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
         return cost, R, t, tg
 
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
+    plain = initial_state(problem, state, np.isin(np.arange(problem.m), sub), flange=flange)  # the trials' rows
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
     triples = np.array([rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS)])
     edges = points[triples[:, 1:]] - points[triples[:, :1]]
@@ -101,10 +106,7 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     tg = np.concatenate([targets(plain)[None], np.repeat(targets(state)[None], len(triples), axis=0)])
     cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, sub, STEPS)
     top = np.argsort(cost, kind="stable")[:KEEP]
-    if len(sub) < len(idx):  # the best of the subsample refined on the subsample, then on every row
-        cost, R, t, tg = concentrate(R[top], t[top], tg[top], sub, MAX_STEPS)
-        top = np.argsort(cost, kind="stable")[:1]
-    cost, R, t, tg = concentrate(R[top], t[top], tg[top], idx, MAX_STEPS)
+    cost, R, t, tg = concentrate(R[top], t[top], tg[top], sub, MAX_STEPS)  # every row is judged by the best
     b = int(np.argmin(cost))
     e = error(R[b:b + 1], t[b:b + 1], tg[b:b + 1], np.arange(problem.m))[0]
     sigma = np.median(e[idx]) / NORM_MEDIAN

@@ -60,20 +60,18 @@ def _visibility_order(A: np.ndarray, scale: np.ndarray, cand: np.ndarray) -> lis
     after the always-kept columns: each next the one whose column keeps the most norm once projected off the
     columns before it (from the information matrix A = J^T J: the Schur complement's diagonal)."""
     M = A * np.outer(scale, scale)
-    chosen = list(np.flatnonzero(~cand))
-    order = []
-    rest = list(np.flatnonzero(cand))
-    while rest:
-        if chosen:
-            C = M[np.ix_(chosen, chosen)]
-            B = M[np.ix_(chosen, rest)]
-            resid = M[rest, rest] - np.einsum("ij,ij->j", B, np.linalg.lstsq(C, B, rcond=None)[0])
-        else:
-            resid = M[rest, rest]
-        k = rest[int(np.argmax(resid))]
-        order.append(int(k))
-        chosen.append(k)
-        rest.remove(k)
+    kept, rest = np.flatnonzero(~cand), np.flatnonzero(cand)
+    S = M[np.ix_(rest, rest)]  # the Schur complement of the columns chosen so far: its diagonal is what is left
+    if len(kept):
+        B = M[np.ix_(kept, rest)]
+        S = S - B.T @ np.linalg.lstsq(M[np.ix_(kept, kept)], B, rcond=None)[0]
+    order, live = [], list(range(len(rest)))
+    while live:
+        j = live[int(np.argmax(np.diag(S)[live]))]
+        order.append(int(rest[j]))
+        live.remove(j)
+        if S[j, j] > 1e-12 * M.diagonal().max():  # its part taken out of the others (one with no norm left,
+            S = S - np.outer(S[:, j], S[j]) / S[j, j]  # a rounding, takes nothing out)
     return order
 
 
@@ -157,19 +155,26 @@ def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, f
     return np.stack(A), np.stack(g), c, n
 
 
-def _cross_validation(sums: tuple, scale: np.ndarray, prior_info: np.ndarray) -> tuple[float, float, np.ndarray,
-                                                                                   np.ndarray]:
+def _cross_validation(sums: tuple, scale: np.ndarray, prior: np.ndarray, keep: np.ndarray | None = None) -> tuple:
     """(mean, standard error) of the held-out squared residual per coordinate (in sigmas^2) of a model, its
     Gauss-Newton step on all the rows (SI), and the held-out squared residual of each fold, from the fold sums
     (:func:`_fold_sums`) at a state near its solution: each fold's parameters re-solved without it (one
     Gauss-Newton step, exact for the linearised model; the folds' systems solved as one stack), its rows
-    predicted with them."""
-    A_f, g_f, c_f, n_f = sums
-    A_all, g_all = A_f.sum(axis=0), g_f.sum(axis=0)
+    predicted with them. prior: (n,) the prior rows' information on each column (1 / sigma^2, 0 without).
+
+    ``keep`` (K, n): K models at once, each estimating its columns of ``keep``, the others held (their steps
+    zero), from sums with a leading model axis (:func:`_held_at_nominal`): the results then have one too."""
+    A_f, g_f, c_f, n_f = sums  # A_f (F, n, n), g_f (..., F, n), c_f (..., F), n_f (F,)
+    A_all, g_all = A_f.sum(axis=-3), g_f.sum(axis=-2)
     S = np.outer(scale, scale)
 
     def solve(A, g):  # A (..., n, n), g (..., n): the steps (..., n), SI
-        A_s, g_s = (A + prior_info) * S, g * scale
+        A_s, g_s = (A + np.diag(prior)) * S, g * scale
+        if keep is not None:  # a held column: a unit row and column, a zero right-hand side
+            mask = keep[:, None] if g.ndim == 3 else keep
+            A_s = A_s * (mask[..., :, None] & mask[..., None, :]) + np.eye(len(scale)) * ~mask[..., None, :]
+            g_s = g_s * mask
+        A_s = np.broadcast_to(A_s, g_s.shape[:-1] + A_s.shape[-2:])
         try:
             return -np.linalg.solve(A_s, g_s[..., None])[..., 0] * scale
         except np.linalg.LinAlgError:  # a singular system among them: least squares, one at a time
@@ -177,22 +182,23 @@ def _cross_validation(sums: tuple, scale: np.ndarray, prior_info: np.ndarray) ->
                                                                           g_s.reshape(-1, g_s.shape[-1]))]
             return np.reshape(flat, g.shape) * scale
 
-    d = solve(A_all - A_f, g_all - g_f)  # (F, n): each fold's parameters without its rows
-    ss = np.maximum(c_f + 2 * np.einsum("fi,fi->f", d, g_f) + np.einsum("fi,fij,fj->f", d, A_f, d), 0.0)
+    d = solve(A_all - A_f, g_all[..., None, :] - g_f)  # (..., F, n): each fold's parameters without its rows
+    ss = np.maximum(c_f + 2 * np.einsum("...fi,...fi->...f", d, g_f)
+                    + np.einsum("...fi,...fij,...fj->...f", d, A_f, d), 0.0)
     per = ss / np.maximum(n_f, 1)
-    se = float(np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) > 1 else 0.0
-    return float(ss.sum() / n_f.sum()), se, solve(A_all, g_all), ss
+    se = np.std(per, axis=-1, ddof=1) / np.sqrt(per.shape[-1]) if per.shape[-1] > 1 else np.zeros(per.shape[:-1])
+    return ss.sum(axis=-1) / n_f.sum(), se, solve(A_all, g_all), ss
 
 
 def _held_at_nominal(sums: tuple, keep: np.ndarray, delta: np.ndarray) -> tuple:
-    """The folds' sums (:func:`_fold_sums`) over the full fit's columns, linearised there, turned into those of a
-    model estimating the columns ``keep`` with the others moved by ``delta`` (to their nominal values): exact
-    for the linearised model, r = r* + J_keep d + J_fixed delta."""
+    """The folds' sums (:func:`_fold_sums`) over the full fit's columns, linearised there, turned into those of
+    the K models estimating the columns of ``keep`` (K, n) with the others moved by ``delta`` (K, n) (to their
+    nominal values): exact for the linearised model, r = r* + J_keep d + J_held delta. A is unchanged (the models'
+    columns are picked by :func:`_cross_validation`); g (K, F, n) and c (K, F) gain a model axis."""
     A, g, c, n = sums
-    fixed = ~keep
-    Ad = A[:, :, fixed] @ delta[fixed]  # (F, p)
-    moved = c + 2 * g[:, fixed] @ delta[fixed] + Ad[:, fixed] @ delta[fixed]
-    return A[:, keep][:, :, keep], g[:, keep] + Ad[:, keep], moved, n
+    delta = np.where(keep, 0.0, delta)
+    Ad = np.einsum("fij,kj->kfi", A, delta)  # (K, F, n)
+    return A, g + Ad, c + 2 * np.einsum("fi,ki->kf", g, delta) + np.einsum("ki,kfi->kf", delta, Ad), n
 
 
 def unjudged(problem: Problem, fit: Fit, priors: Priors | None = None) -> str | None:
@@ -241,28 +247,29 @@ def select_parameters(problem: Problem, fit: Fit, nominal: np.ndarray, candidate
         state = levenberg_marquardt(problem, replace(fit.state, x=x0), est[~cand], weights, priors=priors,
                                     bounds=bounds).state  # frames and targets alone: the path's first point
     shift = nominal[est] - fit.state.x[est]  # from the full fit to a left-out candidate's nominal value
-    steps, held = [], []  # the path, and each step's held-out squared residual per fold
-    for k in range(len(order) + 1):
-        keep = ~cand.copy()
-        keep[order[:k]] = True
-        cols = est[keep]
-        prior_info = np.zeros((len(cols), len(cols)))
-        if priors is not None:
-            for idx, sig in zip(priors.index, priors.sigma):
-                if idx in cols:
-                    j = int(np.flatnonzero(cols == idx)[0])
-                    prior_info[j, j] += 1.0 / sig ** 2
-        if once:
-            path_sums = _held_at_nominal(sums, keep, np.where(keep, 0.0, shift))
-        else:
-            path_sums = _fold_sums(problem, state, weights, cols, folds)
-        mean, se, step, fold_ss = _cross_validation(path_sums, ps.scale[cols], prior_info)
-        held.append(fold_ss)
-        steps.append(Step(k, None if k == 0 else ps.names[est[order[k - 1]]], to_m(mean), to_m(mean + se) - to_m(mean)))
-        if not once:
+    prior = np.zeros(len(est))  # the prior rows' information on each estimated column
+    if priors is not None:
+        for idx, sig in zip(priors.index, priors.sigma):
+            prior[est == idx] += 1.0 / sig ** 2
+    keeps = np.tile(~cand, (len(order) + 1, 1))  # the path's models: k candidates added, in ``order``
+    for k in range(1, len(order) + 1):
+        keeps[k:, order[k - 1]] = True
+    if once:  # every model from the full fit's sums, as one stack
+        means, ses, _, held = _cross_validation(_held_at_nominal(sums, keeps, shift), ps.scale[est], prior, keeps)
+    else:
+        means, ses, held = [], [], []
+        for keep in keeps:
+            cols = est[keep]
+            mean, se, step, fold_ss = _cross_validation(_fold_sums(problem, state, weights, cols, folds),
+                                                        ps.scale[cols], prior[keep])
+            means.append(mean)
+            ses.append(se)
+            held.append(fold_ss)
             x = state.x.copy()
             x[cols] += step  # the Gauss-Newton step to this model's solution: the next one starts there
             state = replace(state, x=x)
+    steps = [Step(k, None if k == 0 else ps.names[est[order[k - 1]]], to_m(m), to_m(m + e) - to_m(m))
+             for k, (m, e) in enumerate(zip(means, ses))]
     chosen = int(np.argmin([s.cv_rms for s in steps]))
     if rule == "significant" and chosen < len(steps) - 1:
         n = sums[3]

@@ -112,7 +112,8 @@ def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weight
     scale2 = np.outer(scale, scale)
     state = state.folded(ps)
     weights = problem.row_weights(weights)
-    ev = problem.evaluate(state, weights)
+    kinematic = problem.moves_joints(cols)  # else a registration: no flange Jacobian to evaluate
+    ev = problem.evaluate(state, weights, jacobian=kinematic)
     cost0 = cost = _cost(ev.r, state.x, cols, priors)
     lam = LAMBDA_INITIAL
     D = None
@@ -146,7 +147,7 @@ def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weight
             # the first trial of an iteration is evaluated with its Jacobian: steps are mostly accepted, and an
             # accepted one then needs no second evaluation; after a rejection, the residuals first
             trial = replace(state, x=x).folded(ps)
-            ev_t = problem.evaluate(trial, weights, jacobian=first)
+            ev_t = problem.evaluate(trial, weights, jacobian=first and kinematic)
             cost_t = _cost(ev_t.r, x, cols, priors)
             if cost_t <= cost:
                 improved = True
@@ -283,7 +284,7 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     A^-1 without priors; rows given twice, s = 0, count once); ``pose_noise`` is None otherwise.
     """
     weights = problem.row_weights(weights)
-    ev = problem.evaluate(state, weights)
+    ev = problem.evaluate(state, weights, jacobian=problem.moves_joints(estimated))
     info, _ = ev.normal_equations(estimated)
     m = int(np.count_nonzero(weights)) * problem.n_res
     dof = m - len(estimated)
@@ -310,7 +311,8 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
 def identifiability(problem: Problem, state: State, free: np.ndarray, weights=None) -> Identifiability:
     """Which of the ``free`` (p,) mask's parameters the rows of nonzero weight identify at ``state``
     (:func:`identification.identifiability.analyse`; frames and targets always kept)."""
-    R = problem.evaluate(state, weights).gram_factor(problem.ps.scale, np.flatnonzero(free))  # as scaled J
+    cols = np.flatnonzero(free)
+    R = problem.evaluate(state, weights, jacobian=problem.moves_joints(cols)).gram_factor(problem.ps.scale, cols)
     return analyse(R, np.ones(problem.ps.size), problem.ps.names, free, problem.ps.is_frame())
 
 
@@ -325,7 +327,7 @@ def _every_row(problem: Problem, starts: tuple[State, State], est: np.ndarray, e
     its own rows and predicts the others badly (and the robust start judges them by the nominal model), so
     clean rows can stay out. Rows with gross errors cannot pass: a fit that takes them in leaves them, or the
     rows they pull, far beyond the noise of the rows without them."""
-    ev = problem.evaluate(starts[0], weights)
+    ev = problem.evaluate(starts[0], weights, jacobian=False)
     dof = int(np.count_nonzero(weights)) * problem.n_res - len(est)
     scale = max(1.0, float(np.sqrt(ev.r @ ev.r / dof))) if dof > 0 else 1.0
     for state in starts:

@@ -14,6 +14,7 @@ from identification.selection import (
     _cross_validation,
     _fold_sums,
     _folds,
+    _held_at_nominal,
     _workspace_clusters,
 )
 from identification.solver import identify, levenberg_marquardt
@@ -63,14 +64,46 @@ def test_leave_one_pose_out_matches_refitting_without_the_pose():
     fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "geometric"))
     folds = _folds(pb, fit.weights > 0)
     assert len(folds) == 15  # leave-one-pose-out
-    cv, _, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds), ps.scale[fit.estimated],
-                              np.zeros((len(fit.estimated),) * 2))
+    cv, _, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds),
+                                    ps.scale[fit.estimated], np.zeros(len(fit.estimated)))
     ss, n = 0.0, 0
     for _, mask in folds:
         st = levenberg_marquardt(pb, fit.state, fit.estimated, fit.weights * ~mask).state
         r = pb.residuals(st, fit.weights * mask)
         ss, n = ss + r @ r, n + int(mask.sum()) * 3
     assert cv == pytest.approx(ss / n, rel=0.02)
+
+
+def test_the_path_solved_as_one_stack_matches_each_model_solved_alone():
+    # many poses: every model of the path from the full fit's sums at once (held columns padded); each model
+    # alone: its own columns' sums, the held ones' effect moved into g and c by hand, priors on two columns
+    rng = np.random.default_rng(5)
+    cell = make_cell(load_model("abb_irb120"), rng, PRESETS["default"])
+    q = random_poses(cell, 30, rng)
+    pose, tn, xyz = measure(cell, q, rng)
+    ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
+    pb = Problem(cell.nominal.chain, ps, cell_data(cell, q[pose], xyz, tn))
+    fit = identify(pb, State(ps.nominal.copy()), free_mask(cell.nominal.chain, ps, "geometric"))
+    est = fit.estimated
+    folds = [(g, np.isin(pb.pose, g)) for g in np.array_split(np.arange(pb.n_poses), 6)]
+    sums = _fold_sums(pb, fit.state, fit.weights, est, folds)
+    kin = est < ps.n_kin
+    keeps = np.tile(~kin, (4, 1))
+    for k, j in enumerate(np.flatnonzero(kin)[::-1][:3]):
+        keeps[k + 1:, j] = True
+    prior = np.zeros(len(est))
+    prior[np.flatnonzero(kin)[:2]] = [1e4, 3e5]
+    shift = rng.normal(0, 1e-4, len(est))
+    means, ses, steps, held = _cross_validation(_held_at_nominal(sums, keeps, shift), ps.scale[est], prior, keeps)
+    A, g, c, n = sums
+    for k, keep in enumerate(keeps):
+        d = np.where(keep, 0.0, shift)
+        alone = (A[:, keep][:, :, keep], (g + A @ d)[:, keep], c + 2 * g @ d + np.einsum("i,fij,j->f", d, A, d), n)
+        mean, se, step, ss = _cross_validation(alone, ps.scale[est[keep]], prior[keep])
+        assert means[k] == pytest.approx(mean, rel=1e-9) and ses[k] == pytest.approx(se, rel=1e-6)
+        np.testing.assert_allclose(held[k], ss, rtol=1e-9)
+        np.testing.assert_allclose(steps[k][keep], step, rtol=1e-7, atol=1e-12)
+        assert np.all(steps[k][~keep] == 0)
 
 
 def test_workspace_clusters_are_regions_of_the_joint_space():
