@@ -387,7 +387,7 @@ def cmd_register(args) -> None:
 
     from calib.frames import (apply_transform, odd_point, register_points, registration_rotation_sigma,
                               xyz_rpy_from_transform)
-    from calib.measurements import read_registration
+    from calib.measurements import NOISE_FLOOR, read_registration
     from calib.units import LENGTH
 
     f = LENGTH[args.unit]
@@ -402,8 +402,8 @@ def cmd_register(args) -> None:
     for lab, r in zip(labels, res):
         print(f"  {lab:<10}{np.linalg.norm(r) / f:10.4f}   ({', '.join(f'{v / f:+.4f}' for v in r)})")
     print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:10.4f}")
-    print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res)):.3g} deg (1 sigma from the "
-          f"residuals, about its weakest axis)")
+    print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res, NOISE_FLOOR)):.3g} deg (1 sigma "
+          f"from the residuals, at least {NOISE_FLOOR * 1e3:g} mm per coordinate, about its weakest axis)")
     if (odd := odd_point(base, meas)) is not None:
         k, miss, rest = odd
         print(f"warning: {args.points}: point {labels[k]} is {miss / f:.4g} {args.unit} from where the other points "
@@ -661,7 +661,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "tracker's repeated readings at rest: the robot's jitter shared, the tracker noise their own)")
     s.add_argument("--preset", default="default", help="error sizes: 'default' (lengths 0.3 mm, angles 0.05 deg "
                    "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP offset, over 0.3 mm of "
-                   "geometric error; as in the reference paper)")
+                   "geometric error; as in the reference paper); default: default")
     s.add_argument("--compliance", action="store_true", help="give the true robot joint compliance "
                    "(gravity deflection, about 2e-5 rad/(N m) per joint)")
     s.add_argument("--iso", action="store_true", help="add ISO 9283 recordings (iso/: poses, paths, stabilization, "
@@ -689,7 +689,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
     s = command("report", "(re)write report.html, report.md and figures of an identification folder", cmd_report)
-    s.add_argument("out", help="output folder of calib identify (holds result.json and residuals.csv)")
+    s.add_argument("out", metavar="folder", help="an output folder of calib identify (holds result.json and "
+                   "residuals.csv; the report is written there)")
 
     s = command("predict", "predict target positions (measurement frame) for joint values", cmd_predict)
     s.add_argument("model", help="model file (a calibrated model.toml stores frames and targets)")
@@ -778,10 +779,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
     s.add_argument("--repeatability-mm", type=_float(0.0, above=True), metavar="RP",
-                   help="the robot's pose repeatability, ISO 9283 RP_l (mm: a datasheet's +/- figure, or calib iso's "
-                   "RP_l): design.json's predicted_rms_with_repeatability_mm counts it, an isotropic normal error "
-                   "a pose's targets share (RP_l / 3.616 per coordinate), beside predicted_rms_mm's instrument "
-                   "alone; the choice of poses is the same")
+                   help="the robot's own pose repeatability, ISO 9283 RP_l (mm: a datasheet's +/- figure; calib "
+                   "iso's RP_l holds this instrument's noise too, 3.616 sigma per coordinate of it: give "
+                   "sqrt(RP_l^2 - (3.616 sigma)^2)): design.json's predicted_rms_with_repeatability_mm counts it, "
+                   "an isotropic normal error a pose's targets share (RP_l / 3.616 per coordinate), beside "
+                   "predicted_rms_mm's instrument alone; the choice of poses is the same")
     s.add_argument("--program", choices=["urscript", "rapid", "krl"], help="also the poses as a robot program "
                    "(UR movej, ABB MoveAbsJ, KUKA PTP) at a safe speed, a wait at each (README, 'Robot programs')")
     s.add_argument("--out", required=True, help="output folder: poses.csv, design.json, design.png")

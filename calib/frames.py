@@ -259,15 +259,16 @@ def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3) -> tuple[
     return worst
 
 
-def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray) -> float:
+def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> float:
     """Largest 1-sigma (rad) of the rotation of a rigid registration of n >= 3 points ``source`` (n, 3) with
     ``residuals`` (n, 3) (any length unit, the same for both): the noise per coordinate estimated from the
-    residuals (3n - 6 degrees of freedom), over the information of a small rotation of the centred points,
+    residuals (3n - 6 degrees of freedom), at least ``noise_floor`` (points that fit exactly, typed or noise-free,
+    do not make a rotation exact), over the information of a small rotation of the centred points,
     ``sum_i |p_i|^2 I - p_i p_i^T``, about its weakest axis (the points' line, when they nearly lie on one)."""
     p = source - source.mean(axis=0)
     info = np.sum(p * p) * np.eye(3) - p.T @ p
     dof = 3 * len(p) - 6
-    s2 = float(np.sum(residuals ** 2)) / dof if dof > 0 else 0.0
+    s2 = max(float(np.sum(residuals ** 2)) / dof if dof > 0 else 0.0, noise_floor ** 2)
     weakest = float(np.linalg.eigvalsh(info)[0])
     return float(np.sqrt(s2 / weakest)) if weakest > 0 else float("inf")
 

@@ -14,9 +14,9 @@ Formats:
   of X/Y/Z (the UR5 set: 90).
 - ``qualisys-static``: a Qualisys static-posture CSV: marker columns ``x1,y1,z1,...`` (m) of virtual points of
   one rigid body, joint columns named after the model's joints (m, rad); each chosen marker k becomes target Mk.
-- ``points-csv``: a wide CSV ``pose,q1_deg..qN_deg`` (or ``_rad``) and points ``p1x_mm,p1y_mm,p1z_mm,...`` (or
-  ``_m``), one line per configuration, each point k a target Pk; a file with a single ``px,py,pz`` point (a
-  validation file measuring another point) names it with ``single_target``.
+- ``points-csv``: a wide CSV ``pose,q1_deg..qN_deg`` (or ``_rad``; a prismatic joint ``_mm`` or ``_m``) and points
+  ``p1x_mm,p1y_mm,p1z_mm,...`` (or ``_m``), one line per configuration, each point k a target Pk; a file with a
+  single ``px,py,pz`` point (a validation file measuring another point) names it with ``single_target``.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ from calib.errors import InputError
 from calib.frames import matrix_to_quat, rot_x, rot_y, rot_z
 from calib.inputs import number_text, read_text, toml_key, toml_string
 from calib.tables import read_table
+from calib.units import LENGTH
 
 FORMATS = ("leica-tscan", "qualisys-static", "points-csv")
 
@@ -190,18 +191,25 @@ def qualisys_static(path: Path, joint_columns: list[str], markers: list[int], pr
 # ------------------------------------------------------------------------------------------- points-csv
 
 POINT = re.compile(r"p(\d*)([xyz])_(mm|m)$")
-JOINT = re.compile(r"q(\d+)_(deg|rad)$")
+JOINT = re.compile(r"q(\d+)_(deg|rad|mm|m)$")
 
 
-def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = None) -> tuple[Rows, str, str]:
-    """(rows, length unit, angle unit) of a wide points CSV: one row per configuration and point."""
+def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = None,
+               prismatic: tuple[int, ...] = ()) -> tuple[Rows, str, str]:
+    """(rows, length unit, angle unit) of a wide points CSV: one row per configuration and point. prismatic: the
+    numbers (from 1) of the prismatic joints, whose columns are lengths (``_mm`` or ``_m``, written in the
+    points' unit), the others angles."""
     header, body = _table(path)
     _column(path, header, "pose", "the configuration's label")
     joints = {int(m.group(1)): (i, m.group(2)) for i, h in enumerate(header) if (m := JOINT.match(h))}
     if sorted(joints) != list(range(1, dof + 1)):
-        raise InputError(f"{path}: expected joint columns q1_deg..q{dof}_deg (or _rad), found "
-                         f"{', '.join(header[i] for i, _ in joints.values()) or 'none'}")
-    angle = {u for _, u in joints.values()}
+        raise InputError(f"{path}: expected joint columns q1_deg..q{dof}_deg (or _rad; a prismatic joint's _mm or "
+                         f"_m), found {', '.join(header[i] for i, _ in joints.values()) or 'none'}")
+    for k, (i, u) in joints.items():
+        if (u in LENGTH) != (k in prismatic):
+            kind = "prismatic: a length, _mm or _m" if k in prismatic else "revolute: an angle, _deg or _rad"
+            raise InputError(f"{path}: column {header[i]}: joint {k} of the model is {kind}")
+    angle = {u for k, (_, u) in joints.items() if k not in prismatic} or {"rad"}
     points: dict[str, dict[str, tuple[int, str]]] = {}
     for i, h in enumerate(header):
         if m := POINT.match(h):
@@ -216,10 +224,17 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
         raise InputError(f"{path}: a single point px,py,pz needs a target name (--validation-target)")
     names = {k: (single_target if k == "" else f"P{k}") for k in points}
     pose_col = header.index("pose")
+    unit = next(iter(length))
+    scale = {k: LENGTH[joints[k][1]] / LENGTH[unit] for k in prismatic}  # a prismatic joint in the points' unit
+
+    def joint(text: str, k: int, where: str) -> str:
+        text = _checked(text, f"{where}, {header[joints[k][0]]}")
+        return text if scale.get(k, 1.0) == 1.0 else repr(float(text) * scale[k])
+
     rows = []
     for n, r in enumerate(body):
         where = f"{path}: line {n + 2}"
-        q = [_checked(r[joints[k][0]], f"{where}, {header[joints[k][0]]}") for k in range(1, dof + 1)]
+        q = [joint(r[joints[k][0]], k, where) for k in range(1, dof + 1)]
         for k in sorted(points, key=lambda s: int(s) if s else 0):
             xyz = [_checked(r[points[k][a][0]], f"{where}, {header[points[k][a][0]]}") for a in "xyz"]
             rows.append((f"{prefix}{r[pose_col].strip()}", names[k], *q, *xyz))

@@ -423,6 +423,9 @@ REGISTRATION = ("point", "x_base", "y_base", "z_base", "x", "y", "z")
 
 ROTATION_UNDETERMINED = np.radians(1.0)  # a frame's rotation known no better than this is no registration: 1 deg
 # is 17 mm at 1 m, more than any error a calibration corrects
+NOISE_FLOOR = 10e-6  # m per coordinate: the least noise a registration's points are taken to have (a laser
+# tracker's; the base-frame points, from the nominal robot, carry its inaccuracy too), so that points that fit
+# exactly (typed, noise-free) do not make a rotation about their line look exact
 MIRROR_P = 1e-3  # a reflection that explains the points this much better than a rotation is not chance (F-test)
 RIGID = 0.1  # relative difference of the two point sets' sizes beyond which no rigid motion maps one on the other
 SPREAD = (0.01, 50.0)  # m: the RMS distance of taught registration points from their centre, a workspace's; metre
@@ -474,9 +477,10 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
                          f"{size(base) * 1e3:.4g} mm (RMS) from their centre, {res[worst] * 1e3:.4g} mm at point "
                          f"{labels[worst]!r} (row {worst + 2}): "
                          f"points swapped or mislabelled, or one frame mirrored?")
-    turn = registration_rotation_sigma(base, left)
+    turn = registration_rotation_sigma(base, left, NOISE_FLOOR)
     if turn > ROTATION_UNDETERMINED:
         raise InputError(f"{path}: the points nearly lie on one line: the rotation about it is known to "
-                         f"{np.degrees(turn):.3g} deg (1 sigma, from the residuals), more than "
+                         f"{np.degrees(turn):.3g} deg (1 sigma, from the residuals, at least {NOISE_FLOOR * 1e3:g} mm "
+                         f"per coordinate), more than "
                          f"{np.degrees(ROTATION_UNDETERMINED):g} deg: teach points farther off that line")
     return labels, base, meas

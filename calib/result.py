@@ -12,6 +12,7 @@
      {"rank", "n_parameters", "condition_number", "tolerance", "unidentifiable": [{"name", "reason"}],
      "correlated": [{"a", "b", "rho"}]}, "correlation": {"names", "matrix"}, "outliers": [{"pose", "target",
      "row", "residual_mm", "kind"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",
+     "outlier_threshold" (robust sigmas; null with --keep-outliers; absent before it was written),
      "instrument_sigma_mm", "pose_noise": null or {"within", "shared", "within_mm", "shared_mm", "rows",
      "poses"} (sets with several rows per pose, targets or samples: the error the rows of a pose share and the
      rest, unit weight and mm; the covariance then allows for the shared part)}, "solver": {"iterations",

@@ -402,6 +402,12 @@ def test_register_collinear_points(tmp_path, capsys):
     assert main(["register", str(path)]) == 2
     line = one_error_line(capsys.readouterr().err, "register")
     assert str(path) in line and "nearly lie on one line" in line
+    # the same line, the points mapped exactly (typed, or noise-free): "known to 1.86e-11 deg" (sweep 17B)
+    write_csv(path, ["point", "x_base", "y_base", "z_base", "x", "y", "z"],
+              [[f"P{i}", 100 * i, 0.5 * (i == 2), 0, 1000 + 100 * i, 2000 + 0.5 * (i == 2), 0] for i in range(4)])
+    assert main(["register", str(path)]) == 2
+    line = one_error_line(capsys.readouterr().err, "register")
+    assert "nearly lie on one line" in line and "at least 0.01 mm per coordinate" in line
 
 
 def _edited_points(tmp_path, edit):

@@ -324,3 +324,34 @@ def test_positions_25_4_times_too_large_are_named(tmp_path):
     (tmp_path / "s" / "poses.csv").write_text(buf.getvalue())
     r = calibrate(load_set(tmp_path / "s"))
     assert r.status == "failed" and "positions look 25.4 times too large" in r.reasons[0], r.reasons
+
+
+def test_the_noise_floor_counts_the_distance_term(tmp_path):
+    # sweep 17B: a robot already at its model (nothing to improve), the tracker's noise declared as 0.002 mm +
+    # 0.00212 mm/m instead of 0.008 + 0.0004 (the same noise per row at the robot): "does not improve and is
+    # above twice the noise floor" failed it, the floor taken from the 0.002 mm alone
+    d = tmp_path / "s"
+    simulate_set("ur5", d, 15, 30, seed=7)
+    text = (d / "cell.toml").read_text().replace('model = "ur5"', 'model = "truth.toml"')
+    text = text.replace("sigma = 0.008000", "sigma = 0.002").replace("sigma_per_m = 0.0004000", "sigma_per_m = 0.00212")
+    (d / "cell.toml").write_text(text)
+    r = calibrate(load_set(d), select="none")
+    assert r.status != "failed", r.reasons
+    assert 0.0095 < r.statistics["instrument_sigma_mm"] < 0.011
+
+
+def test_a_held_target_height_stays_at_nominal_and_its_influence_is_said(tmp_path):
+    # sweep 17B: a SCARA's target height along its parallel axes (T3.z, which base.tz takes up) was listed
+    # "unidentifiable (fixed at nominal)" but left where the start's registration put it (40 -> 39.07 mm), and the
+    # link lengths moved with it unsaid (nominal heights 0, as an import writes them: j2.a 40 sigma off)
+    model = tmp_path / "scara.toml"
+    model.write_text(SCARA)
+    simulate_set(str(model), tmp_path / "s", 60, 20, seed=5)
+    cell = tmp_path / "s" / "cell.toml"
+    cell.write_text(cell.read_text().replace("40.000]", "0.000]").replace("60.000]", "0.000]"))
+    r = calibrate(load_set(tmp_path / "s"), select="none")
+    held = _param(r, "T3.z")
+    assert held.status == "unidentifiable" and held.estimate == 0.0
+    note = [n for n in r.notes if n.startswith("T3.z is not identified")]
+    assert note and "j2.a by" in note[0], r.notes
+    assert r.validation.after.rms_mm < 0.05  # predictions with these targets are as good

@@ -206,3 +206,26 @@ def test_leica_tscan_probe_angles_beyond_a_turn_are_refused(tmp_path, capsys):
     assert "pose 1, sample 1: RotX = 1000.000 is more than a turn in rad" in line, line
     assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
                  str(tmp_path / "set")]) == 0  # without --probe-angles the angles are not read
+
+
+def test_points_csv_reads_a_prismatic_joint_in_its_own_length_unit(tmp_path, capsys):
+    # sweep 17B: a SCARA's prismatic joint could only be named _deg or _rad, and was then read in the points'
+    # length unit: a ROS-style file (radians, the stroke in m, points in mm) imported 1000 times too short
+    from models import SCARA
+
+    model = tmp_path / "scara.toml"
+    model.write_text(SCARA)
+    rows = ["pose,q1_rad,q2_rad,q3_m,q4_rad,p1x_mm,p1y_mm,p1z_mm"]
+    rows += [f"{k},{0.1 * k},{-0.2 * k},{0.02 * k},{0.3},{300 + k},{100 - k},{200 - 10 * k}" for k in range(1, 8)]
+    (tmp_path / "cal.csv").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "set"
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", str(model), "--sigma", "0.01",
+                 "--out", str(out)]) == 0
+    s = load_set(out)
+    assert s.length_unit == "mm" and s.angle_unit == "rad"
+    np.testing.assert_allclose(s.calibration.q[:, 2], [20.0 * k * 1e-3 for k in range(1, 8)])  # m, as read
+    (tmp_path / "cal.csv").write_text("\n".join(rows).replace("q3_m", "q3_rad") + "\n")
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", str(model), "--sigma", "0.01",
+                 "--out", str(tmp_path / "set2")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert "column q3_rad: joint 3 of the model is prismatic" in line, line

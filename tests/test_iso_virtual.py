@@ -117,3 +117,15 @@ def test_stabilization_in_the_papers_range(paper):
         assert 0.05 <= bands["0.1"]["OV"] <= 0.2
         for band in ("0.5", "1.0"):
             assert bands[band] == {"t_s": 0.0, "t_max_s": 0.0, "OV": 0.0}
+
+
+def test_a_robot_the_virtual_cube_does_not_suit_is_told_so(tmp_path):
+    # sweep 17B: a SCARA's refusal named P1's position only, as if the user had chosen it
+    from calib.errors import InputError
+    from models import SCARA
+
+    model = tmp_path / "scara.toml"
+    model.write_text(SCARA)
+    with pytest.raises(InputError, match="the virtual ISO 9283 test's cube .* does not suit scara: P1"):
+        simulate_set(str(model), tmp_path / "s", 20, 0, seed=1, iso=True)
+    assert not (tmp_path / "s").exists()

@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from calib.errors import InputError, ReachError
 from calib.frames import matrix_to_rpy, register_points, transform_from_xyz_rpy
 from calib.iso.program import AUBO_I5_CUBE, PAPER_PAIRS, TOOL_DOWN, IsoProgram, make_program
 from calib.robots.chain import PRISMATIC
@@ -231,12 +232,21 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     rng = np.random.default_rng([seed, 9283] if controller is None else [seed, 9283, 1])
     seeds = None
     cube = default_cube(cell.nominal)
+
+    def program_of(model, seeds=None):  # a cube out of reach named as the virtual test's, not as the user's
+        try:
+            return _program(model, cube, settings, seeds)
+        except (InputError, ReachError) as exc:
+            centre = ", ".join(f"{v * 1e3:.4g}" for v in cube[0])
+            raise InputError(f"the virtual ISO 9283 test's cube (centre {centre} mm, edge {cube[1] * 1e3:.4g} mm: "
+                             f"the AUBO-i5's scaled by the arm's reach) does not suit {model.chain.name}: "
+                             f"{exc}") from None
     # the tracker's tool definition (the targets' offsets its software fits the orientation with) is the cell's,
     # in a re-run too: a before/after pair reduced the same way (with the controller's calibrated offsets, a
     # 1.5 mm difference read as a 1.7 deg orientation error "corrected", sweep 13C)
     tool_definition = {n: np.asarray(v[:3], dtype=float) for n, v in cell.nominal.targets.items()}
     if controller is not None:  # the nominal program's joints seed the controller's, keeping the same branches
-        seeds = _program(cell.nominal, cube, settings).q
+        seeds = program_of(cell.nominal).q
         # a controller model without [targets] (a nominal model file) keeps the cell's TCP
         targets = controller.targets or cell.nominal.targets
         cell = replace(cell, nominal=replace(controller, targets=targets))
@@ -245,7 +255,7 @@ def simulate_iso(cell, seed: int, settings: IsoSettings = IsoSettings(), control
     tcp_name = names[0]
     L, A = 1e-3, DEG
     qf = np.array([L if j.kind == PRISMATIC else A for j in nominal.chain.joints])
-    program = _program(nominal, cube, settings, seeds)
+    program = program_of(nominal, seeds)
     q_cmd = np.round(program.q / qf, 8) * qf  # what the file holds is what the robot was sent
     program = replace(program, q=q_cmd)
     dof = nominal.chain.dof

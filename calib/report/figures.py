@@ -8,9 +8,8 @@ import io
 import numpy as np
 from matplotlib import image
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
-from matplotlib.ticker import MaxNLocator, MultipleLocator
+from matplotlib.ticker import FuncFormatter, LogLocator, MaxNLocator, MultipleLocator, NullFormatter
 
 from calib.result import RowErrors
 
@@ -68,12 +67,33 @@ def _png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
+def _log_ticks(ax, axis: str = "y") -> None:
+    """Plain-number labels on a log axis (0.01, 0.02, 0.05, ... mm): at 1 to 9 of each decade when the axis spans
+    at most one decade, at 1, 2 and 5 up to four, else at each decade (matplotlib's default labels only the
+    powers of ten, and a range within one decade had one label or none). Call after the limits are set."""
+    scale_axis = ax.yaxis if axis == "y" else ax.xaxis
+    lo, hi = ax.get_ylim() if axis == "y" else ax.get_xlim()
+    span = np.log10(hi / lo)
+    subs = np.arange(1.0, 10.0) if span <= 1 else (1.0, 2.0, 5.0) if span <= 4 else (1.0,)
+    scale_axis.set_major_locator(LogLocator(base=10, subs=subs))
+    scale_axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    scale_axis.set_minor_formatter(NullFormatter())
+
+
+def _legend_beside(ax, fig: Figure, room: float, **kw) -> None:
+    """The legend to the right of the axes, which give up ``room`` (a fraction of the figure's width) for it:
+    none covers the data."""
+    box = ax.get_position()
+    ax.set_position([box.x0, box.y0, box.width - room, box.height])
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, **kw)
+
+
 def _mm(res: RowErrors):
     """(before, after, base) of the rows in mm."""
     return res.before * 1e3, res.after * 1e3, res.base * 1e3
 
 
-PER_POSE_MAX = 150  # poses drawn one bar each; beyond, per-bin quantiles and the worst poses named
+PER_POSE_MAX = 150  # poses drawn one dot each; beyond, per-bin quantiles and the worst poses named
 BINS = 60
 WORST = 5
 WIDE = 50.0  # errors spanning more than this times their median are binned on a log scale (one bin held them)
@@ -95,29 +115,23 @@ def _per_pose_max(res: RowErrors):
     return poses[order], b[order], a[order], out[order]
 
 
-def _bars(ax, x, height, width: float, color: str, label: str | None = None) -> None:
-    """Bars from 0 to ``height`` centred on ``x``, drawn as one collection (hundreds of Rectangle artists are
-    most of a figure's time)."""
-    left, right, zero = x - width / 2, x + width / 2, np.zeros_like(height)
-    verts = np.stack([np.c_[left, zero], np.c_[left, height], np.c_[right, height], np.c_[right, zero]], axis=1)
-    ax.add_collection(PolyCollection(verts, facecolors=color, edgecolors="none", label=label or "_nolegend_"))
-
-
-def per_pose_errors(res: RowErrors, title: str) -> bytes:
-    """The largest target error per pose, before and after: one bar per pose up to ``PER_POSE_MAX`` poses
-    (outlier poses marked and labelled); beyond, the median, 95th percentile and maximum per bin of poses in
+def per_pose_errors(res: RowErrors, title: str, flagged: str = "excluded from the fit") -> bytes:
+    """The largest target error per pose, before and after: one dot each per pose up to ``PER_POSE_MAX`` poses
+    (flagged poses marked and named); beyond, the median, 95th percentile and maximum per bin of poses in
     measurement order, and the ``WORST`` poses after calibration named."""
     poses, b, a, out = _per_pose_max(res)
     fig = Figure(figsize=(10, 3.2))
     ax = fig.subplots()
     x = np.arange(len(poses))
-    if len(poses) <= PER_POSE_MAX:
-        _bars(ax, x - 0.2, b, 0.4, BEFORE, "before (registration only)")
-        _bars(ax, x + 0.2, a, 0.4, AFTER, "after")
-        _bars(ax, x[out] + 0.2, a[out], 0.4, OUTLIER)
+    if len(poses) <= PER_POSE_MAX:  # dots, joined per pose: a bar from 0 has no length on a log axis
+        ax.vlines(x, np.minimum(a, b), np.maximum(a, b), color="0.8", lw=0.8)
+        ax.plot(x, b, "o", color=BEFORE, ms=3, label="before (registration only)")
+        ax.plot(x[~out], a[~out], "o", color=AFTER, ms=3, label="after")
+        if out.any():
+            ax.plot(x[out], a[out], "o", color=OUTLIER, ms=4, label=f"after, flagged ({flagged})")
         for k in np.flatnonzero(out):
-            ax.annotate(f"outlier {poses[k]}", (x[k], max(a[k], b[k])), rotation=90, fontsize=7, va="bottom",
-                        ha="center")
+            ax.annotate(f"flagged {poses[k]}", (x[k], max(a[k], b[k])), rotation=90, fontsize=7, va="bottom",
+                        ha="center", xytext=(0, 3), textcoords="offset points")
         step = max(1, len(poses) // 25)
         ax.set_xticks(x[::step], [poses[k] for k in x[::step]], rotation=90, fontsize=7)
         ax.set_xlabel("pose (measurement order)")
@@ -138,10 +152,11 @@ def per_pose_errors(res: RowErrors, title: str) -> bytes:
         ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
     ax.set_yscale("log")
     lo, hi = ax.get_ylim()
-    ax.set_ylim(lo, hi * (hi / lo) ** (0.6 if out.any() else 0.3))  # room above the bars: legend, outlier names
-    ax.set_ylabel("largest target error, mm")
+    ax.set_ylim(lo, hi * (hi / lo) ** (0.35 if out.any() else 0.05))  # room above the dots: flagged poses' names
+    _log_ticks(ax)
+    ax.set_ylabel("largest target error, mm (log)")
     ax.set_title(title, y=TITLE_Y)
-    ax.legend(fontsize=8, loc="upper right")
+    _legend_beside(ax, fig, 0.17, fontsize=8)
     return _png(fig)
 
 
@@ -187,12 +202,12 @@ def error_vectors_3d(res: RowErrors, title: str) -> bytes:
     ax.quiver(p[:, 0], p[:, 1], p[:, 2], e[:, 0] * scale, e[:, 1] * scale, e[:, 2] * scale, color=AFTER, lw=0.8)
     if res.outlier.any():
         q = base[res.outlier]
-        ax.scatter(q[:, 0], q[:, 1], q[:, 2], color=OUTLIER, s=30, label="outliers")
+        ax.scatter(q[:, 0], q[:, 1], q[:, 2], color=OUTLIER, s=30, label="flagged rows (excluded from the fit)")
         ax.legend(fontsize=8, loc="lower left")  # the title holds the top
     ax.set_xlabel("x, mm")
     ax.set_ylabel("y, mm")
     ax.set_zlabel("z, mm")
-    ax.set_title(f"{title}\n(arrows x{scale:.0f}{shown})", fontsize=10, y=TITLE_Y)
+    ax.set_title(f"{title}\n(arrows x{scale:.3g}{shown})", fontsize=10, y=TITLE_Y)
     return _png(fig)
 
 
@@ -217,13 +232,14 @@ def error_vs_distance(res: RowErrors, title: str) -> bytes:
         ax.yaxis.set_major_formatter(lambda y, _: f"{10 ** y:g}")
     if res.outlier.any():
         y = na[~keep] if len(r) <= POINTS_MAX else np.log10(np.maximum(na[~keep], 1e-6))
-        ax.scatter(r[~keep], y, s=20, color=OUTLIER, label="outliers")
+        ax.scatter(r[~keep], y, s=20, color=OUTLIER, label="flagged (excluded from the fit)")
     if len(r) <= POINTS_MAX:
         ax.set_yscale("log")
+        _log_ticks(ax)
     ax.set_xlabel("distance from the base origin, mm")
     ax.set_ylabel("position error, mm (log)")
     ax.set_title(title, y=TITLE_Y)
-    ax.legend(fontsize=8, loc="upper left")
+    _legend_beside(ax, fig, 0.2, fontsize=8)
     return _png(fig)
 
 
@@ -265,7 +281,7 @@ def selection_curve(selection: dict) -> bytes:
     ax.set_xlabel("kinematic parameters estimated (in the order of the pivoted QR)")
     ax.set_ylabel("cross-validated RMS, mm")
     ax.set_title(f"model selection ({selection['folds']} folds by pose)", y=TITLE_Y)
-    ax.legend(fontsize=8, loc="upper right")
+    _legend_beside(ax, fig, 0.25, fontsize=8)
     return _png(fig)
 
 
@@ -283,10 +299,11 @@ def accuracy_map(amap: dict) -> bytes:
                    label="validation poses")
     ax.axvline(amap["edge_deg"], color=BEFORE, ls="--", lw=1, label="extrapolation begins")
     ax.set_yscale("log")
+    _log_ticks(ax)
     ax.set_xlabel("RMS joint distance to the nearest calibration pose, deg")
     ax.set_ylabel(f"predicted 1-sigma at {amap['target']}, mm")
     ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)", y=TITLE_Y)
-    ax.legend(fontsize=7, loc="upper left")
+    _legend_beside(ax, fig, 0.27, fontsize=7)
     return _png(fig)
 
 

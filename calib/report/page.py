@@ -18,6 +18,7 @@ from string import Template
 from calib.report import drawing
 from calib.iso.characteristics import ISO_KEYS, ROW_TABLES, check_results
 from calib.result import ISO_LEFT_OUT, BeforeAfter, CalibrationResult, read_json
+from identification.solver import OUTLIER_THRESHOLD
 from calib.units import ANGLE, LENGTH
 
 ISO_SECTIONS = (("pose", "Pose accuracy (paper Table 2)", "AP"), ("pose", "Pose repeatability (paper Table 3)", "RP"),
@@ -53,12 +54,32 @@ def _md_table(header: list[str], rows: list[list]) -> str:
     return "\n".join(lines)
 
 
-FLAG_TEXT = ("Rows beyond 5 robust sigmas of the calibrated model's residuals. Where a pose measured several "
-             "targets, their mutual distances (fixed on a rigid body) test each row without the model, and a "
+FLAG_TEXT = ("Rows beyond {threshold:g} robust sigmas of the calibrated model's residuals. Where a pose measured "
+             "several targets, their mutual distances (fixed on a rigid body) test each row without the model, and a "
              "target's repeated readings at one pose must agree: \u201cmeasurement inconsistent\u201d rows fail a "
              "test, \u201cthe model errs here\u201d rows pass the distances; \u201cthe model's word only\u201d rows "
              "could not be tested that way (one target at their pose, or points of one tracked body, whose "
              "distances the instrument fixes) and were flagged on the model's word.")
+
+
+PATH_TERMS = ("AT_p, RT_p: path accuracy and repeatability (the traces' offset from the commanded path, and their "
+              "spread); AV, RV, FV: path velocity accuracy, repeatability and fluctuation, % of the commanded "
+              "speed (the traces' mean speed against it, 3 standard deviations of the traces' means, the largest "
+              "range of speeds within a trace); CO, CR: corner overshoot and rounding.")
+ISO_AVG = ("Avg rows: the plain mean of each column (of signed values: AD_p's and the orientation errors' can be "
+           "near zero when rows err both ways; ISO 9283 scores each row).")
+STABILIZATION = ("Stabilization time: from the first sample within the band about the stable position (the mean of "
+                 "the last settle window) until the robot stays within it (0 if it never leaves again); mean over "
+                 "the cycles, max the longest. Overshoot: the largest distance from the stable position after "
+                 "that first entry, when beyond the band (else 0); the largest over the cycles.")
+IDENTIFIABILITY = ("Identifiable (rank): the parameters the poses determine (the others' columns are within the "
+                   "tolerance of combinations of theirs); free candidates: those the level frees; condition "
+                   "number: of the Jacobian with each column scaled to its parameter's typical error (1 mm, 1 "
+                   "mrad) and each row to its sigma. The indices are of the kinematic parameters' information "
+                   "once the frames and targets are marginalised, in those units, with singular values s_1 >= "
+                   "... >= s_p over m rows: O1 = (s_1 ... s_p)^(1/p) / sqrt(m), O2 = s_p / s_1, O3 = s_p, O4 = "
+                   "s_p^2 / s_1, O5 = 1 / sum(1 / s_i^2); D = det^(1/p), A = trace of the inverse (the summed "
+                   "variances), E = the smallest eigenvalue (calib design's criteria). Larger is better, but A.")
 
 
 def prediction_text(result: CalibrationResult) -> str:
@@ -90,7 +111,8 @@ def _registration_text(reg: dict | None) -> str:
 def summary_rows(result: CalibrationResult) -> list[list]:
     """Rows (set, when, RMS, mean, p95, max, n) of the before/after error summary, mm."""
     rows = []
-    for name, block in (("calibration", result.calibration), ("validation (every row)", result.validation),
+    cal = "calibration (the fit's rows)" if result.outliers else "calibration"
+    for name, block in ((cal, result.calibration), ("validation (every row)", result.validation),
                         ("validation without the flagged rows", result.validation_without_flagged)):
         if block is None:
             continue
@@ -173,14 +195,14 @@ def stabilization_rows(before: dict, afters: list[tuple[str, dict]]) -> tuple[li
     afters = [(label, a) for label, a in afters if a]
     header = ["pose", "band mm", "time s before", "max time s before", "overshoot mm before"]
     for label, _ in afters:
-        header += [f"time s after ({label})", f"overshoot mm after ({label})"]
+        header += [f"time s after ({label})", f"max time s after ({label})", f"overshoot mm after ({label})"]
     rows = []
     for pose, bands in before.items():
         for band, v in bands.items():
             row = [pose, band, v.get("t_s"), v.get("t_max_s"), v.get("OV")]
             for _, a in afters:
                 x = a.get(pose, {}).get(band, {})
-                row += [x.get("t_s"), x.get("OV")]
+                row += [x.get("t_s"), x.get("t_max_s"), x.get("OV")]
             rows.append(row)
     return header, rows
 
@@ -196,7 +218,11 @@ def iso_block(results: dict) -> dict:
         afters.append(("predicted", results["after"]))
     if measured:
         afters.append(("measured", {k: v for k, v in measured.items() if k not in meta}))
-    return {"before": {k: v for k, v in results.items() if k not in meta}, "afters": afters, "reasons": reasons}
+    info, rerun = results.get("info", {}), (measured or {}).get("info", {})
+    frames = [f"{label} {i['frame_source']}" for label, i in (("Before: frame", info), ("Re-run: frame", rerun))
+              if i.get("frame_source")]
+    return {"before": {k: v for k, v in results.items() if k not in meta}, "afters": afters, "reasons": reasons,
+            "frames": frames}
 
 
 def read_iso_json(path) -> dict | None:
@@ -224,18 +250,18 @@ def _figure_jobs(result: CalibrationResult) -> dict:
             "histogram_calibration": ("histograms", (cal, "calibration rows", False),
                                       "Error histograms, calibration rows (the flagged rows left out, on both sides)")}
     if val is not None and len(val):
-        jobs["per_pose_validation"] = ("per_pose_errors", (val, "validation poses"),
+        jobs["per_pose_validation"] = ("per_pose_errors", (val, "validation poses", "counted in the figures"),
                                        "Largest target error per validation pose, before and after (log scale)")
         jobs["histogram_validation"] = ("histograms", (val, "validation rows (every row)", True),
                                         "Error histograms, validation rows (every row)")
     jobs["vectors_3d"] = ("error_vectors_3d", (cal, "error vectors after calibration, base frame"),
-                          "After-calibration error vectors over the workspace (base frame)")
+                          "After-calibration error vectors of the calibration rows over the workspace (base frame)")
     jobs["error_vs_distance"] = ("error_vs_distance", (cal, "error vs distance from the base"),
-                                 "Position error against the distance from the base origin")
+                                 "Position error of the calibration rows against the distance from the base origin")
     if result.accuracy_map is not None:
         jobs["accuracy_map"] = ("accuracy_map", (result.accuracy_map,),
-                                "Predicted accuracy of the calibrated model over the joint space, and where "
-                                "extrapolation begins")
+                                f"Predicted accuracy of the calibrated model at target {result.accuracy_map['target']} "
+                                "over the joint space, and where extrapolation begins")
     if result.selection:
         jobs["selection"] = ("selection_curve", (result.selection,),
                              "Model selection: held-out error against the number of parameters estimated")
@@ -266,7 +292,7 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
         rp = [v["RP_l"] for k, v in iso["before"]["pose"].items() if k != "Avg"]
         rep = sum(rp) / len(rp) if rp else None
     factor, line = verdict(result.headline, "validation" if result.validation else "calibration",
-                           result.instrument["sigma_mm"], rep,
+                           result.statistics.get("instrument_sigma_mm", result.instrument["sigma_mm"]), rep,
                            result.validation_without_flagged if result.validation else None)
     robot, inst, counts = result.robot, result.instrument, result.counts
     ident = result.identifiability
@@ -318,10 +344,13 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     md += ["## 2. ISO 9283 characteristics", ""]
     if iso and iso.get("before"):
         kinds = [label for label, _ in iso["afters"]]
-        note = "Before: measured." + (
-            " After (predicted): from the calibrated model (attained = commanded + measured - calibrated "
-            "prediction)." if "predicted" in kinds else "") + (
-            " After (measured): a re-run of the test with compensated commands." if "measured" in kinds else "")
+        note = " ".join(["Before: measured."] + ([
+            "After (predicted): from the calibrated model, positions only (attained = commanded + measured - "
+            "calibrated prediction at the recorded joints, each in the calibration's frame: the repeatability "
+            "columns RP_l and RD_l are the measured spread again, orientations are not predicted)."]
+            if "predicted" in kinds else []) + (
+            ["After (measured): a re-run of the test with compensated commands."] if "measured" in kinds else [])
+            + [f"{f}." for f in iso.get("frames", [])] + [ISO_AVG])
         h.append(f"<p>{html.escape(note)}</p>")
         md += [note, ""]
         if iso.get("reasons"):
@@ -334,11 +363,16 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
                                     prefix)
                 h += [f"<h3>{html.escape(title)}</h3>", _table(hd, rows, "iso")]
                 md += [f"### {title}", "", _md_table(hd, rows), ""]
+                if key == "path":
+                    h.append(f"<p>{html.escape(PATH_TERMS)}</p>")
+                    md += [PATH_TERMS, ""]
         if "stabilization" in iso["before"]:
             hd, rows = stabilization_rows(iso["before"]["stabilization"],
                                           [(lab, a.get("stabilization")) for lab, a in iso["afters"]])
-            h += ["<h3>Stabilization time and overshoot (paper Tables 6-7)</h3>", _table(hd, rows, "iso")]
-            md += ["### Stabilization time and overshoot (paper Tables 6-7)", "", _md_table(hd, rows), ""]
+            h += ["<h3>Stabilization time and overshoot (paper Tables 6-7)</h3>", _table(hd, rows, "iso"),
+                  f"<p>{html.escape(STABILIZATION)}</p>"]
+            md += ["### Stabilization time and overshoot (paper Tables 6-7)", "", _md_table(hd, rows), "",
+                   STABILIZATION, ""]
     else:
         left_out = [n for n in result.notes if n.startswith(ISO_LEFT_OUT)]
         text = " ".join(left_out) if left_out else "The set has no ISO 9283 recordings (iso/)."
@@ -365,8 +399,8 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     obs = [["identifiable (rank)", ident.rank], ["estimated", result.n_estimated],
            ["free candidates", ident.n_parameters], ["condition number (scaled)", ident.condition_number]]
     obs += [[k, v] for k, v in result.observability.items()]
-    h.append(_table(["identifiability", ""], obs, "facts"))
-    md += [_md_table(["identifiability", ""], obs), ""]
+    h += [_table(["identifiability", ""], obs, "facts"), f"<p>{html.escape(IDENTIFIABILITY)}</p>"]
+    md += [_md_table(["identifiability", ""], obs), "", IDENTIFIABILITY, ""]
     if result.selection:
         sel = result.selection
         text = (f"Model selection: {len(sel['kept'])} of {len(sel['kept']) + len(sel['fixed'])} kinematic parameters "
@@ -393,8 +427,9 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
         if not rows:
             continue
         frow = [[o.pose, o.target, o.row, o.residual_mm, o.kind] for o in rows]
-        h += [f"<h3>{title}</h3>", f"<p>{FLAG_TEXT}</p>", _table(flag_header, frow)]
-        md += [f"### {title}", "", FLAG_TEXT, "", _md_table(flag_header, frow), ""]
+        text = FLAG_TEXT.format(threshold=result.statistics.get("outlier_threshold") or OUTLIER_THRESHOLD)
+        h += [f"<h3>{title}</h3>", f"<p>{html.escape(text)}</p>", _table(flag_header, frow)]
+        md += [f"### {title}", "", text, "", _md_table(flag_header, frow), ""]
     for name in residual_figures:
         h.append(figure(name))
         md.append(f"![{alt[name]}](figures/{name}.png)")

@@ -348,10 +348,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                      f"model's (its predictions), not the robot's physical parameters' (those: --select none)")
     if model.measurement_to_base is not None:
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base, _frame_source(mset)))
-    notes += _unused(mset, ps, after)
+    notes += _unused(mset, ps, after) + _held_targets(problem, after, free)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, full), calibrated, _model_from_state(model, ps, before.state),
-                     _selection_json(selection), full)
+                     _selection_json(selection), full, threshold)
     cov = Covariance(tuple(result.correlation_names), after.cov)
     if mset.validation is not None:
         result = replace(result, prediction=_prediction_check(mset, result, cov, _noise_scale(after)))
@@ -410,6 +410,44 @@ def _unused(mset: MeasurementSet, ps: ParameterSet, fit: Fit) -> list[str]:
         if idle:
             out.append(f"cell.toml [{section}] {', '.join(idle)}: not estimated by this fit (not freed by the "
                        f"level, or not identified or selected by the data): no effect")
+    return out
+
+
+HELD_MM = 10.0  # the error of a held target coordinate's nominal value the estimates are tested against
+
+
+def _held_targets(problem: Problem, fit: Fit, free: np.ndarray) -> list[str]:
+    """Notes on the target coordinates the fit holds at nominal (free, not identified at its start: a SCARA's
+    target heights along its parallel axes, which the base's height takes up) on which the estimates still
+    depend: at the fitted tilts the degeneracy is not exact, and the estimates move with the value held (from
+    the normal equations at the solution, ``-A_ee^-1 A_eh``), by more than their 1-sigma per ``HELD_MM`` held (a
+    target's nominal height from a drawing, or 0 where an import wrote none, is off by that much or more)."""
+    ps, est = problem.ps, fit.estimated
+    t = np.flatnonzero(free) - (ps.n_kin + 6)
+    held = np.setdiff1d(np.flatnonzero(free)[(t >= 0) & (t < len(ps.targets) * ps.target_dim)
+                                             & (t % ps.target_dim < 3)], est)
+    if not len(held):
+        return []
+    cols = np.union1d(est, held)
+    A = problem.evaluate(fit.state, fit.weights).normal_equations(cols)[0]
+    e, h = np.isin(cols, est), np.isin(cols, held)
+    try:
+        moved = -np.linalg.solve(A[np.ix_(e, e)], A[np.ix_(e, h)]) * HELD_MM * 1e-3  # per HELD_MM held, SI
+    except np.linalg.LinAlgError:
+        return []
+    sigma = np.sqrt(np.diag(fit.cov))
+    kin = est < ps.n_kin
+    out = []
+    for j, name in zip(range(len(held)), (ps.names[i] for i in held)):
+        z = np.abs(moved[kin, j]) / np.maximum(sigma[kin], 1e-300)
+        if z.size and z.max() > 1:
+            worst = est[kin][np.argsort(-z)[:3]]
+            out.append(f"{name} is not identified by these poses and is held at its nominal value, "
+                       f"{ps.nominal[held[j]] * 1e3:.4g} mm, yet the kinematic estimates depend on it: {HELD_MM:g} mm "
+                       f"of it moves " + ", ".join(f"{ps.names[i]} by {z[list(est[kin]).index(i)]:.2g} sigma"
+                                              for i in worst)
+                       + "; give it measured in cell.toml [targets] for the robot's physical parameters "
+                       "(predictions with these targets do not depend on it)")
     return out
 
 
@@ -475,9 +513,11 @@ def _selection_json(sel) -> dict | None:
 
 
 def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, compiled: bool, build_s, solve_s,
-            command, observability, calibrated, before_model, selection, full: Fit) -> CalibrationResult:
+            command, observability, calibrated, before_model, selection, full: Fit,
+            threshold: float | None) -> CalibrationResult:
     """The result of a calibration; ``full``: the fit of every identifiable parameter (``after`` itself without
-    a selection), whose identifiability is reported (a selection fixes parameters the data do identify)."""
+    a selection), whose identifiability is reported (a selection fixes parameters the data do identify);
+    threshold: the outlier rule's robust sigmas (None: no outlier rounds)."""
     cal = rows["calibration"]
     norm = lambda e: np.linalg.norm(e, axis=1)
     kept = ~cal.outlier  # before and after over the same rows: those the calibrated fit kept (the rows the
@@ -528,7 +568,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         outliers=_flagged(cal, meas, after.outliers, model.chain.reach, mset.angle_sigma),
         validation_outliers=() if val is None else _flagged(val, mset.validation, np.flatnonzero(val.outlier),
                                                             model.chain.reach, mset.angle_sigma),
-        statistics={"sigma_hat": after.sigma_hat, "dof": after.dof,
+        statistics={"sigma_hat": after.sigma_hat, "dof": after.dof, "outlier_threshold": threshold,
                     "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3),
                     "pose_noise": _pose_noise_json(after.pose_noise, meas.sigma)},
         solver={"iterations": after.iterations, "status": after.status, "message": after.message,

@@ -85,10 +85,11 @@ def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> dict[str, st
     else:
         if len(inputs) != 1 or len(o.validation) > 1:
             raise InputError("points-csv: one calibration file, and at most one --validation file")
-        cal, length, angle = points_csv(inputs[0], dof, "C")
+        prismatic = tuple(k + 1 for k in range(dof) if not model.chain.is_revolute[k])
+        cal, length, angle = points_csv(inputs[0], dof, "C", prismatic=prismatic)
         val = None
         if o.validation:
-            val, vl, va = points_csv(o.validation[0], dof, "V", o.validation_target)
+            val, vl, va = points_csv(o.validation[0], dof, "V", o.validation_target, prismatic)
             if (vl, va) != (length, angle):
                 raise InputError(f"{o.validation[0]}: units {vl}/{va} differ from {inputs[0]}'s {length}/{angle}")
         extra = {}

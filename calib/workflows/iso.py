@@ -48,7 +48,10 @@ def identification_iso(set_dir, model: RobotModel) -> tuple[dict | None, str | N
             rerun = load_iso(set_dir, COMPENSATED)
             results["compensated"] = evaluate(rerun)
             other = other_controller(set_dir / COMPENSATED / CONTROLLER, model, rerun)
-            warning = other if warning is None else f"{warning}; {other}" if other else warning
+            if other:  # said with the re-run's figures too (iso.json, the report's ISO section)
+                part = results["compensated"]
+                part["status"], part["reasons"] = part.get("status") or "warning", [*part.get("reasons", []), other]
+                warning = other if warning is None else f"{warning}; {other}"
     except CalibError as exc:
         return None, f"{ISO_LEFT_OUT}: {exc}"
     return results, warning

@@ -233,7 +233,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                 lost = sorted(set(names) - {ps.names[i] for i in identified})
                 warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
                             f"robot identify {n_generic}; not identified: {_listed(lost)}")
-    floor = float(np.sqrt(3) * mset.instrument.sigma * 1e3)
+    # the validation rows' noise floor (sqrt(3) sigma per point, their median sigma: with a distance term the
+    # declared sigma alone is the noise at the instrument, not at the robot)
+    floor = float(np.sqrt(3) * np.median((mset.validation if validation is not None else mset.calibration).sigma)
+                  * 1e3)
     if validation is not None and n_inconsistent:
         warn.append(f"{n_inconsistent} validation rows are inconsistent measurements (see the flagged rows): the "
                     f"every-row figure, {validation.after.rms_mm:.4g} mm RMS, counts them; without them "
