@@ -337,6 +337,20 @@ def _every_row(problem: Problem, starts: tuple[State, State], est: np.ndarray, e
     return None
 
 
+def _targets_held_at_nominal(ps, state: State, free: np.ndarray, estimated: np.ndarray) -> State:
+    """``state`` with the target coordinates that are free but not identified (a SCARA's target heights along
+    its parallel axes, which the base's height takes up) at their nominal values: the start's registration left
+    them wherever its rounds stopped, and an unidentified parameter is held at nominal."""
+    held = np.setdiff1d(np.flatnonzero(free), estimated)
+    t = held - (ps.n_kin + 6)
+    held = held[(t >= 0) & (held < ps.compliance.start) & (t % ps.target_dim < 3)]  # positions (rotations: R0t)
+    if not len(held) or np.array_equal(state.x[held], ps.nominal[held]):
+        return state
+    x = state.x.copy()
+    x[held] = ps.nominal[held]
+    return replace(state, x=x)
+
+
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True) -> Fit:
@@ -353,6 +367,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         state = initial_state(problem, state, weights)
     ident = identifiability(problem, state, free, weights)
     est = ident.estimated
+    state = _targets_held_at_nominal(problem.ps, state, free, est)
     if m <= len(est):
         raise FitError(f"{m} measured coordinates for {len(est)} identifiable parameters: the problem is "
                        f"underdetermined (at least {len(est) + 1} are needed, to estimate the noise too)")
