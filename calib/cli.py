@@ -72,9 +72,11 @@ def _float(lo: float = -math.inf, hi: float = math.inf, above: bool = False):
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
         if not math.isfinite(v) or v < lo or v > hi or (above and v == lo):
-            low = f"> {lo:g}" if above else f">= {lo:g}"
-            bounds = f"{low} and <= {hi:g}" if math.isfinite(hi) else low
-            raise argparse.ArgumentTypeError(f"expected a finite number {bounds}, got {text!r}")
+            low = (f"> {lo:g}" if above else f">= {lo:g}") if math.isfinite(lo) else ""
+            high = f"<= {hi:g}" if math.isfinite(hi) else ""
+            bounds = " and ".join(b for b in (low, high) if b)
+            raise argparse.ArgumentTypeError(f"expected a finite number{' ' + bounds if bounds else ''}, got "
+                                             f"{text!r}")
         return v
     return parse
 
@@ -214,6 +216,12 @@ def cmd_import(args) -> None:
         raise InputError(f"--markers: expected whole numbers separated by commas, got {args.markers!r}") from None
     if len(set(markers)) < len(markers):
         raise InputError(f"--markers: a marker named twice in {args.markers!r}")
+    if args.markers is not None and not markers:
+        raise InputError(f"--markers: no marker in {args.markers!r}")
+    columns = names(args.joint_columns)
+    if len(set(columns)) < len(columns):
+        twice = next(c for c in columns if columns.count(c) > 1)
+        raise InputError(f"--joint-columns: column {twice!r} named twice (each joint reads its own column)")
     if args.probe_turn_deg and not args.probe_angles:
         raise InputError("--probe-turn-deg turns the probe's orientations: give --probe-angles rad|deg with it")
     for option, formats in IMPORT_OPTIONS.items():  # an option of another format would be silently ignored
@@ -223,7 +231,7 @@ def cmd_import(args) -> None:
         model=args.model, validation=tuple(Path(p) for p in (args.validation or [])),
         joints=Path(args.joints) if args.joints else None, sigma=args.sigma, kind=args.kind,
         probe_angles=args.probe_angles, probe_turn_deg=args.probe_turn_deg, hold_out_every=args.hold_out_every,
-        markers=markers or (1,), joint_columns=names(args.joint_columns),
+        markers=markers or (1,), joint_columns=columns,
         validation_target=args.validation_target, base_link=args.base_link, tip_link=args.tip_link,
         urdf_joints=names(args.urdf_joints), limit_margin=args.limit_margin)
     files = import_files(args.format, inputs, options)
@@ -778,7 +786,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clearance (mm) below which two bodies count as colliding (default: 10)")
     s.add_argument("--collision-packages", action="append", default=[],
                    help="folder holding the URDF's package:// meshes (repeatable)")
-    s.add_argument("--repeatability-mm", type=_float(0.0, above=True), metavar="RP",
+    s.add_argument("--repeatability-mm", type=_float(0.0, 100.0, above=True), metavar="RP",
                    help="the robot's own pose repeatability, ISO 9283 RP_l (mm: a datasheet's +/- figure; calib "
                    "iso's RP_l holds this instrument's noise too, 3.616 sigma per coordinate of it: give "
                    "sqrt(RP_l^2 - (3.616 sigma)^2)): design.json's predicted_rms_with_repeatability_mm counts it, "

@@ -237,26 +237,37 @@ def apply_transform(T, points) -> np.ndarray:
 
 def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3) -> tuple[int, float, float] | None:
     """The one paired point a rigid registration of the others does not explain: (index, its distance from
-    where the registration of the others puts it, those others' RMS residual), when that distance is one the
-    others' scatter gives with probability below ``p`` (F-test: 3 coordinates against their 3 (n - 1) - 6
-    degrees of freedom); None otherwise, and with fewer than 5 points (any 3 register exactly: which of 4 is off
-    cannot be told). Any length unit, the same for both (n, 3) arrays."""
+    where the registration of the others puts it, those others' RMS residual), when clean points would show so
+    large a distance at some point with probability below ``p``; None otherwise, and with fewer than 5 points
+    (any 3 register exactly: which of 4 is off cannot be told). Any length unit, the same for both (n, 3) arrays.
+
+    From the registration of every point, linearised (parameters: a translation and a small rotation, each
+    point's Jacobian ``[I, -[R p]x]``): a point's residual left out of the fit is ``(I - H_kk)^-1 e_k`` (H_kk its
+    3 x 3 block of the hat matrix), of covariance ``s^2 (I - H_kk)^-1``, the others' scatter ``s^2`` from their
+    own residuals (the RSS less ``e_k^T (I - H_kk)^-1 e_k``, 3 (n - 1) - 6 degrees of freedom): an F-test of 3
+    against those, at ``p / n`` for each point (the largest of n tested; a fixed p per point flagged 4-5 % of
+    clean registrations, the registration's own uncertainty at the point also left out)."""
     from scipy.special import fdtri  # 0.2 s to import: only where points are registered
 
     n = len(source)
     if n < 5:
         return None
+    T = register_points(source, target)
+    q = source @ T[:3, :3].T
+    e = q + T[:3, 3] - target
+    J = np.zeros((n, 3, 6))
+    J[:, :, :3] = np.eye(3)
+    J[:, :, 3:] = -np.swapaxes(np.cross(q[:, None, :], np.eye(3)), 1, 2)  # -[q]x: column j is q x e_j
+    H = np.einsum("nij,jk,nlk->nil", J, np.linalg.pinv(np.einsum("nij,nik->jk", J, J)), J)
+    left_out = np.einsum("nij,nj->ni", np.linalg.pinv(np.eye(3) - H), e)  # each point's residual, left out
+    share = np.einsum("ni,ni->n", e, left_out)  # e_k^T (I - H_kk)^-1 e_k: what leaving it out takes off the RSS
     dof = 3 * (n - 1) - 6
-    worst = None
-    for k in range(n):
-        rest = np.arange(n) != k
-        T = register_points(source[rest], target[rest])
-        left = source[rest] @ T[:3, :3].T + T[:3, 3] - target[rest]
-        s2 = float(np.sum(left ** 2)) / dof
-        miss = float(np.linalg.norm(source[k] @ T[:3, :3].T + T[:3, 3] - target[k]))
-        if miss ** 2 / 3 > fdtri(3, dof, 1 - p) * max(s2, 1e-300) and (worst is None or miss > worst[1]):
-            worst = (k, miss, float(np.sqrt(np.sum(left ** 2) / (n - 1))))
-    return worst
+    others = np.maximum(float(np.sum(e ** 2)) - share, 0.0)
+    F = share / 3 / np.maximum(others / dof, 1e-300)
+    k = int(np.argmax(F))
+    if F[k] <= fdtri(3, dof, 1 - p / n):
+        return None
+    return k, float(np.linalg.norm(left_out[k])), float(np.sqrt(others[k] / (n - 1)))
 
 
 def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> float:

@@ -234,6 +234,8 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
     rows = []
     for n, r in enumerate(body):
         where = f"{path}: line {n + 2}"
+        if not r[pose_col].strip():  # the set's label would be the prefix alone, shared with other such rows
+            raise InputError(f"{where}, column pose: empty label")
         q = [joint(r[joints[k][0]], k, where) for k in range(1, dof + 1)]
         for k in sorted(points, key=lambda s: int(s) if s else 0):
             xyz = [_checked(r[points[k][a][0]], f"{where}, {header[points[k][a][0]]}") for a in "xyz"]

@@ -275,5 +275,7 @@ class Table:
 def vector(v, sizes: tuple[int, ...], where: str, bound: float = math.inf) -> list[float]:
     """``v`` as a list of finite numbers (|x| <= bound) of one of the ``sizes``."""
     if not isinstance(v, list) or len(v) not in sizes:
-        raise InputError(f"{where}: expected a list of {' or '.join(map(str, sizes))} numbers, got {v!r}")
+        count = (f"{sizes[0]} to {sizes[-1]}" if len(sizes) > 2 and list(sizes) == list(range(sizes[0], sizes[-1] + 1))
+                 else " or ".join(map(str, sizes)))
+        raise InputError(f"{where}: expected a list of {count} numbers, got {v!r}")
     return [finite(x, f"{where}[{i}]", -bound, bound) for i, x in enumerate(v)]

@@ -230,7 +230,7 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
             raise InputError("--iso-controller: needs --iso (it re-runs the ISO test with that model's commands)")
         named = "" if isinstance(iso_controller, RobotModel) else f" {iso_controller}"
         if not isinstance(iso_controller, RobotModel):
-            iso_controller = load_model(iso_controller)
+            iso_controller = load_model(iso_controller, where="--iso-controller")
         inputs += iso_controller.files
         if not iso_controller.chain.same_robot(model.chain):
             raise InputError(f"--iso-controller{named}: a model of robot {iso_controller.chain.name!r} "

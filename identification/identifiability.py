@@ -121,10 +121,17 @@ def analyse(J: np.ndarray, scale: np.ndarray, names, free: np.ndarray, always: n
     return Identifiability(estimated, sorted(unident), float(s[0] / s[-1]) if s[-1] > 0 else np.inf, tol)
 
 
+def correlation(cov: np.ndarray) -> np.ndarray:
+    """The correlation matrix of a covariance (k, k): NaN in the rows and columns of an estimate without
+    uncertainty (its standard deviation 0)."""
+    std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(np.outer(std, std) > 0, cov / np.outer(std, std), np.nan)
+
+
 def correlated_pairs(cov: np.ndarray, names, limit: float = CORRELATION_LIMIT) -> list[tuple[str, str, float]]:
     """Pairs (a, b, rho) of estimates with |correlation| > limit, strongest first."""
-    std = np.sqrt(np.diag(cov))
-    corr = cov / np.outer(std, std)
+    corr = correlation(cov)
     out = [(names[i], names[j], float(corr[i, j])) for i in range(len(names)) for j in range(i + 1, len(names))
            if abs(corr[i, j]) > limit]
     return sorted(out, key=lambda t: -abs(t[2]))

@@ -140,7 +140,11 @@ def _folds(problem: Problem, active: np.ndarray, grouping: str = "pose") -> list
             groups = [np.sort(order[f::FOLDS]) for f in range(FOLDS)]
     else:
         raise ValueError(f"grouping: 'workspace' or 'pose', got {grouping!r}")
-    return [(g, np.isin(problem.pose, g) & active) for g in groups]
+    fold = np.full(problem.n_poses, -1)
+    for f, g in enumerate(groups):
+        fold[g] = f
+    of_row = fold[problem.pose]
+    return [(g, (of_row == f) & active) for f, g in enumerate(groups)]
 
 
 def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> tuple:

@@ -28,6 +28,7 @@ from identification.parameters import within_half_a_turn
 
 OUTLIER_THRESHOLD = 5.0
 MIN_OUTLIER_THRESHOLD = 3.0  # robust sigmas: a clean 3-coordinate row exceeds 3 one time in 120 (2: one in 8)
+MAX_OUTLIER_THRESHOLD = 1e6  # robust sigmas: beyond, no row is ever an outlier (--keep-outliers says so)
 MAX_OUTLIER_SHARE = 0.2  # more rows than this over the threshold in one round means the model is wrong
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit rests on little redundancy
 LAMBDA_INITIAL = 1e-3  # Marquardt damping, relative to the diagonal of J^T J

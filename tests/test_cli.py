@@ -512,3 +512,38 @@ def test_an_error_before_any_iteration_is_alone_on_stderr(tmp_path, capsys):
     capsys.readouterr()
     assert main(["identify", str(tmp_path / "s"), "--out", str(tmp_path / "o")]) == 2
     assert "underdetermined" in one_error_line(capsys.readouterr().err, "identify")
+
+
+@pytest.mark.parametrize("args, words", [
+    # sweep 17A: no upper bound, a traceback (OverflowError) at 1e160 and more
+    (["design", "aubo_i5", "--poses", "10", "--repeatability-mm", "1e300", "--out", "OUT"],
+     "--repeatability-mm: expected a finite number > 0 and <= 100, got '1e300'"),
+    (["design", "aubo_i5", "--poses", "10", "--floor-mm", "inf", "--out", "OUT"],
+     "--floor-mm: expected a finite number, got 'inf'"),  # was "a finite number >= -inf"
+    (["identify", "data/aubo_i5", "--outlier-threshold", "1e308", "--out", "OUT"],
+     "--outlier-threshold 1e+308: expected a number of robust sigmas from 3 "),  # was an overflow warning, exit 0
+])
+def test_option_values_beyond_any_use_are_one_line_errors(tmp_path, capsys, args, words):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    args = [str(tmp_path / "out") if a == "OUT" else str(root / a) if a.startswith("data/") else a for a in args]
+    try:
+        code = main(args)
+    except SystemExit as exc:  # argparse's own refusal
+        code = exc.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_model_option_names_itself_and_what_is_wrong(tmp_path, capsys):
+    # sweep 17A: "model: unknown model '/etc/passwd' ... nor an existing .toml/.urdf file" for an option's file
+    # that exists and is no model
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not a model\n")
+    assert main(["simulate", "aubo_i5", "--iso", "--iso-controller", str(notes), "--out", str(tmp_path / "s")]) == 2
+    line = one_error_line(capsys.readouterr().err, "simulate")
+    assert line.endswith(f"--iso-controller '{notes}': not a model: a built-in name (abb_irb120, aubo_i5, "
+                         f"aubo_i5_paper, ur5) or a .toml or .urdf file"), line

@@ -355,6 +355,30 @@ def test_odd_point_names_the_one_point_the_others_do_not_explain():
     assert odd_point(base[:4], meas[:4]) is None  # any 3 register exactly: which of 4 is off cannot be told
 
 
+def test_odd_point_false_alarms_and_its_left_out_residual():
+    # sweep 17A: 4-5 % of clean registrations of 5-10 points were flagged (each point at p = 1e-3, the others'
+    # registration's own uncertainty at it left out), and n re-registrations took 23 s for 10 000 points
+    from calib.frames import apply_transform, make_transform, odd_point, register_points, rpy_to_matrix
+
+    rng = np.random.default_rng(5)
+    T = make_transform(rpy_to_matrix([0.2, -0.3, 2.4]), np.array([2.5, -1.2, 0.3]))
+    alarms = 0
+    for n in (5, 6, 8, 10):
+        for _ in range(300):
+            base = rng.uniform(-0.5, 0.5, (n, 3))
+            alarms += odd_point(base, apply_transform(T, base) + rng.normal(0, 1e-5, (n, 3))) is not None
+    assert alarms <= 6  # 1e-3 of 1200 expected; the old test flagged about 60
+    base = rng.uniform(-0.5, 0.5, (7, 3))
+    meas = apply_transform(T, base) + rng.normal(0, 1e-5, (7, 3))
+    meas[3] += [3e-4, 0.0, 0.0]
+    k, miss, rest = odd_point(base, meas)
+    others = np.arange(7) != k
+    Tk = register_points(base[others], meas[others])  # the registration of the others, done again
+    assert k == 3 and miss == pytest.approx(np.linalg.norm(apply_transform(Tk, base[k]) - meas[k]), rel=1e-4)
+    left = apply_transform(Tk, base[others]) - meas[others]
+    assert rest == pytest.approx(np.sqrt(np.mean(np.sum(left ** 2, axis=1))), rel=1e-4)
+
+
 def test_rotation_mean_ignores_a_minority_of_wrong_rotations():
     from calib.frames import rotation_mean, so3_exp, so3_log
 

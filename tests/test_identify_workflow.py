@@ -355,3 +355,4 @@ def test_a_held_target_height_stays_at_nominal_and_its_influence_is_said(tmp_pat
     note = [n for n in r.notes if n.startswith("T3.z is not identified")]
     assert note and "j2.a by" in note[0], r.notes
     assert r.validation.after.rms_mm < 0.05  # predictions with these targets are as good
+

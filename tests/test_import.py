@@ -98,6 +98,18 @@ def test_qualisys_static_markers_as_targets(tmp_path):
     assert s.calibration.pose[0] == "A001" and s.validation.pose[-1] == "B005"
 
 
+@pytest.mark.parametrize("args, words", [
+    (["--joint-columns", "j1,j1,j3,j4,j5,j6"], "--joint-columns: column 'j1' named twice"),  # sweep 17A: q1 == q2
+    (["--markers", ""], "--markers: no marker in ''"),  # sweep 17A: taken silently as marker 1
+])
+def test_qualisys_static_options_that_name_nothing_or_twice(tmp_path, capsys, args, words):
+    _qualisys(tmp_path / "a.csv")
+    assert main(["import", "qualisys-static", str(tmp_path / "a.csv"), "--model", "ur5", *args,
+                 "--out", str(tmp_path / "set")]) == 2
+    assert words in one_error_line(capsys.readouterr().err, "import")
+    assert not (tmp_path / "set").exists()
+
+
 def test_qualisys_static_missing_marker_is_named(tmp_path, capsys):
     _qualisys(tmp_path / "a.csv")
     assert main(["import", "qualisys-static", str(tmp_path / "a.csv"), "--model", "ur5", "--markers", "3",
@@ -158,6 +170,9 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
                                                     p.read_text().splitlines()) + "\n"), ["--sigma", "0.05"],
      ["cal.csv: duplicated column"]),
     (lambda p: _points(p) or p.write_text(p.read_text() + "\n\n"), ["--sigma", "0.05"], None),  # trailing blanks
+    # an empty label became the pose "C" (sweep 17A; two of them one pose, "joint values that disagree")
+    (lambda p: _points(p) or p.write_text(p.read_text().replace("\n3,", "\n,", 1)), ["--sigma", "0.05"],
+     ["cal.csv: line 4, column pose: empty label"]),
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")

@@ -256,6 +256,27 @@ def test_drawers_stop_at_once_when_the_command_fails():
     assert not process.is_alive() and process.exitcode == -15  # terminated, not left to finish
 
 
+def test_the_drawing_worker_ends_when_the_command_is_killed(tmp_path):
+    # sweep 17A: a calib identify killed (SIGKILL, SIGTERM, SIGHUP) left its figure worker running for good, its
+    # parent 1, holding the command's stdout and stderr (a caller waiting on them hung): it held the command's
+    # end of their pipe too, so the command's death did not end it
+    import os
+    import time
+
+    code = ("import os\nfrom calib.report.drawing import Drawers\nd = Drawers(parallel=True)\n"
+            "print(d._process.pid, flush=True)\nos._exit(9)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    worker = int(done.stdout.split()[0])
+    for _ in range(600):  # it loads matplotlib first, then reads the pipe: gone within a minute on any machine
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(worker, 9)
+    pytest.fail("the drawing worker outlived the command")
+
+
 def test_a_figure_that_fails_is_an_error_naming_it():
     from calib.report.drawing import Drawers
 
@@ -375,3 +396,28 @@ def test_report_of_a_tampered_folder_is_a_one_line_error(out, tmp_path, capsys, 
     assert main(["report", str(folder)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
+
+
+def test_errors_all_exactly_zero_draw_without_warnings():
+    # sweep 17A: a set repeating one pose (every error 0 to the last bit) drew its figures with matplotlib's
+    # "Data has no positive values, and therefore cannot be log-scaled" on stderr, and the correlation of
+    # estimates without uncertainty divided 0 by 0
+    import warnings
+
+    from calib.report import figures
+    from calib.result import RowErrors
+    from identification.identifiability import correlation
+
+    n = 6
+    zero = np.zeros((n, 3))
+    rows = RowErrors(np.array([f"P{k // 3}" for k in range(n)]), np.array(["T1", "T2", "T3"] * 2),
+                     np.arange(2, n + 2), np.zeros(n, bool), zero, zero, np.ones((n, 3)))
+    amap = {"target": "T1", "distance_deg": np.ones(4), "sigma_mm": np.zeros(4), "calibration_sigma_mm": np.zeros(2),
+            "edge_deg": 1.0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for png in (figures.per_pose_errors(rows, "x"), figures.error_vs_distance(rows, "x"),
+                    figures.accuracy_map(amap)):
+            assert png[:4] == b"\x89PNG"
+        c = correlation(np.diag([4.0, 0.0]))
+    assert c[0, 0] == 1.0 and np.isnan(c[1, 1]) and np.isnan(c[0, 1])

@@ -96,12 +96,17 @@ def _draw_all(jobs: list, workers: int) -> dict:
     return out
 
 
-def _serve(conn, workers: int) -> None:
+def _serve(conn, workers: int, parents) -> None:
     """The first worker: matplotlib imported and its fonts loaded, then each job list received drawn (with
-    forks of itself) and sent back, until None."""
+    forks of itself) and sent back, until None, or until the command is gone (killed: ``parents``, its end of
+    the pipe the fork copied, is closed here, so that its death ends the pipe)."""
+    parents.close()
     _figures().empty()
-    while (jobs := conn.recv()) is not None:
-        conn.send(_draw_all(jobs, workers))
+    try:
+        while (jobs := conn.recv()) is not None:
+            conn.send(_draw_all(jobs, workers))
+    except (EOFError, BrokenPipeError):  # the command ended without saying so
+        pass
 
 
 class Drawers:
@@ -116,7 +121,7 @@ class Drawers:
         if parallel:
             context = multiprocessing.get_context("fork")
             self._conn, theirs = context.Pipe()
-            self._process = context.Process(target=_serve, args=(theirs, workers), daemon=True)
+            self._process = context.Process(target=_serve, args=(theirs, workers, self._conn), daemon=True)
             self._process.start()
             theirs.close()
 

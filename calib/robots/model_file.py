@@ -40,7 +40,10 @@ def resolve_model_path(spec: str, base_dir: Path | None = None, where: str = "mo
     path = Path(spec)
     if not path.is_absolute() and base_dir is not None:
         path = base_dir / path
-    if path.suffix not in (".toml", ".urdf") or not path.is_file():
+    if path.is_file() and path.suffix not in (".toml", ".urdf"):
+        raise InputError(f"{where} {spec!r}: not a model: a built-in name ({', '.join(builtin_names())}) or a "
+                         f".toml or .urdf file")
+    if not path.is_file():
         raise InputError(f"{where}: unknown model {spec!r}: neither a built-in ({', '.join(builtin_names())}) "
                          f"nor an existing .toml/.urdf file")
     return path
@@ -61,9 +64,10 @@ JOINT_KEYS = {"mdh": ("name", "type", "alpha", "a", "d", "theta", "beta", "sign"
 REACH = (0.01, 100.0)  # m: the sum of an arm's link lengths, from a desktop arm to a gantry; beyond, a unit mistake
 
 
-def load_model(spec: str | Path, base_dir: Path | None = None) -> RobotModel:
-    """Read a model by built-in name or path (.toml model file; a .urdf alone does not say which chain)."""
-    path = resolve_model_path(str(spec), base_dir)
+def load_model(spec: str | Path, base_dir: Path | None = None, where: str = "model") -> RobotModel:
+    """Read a model by built-in name or path (.toml model file; a .urdf alone does not say which chain);
+    ``where``: what gave it, for the errors (an option's name)."""
+    path = resolve_model_path(str(spec), base_dir, where)
     if path.suffix == ".urdf":
         raise InputError(f"{spec}: a URDF needs base_link, tip_link and joints to make a chain: write a model file "
                          f'with urdf = "{path.name}", base_link, tip_link and joints = [...] (README, "Robot models")')
@@ -312,7 +316,7 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
         spec = name
         hint = (" (the built-in named like the calibrated model, taken by default: give the model the calibration "
                 "started from, e.g. its URDF's model file, with --nominal NAME|PATH)")
-    nominal = load_model(spec, base_dir)
+    nominal = load_model(spec, base_dir, "--nominal" if not hint else "model")
     if nominal.chain.joint_names != calibrated.chain.joint_names:
         raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
                          f"model's {calibrated.chain.joint_names}{hint}")

@@ -35,14 +35,14 @@ from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
 from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
 from identification.flange import flange_functions
-from identification.identifiability import correlated_pairs
+from identification.identifiability import correlated_pairs, correlation
 from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State
 from identification.robust import robust_start
 from identification.selection import select_parameters, unjudged
-from identification.solver import (MAX_OUTLIER_SHARE, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD, Fit, Priors, identify,
-                                   robust_scores)
+from identification.solver import (MAX_OUTLIER_SHARE, MAX_OUTLIER_THRESHOLD, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD,
+                                   Fit, Priors, identify, robust_scores)
 from identification.threads import one_blas_thread
 from identification.uncertainty import within_bound
 
@@ -256,9 +256,11 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     verbose: solver progress on stderr; select: "auto" (model selection by cross-validation at the geometric
     and compliance levels, :mod:`identification.selection`) or "none" (every identifiable parameter).
     """
-    if not (isinstance(outlier_threshold, (int, float)) and MIN_OUTLIER_THRESHOLD <= outlier_threshold < np.inf):
-        raise InputError(f"--outlier-threshold {outlier_threshold!r}: expected a number of robust sigmas of at least "
-                         f"{MIN_OUTLIER_THRESHOLD:g} (below, clean rows are taken for outliers: one in 8 at 2)")
+    if not (isinstance(outlier_threshold, (int, float))
+            and MIN_OUTLIER_THRESHOLD <= outlier_threshold <= MAX_OUTLIER_THRESHOLD):
+        raise InputError(f"--outlier-threshold {outlier_threshold!r}: expected a number of robust sigmas from "
+                         f"{MIN_OUTLIER_THRESHOLD:g} (below, clean rows are taken for outliers: one in 8 at 2) to "
+                         f"{MAX_OUTLIER_THRESHOLD:g} (for no outlier rounds at all: --keep-outliers)")
     if select not in ("auto", "none"):
         raise InputError(f"--select: expected auto or none, got {select!r}")
     if level not in LEVELS:
@@ -537,7 +539,6 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
                 orientation["validation_without_flagged"] = BeforeAfter(
                     AngleStats.of(val.angle_before[~val.outlier]), AngleStats.of(val.angle_after[~val.outlier]))
     est_names = [ps.names[i] for i in after.estimated]
-    std = after.std
     model, meas = mset.model, mset.calibration
     ident = full.identifiability
     return CalibrationResult(
@@ -563,7 +564,7 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
             tuple((ps.names[i], r) for i, r in ident.unidentifiable),
             tuple(correlated_pairs(after.cov, est_names))),
         correlation_names=tuple(est_names),
-        correlation=after.cov / np.outer(std, std),
+        correlation=correlation(after.cov),
         covariance={"names": est_names, "matrix": after.cov.tolist()},
         outliers=_flagged(cal, meas, after.outliers, model.chain.reach, mset.angle_sigma),
         validation_outliers=() if val is None else _flagged(val, mset.validation, np.flatnonzero(val.outlier),
