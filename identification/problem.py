@@ -138,14 +138,6 @@ class _Columns:
         return out
 
 
-def _block_diagonal(blocks: np.ndarray) -> np.ndarray:
-    """(n b, n b) block-diagonal matrix of blocks (n, b, b)."""
-    n, k, _ = blocks.shape
-    out = np.zeros((n, k, n, k))
-    out[np.arange(n), :, np.arange(n), :] = blocks
-    return out.reshape(n * k, n * k)
-
-
 class Evaluation:
     """The model of every row at one state: weighted residuals, and their Jacobian or normal equations.
 
@@ -235,14 +227,15 @@ class Evaluation:
         G[:, 3:] = _skew(self.targets)
         return G
 
-    def normal_equations(self, cols, poses=None) -> tuple[np.ndarray, np.ndarray]:
+    def normal_equations(self, cols, poses=None, each: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
         ``L_j^T r_i`` over the pose's rows, ``sum_k F_k^T L_j^T T_j`` by target, ``sum_i T_j^T [T_j | r_i]``.
-        poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all. On all
-        poses, the columns of equations formed before on a superset of ``cols`` are taken from them (an
+        poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all. each: the
+        equations of every pose of ``poses`` apart, stacks (P, n, n), (P, n) (leave-one-pose-out's folds). On
+        all poses, the columns of equations formed before on a superset of ``cols`` are taken from them (an
         identifiability analysis, the fit's iterations and its covariance ask at the same state in turn)."""
-        if poses is None:
+        if poses is None and not each:
             cols = np.asarray(cols, dtype=int)
             for done, A, g in reversed(self._normal):
                 at = np.searchsorted(done, cols)
@@ -250,12 +243,15 @@ class Evaluation:
                     return A[np.ix_(at, at)], g[at]
             if np.all(np.diff(cols) > 0):  # sorted columns: kept for later requests
                 A, g = self._normal_equations(cols, None)
+                A, g = A[0], g[0]
                 self._normal.append((cols, A, g))
                 return A.copy(), g.copy()
-        return self._normal_equations(cols, poses)
+        A, g = self._normal_equations(cols, poses, each)
+        return (A, g) if each else (A[0], g[0])
 
-    def _normal_equations(self, cols, poses) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`normal_equations` formed anew."""
+    def _normal_equations(self, cols, poses, each: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`normal_equations` formed anew, as stacks (P, n, n), (P, n): P = 1, the sum over the poses, or
+        with ``each`` one per pose."""
         ps = self.problem.ps
         nt, td = len(ps.targets), ps.target_dim
         plan = self.problem._columns(cols)
@@ -272,27 +268,33 @@ class Evaluation:
         Y = np.empty((n_p, 6, n + 1))  # [N_k F_k | b_k]
         np.matmul(N, F, out=Y[:, :, :n])
         Y[:, :, n] = b
-        Z = F.reshape(6 * n_p, n).T @ Y.reshape(6 * n_p, n + 1)
+        if each:  # every pose's own: F_k^T Y_k, its sums per target, ws^2 F_k per target
+            Z, s = np.swapaxes(F, 1, 2) @ Y, S
+            per = lambda k: S[:, :, k, None, None] * F[:, None]  # noqa: E731 - (P, n_targets, 6, n)
+        else:  # their sums: one product over every pose
+            Z, s = (F.reshape(6 * n_p, n).T @ Y.reshape(6 * n_p, n + 1))[None], S.sum(axis=0)[None]
+            per = lambda k: (S[:, :, k].T @ F.reshape(n_p, 6 * n)).reshape(1, nt, 6, n)  # noqa: E731
+        P, m = len(Z), n + nt * td
         # in the order [twist columns, every target column], then the columns asked for
-        A, g = np.zeros((n + nt * td, n + nt * td)), np.zeros(n + nt * td)
-        A[:n, :n], g[:n] = Z[:, :n], Z[:, n]
-        s = S.sum(axis=0)  # per target
-        AT, TT, gT = np.zeros((n, nt, td)), np.zeros((nt, td, td)), np.zeros((nt, td))
-        W = (S[:, :, 0].T @ F.reshape(n_p, 6 * n)).reshape(nt, 6, n)  # sum_k ws^2 F_k, per target
-        AT[:, :, :3] = np.einsum("jan,jab->njb", W, G)  # sum_k F_k^T L_j^T T_j
-        TT[:, [0, 1, 2], [0, 1, 2]] = s[:, :1]
-        gT[:, :3] = s[:, 1:4]
+        A, g = np.zeros((P, m, m)), np.zeros((P, m))
+        A[:, :n, :n], g[:, :n] = Z[:, :, :n], Z[:, :, n]
+        AT, TT, gT = np.zeros((P, n, nt, td)), np.zeros((P, nt, td, td)), np.zeros((P, nt, td))
+        AT[..., :3] = np.einsum("pjan,jab->pnjb", per(0), G)  # sum_k F_k^T L_j^T T_j
+        TT[:, :, [0, 1, 2], [0, 1, 2]] = s[:, :, :1]
+        gT[..., :3] = s[:, :, 1:4]
         if td == 6:
             RtWt = self.Rt @ self.Wt
-            Wa = (S[:, :, 4].T @ F.reshape(n_p, 6 * n)).reshape(nt, 6, n)
-            AT[:, :, 3:] = np.einsum("jan,jab->njb", Wa[:, 3:], RtWt)
-            TT[:, 3:, 3:] = s[:, 4, None, None] * (self.Wt.transpose(0, 2, 1) @ self.Wt)
-            gT[:, 3:] = np.einsum("jab,ja->jb", RtWt, s[:, 5:8])
-        A[:n, n:] = AT.reshape(n, nt * td)
-        A[n:, :n] = A[:n, n:].T
-        A[n:, n:], g[n:] = _block_diagonal(TT), gT.ravel()
-        A, g = A[np.ix_(plan.order, plan.order)], g[plan.order]
-        return 0.5 * (A + A.T), g
+            AT[..., 3:] = np.einsum("pjan,jab->pnjb", per(4)[:, :, 3:], RtWt)
+            TT[:, :, 3:, 3:] = s[:, :, 4, None, None] * (self.Wt.transpose(0, 2, 1) @ self.Wt)
+            gT[..., 3:] = np.einsum("jab,pja->pjb", RtWt, s[:, :, 5:8])
+        A[:, :n, n:] = AT.reshape(P, n, nt * td)
+        A[:, n:, :n] = np.swapaxes(A[:, :n, n:], 1, 2)
+        for j in range(nt):  # the targets' blocks: each target's own
+            t = slice(n + j * td, n + (j + 1) * td)
+            A[:, t, t] = TT[:, j]
+        g[:, n:] = gT.reshape(P, nt * td)
+        A, g = A[:, plan.order][:, :, plan.order], g[:, plan.order]
+        return 0.5 * (A + np.swapaxes(A, 1, 2)), g
 
     def pose_information(self, cols, factor: np.ndarray) -> np.ndarray:
         """``sum_k factor_k K_k^T K_k`` ((n, n)) on the columns ``cols`` (n parameter indices), K_k the sum of the

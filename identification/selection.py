@@ -150,13 +150,19 @@ def _folds(problem: Problem, active: np.ndarray, grouping: str = "pose") -> list
 def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, folds) -> tuple:
     """The folds' sums as stacks (A (F, n, n), g (F, n), c (F,), n (F,)): the normal equations of each fold's rows
     on ``cols``, their squared residual and coordinate count, from one evaluation of the model (sums per pose,
-    no Jacobian formed)."""
+    no Jacobian formed; folds of one pose each, as one stack of every pose's equations)."""
     ev = problem.evaluate(state, weights)
-    r = ev.r.reshape(problem.m, problem.n_res)
-    A, g = zip(*(ev.normal_equations(cols, poses) for poses, _ in folds))
-    c = np.array([float(np.sum(r[mask] * r[mask])) for _, mask in folds])
-    n = np.array([int(mask.sum()) * problem.n_res for _, mask in folds], dtype=float)
-    return np.stack(A), np.stack(g), c, n
+    if all(len(poses) == 1 for poses, _ in folds):
+        A, g = ev.normal_equations(cols, np.array([poses[0] for poses, _ in folds]), each=True)
+    else:
+        A, g = (np.stack(x) for x in zip(*(ev.normal_equations(cols, poses) for poses, _ in folds)))
+    which = np.full(problem.m, -1)  # each row's fold
+    for f, (_, mask) in enumerate(folds):
+        which[mask] = f
+    r = ev.r.reshape(problem.m, problem.n_res)[which >= 0]
+    c = np.bincount(which[which >= 0], np.einsum("ij,ij->i", r, r), minlength=len(folds))
+    n = np.bincount(which[which >= 0], minlength=len(folds)).astype(float) * problem.n_res
+    return A, g, c, n
 
 
 def _cross_validation(sums: tuple, scale: np.ndarray, prior: np.ndarray, keep: np.ndarray | None = None) -> tuple:

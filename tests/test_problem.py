@@ -273,6 +273,20 @@ def test_normal_equations_match_the_jacobian(name, target_dim):
         Jp = Jc[rows]
         np.testing.assert_allclose(A, Jp.T @ Jp, rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ Jc).max())
         np.testing.assert_allclose(g, Jp.T @ r[rows], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ r).max())
+        # each pose's apart (leave-one-pose-out's folds): its own rows
+        A, g = ev.normal_equations(cols, poses, each=True)
+        for k, pose in enumerate(poses):
+            own = np.flatnonzero(np.repeat(pb.pose == pose, pb.n_res))
+            np.testing.assert_allclose(A[k], Jc[own].T @ Jc[own], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ Jc).max())
+            np.testing.assert_allclose(g[k], Jc[own].T @ r[own], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ r).max())
+    # a registration's columns from an evaluation without the flange Jacobians: the base's twists formed from
+    # the flange poses (Evaluation.twists), the same equations
+    cols = np.r_[ps.base, targets]
+    bare = Evaluation(pb, st2, pb.row_weights(w), jacobian=False)
+    A, g = bare.normal_equations(cols)
+    assert bare._F is None
+    np.testing.assert_allclose(A, J[:, cols].T @ J[:, cols], rtol=1e-10, atol=1e-10 * np.abs(A).max())
+    np.testing.assert_allclose(g, J[:, cols].T @ r, rtol=1e-10, atol=1e-10 * np.abs(g).max())
 
 
 def test_evaluation_without_jacobian_gets_it_on_demand():

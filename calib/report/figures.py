@@ -69,12 +69,14 @@ def _png(fig: Figure) -> bytes:
 
 def _log_ticks(ax, axis: str = "y") -> None:
     """Plain-number labels on a log axis (0.01, 0.02, 0.05, ... mm): at 1 to 9 of each decade when the axis spans
-    at most one decade, at 1, 2 and 5 up to four, else at each decade (matplotlib's default labels only the
-    powers of ten, and a range within one decade had one label or none). Call after the limits are set."""
+    at most half a decade, at 1, 2, 3 and 5 up to one and a half, at 1, 2 and 5 up to four, else at each decade
+    (matplotlib's default labels only the powers of ten, and a range within one decade had one label or none).
+    Call after the limits are set."""
     scale_axis = ax.yaxis if axis == "y" else ax.xaxis
     lo, hi = ax.get_ylim() if axis == "y" else ax.get_xlim()
     span = np.log10(hi / lo)
-    subs = np.arange(1.0, 10.0) if span <= 1 else (1.0, 2.0, 5.0) if span <= 4 else (1.0,)
+    subs = (np.arange(1.0, 10.0) if span <= 0.5 else (1.0, 2.0, 3.0, 5.0) if span <= 1.5
+            else (1.0, 2.0, 5.0) if span <= 4 else (1.0,))
     scale_axis.set_major_locator(LogLocator(base=10, subs=subs))
     scale_axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
     scale_axis.set_minor_formatter(NullFormatter())
