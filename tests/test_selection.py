@@ -22,6 +22,17 @@ from identification.solver import identify, levenberg_marquardt
 SEEDS = range(3)
 
 
+def _virtual_problem(robot: str, n: int, seed: int):
+    """(the seeded generator, joints q (n, dof), problem, parameter set) of a virtual cell of ``robot`` measured
+    at n random poses (3 targets each, the nominal model's)."""
+    rng = np.random.default_rng(seed)
+    cell = make_cell(load_model(robot), rng, PRESETS["default"])
+    q = random_poses(cell, n, rng)
+    pose, tn, xyz = measure(cell, q, rng)
+    ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
+    return rng, q, Problem(cell.nominal.chain, ps, cell_data(cell, q[pose], xyz, tn)), ps
+
+
 @pytest.mark.parametrize("robot", ["aubo_i5", "ur5", "abb_irb120"])
 def test_few_poses_sparse_errors_selection_predicts_better(robot):
     """12 poses, 5 parameters in error: the selected model predicts hidden poses better than the full set."""
@@ -54,14 +65,8 @@ def test_the_significant_rule_keeps_at_least_what_the_least_error_rule_keeps():
 def test_leave_one_pose_out_matches_refitting_without_the_pose():
     """The one-step re-solve of each fold equals a refit without the pose to a small fraction (the model is
     nearly linear over a fold's change)."""
-    rng = np.random.default_rng(4)
-    cell = make_cell(load_model("ur5"), rng, PRESETS["default"])
-    q = random_poses(cell, 15, rng)
-    pose, tn, xyz = measure(cell, q, rng)
-    chain = cell.nominal.chain
-    ps = parameter_set(chain, cell.nominal.targets, 3)
-    pb = Problem(chain, ps, cell_data(cell, q[pose], xyz, tn))
-    fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "geometric"))
+    _, _, pb, ps = _virtual_problem("ur5", 15, 4)
+    fit = identify(pb, State(ps.nominal.copy()), free_mask(pb.chain, ps, "geometric"))
     folds = _folds(pb, fit.weights > 0)
     assert len(folds) == 15  # leave-one-pose-out
     cv, _, _, _ = _cross_validation(_fold_sums(pb, fit.state, fit.weights, fit.estimated, folds),
@@ -77,13 +82,8 @@ def test_leave_one_pose_out_matches_refitting_without_the_pose():
 def test_the_path_solved_as_one_stack_matches_each_model_solved_alone():
     # many poses: every model of the path from the full fit's sums at once (held columns padded); each model
     # alone: its own columns' sums, the held ones' effect moved into g and c by hand, priors on two columns
-    rng = np.random.default_rng(5)
-    cell = make_cell(load_model("abb_irb120"), rng, PRESETS["default"])
-    q = random_poses(cell, 30, rng)
-    pose, tn, xyz = measure(cell, q, rng)
-    ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
-    pb = Problem(cell.nominal.chain, ps, cell_data(cell, q[pose], xyz, tn))
-    fit = identify(pb, State(ps.nominal.copy()), free_mask(cell.nominal.chain, ps, "geometric"))
+    rng, q, pb, ps = _virtual_problem("abb_irb120", 30, 5)
+    fit = identify(pb, State(ps.nominal.copy()), free_mask(pb.chain, ps, "geometric"))
     est = fit.estimated
     folds = [(g, np.isin(pb.pose, g)) for g in np.array_split(np.arange(pb.n_poses), 6)]
     sums = _fold_sums(pb, fit.state, fit.weights, est, folds)
@@ -121,12 +121,7 @@ def test_workspace_clusters_are_regions_of_the_joint_space():
 
 
 def test_workspace_folds_hold_whole_poses_and_cover_every_row():
-    rng = np.random.default_rng(5)
-    cell = make_cell(load_model("ur5"), rng, PRESETS["default"])
-    q = random_poses(cell, 23, rng)
-    pose, tn, xyz = measure(cell, q, rng)
-    ps = parameter_set(cell.nominal.chain, cell.nominal.targets, 3)
-    pb = Problem(cell.nominal.chain, ps, cell_data(cell, q[pose], xyz, tn))
+    _, q, pb, ps = _virtual_problem("ur5", 23, 5)
     active = np.ones(pb.m, bool)
     folds = _folds(pb, active, "workspace")
     assert 2 <= len(folds) <= 10
