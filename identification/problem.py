@@ -424,6 +424,7 @@ class Problem:
         self.target_rows = [np.flatnonzero(self.target == j) for j in range(nt)]
         self._plans = {}
         self._cache = None
+        self._poses = None  # the flange poses last evaluated, by the kinematic and compliance values
         # the functions built (or loaded) and mapped over the poses now, not at the first evaluation
         self._maps = {name: Mapped(self.fun, name, self.n_poses) for name in FlangeFunctions.NAMES}
 
@@ -461,11 +462,16 @@ class Problem:
         name = "flange_jacobian" if jacobian else "flange"
         x = np.asarray(state.x, dtype=float)
         kin = x[self.ps.kin]
+        pose_key = kin.tobytes() + x[self.ps.compliance].tobytes()  # what the flange poses depend on
+        if not jacobian and self._poses is not None and self._poses[0] == pose_key:
+            return self._poses[1], self._poses[2], None  # a registration's fit moves no joint: the same poses
         args = [self._q, self._tau, flat(kin), flat(x[self.ps.compliance]), self.fun.trig(kin)]
         if jacobian:
             args += [flat(_base_rotation(self.ps, state).T.ravel()), flat(_rpy_rates(x[self.ps.base][3:]).T.ravel())]
         out = self._maps[name](*args)
-        return out[0], out[1].reshape(self.n_poses, 3), (out[2] if jacobian else None)
+        R, p = out[0], out[1].reshape(self.n_poses, 3)
+        self._poses = (pose_key, R, p)
+        return R, p, (out[2] if jacobian else None)
 
     def flange_rows(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flange rotations (m, 3, 3) and positions (m, 3) of every row in the robot base frame at parameters
