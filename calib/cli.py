@@ -412,7 +412,7 @@ def cmd_register(args) -> None:
     print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:10.4f}")
     print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res, NOISE_FLOOR)):.3g} deg (1 sigma "
           f"from the residuals, at least {NOISE_FLOOR * 1e3:g} mm per coordinate, about its weakest axis)")
-    if (odd := odd_point(base, meas)) is not None:
+    if (odd := odd_point(base, meas, noise_floor=NOISE_FLOOR)) is not None:
         k, miss, rest = odd
         print(f"warning: {args.points}: point {labels[k]} is {miss / f:.4g} {args.unit} from where the other points "
               f"put it (they register to {rest / f:.3g} {args.unit} RMS): a point taught or measured wrongly?",

@@ -235,18 +235,30 @@ def apply_transform(T, points) -> np.ndarray:
     return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
 
 
-def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3) -> tuple[int, float, float] | None:
+def _registration_jacobian(q: np.ndarray) -> np.ndarray:
+    """(n, 3, 6) each point's Jacobian ``[I, -[q]x]`` of a rigid registration (a translation, a small rotation)
+    at its registered position q (n, 3) about the origin."""
+    J = np.zeros((len(q), 3, 6))
+    J[:, :, :3] = np.eye(3)
+    J[:, :, 3:] = -np.swapaxes(np.cross(q[:, None, :], np.eye(3)), 1, 2)  # -[q]x: column j is q x e_j
+    return J
+
+
+def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3,
+              noise_floor: float = 0.0) -> tuple[int, float, float] | None:
     """The one paired point a rigid registration of the others does not explain: (index, its distance from
     where the registration of the others puts it, those others' RMS residual), when clean points would show so
     large a distance at some point with probability below ``p``; None otherwise, and with fewer than 5 points
-    (any 3 register exactly: which of 4 is off cannot be told). Any length unit, the same for both (n, 3) arrays.
+    (any 3 register exactly: which of 4 is off cannot be told). Any length unit, the same for both (n, 3)
+    arrays; ``noise_floor``: the least noise per coordinate the points are taken to have (typed points that fit
+    exactly but for a rounding are not flagged for it).
 
-    From the registration of every point, linearised (parameters: a translation and a small rotation, each
-    point's Jacobian ``[I, -[R p]x]``): a point's residual left out of the fit is ``(I - H_kk)^-1 e_k`` (H_kk its
-    3 x 3 block of the hat matrix), of covariance ``s^2 (I - H_kk)^-1``, the others' scatter ``s^2`` from their
-    own residuals (the RSS less ``e_k^T (I - H_kk)^-1 e_k``, 3 (n - 1) - 6 degrees of freedom): an F-test of 3
-    against those, at ``p / n`` for each point (the largest of n tested; a fixed p per point flagged 4-5 % of
-    clean registrations, the registration's own uncertainty at the point also left out)."""
+    The candidate is the point of largest left-out residual, from the registration of every point linearised
+    (the residual left out ``(I - H_kk)^-1 e_k``, H_kk its 3 x 3 block of the hat matrix: n points in one pass).
+    It is then tested against the registration of the others, done again: its distance ``d`` from where they put
+    it, of covariance ``s^2 (I + J_k A^-1 J_k^T)`` (A: the others' information, s^2 their scatter, 3 (n - 1) - 6
+    degrees of freedom), in an F-test of 3 against those at ``p / n`` (the largest of n; a fixed p per point,
+    the registration's own uncertainty at the point left out, flagged 4-5 % of clean registrations)."""
     from scipy.special import fdtri  # 0.2 s to import: only where points are registered
 
     n = len(source)
@@ -255,19 +267,23 @@ def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3) -> tuple[
     T = register_points(source, target)
     q = source @ T[:3, :3].T
     e = q + T[:3, 3] - target
-    J = np.zeros((n, 3, 6))
-    J[:, :, :3] = np.eye(3)
-    J[:, :, 3:] = -np.swapaxes(np.cross(q[:, None, :], np.eye(3)), 1, 2)  # -[q]x: column j is q x e_j
+    J = _registration_jacobian(q)
     H = np.einsum("nij,jk,nlk->nil", J, np.linalg.pinv(np.einsum("nij,nik->jk", J, J)), J)
-    left_out = np.einsum("nij,nj->ni", np.linalg.pinv(np.eye(3) - H), e)  # each point's residual, left out
-    share = np.einsum("ni,ni->n", e, left_out)  # e_k^T (I - H_kk)^-1 e_k: what leaving it out takes off the RSS
+    left_out = np.einsum("nij,nj->ni", np.linalg.pinv(np.eye(3) - H), e)
+    k = int(np.argmax(np.einsum("ni,ni->n", e, left_out)))  # e_k^T (I - H_kk)^-1 e_k: what leaving it out saves
+    others = np.arange(n) != k
+    Tk = register_points(source[others], target[others])
+    qk = source @ Tk[:3, :3].T
+    left = qk[others] + Tk[:3, 3] - target[others]
+    miss = qk[k] + Tk[:3, 3] - target[k]
     dof = 3 * (n - 1) - 6
-    others = np.maximum(float(np.sum(e ** 2)) - share, 0.0)
-    F = share / 3 / np.maximum(others / dof, 1e-300)
-    k = int(np.argmax(F))
-    if F[k] <= fdtri(3, dof, 1 - p / n):
+    s2 = max(float(np.sum(left ** 2)) / dof, noise_floor ** 2, 1e-300)
+    Jo = _registration_jacobian(qk[others])
+    Jk = _registration_jacobian(qk[k:k + 1])[0]
+    V = np.eye(3) + Jk @ np.linalg.pinv(np.einsum("nij,nik->jk", Jo, Jo)) @ Jk.T
+    if float(miss @ np.linalg.solve(V, miss)) / 3 / s2 <= fdtri(3, dof, 1 - p / n):
         return None
-    return k, float(np.linalg.norm(left_out[k])), float(np.sqrt(others[k] / (n - 1)))
+    return k, float(np.linalg.norm(miss)), float(np.sqrt(np.sum(left ** 2) / (n - 1)))
 
 
 def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> float:

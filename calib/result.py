@@ -13,9 +13,11 @@
      "correlated": [{"a", "b", "rho"}]}, "correlation": {"names", "matrix"}, "outliers": [{"pose", "target",
      "row", "residual_mm", "kind"}], "validation_outliers": [...], "statistics": {"sigma_hat", "dof",
      "outlier_threshold" (robust sigmas; null with --keep-outliers; absent before it was written),
-     "instrument_sigma_mm", "pose_noise": null or {"within", "shared", "within_mm", "shared_mm", "rows",
-     "poses"} (sets with several rows per pose, targets or samples: the error the rows of a pose share and the
-     rest, unit weight and mm; the covariance then allows for the shared part)}, "solver": {"iterations",
+     "instrument_sigma_mm" (the calibration rows' median sigma), "validation_sigma_mm" (the validation rows';
+     null without them; absent before it was written), "pose_noise": null or {"within", "shared", "within_mm",
+     "shared_mm", "rows", "poses"} (sets with several rows per pose, targets or samples: the error the rows of a
+     pose share and the rest, unit weight and mm; the covariance then allows for the shared part)}, "solver":
+     {"iterations",
      "status", "message", "cost_initial", "cost_final",
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},
      "provenance": {"inputs", "version", "command", "date"}, "observability": {O1..O5, D, A, E} (of the

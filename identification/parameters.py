@@ -62,6 +62,13 @@ class ParameterSet:
         start = self.n_kin + 6 + len(self.targets) * self.target_dim
         return slice(start, self.size)
 
+    def is_target_position(self) -> np.ndarray:
+        """(p,) mask of the targets' position coordinates (not their rotations, whose reference is the state's)."""
+        mask = np.zeros(self.size, bool)
+        for i in range(len(self.targets)):
+            mask[self.target(i).start:self.target(i).start + 3] = True
+        return mask
+
     def is_frame(self) -> np.ndarray:
         """(p,) mask of base-frame and target parameters (always estimated)."""
         mask = np.zeros(self.size, bool)

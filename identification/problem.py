@@ -236,7 +236,8 @@ class Evaluation:
         all poses, the columns of equations formed before on a superset of ``cols`` are taken from them (an
         identifiability analysis, the fit's iterations and its covariance ask at the same state in turn)."""
         if poses is None and not each:
-            cols = np.asarray(cols, dtype=int)
+            cols = np.array(cols, dtype=int)  # a copy: the key the equations are kept under is not the caller's
+            cols.flags.writeable = False
             for done, A, g in reversed(self._normal):
                 at = np.searchsorted(done, cols)
                 if np.all(at < len(done)) and np.array_equal(done[np.minimum(at, len(done) - 1)], cols):
@@ -470,6 +471,7 @@ class Problem:
             args += [flat(_base_rotation(self.ps, state).T.ravel()), flat(_rpy_rates(x[self.ps.base][3:]).T.ravel())]
         out = self._maps[name](*args)
         R, p = out[0], out[1].reshape(self.n_poses, 3)
+        R.flags.writeable = p.flags.writeable = False  # shared by the evaluations at these joints
         self._poses = (pose_key, R, p)
         return R, p, (out[2] if jacobian else None)
 

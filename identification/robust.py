@@ -4,7 +4,9 @@ A least-squares registration lets every row pull the instrument frame and the ta
 the rows are gross errors (mis-tracked marker bodies, a reflector swapped, a beam break), they pull it until
 no row stands out and the outlier rule finds nothing. Least trimmed squares (Rousseeuw 1984) fits the frame
 and the targets to the h rows it fits best, h just over half of them, so that a minority of gross errors,
-whatever their size, cannot move it. It is computed the FAST-LTS way (Rousseeuw & Van Driessen 2006): frames
+whatever their size, cannot move it (at the kinematics it is given: gross errors no larger than those
+kinematics' own error, about 1 mm for a nominal model, are not told from it; README, "Its limit"). It is
+computed the FAST-LTS way (Rousseeuw & Van Driessen 2006): frames
 from random triples of rows (current targets, Kabsch) and from the plain least-squares start, concentration
 steps (refit on the h best rows, repeat) from each, ranked on a subsample of the rows when there are many, the
 best few carried to convergence: until the trimmed cost falls by less than the noise of the scale it sets (a
@@ -12,7 +14,9 @@ tenth of the robust sigma's standard error; with kinematic errors not yet fitted
 steps, the rows it trims already chosen). All trials are concentrated together, as stacks of frames. On a set
 of more than ``SUBSET`` rows, the trials and their convergence use a seeded subsample of that many, and every
 row is then judged by the best (that frame only decides which rows start excluded, at ``threshold`` robust
-sigmas; the start is then registered on every row kept).
+sigmas; the start is then registered on every row kept); a target with fewer than ``FEW`` rows in the subsample,
+which the trials could not place, is first placed by the median of its rows brought into the flange frame by
+that frame (a sparse target kept its start value, and every row of it was excluded).
 
 Rows whose error norm exceeds ``threshold`` robust sigmas of that fit start excluded; the robust sigma of a
 coordinate is the median error norm / 1.538 (the median of the norm of an isotropic normal 3-vector). The
@@ -40,6 +44,7 @@ CONVERGED = 0.2  # a concentration has converged when the robust sigma it sets f
 # its own standard error, 1 / sqrt(2 h) of itself for h rows (the trimmed cost then by 0.2 / sqrt(2 h))
 SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
 SEED = 0  # the trials are reproducible
+FEW = 3  # rows of a target in the subsample below which the trials cannot place it (3 coordinates each)
 
 
 def robust_start(problem: Problem, state: State, weights, threshold: float) -> tuple[State, np.ndarray]:
@@ -108,13 +113,17 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     top = np.argsort(cost, kind="stable")[:KEEP]
     cost, R, t, tg = concentrate(R[top], t[top], tg[top], sub, MAX_STEPS)  # every row is judged by the best
     b = int(np.argmin(cost))
-    e = error(R[b:b + 1], t[b:b + 1], tg[b:b + 1], np.arange(problem.m))[0]
+    tg_b = tg[b].copy()
+    for j in range(nt):  # a target the subsample barely saw: placed by the median of its rows under that frame
+        if np.count_nonzero(d.target[sub] == j) < FEW and len(rows := idx[d.target[idx] == j]):
+            tg_b[j] = np.median(np.einsum("nji,nj->ni", FR[rows], (d.xyz[rows] - t[b]) @ R[b] - Fp[rows]), axis=0)
+    e = error(R[b:b + 1], t[b:b + 1], tg_b[None], np.arange(problem.m))[0]
     sigma = np.median(e[idx]) / NORM_MEDIAN
     keep = active & (e <= threshold * max(sigma, 1e-300))
     x = state.x.copy()
     x[ps.base] = np.concatenate([t[b], np.zeros(3)])
     for i in range(nt):
-        x[ps.target(i).start:ps.target(i).start + 3] = tg[b, i]
+        x[ps.target(i).start:ps.target(i).start + 3] = tg_b[i]
     start = initial_state(problem, State(x, R[b], state.R0t), keep, flange=flange)
     if problem.six_dof:  # the probe's orientation rows by the same rule, about the targets' robust mean rotation
         angle = np.linalg.norm(so3_log(np.swapaxes(problem.predict(start)[1], 1, 2) @ d.R), axis=-1)

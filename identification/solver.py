@@ -81,7 +81,7 @@ class Fit:
         return np.sqrt(np.diag(self.cov))
 
 
-def _prior_rows(x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> tuple[np.ndarray, np.ndarray]:
+def prior_rows(x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> tuple[np.ndarray, np.ndarray]:
     """Prior residuals ``(x - mean) / sigma`` (k,) and their Jacobian (k, len(cols)) w.r.t. x[cols]."""
     if priors is None:
         return np.zeros(0), np.zeros((0, len(cols)))
@@ -91,7 +91,7 @@ def _prior_rows(x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> tuple
 
 def _cost(r: np.ndarray, x: np.ndarray, cols: np.ndarray, priors: Priors | None) -> float:
     """0.5 |r|^2 of the data rows r and the prior rows at x."""
-    pr = _prior_rows(x, cols, priors)[0]
+    pr = prior_rows(x, cols, priors)[0]
     return 0.5 * (float(r @ r) + float(pr @ pr))
 
 
@@ -122,7 +122,7 @@ def levenberg_marquardt(problem: Problem, state: State, cols: np.ndarray, weight
     for it in range(1, max_iter + 1):
         A, g = ev.normal_equations(cols)  # J^T J, J^T r of the data rows
         if priors is not None:
-            pr, Jp = _prior_rows(state.x, cols, priors)
+            pr, Jp = prior_rows(state.x, cols, priors)
             A, g = A + Jp.T @ Jp, g + Jp.T @ pr
         A, g = A * scale2, g * scale  # scaled variables: A = S J^T J S, g = S J^T r
         D = np.maximum(np.diag(A), D if D is not None else 0.0)
@@ -291,7 +291,7 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     dof = m - len(estimated)
     rss = float(ev.r @ ev.r)
     sigma_hat = float(np.sqrt(rss / dof)) if dof > 0 else float("nan")
-    _, Jp = _prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
+    _, Jp = prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
     P = Jp.T @ Jp
     try:
         noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
@@ -342,9 +342,7 @@ def _targets_held_at_nominal(ps, state: State, free: np.ndarray, estimated: np.n
     """``state`` with the target coordinates that are free but not identified (a SCARA's target heights along
     its parallel axes, which the base's height takes up) at their nominal values: the start's registration left
     them wherever its rounds stopped, and an unidentified parameter is held at nominal."""
-    held = np.setdiff1d(np.flatnonzero(free), estimated)
-    t = held - (ps.n_kin + 6)
-    held = held[(t >= 0) & (held < ps.compliance.start) & (t % ps.target_dim < 3)]  # positions (rotations: R0t)
+    held = np.setdiff1d(np.flatnonzero(free & ps.is_target_position()), estimated)  # (a rotation's reference: R0t)
     if not len(held) or np.array_equal(state.x[held], ps.nominal[held]):
         return state
     x = state.x.copy()

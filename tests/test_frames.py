@@ -377,6 +377,11 @@ def test_odd_point_false_alarms_and_its_left_out_residual():
     assert k == 3 and miss == pytest.approx(np.linalg.norm(apply_transform(Tk, base[k]) - meas[k]), rel=1e-4)
     left = apply_transform(Tk, base[others]) - meas[others]
     assert rest == pytest.approx(np.sqrt(np.mean(np.sum(left ** 2, axis=1))), rel=1e-4)
+    # typed points, exact but for a 1 um rounding of one: flagged against a scatter of 1e-16, not against the
+    # noise any instrument has (review of stop 26)
+    exact = apply_transform(T, base)
+    exact[2] += 1e-6
+    assert odd_point(base, exact) is not None and odd_point(base, exact, noise_floor=1e-5) is None
 
 
 def test_rotation_mean_ignores_a_minority_of_wrong_rotations():

@@ -338,6 +338,11 @@ def test_the_noise_floor_counts_the_distance_term(tmp_path):
     r = calibrate(load_set(d), select="none")
     assert r.status != "failed", r.reasons
     assert 0.0095 < r.statistics["instrument_sigma_mm"] < 0.011
+    assert 0.0095 < r.statistics["validation_sigma_mm"] < 0.011
+    from calib.report.page import build
+
+    floor = np.sqrt(3) * r.statistics["validation_sigma_mm"]  # the report's verdict line: the same floor
+    assert f"the instrument's noise floor ({floor:.3f} mm RMS per point)" in build(r)["report.md"]
 
 
 def test_a_held_target_height_stays_at_nominal_and_its_influence_is_said(tmp_path):

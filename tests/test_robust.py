@@ -122,3 +122,34 @@ def test_clean_rows_of_a_small_set_are_all_kept(tmp_path, robot, poses, seed):
     kept = calibrate(mset, select="none", keep_outliers=True)
     assert r.outliers == () and r.validation.after.rms_mm == pytest.approx(kept.validation.after.rms_mm, rel=1e-6)
     assert r.validation.after.rms_mm < 0.15
+
+
+def test_a_target_the_subsample_missed_is_placed_before_its_rows_are_judged():
+    # review of stop 26: the trials converge on a 600-row subsample; a target measured in 4 rows outside it kept
+    # its start value (20 mm off) in every trial, and all its rows started excluded
+    from numpy.random import default_rng
+
+    from calib.frames import rpy_to_matrix
+    from calib.robots.model_file import load_model
+    from identification.parameters import parameter_set
+    from identification.problem import Data, Problem, State
+    from identification.robust import SEED, SUBSET, robust_start
+
+    model = load_model("ur5")
+    rng = np.random.default_rng(0)
+    m = 2000
+    q = rng.uniform(-2, 2, (m, 6))
+    truth = {"T1": np.array([0.0, 0.0, 0.05]), "T2": np.array([0.08, 0.0, 0.03])}
+    ps = parameter_set(model.chain, {"T1": truth["T1"], "T2": truth["T2"] + [0, 0, 0.02]}, 3)
+    sub = np.sort(default_rng(SEED).choice(np.arange(m), SUBSET, replace=False))  # robust_start's own draw
+    few = np.setdiff1d(np.arange(m), sub)[:4]
+    names = np.array(["T1"] * m)
+    names[few] = "T2"
+    x = ps.nominal.copy()
+    x[ps.target(1)] = truth["T2"]
+    c, _ = Problem(model.chain, ps, Data.from_rows(q, np.zeros((m, 3)), 1e-5, names, list(truth))).predict(State(x))
+    xyz = c @ rpy_to_matrix([0.1, -0.05, 0.4]).T + [2.0, 1.0, 0.3] + 1e-5 * rng.normal(size=(m, 3))
+    pb = Problem(model.chain, ps, Data.from_rows(q, xyz, 1e-5, names, list(truth)))
+    st, w = robust_start(pb, State(ps.nominal.copy()), None, 5.0)
+    assert w[few].sum() == 4 and w.sum() == m
+    np.testing.assert_allclose(st.x[ps.target(1)], truth["T2"], atol=1e-5)

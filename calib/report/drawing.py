@@ -105,7 +105,7 @@ def _serve(conn, workers: int, parents) -> None:
     try:
         while (jobs := conn.recv()) is not None:
             conn.send(_draw_all(jobs, workers))
-    except (EOFError, BrokenPipeError):  # the command ended without saying so
+    except (EOFError, OSError):  # the command ended without saying so (its pipe closed, broken or reset)
         pass
 
 

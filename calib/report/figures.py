@@ -82,15 +82,18 @@ def _log_ticks(ax, axis: str = "y") -> None:
     scale_axis.set_minor_formatter(NullFormatter())
 
 
-def _log_scale(ax, values, room: float = 0.0) -> None:
+def _log_scale(ax, values, label: str, room: float = 0.0) -> None:
     """A log y axis with :func:`_log_ticks` when ``values`` hold a positive number (else the axis stays linear:
-    errors all exactly zero, a set repeating one pose), ``room`` (a fraction of its decades) added above."""
+    errors all exactly zero, a set repeating one pose), ``room`` (a fraction of its decades) added above; the
+    axis ``label`` says "(log)" when it is."""
     if not np.any(np.asarray(values) > 0):
+        ax.set_ylabel(label)
         return
     ax.set_yscale("log")
     lo, hi = ax.get_ylim()
     ax.set_ylim(lo, hi * (hi / lo) ** room)
     _log_ticks(ax)
+    ax.set_ylabel(f"{label} (log)")
 
 
 def _legend_beside(ax, fig: Figure, room: float, **kw) -> None:
@@ -163,8 +166,7 @@ def per_pose_errors(res: RowErrors, title: str, flagged: str = "excluded from th
             ax.annotate(str(poses[k]), (x[k], a[k]), fontsize=7, xytext=(0, 4 + 9 * level),
                         textcoords="offset points", ha="center")
         ax.set_xlabel(f"pose, measurement order ({len(poses)} poses in {BINS} bins; the {WORST} worst after named)")
-    _log_scale(ax, np.r_[a, b], 0.35 if out.any() else 0.05)  # room above the dots: the flagged poses' names
-    ax.set_ylabel("largest target error, mm (log)")
+    _log_scale(ax, np.r_[a, b], "largest target error, mm", 0.35 if out.any() else 0.05)  # room: flagged names
     ax.set_title(title, y=TITLE_Y)
     _legend_beside(ax, fig, 0.17, fontsize=8)
     return _png(fig)
@@ -244,9 +246,10 @@ def error_vs_distance(res: RowErrors, title: str) -> bytes:
         y = na[~keep] if len(r) <= POINTS_MAX else np.log10(np.maximum(na[~keep], 1e-6))
         ax.scatter(r[~keep], y, s=20, color=OUTLIER, label="flagged (excluded from the fit)")
     if len(r) <= POINTS_MAX:
-        _log_scale(ax, np.r_[nb, na])
+        _log_scale(ax, np.r_[nb, na], "position error, mm")
+    else:
+        ax.set_ylabel("position error, mm (log)")
     ax.set_xlabel("distance from the base origin, mm")
-    ax.set_ylabel("position error, mm (log)")
     ax.set_title(title, y=TITLE_Y)
     _legend_beside(ax, fig, 0.2, fontsize=8)
     return _png(fig)
@@ -307,9 +310,8 @@ def accuracy_map(amap: dict) -> bytes:
         ax.scatter(amap["validation_distance_deg"], amap["validation_sigma_mm"], s=14, color=OUTLIER, marker="^",
                    label="validation poses")
     ax.axvline(amap["edge_deg"], color=BEFORE, ls="--", lw=1, label="extrapolation begins")
-    _log_scale(ax, np.r_[amap["sigma_mm"], amap["calibration_sigma_mm"]])
+    _log_scale(ax, np.r_[amap["sigma_mm"], amap["calibration_sigma_mm"]], f"predicted 1-sigma at {amap['target']}, mm")
     ax.set_xlabel("RMS joint distance to the nearest calibration pose, deg")
-    ax.set_ylabel(f"predicted 1-sigma at {amap['target']}, mm")
     ax.set_title("predicted accuracy of the calibrated model (its own uncertainty, no instrument noise)", y=TITLE_Y)
     _legend_beside(ax, fig, 0.27, fontsize=7)
     return _png(fig)

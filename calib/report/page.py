@@ -76,10 +76,11 @@ IDENTIFIABILITY = ("Identifiable (rank): the parameters the poses determine (the
                    "tolerance of combinations of theirs); free candidates: those the level frees; condition "
                    "number: of the Jacobian with each column scaled to its parameter's typical error (1 mm, 1 "
                    "mrad) and each row to its sigma. The indices are of the kinematic parameters' information "
-                   "once the frames and targets are marginalised, in those units, with singular values s_1 >= "
-                   "... >= s_p over m rows: O1 = (s_1 ... s_p)^(1/p) / sqrt(m), O2 = s_p / s_1, O3 = s_p, O4 = "
-                   "s_p^2 / s_1, O5 = 1 / sum(1 / s_i^2); D = det^(1/p), A = trace of the inverse (the summed "
-                   "variances), E = the smallest eigenvalue (calib design's criteria). Larger is better, but A.")
+                   "once the others (frames, targets, compliances) are marginalised, in those units, with singular "
+                   "values s_1 >= ... >= s_p and m measured coordinates: O1 = (s_1 ... s_p)^(1/p) / sqrt(m), "
+                   "O2 = s_p / s_1, O3 = s_p, O4 = s_p^2 / s_1, O5 = 1 / sum(1 / s_i^2); D = det^(1/p), A = trace "
+                   "of the inverse (the summed variances), E = the smallest eigenvalue (calib design's criteria). "
+                   "Larger is better, but A.")
 
 
 def prediction_text(result: CalibrationResult) -> str:
@@ -291,8 +292,10 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
     if iso and iso.get("before", {}).get("pose"):
         rp = [v["RP_l"] for k, v in iso["before"]["pose"].items() if k != "Avg"]
         rep = sum(rp) / len(rp) if rp else None
-    factor, line = verdict(result.headline, "validation" if result.validation else "calibration",
-                           result.statistics.get("instrument_sigma_mm", result.instrument["sigma_mm"]), rep,
+    stats = result.statistics  # the rows' median sigma (with a distance term, the declared one is at the instrument)
+    sigma = (stats.get("validation_sigma_mm") if result.validation else None) or stats.get(
+        "instrument_sigma_mm", result.instrument["sigma_mm"])
+    factor, line = verdict(result.headline, "validation" if result.validation else "calibration", sigma, rep,
                            result.validation_without_flagged if result.validation else None)
     robot, inst, counts = result.robot, result.instrument, result.counts
     ident = result.identifiability

@@ -42,7 +42,7 @@ from identification.problem import Problem, State
 from identification.robust import robust_start
 from identification.selection import select_parameters, unjudged
 from identification.solver import (MAX_OUTLIER_SHARE, MAX_OUTLIER_THRESHOLD, MIN_OUTLIER_THRESHOLD, OUTLIER_THRESHOLD,
-                                   Fit, Priors, identify, robust_scores)
+                                   Fit, Priors, identify, prior_rows, robust_scores)
 from identification.threads import one_blas_thread
 from identification.uncertainty import within_bound
 
@@ -167,9 +167,9 @@ def validation_outliers(meas: Measurements, err: np.ndarray, threshold: float | 
 def _observability(problem: Problem, fit: Fit) -> dict:
     """O1..O5 and the D, A, E criteria of the calibration poses: scaled Jacobian of the parameters ``fit``
     estimated (the fit of every identifiable one: the pose set's figures, whatever a model selection keeps, on
-    the basis ``calib design`` uses) at its solution, kinematic parameters after marginalising the base frame and
-    targets (see
-    :mod:`identification.observability`), from the normal equations (the Jacobian is not formed)."""
+    the basis ``calib design`` uses) at its solution, kinematic parameters after marginalising the others (the
+    base frame, targets and compliances; see :mod:`identification.observability`), from the normal equations (the
+    Jacobian is not formed)."""
     est = fit.estimated
     if not np.any(est < problem.ps.n_kin):
         return {}  # registration only: no kinematic parameter to observe
@@ -350,7 +350,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                      f"model's (its predictions), not the robot's physical parameters' (those: --select none)")
     if model.measurement_to_base is not None:
         notes.append(_frame_moved(model.measurement_to_base, calibrated.measurement_to_base, _frame_source(mset)))
-    notes += _unused(mset, ps, after) + _held_targets(problem, after, free)
+    notes += _unused(mset, ps, after) + _held_targets(problem, after, free, priors)
     result = _result(mset, level, ps, before, after, rows, notes, free, fun.jit.compiled, build_s, solve_s,
                      command, _observability(problem, full), calibrated, _model_from_state(model, ps, before.state),
                      _selection_json(selection), full, threshold)
@@ -418,38 +418,35 @@ def _unused(mset: MeasurementSet, ps: ParameterSet, fit: Fit) -> list[str]:
 HELD_MM = 10.0  # the error of a held target coordinate's nominal value the estimates are tested against
 
 
-def _held_targets(problem: Problem, fit: Fit, free: np.ndarray) -> list[str]:
+def _held_targets(problem: Problem, fit: Fit, free: np.ndarray, priors: Priors | None) -> list[str]:
     """Notes on the target coordinates the fit holds at nominal (free, not identified at its start: a SCARA's
     target heights along its parallel axes, which the base's height takes up) on which the estimates still
     depend: at the fitted tilts the degeneracy is not exact, and the estimates move with the value held (from
     the normal equations at the solution, ``-A_ee^-1 A_eh``), by more than their 1-sigma per ``HELD_MM`` held (a
     target's nominal height from a drawing, or 0 where an import wrote none, is off by that much or more)."""
     ps, est = problem.ps, fit.estimated
-    t = np.flatnonzero(free) - (ps.n_kin + 6)
-    held = np.setdiff1d(np.flatnonzero(free)[(t >= 0) & (t < len(ps.targets) * ps.target_dim)
-                                             & (t % ps.target_dim < 3)], est)
+    held = np.setdiff1d(np.flatnonzero(free & ps.is_target_position()), est)
     if not len(held):
         return []
     cols = np.union1d(est, held)
     A = problem.evaluate(fit.state, fit.weights).normal_equations(cols)[0]
     e, h = np.isin(cols, est), np.isin(cols, held)
+    Jp = prior_rows(fit.state.x, est, priors)[1]  # the priors' information on the estimates
     try:
-        moved = -np.linalg.solve(A[np.ix_(e, e)], A[np.ix_(e, h)]) * HELD_MM * 1e-3  # per HELD_MM held, SI
+        moved = -np.linalg.solve(A[np.ix_(e, e)] + Jp.T @ Jp, A[np.ix_(e, h)]) * HELD_MM * 1e-3  # SI
     except np.linalg.LinAlgError:
         return []
-    sigma = np.sqrt(np.diag(fit.cov))
     kin = est < ps.n_kin
     out = []
-    for j, name in zip(range(len(held)), (ps.names[i] for i in held)):
-        z = np.abs(moved[kin, j]) / np.maximum(sigma[kin], 1e-300)
+    for j, i in enumerate(held):
+        z = np.abs(moved[kin, j]) / np.maximum(fit.std[kin], 1e-300)  # per HELD_MM held, in 1-sigma
         if z.size and z.max() > 1:
-            worst = est[kin][np.argsort(-z)[:3]]
-            out.append(f"{name} is not identified by these poses and is held at its nominal value, "
-                       f"{ps.nominal[held[j]] * 1e3:.4g} mm, yet the kinematic estimates depend on it: {HELD_MM:g} mm "
-                       f"of it moves " + ", ".join(f"{ps.names[i]} by {z[list(est[kin]).index(i)]:.2g} sigma"
-                                              for i in worst)
-                       + "; give it measured in cell.toml [targets] for the robot's physical parameters "
-                       "(predictions with these targets do not depend on it)")
+            worst = np.argsort(-z)[:3]
+            out.append(f"{ps.names[i]} is not identified by these poses and is held at its nominal value, "
+                       f"{ps.nominal[i] * 1e3:.4g} mm, yet the kinematic estimates depend on it: {HELD_MM:g} mm of "
+                       f"it moves " + ", ".join(f"{ps.names[est[kin][w]]} by {z[w]:.2g} sigma" for w in worst)
+                       + "; give it measured in cell.toml [targets] for the robot's physical parameters (the "
+                       "predictions with these targets, fitted to the same rows either way, depend on it far less)")
     return out
 
 
@@ -571,6 +568,8 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
                                                             model.chain.reach, mset.angle_sigma),
         statistics={"sigma_hat": after.sigma_hat, "dof": after.dof, "outlier_threshold": threshold,
                     "instrument_sigma_mm": float(np.median(meas.sigma) * 1e3),
+                    "validation_sigma_mm": None if mset.validation is None or not len(mset.validation)
+                    else float(np.median(mset.validation.sigma) * 1e3),
                     "pose_noise": _pose_noise_json(after.pose_noise, meas.sigma)},
         solver={"iterations": after.iterations, "status": after.status, "message": after.message,
                 "cost_initial": after.cost_initial, "cost_final": after.cost_final, "compiled": compiled,
