@@ -219,7 +219,8 @@ def error_vectors_3d(res: RowErrors, title: str) -> bytes:
     ax.set_xlabel("x, mm")
     ax.set_ylabel("y, mm")
     ax.set_zlabel("z, mm")
-    ax.set_title(f"{title}\n(arrows x{scale:.3g}{shown})", fontsize=10, y=TITLE_Y)
+    times = f"{scale:.0f}" if scale >= 10 else f"{scale:.2g}"  # x4770, x0.26
+    ax.set_title(f"{title}\n(arrows x{times}{shown})", fontsize=10, y=TITLE_Y)
     return _png(fig)
 
 
