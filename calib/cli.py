@@ -174,9 +174,17 @@ def cmd_info(args) -> None:
             unit = s.length_unit if j.kind == "prismatic" else s.angle_unit
             lo, hi = s.calibration.q[:, k].min() / f, s.calibration.q[:, k].max() / f
             print(f"  q{k + 1} {j.name:<18} {lo:10.3f} .. {hi:10.3f} {unit}")
+    if s.calibration is not None and len(s.calibration):
+        from calib.misreadings import check
+
+        every, kept, out, found = check(s, s.calibration)
+        without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
+        print(f"nominal fit  the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the "
+              f"targets fitted to the rows in closed form, the kinematics nominal: where a calibration starts"
+              f"{without})")
     if (s.path / "iso").is_dir():
         print(f"iso          {', '.join(sorted(p.name for p in (s.path / 'iso').iterdir()))}")
-    for w in s.warnings:
+    for w in s.warnings + (found if s.calibration is not None and len(s.calibration) else []):
         print(f"warning: {w}")
 
 

@@ -33,7 +33,8 @@ from numpy.random import default_rng
 
 from calib.frames import NORM_MEDIAN, register_points, so3_log
 from identification.problem import Problem, State
-from identification.start import alternate, flange_poses, initial_state, predicted_base_points
+from identification.registration import alternate
+from identification.start import flange_poses, initial_state, predicted_base_points
 
 TRIALS = 40  # random triples of rows
 KEEP = 3  # best candidates carried to convergence

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from calib.frames import kabsch, make_transform, rotation_mean
+from calib.frames import make_transform, rotation_mean
 from identification.problem import Problem, State
+from identification.registration import alternate
 
 
 def flange_poses(problem: Problem, x: np.ndarray) -> np.ndarray:
@@ -44,40 +45,6 @@ def initial_state(problem: Problem, state: State, weights=None, rounds: int = 5,
             x[ps.target(i).start + 3:ps.target(i).stop] = 0.0
         R0t = tuple(R0t)
     return State(x, T[:3, :3], R0t)
-
-
-def alternate(FR: np.ndarray, Fp: np.ndarray, y: np.ndarray, target: np.ndarray, tg: np.ndarray,
-              rounds: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``rounds`` of the closed-form registration for B stacks of h rows at once: a Kabsch registration of the
-    rows' predicted base-frame points ``p_i = Fp_i + FR_i t_j`` onto the measured ones ``y`` (B, h, 3), then each
-    target's position in the flange frame as the mean of its rows' measured points brought there,
-    ``FR_i^T (R^T (y_i - t) - Fp_i)`` (a target without rows keeps its value). FR (B, h, 3, 3), Fp (B, h, 3): the
-    rows' flange rotations and positions; target (B, h) target indices; tg (B, n_targets, 3) the targets.
-    Returns the frames of the last round (R (B, 3, 3), t (B, 3)) and the targets updated after it.
-
-    Both steps are linear in the targets and in R: the rows enter only through their sums per target (of FR,
-    Fp, FR^T Fp and of the products FR_i (x) y_i, Fp_i y_i^T), formed once; a round then costs the same for
-    any number of rows."""
-    B, h, nt = len(y), y.shape[1], tg.shape[1]
-    onehot = np.swapaxes((target[..., None] == np.arange(nt)).astype(float), 1, 2)  # (B, n_targets, h)
-    count = onehot.sum(axis=2)  # (B, n_targets)
-    FR9 = FR.reshape(B, h, 9)
-    s_FR = (onehot @ FR9).reshape(B, nt, 3, 3)  # sum_i FR_i per target
-    s_Fp = Fp.sum(axis=1)
-    s_FRtFp = onehot @ np.einsum("bnji,bnj->bni", FR, Fp)  # sum_i FR_i^T Fp_i per target
-    s_FRy = np.stack([np.swapaxes(FR9 * onehot[:, j, :, None], 1, 2) @ y for j in range(nt)],
-                     axis=1).reshape(B, nt, 3, 3, 3)  # sum_i FR_i (x) y_i per target
-    s_Fpy = np.swapaxes(Fp, 1, 2) @ y  # sum_i Fp_i y_i^T
-    cq = y.mean(axis=1)
-    for _ in range(rounds):
-        cp = (s_Fp + np.einsum("bjac,bjc->ba", s_FR, tg)) / h
-        H = (s_Fpy + np.einsum("bjack,bjc->bak", s_FRy, tg)) / h - cp[:, :, None] * cq[:, None, :]
-        T = kabsch(H, cp, cq)
-        R, t = T[:, :3, :3], T[:, :3, 3]
-        # sum_i FR_i^T R^T (y_i - t) - FR_i^T Fp_i, per target
-        moved = (np.einsum("bjcak,bkc->bja", s_FRy, R) - np.einsum("bjca,bkc,bk->bja", s_FR, R, t) - s_FRtFp)
-        tg = np.where(count[..., None] > 0, moved / np.maximum(count, 1)[..., None], tg)
-    return R, t, tg
 
 
 def predicted_base_points(problem: Problem, flange: np.ndarray, x: np.ndarray, target=None) -> np.ndarray:

@@ -524,8 +524,6 @@ def test_an_error_before_any_iteration_is_alone_on_stderr(tmp_path, capsys):
      "--outlier-threshold 1e+308: expected a number of robust sigmas from 3 "),  # was an overflow warning, exit 0
 ])
 def test_option_values_beyond_any_use_are_one_line_errors(tmp_path, capsys, args, words):
-    from pathlib import Path
-
     root = Path(__file__).resolve().parents[1]
     args = [str(tmp_path / "out") if a == "OUT" else str(root / a) if a.startswith("data/") else a for a in args]
     try:
@@ -547,3 +545,28 @@ def test_a_model_option_names_itself_and_what_is_wrong(tmp_path, capsys):
     line = one_error_line(capsys.readouterr().err, "simulate")
     assert line.endswith(f"--iso-controller '{notes}': not a model: a built-in name (abb_irb120, aubo_i5, "
                          f"aubo_i5_paper, ur5) or a .toml or .urdf file"), line
+
+
+def test_info_checks_a_set_before_any_fit(tmp_path, capsys):
+    # calib info registers the nominal model to the rows in closed form (calib.misreadings): the figure
+    # identify's registration-only fit reaches, and the usual misreadings named before any fit is run
+    from calib.measurements import load_set
+    from calib.workflows.identify import calibrate
+
+    root = Path(__file__).resolve().parents[1]
+    assert main(["info", str(root / "data" / "aubo_i5")]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("nominal fit"))
+    before = calibrate(load_set(root / "data" / "aubo_i5"), level="registration").calibration.before.rms_mm
+    assert float(line.split("registers to ")[1].split()[0]) == pytest.approx(before, rel=1e-3)
+    d = tmp_path / "swapped"
+    shutil.copytree(root / "data" / "aubo_i5", d)
+    rows = list(csv.reader((d / "poses.csv").open()))
+    i, j = rows[0].index("q2"), rows[0].index("q3")
+    for r in rows[1:]:
+        r[i], r[j] = r[j], r[i]
+    with (d / "poses.csv").open("w", newline="") as f:
+        csv.writer(f).writerows(rows)
+    assert main(["info", str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "warning: poses.csv: the joint columns q2 and q3 look swapped (read that way, the nominal model " \
+           "registers to 0.312 mm RMS" in out, out

@@ -90,7 +90,7 @@ def _alternate_by_rows(FR, Fp, y, target, tg, rounds):
 @pytest.mark.parametrize("offset_m", [0.0, 1000.0])  # an instrument 1 km away: sums of large numbers
 def test_alternate_from_sums_matches_the_rows(offset_m):
     from calib.frames import rpy_to_matrix
-    from identification.start import alternate
+    from identification.registration import alternate
 
     rng = np.random.default_rng(3)
     B, h, nt = 4, 60, 3

@@ -89,6 +89,7 @@ from scipy.special import betainc
 
 from calib.frames import apply_transform, register_points, so3_log
 from calib.measurements import DEFAULT_ANGLE_SIGMA, MeasurementSet
+from calib.misreadings import explains, explanations, readings
 from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
 from calib.units import ANGLE
@@ -117,7 +118,6 @@ DRIFT_TREND = 5.0  # standard errors of a residual trend with the recording's or
 FOLLOWS_ORDER = 0.9  # |correlation| of a joint with the recording's order beyond which a trend may be its error
 NOISE_FLOOR = 3.0  # times the noise of a point (sqrt 3 sigma): a registration within it leaves no misreading to find
 STD_WARN = 1e-3  # m or rad: 1 mm, 1 mrad
-EXPLAINS = 0.1  # a misreading explains the rows when it leaves this share of their error (and of the best's)
 AT_BOUND = "sits at a bound of [bounds]"
 OK, WARNING, FAILED = "ok", "warning", "failed"
 AS_NOISE = (" as noise (an error the model lacks is not: away from the calibration poses they may be "
@@ -549,55 +549,6 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
 
 
-def readings(mset: MeasurementSet, meas) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """The usual misreadings of rows ``meas`` of a set, as (what it would mean, joints, positions) in SI."""
-    chain = mset.model.chain
-    rev = chain.is_revolute
-    deg = np.pi / 180
-    name = meas.source.name
-    if mset.angle_unit == "deg":
-        out = [(f"{name}: the joint values look like radians, cell.toml [units] angle says deg",
-                np.where(rev, meas.q / deg, meas.q), meas.xyz)]
-    else:
-        out = [(f"{name}: the joint values look like degrees, cell.toml [units] angle says rad",
-                np.where(rev, meas.q * deg, meas.q), meas.xyz)]
-    said = f"cell.toml [units] length says {mset.length_unit}"
-    for factor, unit, text in ((1e-3, "mm", f"look like mm, {said}"), (1e3, "m", f"look like m, {said}"),
-                               (25.4, "inches", f"look like inches, {said}"),
-                               (1 / 25.4, None, "look 25.4 times too large (multiplied by 25.4 once too often, as "
-                                                "inches to mm?)")):
-        if unit != mset.length_unit:
-            out.append((f"{name}: the positions {text}", meas.q, meas.xyz * factor))
-    for k in range(chain.dof - 1):
-        q = meas.q.copy()
-        q[:, [k, k + 1]] = q[:, [k + 1, k]]
-        out.append((f"{name}: the joint columns q{k + 1} and q{k + 2} look swapped", q, meas.xyz))
-    for k in range(chain.dof):
-        q = meas.q.copy()
-        q[:, k] = -q[:, k]
-        out.append((f"{name}: joint q{k + 1} looks reversed (the controller counts it the other way from the "
-                    f"model's axis: a sign convention)", q, meas.xyz))
-    return out
-
-
-def _explained(found: list, given: float, what: str) -> list[str]:
-    """The readings ``found`` (rms m, text) that explain the rows, best first: those whose error is at most 1 /
-    ``EXPLAINS`` times the best's (a radians set read as degrees registers to 0.31 mm, scaled by 1 / 25.4 to 23 mm:
-    the second is no explanation beside the first)."""
-    best = min((rms for rms, _ in found), default=0.0)
-    return [f"{t} (read that way, {what} {rms * 1e3:.3g} mm RMS; as given, {given * 1e3:.3g} mm)"
-            for rms, t in sorted(found) if rms * EXPLAINS <= best]
-
-
-def _better(rms: float, given: float, mset: MeasurementSet, xyz: np.ndarray) -> bool:
-    """Whether a reading explains the rows: ``EXPLAINS`` of the error as given and of the spread of its positions
-    xyz (m, 3) about their mean (joints read as radians leave the robot near one posture: its points, scaled
-    down too, register to a few mm, as well as the right reading, without explaining any motion), and within
-    what a robot can be off its model (:data:`FAR_FROM_MODEL` of its reach)."""
-    spread = float(np.sqrt(np.mean(np.sum((xyz - xyz.mean(axis=0)) ** 2, axis=1))))
-    return rms < EXPLAINS * min(given, spread) and rms < FAR_FROM_MODEL * mset.model.chain.reach
-
-
 def channels(problem: Problem, fit: Fit) -> dict[str, float]:
     """{"": sigma_hat} of a fit; for 6-DoF rows {"positions": .., "orientations": ..}, each channel's sigma_hat
     (its residuals over its share of the degrees of freedom)."""
@@ -668,8 +619,8 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
         return []
     found = [(rms, t) for t, q, xyz in readings(mset, cal)
-             if _better(rms := _registration_rms(mset, q, xyz), given, mset, xyz)]
-    out = _explained(found, given, "the nominal model registers to")
+             if explains(rms := _registration_rms(mset, q, xyz), given, mset, xyz)]
+    out = explanations(found, given, "the nominal model registers to")
     val = mset.validation
     if val is not None and not out:
         from calib.robots.predict import predict_positions
@@ -679,8 +630,8 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
             predict = lambda q: predict_positions(model, q[keep], val.target[keep])
             v_given = _rms(predict(val.q) - val.xyz[keep])
             found = [(rms, t) for t, q, xyz in readings(mset, val)
-                     if _better(rms := _rms(predict(q) - xyz[keep]), v_given, mset, xyz[keep])]
-            out = _explained(found, v_given, "the calibrated model predicts them to")
+                     if explains(rms := _rms(predict(q) - xyz[keep]), v_given, mset, xyz[keep])]
+            out = explanations(found, v_given, "the calibrated model predicts them to")
     if out or explained:
         return out
     if cal.quat is not None and level != "registration":
