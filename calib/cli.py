@@ -808,7 +808,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = command("iso", "ISO 9283 performance characteristics of a set's iso/ recordings (paper's Tables 2-7)",
                 cmd_iso)
     s.add_argument("set", help="measurement-set folder with cell.toml and iso/ (poses.csv is not needed)")
-    s.add_argument("--out", help="output folder for iso.json and iso.md (default SET/iso_results/)")
+    s.add_argument("--out", help="output folder for iso.json and iso.md (default SET/iso_results/, or "
+                   "SET/RECORDINGS_results/ for --recordings other than iso)")
     s.add_argument("--model", help="calibrated model.toml: also the characteristics predicted after calibration "
                    "(needs joint columns q1..qN in iso/pose.csv; TCP = [iso] tcp or the model's first target)")
     s.add_argument("--recordings", default="iso", help="folder of the recordings inside SET (iso_compensated for a "
