@@ -174,6 +174,7 @@ def cmd_info(args) -> None:
             unit = s.length_unit if j.kind == "prismatic" else s.angle_unit
             lo, hi = s.calibration.q[:, k].min() / f, s.calibration.q[:, k].max() / f
             print(f"  q{k + 1} {j.name:<18} {lo:10.3f} .. {hi:10.3f} {unit}")
+    found = []  # what would explain the rows better
     if s.calibration is not None and len(s.calibration):
         from calib.misreadings import check
 
@@ -184,7 +185,7 @@ def cmd_info(args) -> None:
               f"{without})")
     if (s.path / "iso").is_dir():
         print(f"iso          {', '.join(sorted(p.name for p in (s.path / 'iso').iterdir()))}")
-    for w in s.warnings + (found if s.calibration is not None and len(s.calibration) else []):
+    for w in s.warnings + found:
         print(f"warning: {w}")
 
 

@@ -11,7 +11,7 @@ from calib.measurements import MeasurementSet
 from calib.robots.chain import FAR_FROM_MODEL
 from calib.robots.kinematics import fk
 from calib.robots.predict import effective_joints
-from identification.registration import alternate
+from identification.registration import alternate, carried
 
 EXPLAINS = 0.1  # a misreading explains the rows when it leaves this share of their error (and of the best's)
 ROUNDS = 1000  # rounds of the closed-form registration at most (it converges linearly; a round costs sums per
@@ -84,7 +84,7 @@ def registration_errors(mset: MeasurementSet, q: np.ndarray, xyz: np.ndarray, ta
     Fk = F[keep]
     R, t, tg = alternate(Fk[None, :, :3, :3], Fk[None, :, :3, 3], xyz[keep][None], target[keep][None], tg[None], rounds,
                          tol)
-    e = (F[:, :3, 3] + np.einsum("nij,nj->ni", F[:, :3, :3], tg[0][target])) @ R[0].T + t[0] - xyz
+    e = carried(F, tg[0][target]) @ R[0].T + t[0] - xyz
     return np.linalg.norm(e, axis=1)
 
 
@@ -109,13 +109,21 @@ def check(mset: MeasurementSet, meas, threshold: float = 5.0) -> tuple[float, fl
     given = _rms(e)
     out = e > threshold * np.median(e) / NORM_MEDIAN
     kept = _rms(registration_errors(mset, q, xyz, target, ~out)[~out]) if out.any() and not out.all() else given
-    found = [(rms, text) for text, qq, xx in readings(mset, meas)
-             if explains(rms := _rms(registration_errors(mset, qq[rows], xx[rows], target, None, *ROUGH)), given,
-                         mset, xx[rows])]
-    said = explanations(found, given, "the nominal model registers to")
+    said = explaining(mset, meas, given, lambda qq, xx: _rms(registration_errors(mset, qq[rows], xx[rows], target,
+                                                                                  None, *ROUGH)),
+                      "the nominal model registers to", rows)
     reach = mset.model.chain.reach
     if not said and kept > FAR_FROM_MODEL * reach:
         said = [f"{meas.source.name}: the nominal model registers to {kept * 1e3:.4g} mm RMS, more than "
                 f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach * 1e3:.4g} mm), and none of the usual "
                 f"misreadings explains it: is this the robot's model, and are the rows read as written?"]
     return given, kept, int(out.sum()), said
+
+
+def explaining(mset: MeasurementSet, meas, given: float, rms_of, what: str, rows=slice(None)) -> list[str]:
+    """What would explain rows ``meas`` better, best first (:func:`explanations`): the misreadings of
+    :func:`readings` whose error ``rms_of(q, xyz)`` (m, of the rows read that way, SI) :func:`explains` them
+    against ``given``, the spread judged over the ``rows`` (an index or mask) that error is of."""
+    found = [(rms, text) for text, q, xyz in readings(mset, meas)
+             if explains(rms := rms_of(q, xyz), given, mset, xyz[rows])]
+    return explanations(found, given, what)

@@ -172,6 +172,7 @@ class Evaluation:
         self._sums = None
         self._J = None
         self._normal = []  # (cols, A, g) of the normal equations formed on all poses, newest last
+        self._base = None  # the base's twists formed from the flange poses (twists)
 
     @property
     def F(self) -> np.ndarray:
@@ -189,14 +190,14 @@ class Evaluation:
         nk = self.problem.ps.n_kin
         if self._F is not None or not np.all((source >= nk) & (source < nk + 6)):
             return np.take(self.F if poses is None else self.F[poses], source, axis=2)
-        R, p = (self.R_f, self.p_f) if poses is None else (self.R_f[poses], self.p_f[poses])
-        Rt = np.swapaxes(R, 1, 2)
-        Wb = _rpy_rates(np.asarray(self.state.x, dtype=float)[self.problem.ps.base][3:])
-        T = np.zeros((len(R), 6, 6))
-        T[:, :3, :3] = Rt @ self.R_b.T
-        T[:, :3, 3:] = -Rt @ (_skew(p) @ Wb)
-        T[:, 3:, 3:] = Rt @ Wb
-        return T[:, :, source - nk]
+        if self._base is None:  # every pose's, once per evaluation
+            Rt = np.swapaxes(self.R_f, 1, 2)
+            Wb = _rpy_rates(np.asarray(self.state.x, dtype=float)[self.problem.ps.base][3:])
+            self._base = np.zeros((len(Rt), 6, 6))
+            self._base[:, :3, :3] = Rt @ self.R_b.T
+            self._base[:, :3, 3:] = -Rt @ (_skew(self.p_f) @ Wb)
+            self._base[:, 3:, 3:] = Rt @ Wb
+        return (self._base if poses is None else self._base[poses])[:, :, source - nk]
 
     def _cell_sums(self) -> np.ndarray:
         """(n_poses, n_targets, d) sums over the rows of each (pose, target) of: ws^2, ws rho (3) (rho: the
@@ -556,16 +557,20 @@ class Problem:
         """(m * n_res,) weighted residuals, row-major (row 0's x, y, z, [rx, ry, rz], then row 1 ...);
         weights (m,) or None for ones (the rows' targets of the evaluation kept, at the same state, reused)."""
         ev = self._cache[1] if self._cache is not None else None
-        if ev is not None and self._key(state, ev.weights)[:3] == self._cache[0][:3]:
+        if ev is not None and self._state_key(state) == self._cache[0][:3]:
             c, B = ev.c, ev.B
         else:
             c, B = self._targets_in_base(state, *self._flange(state, jacobian=False)[:2], rotations=self.six_dof)
         return self._residuals(state, c, B, _base_rotation(self.ps, state), self.row_weights(weights))
 
     @staticmethod
-    def _key(state: State, weights: np.ndarray):
+    def _state_key(state: State):
         return (np.asarray(state.x, dtype=float).tobytes(), np.asarray(state.R0, float).tobytes(),
-                tuple(np.asarray(R, float).tobytes() for R in state.R0t), weights.tobytes())
+                tuple(np.asarray(R, float).tobytes() for R in state.R0t))
+
+    @staticmethod
+    def _key(state: State, weights: np.ndarray):
+        return (*Problem._state_key(state), weights.tobytes())
 
     def evaluate(self, state: State, weights=None, jacobian: bool = True) -> Evaluation:
         """The model at ``state`` with row ``weights`` (m,) (None: ones); the last one is kept and returned

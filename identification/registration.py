@@ -44,3 +44,9 @@ def alternate(FR: np.ndarray, Fp: np.ndarray, y: np.ndarray, target: np.ndarray,
         if tol > 0 and np.abs(tg - last).max(initial=0.0) <= tol:
             break
     return R, t, tg
+
+
+def carried(flange: np.ndarray, tg: np.ndarray) -> np.ndarray:
+    """(n, 3) base-frame positions of the targets ``tg`` (n, 3), flange frame, carried by the flange poses
+    ``flange`` (n, 4, 4)."""
+    return flange[:, :3, 3] + np.einsum("nij,nj->ni", flange[:, :3, :3], tg)

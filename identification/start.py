@@ -6,7 +6,7 @@ import numpy as np
 
 from calib.frames import make_transform, rotation_mean
 from identification.problem import Problem, State
-from identification.registration import alternate
+from identification.registration import alternate, carried
 
 
 def flange_poses(problem: Problem, x: np.ndarray) -> np.ndarray:
@@ -53,4 +53,4 @@ def predicted_base_points(problem: Problem, flange: np.ndarray, x: np.ndarray, t
     ps = problem.ps
     target = problem.data.target if target is None else target
     tg = np.stack([x[ps.target(i)][:3] for i in range(len(ps.targets))])[target]
-    return flange[:, :3, 3] + np.einsum("nij,nj->ni", flange[:, :3, :3], tg)
+    return carried(flange, tg)

@@ -89,7 +89,7 @@ from scipy.special import betainc
 
 from calib.frames import apply_transform, register_points, so3_log
 from calib.measurements import DEFAULT_ANGLE_SIGMA, MeasurementSet
-from calib.misreadings import explains, explanations, readings
+from calib.misreadings import explaining
 from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
 from calib.units import ANGLE
@@ -604,23 +604,20 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
 
 def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
              orientations: float | None = None) -> list[str]:
-    """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`readings`) of the
-    calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given (and
-    less than a robot can be off its model), best first; the same for the validation rows with the calibrated
+    """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`calib.misreadings.readings`)
+    of the calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given
+    (and less than a robot can be off its model), best first; the same for the validation rows with the calibrated
     ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
     offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it.
-    ``orientations``: the fit's orientation sigma_hat (6-DoF rows), for :func:`angle_sigma_hint` (before a
-    misread orientation is suggested).
-    Nothing when the nominal model already registers to the noise (no misreading to find); only the
-    misreadings when the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say
-    where)."""
+    ``orientations``: the fit's orientation sigma_hat (6-DoF rows), for :func:`angle_sigma_hint` (before a misread
+    orientation is suggested).
+    Nothing when the nominal model already registers to the noise (no misreading to find); only the misreadings when
+    the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say where)."""
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
         return []
-    found = [(rms, t) for t, q, xyz in readings(mset, cal)
-             if explains(rms := _registration_rms(mset, q, xyz), given, mset, xyz)]
-    out = explanations(found, given, "the nominal model registers to")
+    out = explaining(mset, cal, given, lambda q, xyz: _registration_rms(mset, q, xyz), "the nominal model registers to")
     val = mset.validation
     if val is not None and not out:
         from calib.robots.predict import predict_positions
@@ -629,9 +626,8 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
         if keep.any():
             predict = lambda q: predict_positions(model, q[keep], val.target[keep])
             v_given = _rms(predict(val.q) - val.xyz[keep])
-            found = [(rms, t) for t, q, xyz in readings(mset, val)
-                     if explains(rms := _rms(predict(q) - xyz[keep]), v_given, mset, xyz[keep])]
-            out = explanations(found, v_given, "the calibrated model predicts them to")
+            out = explaining(mset, val, v_given, lambda q, xyz: _rms(predict(q) - xyz[keep]),
+                             "the calibrated model predicts them to", keep)
     if out or explained:
         return out
     if cal.quat is not None and level != "registration":
