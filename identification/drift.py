@@ -95,7 +95,9 @@ def series_trend(E: np.ndarray, t: np.ndarray) -> Trend:
     u = E - E.mean(axis=0) - np.outer(tau, slope)  # the scatter about the line
     rho, inflation = _inflation(u, E)
     s2 = np.sum(u * u, axis=0) / (len(t) - 2)
-    return Trend(slope, _z(slope, np.sqrt(inflation * s2 / sxx)), rho, len(t))
+    # a column without scatter is an exact line, whatever rho says (inf x 0 is not a variance)
+    var = inflation * s2 if np.isfinite(inflation) else np.where(s2 > 0, np.inf, 0.0)
+    return Trend(slope, _z(slope, np.sqrt(var / sxx)), rho, len(t))
 
 
 @dataclass(frozen=True)

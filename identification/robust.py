@@ -43,7 +43,7 @@ MAX_STEPS = 20
 ROUNDS = 2  # registration rounds of a concentration step
 CONVERGED = 0.2  # a concentration has converged when the robust sigma it sets falls by less than a tenth of
 # its own standard error, 1 / sqrt(2 h) of itself for h rows (the trimmed cost then by 0.2 / sqrt(2 h))
-SUBSET = 600  # rows the trials are ranked on (FAST-LTS's subsample): the cost does not grow with the set
+SUBSET = 300  # rows the trials are ranked on (FAST-LTS's subsample, of Rousseeuw & Van Driessen's size): the cost does not grow with the set
 SEED = 0  # the trials are reproducible
 FEW = 3  # rows of a target in the subsample below which the trials cannot place it (3 coordinates each)
 
@@ -103,7 +103,7 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     plain = initial_state(problem, state, np.isin(np.arange(problem.m), sub), flange=flange)  # the trials' rows
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
-    triples = np.array([rng.choice(len(sub), 3, replace=False) for _ in range(TRIALS)])
+    triples = np.argpartition(rng.random((TRIALS, len(sub))), 2, axis=1)[:, :3]  # TRIALS uniform random triples
     edges = points[triples[:, 1:]] - points[triples[:, :1]]
     triples = triples[np.linalg.norm(np.cross(edges[:, 0], edges[:, 1]), axis=1) >= 1e-6]  # collinear: no frame
     T = plain.base_transform(ps)[None]

@@ -61,7 +61,7 @@ class Fit:
 
     state: State
     estimated: np.ndarray  # indices into the parameter vector
-    cov: np.ndarray  # (k, k) covariance of the estimated parameters, SI
+    cov: np.ndarray | None  # (k, k) covariance of the estimated parameters, SI (None: not asked for)
     sigma_hat: float  # a posteriori standard deviation of unit weight
     identifiability: Identifiability
     outliers: np.ndarray  # row indices excluded from the fit
@@ -352,11 +352,13 @@ def _targets_held_at_nominal(ps, state: State, free: np.ndarray, estimated: np.n
 
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
-             progress=None, start: bool = True) -> Fit:
+             progress=None, start: bool = True, uncertainty: bool = True) -> Fit:
     """Identify the parameters of the ``free`` (p,) mask: start (``start``: robust when there are outlier rounds,
     :mod:`identification.robust`), identifiability at the start, LM, outlier rounds (after them, the fit of every
     row when it explains them all, :func:`_every_row`), statistics. weights: (m,) initial row weights (None:
     ones; rows of weight 0 start excluded; with outlier rounds every row is judged again after each fit).
+    uncertainty: False for a fit wanted for its state and its judgement of the rows only (the registration-only
+    "before" fit of a calibration): no covariance (``cov`` and ``pose_noise`` None; sigma_hat and dof given).
     FitError when the identifiable parameters outnumber the measured coordinates."""
     weights = problem.row_weights(weights)
     m = int(np.count_nonzero(weights)) * problem.n_res
@@ -409,7 +411,12 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         x = np.where((x >= bounds[0]) & (x <= bounds[1]), x, state.x)
     if not np.array_equal(x, state.x):
         state = replace(state, x=x)
-    cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
+    if uncertainty:
+        cov, sigma_hat, dof, pose_noise = covariance(problem, state, est, weights, priors)
+    else:
+        r = problem.evaluate(state, weights, jacobian=False).r
+        dof = int(np.count_nonzero(weights)) * problem.n_res - len(est)
+        cov, sigma_hat, pose_noise = None, float(np.sqrt(r @ r / dof)) if dof > 0 else float("nan"), None
     last = history[-1]
     return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,
                last.message, first_cost, last.cost_final, dof, history, notes, pose_noise)

@@ -52,6 +52,24 @@ def test_a_smooth_error_correlated_from_pose_to_pose_is_no_trend():
     assert tr.rho > 0.8 and tr.z.max() < 5
 
 
+def test_a_coordinate_without_scatter_has_a_defined_z_when_the_series_is_fully_correlated():
+    # stop 27: differences all equal (their robust spread 0) read rho = 1, an infinite variance factor, and
+    # the coordinate that does not move formed inf x 0 (a RuntimeWarning in a user's terminal) on its way to z = 0
+    import warnings
+
+    from identification.drift import series_trend
+
+    t = np.arange(20.0)
+    E = np.zeros((20, 3))
+    E[:, 0] = 1e-3 * t
+    E[10:, 0] += 5e-3  # one step among equal differences: scatter about the line, no robust spread of the steps
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        trend = series_trend(E, t)
+    assert trend.rho == 1.0
+    assert np.all(np.isfinite(trend.z)) and trend.z[1] == 0.0 and trend.z[2] == 0.0
+
+
 def test_too_few_poses_or_no_time_span_judge_nothing():
     e = np.zeros((MIN_POSES - 1, 3))
     assert order_trend(e, np.arange(len(e), dtype=float), np.arange(len(e))) is None

@@ -125,8 +125,8 @@ def test_clean_rows_of_a_small_set_are_all_kept(tmp_path, robot, poses, seed):
 
 
 def test_a_target_the_subsample_missed_is_placed_before_its_rows_are_judged():
-    # review of stop 26: the trials converge on a 600-row subsample; a target measured in 4 rows outside it kept
-    # its start value (20 mm off) in every trial, and all its rows started excluded
+    # review of stop 26: the trials converge on a subsample (of 600 rows then); a target measured in 4 rows outside
+    # it kept its start value (20 mm off) in every trial, and all its rows started excluded
     from numpy.random import default_rng
 
     from calib.frames import rpy_to_matrix
@@ -152,4 +152,5 @@ def test_a_target_the_subsample_missed_is_placed_before_its_rows_are_judged():
     pb = Problem(model.chain, ps, Data.from_rows(q, xyz, 1e-5, names, list(truth)))
     st, w = robust_start(pb, State(ps.nominal.copy()), None, 5.0)
     assert w[few].sum() == 4 and w.sum() == m
-    np.testing.assert_allclose(st.x[ps.target(1)], truth["T2"], atol=1e-5)
+    # placed from its 4 rows of 1e-5 m noise (a median's sigma about 0.6e-5 per coordinate), not 20 mm off
+    np.testing.assert_allclose(st.x[ps.target(1)], truth["T2"], atol=4e-5)

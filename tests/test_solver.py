@@ -81,6 +81,19 @@ def test_converges_with_statistics(clean):
     assert np.abs(z).max() < 4.5
 
 
+def test_a_fit_without_its_uncertainty_is_the_same_fit(corrupted):
+    # the registration-only "before" fit of a calibration is wanted for its state and row judgements only
+    pb, _ = corrupted
+    free = free_mask(pb.chain, pb.ps, "registration")
+    full = identify(pb, State(pb.ps.nominal.copy()), free)
+    lean = identify(pb, State(pb.ps.nominal.copy()), free, uncertainty=False)
+    assert lean.cov is None and lean.pose_noise is None and full.cov is not None
+    np.testing.assert_array_equal(lean.state.x, full.state.x)
+    np.testing.assert_array_equal(lean.outliers, full.outliers)
+    assert len(full.outliers) > 0
+    assert (lean.sigma_hat, lean.dof, lean.status) == (full.sigma_hat, full.dof, full.status)
+
+
 def test_same_minimum_as_scipy(clean):
     """LM reaches the minimum an independent solver finds (scipy trf with our analytic Jacobian)."""
     pb, _, fit = clean

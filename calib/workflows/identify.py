@@ -303,7 +303,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
     heading("before: registration only (nominal kinematics)")
     with _named(meas.source):  # a fit the rows cannot carry names the file
         before = identify(problem, state0, free_mask(model.chain, ps, "registration"), outlier_threshold=threshold,
-                          progress=progress)
+                          progress=progress, uncertainty=False)
         # the after fit starts without the rows the registration fit rejected (gross errors would pull a
         # kinematic fit into a wrong minimum); further outliers may be found
         heading(f"after: level {level}")
