@@ -43,7 +43,8 @@ MAX_STEPS = 20
 ROUNDS = 2  # registration rounds of a concentration step
 CONVERGED = 0.2  # a concentration has converged when the robust sigma it sets falls by less than a tenth of
 # its own standard error, 1 / sqrt(2 h) of itself for h rows (the trimmed cost then by 0.2 / sqrt(2 h))
-SUBSET = 300  # rows the trials are ranked on (FAST-LTS's subsample, of Rousseeuw & Van Driessen's size): the cost does not grow with the set
+SUBSET = 300  # rows the trials are ranked on (FAST-LTS's subsample, Rousseeuw & Van Driessen's size): the cost does
+# not grow with the set
 SEED = 0  # the trials are reproducible
 FEW = 3  # rows of a target in the subsample below which the trials cannot place it (3 coordinates each)
 
