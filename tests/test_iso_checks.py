@@ -113,3 +113,42 @@ def test_a_trace_cut_short_is_flagged_not_fatal():
     assert trace_problems(t[:61], xyz[:61], line, speed=200.0, points=10) == [
         "does not reach 4 of the path's 10 calculation points (from point 6: the record stops short of the path, "
         "or starts after it)"]
+
+
+def _scale_path_positions(folder: Path, factor: float):
+    lines = (folder / "iso" / "path.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    cols = [head.index(c) for c in ("x", "y", "z")]
+    for i, line in enumerate(lines[1:], start=1):
+        f = line.split(",")
+        for c in cols:
+            f[c] = repr(float(f[c]) * factor)
+        lines[i] = ",".join(f)
+    (folder / "iso" / "path.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_paths_written_in_metres_fail_the_path_part_and_say_why_without_losing_the_calibration(recordings, capsys):
+    # sweep 20B: with every path trace left out, calib identify crashed in the report (an empty path table) and
+    # wrote nothing; calib iso blamed the times (1000 times slower than commanded) for positions in m under mm
+    _scale_path_positions(recordings, 1e-3)
+    assert main(["iso", str(recordings), "--out", str(recordings.parent / "iso")]) == 3
+    r = json.loads((recordings.parent / "iso" / "iso.json").read_text())
+    assert r["status"] == "failed" and r["path"] == {} and "pose" in r
+    assert len(r["reasons"]) == len({f["path"] for f in r["flagged_traces"]})  # one line per path
+    assert all("1000 times as much (the trace and its commanded path in different length units?)" in x
+               for x in r["reasons"])
+    assert "different length units" in capsys.readouterr().err
+    assert main(["identify", str(recordings), "--out", str(recordings.parent / "cal"), "--quiet"]) == 0
+    page = (recordings.parent / "cal" / "report.html").read_text()
+    assert "ISO recordings: failed" in page and "Pose accuracy" in page
+    assert json.loads((recordings.parent / "cal" / "iso.json").read_text())["status"] == "failed"
+
+
+def test_a_trace_the_size_of_its_path_in_another_unit_is_said_first():
+    line = np.array([[0.0, 0, 0], [200.0, 0, 0]])
+    t = np.linspace(0, 1, 101)
+    xyz = np.column_stack([t * 200.0, 0 * t, 0 * t])
+    for factor, said in ((1e-3, "1000 times"), (1e3, "0.001 times"), (1 / 25.4, "25.4 times")):
+        problems = trace_problems(t, xyz * factor, line, speed=200.0, points=10)
+        assert problems[0].startswith(f"spans {200 * factor:.4g} where its commanded path spans 200, {said} as much")
+    assert not any("length units" in p for p in trace_problems(t, xyz * 0.5, line, speed=200.0, points=10))

@@ -468,6 +468,10 @@ def _reaches(trace: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.n
     return np.any((np.sign(before) * np.sign(after) <= 0) & (before != after), axis=0)
 
 
+UNIT_FACTORS = (1e3, 1e-3, 25.4, 1 / 25.4)  # commanded path's span / a trace's: m, mm, inches read as another
+UNIT_TOLERANCE = 0.2  # a ratio within 20 % of one of those: the shape of a trace about its path cannot make it
+
+
 def largest_gap(t) -> tuple[int, float, float] | None:
     """(k, t[k + 1] - t[k], median interval) of the longest interval between sorted sample times t (s) when it
     exceeds ``TRACE_GAP`` times their (positive) median interval; None otherwise."""
@@ -491,6 +495,12 @@ def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: flo
     t = np.asarray(t, dtype=float)
     xyz = np.asarray(xyz, dtype=float)
     out = []
+    span, commanded = (float(np.linalg.norm(np.ptp(a, axis=0))) for a in (xyz, np.asarray(vertices, dtype=float)))
+    if span > 0 and commanded > 0:
+        for factor in UNIT_FACTORS:  # a trace the size of its path in another unit: the first thing to say
+            if abs(np.log(commanded / span / factor)) < np.log(1 + UNIT_TOLERANCE):
+                out.append(f"spans {span:.4g} where its commanded path spans {commanded:.4g}, {factor:.4g} times "
+                           f"as much (the trace and its commanded path in different length units?)")
     steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
     if points and len(steps):
         length = float(np.linalg.norm(np.diff(np.asarray(vertices, dtype=float), axis=0), axis=1).sum())

@@ -121,17 +121,24 @@ def _path_table(iso: IsoSet) -> tuple[dict, list, list]:
     speed = None if iso.path_speed is None else iso.path_speed * MM
     for name, traces in iso.paths.items():
         commanded = iso.path_commanded[name] * MM
-        good = []
+        good, left = [], []
         for tr in traces:
             problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed, points=iso.path_points)
             if problems:
                 flagged.append({"path": name, "trace": tr.label, "problems": problems})
-                reasons.append(f"path {name}, trace {tr.label} left out: {problems[0]}")
+                left.append((tr.label, problems[0]))
             else:
                 good.append(tr)
+        # one line per path, with the first left-out trace's first problem (each one's: flagged_traces)
+        which = (f"trace {left[0][0]} left out: {left[0][1]}" if len(left) == 1 else
+                 f"traces {', '.join(str(k) for k, _ in left)} left out: trace {left[0][0]} {left[0][1]}"
+                 if left else "")
         if len(good) < 2:
-            reasons.append(f"path {name} not scored: {len(good)} plausible trace(s) of {len(traces)}")
+            reasons.append(f"path {name} not scored: {len(good)} plausible trace(s) of {len(traces)}"
+                           + (f"; {which}" if which else ""))
             continue
+        if which:
+            reasons.append(f"path {name}, {which}")
         times = [tr.t for tr in good] if speed is not None else None
         try:
             rows[name] = path_characteristics(commanded, [tr.xyz * MM for tr in good], iso.path_points, times, speed,

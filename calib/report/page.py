@@ -223,7 +223,7 @@ def iso_block(results: dict) -> dict:
     frames = [f"{label} {i['frame_source']}" for label, i in (("Before: frame", info), ("Re-run: frame", rerun))
               if i.get("frame_source")]
     return {"before": {k: v for k, v in results.items() if k not in meta}, "afters": afters, "reasons": reasons,
-            "frames": frames}
+            "frames": frames, "status": results.get("status") or "warning"}
 
 
 def read_iso_json(path) -> dict | None:
@@ -358,10 +358,11 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
         md += [note, ""]
         if iso.get("reasons"):
             items = "".join(f"<li>{html.escape(r)}</li>" for r in iso["reasons"])
-            h.append(f'<div class="status warning"><strong>ISO recordings: warning</strong><ul>{items}</ul></div>')
-            md += ["**ISO recordings: warning**", ""] + [f"- {r}" for r in iso["reasons"]] + [""]
+            level = "failed" if iso["status"] == "failed" else "warning"
+            h.append(f'<div class="status {level}"><strong>ISO recordings: {level}</strong><ul>{items}</ul></div>')
+            md += [f"**ISO recordings: {level}**", ""] + [f"- {r}" for r in iso["reasons"]] + [""]
         for key, title, prefix in ISO_SECTIONS:
-            if key in iso["before"]:
+            if iso["before"].get(key):  # a table with rows (no path left to score: none)
                 hd, rows = iso_rows(key, iso["before"][key], [(lab, a.get(key)) for lab, a in iso["afters"]],
                                     prefix)
                 h += [f"<h3>{html.escape(title)}</h3>", _table(hd, rows, "iso")]
