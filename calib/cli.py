@@ -561,6 +561,8 @@ def cmd_iso_program(args) -> None:
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
+    for w in _program_unit_hints(model, None if args.orientation is None else orientation, tcp, q_ref):
+        print(f"calib iso-program: warning: {w}", file=sys.stderr)
     branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
                            rectangle=args.rectangle, branch=branch)
@@ -579,6 +581,28 @@ def cmd_iso_program(args) -> None:
     print(f"wrote {out}: commanded.csv, program.csv ({args.cycles} cycles), path_commanded.csv "
           f"({', '.join(program.paths)}), path_program.csv, README.md"
           + (f", {program_name(args.program, 'program')}" if args.program else ""))
+
+
+def _program_unit_hints(model, orientation, tcp, q_ref) -> list[str]:
+    """Warnings for ``calib iso-program`` options (SI; None where not given) that look written in another unit
+    than the model's: an orientation or reference joints in radians under deg, a TCP in m under mm."""
+    import numpy as np
+
+    from calib.tables import radians_hint
+    from calib.units import angle_factor
+
+    out = []
+    A = angle_factor(model.angle_unit, "model units")
+    v = None if orientation is None else np.abs(np.asarray(orientation)) / A  # the option's numbers
+    if A != 1.0 and v is not None and 0.5 < v.max() <= np.pi + 1e-6:
+        out.append("--orientation: every angle is within +-3.15: they look like radians, and the model's angle "
+                   "unit is deg")
+    if tcp is not None and model.length_unit == "mm" and 0 < np.linalg.norm(tcp) < 1e-3:
+        out.append(f"--tcp: {np.linalg.norm(tcp) * 1e3:.3g} mm from the flange: in m, where the model's length "
+                   f"unit is mm?")
+    if q_ref is not None and (hint := radians_hint(q_ref[None], model.chain, A, rows=1)):
+        out.append(f"--q-ref: {hint}")
+    return out
 
 
 def cmd_compensate(args) -> None:

@@ -175,6 +175,7 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
         poses = invert_transform(model.measurement_to_base) @ poses
     elif frame != "base":
         raise InputError(f"--frame {frame!r}: use 'base' or 'measurement'")
+    _check_length_unit(path, poses[:, :3, 3], model)
     q_ref = None
     if has_joint_columns(header):
         q_ref = read_joints(path, header, rows, model.chain, L, A)  # a reference the robot can take
@@ -188,6 +189,23 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
         config = config.astype(int)
     target = list(text_column(path, header, rows, "target")) if "target" in header else None
     return CartesianTargets(names, poses, not present, q_ref, config, path, target)
+
+
+NEAR_BASE = 0.005  # of the robot's reach: a tool point this close to the base origin is inside the robot
+
+
+def _check_length_unit(path: Path, p: np.ndarray, model: RobotModel) -> None:
+    """InputError when every target position p (n, 3) (base frame, m) lies within ``NEAR_BASE`` of the robot's
+    reach from its base origin, inside the robot: positions written in m read as the model's mm (a sweep's target
+    at 0.4, 0, 0.4 m was compensated to a folded arm 0.57 mm from the origin, with no word)."""
+    reach, unit = model.chain.reach, model.length_unit
+    L = length_factor(unit, "model units")
+    d = float(np.linalg.norm(p, axis=1).max())
+    if d < NEAR_BASE * reach:
+        hint = " (in m, where the model's length unit is mm?)" if unit == "mm" else ""
+        raise InputError(f"{path}: every target lies within {d / L:.4g} {unit} of the robot's base origin, inside a "
+                         f"robot reaching {reach / L:.4g} {unit}: the positions are not in the model's length unit"
+                         f"{hint}")
 
 
 def compensation_csv(result, model: RobotModel) -> str:

@@ -214,7 +214,7 @@ def test_tcp_and_nominal_choices(virtual, tmp_path):
 def test_target_file_errors(virtual, tmp_path):
     _, model, _, _, _ = virtual
     bad = tmp_path / "bad.csv"
-    bad.write_text("name,x,y,z,a,b\nA,1,2,3,4,5\n")
+    bad.write_text("name,x,y,z,a,b\nA,400,100,300,4,5\n")
     with pytest.raises(InputError, match="a, b, c"):
         read_cartesian_targets(bad, model)
     bad.write_text("name,x,y,z\nA,1,2,zz\n")
@@ -223,21 +223,27 @@ def test_target_file_errors(virtual, tmp_path):
     bad.write_text("name,x,y,z\n,1,2,3\n")
     with pytest.raises(InputError, match="empty label"):
         read_cartesian_targets(bad, model)
-    bad.write_text("name,x,y,z\nA,1,2,3\n")
+    bad.write_text("name,x,y,z\nA,400,100,300\n")
     with pytest.raises(InputError, match="measurement_to_base"):
         read_cartesian_targets(bad, replace(model, measurement_to_base=None), frame="measurement")
-    bad.write_text("name,x,y,z,q1,q2\nA,1,2,3,0,0\n")
+    bad.write_text("name,x,y,z,q1,q2\nA,400,100,300,0,0\n")
     with pytest.raises(InputError, match="q1..q6"):
         read_cartesian_targets(bad, model)
     # sweep 8: columns meant as the branch or the orientation, not read, silently gave another branch or a
     # position-only solve
     for header, word in (("Shoulder,Elbow,Wrist", "'Shoulder' is not read (did you mean 'shoulder'?)"),
                          ("A,B,C", "'A' is not read (did you mean 'a'?)")):
-        bad.write_text(f"name,x,y,z,{header}\nA,1,2,3,1,1,1\n")
+        bad.write_text(f"name,x,y,z,{header}\nA,400,100,300,1,1,1\n")
         with pytest.raises(InputError, match=re.escape(word)):
             read_cartesian_targets(bad, model)
-    bad.write_text("name,x,y,z,comment\nA,1,2,3,left of the table\n")  # a column of its own: not read, no error
+    bad.write_text("name,x,y,z,comment\nA,400,100,300,left of the table\n")  # a column of its own: not read, no error
     assert read_cartesian_targets(bad, model).names == ["A"]
+    # sweep 20B: a target written in m under a mm model was compensated to a folded arm 0.57 mm from the base
+    # origin, exit 0
+    bad.write_text("name,x,y,z\nA,0.4,0,0.4\nB,0.3,0.1,0.5\n")
+    with pytest.raises(InputError, match=re.escape("every target lies within 0.5916 mm of the robot's base origin, "
+                                                   "inside a robot reaching")):
+        read_cartesian_targets(bad, model)
 
 
 def _write_targets(path, names, p_mm, abc=None, q=None):

@@ -109,6 +109,21 @@ def test_cli_writes_program_files_in_model_units(tmp_path, aubo, capsys):
     assert "--force" in capsys.readouterr().err
 
 
+def test_options_that_look_written_in_another_unit_are_warned_of(tmp_path, capsys):
+    # sweep 20B: an orientation and reference joints in radians under deg (the tool then points up), a TCP in m
+    # under mm, were taken without a word
+    base = ["iso-program", "aubo_i5", "--cube-center", "400,0,400", "--cube-size", "200", "--cycles", "3"]
+    assert main(base + ["--tcp", "0,0,60", "--orientation", "180,0,0", "--q-ref", "0,20,80,0,90,0", "--out",
+                        str(tmp_path / "a")]) == 0
+    assert "warning" not in capsys.readouterr().err
+    main(base + ["--tcp", "0,0,0.06", "--orientation", "3.14159,0,0", "--q-ref", "0,0.3,1.5,0,1.5,0", "--out",
+                 str(tmp_path / "b")])
+    err = capsys.readouterr().err
+    assert "--orientation: every angle is within +-3.15: they look like radians" in err
+    assert "--tcp: 0.06 mm from the flange: in m, where the model's length unit is mm?" in err
+    assert "--q-ref: every revolute joint value is within +-3.15" in err
+
+
 def test_cli_unreachable_pose_exits_2_naming_it(tmp_path, capsys):
     argv = ["iso-program", "aubo_i5", "--cube-center", "800,0,400", "--cube-size", "300", "--out", str(tmp_path / "p")]
     assert main(argv) == 2
