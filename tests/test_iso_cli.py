@@ -199,6 +199,19 @@ def test_a_model_of_another_robot_or_cell_is_refused(sim, tmp_path, capsys):
     assert "1000 mm RMS" in err and "not a calibration of this robot in this cell" in err
 
 
+def test_joint_columns_in_radians_under_deg_are_named_not_the_model(sim, tmp_path, capsys):
+    # sweep 20B: the model was blamed ("not a calibration of this robot in this cell") and no file named
+    s = copy_set(sim, tmp_path / "s")
+    rows = rows_of(s / "iso" / "pose.csv")
+    cols = [rows[0].index(f"q{k}") for k in range(1, 7)]
+    for row in rows[1:]:
+        for c in cols:
+            row[c] = repr(math.radians(float(row[c])))
+    write_rows(s / "iso" / "pose.csv", rows)
+    err = run_error(capsys, ["iso", str(s), "--model", str(sim / "truth.toml")])
+    assert "pose.csv: the joint columns: every revolute joint value is within +-3.15: they look like radians" in err
+
+
 def test_model_needs_joint_columns(sim, tmp_path, capsys):
     s = copy_set(sim, tmp_path / "s")
     rows = rows_of(s / "iso" / "pose.csv")

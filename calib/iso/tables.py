@@ -43,6 +43,8 @@ from calib.robots.branches import branch_changes
 from calib.robots.chain import FAR_FROM_MODEL
 from calib.robots.model import RobotModel
 from calib.robots.predict import predict_positions
+from calib.tables import radians_hint
+from calib.units import angle_factor
 
 MM = 1e3
 ANGLE_KEYS = ("AP_a", "AP_b", "AP_c", "RP_a", "RP_b", "RP_c")
@@ -191,9 +193,13 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str]:
         attained = rec.xyz
     rms = float(np.sqrt(np.mean(np.sum((attained - predicted) ** 2, axis=1))))
     if rms > FAR_FROM_MODEL * theirs.reach:
-        raise InputError(f"the model puts the attained poses {rms * 1e3:.4g} mm RMS from where they were measured, "
-                         f"more than {FAR_FROM_MODEL:.0%} of the robot's reach: not a calibration of this robot in this "
-                         f"cell (another cell's measurement_to_base, or another robot's model)")
+        if hint := radians_hint(rec.q, mine, angle_factor(iso.angle_unit, f"{iso.path / 'cell.toml'} [units]")):
+            raise InputError(f"{rec.source}: the joint columns: {hint} (the model puts the attained poses "
+                             f"{rms * 1e3:.4g} mm RMS from where they were measured)")
+        raise InputError(f"{rec.source}: the model puts the attained poses {rms * 1e3:.4g} mm RMS from where they "
+                         f"were measured, more than {FAR_FROM_MODEL:.0%} of the robot's reach: not a calibration of "
+                         f"this robot in this cell (another cell's measurement_to_base, or another robot's model), or "
+                         f"joint columns not as the model counts them")
     commanded = np.array([iso.commanded[p][0] for p in rec.pose])
     return commanded + (attained - predicted), name
 
