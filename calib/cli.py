@@ -174,19 +174,34 @@ def cmd_info(args) -> None:
             unit = s.length_unit if j.kind == "prismatic" else s.angle_unit
             lo, hi = s.calibration.q[:, k].min() / f, s.calibration.q[:, k].max() / f
             print(f"  q{k + 1} {j.name:<18} {lo:10.3f} .. {hi:10.3f} {unit}")
-    found = []  # what would explain the rows better
-    if s.calibration is not None and len(s.calibration):
-        from calib.misreadings import check
-
-        every, kept, out, found = check(s, s.calibration)
-        without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
-        print(f"nominal fit  the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the "
-              f"targets fitted to the rows in closed form, the kinematics nominal: where a calibration starts"
-              f"{without})")
+    line, found = _preflight(s)
+    if line:
+        print(f"nominal fit  {line}")
     if (s.path / "iso").is_dir():
         print(f"iso          {', '.join(sorted(p.name for p in (s.path / 'iso').iterdir()))}")
     for w in s.warnings + found:
         print(f"warning: {w}")
+
+
+def _preflight(s) -> tuple[str | None, list[str]]:
+    """(what the nominal model's closed-form registration to a set's calibration rows reaches, or None without
+    rows; what would explain the rows better) (:func:`calib.misreadings.check`): ``calib info``'s check of a set
+    before any fit, and ``calib import``'s of the set it writes."""
+    if s.calibration is None or not len(s.calibration):
+        return None, []
+    from calib.misreadings import check
+
+    coords, params = 3 * len(s.calibration), 6 + 3 * len(s.targets)
+    if coords <= params:  # any model registers to them exactly: no figure to give
+        return (f"too few rows to check: {coords} coordinates for the registration's {params} parameters (the "
+                f"frame's 6, the targets' 3 each): any model fits them exactly"), []
+    every, kept, out, found = check(s, s.calibration)
+    without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
+    weak = (f"; only {coords - params} coordinates beyond the registration's {params} parameters: the figure "
+            f"flatters the model" if coords < 2 * params else "")
+    return (f"the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the targets "
+            f"fitted to the rows in closed form, the kinematics nominal: where a calibration starts{without}{weak})",
+            found)
 
 
 def cmd_simulate(args) -> None:
@@ -243,14 +258,19 @@ def cmd_import(args) -> None:
         markers=markers or (1,), joint_columns=columns,
         validation_target=args.validation_target, base_link=args.base_link, tip_link=args.tip_link,
         urdf_joints=names(args.urdf_joints), limit_margin=args.limit_margin)
-    files = import_files(args.format, inputs, options)
+    files, origins = import_files(args.format, inputs, options)
     out = Path(args.out)
-    check_set(files, out, inputs + extra)
+    imported = check_set(files, out, inputs + extra, origins)
     files["README.md"] = (f"# Measurement set imported by calib\n\n`{_command_line(args)}`\n\nFrom: "
                           + ", ".join(str(p) for p in inputs + extra) + "\n")
     write_folder(out, files, args.force, inputs + extra)
     counts = {name: text.count("\n") - 1 for name, text in files.items() if name.endswith(".csv")}
     print(f"wrote {out}: " + ", ".join(f"{name} ({n} rows)" for name, n in counts.items()) + ", cell.toml")
+    line, found = _preflight(imported)
+    if line:
+        print(f"nominal fit: {line}")
+    for w in imported.warnings + found:
+        print(f"calib import: warning: {w}", file=sys.stderr)
 
 
 def _mm(v: float) -> str:

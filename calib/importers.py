@@ -39,10 +39,12 @@ FORMATS = ("leica-tscan", "qualisys-static", "points-csv")
 
 @dataclass(frozen=True)
 class Rows:
-    """Measured rows of one file in the set's contract: the header and the rows as text fields."""
+    """Measured rows of one file in the set's contract: the header and the rows as text fields, and where each
+    row came from (``origin``: "FILE line N", for errors about a file the user never sees)."""
 
     header: tuple[str, ...]
     rows: tuple[tuple[str, ...], ...]
+    origin: tuple[str, ...] = ()
 
     def csv(self) -> str:
         buf = io.StringIO()
@@ -151,6 +153,7 @@ def leica_tscan(export: Path, joints: Path, dof: int, probe_angles: str | None, 
     f = 1.0 if probe_angles == "rad" else math.pi / 180
     turn = rot_z(math.radians(probe_turn_deg))
     out = {"calibration": [], "validation": []}
+    origin = {"calibration": [], "validation": []}
     for k in sorted(blocks):
         for s, v in enumerate(blocks[k]):
             row = [str(k), "T", *q[k], *(v[c] for c in "XYZ")]
@@ -164,8 +167,9 @@ def leica_tscan(export: Path, joints: Path, dof: int, probe_angles: str | None, 
                 row += [f"{c:.12f}" for c in matrix_to_quat(R)]
             which = "validation" if hold_out_every and k % hold_out_every == 0 else "calibration"
             out[which].append(tuple(row + [str(s + 1)]))
-    val = Rows(header, tuple(out["validation"])) if hold_out_every else None
-    return Rows(header, tuple(out["calibration"])), val
+            origin[which].append(f"{export} Pos {k}, sample {s + 1}")
+    val = Rows(header, tuple(out["validation"]), tuple(origin["validation"])) if hold_out_every else None
+    return Rows(header, tuple(out["calibration"]), tuple(origin["calibration"])), val
 
 
 # --------------------------------------------------------------------------------------- qualisys-static
@@ -176,16 +180,18 @@ def qualisys_static(path: Path, joint_columns: list[str], markers: list[int], pr
     header, body = _table(path)
     jc = [_column(path, header, j, "a joint of the model") for j in joint_columns]
     mc = {k: [_column(path, header, f"{a}{k}", f"marker {k}") for a in "xyz"] for k in markers}
-    rows = []
+    rows, origin = [], []
     for i, r in enumerate(body):
         where = f"{path}: line {i + 2}"
         q = [_checked(r[c], f"{where}, {header[c]}") for c in jc]
         for k in markers:
             xyz = [_checked(r[c], f"{where}, {header[c]}") for c in mc[k]]
             rows.append((f"{prefix}{i + 1:03d}", f"M{k}", *q, *xyz))
+            origin.append(f"{path} line {i + 2}")
     if not rows:
         raise InputError(f"{path}: no postures")
-    return Rows(("pose", "target", *(f"q{k + 1}" for k in range(len(joint_columns))), "x", "y", "z"), tuple(rows))
+    return Rows(("pose", "target", *(f"q{k + 1}" for k in range(len(joint_columns))), "x", "y", "z"), tuple(rows),
+                tuple(origin))
 
 
 # ------------------------------------------------------------------------------------------- points-csv
@@ -231,7 +237,7 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
         text = _checked(text, f"{where}, {header[joints[k][0]]}")
         return text if scale.get(k, 1.0) == 1.0 else repr(float(text) * scale[k])
 
-    rows = []
+    rows, origin = [], []
     for n, r in enumerate(body):
         where = f"{path}: line {n + 2}"
         if not r[pose_col].strip():  # the set's label would be the prefix alone, shared with other such rows
@@ -240,10 +246,11 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
         for k in sorted(points, key=lambda s: int(s) if s else 0):
             xyz = [_checked(r[points[k][a][0]], f"{where}, {header[points[k][a][0]]}") for a in "xyz"]
             rows.append((f"{prefix}{r[pose_col].strip()}", names[k], *q, *xyz))
+            origin.append(f"{path} line {n + 2}")
     if not rows:
         raise InputError(f"{path}: no configurations")
     header_out = ("pose", "target", *(f"q{k}" for k in range(1, dof + 1)), "x", "y", "z")
-    return Rows(header_out, tuple(rows)), length.pop(), angle.pop()
+    return Rows(header_out, tuple(rows), tuple(origin)), length.pop(), angle.pop()
 
 
 def cell_toml(robot: dict, length: str, angle: str, kind: str, sigma: float, targets, extra: dict | None = None

@@ -211,7 +211,7 @@ def read_measurements(path: Path, model: RobotModel, L: float, A: float, instrum
                          f"{degrees_hint(q, model.chain, A)}")
     xyz = positions(path, header, rows, ("x", "y", "z"), L, "the instrument", "not a measurement in [units] length")
     check_pose_joints(path, pose, q)
-    check_limits(path, q, rownum, model.chain, L, A, limit_margin)
+    check_limits(path, q, rownum, model.chain, L, A, limit_margin, "[robot] limit_margin")
     if warnings is not None and (hint := radians_hint(q, model.chain, A)):
         warnings.append(f"{path}: {hint}")
     if warnings is not None and (copied := _copied_readings(pose, xyz, rownum)):

@@ -160,16 +160,23 @@ def joint_columns(path: Path, header: list[str], dof: int) -> list[str]:
     return [f"q{k}" for k in expected]
 
 
+EDGE = 0.01  # of a joint's range: a value this little beyond a limit is a joint at its limit, read as it is
+
+
 def check_limits(path: Path, q: np.ndarray, rows: np.ndarray, chain: Chain, L: float, A: float,
-                 margin: float = 0.0) -> None:
+                 margin: float = 0.0, widen: str = "") -> None:
     """Joint values (SI) outside the chain's limits widened by ``margin`` (file units): error naming the row,
-    the joint and the limit."""
+    the joint and the limit, and, for a value within ``EDGE`` of the joint's range beyond it, how to widen them
+    (``widen``: the option or key, "" for no word)."""
     lo, hi = chain.lower, chain.upper
     f = joint_factors(chain, L, A)
     if (first := outside_limits(q, chain, margin * f)) is not None:
         i, k = first
+        excess = max(lo[k] - q[i, k], q[i, k] - hi[k])
+        edge = (f" (by {excess / f[k]:.3g}: a joint at its limit can read a little beyond it; {widen} widens the "
+                f"limits)" if widen and excess <= EDGE * (hi[k] - lo[k]) else "")
         raise InputError(f"{path}: row {rows[i]}, column 'q{k + 1}': {q[i, k] / f[k]:.6g} is outside the joint "
-                         f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}"
+                         f"limits [{lo[k] / f[k]:.6g}, {hi[k] / f[k]:.6g}] of {chain.joints[k].name}{edge}"
                          f"{degrees_hint(q, chain, A) if chain.is_revolute[k] else ''}")  # a length is no angle
 
 

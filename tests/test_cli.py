@@ -547,6 +547,21 @@ def test_a_model_option_names_itself_and_what_is_wrong(tmp_path, capsys):
                          f"aubo_i5_paper, ur5) or a .toml or .urdf file"), line
 
 
+def test_info_gives_no_registration_figure_for_rows_any_model_fits(tmp_path, capsys):
+    # sweep 20B: one pose of 3 targets (9 coordinates for 15 parameters) "registered to 7e-13 mm"
+    root = Path(__file__).resolve().parents[1]
+    d = tmp_path / "one"
+    shutil.copytree(root / "data" / "aubo_i5", d, ignore=shutil.ignore_patterns("validation.csv", "iso"))
+    lines = (d / "poses.csv").read_text().splitlines()
+    (d / "poses.csv").write_text("\n".join(lines[:4]) + "\n")
+    assert main(["info", str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "nominal fit  too few rows to check: 9 coordinates for the registration's 15 parameters" in out
+    (d / "poses.csv").write_text("\n".join(lines[:7]) + "\n")
+    assert main(["info", str(d)]) == 0
+    assert "only 3 coordinates beyond the registration's 15 parameters: the figure flatters" in capsys.readouterr().out
+
+
 def test_info_checks_a_set_before_any_fit(tmp_path, capsys):
     # calib info registers the nominal model to the rows in closed form (calib.misreadings): the figure
     # identify's registration-only fit reaches, and the usual misreadings named before any fit is run

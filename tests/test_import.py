@@ -209,6 +209,34 @@ def test_an_imported_set_that_does_not_load_is_not_written(tmp_path, capsys):
                  "--out", str(tmp_path / "set")]) == 2
     line = one_error_line(capsys.readouterr().err, "import")
     assert str(tmp_path / "cal.csv") in line and "poses.csv: row" in line and not (tmp_path / "set").exists()
+    # sweep 20B: "poses.csv: row 2" named a row of a file never written; the input line it came from is named
+    assert f"poses.csv: row 2 (from {tmp_path / 'cal.csv'} line 2), column 'q1'" in line
+    cells = text[2].split(",")
+    cells[4] = "999"  # line 3's two points are rows 4 and 5 of poses.csv
+    (tmp_path / "cal.csv").write_text("\n".join([text[0], text[1], ",".join(cells), *text[3:]]) + "\n")
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--sigma", "0.05",
+                 "--out", str(tmp_path / "set")]) == 2
+    assert f"poses.csv: row 4 (from {tmp_path / 'cal.csv'} line 3), column 'q4'" in capsys.readouterr().err
+
+
+def test_import_errors_name_the_options_not_a_scratch_file(tmp_path, capsys):
+    # sweep 20B: an unknown --model was reported as "/tmp/tmpXXXX/cell.toml [robot] model: unknown model"
+    _points(tmp_path / "cal.csv")
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb12", "--sigma", "0.05",
+                 "--out", str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert line.startswith("calib import: error: --model: unknown model 'abb_irb12'") and "tmp" not in line
+
+
+def test_an_imported_set_the_nominal_model_cannot_explain_is_warned_of(tmp_path, capsys):
+    # sweep 20B: another robot's model imported without a word (calib info then asked "is this the robot's model?")
+    _points(tmp_path / "cal.csv")
+    out = tmp_path / "set"
+    assert main(["import", "points-csv", str(tmp_path / "cal.csv"), "--model", "abb_irb120", "--sigma", "0.05",
+                 "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "nominal fit: the nominal model registers to" in captured.out
+    assert "none of the usual misreadings explains it: is this the robot's model" in captured.err
 
 
 def test_leica_tscan_probe_angles_beyond_a_turn_are_refused(tmp_path, capsys):

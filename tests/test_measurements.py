@@ -159,6 +159,18 @@ def test_joint_outside_limits(tmp_path):
                  "[-174.18, 174.18]", "j1")
 
 
+def test_a_joint_a_hair_beyond_its_limit_says_how_to_widen_them(tmp_path):
+    # sweep 20B: TIAGo's torso at 0.350181 m against a 0.35 limit was refused without a word of limit_margin
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    for r in rows[1:]:
+        if r[0] == "P003":
+            r[rows[0].index("q1")] = "174.19"
+    write_rows(d / "poses.csv", rows)
+    expect_error(d, "row 8", "column 'q1'", "outside the joint limits", "(by 0.01: a joint at its limit can read a "
+                 "little beyond it; [robot] limit_margin widens the limits)")
+
+
 def test_length_unit_does_not_fit_data(tmp_path):
     # mm data declared in m: the measured spread is ~1000 "m" for a robot reaching ~1 m
     d = make_set(tmp_path, name="mm_as_m")

@@ -3,8 +3,9 @@ by loading it as any set is before it is written."""
 
 from __future__ import annotations
 
+import re
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from calib.errors import InputError
@@ -14,6 +15,10 @@ from calib.measurements import load_set
 DEFAULT_SIGMA = {"leica-tscan": 0.015, "qualisys-static": 0.0005}  # set units: AT960 mm; mocap m (0.5 mm)
 KIND = {"leica-tscan": "Leica laser tracker (tscan export)", "qualisys-static": "Qualisys motion capture",
         "points-csv": "3-D point measurements"}
+
+
+OPTIONS = {"model": "--model", "base_link": "--base-link", "tip_link": "--tip-link", "joints": "--urdf-joints",
+           "limit_margin": "--limit-margin"}  # the [robot] keys the options write
 
 
 @dataclass(frozen=True)
@@ -49,15 +54,21 @@ def _robot(o: ImportOptions) -> tuple[dict, object]:
         robot = {"model": str(path.resolve()) if path.exists() else o.model}
     if o.limit_margin is not None:
         robot["limit_margin"] = o.limit_margin
-    with tempfile.TemporaryDirectory() as tmp:  # load the model as the set will
+    with tempfile.TemporaryDirectory() as tmp:  # load the model as the set will; errors name the options
         Path(tmp, "cell.toml").write_text(cell_toml(robot, "m", "rad", "check", 1e-3, ["T"]))
-        model = load_set(tmp, require_poses=False).model
+        try:
+            model = load_set(tmp, require_poses=False).model
+        except InputError as exc:
+            text = str(exc).replace(str(Path(tmp, "cell.toml")) + " ", "")
+            for key, option in OPTIONS.items():
+                text = text.replace(f"[robot] {key}", option)
+            raise InputError(text.replace(tmp + "/", "")) from None
     return robot, model
 
 
-def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> dict[str, str]:
-    """The files of the set (cell.toml, poses.csv, validation.csv) imported from ``inputs`` (see the module
-    :mod:`calib.importers`)."""
+def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> tuple[dict[str, str], dict[str, tuple]]:
+    """(the files of the set (cell.toml, poses.csv, validation.csv) imported from ``inputs``, and for each CSV
+    file where each of its rows came from) (see the module :mod:`calib.importers`)."""
     if fmt not in FORMATS:
         raise InputError(f"calib import: unknown format {fmt!r}; one of {', '.join(FORMATS)}")
     same = [v for v in o.validation if any(v.resolve() == p.resolve() for p in inputs if p.exists())]
@@ -100,23 +111,40 @@ def import_files(fmt: str, inputs: list[Path], o: ImportOptions) -> dict[str, st
     targets = list(dict.fromkeys([r[1] for r in cal.rows] + ([r[1] for r in val.rows] if val else [])))
     files = {"cell.toml": cell_toml(robot, length, angle, o.kind or KIND[fmt], sigma, targets, extra),
              "poses.csv": cal.csv()}
+    origins = {"poses.csv": cal.origin}
     if val is not None:
-        files["validation.csv"] = val.csv()
-    return files
+        files["validation.csv"], origins["validation.csv"] = val.csv(), val.origin
+    return files, origins
 
 
-def check_set(files: dict[str, str], out: Path, inputs=()) -> None:
+def check_set(files: dict[str, str], out: Path, inputs=(), origins: dict[str, tuple] | None = None):
     """Load the imported set from a scratch folder, as ``calib info`` would: input files that do not make a
-    valid set are refused before anything is written; the error names the ``inputs`` and the file of the set
-    ``out`` that would not load (which is not written)."""
+    valid set are refused before anything is written; the error names the ``inputs``, the file of the set
+    ``out`` that would not load (which is not written) and, for a row of it, the input line it came from
+    (``origins``: per CSV file, each row's, as :func:`import_files` gives them). Returns the loaded set (its
+    files in the scratch folder, gone: for what was read of them)."""
     with tempfile.TemporaryDirectory() as tmp:
         for name, text in files.items():
             Path(tmp, name).write_text(text)
         try:
-            load_set(tmp)
+            mset = load_set(tmp)
         except InputError as exc:
             sources = ", ".join(str(p) for p in inputs) or "the input"
+            text = str(exc).replace(tmp + "/", "").replace(tmp, str(out))
+
+            if named := re.search(r"\b(poses\.csv|validation\.csv): row \d+", text):  # its rows' input lines
+                rows = (origins or {}).get(named.group(1), ())
+
+                def source(m: re.Match) -> str:  # header = row 1
+                    k = int(m.group(1)) - 2
+                    return m.group(0) + (f" (from {rows[k]})" if 0 <= k < len(rows) else "")
+
+                text = text[:named.start()] + re.sub(r"\brow (\d+)", source, text[named.start():])
+            for key, option in OPTIONS.items():
+                text = text.replace(f"[robot] {key}", option)
             raise InputError(f"{sources}: the set made from it would not load (nothing written to {out}): "
-                             + str(exc).replace(tmp + "/", "").replace(tmp, str(out))) from None
+                             + text) from None
+        return replace(mset, path=out, warnings=[w.replace(tmp + "/", "").replace(tmp, str(out))
+                                                 for w in mset.warnings])
 
 
