@@ -405,6 +405,30 @@ def test_the_largest_correction_is_said_per_kind_of_joint():
     assert "largest joint correction from the nominal solution 0.05 deg and 0.3 mm (revolute, prismatic)" in line
 
 
+@pytest.mark.parametrize("d, ok", [(0.01, True), (0.03, False)])
+def test_a_slides_correction_is_limited_and_said_in_its_length_unit(d, ok):
+    # sweep 20B: a prismatic joint's change was held to the revolute joints' 5 deg read as m (87 mm) and said
+    # in degrees ("moves j3 by 5.44 deg"; it had moved 95 mm)
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+    from calib.robots.model import RobotModel
+
+    def slide(lift_d):
+        return Chain("slide", "dh", (Joint("lift", kind=PRISMATIC, d=lift_d, lower=0.0, upper=0.5),
+                                     Joint("turn", a=0.4, lower=-3.0, upper=3.0)))
+
+    nominal = RobotModel(slide(0.0), length_unit="mm", angle_unit="deg", targets={"T": np.zeros(3)})
+    calibrated = replace(nominal, chain=slide(d))
+    q = np.array([[0.2, 0.5]])
+    targets = CartesianTargets(["A"], fk(nominal.chain, q), True, q)
+    if ok:
+        res = compensate(calibrated, nominal, targets)
+        assert res.q[0, 0] == pytest.approx(0.2 - d, abs=1e-9)
+    else:
+        with pytest.raises(ReachError, match=re.escape("moves lift by 30 mm from the nominal controller's solution, "
+                                                       "more than the 20 mm a calibration corrects")):
+            compensate(calibrated, nominal, targets)
+
+
 def test_a_default_nominal_with_other_joint_names_says_to_give_the_nominal():
     """sweep 15B: a model calibrated from AUBO's URDF is named aubo_i5 like the built-in, with the URDF's joint
     names: the default nominal (the built-in) does not fit it, and the error says how to give the right one."""

@@ -406,8 +406,9 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
     solutions), the per-target cost of a Python loop is gone. A target not solved so (not converged, a step
     leaving the limits, landed off its branch) goes through :func:`solve_ik` with its restarts.
 
-    labels: n names for errors (default ``"target k"``); near: (n,) or one value: a local solution with every
-    joint within this (rad / m) of its seed is kept whatever its flags (None, or negative: never): near a
+    labels: n names for errors (default ``"target k"``); near: (n,), (n, dof) (each joint its own) or one value: a
+    local solution with every joint within this (rad / m) of its seed is kept whatever its flags (None, or
+    negative: never): near a
     singularity surface a move of hundredths of a degree changes them, and a solution that close is the seed's
     own configuration, no flip (a calibrated command from the nominal solution: the nominal wrist point 0.1 mm
     from the shoulder plane had its command sought on the far side of the branch, j4 turned by 185 deg);
@@ -422,7 +423,11 @@ def solve_ik_batch(chain: Chain, targets, seeds, *, branches=None, labels=None, 
     seeds = np.clip(refs, chain.lower, chain.upper)
     branches = [None] * n if branches is None else list(branches)
     labels = [f"target {k}" for k in range(n)] if labels is None else list(labels)
-    near = [None] * n if near is None else np.broadcast_to(np.asarray(near, dtype=float), (n,))
+    if near is not None:  # (n, dof): a radius per target and joint
+        near = np.asarray(near, dtype=float)
+        near = np.broadcast_to(near[:, None] if near.ndim == 1 else near, (n, chain.dof))
+    else:
+        near = [None] * n
     fns = _pose_functions(chain)
     p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
     tool_m = np.eye(4) if tool is None else np.asarray(tool, dtype=float)

@@ -38,9 +38,12 @@ from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, effective_joints, tcp_transform
 from calib.units import angle_factor, length_factor
 
-#: Largest joint change (rad, m) from the nominal controller's solution a calibrated command may make: calibrations
-#: correct tenths of a degree; more means a singularity is near, where a small error turns a joint far.
+#: Largest joint change from the nominal controller's solution a calibrated command may make: calibrations
+#: correct tenths of a degree; more means a singularity is near, where a small error turns a joint far. A revolute
+#: joint's (rad), and a prismatic one's (m: a calibration changes a slide's zero by tenths of a mm; 20 mm is as
+#: generous as 5 deg are a quarter of a metre from an axis).
 MAX_CORRECTION = np.radians(5.0)
+MAX_CORRECTION_LENGTH = 0.02
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +84,8 @@ def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTargets, *, tcp: str | None = None,
                q_ref=None, branch=None, tol_pos: float = 1e-10, tol_rot: float = 1e-10,
-               max_correction: float = MAX_CORRECTION) -> Compensation:
+               max_correction: float = MAX_CORRECTION,
+               max_correction_length: float = MAX_CORRECTION_LENGTH) -> Compensation:
     """Joint commands for the calibrated robot and filtered targets for the nominal controller (module docstring).
 
     calibrated, nominal: the models (same joints); targets: see :func:`calib.pose_lists.read_cartesian_targets`;
@@ -90,7 +94,8 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     every target (:mod:`calib.robots.branches`; default: the branch of the first target's nominal solution, or each
     target's own ``targets.config`` or the branch of its ``targets.q_ref``). Every target is solved on its branch,
     from the previous nominal solution (the shortest move there); the command stays on the nominal solution's branch
-    and within ``max_correction`` (rad, or m for a prismatic joint) of it. Raises :class:`ReachError` naming the
+    and within ``max_correction`` (rad; ``max_correction_length``, m, for a prismatic joint) of it. Raises
+    :class:`ReachError` naming the
     first target that cannot be reached so, and why.
     """
     tcp, tool = tcp_transform(calibrated, tcp)
@@ -132,16 +137,24 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     q_nom = np.array(q_nom).reshape(n, cal_chain.dof)
     # the commands: every target at once, each from its nominal solution; one within max_correction of it is its
     # configuration, whatever the flags say a hair from a singularity surface
+    limit = np.where(cal_chain.is_revolute, max_correction, max_correction_length)  # (dof,)
     q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
-                           labels=labels, near=np.where(solved, max_correction, -1.0), **options)
+                           labels=labels, near=np.where(np.array(solved, bool)[:, None], limit, -1.0), **options)
     q_out = commanded_joints(calibrated, np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof), labels)
     change = np.where(np.array(solved, bool)[:, None], np.abs(q_out - q_nom), 0.0)
-    if np.any(change > max_correction):
-        i = int(np.argmax(np.any(change > max_correction, axis=1)))  # the first such target, its largest change
-        k = int(np.argmax(change[i]))
-        raise ReachError(f"{labels[i]}: the calibrated command moves {cal_chain.joints[k].name} by "
-                         f"{np.degrees(change[i, k]):.3g} deg from the nominal controller's solution, more than the "
-                         f"{np.degrees(max_correction):.3g} deg a calibration corrects (a singularity near?)")
+    if np.any(change > limit):
+        i = int(np.argmax(np.any(change > limit, axis=1)))  # the first such target, its largest change (of limit)
+        k = int(np.argmax(change[i] / limit))
+        if cal_chain.is_revolute[k]:
+            by, most = f"{np.degrees(change[i, k]):.3g} deg", f"{np.degrees(max_correction):.3g} deg"
+            why = "a singularity near?"
+        else:  # a slide's travel does not blow up near a singularity as an angle does
+            L = length_factor(calibrated.length_unit, "model units")
+            by = f"{change[i, k] / L:.4g} {calibrated.length_unit}"
+            most = f"{max_correction_length / L:.4g} {calibrated.length_unit}"
+            why = "the calibrated model far from the nominal one, or a singularity near?"
+        raise ReachError(f"{labels[i]}: the calibrated command moves {cal_chain.joints[k].name} by {by} from the "
+                         f"nominal controller's solution, more than the {most} a calibration corrects ({why})")
     res_p, res_r = _tcp_errors(fk(cal_chain, effective_joints(calibrated, q_out)) @ tool, targets.poses)
     return Compensation(list(targets.names), q_out, q_nom, fk(nom_chain, q_out) @ tool, res_p,
                         np.zeros(len(q_out)) if position_only else res_r, tcp, tool, position_only,
