@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import shlex
 import sys
@@ -532,6 +533,10 @@ def cmd_iso(args) -> int:
     from calib.workflows.iso import iso_results
 
     set_dir = Path(args.set)
+    rel = Path(os.path.normpath(args.recordings))  # as written: a folder linked in from elsewhere is the set's
+    if rel.is_absolute() or rel.parts[:1] in ((), ("..",)):  # not the set itself either
+        raise InputError(f"--recordings {args.recordings}: a folder inside {set_dir} (its recordings are scored "
+                         f"against its cell.toml), such as iso or iso_compensated")
     inputs = [set_dir / "cell.toml", set_dir / args.recordings, *_model_inputs(args.model)]
     default = "iso_results" if args.recordings == "iso" else f"{args.recordings}_results"
     out = Path(args.out) if args.out else set_dir / default

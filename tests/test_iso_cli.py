@@ -212,6 +212,16 @@ def test_joint_columns_in_radians_under_deg_are_named_not_the_model(sim, tmp_pat
     assert "pose.csv: the joint columns: every revolute joint value is within +-3.15: they look like radians" in err
 
 
+def test_recordings_outside_the_set_are_refused(sim, tmp_path, capsys):
+    # sweep 20B: another set's recordings were scored against this set's cell.toml, the output written into it
+    s = copy_set(sim, tmp_path / "s")
+    other = copy_set(sim, tmp_path / "other")
+    for folder in ("../other/iso", str(other / "iso"), "."):
+        err = run_error(capsys, ["iso", str(s), "--recordings", folder, "--out", str(tmp_path / "out")])
+        assert f"--recordings {folder}: a folder inside {s}" in err
+    assert main(["iso", str(s), "--recordings", "iso/../iso", "--out", str(tmp_path / "out")]) == 0
+
+
 def test_model_needs_joint_columns(sim, tmp_path, capsys):
     s = copy_set(sim, tmp_path / "s")
     rows = rows_of(s / "iso" / "pose.csv")
