@@ -653,7 +653,7 @@ def cmd_compensate(args) -> None:
     model_file = _model_file(args.model)
     _warn_if_failed(model_file.parent / "result.json" if model_file else None)
     nominal = nominal_for(model, args.nominal)
-    targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame)
+    targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame, margin=args.limit_margin)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
     branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     columns = "shoulder,elbow,wrist" if targets.config is not None else "q1..qN" if targets.q_ref is not None else None
@@ -908,6 +908,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frame of the targets: robot base or measurement (via the model's measurement_to_base)")
     s.add_argument("--q-ref", metavar="Q1,...,QN", help="reference joints of the first target without q columns, in "
                    "the model's joint units (default zeros); later ones start from the previous solution")
+    s.add_argument("--limit-margin", type=_float(0.0, 1e3), default=0.0, metavar="M",
+                   help="accept the targets' reference joints (q columns) up to M beyond the model's limits, in its "
+                        "joint units (a robot's recorded joints at an end stop; the commands stay within them)")
     s.add_argument("--config", metavar="S,E,W", help="the branch of every target: shoulder, elbow, wrist flags, +1 "
                    "or -1 each (default: columns shoulder,elbow,wrist of TARGETS, else the first target's branch)")
     s.add_argument("--force", action="store_true", help="replace an existing output file")

@@ -51,6 +51,19 @@ def label_column(path, header, preferred: str = "pose") -> str:
     return label
 
 
+def _joints_within(path: Path, header, rows, model: RobotModel, margin: float) -> np.ndarray:
+    """The joints q1..qN of the rows (n, dof) SI, within the limits widened by ``margin`` (the model's joint
+    units); beyond, an error saying how to widen them (``--limit-margin``)."""
+    try:
+        return read_joints(path, header, rows, model.chain, LENGTH[model.length_unit], ANGLE[model.angle_unit],
+                           margin)
+    except InputError as exc:
+        if margin or "outside the joint limits" not in str(exc):
+            raise
+        raise InputError(f"{exc} (a reading at an end stop, as a set read with a [robot] limit_margin holds? "
+                         f"--limit-margin M accepts joints up to M beyond)") from None
+
+
 def read_joint_list(path, model: RobotModel, target: str | None = None,
                     margin: float = 0.0) -> tuple[list[str], list[str], np.ndarray]:
     """``pose,target,q1..qN`` (or ``pose,q1..qN`` with ``target`` for every row; the label column may be ``name``,
@@ -64,14 +77,7 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
-    L, A = LENGTH[model.length_unit], ANGLE[model.angle_unit]
-    try:
-        q = read_joints(path, header, rows, model.chain, L, A, margin)  # the model says nothing beyond its limits
-    except InputError as exc:
-        if margin or "outside the joint limits" not in str(exc):
-            raise
-        raise InputError(f"{exc} (a reading at an end stop, as a set read with a [robot] limit_margin holds? "
-                         f"--limit-margin M accepts joints up to M beyond)") from None
+    q = _joints_within(path, header, rows, model, margin)  # the model says nothing beyond its limits
     # a column meant as one of these and not read would predict other rows without a word (after the joints'
     # own check, which names a q01 more precisely)
     refuse_misnamed(path, header, [label, "target", *(f"q{k + 1}" for k in range(model.chain.dof))],
@@ -132,11 +138,12 @@ class CartesianTargets:
     target: list[str] | None = None  # (n,) the target (TCP) each row is a position of, when a column says it
 
 
-def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> CartesianTargets:
+def read_cartesian_targets(path, model: RobotModel, frame: str = "base", margin: float = 0.0) -> CartesianTargets:
     """Read ``name,x,y,z[,a,b,c][,q1..qN][,shoulder,elbow,wrist][,target]`` in the model's units (the label column
     may be ``pose`` instead of ``name``, as ``calib iso-program``'s commanded.csv and ``calib design`` write it);
     ``frame`` "base" or "measurement" (mapped to the base frame through the model's ``measurement_to_base``).
-    q1..qN, when present, are reference joints; shoulder, elbow, wrist (+1 or -1 each) the branch of each target
+    q1..qN, when present, are reference joints (within the limits widened by ``margin``, the model's joint units:
+    a robot's recorded joints at an end stop); shoulder, elbow, wrist (+1 or -1 each) the branch of each target
     (:mod:`calib.robots.branches`); target, the TCP each row is a position of (``calib predict``'s output has it;
     the compensation checks it against its TCP)."""
     path = Path(path)
@@ -178,7 +185,7 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base") -> Cart
     _check_length_unit(path, poses[:, :3, 3], model)
     q_ref = None
     if has_joint_columns(header):
-        q_ref = read_joints(path, header, rows, model.chain, L, A)  # a reference the robot can take
+        q_ref = _joints_within(path, header, rows, model, margin)  # a reference the robot can take
     config = None
     if any(c in header for c in FLAG_NAMES):
         require_columns(path, header, FLAG_NAMES)

@@ -429,6 +429,24 @@ def test_a_slides_correction_is_limited_and_said_in_its_length_unit(d, ok):
             compensate(calibrated, nominal, targets)
 
 
+def test_reference_joints_a_hair_beyond_a_limit_are_taken_with_a_limit_margin(virtual, tmp_path, capsys):
+    # sweep 20B: a robot's own recorded joints (TIAGo's torso 0.350181 against 0.35) could not be references
+    _, model, _, q_true, _ = virtual
+    model_path = tmp_path / "model.toml"
+    save_model(model, model_path)
+    q = q_true[:2].copy()
+    q[0, 0] = model.chain.upper[0] + np.radians(0.01)
+    p = (fk(model.chain, q) @ target_transforms(model, ["T1"])[0])[:, :3, 3]
+    _write_targets(tmp_path / "t.csv", ["A", "B"], p * 1e3, q=q / DEG)
+    argv = ["compensate", str(model_path), str(tmp_path / "t.csv"), "--out", str(tmp_path / "j.csv")]
+    assert main(argv) == 2
+    assert "--limit-margin M accepts joints up to M beyond" in capsys.readouterr().err
+    assert main(argv + ["--limit-margin", "0.1"]) == 0
+    rows = _read_csv(tmp_path / "j.csv")
+    assert float(rows[0]["q1"]) <= np.degrees(model.chain.upper[0]) + 1e-9  # the command within the limits
+    assert max(float(r["residual_mm"]) for r in rows) < 1e-6
+
+
 def test_a_default_nominal_with_other_joint_names_says_to_give_the_nominal():
     """sweep 15B: a model calibrated from AUBO's URDF is named aubo_i5 like the built-in, with the URDF's joint
     names: the default nominal (the built-in) does not fit it, and the error says how to give the right one."""
