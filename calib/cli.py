@@ -433,13 +433,15 @@ def cmd_register(args) -> None:
     T = register_points(base, meas)
     res = apply_transform(T, base) - meas
     xyz, rpy = xyz_rpy_from_transform(T)
+    d = 4 if args.unit == "mm" else 7  # decimals: 0.1 um either way
     print(f"measurement_to_base (pose of the robot base in the measurement frame), {args.unit} / deg:")
-    print(f"  measurement_to_base = {{ xyz = [{', '.join(f'{v / f:.6f}' for v in xyz)}], "
+    print(f"  measurement_to_base = {{ xyz = [{', '.join(f'{v / f:.{d + 2}f}' for v in xyz)}], "
           f"rpy = [{', '.join(f'{np.degrees(v):.6f}' for v in rpy)}] }}")
+    print(f"  (for a cell.toml whose [units] angle is rad: rpy = [{', '.join(f'{v:.9f}' for v in rpy)}])")
     print(f"residuals ({args.unit}):")
     for lab, r in zip(labels, res):
-        print(f"  {lab:<10}{np.linalg.norm(r) / f:10.4f}   ({', '.join(f'{v / f:+.4f}' for v in r)})")
-    print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:10.4f}")
+        print(f"  {lab:<10}{np.linalg.norm(r) / f:{d + 6}.{d}f}   ({', '.join(f'{v / f:+.{d}f}' for v in r)})")
+    print(f"  RMS       {np.sqrt(np.mean(np.sum(res ** 2, axis=1))) / f:{d + 6}.{d}f}")
     print(f"rotation known to {np.degrees(registration_rotation_sigma(base, res, NOISE_FLOOR)):.3g} deg (1 sigma "
           f"from the residuals, at least {NOISE_FLOOR * 1e3:g} mm per coordinate, about its weakest axis)")
     if (odd := odd_point(base, meas, noise_floor=NOISE_FLOOR)) is not None:
@@ -684,7 +686,7 @@ def cmd_export(args) -> None:
     if bool(args.changes) != bool(args.out):
         raise InputError("--changes NOMINAL and --out CHANGES go together")
     model = load_model(args.model)
-    nominal = nominal_for(model, args.changes) if args.changes else None
+    nominal = nominal_for(model, args.changes, option="--changes") if args.changes else None
     inputs = [*_model_inputs(args.model), *_model_inputs(args.changes)]
     for path in write_exports(model, urdf=args.urdf, table=args.table, changes_nominal=nominal, changes=args.out,
                               measurement_frame=not args.no_measurement_frame, force=args.force, inputs=inputs):

@@ -432,10 +432,11 @@ SPREAD = (0.01, 50.0)  # m: the RMS distance of taught registration points from 
 # points read as mm spread 0.25 "mm" (and registered without a word), mm points read as m 250 "m"
 
 
-def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray]:
+def read_registration(path, L: float, unit_from: str = "--unit") -> tuple[list[str], np.ndarray, np.ndarray]:
     """Paired points ``point,x_base,y_base,z_base,x,y,z``: (labels, base (n, 3) m, measured (n, 3) m); n >= 3,
     labels unique, every point within ``MAX_DISTANCE`` of its frame's origin, and the two sets of one size
-    (their RMS distances from their centroids within ``RIGID`` of each other: a rigid motion keeps distances)."""
+    (their RMS distances from their centroids within ``RIGID`` of each other: a rigid motion keeps distances).
+    L: the file's length unit (m per unit), as ``unit_from`` (what errors name) gives it."""
     path = Path(path)
     header, rows = read_table(path)
     require_columns(path, header, REGISTRATION)
@@ -443,7 +444,8 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
         raise InputError(f"{path}: {len(rows)} points; a rigid registration needs at least 3 (the paper uses 4)")
     labels = list(text_column(path, header, rows, "point"))
     check_unique(path, labels, "point")
-    hint = f"not a position in the length unit --unit gives ({'m' if L == 1.0 else 'mm' if L == 1e-3 else f'{L:g} m'})"
+    hint = (f"not a position in the length unit {unit_from} gives "
+            f"({'m' if L == 1.0 else 'mm' if L == 1e-3 else f'{L:g} m'})")
     base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", hint)
     meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", hint)
     centred = base - base.mean(axis=0)
@@ -453,7 +455,7 @@ def read_registration(path, L: float) -> tuple[list[str], np.ndarray, np.ndarray
     if not SPREAD[0] <= size(base) <= SPREAD[1]:
         raise InputError(f"{path}: the base-frame points lie {size(base) / L:.4g} (in the file's unit) from their "
                          f"centre (RMS): taught points span a robot's workspace, {SPREAD[0] / L:g} to "
-                         f"{SPREAD[1] / L:g} in that unit: are they in another length unit (--unit)?")
+                         f"{SPREAD[1] / L:g} in that unit: are they in another length unit ({unit_from})?")
     ratio = size(meas) / size(base)
     if abs(ratio - 1) > RIGID:
         raise InputError(f"{path}: the measured points spread {ratio:.4g} times as far as the base-frame points: no "

@@ -383,9 +383,14 @@ def test_register(tmp_path, capsys):
     assert "rotation known to" in out
 
     assert main(["register", str(_points(tmp_path, 1.0)), "--unit", "m"]) == 0
-    xyz_m, rpy_m = _printed_transform(capsys.readouterr().out)
+    out = capsys.readouterr().out
+    xyz_m, rpy_m = _printed_transform(out)
     np.testing.assert_allclose(xyz_m * 1e3, XYZ, atol=1e-5)
     np.testing.assert_allclose(rpy_m, RPY, atol=1e-6)
+    # sweep 20B: residuals in m were printed to 0.1 mm, the rotation only in degrees (import writes rad cells)
+    rad = re.search(r"\[units\] angle is rad: rpy = \[([^\]]*)\]", out)
+    np.testing.assert_allclose(np.array(rad.group(1).split(","), float), np.radians(RPY), atol=1e-8)
+    assert re.search(r"^\s+P1\s+0\.\d{7}\s", out, re.M), out
 
 
 def test_register_collinear_points(tmp_path, capsys):

@@ -158,7 +158,7 @@ def _frame(set_dir: Path, frame: str, model: RobotModel, L: float, folder: str =
         return np.eye(4), "base frame (as recorded)"
     reg = set_dir / folder / "registration.csv"
     if present(reg):
-        labels, base, meas = read_registration(reg, L)
+        labels, base, meas = read_registration(reg, L, f"{set_dir / 'cell.toml'} [units] length")
         T_mb = register_points(base, meas)
         rms = math.sqrt(np.mean(np.sum((apply_transform(T_mb, base) - meas) ** 2, axis=1)))
         return invert_transform(T_mb), f"registered with {len(labels)} points of {reg} (RMS residual {rms * 1e3:.4f} mm)"

@@ -304,9 +304,10 @@ def save_model(model: RobotModel, path: Path) -> None:
     Path(path).write_text(model_to_toml(model))
 
 
-def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None) -> RobotModel:
-    """The nominal model: ``spec`` (built-in name or path), default the built-in named like the calibrated
-    model's chain; checked to have the same joints."""
+def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path | None = None,
+                option: str = "--nominal") -> RobotModel:
+    """The nominal model: ``spec`` (built-in name or path, given by the command's ``option``), default the
+    built-in named like the calibrated model's chain; checked to have the same joints."""
     hint = ""
     if spec is None:
         name = calibrated.chain.name
@@ -316,7 +317,7 @@ def nominal_for(calibrated: RobotModel, spec: str | None = None, base_dir: Path 
         spec = name
         hint = (" (the built-in named like the calibrated model, taken by default: give the model the calibration "
                 "started from, e.g. its URDF's model file, with --nominal NAME|PATH)")
-    nominal = load_model(spec, base_dir, "--nominal" if not hint else "model")
+    nominal = load_model(spec, base_dir, option if not hint else "model")
     if nominal.chain.joint_names != calibrated.chain.joint_names:
         raise InputError(f"nominal model {spec!r}: joints {nominal.chain.joint_names} differ from the calibrated "
                          f"model's {calibrated.chain.joint_names}{hint}")
