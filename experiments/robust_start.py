@@ -2,14 +2,16 @@
 least-squares start do with the same rows?
 
 For each built-in robot, a virtual set (60 calibration poses, 50 validation poses, three targets) is corrupted
-three ways, at 10, 25 and 40 % of the rows: ``rows`` (random rows displaced 5-50 mm in random directions),
+three ways, at 10, 25 and 40 % of the rows: ``rows`` (random rows displaced 5-50 mm in random directions, or
+``--size-mm``: 1 mm, the nominal model's own error, is the case the retried start of a fit exists for),
 ``poses`` (whole poses displaced so) and ``shift`` (whole poses displaced by one common 27 mm vector, as a
 swapped marker body does). Each is identified twice in this process: with the least-trimmed-squares start of
 :mod:`identification.robust` (the default) and with the plain least-squares start (the baseline). Printed per
 case: corrupted rows, rows flagged, corrupted rows missed, good rows flagged, the validation RMS (every row) and
 the status.
 
-    python experiments/robust_start.py [--robots aubo_i5,ur5,abb_irb120] [--out experiments/results/robust_start.md]
+    python experiments/robust_start.py [--robots aubo_i5,ur5,abb_irb120] [--poses 60] [--size-mm 5,50]
+        [--out experiments/results/robust_start.md]
 """
 
 from __future__ import annotations
@@ -36,8 +38,10 @@ FRACTIONS = (0.10, 0.25, 0.40)
 SHIFT = np.array([0.02, -0.01, 0.015])  # m
 
 
-def corrupt(mset: MeasurementSet, mode: str, fraction: float, seed: int) -> tuple[MeasurementSet, set]:
-    """A copy of the set with ``fraction`` of its calibration rows corrupted the ``mode`` way, and the file
+def corrupt(mset: MeasurementSet, mode: str, fraction: float, seed: int,
+            size: tuple[float, float] = (0.005, 0.05)) -> tuple[MeasurementSet, set]:
+    """A copy of the set with ``fraction`` of its calibration rows corrupted the ``mode`` way (rows, poses:
+    displaced by a length drawn uniformly in ``size`` (m) in random directions; shift: by SHIFT), and the file
     rows corrupted."""
     rng = np.random.default_rng(seed)
     meas = mset.calibration
@@ -52,7 +56,7 @@ def corrupt(mset: MeasurementSet, mode: str, fraction: float, seed: int) -> tupl
         xyz[bad] += SHIFT + 0.002 * rng.standard_normal((bad.sum(), 3))
     else:
         v = rng.standard_normal((bad.sum(), 3))
-        xyz[bad] += v / np.linalg.norm(v, axis=1)[:, None] * rng.uniform(0.005, 0.05, bad.sum())[:, None]
+        xyz[bad] += v / np.linalg.norm(v, axis=1)[:, None] * rng.uniform(*size, bad.sum())[:, None]
     return replace(mset, calibration=replace(meas, xyz=xyz)), set(meas.row[bad].tolist())
 
 
@@ -71,20 +75,23 @@ def case(mset: MeasurementSet, bad: set) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--robots", default="aubo_i5,ur5,abb_irb120")
+    ap.add_argument("--poses", type=int, default=60, help="calibration poses of each virtual set")
+    ap.add_argument("--size-mm", default="5,50", help="LO,HI: the rows and poses corruptions' displacement, mm")
     ap.add_argument("--out", type=Path, default=None, help="also write the table here (markdown)")
     args = ap.parse_args(argv)
+    size = tuple(float(v) * 1e-3 for v in args.size_mm.split(","))
     lines = ["| robot | corruption | share | rows bad | start | flagged | missed | good flagged | "
              "validation RMS mm | status |", "|---|---|---|---|---|---|---|---|---|---|"]
     robust = solver.robust_start
     with tempfile.TemporaryDirectory() as tmp:
         for robot in args.robots.split(","):
-            simulate_set(robot, Path(tmp) / robot, 60, 50, 3)
+            simulate_set(robot, Path(tmp) / robot, args.poses, 50, 3)
             mset = load_set(Path(tmp) / robot)
             clean = calibrate(mset, select="none").validation.after.rms_mm
             print(f"{robot}: clean validation RMS {clean:.4f} mm")
             for mode in MODES:
                 for k, fraction in enumerate(FRACTIONS):
-                    bad_set, bad = corrupt(mset, mode, fraction, seed=k)
+                    bad_set, bad = corrupt(mset, mode, fraction, seed=k, size=size)
                     for name, start in (("robust", robust), ("plain", plain_start)):
                         solver.robust_start = start
                         try:
@@ -96,8 +103,8 @@ def main(argv=None) -> int:
                         print(line)
                         lines.append(line)
     if args.out:
-        args.out.write_text("# Robust start against gross errors\n\n`python experiments/robust_start.py`\n\n"
-                            + "\n".join(lines) + "\n")
+        command = " ".join(["python experiments/robust_start.py", *(argv if argv is not None else sys.argv[1:])])
+        args.out.write_text(f"# Robust start against gross errors\n\n`{command}`\n\n" + "\n".join(lines) + "\n")
     return 0
 
 

@@ -5,7 +5,8 @@ the rows are gross errors (mis-tracked marker bodies, a reflector swapped, a bea
 no row stands out and the outlier rule finds nothing. Least trimmed squares (Rousseeuw 1984) fits the frame
 and the targets to the h rows it fits best, h just over half of them, so that a minority of gross errors,
 whatever their size, cannot move it (at the kinematics it is given: gross errors no larger than those
-kinematics' own error, about 1 mm for a nominal model, are not told from it; README, "Its limit"). It is
+kinematics' own error, about 1 mm for a nominal model, are not told from it: a fit retries it at its fitted
+kinematics, :func:`identification.solver.identify`). It is
 computed the FAST-LTS way (Rousseeuw & Van Driessen 2006): frames
 from random triples of rows (current targets, Kabsch) and from the plain least-squares start, concentration
 steps (refit on the h best rows, repeat) from each, ranked on a subsample of the rows when there are many, the

@@ -30,6 +30,10 @@ OUTLIER_THRESHOLD = 5.0
 MIN_OUTLIER_THRESHOLD = 3.0  # robust sigmas: a clean 3-coordinate row exceeds 3 one time in 120 (2: one in 8)
 MAX_OUTLIER_THRESHOLD = 1e6  # robust sigmas: beyond, no row is ever an outlier (--keep-outliers says so)
 MAX_OUTLIER_SHARE = 0.2  # more rows than this over the threshold in one round means the model is wrong
+RETRY_LEFT = 0.5  # a retry's excluded rows are gross errors when a fit of them alone leaves at least this share
+# of the error random errors would leave it (sqrt(1 - k / n) of their RMS): a model's error is smooth in the joints,
+# a fit of the rows where it shows absorbs it
+RETRY_REDUNDANCY = 3  # coordinates per estimated parameter the excluded rows need for that test
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit rests on little redundancy
 LAMBDA_INITIAL = 1e-3  # Marquardt damping, relative to the diagonal of J^T J
 LAMBDA_DOWN = 10  # divides the damping after an accepted step
@@ -350,6 +354,40 @@ def _targets_held_at_nominal(ps, state: State, free: np.ndarray, estimated: np.n
     return replace(state, x=x)
 
 
+def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors | None, bounds,
+                 threshold: float) -> tuple[tuple[State, np.ndarray] | None, str]:
+    """The robust start again, at the fitted kinematics ``state``, on every row, when a round flags more than
+    ``MAX_OUTLIER_SHARE`` of the rows (gross errors about the size of the nominal model's error pass the first
+    start, at nominal kinematics, and the kinematic fit then shows them all at once): (start state, row
+    weights), or None when the rows it would exclude are not told from a model error, and a note either way.
+
+    The rows it excludes are taken for gross errors only when a fit of them alone, of the same parameters,
+    leaves at least ``RETRY_LEFT`` of the error that random errors would leave (sqrt(1 - k / n) of their RMS for
+    n coordinates and k parameters): an error the model lacks is a smooth function of the joints, and a fit of
+    the rows where it shows absorbs most of it. With fewer than ``RETRY_REDUNDANCY`` coordinates per parameter
+    in those rows the test cannot tell, and they are not excluded."""
+    start, w = robust_start(problem, state, problem.row_weights(), threshold)
+    excl = w == 0
+    n, k = int(np.count_nonzero(excl)) * problem.n_res, len(est)
+    if not excl.any():
+        return None, ""
+    if n < RETRY_REDUNDANCY * k:
+        return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, too few "
+                      f"({n} coordinates for {k} parameters) to tell gross errors from an error the model lacks")
+    kept = levenberg_marquardt(problem, start, est, w, priors=priors, bounds=bounds)
+    r = problem.residuals(kept.state).reshape(problem.m, -1)[excl]
+    own = levenberg_marquardt(problem, kept.state, est, problem.row_weights(excl.astype(float)), bounds=bounds)
+    r_own = problem.residuals(own.state).reshape(problem.m, -1)[excl]
+    left = float(np.sqrt(np.sum(r_own ** 2) / max(np.sum(r ** 2), 1e-300)))
+    random = float(np.sqrt(1 - k / n))
+    what = f"a fit of those rows alone leaves {left:.2f} of their RMS error, random errors {random:.2f}"
+    if left < RETRY_LEFT * random:
+        return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, but {what}: "
+                      f"their errors are smooth in the joints, the model's, not gross errors")
+    return (start, w), (f"{int(excl.sum())} rows excluded by the robust start again at the fitted kinematics "
+                        f"(gross errors the size of the nominal model's error): {what}")
+
+
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True, uncertainty: bool = True) -> Fit:
@@ -377,6 +415,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
     history = []
     notes = []
     first_cost, first_state = None, state
+    retried = False
     for _ in range(max_rounds):
         res = levenberg_marquardt(problem, state, est, weights, priors=priors, bounds=bounds, progress=progress)
         state, total_it = res.state, total_it + res.iterations
@@ -387,6 +426,15 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         # every row is judged again: one the fitted model now explains is re-admitted
         flagged = normalised_residuals(problem, state, weights) > outlier_threshold
         new = flagged & ~outliers
+        if new.sum() > MAX_OUTLIER_SHARE * np.count_nonzero(~outliers) and not retried:
+            retried = True
+            retry, note = _retry_start(problem, state, est, priors, bounds, outlier_threshold)
+            if note:
+                notes.append(note)
+            if retry is not None:
+                state, weights = retry
+                outliers = weights == 0
+                continue
         if new.sum() > MAX_OUTLIER_SHARE * np.count_nonzero(~outliers):
             notes.append(f"{new.sum()} of {np.count_nonzero(~outliers)} rows exceed the outlier threshold: that is "
                          f"a model or data problem, not outliers; none excluded in this round")

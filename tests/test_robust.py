@@ -154,3 +154,51 @@ def test_a_target_the_subsample_missed_is_placed_before_its_rows_are_judged():
     assert w[few].sum() == 4 and w.sum() == m
     # placed from its 4 rows of 1e-5 m noise (a median's sigma about 0.6e-5 per coordinate), not 20 mm off
     np.testing.assert_allclose(st.x[ps.target(1)], truth["T2"], atol=4e-5)
+
+
+@pytest.fixture(scope="module")
+def ur5_300(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ur5_300") / "set"
+    simulate_set("ur5", out, 300, 50, 3)
+    mset = load_set(out)
+    return mset, calibrate(mset, select="none").validation.after.rms_mm
+
+
+@pytest.mark.parametrize("fraction", [0.25, 0.4])
+def test_gross_errors_the_size_of_the_models_own_error_are_found_by_a_retried_start(ur5_300, fraction):
+    # sweep 18C / 20A: 1 mm errors (the nominal model's own size) in a quarter of the rows or more passed the
+    # start at nominal kinematics; the kinematic fit then flagged more than the outlier rounds' share, none was
+    # excluded and the fit failed. The robust start is retried at the fitted kinematics.
+    mset, clean_mm = ur5_300
+    bad_set, bad = corrupt(mset, "rows", fraction, seed=7, size=(1e-3, 1e-3))
+    r = calibrate(bad_set, select="none")
+    flagged = {o.row for o in r.outliers}
+    assert flagged == bad, f"missed {len(bad - flagged)}, good flagged {len(flagged - bad)}"
+    assert r.validation.after.rms_mm < 1.2 * clean_mm and r.status == "warning"
+    assert any("rows excluded by the robust start again at the fitted kinematics" in n for n in r.notes), r.notes
+
+
+def test_a_retried_start_does_not_exclude_rows_a_model_error_explains(ur5_300, tmp_path, monkeypatch):
+    # the outlier rounds' share exists so that a model lacking an error fails, not "fixed" by excluding the rows
+    # where it errs: a joint re-homed by 0.1 deg for the last quarter of the poses is an error smooth in the
+    # joints; with the share at 0 the retry runs at the first flagged row, and declines
+    import csv
+    import shutil
+
+    mset, _ = ur5_300
+    d = tmp_path / "rehomed"
+    shutil.copytree(mset.path, d)
+    rows = list(csv.reader((d / "poses.csv").open()))
+    poses = sorted({r[0] for r in rows[1:]})
+    late = set(poses[int(0.75 * len(poses)):])
+    k = rows[0].index("q1")
+    for r in rows[1:]:
+        if r[0] in late:
+            r[k] = repr(float(r[k]) + 0.1)
+    with (d / "poses.csv").open("w", newline="") as f:
+        csv.writer(f, lineterminator="\n").writerows(rows)
+    monkeypatch.setattr(solver, "MAX_OUTLIER_SHARE", 0.0)
+    r = calibrate(load_set(d), select="none")
+    said = [n for n in r.notes if "robust start at the fitted kinematics would exclude" in n]
+    assert said and all("smooth in the joints" in n or "too few" in n for n in said), r.notes
+    assert not any("rows excluded by the robust start again" in n for n in r.notes)
