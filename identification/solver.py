@@ -388,6 +388,29 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
                         f"(gross errors the size of the nominal model's error): {what}")
 
 
+def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: np.ndarray, weights: np.ndarray,
+                        priors: Priors | None, bounds):
+    """When the rows the outlier rounds kept no longer identify every parameter of ``est`` (every row of a
+    target excluded, or of a region of poses): (their identifiability, the parameters they identify, the fit of
+    those, a note naming the others, not estimated); None when they identify them all."""
+    ident = identifiability(problem, state, free, weights)
+    lost = np.setdiff1d(est, ident.estimated)
+    if not lost.size:
+        return None
+    ps, kept = problem.ps, problem.row_weights(weights) > 0
+    empty = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))]
+    names = [ps.names[i] for i in lost]
+    said = (f"every row of target{'s' if len(empty) > 1 else ''} {', '.join(empty)} was excluded: "
+            f"{'their positions are' if len(empty) > 1 else 'its position is'} not estimated (rows that all "
+            f"disagree with the model and the other targets: a faulty reflector or nest?)" if empty else "")
+    rest = [n for n in names if n.split(".")[0] not in empty]
+    if rest:
+        said += ("; " if said else "") + (f"the rows left after the outlier rounds do not identify "
+                                          f"{', '.join(rest)}: not estimated")
+    res = levenberg_marquardt(problem, state, ident.estimated, weights, priors=priors, bounds=bounds)
+    return ident, ident.estimated, res, said
+
+
 def identify(problem: Problem, state: State, free: np.ndarray, weights=None, priors: Priors | None = None,
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True, uncertainty: bool = True) -> Fit:
@@ -454,6 +477,13 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             history.append(readmitted)
             state, weights, outliers = readmitted.state, problem.row_weights(), np.zeros(problem.m, bool)
             total_it += readmitted.iterations
+        else:
+            kept = _kept_rows_identify(problem, state, free, est, weights, priors, bounds)
+            if kept is not None:
+                ident, est, res, note = kept
+                state, total_it = res.state, total_it + res.iterations
+                history.append(res)
+                notes.append(note)
     x = within_half_a_turn(problem.ps, state.x)
     if bounds is not None:  # a turn away only where the bounds allow it
         x = np.where((x >= bounds[0]) & (x <= bounds[1]), x, state.x)

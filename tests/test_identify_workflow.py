@@ -205,12 +205,13 @@ def test_priors_and_bounds_of_parameters_not_estimated_are_noted(base, tmp_path)
     assert any(n.startswith("cell.toml [bounds] j2.k: not estimated") for n in r.notes), r.notes
 
 
-def test_a_singular_fit_is_a_one_line_error_not_a_traceback(tmp_path):
+def test_a_fit_whose_kept_rows_lose_a_target_fails_on_its_cause_not_on_a_singular_matrix(tmp_path):
     # sweep 9: a UR5 set with joint 6's sign flipped ended in LinAlgError from the pose-noise split of the
-    # covariance (only the inverse after it was guarded)
+    # covariance (only the inverse after it was guarded), later in a one-line "singular" FitError: the outlier
+    # rounds had excluded every row of a target, whose position was still estimated. Now the parameters the kept
+    # rows do not identify are not estimated, said, and the verdict names the cause (the covariance's own guard:
+    # tests/test_solver.py)
     import csv
-
-    from calib.errors import FitError
 
     simulate_set("ur5", tmp_path / "s", 30, 20, seed=14)
     for name in ("poses.csv", "validation.csv"):
@@ -220,8 +221,9 @@ def test_a_singular_fit_is_a_one_line_error_not_a_traceback(tmp_path):
         for r in rows[1:]:
             r[k] = f"{-float(r[k]):.8f}"
         path.write_text("\n".join(",".join(r) for r in rows) + "\n")
-    with pytest.raises(FitError, match="singular"):
-        calibrate(load_set(tmp_path / "s"))
+    r = calibrate(load_set(tmp_path / "s"))
+    assert r.status == "failed" and r.reasons[0].startswith("poses.csv: joint q6 looks reversed")
+    assert any(n.startswith("every row of target T2 was excluded: its position is not estimated") for n in r.notes)
 
 
 def test_a_negative_compliance_is_named(tmp_path, monkeypatch):

@@ -94,6 +94,36 @@ def test_a_fit_without_its_uncertainty_is_the_same_fit(corrupted):
     assert (lean.sigma_hat, lean.dof, lean.status) == (full.sigma_hat, full.dof, full.status)
 
 
+def test_a_singular_information_matrix_is_a_fit_error_not_a_traceback(clean):
+    # every row of a target out, its position still asked for: the covariance (and the pose-noise split before
+    # its inverse, sweep 9's LinAlgError) refuse in one line
+    from calib.errors import FitError
+    from identification.solver import covariance
+
+    pb, _, fit = clean
+    weights = (pb.data.target != 0).astype(float)
+    with pytest.raises(FitError, match="singular at the solution"):
+        covariance(pb, fit.state, fit.estimated, weights)
+
+
+def test_rows_that_no_longer_identify_a_target_leave_it_out_of_the_fit(clean):
+    # sweep 20A: an incidence-dependent reflector error on one target got every row of it excluded, and the fit
+    # ended in a singular information matrix
+    pb, _, ref = clean
+    d = pb.data
+    xyz = d.xyz.copy()
+    rng = np.random.default_rng(3)
+    mine = d.target == 1
+    v = rng.normal(size=(mine.sum(), 3))
+    xyz[mine] += 2e-3 * v / np.linalg.norm(v, axis=1)[:, None]  # every row of T2 2 mm off, each its own way
+    bad = Problem(pb.chain, pb.ps, Data(d.q, xyz, d.sigma, d.target), pb.fun)
+    fit = identify(bad, State(pb.ps.nominal.copy()), free_mask(pb.chain, pb.ps, "geometric"))
+    t2 = [i for i, n in enumerate(pb.ps.names) if n.startswith(pb.ps.targets[1] + ".")]
+    assert set(np.flatnonzero(mine)) == set(fit.outliers)
+    assert not set(t2) & set(fit.estimated) and np.all(np.isfinite(fit.std))
+    assert any(n.startswith(f"every row of target {pb.ps.targets[1]} was excluded") for n in fit.notes), fit.notes
+
+
 def test_same_minimum_as_scipy(clean):
     """LM reaches the minimum an independent solver finds (scipy trf with our analytic Jacobian)."""
     pb, _, fit = clean

@@ -133,7 +133,7 @@ def has_masses(model) -> bool:
 
 
 def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_poses: int, seed: int = 0):
-    """(rank, identifiable names) that ``n_poses`` random poses within the joint limits give at ``state`` for
+    """The names of the parameters ``n_poses`` random poses within the joint limits identify at ``state`` of
     the ``free`` mask: what the chain can identify at all, to compare the data's rank with. model: the robot
     model (its mass model gives the gravity torques of compliance data)."""
     chain, ps, d = problem.chain, problem.ps, problem.data
@@ -148,7 +148,7 @@ def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_pose
     data = Data(q, np.zeros((len(q), 3)), np.full(len(q), float(np.median(d.sigma))),
                 np.tile(np.arange(len(ps.targets)), n_poses), tau, R, d.angle_sigma)
     ident = identifiability(Problem(chain, ps, data, problem.fun), state, free)
-    return len(ident.estimated), [ps.names[i] for i in ident.estimated]
+    return [ps.names[i] for i in ident.estimated]
 
 
 def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, after: Fit, calibration, validation,
@@ -228,11 +228,14 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         else:
             # at the state the data's rank was taken at (the after fit's start): fitted tilts of a SCARA's parallel
             # axes lift a structural degeneracy (the targets' z against base.tz) just over the tolerance
-            n_generic, names = generic_rank(problem, before.state, free, mset.model, max(30, ps.size))
-            if len(identified) < n_generic:
+            names = generic_rank(problem, before.state, free, mset.model, max(30, ps.size))
+            kept = after.weights > 0  # a target whose every row was excluded: the fit's note says so
+            gone = {t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))}
+            names = [n for n in names if n.split(".")[0] not in gone]
+            if len(identified) < len(names):
                 lost = sorted(set(names) - {ps.names[i] for i in identified})
                 warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
-                            f"robot identify {n_generic}; not identified: {_listed(lost)}")
+                            f"robot identify {len(names)}; not identified: {_listed(lost)}")
     # the validation rows' noise floor (sqrt(3) sigma per point, their median sigma: with a distance term the
     # declared sigma alone is the noise at the instrument, not at the robot)
     floor = float(np.sqrt(3) * np.median((mset.validation if validation is not None else mset.calibration).sigma)
