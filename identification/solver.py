@@ -415,8 +415,10 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
              bounds=None, outlier_threshold: float | None = OUTLIER_THRESHOLD, max_rounds: int = 5,
              progress=None, start: bool = True, uncertainty: bool = True) -> Fit:
     """Identify the parameters of the ``free`` (p,) mask: start (``start``: robust when there are outlier rounds,
-    :mod:`identification.robust`), identifiability at the start, LM, outlier rounds (after them, the fit of every
-    row when it explains them all, :func:`_every_row`), statistics. weights: (m,) initial row weights (None:
+    :mod:`identification.robust`), identifiability at the start, LM, outlier rounds (a round flagging more than
+    ``MAX_OUTLIER_SHARE`` retries the robust start once at the fitted kinematics, :func:`_retry_start`; after
+    them, the fit of every row when it explains them all, :func:`_every_row`, else of the parameters the kept
+    rows identify, :func:`_kept_rows_identify`), statistics. weights: (m,) initial row weights (None:
     ones; rows of weight 0 start excluded; with outlier rounds every row is judged again after each fit).
     uncertainty: False for a fit wanted for its state and its judgement of the rows only (the registration-only
     "before" fit of a calibration): no covariance (``cov`` and ``pose_noise`` None; sigma_hat and dof given).
