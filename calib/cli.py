@@ -175,34 +175,15 @@ def cmd_info(args) -> None:
             unit = s.length_unit if j.kind == "prismatic" else s.angle_unit
             lo, hi = s.calibration.q[:, k].min() / f, s.calibration.q[:, k].max() / f
             print(f"  q{k + 1} {j.name:<18} {lo:10.3f} .. {hi:10.3f} {unit}")
-    line, found = _preflight(s)
+    from calib.misreadings import preflight
+
+    line, found = preflight(s)
     if line:
         print(f"nominal fit  {line}")
     if (s.path / "iso").is_dir():
         print(f"iso          {', '.join(sorted(p.name for p in (s.path / 'iso').iterdir()))}")
     for w in s.warnings + found:
         print(f"warning: {w}")
-
-
-def _preflight(s) -> tuple[str | None, list[str]]:
-    """(what the nominal model's closed-form registration to a set's calibration rows reaches, or None without
-    rows; what would explain the rows better) (:func:`calib.misreadings.check`): ``calib info``'s check of a set
-    before any fit, and ``calib import``'s of the set it writes."""
-    if s.calibration is None or not len(s.calibration):
-        return None, []
-    from calib.misreadings import check
-
-    coords, params = 3 * len(s.calibration), 6 + 3 * len(s.targets)
-    if coords <= params:  # any model registers to them exactly: no figure to give
-        return (f"too few rows to check: {coords} coordinates for the registration's {params} parameters (the "
-                f"frame's 6, the targets' 3 each): any model fits them exactly"), []
-    every, kept, out, found = check(s, s.calibration)
-    without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
-    weak = (f"; only {coords - params} coordinates beyond the registration's {params} parameters: the figure "
-            f"flatters the model" if coords < 2 * params else "")
-    return (f"the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the targets "
-            f"fitted to the rows in closed form, the kinematics nominal: where a calibration starts{without}{weak})",
-            found)
 
 
 def cmd_simulate(args) -> None:
@@ -267,7 +248,9 @@ def cmd_import(args) -> None:
     write_folder(out, files, args.force, inputs + extra)
     counts = {name: text.count("\n") - 1 for name, text in files.items() if name.endswith(".csv")}
     print(f"wrote {out}: " + ", ".join(f"{name} ({n} rows)" for name, n in counts.items()) + ", cell.toml")
-    line, found = _preflight(imported)
+    from calib.misreadings import preflight
+
+    line, found = preflight(imported)
     if line:
         print(f"nominal fit: {line}")
     for w in imported.warnings + found:
@@ -536,9 +519,12 @@ def cmd_iso(args) -> int:
 
     set_dir = Path(args.set)
     rel = Path(os.path.normpath(args.recordings))  # as written: a folder linked in from elsewhere is the set's
+    if rel.is_absolute() and Path(os.path.abspath(set_dir)) in rel.parents:
+        rel = rel.relative_to(os.path.abspath(set_dir))
     if rel.is_absolute() or rel.parts[:1] in ((), ("..",)):  # not the set itself either
         raise InputError(f"--recordings {args.recordings}: a folder inside {set_dir} (its recordings are scored "
                          f"against its cell.toml), such as iso or iso_compensated")
+    args.recordings = rel.as_posix()
     inputs = [set_dir / "cell.toml", set_dir / args.recordings, *_model_inputs(args.model)]
     default = "iso_results" if args.recordings == "iso" else f"{args.recordings}_results"
     out = Path(args.out) if args.out else set_dir / default
@@ -559,7 +545,7 @@ def cmd_iso_program(args) -> None:
     import numpy as np
 
     from calib.fileio import check_output, write_folder
-    from calib.iso.program import make_program, program_files, tcp_text
+    from calib.iso.program import make_program, program_files, tcp_text, unit_hints
     from calib.robots.branches import parse_flags
     from calib.robots.model_file import load_model
     from calib.units import angle_factor, joint_factors, length_factor
@@ -588,7 +574,7 @@ def cmd_iso_program(args) -> None:
     tcp = None if args.tcp is None else _numbers(args.tcp, 3, "--tcp") * L
     qf = joint_factors(model.chain, L, A)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
-    for w in _program_unit_hints(model, None if args.orientation is None else orientation, tcp, q_ref):
+    for w in unit_hints(model, None if args.orientation is None else orientation, tcp, q_ref):
         print(f"calib iso-program: warning: {w}", file=sys.stderr)
     branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     program = make_program(model, center, size, orientation, args.cycles, tcp=tcp, q_ref=q_ref,
@@ -608,28 +594,6 @@ def cmd_iso_program(args) -> None:
     print(f"wrote {out}: commanded.csv, program.csv ({args.cycles} cycles), path_commanded.csv "
           f"({', '.join(program.paths)}), path_program.csv, README.md"
           + (f", {program_name(args.program, 'program')}" if args.program else ""))
-
-
-def _program_unit_hints(model, orientation, tcp, q_ref) -> list[str]:
-    """Warnings for ``calib iso-program`` options (SI; None where not given) that look written in another unit
-    than the model's: an orientation or reference joints in radians under deg, a TCP in m under mm."""
-    import numpy as np
-
-    from calib.tables import radians_hint
-    from calib.units import angle_factor
-
-    out = []
-    A = angle_factor(model.angle_unit, "model units")
-    v = None if orientation is None else np.abs(np.asarray(orientation)) / A  # the option's numbers
-    if A != 1.0 and v is not None and 0.5 < v.max() <= np.pi + 1e-6:
-        out.append("--orientation: every angle is within +-3.15: they look like radians, and the model's angle "
-                   "unit is deg")
-    if tcp is not None and model.length_unit == "mm" and 0 < np.linalg.norm(tcp) < 1e-3:
-        out.append(f"--tcp: {np.linalg.norm(tcp) * 1e3:.3g} mm from the flange: in m, where the model's length "
-                   f"unit is mm?")
-    if q_ref is not None and (hint := radians_hint(q_ref[None], model.chain, A, rows=1)):
-        out.append(f"--q-ref: {hint}")
-    return out
 
 
 def cmd_compensate(args) -> None:

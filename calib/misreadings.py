@@ -127,3 +127,22 @@ def explaining(mset: MeasurementSet, meas, given: float, rms_of, what: str, rows
     found = [(rms, text) for text, q, xyz in readings(mset, meas)
              if explains(rms := rms_of(q, xyz), given, mset, xyz[rows])]
     return explanations(found, given, what)
+
+
+def preflight(s: MeasurementSet) -> tuple[str | None, list[str]]:
+    """(what the nominal model's closed-form registration to a set's calibration rows reaches, or None without
+    rows; what would explain the rows better) (:func:`check`): ``calib info``'s check of a set before any fit, and
+    ``calib import``'s of the set it writes. Rows any model registers to exactly give no figure."""
+    if s.calibration is None or not len(s.calibration):
+        return None, []
+    coords, params = 3 * len(s.calibration), 6 + 3 * len(s.targets)
+    if coords <= params:  # any model registers to them exactly: no figure to give
+        return (f"too few rows to check: {coords} coordinates for the registration's {params} parameters (the "
+                f"frame's 6, the targets' 3 each): any model fits them exactly"), []
+    every, kept, out, found = check(s, s.calibration)
+    without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
+    weak = (f"; only {coords - params} coordinates beyond the registration's {params} parameters: the figure "
+            f"flatters the model" if coords < 2 * params else "")
+    return (f"the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the targets "
+            f"fitted to the rows in closed form, the kinematics nominal: where a calibration starts{without}{weak})",
+            found)

@@ -195,15 +195,16 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
 
 
-def radians_hint(q: np.ndarray, chain: Chain, A: float, rows: int = 2) -> str:
+def radians_hint(q: np.ndarray, chain: Chain, A: float, rows: int = 2, unit: str = "the [units] angle") -> str:
     """A warning for joint values (SI) read in degrees that look like radians (every revolute value within
     +-pi of the file's numbers, some of them above 0.5, over a range a calibration's poses never keep to), or
-    ``""``; q (n, dof), n >= ``rows`` (one pose alone says little of a set; one reference pose is all there is)."""
+    ``""``; q (n, dof), n >= ``rows`` (one pose alone says little of a set; one reference pose is all there is);
+    ``unit``: where the degrees were said."""
     rev = chain.is_revolute
     if A == 1.0 or not rev.any() or len(q) < rows:
         return ""
     v = np.abs(q[:, rev]) / A  # the file's numbers
-    return ("every revolute joint value is within +-3.15: they look like radians, and the [units] angle is deg"
+    return (f"every revolute joint value is within +-3.15: they look like radians, and {unit} is deg"
             if v.max() <= np.pi + 1e-6 and v.max() > 0.5 else "")
 
 

@@ -138,5 +138,6 @@ def order_step(E: np.ndarray, t: np.ndarray) -> Step | None:
     line = E - E.mean(axis=0) - np.outer(tau, tau @ (E - E.mean(axis=0)) / max(float(tau @ tau), 1e-300))
     with np.errstate(divide="ignore", invalid="ignore"):
         versus = np.sum(u * u, axis=0) / np.sum(line * line, axis=0)
-    return Step(at, after[best] - before[best], z[best] / np.sqrt(inflation), rho, n,
-                np.where(np.isfinite(versus), versus, 1.0))
+    with np.errstate(invalid="ignore"):  # an exact step in a coordinate (z inf) stays one whatever rho says
+        zs = np.where(np.isinf(z[best]), z[best], z[best] / np.sqrt(inflation))
+    return Step(at, after[best] - before[best], zs, rho, n, np.where(np.isfinite(versus), versus, 1.0))

@@ -34,6 +34,7 @@ RETRY_LEFT = 0.5  # a retry's excluded rows are gross errors when a fit of them 
 # of the error random errors would leave it (sqrt(1 - k / n) of their RMS): a model's error is smooth in the joints,
 # a fit of the rows where it shows absorbs it
 RETRY_REDUNDANCY = 3  # coordinates per estimated parameter the excluded rows need for that test
+CONCENTRATED = 0.8  # of a retry's excluded rows on one target: said to be that target's error (random ones spread)
 REDUNDANCY = 3  # measured coordinates per estimated parameter below which a fit rests on little redundancy
 LAMBDA_INITIAL = 1e-3  # Marquardt damping, relative to the diagonal of J^T J
 LAMBDA_DOWN = 10  # divides the damping after an accepted step
@@ -79,6 +80,7 @@ class Fit:
     history: list = field(default_factory=list)
     notes: list = field(default_factory=list)
     pose_noise: PoseNoise | None = None  # the residuals split into a pose's shared error and the rest
+    unexplained: int = 0  # rows beyond the outlier threshold when the rounds stopped at more than their share
 
     @property
     def std(self) -> np.ndarray:
@@ -368,15 +370,20 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
     in those rows the test cannot tell, and they are not excluded."""
     start, w = robust_start(problem, state, problem.row_weights(), threshold)
     excl = w == 0
-    n, k = int(np.count_nonzero(excl)) * problem.n_res, len(est)
     if not excl.any():
         return None, ""
+    kept = levenberg_marquardt(problem, start, est, w, priors=priors, bounds=bounds)
+    # the parameters those rows identify (not a target they do not see: its zero columns stall the fit)
+    mine = np.zeros(problem.ps.size, bool)
+    mine[est] = True
+    own_est = identifiability(problem, kept.state, mine, excl.astype(float)).estimated
+    n, k = int(np.count_nonzero(excl)) * problem.n_res, len(own_est)
     if n < RETRY_REDUNDANCY * k:
         return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, too few "
-                      f"({n} coordinates for {k} parameters) to tell gross errors from an error the model lacks")
-    kept = levenberg_marquardt(problem, start, est, w, priors=priors, bounds=bounds)
+                      f"({n} coordinates for the {k} parameters they identify) to tell gross errors from an error "
+                      f"the model lacks")
     r = problem.residuals(kept.state).reshape(problem.m, -1)[excl]
-    own = levenberg_marquardt(problem, kept.state, est, problem.row_weights(excl.astype(float)), bounds=bounds)
+    own = levenberg_marquardt(problem, kept.state, own_est, problem.row_weights(excl.astype(float)), bounds=bounds)
     r_own = problem.residuals(own.state).reshape(problem.m, -1)[excl]
     left = float(np.sqrt(np.sum(r_own ** 2) / max(np.sum(r ** 2), 1e-300)))
     random = float(np.sqrt(1 - k / n))
@@ -384,8 +391,13 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
     if left < RETRY_LEFT * random:
         return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, but {what}: "
                       f"their errors are smooth in the joints, the model's, not gross errors")
+    count = np.bincount(problem.data.target[excl], minlength=len(problem.ps.targets))
+    j = int(np.argmax(count))
+    mostly = (f"; {count[j]} of them target {problem.ps.targets[j]}'s ({count[j]} of its "
+              f"{int(np.count_nonzero(problem.data.target == j))} rows): an error of that target (its reflector, its "
+              f"nest) more than of the robot" if len(count) > 1 and count[j] >= CONCENTRATED * excl.sum() else "")
     return (start, w), (f"{int(excl.sum())} rows excluded by the robust start again at the fitted kinematics "
-                        f"(gross errors the size of the nominal model's error): {what}")
+                        f"(gross errors the size of the nominal model's error): {what}{mostly}")
 
 
 def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: np.ndarray, weights: np.ndarray,
@@ -399,14 +411,23 @@ def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: n
         return None
     ps, kept = problem.ps, problem.row_weights(weights) > 0
     empty = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))]
-    names = [ps.names[i] for i in lost]
+    of_empty = {i: t for j, t in enumerate(ps.targets) if t in empty for i in range(ps.size)[ps.target(j)]}
+    cause = ("rows that all disagree with the model and the other targets: a faulty reflector or nest?"
+             if len(ps.targets) > 2 else  # either target's rows would disagree with the other's
+             f"its rows and {next(t for t in ps.targets if t not in empty)}'s disagree: with two targets the rows "
+             f"cannot tell which of them errs" if len(empty) == 1 and len(ps.targets) == 2 else
+             "rows that all disagree with the model")
+    what = "position and orientation" if ps.target_dim == 6 else "position"
     said = (f"every row of target{'s' if len(empty) > 1 else ''} {', '.join(empty)} was excluded: "
-            f"{'their positions are' if len(empty) > 1 else 'its position is'} not estimated (rows that all "
-            f"disagree with the model and the other targets: a faulty reflector or nest?)" if empty else "")
-    rest = [n for n in names if n.split(".")[0] not in empty]
+            f"{f'their {what}s are' if len(empty) > 1 else f'its {what} is'} not estimated ({cause})"
+            if empty else "")
+    rest = [ps.names[i] for i in lost if i not in of_empty]
     if rest:
         said += ("; " if said else "") + (f"the rows left after the outlier rounds do not identify "
                                           f"{', '.join(rest)}: not estimated")
+    why = {i: f"every row of {of_empty[i]} excluded as an outlier" if i in of_empty
+           else "not identified by the rows the outlier rounds kept" for i in lost}
+    ident = replace(ident, unidentifiable=sorted((i, why.get(i, r)) for i, r in ident.unidentifiable))
     res = levenberg_marquardt(problem, state, ident.estimated, weights, priors=priors, bounds=bounds)
     return ident, ident.estimated, res, said
 
@@ -423,6 +444,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
     uncertainty: False for a fit wanted for its state and its judgement of the rows only (the registration-only
     "before" fit of a calibration): no covariance (``cov`` and ``pose_noise`` None; sigma_hat and dof given).
     FitError when the identifiable parameters outnumber the measured coordinates."""
+    given = weights
     weights = problem.row_weights(weights)
     m = int(np.count_nonzero(weights)) * problem.n_res
     if start and outlier_threshold is not None:
@@ -433,14 +455,17 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
     est = ident.estimated
     state = _targets_held_at_nominal(problem.ps, state, free, est)
     if m <= len(est):
+        out = problem.m - int(np.count_nonzero(problem.row_weights(given)))
+        why = (f"; {out} of the {problem.m} rows were excluded before this fit, as outliers of the fit before it "
+               f"(--keep-outliers keeps them)" if out else "")
         raise FitError(f"{m} measured coordinates for {len(est)} identifiable parameters: the problem is "
-                       f"underdetermined (at least {len(est) + 1} are needed, to estimate the noise too)")
+                       f"underdetermined (at least {len(est) + 1} are needed, to estimate the noise too){why}")
     outliers = weights == 0
     total_it = 0
     history = []
     notes = []
     first_cost, first_state = None, state
-    retried = False
+    retried, unexplained = False, 0
     for _ in range(max_rounds):
         res = levenberg_marquardt(problem, state, est, weights, priors=priors, bounds=bounds, progress=progress)
         state, total_it = res.state, total_it + res.iterations
@@ -463,6 +488,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         if new.sum() > MAX_OUTLIER_SHARE * np.count_nonzero(~outliers):
             notes.append(f"{new.sum()} of {np.count_nonzero(~outliers)} rows exceed the outlier threshold: that is "
                          f"a model or data problem, not outliers; none excluded in this round")
+            unexplained = int(new.sum())
             break
         if np.array_equal(flagged, outliers):
             break
@@ -479,6 +505,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
             history.append(readmitted)
             state, weights, outliers = readmitted.state, problem.row_weights(), np.zeros(problem.m, bool)
             total_it += readmitted.iterations
+            unexplained = 0
         else:
             kept = _kept_rows_identify(problem, state, free, est, weights, priors, bounds)
             if kept is not None:
@@ -499,4 +526,4 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
         cov, sigma_hat, pose_noise = None, float(np.sqrt(r @ r / dof)) if dof > 0 else float("nan"), None
     last = history[-1]
     return Fit(state, est, cov, sigma_hat, ident, np.flatnonzero(outliers), weights, total_it, last.status,
-               last.message, first_cost, last.cost_final, dof, history, notes, pose_noise)
+               last.message, first_cost, last.cost_final, dof, history, notes, pose_noise, unexplained)

@@ -70,6 +70,23 @@ def test_a_coordinate_without_scatter_has_a_defined_z_when_the_series_is_fully_c
     assert np.all(np.isfinite(trend.z)) and trend.z[1] == 0.0 and trend.z[2] == 0.0
 
 
+def test_an_exact_step_in_a_fully_correlated_series_keeps_its_infinite_z():
+    # sweep 21A: as series_trend's: rho = 1 (an infinite variance factor) made the exact step's z inf / inf = NaN,
+    # the clearest step the one missed
+    import warnings
+
+    from identification.drift import order_step
+
+    E = np.zeros((20, 3))
+    E[10:, 0] = 1e-3  # an exact step in x
+    E[:, 1] = 1e-4 * np.arange(20.0)
+    E[15:, 1] += 5e-4  # y: scatter about any step, its differences all equal but one (rho = 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        step = order_step(E, np.arange(20.0))
+    assert step.rho == 1.0 and step.z[0] == np.inf and not np.isnan(step.z).any()
+
+
 def test_too_few_poses_or_no_time_span_judge_nothing():
     e = np.zeros((MIN_POSES - 1, 3))
     assert order_trend(e, np.arange(len(e), dtype=float), np.arange(len(e))) is None

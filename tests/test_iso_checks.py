@@ -135,7 +135,7 @@ def test_paths_written_in_metres_fail_the_path_part_and_say_why_without_losing_t
     r = json.loads((recordings.parent / "iso" / "iso.json").read_text())
     assert r["status"] == "failed" and r["path"] == {} and "pose" in r
     assert len(r["reasons"]) == len({f["path"] for f in r["flagged_traces"]})  # one line per path
-    assert all("1000 times as much (the trace and its commanded path in different length units?)" in x
+    assert all("1000 times as much (the traces and their commanded paths in different length units?)" in x
                for x in r["reasons"])
     assert "different length units" in capsys.readouterr().err
     assert main(["identify", str(recordings), "--out", str(recordings.parent / "cal"), "--quiet"]) == 0
@@ -144,11 +144,17 @@ def test_paths_written_in_metres_fail_the_path_part_and_say_why_without_losing_t
     assert json.loads((recordings.parent / "cal" / "iso.json").read_text())["status"] == "failed"
 
 
-def test_a_trace_the_size_of_its_path_in_another_unit_is_said_first():
+def test_traces_the_size_of_their_paths_in_another_unit_are_said_first():
+    from calib.iso.characteristics import span, unit_factor
+
     line = np.array([[0.0, 0, 0], [200.0, 0, 0]])
     t = np.linspace(0, 1, 101)
     xyz = np.column_stack([t * 200.0, 0 * t, 0 * t])
     for factor, said in ((1e-3, "1000 times"), (1e3, "0.001 times"), (1 / 25.4, "25.4 times")):
-        problems = trace_problems(t, xyz * factor, line, speed=200.0, points=10)
+        found = unit_factor([(span(line), span(xyz * factor))] * 3)
+        problems = trace_problems(t, xyz * factor, line, speed=200.0, points=10, unit_factor=found)
         assert problems[0].startswith(f"spans {200 * factor:.4g} where its commanded path spans 200, {said} as much")
-    assert not any("length units" in p for p in trace_problems(t, xyz * 0.5, line, speed=200.0, points=10))
+    assert unit_factor([(span(line), span(xyz * 0.5))]) is None
+    # sweep 21A: one trace cut short at 1/25 of its path (the span of one in inches) was blamed on the unit: a
+    # unit is every trace's
+    assert unit_factor([(span(line), span(xyz)), (span(line), span(xyz[:5]))]) is None

@@ -220,6 +220,9 @@ def test_recordings_outside_the_set_are_refused(sim, tmp_path, capsys):
         err = run_error(capsys, ["iso", str(s), "--recordings", folder, "--out", str(tmp_path / "out")])
         assert f"--recordings {folder}: a folder inside {s}" in err
     assert main(["iso", str(s), "--recordings", "iso/../iso", "--out", str(tmp_path / "out")]) == 0
+    # sweep 21A: an absolute path inside the set is one of its folders; "iso/" put the default output in it
+    assert main(["iso", str(s), "--recordings", str((s / "iso").resolve()), "--out", str(tmp_path / "o2")]) == 0
+    assert main(["iso", str(s), "--recordings", "iso/"]) == 0 and (s / "iso_results" / "iso.json").is_file()
 
 
 def test_model_needs_joint_columns(sim, tmp_path, capsys):

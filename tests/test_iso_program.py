@@ -121,7 +121,8 @@ def test_options_that_look_written_in_another_unit_are_warned_of(tmp_path, capsy
     err = capsys.readouterr().err
     assert "--orientation: every angle is within +-3.15: they look like radians" in err
     assert "--tcp: 0.06 mm from the flange: in m, where the model's length unit is mm?" in err
-    assert "--q-ref: every revolute joint value is within +-3.15" in err
+    assert ("--q-ref: every revolute joint value is within +-3.15: they look like radians, and the model's angle "
+            "unit is deg") in err
 
 
 def test_cli_unreachable_pose_exits_2_naming_it(tmp_path, capsys):

@@ -200,5 +200,60 @@ def test_a_retried_start_does_not_exclude_rows_a_model_error_explains(ur5_300, t
     monkeypatch.setattr(solver, "MAX_OUTLIER_SHARE", 0.0)
     r = calibrate(load_set(d), select="none")
     said = [n for n in r.notes if "robust start at the fitted kinematics would exclude" in n]
-    assert said and all("smooth in the joints" in n or "too few" in n for n in said), r.notes
+    assert said and all("their errors are smooth in the joints, the model's, not gross errors" in n for n in said)
     assert not any("rows excluded by the robust start again" in n for n in r.notes)
+    # the rounds stopped with those rows beyond the threshold: the verdict says so (the status not ok)
+    assert r.status != "ok" and any("more than outliers can be" in x for x in r.reasons), r.reasons
+
+
+def test_a_target_left_out_is_said_after_the_model_selection_refit_too(tmp_path, monkeypatch):
+    # sweep 21B: the note of a target whose every row was excluded came from the full fit; the refit after a
+    # selection that fixed any parameter does not free that target, and the note was lost (the table said "no
+    # effect on the measurements")
+    from dataclasses import replace
+
+    import calib.workflows.identify as workflow
+
+    simulate_set("ur5", tmp_path / "s", 40, 20, 0)
+    mset = load_set(tmp_path / "s")
+    meas = mset.calibration
+    rng = np.random.default_rng(0)
+    mine = meas.target == "T2"
+    v = rng.normal(size=(mine.sum(), 3))
+    xyz = meas.xyz.copy()
+    xyz[mine] += v / np.linalg.norm(v, axis=1)[:, None] * rng.uniform(1e-3, 3e-3, mine.sum())[:, None]
+    select = workflow.select_parameters
+
+    def fixing_one(problem, fit, *args, **kwargs):  # whatever it chose, one more kinematic parameter left out
+        s = select(problem, fit, *args, **kwargs)
+        keep = s.keep.copy()
+        k = next(i for i in fit.estimated if i < problem.ps.n_kin and keep[i])
+        keep[k] = False
+        return replace(s, keep=keep, fixed=s.fixed + (problem.ps.names[k],))
+
+    monkeypatch.setattr(workflow, "select_parameters", fixing_one)
+    r = calibrate(replace(mset, calibration=replace(meas, xyz=xyz)))
+    assert r.selection["fixed"]
+    assert any(n.startswith("every row of target T2 was excluded") for n in r.notes), r.notes
+    assert {p.name: p.status for p in r.parameters}["T2.x"] == "unidentifiable"
+    reasons = dict(r.identifiability.unidentifiable)
+    assert reasons["T2.x"] == "every row of T2 excluded as an outlier"
+
+
+def test_a_retry_whose_rows_are_mostly_one_targets_fits_them_on_what_they_see(ur5_300):
+    # sweep 21A: the fit of the rows the retry would exclude freed every parameter, the other targets' too, whose
+    # columns those rows do not touch: it stalled, "left 1.00" of their error, and the test never ran
+    from dataclasses import replace
+
+    mset, clean_mm = ur5_300
+    meas = mset.calibration
+    rng = np.random.default_rng(5)
+    mine = np.flatnonzero(meas.target == "T1")
+    bad = rng.choice(mine, int(0.75 * len(mine)), replace=False)
+    v = rng.normal(size=(len(bad), 3))
+    xyz = meas.xyz.copy()
+    xyz[bad] += 1e-3 * v / np.linalg.norm(v, axis=1)[:, None]
+    r = calibrate(replace(mset, calibration=replace(meas, xyz=xyz)), select="none")
+    assert {o.row for o in r.outliers} == set(meas.row[bad].tolist())
+    said = next(n for n in r.notes if "rows excluded by the robust start again" in n)
+    assert "leaves 1.00" not in said and f"{len(bad)} of them target T1's" in said, said

@@ -109,7 +109,7 @@ def test_a_singular_information_matrix_is_a_fit_error_not_a_traceback(clean):
 def test_rows_that_no_longer_identify_a_target_leave_it_out_of_the_fit(clean):
     # sweep 20A: an incidence-dependent reflector error on one target got every row of it excluded, and the fit
     # ended in a singular information matrix
-    pb, _, ref = clean
+    pb = clean[0]
     d = pb.data
     xyz = d.xyz.copy()
     rng = np.random.default_rng(3)

@@ -469,7 +469,7 @@ def _reaches(trace: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.n
 
 
 UNIT_FACTORS = (1e3, 1e-3, 25.4, 1 / 25.4)  # commanded path's span / a trace's: m, mm, inches read as another
-UNIT_TOLERANCE = 0.2  # a ratio within 20 % of one of those: the shape of a trace about its path cannot make it
+UNIT_TOLERANCE = 0.2  # every trace's ratio within 20 % of one of those: not the shapes of traces about their paths
 
 
 def largest_gap(t) -> tuple[int, float, float] | None:
@@ -482,25 +482,40 @@ def largest_gap(t) -> tuple[int, float, float] | None:
     return (k, float(dt[k]), float(np.median(dt))) if dt[k] > TRACE_GAP * np.median(dt) else None
 
 
+def span(points) -> float:
+    """The length of the diagonal of the box about ``points`` (n, 3), their unit."""
+    return float(np.linalg.norm(np.ptp(np.asarray(points, dtype=float), axis=0)))
+
+
+def unit_factor(spans) -> float | None:
+    """The factor of ``UNIT_FACTORS`` that every (commanded path's span, trace's span) pair of ``spans`` is
+    within ``UNIT_TOLERANCE`` of (every trace of the test its path in another length unit), or None: one trace
+    cut short, or coarse, is no unit."""
+    spans = list(spans)
+    for factor in UNIT_FACTORS:
+        if spans and all(c > 0 and t > 0 and abs(np.log(c / t / factor)) < np.log(1 + UNIT_TOLERANCE)
+                         for c, t in spans):
+            return factor
+    return None
+
+
 def trace_problems(t, xyz, vertices, speed: float | None = None, unit_per_m: float = 1e3,
-                   points: int | None = None) -> list[str]:
+                   points: int | None = None, unit_factor: float | None = None) -> list[str]:
     """Why a recorded trace cannot be a robot following its path (see TRACE_*), or cannot resolve it: [] when
     it can.
 
     t: (k,) s, sorted; xyz: (k, 3) attained positions and vertices: (v, 3) the commanded polyline, in a length
     unit of ``unit_per_m`` per metre (mm by default); speed: the commanded path speed (that unit / s) or None;
     points: the path's calculation points m (a trace sampled more coarsely than they are spaced, the path's
-    length / m, or that does not cross the normal plane of each, cannot be scored at them), or None.
+    length / m, or that does not cross the normal plane of each, cannot be scored at them), or None; unit_factor:
+    the :func:`unit_factor` of the test's traces, when every one of them is its path in another unit.
     """
     t = np.asarray(t, dtype=float)
     xyz = np.asarray(xyz, dtype=float)
     out = []
-    span, commanded = (float(np.linalg.norm(np.ptp(a, axis=0))) for a in (xyz, np.asarray(vertices, dtype=float)))
-    if span > 0 and commanded > 0:
-        for factor in UNIT_FACTORS:  # a trace the size of its path in another unit: the first thing to say
-            if abs(np.log(commanded / span / factor)) < np.log(1 + UNIT_TOLERANCE):
-                out.append(f"spans {span:.4g} where its commanded path spans {commanded:.4g}, {factor:.4g} times "
-                           f"as much (the trace and its commanded path in different length units?)")
+    if unit_factor is not None:  # every trace its path in another unit: the first thing to say
+        out.append(f"spans {span(xyz):.4g} where its commanded path spans {span(vertices):.4g}, {unit_factor:.4g} "
+                   f"times as much (the traces and their commanded paths in different length units?)")
     steps = np.linalg.norm(np.diff(xyz, axis=0), axis=1)
     if points and len(steps):
         length = float(np.linalg.norm(np.diff(np.asarray(vertices, dtype=float), axis=0), axis=1).sum())

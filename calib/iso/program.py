@@ -45,6 +45,7 @@ from calib.robots.branches import flag_columns, flag_tuple, flags, require_flags
 from calib.robots.ik import solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, tcp_transform
+from calib.tables import radians_hint
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.
@@ -278,3 +279,21 @@ def _readme(program: IsoProgram, model: RobotModel, command: str, L: float, A: f
         f"reference configuration, every other pose on P1's branch (the columns shoulder, elbow, wrist: "
         f"calib.robots.branches), each seeded from the pose before it.\n"
     )
+
+
+def unit_hints(model: RobotModel, orientation, tcp, q_ref) -> list[str]:
+    """Warnings for ``calib iso-program``'s options (SI: orientation (3,) rad, tcp (3,) m, q_ref (dof,); None where
+    not given) that look written in another unit than the model's: an orientation or reference joints in radians
+    under deg, a TCP in m under mm."""
+    out = []
+    A = angle_factor(model.angle_unit, "model units")
+    v = None if orientation is None else np.abs(np.asarray(orientation)) / A  # the option's numbers
+    if A != 1.0 and v is not None and 0.5 < v.max() <= np.pi + 1e-6:
+        out.append("--orientation: every angle is within +-3.15: they look like radians, and the model's angle "
+                   "unit is deg")
+    if tcp is not None and model.length_unit == "mm" and 0 < np.linalg.norm(tcp) < 1e-3:
+        out.append(f"--tcp: {np.linalg.norm(tcp) * 1e3:.3g} mm from the flange: in m, where the model's length "
+                   f"unit is mm?")
+    if q_ref is not None and (hint := radians_hint(q_ref[None], model.chain, A, 1, "the model's angle unit")):
+        out.append(f"--q-ref: {hint}")
+    return out

@@ -37,7 +37,7 @@ from calib.errors import InputError
 from calib.frames import apply_transform, invert_transform
 from calib.iso.characteristics import (NotSettled, Unscorable, average_row, distance_characteristics,
                                        multidirectional_variation, path_characteristics, pose_characteristics,
-                                       stabilization, stabilization_summary, trace_problems)
+                                       span, stabilization, stabilization_summary, trace_problems, unit_factor)
 from calib.iso.recordings import IsoSet
 from calib.robots.branches import branch_changes
 from calib.robots.chain import FAR_FROM_MODEL
@@ -121,11 +121,13 @@ def _path_table(iso: IsoSet) -> tuple[dict, list, list]:
     src = iso.files.get("path")
     rows, flagged, reasons = {}, [], []
     speed = None if iso.path_speed is None else iso.path_speed * MM
+    factor = unit_factor((span(iso.path_commanded[name]), span(tr.xyz)) for name, traces in iso.paths.items()
+                         for tr in traces)
     for name, traces in iso.paths.items():
         commanded = iso.path_commanded[name] * MM
         good, left = [], []
         for tr in traces:
-            problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed, points=iso.path_points)
+            problems = trace_problems(tr.t, tr.xyz * MM, commanded, speed, points=iso.path_points, unit_factor=factor)
             if problems:
                 flagged.append({"path": name, "trace": tr.label, "problems": problems})
                 left.append((tr.label, problems[0]))

@@ -223,7 +223,8 @@ def iso_block(results: dict) -> dict:
     frames = [f"{label} {i['frame_source']}" for label, i in (("Before: frame", info), ("Re-run: frame", rerun))
               if i.get("frame_source")]
     return {"before": {k: v for k, v in results.items() if k not in meta}, "afters": afters, "reasons": reasons,
-            "frames": frames, "status": results.get("status") or "warning"}
+            "frames": frames, "status": "failed" if "failed" in (results.get("status"), (measured or {}).get("status"))
+            else "warning"}
 
 
 def read_iso_json(path) -> dict | None:

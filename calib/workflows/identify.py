@@ -323,6 +323,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                         f"parameters kept by cross-validation")
                 after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
                                  bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
+                after = replace(after, notes=list(dict.fromkeys(full.notes + after.notes)))  # the full fit's too
     solve_s = time.perf_counter() - t1
     if headings:  # a fit that took no iteration: its heading still said, once the solve has succeeded
         print(*headings, sep="\n", file=sys.stderr)
@@ -554,7 +555,8 @@ def _result(mset, level, ps, before: Fit, after: Fit, rows: dict, notes, free, c
         validation_registration=None if val is None else {
             "frame": mset.validation_frame, "targets": mset.validation_targets,
             "fitted_targets": sorted(set(mset.validation.target) - set(ps.targets))},  # measured there only
-        notes=tuple(dict.fromkeys(mset.warnings + notes + before.notes + after.notes)),  # each said once
+        notes=tuple(dict.fromkeys(mset.warnings + notes + [f"the registration-only (before) fit: {n}" for n in
+                                                           before.notes] + after.notes)),  # each said once
         parameters=_parameter_table(mset, ps, after, free, set(selection["fixed"]) if selection else set(), full),
         identifiability=IdentifiabilitySummary(
             int(len(full.estimated)), int(free.sum()), ident.condition_number, ident.tolerance,

@@ -98,7 +98,7 @@ from calib.rigid_body import distance_steps
 from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import REDUNDANCY, Fit, identifiability, identify
+from identification.solver import MAX_OUTLIER_SHARE, REDUNDANCY, Fit, identifiability, identify
 
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
@@ -132,7 +132,7 @@ def has_masses(model) -> bool:
     return has_mass_model(model)
 
 
-def generic_rank(problem: Problem, state: State, free: np.ndarray, model, n_poses: int, seed: int = 0):
+def generic_identifiable(problem: Problem, state: State, free: np.ndarray, model, n_poses: int, seed: int = 0):
     """The names of the parameters ``n_poses`` random poses within the joint limits identify at ``state`` of
     the ``free`` mask: what the chain can identify at all, to compare the data's rank with. model: the robot
     model (its mass model gives the gravity torques of compliance data)."""
@@ -214,6 +214,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"orientations then weigh too little in the fit), or not in [units] angle")
     warn += distance_step_warnings(mset.calibration)  # model-free: before the exclusions it often explains
     excluded = len(after.outliers)
+    if after.unexplained:  # the rounds stopped: too many rows beyond the threshold to be outliers
+        warn.append(f"{after.unexplained} of {problem.m - excluded} calibration rows lie beyond the outlier threshold "
+                    f"of the fit, more than outliers can be ({MAX_OUTLIER_SHARE:.0%} in a round): the model lacks an "
+                    f"error, or the data hold one (none of them excluded)")
     if excluded > EXCLUDED_WARN * problem.m:
         warn.append(f"{excluded} of {problem.m} calibration rows ({excluded / problem.m:.0%}) were excluded as gross "
                     f"errors: the fit rests on the rest; check the recording (mis-tracked markers, a swapped "
@@ -228,10 +232,11 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         else:
             # at the state the data's rank was taken at (the after fit's start): fitted tilts of a SCARA's parallel
             # axes lift a structural degeneracy (the targets' z against base.tz) just over the tolerance
-            names = generic_rank(problem, before.state, free, mset.model, max(30, ps.size))
+            names = generic_identifiable(problem, before.state, free, mset.model, max(30, ps.size))
             kept = after.weights > 0  # a target whose every row was excluded: the fit's note says so
-            gone = {t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))}
-            names = [n for n in names if n.split(".")[0] not in gone]
+            gone = {ps.names[i] for j in range(len(ps.targets)) if not np.any(kept & (problem.data.target == j))
+                    for i in range(ps.size)[ps.target(j)]}
+            names = [n for n in names if n not in gone]
             if len(identified) < len(names):
                 lost = sorted(set(names) - {ps.names[i] for i in identified})
                 warn.append(f"these poses identify {len(identified)} parameters where varied poses of this "
