@@ -55,7 +55,9 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     instrument's ``angle_sigma`` (rad).
 
     With two targets at a pose an off distance condemns both rows (nothing tells which moved); with three or
-    more, a row is inconsistent when most of its distances are off.
+    more, a row is inconsistent when most of its distances are off. A pair whose distance scatters more than
+    ``threshold`` times the steadiest pair's (at least the instrument's noise) is off in every row: a target that
+    reads wrongly at every pose (a faulty reflector) leaves no row standing out of its own pairs' scatter.
     """
     pose, target = np.asarray(pose).astype(str), np.asarray(target).astype(str)
     xyz, sigma = np.asarray(xyz, float), np.asarray(sigma, float)
@@ -65,7 +67,7 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     cell_sigma = np.zeros(len(centre))
     np.maximum.at(cell_sigma, cell, sigma)
     off, compared = np.zeros(m, int), np.zeros(m, int)
-    pairs = []
+    measured = []  # (pair, rows, their deviations, floors, robust spread) of the pairs the test can judge
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
             both = (at[:, a] >= 0) & (at[:, b] >= 0)
@@ -81,9 +83,14 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
             spread = 1.4826 * np.median(dev)
             if spread < DERIVED * np.median(floor):
                 continue  # points of one tracked body, not two measurements: the test cannot fail, so says nothing
-            compared[rows] += 1
-            off[rows] += dev > threshold * np.maximum(spread, floor)
-            pairs.append((names[a], names[b]))
+            measured.append(((names[a], names[b]), rows, dev, floor, spread))
+    # a pair whose distance scatters far more than the steadiest pair's (and the noise's): one of its targets reads
+    # wrongly in most rows, a faulty reflector (its rows then off in most of their pairs)
+    steady = min((max(spread, float(np.median(floor))) for _, _, _, floor, spread in measured), default=0.0)
+    for _, rows, dev, floor, spread in measured:
+        compared[rows] += 1
+        off[rows] += (dev > threshold * np.maximum(spread, floor)) | (len(measured) > 1 and spread > threshold * steady)
+    pairs = [pair for pair, *_ in measured]
     checked = compared > 0
     inconsistent = checked & (2 * off > compared)
     inconsistent |= _repeats_disagree(groups, xyz, sigma, R, angle_sigma, threshold)

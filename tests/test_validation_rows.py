@@ -47,6 +47,22 @@ def test_rigid_body_check_with_two_targets_condemns_both_and_one_target_none():
     assert not rb.checked.any() and not rb.inconsistent.any() and rb.pairs == ()
 
 
+def test_a_target_that_reads_wrongly_at_every_pose_is_condemned_by_its_pairs():
+    # sweep 21B: every row of T1 off by 1-3 mm (a faulty reflector): its pairs' scatter grew with it, no row of
+    # them stood out, and the rows the fit excluded were called "the model errs here"
+    pose, target, xyz, sigma = _rigid_rows(n_poses=20, targets=3)
+    rng = np.random.default_rng(1)
+    mine = target == "T1"
+    v = rng.normal(size=(mine.sum(), 3))
+    xyz[mine] += v / np.linalg.norm(v, axis=1)[:, None] * rng.uniform(1e-3, 3e-3, mine.sum())[:, None]
+    rb = rigid_body.check(pose, target, xyz, sigma)
+    assert list(np.flatnonzero(rb.inconsistent)) == list(np.flatnonzero(mine))
+    # an instrument noisier than declared scatters every pair alike: no target is singled out
+    pose, target, xyz, sigma = _rigid_rows(n_poses=20, targets=3)
+    xyz += rng.normal(0, 1e-4, xyz.shape)  # 10 times the declared 1e-5 m
+    assert not rigid_body.check(pose, target, xyz, sigma).inconsistent.any()
+
+
 def test_points_of_one_tracked_body_are_not_a_rigid_body_test():
     # virtual points of one tracked body (a mocap rigid body's markers): their distances are fixed by
     # construction, so the test cannot fail and must not clear a row (sweep 8, TIAGo's four markers)
