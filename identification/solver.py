@@ -400,6 +400,23 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
                         f"(gross errors the size of the nominal model's error): {what}{mostly}")
 
 
+def _left_out(ps, empty: list[str]) -> str:
+    """The note for the targets ``empty`` every row of which the outlier rounds excluded ("" for none)."""
+    if not empty:
+        return ""
+    if len(ps.targets) == 2 and len(empty) == 1:  # either target's rows would disagree with the other's
+        other = next(t for t in ps.targets if t not in empty)
+        cause = f"its rows and {other}'s disagree: with two targets the rows cannot tell which of them errs"
+    elif len(ps.targets) > 2:
+        cause = "rows that all disagree with the model and the other targets: a faulty reflector or nest?"
+    else:
+        cause = "rows that all disagree with the model"
+    what = "position and orientation" if ps.target_dim == 6 else "position"
+    if len(empty) == 1:
+        return f"every row of target {empty[0]} was excluded: its {what} is not estimated ({cause})"
+    return f"every row of targets {', '.join(empty)} was excluded: their {what} are not estimated ({cause})"
+
+
 def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: np.ndarray, weights: np.ndarray,
                         priors: Priors | None, bounds):
     """When the rows the outlier rounds kept no longer identify every parameter of ``est`` (every row of a
@@ -412,15 +429,7 @@ def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: n
     ps, kept = problem.ps, problem.row_weights(weights) > 0
     empty = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))]
     of_empty = {i: t for j, t in enumerate(ps.targets) if t in empty for i in range(ps.size)[ps.target(j)]}
-    cause = ("rows that all disagree with the model and the other targets: a faulty reflector or nest?"
-             if len(ps.targets) > 2 else  # either target's rows would disagree with the other's
-             f"its rows and {next(t for t in ps.targets if t not in empty)}'s disagree: with two targets the rows "
-             f"cannot tell which of them errs" if len(empty) == 1 and len(ps.targets) == 2 else
-             "rows that all disagree with the model")
-    what = "position and orientation" if ps.target_dim == 6 else "position"
-    said = (f"every row of target{'s' if len(empty) > 1 else ''} {', '.join(empty)} was excluded: "
-            f"{f'their {what}s are' if len(empty) > 1 else f'its {what} is'} not estimated ({cause})"
-            if empty else "")
+    said = _left_out(ps, empty)
     rest = [ps.names[i] for i in lost if i not in of_empty]
     if rest:
         said += ("; " if said else "") + (f"the rows left after the outlier rounds do not identify "
