@@ -417,6 +417,21 @@ def _left_out(ps, empty: list[str]) -> str:
     return f"every row of targets {', '.join(empty)} was excluded: their {what} are not estimated ({cause})"
 
 
+def _thin_targets(problem: Problem, est: np.ndarray, weights: np.ndarray) -> list[str]:
+    """Notes for the estimated targets the outlier rounds left fewer than half of their rows: the estimate and
+    its 1-sigma are those rows' alone, and rows like the excluded ones may be among them (sweep 21B: a faulty
+    reflector's target kept by 1-4 of its 60 rows, its sigma 10 times below its error)."""
+    ps, kept, out = problem.ps, problem.row_weights(weights) > 0, []
+    for j, t in enumerate(ps.targets):
+        mine = problem.data.target == j
+        k, n = int(np.count_nonzero(kept & mine)), int(np.count_nonzero(mine))
+        if 0 < k < n / 2 and np.isin(np.arange(ps.size)[ps.target(j)], est).any():
+            out.append(f"target {t} rests on {k} of its {n} rows, the others excluded as outliers: its estimate and "
+                       f"1-sigma are those rows' alone, and if its reflector or nest is at fault they may share the "
+                       f"excluded rows' error")
+    return out
+
+
 def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: np.ndarray, weights: np.ndarray,
                         priors: Priors | None, bounds):
     """When the rows the outlier rounds kept no longer identify every parameter of ``est`` (every row of a
@@ -522,6 +537,7 @@ def identify(problem: Problem, state: State, free: np.ndarray, weights=None, pri
                 state, total_it = res.state, total_it + res.iterations
                 history.append(res)
                 notes.append(note)
+            notes += _thin_targets(problem, est, weights)
     x = within_half_a_turn(problem.ps, state.x)
     if bounds is not None:  # a turn away only where the bounds allow it
         x = np.where((x >= bounds[0]) & (x <= bounds[1]), x, state.x)

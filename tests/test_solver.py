@@ -374,3 +374,21 @@ def test_exact_rows_give_a_zero_covariance_not_nan():
         fit = identify(pb, State(ps.nominal.copy()), free_mask(chain, ps, "registration"), outlier_threshold=None,
                        start=False)
     assert fit.sigma_hat < 1e-6 and np.isfinite(fit.cov).all() and np.abs(fit.cov).max() < 1e-20
+
+
+def test_a_target_the_rounds_leave_few_rows_says_what_its_estimate_rests_on(clean):
+    # sweep 21B: a faulty reflector's target kept by 1-4 of its rows was "estimated" with a sigma 10x below its
+    # error, without a word
+    pb = clean[0]
+    d = pb.data
+    xyz = d.xyz.copy()
+    rng = np.random.default_rng(4)
+    mine = np.flatnonzero(d.target == 1)
+    bad = mine[3:]  # all but three rows of T2 2 mm off, each its own way
+    v = rng.normal(size=(len(bad), 3))
+    xyz[bad] += 2e-3 * v / np.linalg.norm(v, axis=1)[:, None]
+    fit = identify(Problem(pb.chain, pb.ps, Data(d.q, xyz, d.sigma, d.target), pb.fun), State(pb.ps.nominal.copy()),
+                   free_mask(pb.chain, pb.ps, "geometric"))
+    assert set(bad) == set(fit.outliers)
+    t2 = pb.ps.targets[1]
+    assert any(n.startswith(f"target {t2} rests on 3 of its {len(mine)} rows") for n in fit.notes), fit.notes
