@@ -412,9 +412,11 @@ def _left_out(ps, empty: list[str]) -> str:
     else:
         cause = "rows that all disagree with the model"
     what = "position and orientation" if ps.target_dim == 6 else "position"
+    held = "held at nominal: elsewhere (validation, predictions) its rows are off by what its nominal is"
     if len(empty) == 1:
-        return f"every row of target {empty[0]} was excluded: its {what} is not estimated ({cause})"
-    return f"every row of targets {', '.join(empty)} was excluded: their {what} are not estimated ({cause})"
+        return f"every row of target {empty[0]} was excluded: its {what} is not estimated ({cause}), {held}"
+    return (f"every row of targets {', '.join(empty)} was excluded: their {what} are not estimated ({cause}), "
+            f"{held.replace('its rows', 'their rows').replace('its nominal is', 'their nominals are')}")
 
 
 def _thin_targets(problem: Problem, est: np.ndarray, weights: np.ndarray) -> list[str]:
@@ -452,6 +454,7 @@ def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: n
     why = {i: f"every row of {of_empty[i]} excluded as an outlier" if i in of_empty
            else "not identified by the rows the outlier rounds kept" for i in lost}
     ident = replace(ident, unidentifiable=sorted((i, why.get(i, r)) for i, r in ident.unidentifiable))
+    state = _targets_held_at_nominal(ps, state, free, ident.estimated)  # as any target the rows do not identify
     res = levenberg_marquardt(problem, state, ident.estimated, weights, priors=priors, bounds=bounds)
     return ident, ident.estimated, res, said
 

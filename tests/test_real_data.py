@@ -237,6 +237,9 @@ def test_tiago_default_calibration_fails_at_the_validation_poses_it_was_not_trai
     assert r.status == "failed", r.reasons
     assert any("does not improve at the 25 validation poses that are not calibration poses: 6.011 mm RMS before, "
                "6.647 mm after" in x for x in r.reasons), r.reasons  # regression pin
+    # sweep 22A: the failure rests on two rows the model flags (B001, B005, 21 and 19 mm): said beside it, and they
+    # still count (they are flagged on the model's word only: one target per pose, no model-free test)
+    assert "(without its 2 flagged rows, which count: 5.183 -> 3.584 mm)" in r.reasons[0]  # regression pin
     assert r.validation.after.rms_mm == pytest.approx(4.677, abs=SLACK)  # the headline counts every row
     # the failure first, then the warnings that help read it (sweep 14A: a failed status dropped them)
     assert "does not improve" in r.reasons[0] and any(x.startswith("poorly determined") for x in r.reasons[1:])

@@ -421,3 +421,15 @@ def test_errors_all_exactly_zero_draw_without_warnings():
             assert png[:4] == b"\x89PNG"
         c = correlation(np.diag([4.0, 0.0]))
     assert c[0, 0] == 1.0 and np.isnan(c[1, 1]) and np.isnan(c[0, 1])
+
+
+def test_an_iso_table_only_the_re_run_scored_is_shown():
+    # sweep 22A: the recording's paths unscorable (in m under mm), the compensated re-run's scored: Table 5 was
+    # dropped with its before column empty
+    from calib.report.page import iso_rows
+
+    after = {"P1-P2": {"AT_p": 0.0734, "RT_p": 0.0727, "n": 10}}
+    header, rows = iso_rows("path", {}, [("measured", after)])
+    assert header == ["path", "AT_p mm before", "AT_p mm after (measured)", "RT_p mm before",
+                      "RT_p mm after (measured)"]
+    assert rows == [["P1-P2", None, 0.0734, None, 0.0727]]

@@ -238,6 +238,11 @@ def test_a_target_left_out_is_said_after_the_model_selection_refit_too(tmp_path,
     assert {p.name: p.status for p in r.parameters}["T2.x"] == "unidentifiable"
     reasons = dict(r.identifiability.unidentifiable)
     assert reasons["T2.x"] == "every row of T2 excluded as an outlier"
+    # sweep 22A: held where a round had left it, 1.1 mm from nominal, under "fixed at nominal"; now at nominal,
+    # and a validation that fails on its rows says why
+    t2 = {p.name: p for p in r.parameters}["T2.x"]
+    assert t2.estimate == pytest.approx(t2.nominal, abs=1e-9)
+    assert r.status != "failed" or any("target T2 not estimated" in x for x in r.reasons), r.reasons
 
 
 def test_a_retry_whose_rows_are_mostly_one_targets_fits_them_on_what_they_see(ur5_300):

@@ -170,8 +170,9 @@ def verdict(headline: BeforeAfter, which: str, sigma_mm: float, repeatability_mm
 def iso_rows(section: str, before: dict, afters: list[tuple[str, dict]], prefix: str = "") -> tuple[list[str], list[list]]:
     """Header and rows of one ISO table, before and each "after" (label, results) side by side (the paper's
     layout, with Avg); ``prefix`` keeps only the characteristics whose names start with it (e.g. "AP")."""
-    labels = list(before)
-    keys = [k for k in next(iter(before.values())) if k not in ("n", "m") and k.startswith(prefix)]
+    first = next(t for t in [before] + [a for _, a in afters] if t)  # the re-run's alone when nothing before
+    labels = list(dict.fromkeys([*before, *(lab for _, a in afters if a for lab in a)]))
+    keys = [k for k in next(iter(first.values())) if k not in ("n", "m") and k.startswith(prefix)]
     after_keys = [(label, a, set(next(iter(a.values())))) for label, a in afters if a]
     header = [section]
     for k in keys:
@@ -181,7 +182,7 @@ def iso_rows(section: str, before: dict, afters: list[tuple[str, dict]], prefix:
     for lab in labels:
         row = [lab]
         for k in keys:
-            row.append(_round(before[lab].get(k)))
+            row.append(_round(before.get(lab, {}).get(k)))
             row += [_round(a.get(lab, {}).get(k)) for _, a, ks in after_keys if k in ks]
         rows.append(row)
     return header, rows
@@ -363,8 +364,8 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
             h.append(f'<div class="status {level}"><strong>ISO recordings: {level}</strong><ul>{items}</ul></div>')
             md += [f"**ISO recordings: {level}**", ""] + [f"- {r}" for r in iso["reasons"]] + [""]
         for key, title, prefix in ISO_SECTIONS:
-            if iso["before"].get(key):  # a table with rows (no path left to score: none)
-                hd, rows = iso_rows(key, iso["before"][key], [(lab, a.get(key)) for lab, a in iso["afters"]],
+            if iso["before"].get(key) or any(a.get(key) for _, a in iso["afters"]):  # a table with rows
+                hd, rows = iso_rows(key, iso["before"].get(key, {}), [(lab, a.get(key)) for lab, a in iso["afters"]],
                                     prefix)
                 h += [f"<h3>{html.escape(title)}</h3>", _table(hd, rows, "iso")]
                 md += [f"### {title}", "", _md_table(hd, rows), ""]

@@ -321,7 +321,10 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
             if selection.fixed:
                 heading(f"after: {len(selection.kept)} of {len(selection.kept) + len(selection.fixed)} kinematic "
                         f"parameters kept by cross-validation")
-                after = identify(problem, start, free & selection.keep, before.weights, priors=priors,
+                # a target the full fit did not estimate (every row of it excluded) where that fit held it
+                held = ps.is_target_position() & ~np.isin(np.arange(ps.size), full.estimated)
+                refit_start = replace(start, x=np.where(held, full.state.x, start.x))
+                after = identify(problem, refit_start, free & selection.keep, before.weights, priors=priors,
                                  bounds=bounds, outlier_threshold=threshold, progress=progress, start=False)
                 after = replace(after, notes=list(dict.fromkeys(full.notes + after.notes)))  # the full fit's too
     solve_s = time.perf_counter() - t1
@@ -363,7 +366,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         calibrated, cov, np.unique(meas.q[meas.target == first], axis=0), first,
         None if mset.validation is None else np.unique(mset.validation.q, axis=0)))
     bad = {o.row for o in result.validation_outliers if o.kind == INCONSISTENT}
-    consistent, repeats = None, None
+    consistent, repeats, unflagged = None, None, None
     if mset.validation is not None:
         v = rows["validation"]
         keep = ~np.isin(v.row, list(bad))
@@ -373,10 +376,14 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         # each validation row's distance to the nearest calibration pose: the accuracy map's, by distinct pose
         which = np.unique(mset.validation.q, axis=0, return_inverse=True)[1].ravel()
         repeated = result.accuracy_map["validation_distance_deg"][which] < verdict.REPEAT_DEG
+        judged = keep
         if repeated.any():
             fresh = keep & ~repeated
             repeats = (len(set(mset.validation.pose[repeated])), len(set(mset.validation.pose)),
                        stats(fresh) if fresh.any() else None)
+            judged = fresh if fresh.any() else keep
+        flagged = np.isin(v.row, [o.row for o in result.validation_outliers]) & judged
+        unflagged = (int(flagged.sum()), stats(judged & ~flagged)) if flagged.any() else None
     status, reasons = verdict.assess(mset, level, problem, before, after, result.calibration, result.validation,
                                      free, bounds, identified=full.estimated, consistent=consistent,
                                      n_inconsistent=len(bad), refit=refit,
@@ -384,7 +391,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                                      else result.prediction["validation_predicted_rms_mm"], repeats=repeats,
                                      coverage=None if result.prediction is None
                                      else (result.prediction["validation_within_95"],
-                                           result.prediction["validation_rows"], len(set(mset.validation.pose))))
+                                           result.prediction["validation_rows"], len(set(mset.validation.pose))),
+                                     unflagged=unflagged)
     if status == verdict.FAILED and not any(verdict.AT_BOUND in r for r in reasons):  # a bound is named first
         fits = verdict.channels(problem, after)
         s = verdict.worst_channel(fits)[0]

@@ -155,7 +155,8 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
            free: np.ndarray, bounds, identified=None, consistent=None, n_inconsistent: int = 0,
            refit: tuple[int, int] | None = None, predicted: float | None = None,
            repeats: tuple[int, int, BeforeAfter | None] | None = None,
-           coverage: tuple[float, int, int] | None = None) -> tuple[str, list[str]]:
+           coverage: tuple[float, int, int] | None = None,
+           unflagged: tuple[int, BeforeAfter] | None = None) -> tuple[str, list[str]]:
     """(status, reasons) of an identification (see the module docstring). calibration, validation: the
     :class:`~calib.result.BeforeAfter` error statistics (validation over every row, None without validation
     rows); identified: the parameters the data identify (before a model selection left some out; default
@@ -166,7 +167,9 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     predicted: the validation rows' RMS error (mm) the fit's covariance and noise predict, or None; repeats:
     (validation poses that repeat calibration poses, validation poses, the statistics of the other poses' rows
     or None when there are none), or None when no validation pose repeats one; coverage: (share of the
-    validation errors inside the predicted 95 % bound, rows, poses), or None."""
+    validation errors inside the predicted 95 % bound, rows, poses), or None; unflagged: (the flagged rows among
+    those the verdict judges, the statistics of the others), or None: said beside a validation that fails, for
+    what the failure rests on (the flagged rows still count)."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
     failed, warn = [], []
@@ -274,14 +277,24 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         elif mset.validation_frame == "same" and mset.validation_targets == "same":  # sweep 16A: re-mounted targets
             elsewhere = ("; if the validation rows were recorded anew (the instrument moved, the targets re-mounted), "
                          "[validation] frame = \"refit\" (and targets = \"refit\") re-registers them")
+        kept = after.weights > 0  # a target the fit did not estimate (every row of it excluded): held at nominal
+        unknown = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))
+                   and t in set(mset.validation.target)]
+        rests = ("" if not unknown else
+                 f" (target{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} not estimated, every calibration "
+                 f"row of {'them' if len(unknown) > 1 else 'it'} excluded: {'their' if len(unknown) > 1 else 'its'} "
+                 f"validation rows predicted at the nominal position)")
+        rests += ("" if not unflagged or not unflagged[0] or unflagged[1].after.n == 0 else
+                 f" (without its {unflagged[0]} flagged rows, which count: {unflagged[1].before.rms_mm:.4g} -> "
+                 f"{unflagged[1].after.rms_mm:.4g} mm)")
         if va > vb and va > 2 * floor:
             failed.append(f"the validation error does not improve{where}: {vb:.4g} mm RMS before, {va:.4g} mm "
-                          f"after{elsewhere}")
+                          f"after{rests}{elsewhere}")
         elif va > VALIDATION_FAIL * max(ca, floor, predicted or 0.0):
             failed.append(f"the calibrated model does not predict the validation rows{where}: {va:.4g} mm RMS there, "
                           f"{ca:.4g} mm on the calibration rows"
                           + ("" if predicted is None else f" and {predicted:.4g} mm predicted by its uncertainty")
-                          + elsewhere)
+                          + rests + elsewhere)
     if coverage is not None and (text := coverage_warning(*coverage)):
         warn.append(text)
     if refit is not None and refit[0] < REDUNDANCY * refit[1]:
