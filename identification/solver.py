@@ -379,25 +379,27 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
     own_est = identifiability(problem, kept.state, mine, excl.astype(float)).estimated
     n, k = int(np.count_nonzero(excl)) * problem.n_res, len(own_est)
     if n < RETRY_REDUNDANCY * k:
-        return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, too few "
-                      f"({n} coordinates for the {k} parameters they identify) to tell gross errors from an error "
-                      f"the model lacks")
+        return None, (f"the robust start run again at the fitted kinematics would exclude {int(excl.sum())} rows, "
+                      f"too few ({n} coordinates for the {k} parameters they identify) to tell gross errors from an "
+                      f"error the model lacks")
     r = problem.residuals(kept.state).reshape(problem.m, -1)[excl]
     own = levenberg_marquardt(problem, kept.state, own_est, problem.row_weights(excl.astype(float)), bounds=bounds)
     r_own = problem.residuals(own.state).reshape(problem.m, -1)[excl]
     left = float(np.sqrt(np.sum(r_own ** 2) / max(np.sum(r ** 2), 1e-300)))
     random = float(np.sqrt(1 - k / n))
-    what = f"a fit of those rows alone leaves {left:.2f} of their RMS error, random errors {random:.2f}"
+    what = (f"a fit of those rows alone leaves {left:.2f} of their RMS error, where random errors would leave "
+            f"{random:.2f}")
     if left < RETRY_LEFT * random:
-        return None, (f"the robust start at the fitted kinematics would exclude {int(excl.sum())} rows, but {what}: "
-                      f"their errors are smooth in the joints, the model's, not gross errors")
+        return None, (f"the robust start run again at the fitted kinematics would exclude {int(excl.sum())} rows, "
+                      f"but {what}: their errors are smooth in the joints, the model's, not gross errors")
     count = np.bincount(problem.data.target[excl], minlength=len(problem.ps.targets))
     j = int(np.argmax(count))
-    mostly = (f"; {count[j]} of them target {problem.ps.targets[j]}'s ({count[j]} of its "
-              f"{int(np.count_nonzero(problem.data.target == j))} rows): an error of that target (its reflector, its "
+    mostly = (f"; {count[j]} of them are target {problem.ps.targets[j]}'s, of its "
+              f"{int(np.count_nonzero(problem.data.target == j))} rows: an error of that target (its reflector, its "
               f"nest) more than of the robot" if len(count) > 1 and count[j] >= CONCENTRATED * excl.sum() else "")
-    return (start, w), (f"{int(excl.sum())} rows excluded by the robust start again at the fitted kinematics "
-                        f"(gross errors the size of the nominal model's error): {what}{mostly}")
+    return (start, w), (f"{int(excl.sum())} rows excluded by the robust start run again at the fitted kinematics "
+                        f"(a round flagged more than {MAX_OUTLIER_SHARE:.0%} of the rows: gross errors the size of "
+                        f"the nominal model's error pass the first start): {what}{mostly}")
 
 
 def _left_out(ps, empty: list[str]) -> str:

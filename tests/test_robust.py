@@ -175,7 +175,7 @@ def test_gross_errors_the_size_of_the_models_own_error_are_found_by_a_retried_st
     flagged = {o.row for o in r.outliers}
     assert flagged == bad, f"missed {len(bad - flagged)}, good flagged {len(flagged - bad)}"
     assert r.validation.after.rms_mm < 1.2 * clean_mm and r.status == "warning"
-    assert any("rows excluded by the robust start again at the fitted kinematics" in n for n in r.notes), r.notes
+    assert any("rows excluded by the robust start run again at the fitted kinematics" in n for n in r.notes), r.notes
 
 
 def test_a_retried_start_does_not_exclude_rows_a_model_error_explains(ur5_300, tmp_path, monkeypatch):
@@ -199,9 +199,9 @@ def test_a_retried_start_does_not_exclude_rows_a_model_error_explains(ur5_300, t
         csv.writer(f, lineterminator="\n").writerows(rows)
     monkeypatch.setattr(solver, "MAX_OUTLIER_SHARE", 0.0)
     r = calibrate(load_set(d), select="none")
-    said = [n for n in r.notes if "robust start at the fitted kinematics would exclude" in n]
+    said = [n for n in r.notes if "robust start run again at the fitted kinematics would exclude" in n]
     assert said and all("their errors are smooth in the joints, the model's, not gross errors" in n for n in said)
-    assert not any("rows excluded by the robust start again" in n for n in r.notes)
+    assert not any("rows excluded by the robust start run again" in n for n in r.notes)
     # the rounds stopped with those rows beyond the threshold: the verdict says so (the status not ok)
     assert r.status != "ok" and any("more than outliers can be" in x for x in r.reasons), r.reasons
 
@@ -260,5 +260,5 @@ def test_a_retry_whose_rows_are_mostly_one_targets_fits_them_on_what_they_see(ur
     xyz[bad] += 1e-3 * v / np.linalg.norm(v, axis=1)[:, None]
     r = calibrate(replace(mset, calibration=replace(meas, xyz=xyz)), select="none")
     assert {o.row for o in r.outliers} == set(meas.row[bad].tolist())
-    said = next(n for n in r.notes if "rows excluded by the robust start again" in n)
-    assert "leaves 1.00" not in said and f"{len(bad)} of them target T1's" in said, said
+    said = next(n for n in r.notes if "rows excluded by the robust start run again" in n)
+    assert "leaves 1.00" not in said and f"{len(bad)} of them are target T1's" in said, said
