@@ -495,6 +495,8 @@ def _design(args, drawer) -> None:
                                                     title=f"calib design: {_command_line(args)}", stem="poses")
     write_folder(out, files, force=args.force, inputs=inputs)
     r = d.result
+    for w in r["warnings"]:
+        print(f"calib design: warning: {w}", file=sys.stderr)
     print(f"{r['n_poses']} poses by {r['method']} on {r['criterion']} from {r['candidates']['n']} candidates "
           f"({len(r['parameters']['of_interest'])} parameters of interest); frame: {r['frame']}; targets: "
           + ", ".join(f"{t} ({src})" for t, src in r["targets_from"].items()))

@@ -241,3 +241,20 @@ def test_a_set_too_small_to_register_is_a_one_line_error(tmp_path, capsys):
     assert main(["design", str(tmp_path / "s"), "--poses", "20", "--out", str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot be registered on its 3 rows for the design" in err[0], err
+
+
+def test_task_poses_in_radians_and_a_level_below_geometric_are_warned_of(tmp_path, capsys):
+    # sweep 22B: task poses in radians under deg were read as +-1 deg without a word; at level offsets the
+    # prediction (0.014 mm) took the link errors as exact (1.27 mm reached)
+    from calib.cli import main
+
+    (tmp_path / "task.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nH1,0.1,0.2,0.3,0.1,0.2,0.3\n"
+                                       "H2,1.1,-0.2,0.5,0.1,0.2,0.3\n")
+    assert main(["design", "aubo_i5", "--poses", "12", "--candidates", "500", "--criterion", "I", "--task-poses",
+                 str(tmp_path / "task.csv"), "--level", "offsets", "--out", str(tmp_path / "d")]) == 0
+    err = capsys.readouterr().err
+    assert "task.csv: every revolute joint value is within +-3.15: they look like radians, and the model's angle " \
+           "unit is deg" in err
+    assert "at level offsets the predicted figures take the parameters it leaves out" in err
+    d = json.loads((tmp_path / "d" / "design.json").read_text())
+    assert len(d["warnings"]) == 2

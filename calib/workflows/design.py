@@ -32,6 +32,8 @@ from calib.report.drawing import Drawers, render
 from calib.result import json_text
 from calib.robots.model import RobotModel
 from calib.robots.model_file import load_model
+from calib.tables import radians_hint
+from calib.units import angle_factor
 from calib.virtual_cell import DEFAULT_TARGETS, Tracker
 from identification import candidates as cz
 from identification import design as dz
@@ -309,8 +311,12 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         self_collision = load_self_collision(collision, names, collision_margin_mm * 1e-3, collision_packages,
                                              [not r for r in model.chain.is_revolute], model.chain)
     ws = cz.Workspace(acceptance=math.radians(acceptance_deg), collision=self_collision, **(workspace or {}))
+    warnings = []
     if task_poses:
         task_q, task_src = read_task_poses(Path(task_poses), model), str(task_poses)
+        if hint := radians_hint(task_q, model.chain, angle_factor(model.angle_unit, "model units"),
+                                unit="the model's angle unit"):
+            warnings.append(f"{task_poses}: {hint}")
     else:
         lo, hi = cz.joint_box(model.chain)
         task_q = np.random.default_rng([seed, 1]).uniform(lo, hi, size=(N_TASK, model.chain.dof))
@@ -365,6 +371,11 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
                        "I": "mm^2", "predicted_rms_mm": PREDICTED_RMS}
     if shared:
         result["units"]["predicted_rms_with_repeatability_mm"] = PREDICTED_WITH_REPEATABILITY
+    if level in ("registration", "offsets"):  # sweep 22B: at offsets 0.014 mm predicted, 1.27 mm reached
+        warnings.append(f"at level {level} the predicted figures take the parameters it leaves out (link lengths, "
+                        f"twists) as exact: a robot's errors in them, about 1 mm, are not in the figures, a lower "
+                        f"bound of the accuracy reached")
+    result["warnings"] = warnings
     result["provenance"] = {"version": __version__, "command": command, "seconds": round(time.perf_counter() - t0, 3)}
     return Design(result, space.q[order], order, space, model)
 
