@@ -353,7 +353,12 @@ def cmd_report(args) -> None:
     from calib.result import read_result
 
     out = Path(args.out)
-    files = build(read_result(out), iso=read_iso_json(out / "iso.json"))
+    result, iso = read_result(out), read_iso_json(out / "iso.json")
+    try:  # result.json checked for the keys and types the report reads; a field edited beyond those: one line
+        files = build(result, iso=iso)
+    except (TypeError, KeyError, ValueError, AttributeError) as exc:
+        raise InputError(f"{out / 'result.json'}: a field the report reads is missing or not of the type calib "
+                         f"identify writes ({type(exc).__name__}: {exc}): run calib identify again") from None
     write_files(out, files)
     print(f"wrote {out}/report.html, report.md and {sum(n.startswith('figures/') for n in files)} figures")
 

@@ -128,6 +128,28 @@ def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):
     assert "figures/accuracy_map.png" in (out / "report.md").read_text()
 
 
+@pytest.mark.parametrize("edit", [
+    lambda d: d["parameters"][6].__setitem__("std", "0.01"),
+    lambda d: d["instrument"].__setitem__("sigma_per_m_mm", "x"),
+    lambda d: d["statistics"].__setitem__("validation_sigma_mm", "0.008"),
+    lambda d: d["selection"].pop("method") if d.get("selection") else d.__setitem__("selection", {"x": 1}),
+])
+def test_a_hand_edited_result_json_is_a_one_line_error_not_a_traceback(out, tmp_path, capsys, edit):
+    # sweep 22B: fields of another type, or removed, crashed calib report (exit 1, a traceback) at 7 places
+    import json
+
+    copy = tmp_path / "cal"
+    shutil.copytree(out, copy)
+    d = json.loads((copy / "result.json").read_text())
+    edit(d)
+    (copy / "result.json").write_text(json.dumps(d))
+    before = (copy / "report.html").read_bytes()
+    assert main(["report", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "result.json" in err and "Traceback" not in err, err
+    assert (copy / "report.html").read_bytes() == before  # nothing written
+
+
 def test_report_gives_parameters_in_mm_and_degrees_whatever_the_set_units(out, tmp_path):
     # sweep 7: a set in m and rad had its parameters reported in rad to 4 decimals (j1.theta 0.0000 rad)
     copy = tmp_path / "cal"
