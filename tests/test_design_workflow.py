@@ -258,3 +258,20 @@ def test_task_poses_in_radians_and_a_level_below_geometric_are_warned_of(tmp_pat
     assert "at level offsets the predicted figures take the parameters it leaves out" in err
     d = json.loads((tmp_path / "d" / "design.json").read_text())
     assert len(d["warnings"]) == 2
+
+
+def test_a_design_names_the_parameters_of_interest_it_would_leave_poorly_determined(tmp_path, capsys):
+    # sweep 22B: at the compliance level j6.k (joint 6 sees almost no gravity torque) kept a 1-sigma of 0.105
+    # rad/(N m), 5000 times a real compliance, counted "of interest" without a word (the sweep's own computation
+    # of the 1-sigma at those poses: 0.105)
+    from calib.cli import main
+
+    assert main(["design", "aubo_i5", "--poses", "40", "--level", "compliance", "--candidates", "1000", "--out",
+                 str(tmp_path / "d")]) == 0
+    d = json.loads((tmp_path / "d" / "design.json").read_text())
+    poor = {p["name"]: p for p in d["parameters"]["poorly_determined"]}
+    assert "j6.k" in poor and poor["j6.k"]["std"] > 1e-2 and poor["j6.k"]["unit"] == "rad/(N m)"
+    assert not any(n.endswith((".a", ".d")) for n in poor)  # the geometry is well determined
+    assert "would be poorly determined" in capsys.readouterr().err
+    assert main(["design", "aubo_i5", "--poses", "30", "--candidates", "1000", "--out", str(tmp_path / "g")]) == 0
+    assert json.loads((tmp_path / "g" / "design.json").read_text())["parameters"]["poorly_determined"] == []

@@ -38,7 +38,7 @@ from calib.virtual_cell import DEFAULT_TARGETS, Tracker
 from identification import candidates as cz
 from identification import design as dz
 from identification.identifiability import Identifiability, analyse
-from identification.observability import criteria, task_variance
+from identification.observability import criteria, marginal_information, task_variance
 from identification.parameters import ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State, gram_root
 from identification.solver import identify
@@ -243,6 +243,21 @@ def design_criteria(space: Space, M: np.ndarray, m: int, Q: np.ndarray | None = 
     return _finite(c)
 
 
+def _poorly_determined(space: Space, M: np.ndarray) -> list[dict]:
+    """The parameters of interest whose 1-sigma the information M (p, p) (scaled: a column is a parameter's
+    effect per unit of its scale, 1 mm, 1 mrad, 1e-5 rad/(N m)) leaves beyond one unit of that scale: [{name, std,
+    unit}] in mm, mrad or rad/(N m)."""
+    ps, est, keep = space.ps, space.ident.estimated, space.blocks.keep
+    std = np.sqrt(np.clip(np.diag(np.linalg.pinv(marginal_information(M, keep), hermitian=True)), 0.0, None))
+    shown = {"m": (1e3, "mm"), "rad": (1e3, "mrad")}
+    out = []
+    for i, s in zip(est[keep], std):
+        if s > 1.0:
+            f, unit = shown.get(ps.units[i], (1.0, ps.units[i]))
+            out.append({"name": ps.names[i], "std": float(s * ps.scale[i] * f), "unit": unit})
+    return out
+
+
 def pose_set_information(space: Space, index: np.ndarray) -> np.ndarray:
     """Q (p, p) of the candidates ``index``: the information of an error their targets share at each pose."""
     J, k = space.blocks.J[index], space.sigma.shape[1]
@@ -356,6 +371,12 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         "chosen": chosen,
         "random": design_criteria(space, blocks.information(rand.index), n * r, shared_of(rand.index), shared),
     }
+    poor = _poorly_determined(space, blocks.information(sel.index))
+    result["parameters"]["poorly_determined"] = poor
+    if poor:  # sweep 22B: a compliance design "of interest" j6.k at a 1-sigma of 0.1 rad/(N m), without a word
+        warnings.append("at the chosen poses these parameters of interest would be poorly determined (1-sigma "
+                        "beyond 1 mm, 1 mrad, 1e-5 rad/(N m)): " + ", ".join(f"{p['name']} +- {p['std']:.3g} "
+                                                                           f"{p['unit']}" for p in poor))
     if shared:
         result["repeatability"] = {"RP_l_mm": repeatability_mm, "sigma_mm": shared * 1e3}
     if sel.bound is not None:
