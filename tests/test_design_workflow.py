@@ -3,6 +3,7 @@
 import csv
 import io
 import json
+import re
 import subprocess
 import sys
 from dataclasses import replace
@@ -275,3 +276,19 @@ def test_a_design_names_the_parameters_of_interest_it_would_leave_poorly_determi
     assert "would be poorly determined" in capsys.readouterr().err
     assert main(["design", "aubo_i5", "--poses", "30", "--candidates", "1000", "--out", str(tmp_path / "g")]) == 0
     assert json.loads((tmp_path / "g" / "design.json").read_text())["parameters"]["poorly_determined"] == []
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    ({"n": True}, "n: expected a whole number >= 1"), ({"n": 12.5}, "n: expected a whole number"),
+    ({"seed": -1}, "seed: expected a whole number >= 0"), ({"level": "geo"}, "level: unknown level 'geo'"),
+    ({"acceptance_deg": 200}, "acceptance_deg: expected a half-angle"),
+    ({"repeatability_mm": float("nan")}, "repeatability_mm: expected a number > 0"),
+])
+def test_the_python_design_checks_its_arguments_as_the_command_does(kwargs, words):
+    # sweep 22B: n=True designed one pose, 200 deg an SMR facing away, nan dropped the figure; others raw TypeErrors
+    import calib
+    from calib.errors import InputError
+
+    args = {"n": 10} | kwargs
+    with pytest.raises(InputError, match=re.escape(words)):
+        calib.design("aubo_i5", args.pop("n"), n_candidates=500, **args)

@@ -39,7 +39,7 @@ from identification import candidates as cz
 from identification import design as dz
 from identification.identifiability import Identifiability, analyse
 from identification.observability import criteria, marginal_information, task_variance
-from identification.parameters import ParameterSet, free_mask, parameter_set
+from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State, gram_root
 from identification.solver import identify
 from identification.threads import one_blas_thread
@@ -297,6 +297,26 @@ class Design:
 
 
 @one_blas_thread
+def _whole(v) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
+def _check_arguments(n, n_candidates, seed, level, acceptance_deg, repeatability_mm) -> None:
+    """InputError for the arguments of :func:`design` the command's parser checks (sweep 22B: the Python API took
+    n=True for one pose, an acceptance of 200 deg, a repeatability of nan without a word, and raised raw
+    TypeErrors for others)."""
+    for name, v, low in (("n", n, 1), ("n_candidates", n_candidates, 1), ("seed", seed, 0)):
+        if not _whole(v) or v < low:
+            raise InputError(f"{name}: expected a whole number >= {low}, got {v!r}")
+    if level not in LEVELS:
+        raise InputError(f"level: unknown level {level!r}; one of {', '.join(LEVELS)}")
+    if not isinstance(acceptance_deg, (int, float)) or not 0 < acceptance_deg <= 90:
+        raise InputError(f"acceptance_deg: expected a half-angle > 0 and <= 90 deg, got {acceptance_deg!r}")
+    if repeatability_mm is not None and not (isinstance(repeatability_mm, (int, float))
+                                             and 0 < repeatability_mm <= 100):
+        raise InputError(f"repeatability_mm: expected a number > 0 and <= 100 (mm), or None, got {repeatability_mm!r}")
+
+
 def design(source: str, n: int, criterion: str = "D", method: str = "exchange", n_candidates: int = 10000,
            cell_path: str | None = None, seed: int = 0, level: str = "geometric", task_poses: str | None = None,
            acceptance_deg: float = 30.0, command: str = "", collision: str | None = None,
@@ -312,6 +332,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
     :class:`identification.candidates.Workspace` (SI); repeatability_mm: the robot's ISO 9283 RP_l (mm), for
     the predicted error with it (``predicted_rms_with_repeatability_mm``; the choice of poses is the same).
     """
+    _check_arguments(n, n_candidates, seed, level, acceptance_deg, repeatability_mm)
     dz.check_choice(criterion, method)
     if n_candidates < n:
         raise InputError(f"--candidates {n_candidates}: fewer than the {n} poses asked for")
