@@ -417,9 +417,9 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
         json_object(d.get(key), f"{path}: {key}", fields)
     for key in ("reasons", "notes"):
         json_texts(d.get(key, []), f"{path}: {key}")
-    if d.get("validation") is None and (d["counts"].get("validation_rows") or 0) > 0:
-        raise InputError(f"{path}: validation: missing, while counts has {d['counts']['validation_rows']} "
-                         f"validation rows")
+    for name in ("calibration", "validation"):  # sweep 22B: a calibration section deleted dropped its lines unsaid
+        if d.get(name) is None and (d["counts"].get(f"{name}_rows") or 0) > 0:
+            raise InputError(f"{path}: {name}: missing, while counts has {d['counts'][f'{name}_rows']} {name} rows")
     try:
         ident = d["identifiability"]
         corr = d["correlation"]
@@ -528,10 +528,15 @@ def check_rows_agree(result: CalibrationResult, rows: dict[str, RowErrors], wher
             if name == "calibration" and side == "before" and stats.n != kept.sum():
                 continue  # written before both sides were over the same rows: the before side is not checkable
             got = ErrorStats.of(np.linalg.norm(e[kept], axis=1))
-            if got.n != stats.n or (stats.n and abs(got.rms_mm - stats.rms_mm) > 1e-5 + 1e-4 * stats.rms_mm):
-                raise InputError(f"{where}: its {name} rows give {side} RMS {got.rms_mm:.6g} mm over {got.n} rows, "
-                                 f"result.json {stats.rms_mm:.6g} mm over {stats.n}: the two files are not of one "
-                                 f"identification (or one was edited)")
+            if got.n != stats.n:
+                raise InputError(f"{where}: its {name} rows give {side} figures over {got.n} rows, result.json over "
+                                 f"{stats.n}: the two files are not of one identification (or one was edited)")
+            for figure in ("rms_mm", "mean_mm", "p95_mm", "max_mm") if stats.n else ():  # sweep 22B: max edited
+                a, b = getattr(got, figure), getattr(stats, figure)
+                if not isinstance(b, (int, float)) or abs(a - b) > 1e-5 + 1e-4 * abs(a):
+                    raise InputError(f"{where}: its {name} rows give {side} {figure[:-3]} {a:.6g} mm over {got.n} "
+                                     f"rows, result.json {b!r}: the two files are not of one identification (or one "
+                                     f"was edited)")
 
 
 def read_result(folder) -> CalibrationResult:

@@ -150,6 +150,23 @@ def test_a_hand_edited_result_json_is_a_one_line_error_not_a_traceback(out, tmp_
     assert (copy / "report.html").read_bytes() == before  # nothing written
 
 
+@pytest.mark.parametrize("edit, words", [
+    (lambda d: d["validation"]["after"].__setitem__("max_mm", 0.001), "its validation rows give after max"),
+    (lambda d: d.__setitem__("calibration", None), "calibration: missing, while counts has"),
+])
+def test_figures_a_result_json_does_not_share_with_its_residuals_are_refused(out, tmp_path, capsys, edit, words):
+    # sweep 22B: a max edited below the p95 was printed, and a calibration section deleted dropped its lines
+    import json
+
+    copy = tmp_path / "cal"
+    shutil.copytree(out, copy)
+    d = json.loads((copy / "result.json").read_text())
+    edit(d)
+    (copy / "result.json").write_text(json.dumps(d))
+    assert main(["report", str(copy)]) == 2
+    assert words in capsys.readouterr().err
+
+
 def test_report_gives_parameters_in_mm_and_degrees_whatever_the_set_units(out, tmp_path):
     # sweep 7: a set in m and rad had its parameters reported in rad to 4 decimals (j1.theta 0.0000 rad)
     copy = tmp_path / "cal"
