@@ -392,11 +392,11 @@ def _retry_start(problem: Problem, state: State, est: np.ndarray, priors: Priors
     if left < RETRY_LEFT * random:
         return None, (f"the robust start run again at the fitted kinematics would exclude {int(excl.sum())} rows, "
                       f"but {what}: their errors are smooth in the joints, the model's, not gross errors")
-    count = np.bincount(problem.data.target[excl], minlength=len(problem.ps.targets))
+    count, total = kept_rows_per_target(problem, excl.astype(float))
     j = int(np.argmax(count))
-    mostly = (f"; {count[j]} of them are target {problem.ps.targets[j]}'s, of its "
-              f"{int(np.count_nonzero(problem.data.target == j))} rows: an error of that target (its reflector, its "
-              f"nest) more than of the robot" if len(count) > 1 and count[j] >= CONCENTRATED * excl.sum() else "")
+    mostly = (f"; {count[j]} of them are target {problem.ps.targets[j]}'s, of its {total[j]} rows: an error of that "
+              f"target (its reflector, its nest) more than of the robot"
+              if len(count) > 1 and count[j] >= CONCENTRATED * excl.sum() else "")
     return (start, w), (f"{int(excl.sum())} rows excluded by the robust start run again at the fitted kinematics "
                         f"(a round flagged more than {MAX_OUTLIER_SHARE:.0%} of the rows: gross errors the size of "
                         f"the nominal model's error pass the first start): {what}{mostly}")
@@ -421,14 +421,18 @@ def _left_out(ps, empty: list[str]) -> str:
             f"{held.replace('its rows', 'their rows').replace('its nominal is', 'their nominals are')}")
 
 
+def kept_rows_per_target(problem: Problem, weights) -> tuple[np.ndarray, np.ndarray]:
+    """(rows of nonzero weight, rows) of each of the problem's targets, (n_targets,) each; weights (m,) or None."""
+    nt, target = len(problem.ps.targets), problem.data.target
+    return (np.bincount(target[problem.row_weights(weights) > 0], minlength=nt), np.bincount(target, minlength=nt))
+
+
 def _thin_targets(problem: Problem, est: np.ndarray, weights: np.ndarray) -> list[str]:
     """Notes for the estimated targets the outlier rounds left fewer than half of their rows: the estimate and
     its 1-sigma are those rows' alone, and rows like the excluded ones may be among them (sweep 21B: a faulty
     reflector's target kept by 1-4 of its 60 rows, its sigma 10 times below its error)."""
-    ps, kept, out = problem.ps, problem.row_weights(weights) > 0, []
-    for j, t in enumerate(ps.targets):
-        mine = problem.data.target == j
-        k, n = int(np.count_nonzero(kept & mine)), int(np.count_nonzero(mine))
+    ps, out = problem.ps, []
+    for j, (t, k, n) in enumerate(zip(ps.targets, *kept_rows_per_target(problem, weights))):
         if 0 < k < n / 2 and np.isin(np.arange(ps.size)[ps.target(j)], est).any():
             out.append(f"target {t} rests on {k} of its {n} rows, the others excluded as outliers: its estimate and "
                        f"1-sigma are those rows' alone, and if its reflector or nest is at fault they may share the "
@@ -445,8 +449,8 @@ def _kept_rows_identify(problem: Problem, state: State, free: np.ndarray, est: n
     lost = np.setdiff1d(est, ident.estimated)
     if not lost.size:
         return None
-    ps, kept = problem.ps, problem.row_weights(weights) > 0
-    empty = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))]
+    ps = problem.ps
+    empty = [t for t, k in zip(ps.targets, kept_rows_per_target(problem, weights)[0]) if k == 0]
     of_empty = {i: t for j, t in enumerate(ps.targets) if t in empty for i in range(ps.size)[ps.target(j)]}
     said = _left_out(ps, empty)
     rest = [ps.names[i] for i in lost if i not in of_empty]

@@ -98,7 +98,8 @@ from calib.rigid_body import distance_steps
 from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import MAX_OUTLIER_SHARE, REDUNDANCY, Fit, identifiability, identify
+from identification.solver import (MAX_OUTLIER_SHARE, REDUNDANCY, Fit, identifiability, identify,
+                                   kept_rows_per_target)
 
 SIGMA_HAT_WARN = 3.0
 SIGMA_HAT_FAIL = 30.0
@@ -172,6 +173,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
     what the failure rests on (the flagged rows still count)."""
     identified = after.estimated if identified is None else identified
     ps = problem.ps
+    empty = np.flatnonzero(kept_rows_per_target(problem, after.weights)[0] == 0)  # every row excluded: not estimated
     failed, warn = [], []
     fits = channels(problem, after)
     s, channel = worst_channel(fits)
@@ -236,9 +238,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
             # at the state the data's rank was taken at (the after fit's start): fitted tilts of a SCARA's parallel
             # axes lift a structural degeneracy (the targets' z against base.tz) just over the tolerance
             names = generic_identifiable(problem, before.state, free, mset.model, max(30, ps.size))
-            kept = after.weights > 0  # a target whose every row was excluded: the fit's note says so
-            gone = {ps.names[i] for j in range(len(ps.targets)) if not np.any(kept & (problem.data.target == j))
-                    for i in range(ps.size)[ps.target(j)]}
+            gone = {ps.names[i] for j in empty for i in range(ps.size)[ps.target(j)]}  # the fit's note says so
             names = [n for n in names if n not in gone]
             if len(identified) < len(names):
                 lost = sorted(set(names) - {ps.names[i] for i in identified})
@@ -277,9 +277,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         elif mset.validation_frame == "same" and mset.validation_targets == "same":  # sweep 16A: re-mounted targets
             elsewhere = ("; if the validation rows were recorded anew (the instrument moved, the targets re-mounted), "
                          "[validation] frame = \"refit\" (and targets = \"refit\") re-registers them")
-        kept = after.weights > 0  # a target the fit did not estimate (every row of it excluded): held at nominal
-        unknown = [t for j, t in enumerate(ps.targets) if not np.any(kept & (problem.data.target == j))
-                   and t in set(mset.validation.target)]
+        unknown = [ps.targets[j] for j in empty if ps.targets[j] in set(mset.validation.target)]  # held at nominal
         rests = ("" if not unknown else
                  f" (target{'s' if len(unknown) > 1 else ''} {', '.join(unknown)} not estimated, every calibration "
                  f"row of {'them' if len(unknown) > 1 else 'it'} excluded: {'their' if len(unknown) > 1 else 'its'} "
