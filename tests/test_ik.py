@@ -242,3 +242,30 @@ def test_a_pose_a_four_joint_arm_cannot_hold_says_why():
         solve_ik(scara, transform_from_xyz_rpy(np.array([3.0, 0.0, 0.25]), np.array([np.pi, 0.0, 0.0])),
                  np.zeros(4), restarts=2)
     assert "coordinates" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_the_batched_restarts_end_at_solutions_or_at_local_minima_within_the_limits(name):
+    """_lm_batch's states mean what they say: 1 within tolerance (fk reproduces the target), -1 above it where
+    no descent within the limits is left (the projected gradient ~0 against the residual's size), and every
+    end point within the limits; on an unreachable target (2 reaches away) no seed ends within tolerance."""
+    chain = chain_of(name)
+    problem = ik._Problem(chain, fk(chain, random_configurations(chain, 1, 11)[0]), None, None, False,
+                          1e-10, 1e-10, 100)
+    seeds = ik._restart_seeds(chain, np.zeros(chain.dof), 64)
+    for target in (problem.target, transform_from_xyz_rpy([2 * chain.reach, 0, 0], [0, 0, 0])):
+        q, state, used = ik._lm_batch(problem.fns, seeds, problem.bounds, problem.params, np.eye(4), target, 6,
+                                      1e-10, 1e-10)
+        assert np.all((q >= chain.lower) & (q <= chain.upper)) and np.all(used <= ik.LM_ITERATIONS + 1)
+        solved = state == 1
+        if target is problem.target:
+            assert solved.sum() >= 8
+            assert np.allclose(fk(chain, q[solved]), target, atol=1e-9)
+        else:
+            assert not solved.any()
+        evaluation = ik._Evaluation(problem.fns, problem.params, np.eye(4), target)
+        for k in np.flatnonzero(state == -1):
+            e, J, _ = evaluation(q[k])
+            g = J.T @ e
+            g[((q[k] <= chain.lower) & (g > 0)) | ((q[k] >= chain.upper) & (g < 0))] = 0.0  # held on a limit
+            assert np.linalg.norm(g) <= 1e-3 * np.linalg.norm(J) * np.linalg.norm(e), (k, np.linalg.norm(g))

@@ -22,7 +22,12 @@ cut back to the limits). The first seed is
 the reference configuration ``q_ref``, which lands on the solution of ``q_ref``'s branch (the nearest one for
 any reasonable seed). Only when that fails are ``restarts`` further seeds tried, drawn uniformly within the
 limits by a fixed generator (reproducible); the converged solution nearest to ``q_ref`` (Euclidean norm in joint
-space) is returned. :func:`solve_ik_batch` takes the Gauss-Newton steps of many targets, each from its own seed,
+space) is returned. Restart seeds start far from any solution, where Gauss-Newton steps leave the limits and the
+bounded solver costs a Python-level iteration per seed: they go all at once through a projected
+Levenberg-Marquardt (:func:`_lm_batch`, one mapped evaluation per iteration), which ends most of them, at a
+solution or stalled at a local minimum above tolerance; the few it leaves undecided go on to the bounded solver.
+On 48 random poses of the UR5, AUBO-i5 and IRB 120, :func:`solve_ik_branches` found the same 244 branches as
+with the bounded solver from every seed, in 0.4 of the time. :func:`solve_ik_batch` takes the Gauss-Newton steps of many targets, each from its own seed,
 in one mapped evaluation per step, and hands the ones that do not converge to :func:`solve_ik`.
 """
 
@@ -47,8 +52,9 @@ _UNBOUNDED_HALF_WIDTH = np.pi
 #: Seeds tried before a pose is declared unreachable on a required branch.
 BRANCH_RESTARTS = 64
 #: Seeds tried at least for a chain with more joints than a pose has coordinates (TIAGo's 8 joints: 25 of 300
-#: random seeds reached a pose inside its limits; 8 restarts declared it out of reach).
-REDUNDANT_RESTARTS = 64
+#: random seeds reached a pose inside its limits; 8 restarts declared it out of reach; 15 to 34 of 300
+#: target-nearest seeds, with 1 of the first 64; the batched solve makes 256 cost less than 64 did one by one).
+REDUNDANT_RESTARTS = 256
 #: Restart seeds are the best of this many uniform draws per seed.
 _POOL = 32
 #: Damped Gauss-Newton steps tried from a seed before bounded least squares takes over.
@@ -227,6 +233,71 @@ def _solve_from(evaluation: _Evaluation, seed, bounds, rows: int, tol_pos: float
     return sol.x, sol.nfev
 
 
+#: Iterations of the batched Levenberg-Marquardt stage of the restart seeds (:func:`_lm_batch`).
+LM_ITERATIONS = 60
+#: Seeds solved at once when one solution is enough (a branch's: its nearest seeds usually reach it).
+_CHUNK = 8
+#: A seed whose accepted step lowers the squared residual by less than this share of it has stalled at a
+#: local minimum (the residual above tolerance: a failure; scipy's ftol criterion).
+_STALL = 1e-10
+
+
+def _lm_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, params: np.ndarray, tool: np.ndarray,
+              target: np.ndarray, rows: int, tol_pos: float, tol_rot: float):
+    """Projected Levenberg-Marquardt from every seed (n, dof) at once towards one ``target`` (4, 4), one mapped
+    evaluation of the pose functions per iteration: the step ``-(J^T J + lambda diag(J^T J))^-1 J^T e`` over the
+    joints not held on a limit their gradient presses them against (an active set), clipped to the limits, kept when it lowers |e|^2 (lambda / 3) and refused otherwise (lambda * 2), for
+    ``LM_ITERATIONS`` iterations. Restart seeds are far from the solution, where Gauss-Newton steps leave the limits
+    and scipy's bounded solver costs a Python-level iteration per seed; here n seeds cost about what one does.
+
+    Returns (q (n, dof), state (n,): 1 within tolerance, -1 stalled above it at a local minimum (or not finite),
+    0 undecided (for the bounded solver), evaluations (n,))."""
+    lower, upper = bounds
+    n, dof = seeds.shape
+    fixed = (ca.DM(params), ca.DM(tool), ca.DM(target))
+
+    def evaluate(q):  # (m, dof) -> e (m, rows), J (m, rows, dof)
+        e, J, _ = (m.full() for m in fns.linearised.map(len(q))(q.T, *fixed))
+        return e.T[:, :rows], J.reshape(6, len(q), dof).transpose(1, 0, 2)[:, :rows]
+
+    q = seeds.copy()
+    e, J = evaluate(q)
+    cost = np.einsum("ni,ni->n", e, e)
+    state = np.where(np.isfinite(cost), 0, -1)
+    state[(state == 0) & _within(e, rows, tol_pos, tol_rot)] = 1
+    evaluations = np.ones(n, int)
+    lam = np.full(n, 1e-3)
+    eye = np.eye(dof)
+    for _ in range(LM_ITERATIONS):
+        a = np.flatnonzero(state == 0)
+        if not len(a):
+            break
+        qa, ea, Ja, la = q[a], e[a], J[a], lam[a]
+        g = np.einsum("nij,ni->nj", Ja, ea)
+        free = ~(((qa <= lower) & (g > 0)) | ((qa >= upper) & (g < 0)))  # a joint held on the limit it presses on
+        H = (Ja.transpose(0, 2, 1) @ Ja) * (free[:, :, None] & free[:, None, :])
+        d = np.diagonal(H, axis1=1, axis2=2)
+        scale = np.where(free, np.maximum(d, 1e-12 * np.maximum(d.max(axis=1, keepdims=True), 1.0)), 1.0)
+        try:
+            step = -np.linalg.solve(H + (np.where(free, la[:, None], 1.0) * scale)[:, :, None] * eye,
+                                    (g * free)[:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            break  # left undecided: the bounded solver takes them
+        trial = np.clip(qa + step, lower, upper)
+        e_t, J_t = evaluate(trial)
+        cost_t = np.einsum("ni,ni->n", e_t, e_t)
+        evaluations[a] += 1
+        better = np.isfinite(cost_t) & (cost_t < cost[a])
+        stalled = better & (cost[a] - cost_t <= _STALL * cost[a])
+        k = a[better]
+        q[k], e[k], J[k], cost[k] = trial[better], e_t[better], J_t[better], cost_t[better]
+        lam[a] = np.where(better, np.maximum(la / 3.0, 1e-12), la * 2.0)
+        state[k[_within(e[k], rows, tol_pos, tol_rot)]] = 1
+        state[a[stalled & (state[a] == 0)]] = -1
+        state[a[(lam[a] > 1e12) & (state[a] == 0)]] = -1  # no step of any length lowers the residual: a minimum
+    return q, state, evaluations
+
+
 def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int, branch=None, target=None, tool=None,
                    params=None) -> np.ndarray:
     """(n, dof) seeds within the limits (q_ref +- pi where a limit is infinite), reproducible: from a uniform pool,
@@ -250,6 +321,64 @@ def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int, branch=None, target=
     return np.vstack([pool[:n], rng.uniform(lo, hi, size=(max(0, n - len(pool)), chain.dof))])
 
 
+class _Problem:
+    """One IK problem: a chain at fixed parameters, tool and target, with its tolerances (see :func:`solve_ik`)."""
+
+    def __init__(self, chain: Chain, target, tool, params, position_only: bool, tol_pos: float, tol_rot: float,
+                 max_iter: int):
+        self.chain, self.position_only = chain, position_only
+        self.fns = _pose_functions(chain)
+        self.params = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
+        self.tool = None if tool is None else np.asarray(tool, dtype=float)
+        self.target = np.asarray(target, dtype=float)
+        self.evaluation = _Evaluation(self.fns, self.params, np.eye(4) if tool is None else self.tool, self.target)
+        self.bounds = (chain.lower, chain.upper)
+        self.rows = 3 if position_only else 6
+        self.tol_pos, self.tol_rot, self.max_iter = tol_pos, tol_rot, max_iter
+
+    def result(self, q: np.ndarray, evaluations: int) -> IKResult:
+        pos_err, rot_err = self.evaluation(q)[2]
+        success = pos_err <= self.tol_pos and (self.position_only or rot_err <= self.tol_rot)
+        return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
+
+    def attempt(self, seed) -> IKResult | None:
+        """From one seed (:func:`_solve_from`); None when the residual is not finite there."""
+        solved = _solve_from(self.evaluation, seed, self.bounds, self.rows, self.tol_pos, self.tol_rot, self.max_iter)
+        return None if solved is None else self.result(*solved)
+
+    def from_seeds(self, seeds: np.ndarray, enough=None) -> list[IKResult]:
+        """The end points of ``seeds`` (n, dof) not lost to a non-finite residual: by :func:`_lm_batch`, the ones
+        it leaves undecided by :func:`_solve_from` from its end point. With ``enough`` (a predicate of an
+        IKResult), in order until it holds for one found: the first seed alone by :func:`_solve_from` (the
+        nearest one of a branch usually reaches it), then ``_CHUNK`` seeds at a time."""
+        seeds = np.asarray(seeds, dtype=float)
+        if enough is None:
+            return self._batch(seeds)
+        out = [] if not len(seeds) or (r := self.attempt(seeds[0])) is None else [r]
+        for start in range(1, len(seeds), _CHUNK):
+            if any(enough(r) for r in out):
+                break
+            out += self._batch(seeds[start:start + _CHUNK], enough)
+        return out
+
+    def _batch(self, seeds: np.ndarray, enough=None) -> list[IKResult]:
+        if not len(seeds):
+            return []
+        q, state, used = _lm_batch(self.fns, seeds, self.bounds, self.params,
+                                   np.eye(4) if self.tool is None else self.tool, self.target, self.rows,
+                                   self.tol_pos, self.tol_rot)
+        ended = [self.result(q[k], used[k]) for k in np.flatnonzero(state != 0) if np.all(np.isfinite(q[k]))]
+        out = [r for r in ended if np.isfinite(r.position_error_m) and np.isfinite(r.rotation_error_rad)]
+        for k in np.flatnonzero(state == 0):
+            if enough is not None and any(enough(r) for r in out):
+                break
+            r = self.attempt(q[k])
+            if r is not None:
+                out.append(replace(r, iterations=r.iterations + int(used[k])))
+        return out
+        return out
+
+
 def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = False, params=None,
              tol_pos: float = 1e-10, tol_rot: float = 1e-10, max_iter: int = 100, restarts: int = 8,
              label: str = "target", raise_on_failure: bool = True, branch=None, near=None) -> IKResult:
@@ -271,22 +400,8 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     ``raise_on_failure`` is False: the best attempt (smallest sum of position and rotation errors) is then
     returned with success False.
     """
-    fns = _pose_functions(chain)
     q_ref = np.asarray(q_ref, dtype=float)
-    p = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
-    evaluation = _Evaluation(fns, p, np.eye(4) if tool is None else np.asarray(tool, dtype=float),
-                             np.asarray(target, dtype=float))
-    bounds = (chain.lower, chain.upper)
-    rows = 3 if position_only else 6
-
-    def attempt(seed) -> IKResult | None:
-        solved = _solve_from(evaluation, seed, bounds, rows, tol_pos, tol_rot, max_iter)
-        if solved is None:
-            return None
-        q, evaluations = solved
-        pos_err, rot_err = evaluation(q)[2]
-        success = pos_err <= tol_pos and (position_only or rot_err <= tol_rot)
-        return IKResult(q, float(pos_err), float(rot_err), int(evaluations), bool(success))
+    problem = _Problem(chain, target, tool, params, position_only, tol_pos, tol_rot, max_iter)
 
     def on_branch(r: IKResult | None) -> bool:
         if r is None or not r.success:
@@ -298,20 +413,16 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     def unwrapped(r: IKResult) -> IKResult:
         return replace(r, q=unwrap(chain, r.q, q_ref))
 
-    first = attempt(np.clip(q_ref, chain.lower, chain.upper))
+    first = problem.attempt(np.clip(q_ref, chain.lower, chain.upper))
     if on_branch(first):
         return unwrapped(first)
     n = restarts if branch is None else max(restarts, BRANCH_RESTARTS)
     if chain.dof > 6 and restarts:  # a redundant arm: a limits-bound solution set few random seeds find
         n = max(n, REDUNDANT_RESTARTS)
-    seeds = _restart_seeds(chain, q_ref, n, branch, target, None if tool is None else np.asarray(tool, float), p)
-    tried = [first] if first is not None else []
-    for seed in seeds:
-        r = attempt(seed)
-        if r is not None:
-            tried.append(r)
-            if branch is not None and on_branch(r):
-                break  # a 6R arm's solution on a branch is unique up to whole turns: no need to look further
+    seeds = _restart_seeds(chain, q_ref, n, branch, target, problem.tool, problem.params)
+    # with a branch, a 6R arm's solution on it is unique up to whole turns: one found, no need to look further
+    tried = ([first] if first is not None else []) + problem.from_seeds(
+        seeds, enough=None if branch is None else on_branch)
     solved = [unwrapped(r) for r in tried if on_branch(r)]
     if solved:
         return min(solved, key=lambda r: np.linalg.norm(r.q - q_ref))
@@ -345,10 +456,11 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
     options = {k: v for k, v in options.items() if k not in ("branch", "raise_on_failure", "restarts")}
     first = solve_ik(chain, target, q_ref, raise_on_failure=False, restarts=0, **options)
     found = [first] if first.success else []
-    for seed in _restart_seeds(chain, np.asarray(q_ref, dtype=float), BRANCH_RESTARTS):
-        r = solve_ik(chain, target, seed, raise_on_failure=False, restarts=0, **options)
-        if r.success:
-            found.append(replace(r, q=unwrap(chain, r.q, np.asarray(q_ref, dtype=float))))
+    problem = _Problem(chain, target, options.get("tool"), options.get("params"), options.get("position_only", False),
+                       *(options.get(k, v) for k, v in (("tol_pos", 1e-10), ("tol_rot", 1e-10), ("max_iter", 100))))
+    q_ref = np.asarray(q_ref, dtype=float)
+    found += [replace(r, q=unwrap(chain, r.q, q_ref))
+              for r in problem.from_seeds(_restart_seeds(chain, q_ref, BRANCH_RESTARTS)) if r.success]
     if flag_tuple(chain, q_ref) is not None:
         seen = [flag_tuple(chain, r.q) for r in found]
         for f in ((a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)):
