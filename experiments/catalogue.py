@@ -21,6 +21,7 @@ this script runs them as subprocesses (hangs and kills included) against a sourc
 from __future__ import annotations
 
 import argparse
+import atexit
 import collections
 import contextlib
 import io
@@ -223,11 +224,28 @@ def _symlink(rel: str, to: str):
     return setup
 
 
+_CALIBRATED: dict[tuple, tuple[Path, Path]] = {}  # set content -> (its set folder, the identify folder of it)
+
+
 def _calibrated(d: Path, tmp: Path) -> None:
-    """An identification folder in {tmp}/cal (for report, predict, compensate, export cases)."""
+    """An identification folder in {tmp}/cal (for report, predict, compensate, export cases): ``calib identify``
+    of the set once per set content, then copies of that folder with its set and output paths made this case's
+    (what identify writes for the same set is the same but for them)."""
     from calib.cli import main
 
-    assert main(["identify", str(d), "--out", str(tmp / "cal"), "--quiet"]) == 0
+    key = tuple(hashes(d).items())
+    if key not in _CALIBRATED:
+        keep = Path(tempfile.mkdtemp(prefix="catalogue-cal-"))
+        atexit.register(shutil.rmtree, keep, True)
+        shutil.copytree(d, keep / "set")
+        assert main(["identify", str(keep / "set"), "--out", str(keep / "cal"), "--quiet"]) == 0
+        _CALIBRATED[key] = keep / "set", keep / "cal"
+    set0, cal0 = _CALIBRATED[key]
+    shutil.copytree(cal0, tmp / "cal")
+    for p in (tmp / "cal").rglob("*"):
+        if p.is_file() and p.suffix in (".json", ".md", ".html", ".toml", ".csv"):
+            text = p.read_text(encoding="utf-8")
+            p.write_text(text.replace(str(cal0), str(tmp / "cal")).replace(str(set0), str(d)), encoding="utf-8")
 
 
 def _then(first, second):
