@@ -8,7 +8,7 @@ import pytest
 from calib.errors import ReachError
 from calib.frames import so3_log, transform_from_xyz_rpy
 from calib.robots import ik
-from calib.robots.chain import parameter_values
+from calib.robots.chain import parameter_values, with_parameters
 from calib.robots.branches import flags
 from calib.robots.ik import solve_ik, solve_ik_batch, solve_ik_many
 from calib.robots.kinematics import fk
@@ -269,3 +269,20 @@ def test_the_batched_restarts_end_at_solutions_or_at_local_minima_within_the_lim
             g = J.T @ e
             g[((q[k] <= chain.lower) & (g > 0)) | ((q[k] >= chain.upper) & (g < 0))] = 0.0  # held on a limit
             assert np.linalg.norm(g) <= 1e-3 * np.linalg.norm(J) * np.linalg.norm(e), (k, np.linalg.norm(g))
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_a_target_beyond_what_the_links_span_is_refused_without_a_search(name):
+    """The sum of the link lengths and the tool's offset bounds the TCP's distance from the base (every one of
+    10 000 random configurations within it, perturbed parameters too); a target beyond it is refused at once."""
+    chain = chain_of(name)
+    p = parameter_values(chain) * (1 + 0.01 * np.random.default_rng(2).standard_normal(len(parameter_values(chain))))
+    q = np.random.default_rng(1).uniform(np.maximum(chain.lower, -np.pi), np.minimum(chain.upper, np.pi),
+                                         (10_000, chain.dof))
+    span = with_parameters(chain, p).reach + np.linalg.norm(TOOL[:3, 3])
+    assert np.linalg.norm((fk(chain, q, p) @ TOOL)[:, :3, 3], axis=1).max() <= span
+    far = transform_from_xyz_rpy([0.0, 1.01 * span, 0.0], [0, 0, 0])
+    with pytest.raises(ReachError, match=rf"^FAR: {name} cannot reach it: [0-9.]+ mm from the base, beyond the"):
+        solve_ik(chain, far, np.zeros(chain.dof), tool=TOOL, params=p, label="FAR")
+    best = solve_ik(chain, far, np.zeros(chain.dof), tool=TOOL, params=p, raise_on_failure=False)
+    assert not best.success and best.iterations <= 100  # the first seed's attempt alone

@@ -42,7 +42,7 @@ import numpy as np
 
 from calib.errors import ReachError
 from calib.robots.branches import Branch, flag_tuple, flags, same_flags, unwrap
-from calib.robots.chain import Chain, parameter_values
+from calib.robots.chain import Chain, parameter_values, with_parameters
 from calib.robots.kinematics import fk, fk_symbolic
 
 #: Below this sin^2 of the angle error (angles < pi/2), the log uses theta / sin(theta) ~ 1 + sin^2 / 6.
@@ -416,6 +416,14 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     first = problem.attempt(np.clip(q_ref, chain.lower, chain.upper))
     if on_branch(first):
         return unwrapped(first)
+    span = (chain if params is None else with_parameters(chain, problem.params)).reach + (
+        0.0 if tool is None else float(np.linalg.norm(problem.tool[:3, 3])))
+    distance = float(np.linalg.norm(problem.target[:3, 3]))
+    if distance > span * (1 + 1e-9) and (raise_on_failure or first is not None):  # no seed can do better
+        if raise_on_failure:
+            raise ReachError(f"{label}: {chain.name} cannot reach it: {distance * 1e3:.4g} mm from the base, beyond "
+                             f"the {span * 1e3:.4g} mm its links and tool span")
+        return first
     n = restarts if branch is None else max(restarts, BRANCH_RESTARTS)
     if chain.dof > 6 and restarts:  # a redundant arm: a limits-bound solution set few random seeds find
         n = max(n, REDUNDANT_RESTARTS)
