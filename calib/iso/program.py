@@ -42,7 +42,7 @@ from calib.errors import InputError, ReachError
 from calib.frames import matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.chain import PRISMATIC
 from calib.robots.branches import flag_columns, flag_tuple, flags, require_flags
-from calib.robots.ik import solve_ik, solve_ik_branches
+from calib.robots.ik import BRANCH_RESTARTS, solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, tcp_transform
 from calib.tables import radians_hint
@@ -119,30 +119,39 @@ def _on_one_branch(model: RobotModel, xyz, abc, tool, q_ref, labels, unit: str, 
     """(p, dof) joints of the poses on one branch: P1 from q_ref, each pose seeded from the one before. On
     ``branch`` when given; else on the branch of P1's solution from q_ref, or, when a later pose cannot be reached
     on it (a UR reaches some poses on half of its branches only), on P1's other branches nearest to q_ref first;
-    the first ReachError when none reaches every pose."""
+    the first ReachError when none reaches every pose, or at once when the pose it names is reached on no branch
+    from ``BRANCH_RESTARTS`` seeds."""
     chain = model.chain
 
-    def follow(q1) -> np.ndarray:
+    def follow(q1):
+        """(joints (p, dof), None) from P1's solution q1 on its branch, or (None, (index, seed, error)) of the
+        first pose not reached so."""
         ref = flag_tuple(chain, q1)
         q = [q1]
         for k in range(1, len(labels)):
-            q.append(_solve(model, xyz[k], abc[k], tool, q[-1], labels[k], unit, L, ref))
-        return np.vstack(q)
+            try:
+                q.append(_solve(model, xyz[k], abc[k], tool, q[-1], labels[k], unit, L, ref))
+            except ReachError as exc:
+                return None, (k, q[-1], exc)
+        return np.vstack(q), None
 
     q1 = _solve(model, xyz[0], abc[0], tool, q_ref, labels[0], unit, L, branch)
-    try:
-        return follow(q1)
-    except ReachError as exc:
-        if branch is not None or flag_tuple(chain, q1) is None:
-            raise
-        first_error, tried = exc, flag_tuple(chain, q1)
+    q, stuck = follow(q1)
+    if q is not None:
+        return q
+    k, seed, first_error = stuck
+    if branch is not None or flag_tuple(chain, q1) is None:
+        raise first_error
+    if not solve_ik(chain, transform_from_xyz_rpy(xyz[k], abc[k]), seed, tool=tool, restarts=BRANCH_RESTARTS,
+                    raise_on_failure=False).success:
+        raise first_error  # reached on no branch: none of P1's other branches can help
+    tried = flag_tuple(chain, q1)
     for r in solve_ik_branches(chain, transform_from_xyz_rpy(xyz[0], abc[0]), q_ref, tool=tool):
         if flag_tuple(chain, r.q) == tried:
             continue
-        try:
-            return follow(r.q)
-        except ReachError:
-            continue
+        q, _ = follow(r.q)
+        if q is not None:
+            return q
     raise first_error
 
 
