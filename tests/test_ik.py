@@ -286,3 +286,19 @@ def test_a_target_beyond_what_the_links_span_is_refused_without_a_search(name):
         solve_ik(chain, far, np.zeros(chain.dof), tool=TOOL, params=p, label="FAR")
     best = solve_ik(chain, far, np.zeros(chain.dof), tool=TOOL, params=p, raise_on_failure=False)
     assert not best.success and best.iterations <= 100  # the first seed's attempt alone
+
+
+def test_a_slide_whose_zero_offset_or_travel_the_reach_bound_lacks_is_never_called_beyond_reach():
+    """sweep 23A: Chain.reach is no bound with a prismatic joint (its zero offset, a travel without limits), so
+    the at-once refusal is for revolute chains only: a rail's reachable target beyond chain.reach is not refused."""
+    from calib.robots.chain import PRISMATIC, Chain, Joint
+
+    arm = (Joint("j1", axis=(0, 0, 1), lower=-3, upper=3),
+           Joint("j2", origin=(0.4, 0, 0, 0, 0, 0), axis=(0, 0, 1), lower=-3, upper=3))
+    for rail in (Joint("rail", kind=PRISMATIC, lower=0.0, upper=1.0, axis=(1, 0, 0), offset=0.05),
+                 Joint("rail", kind=PRISMATIC, axis=(1, 0, 0))):
+        chain = Chain("rail", "urdf", (rail, *arm), flange=(0.3, 0, 0, 0, 0, 0))
+        T = fk(chain, np.array([1.0, 0.1, 0.3]))
+        assert np.linalg.norm(T[:3, 3]) > chain.reach
+        assert ik._beyond_reach(chain, parameter_values(chain), None, T) is None
+        assert solve_ik(chain, T, np.array([0.5, -2.0, -2.0]), position_only=True).success

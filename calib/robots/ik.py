@@ -321,6 +321,18 @@ def _restart_seeds(chain: Chain, q_ref: np.ndarray, n: int, branch=None, target=
     return np.vstack([pool[:n], rng.uniform(lo, hi, size=(max(0, n - len(pool)), chain.dof))])
 
 
+def _beyond_reach(chain: Chain, params: np.ndarray, tool, target: np.ndarray) -> tuple[float, float] | None:
+    """(distance of the target from the base, the links' and the tool's span) (m) when the target (4, 4) is
+    certainly out of reach, else None. The sum of the link lengths bounds the reach of revolute joints only (a
+    slide's zero offset and a travel without limits are not in :attr:`Chain.reach` as a bound): None for a chain
+    with a prismatic joint."""
+    if not chain.is_revolute.all():
+        return None
+    span = with_parameters(chain, params).reach + (0.0 if tool is None else float(np.linalg.norm(tool[:3, 3])))
+    distance = float(np.linalg.norm(target[:3, 3]))
+    return (distance, span) if distance > span * (1 + 1e-9) else None
+
+
 class _Problem:
     """One IK problem: a chain at fixed parameters, tool and target, with its tolerances (see :func:`solve_ik`)."""
 
@@ -416,13 +428,11 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     first = problem.attempt(np.clip(q_ref, chain.lower, chain.upper))
     if on_branch(first):
         return unwrapped(first)
-    span = (chain if params is None else with_parameters(chain, problem.params)).reach + (
-        0.0 if tool is None else float(np.linalg.norm(problem.tool[:3, 3])))
-    distance = float(np.linalg.norm(problem.target[:3, 3]))
-    if distance > span * (1 + 1e-9) and (raise_on_failure or first is not None):  # no seed can do better
+    beyond = _beyond_reach(chain, problem.params, problem.tool, problem.target)
+    if beyond is not None and (raise_on_failure or first is not None):  # no seed can do better
         if raise_on_failure:
-            raise ReachError(f"{label}: {chain.name} cannot reach it: {distance * 1e3:.4g} mm from the base, beyond "
-                             f"the {span * 1e3:.4g} mm its links and tool span")
+            raise ReachError(f"{label}: {chain.name} cannot reach it: {beyond[0] * 1e3:.4g} mm from the base, "
+                             f"beyond the {beyond[1] * 1e3:.4g} mm its links and tool span")
         return first
     n = restarts if branch is None else max(restarts, BRANCH_RESTARTS)
     if chain.dof > 6 and restarts:  # a redundant arm: a limits-bound solution set few random seeds find
