@@ -34,7 +34,10 @@
      "accuracy_map": null or {"target", "edge_deg", "distance_deg", "sigma_mm", "calibration_sigma_mm",
      ["validation_distance_deg", "validation_sigma_mm"]} (the report's predicted-accuracy figure: the calibrated
      model's 1-sigma at the target, mm, against the RMS joint distance to the nearest calibration pose, deg, for
-     configurations drawn over the joint limits, the calibration and the validation poses; 6 digits)}
+     configurations drawn over the joint limits, the calibration and the validation poses; 6 digits),
+     "model_check": absent or {"q" (joint configurations, rad / m), "targets", "positions_m" (what the
+     calibrated model predicts for them, measurement frame, m)} (by which ``calib predict`` tells a model.toml
+     edited after the identification from the one the covariance belongs to)}
 
 each error block ``{"rms_mm", "mean_mm", "max_mm", "p95_mm", "n"}`` over position error norms. No value is
 NaN or infinite: a number that is not finite (an infinite condition number, the correlation of a parameter
@@ -227,6 +230,7 @@ class CalibrationResult:
     selection: dict | None = None  # method, folds, path [{k, added, cv_rms_mm, cv_se_mm}], chosen, kept, fixed
     rows: dict = field(default_factory=dict)  # "calibration" / "validation" -> RowErrors
     accuracy_map: dict | None = None  # calib.workflows.predict.accuracy_map: the report's predicted-accuracy figure
+    model_check: dict | None = None  # calib.workflows.predict.model_check: the calibrated model's predictions
     model: RobotModel | None = None
     before_model: RobotModel | None = None
 
@@ -275,6 +279,7 @@ class CalibrationResult:
             "provenance": self.provenance, "observability": self.observability, "selection": self.selection,
             "accuracy_map": None if self.accuracy_map is None else {
                 k: ([float(f"{x:.6g}") for x in v] if k in MAP_SERIES else v) for k, v in self.accuracy_map.items()},
+            **({} if self.model_check is None else {"model_check": self.model_check}),
         }
 
 
@@ -399,7 +404,7 @@ RESULT_OBJECTS = {  # result.json's objects with the keys the report reads of th
 }
 OPTIONAL_OBJECTS = ("prediction", "validation_registration")  # null when there are no validation rows
 RESULT_KEYS = ("accuracy_map", "calibration", "correlation", "counts", "covariance", "identifiability", "instrument",
-               "level", "notes", "observability", "orientation", "outliers", "parameters", "prediction",
+               "level", "model_check", "notes", "observability", "orientation", "outliers", "parameters", "prediction",
                "provenance", "reasons", "robot", "selection", "set", "solver", "statistics", "status", "timing",
                "validation", "validation_outliers", "validation_registration", "validation_without_flagged")
 
@@ -458,7 +463,8 @@ def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
             statistics=dict(d["statistics"]), solver=dict(d["solver"]), timing=dict(d.get("timing", {})),
             provenance=dict(d["provenance"]), observability=dict(d.get("observability") or {}),
             selection=_selection(d.get("selection"), f"{path}: selection"),
-            accuracy_map=_accuracy_map(d.get("accuracy_map"), f"{path}: accuracy_map"))
+            accuracy_map=_accuracy_map(d.get("accuracy_map"), f"{path}: accuracy_map"),
+            model_check=d.get("model_check"))
     except InputError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:

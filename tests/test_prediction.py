@@ -2,7 +2,9 @@
 (identification.uncertainty, calib.workflows.predict), against the actual error of virtual cells' noiseless
 hidden poses, against a finite-difference propagation, and through `calib predict`."""
 
+import contextlib
 import csv
+import io
 import json
 import re
 import shutil
@@ -132,7 +134,7 @@ def test_calib_predict_writes_sigma_from_result_json(tmp_path, capsys):
     assert main(["predict", str(tmp_path / "cal" / "model.toml"), str(joints), "--target", "T1", "--out",
                  str(tmp_path / "p4.csv"), "--result", str(tmp_path / "reg" / "result.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "is not this model's" in err[0] and "base.tx" in err[0], err
+    assert len(err) == 1 and "is not this model's" in err[0] and re.search(r"(base\.t[xyz]|j\d\.\w+) \(", err[0]), err
     # a model.toml whose kinematics were edited after the identification (sweep 12B: j2's a by 5 mm, the
     # identification's sigma given for it)
     edited = tmp_path / "edited"
@@ -306,3 +308,39 @@ def test_compensates_output_is_a_joint_list_for_predict(tmp_path, capsys):
     path.write_text("label,q1,q2,q3,q4,q5,q6\nA,10,-80,90,-90,-90,0\n")
     with pytest.raises(Exception, match="missing column 'pose'"):
         read_task_poses(path, model)
+
+
+@pytest.mark.parametrize("edit, said", [
+    (lambda t: t.replace("sign = -1", "sign = 1", 1), "model_check"),  # a joint's direction
+    (lambda t: re.sub(r"(?m)^(\[flange\]\nxyz = )\[[^]]*\]", r"\1[0.0, 0.0, 100.0]", t), "model_check"),
+    (lambda t: re.sub(r"(rpy = \[[^,]+, [^,]+, )([^]]+)\]", lambda m: f"{m[1]}{float(m[2]) + 5.0}]", t, count=1),
+     "model_check"),  # the frame's yaw, the rotation the parameter check does not compare
+    (lambda t: re.sub(r'(?m)^convention = "mdh"', 'convention = "dh"', t), "convention"),
+    (lambda t: t.replace("\nd = 0.0\n", "\nd = 25.0\n", 1), "is not this model's"),  # a parameter held fixed
+])
+def test_a_model_edited_where_the_parameter_rows_do_not_look_is_refused_its_sigma(tmp_path_factory, capsys, edit,
+                                                                                   said):
+    """sweep 23B: a joint's sign, the flange, the frame's rotation, the convention or a parameter not estimated,
+    edited in model.toml after the identification, got the identification's sigma for predictions 44-658 mm
+    off; result.json's model_check (what the written model predicts at fixed joints) tells them apart, and an
+    unedited copy (a comment changed) is still accepted."""
+    root = tmp_path_factory.getbasetemp() / "edited_models"
+    if not (root / "cal").exists():
+        with contextlib.redirect_stdout(io.StringIO()):
+            assert main(["simulate", "aubo_i5", "--out", str(root / "set"), "--poses", "30", "--validation", "0"]) == 0
+            assert main(["identify", str(root / "set"), "--out", str(root / "cal"), "--quiet"]) == 0
+        (root / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-30,60,0,45,0\n")
+    tmp_path = tmp_path_factory.mktemp("edit")
+    shutil.copytree(root / "cal", tmp_path / "cal")
+    model = tmp_path / "cal" / "model.toml"
+    text = model.read_text()
+    model.write_text("# a comment\n" + text)
+    args = ["predict", str(model), str(root / "j.csv"), "--target", "T1", "--out"]
+    assert main(args + [str(tmp_path / "p0.csv")]) == 0
+    assert edit(text) != text
+    model.write_text(edit(text))
+    capsys.readouterr()
+    assert main(args + [str(tmp_path / "p1.csv")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and said in err[0] and "another" in err[0], err
+    assert not (tmp_path / "p1.csv").exists()

@@ -33,7 +33,7 @@ from calib.robots.model_file import model_to_toml
 from calib.virtual_cell import COMPENSATED
 from calib.workflows import verdict
 from calib.workflows.iso import identification_iso
-from calib.workflows.predict import Covariance, accuracy_map, prediction_covariances
+from calib.workflows.predict import Covariance, accuracy_map, model_check, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs, correlation
 from identification.observability import criteria
@@ -602,6 +602,7 @@ def identification_files(mset: MeasurementSet, result: CalibrationResult,
     iso, warning = identification_iso(mset.path, result.model)
     if warning:  # in the notes too: the report (and calib report, from result.json) says what was left out
         result = replace(result, notes=result.notes + (warning,))
+    result = replace(result, model_check=model_check(result.model))  # of the model.toml written beside it
     files = {"model.toml": "# Calibrated by calib identify; see result.json\n" + model_to_toml(result.model),
              "result.json": result_json(result), "residuals.csv": residuals_csv(result)}
     if iso is not None:

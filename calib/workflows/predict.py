@@ -11,6 +11,7 @@ import numpy as np
 from calib.errors import InputError
 from calib.inputs import read_text
 from calib.robots.model import RobotModel
+from calib.robots.predict import predict_positions
 from calib.frames import wrap_angle
 from calib.robots.chain import length_parameters, parameter_names, parameter_values
 from calib.units import ANGLE, LENGTH
@@ -60,8 +61,8 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
 
 
 def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
-    """The first estimate of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
-    translation) that is not ``model``'s value, or an estimated compliance the model lacks (to 1 nm, 1 nrad: both
+    """The first value of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
+    translation; estimated or not) that is not ``model``'s, or an estimated compliance the model lacks (to 1 nm, 1 nrad: both
     files hold the fit's numbers in full; a URDF placement's lengths and joint offset only, its rotations being
     turns from an origin model.toml does not keep),
     described; None if all agree."""
@@ -79,7 +80,7 @@ def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
             name, unit = str(row["name"]), row["unit"]
             if name.endswith(".k") and name not in values and row["status"] == "estimated":
                 return f"{name} (estimated {row['estimate']} {unit}; the model has no [compliance] for it)"
-            if name in values and row["status"] == "estimated" and unit in factors:
+            if name in values and unit in factors:  # every status: a fixed parameter edited moves the model too
                 off = float(row["estimate"]) * factors[unit] - values[name]
                 if abs(wrap_angle(off) if unit in ANGLE else off) > 1e-9 + 1e-12 * abs(values[name]):
                     return f"{name} ({row['estimate']} {unit}, the model {values[name] / factors[unit]})"
@@ -87,6 +88,55 @@ def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
         raise InputError(f"{path}: parameters: expected [{{name, unit, estimate, status}}, ...] "
                          f"({type(exc).__name__}: {exc})") from None
     return None
+
+
+#: Joint configurations of the model check (:func:`model_check`): a fixed draw within the limits.
+CHECK_CONFIGURATIONS = 8
+#: A model whose check positions move this far (m) is not the one the identification wrote.
+CHECK_TOLERANCE = 1e-9
+
+
+def _check_joints(chain) -> np.ndarray:
+    """(CHECK_CONFIGURATIONS, dof) joint values (rad / m), a fixed draw within the limits (+-pi rad, +-1 m where
+    a limit is infinite)."""
+    turn = np.where(chain.is_revolute, np.pi, 1.0)
+    lo = np.where(np.isfinite(chain.lower), chain.lower, -turn)
+    hi = np.where(np.isfinite(chain.upper), chain.upper, turn)
+    return np.random.default_rng(0).uniform(lo, hi, (CHECK_CONFIGURATIONS, chain.dof))
+
+
+def model_check(model: RobotModel) -> dict:
+    """result.json's ``model_check``: the positions (m, measurement frame) the calibrated model predicts for its
+    targets in turn at fixed joint configurations (SI), by which a model.toml edited after the identification
+    (a joint's sign, the flange, the convention, a parameter fixed or estimated, the frame) is told from the one
+    the identification's covariance belongs to."""
+    q = _check_joints(model.chain)
+    targets = [list(model.targets)[k % len(model.targets)] for k in range(len(q))] if model.targets else []
+    return {"q": q.tolist(), "targets": targets,
+            "positions_m": predict_positions(model, q, targets).tolist() if targets else []}
+
+
+def _check_model(block, model: RobotModel, path) -> None:
+    """InputError when ``model`` does not predict result.json's ``model_check`` positions (to
+    ``CHECK_TOLERANCE``): a model.toml edited after the identification, whose covariance it then is not."""
+    try:
+        q = np.array(block["q"], dtype=float).reshape(-1, model.chain.dof)
+        targets = [str(t) for t in block["targets"]]
+        recorded = np.array(block["positions_m"], dtype=float).reshape(len(targets), 3)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: model_check: expected {{q, targets, positions_m}} ({type(exc).__name__}: "
+                         f"{exc})") from None
+    if len(q) != len(targets) or not targets:
+        raise InputError(f"{path}: model_check: {len(q)} joint configurations for {len(targets)} targets")
+    another = "the covariance of another model (give the result.json written beside this model.toml)"
+    if missing := [t for t in targets if t not in model.targets]:
+        raise InputError(f"{path}: model_check: target {missing[0]!r} is not in this model's [targets]: {another}")
+    off = np.linalg.norm(predict_positions(model, q, targets) - recorded, axis=1)
+    if not np.all(off <= CHECK_TOLERANCE):
+        worst = float(np.max(np.where(np.isfinite(off), off, np.inf)))
+        raise InputError(f"{path}: this model predicts the identification's check positions (model_check) up to "
+                         f"{worst * 1e3:.4g} mm from where the model it wrote did: a model.toml edited since (a "
+                         f"joint's sign, the flange, the frame, a parameter)? {another}")
 
 
 PLAUSIBLE_STD = 1e3  # m or rad (SI): a standard deviation no identification gives
@@ -114,7 +164,13 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
     if robot.get("name") != chain.name or robot.get("joints") != chain.joint_names:
         raise InputError(f"{path}: the identification of robot {robot.get('name')!r} (joints "
                          f"{robot.get('joints')}), not of this model's {chain.name!r} ({chain.joint_names})")
+    if robot.get("convention", chain.convention) != chain.convention:
+        raise InputError(f"{path}: an identification in the {robot.get('convention')!r} convention, this model is "
+                         f"{chain.convention!r}: the covariance of another model (give the result.json written "
+                         f"beside this model.toml)")
     differs = _differing_estimate(d.get("parameters"), model, path)
+    if differs is None and d.get("model_check") is not None:
+        _check_model(d["model_check"], model, path)
     if differs is not None:
         raise InputError(f"{path}: an identification whose {differs} is not this model's: the covariance of "
                          f"another fit (give the result.json written beside this model.toml)")
