@@ -30,6 +30,7 @@ DEG = math.pi / 180
 COMPENSATED = "iso_compensated"  # a re-run of the ISO test with compensated commands
 CONTROLLER = "controller.toml"  # in it, the model whose commands the re-run used
 MAX_POSES = 1_000_000  # beyond, hours of work and GBs
+MAX_ROWS = 1_000_000  # rows a set holds, every target and reading counted: 300 000 took 2.6 GB and 45 s to write
 
 
 @dataclass(frozen=True)
@@ -243,6 +244,11 @@ def simulate_set(model_spec: str, out: Path, n_poses: int, n_validation: int, se
             raise InputError(f"--compliance: model {model_spec} has no mass model (mass, com per joint in the "
                              f"model file, or a URDF with inertials) to give gravity its deflection")
     cell = make_cell(model, rng, p, compliance=compliance)
+    rows = (n_poses + n_validation) * len(cell.nominal.targets) * samples
+    if rows > MAX_ROWS:
+        raise InputError(f"--poses {n_poses} and --validation {n_validation}, {len(cell.nominal.targets)} targets, "
+                         f"--samples {samples}: {rows:,} rows; a set holds at most {MAX_ROWS:,} (beyond, hours of "
+                         f"work and GBs)")
     L, A = 1e-3, DEG
     qf = np.array([L if j.kind == PRISMATIC else A for j in model.chain.joints])
     files = {"cell.toml": _cell_toml(_spec_from(model_spec, Path(out)), cell, L)}

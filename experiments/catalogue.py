@@ -490,7 +490,9 @@ def cases() -> list[Case]:
                                       "--out", "{out}"), ("--markers", "twice")),
             ("iso-program --cycles 10**8 (hours, GBs)", ("iso-program", "aubo_i5", "--cycles", "100000000", "--out",
                                                          "{out}"), ("cycles", "<= 1000")),
-            ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "from 1 to 1000000"))]:
+            ("simulate --poses 10**8 (hours, GBs)", (*sim, "--poses", "100000000"), ("poses", "from 1 to 1000000")),
+            ("simulate --poses 20000 --samples 100 (6e6 rows, GBs)", (*sim, "--poses", "20000", "--samples", "100"),
+             ("--samples 100", "6,015,000 rows", "at most"))]:
         C.append(Case(name, "accepted", args, words=words))
     C.append(Case("predict --out a folder", "traceback", ("predict", "{tmp}/cal/model.toml", "{tmp}/j.csv", "--out",
                                                           "{tmp}/d"),
