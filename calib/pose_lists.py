@@ -77,6 +77,8 @@ def read_joint_list(path, model: RobotModel, target: str | None = None,
         raise InputError(f"{path}: no 'target' column; give --target NAME")
     if "target" in header and target:
         raise InputError(f"{path}: has a 'target' column and --target {target!r} is given: one or the other")
+    if target and target not in model.targets:
+        raise InputError(f"--target {target!r}: not in the model's [targets] ({', '.join(model.targets) or 'none'})")
     q = _joints_within(path, header, rows, model, margin)  # the model says nothing beyond its limits
     # a column meant as one of these and not read would predict other rows without a word (after the joints'
     # own check, which names a q01 more precisely)
