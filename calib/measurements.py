@@ -448,6 +448,14 @@ def read_registration(path, L: float, unit_from: str = "--unit") -> tuple[list[s
             f"({'m' if L == 1.0 else 'mm' if L == 1e-3 else f'{L:g} m'})")
     base = positions(path, header, rows, REGISTRATION[1:4], L, "the robot base", hint)
     meas = positions(path, header, rows, REGISTRATION[4:], L, "the instrument", hint)
+    pairs = np.hstack([base, meas])
+    _, first, count = np.unique(pairs, axis=0, return_index=True, return_counts=True)
+    if (count > 1).any():  # a taught point measured again reads otherwise: an identical row is a copy
+        k = int(first[count > 1].min())
+        again = next(i for i in range(k + 1, len(pairs)) if np.array_equal(pairs[i], pairs[k]))
+        raise InputError(f"{path}: rows {k + 2} and {again + 2} (points {labels[k]!r}, {labels[again]!r}) repeat "
+                         f"each other to the last digit in both frames: a row copied? (no instrument reads a point "
+                         f"twice to the last digit; the copy would count as a second measurement)")
     centred = base - base.mean(axis=0)
     if np.linalg.svd(centred, compute_uv=False)[1] < 1e-6 * max(np.abs(centred).max(), 1e-12):
         raise InputError(f"{path}: the base-frame points are collinear: the rotation about their line is undefined")

@@ -442,6 +442,9 @@ def _all_in_metres(rows):
     (lambda rows: None, "m", ["row 2", "more than 1000 m from the instrument",  # mm read as m
                               "not a position in the length unit --unit gives (m)"]),  # sweep 15B: was cut off
     (lambda rows: rows[1].update(x="1e300"), "mm", ["row 3", "more than 1000 m from the instrument"]),
+    # sweep 23B: a row copied under another name counted as a second measurement (the rotation's sigma 0.11 deg
+    # for the three distinct points' 0.146)
+    (lambda rows: rows.append({**rows[2], "point": "R9"}), "mm", ["rows 4 and", "repeat each other to the last digit"]),
 ])
 def test_register_refuses_points_no_rigid_motion_relates(tmp_path, capsys, edit, unit, words):
     path = _edited_points(tmp_path, edit)
