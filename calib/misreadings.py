@@ -4,6 +4,8 @@ failed fit (:func:`calib.workflows.verdict.diagnose`) tries the same misreadings
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from calib.frames import NORM_MEDIAN
@@ -92,13 +94,13 @@ def _rms(e: np.ndarray) -> float:
     return float(np.sqrt(np.mean(e ** 2)))
 
 
-def check(mset: MeasurementSet, meas, threshold: float = 5.0) -> tuple[float, float, int, list[str]]:
+def check(mset: MeasurementSet, meas, threshold: float = 5.0, far: bool = True) -> tuple[float, float, int, list[str]]:
     """(the nominal model's closed-form registration RMS over every row and without the rows beyond
     ``threshold`` robust sigmas of it (registered again without them), m; how many those are; what would explain
     the rows better) of the rows ``meas`` of a set (at most ``SAMPLE`` of them, seeded), before any fit: the
     misreadings of :func:`readings` whose registration of every row leaves a tenth of the error as given
     (:func:`explains`), best first, and, when none does and the error is beyond what a robot can be off its
-    model, a line saying so. The robust sigma of a coordinate: the median error norm / 1.538."""
+    model, a line saying so (unless not ``far``). The robust sigma of a coordinate: the median error norm / 1.538."""
     rows = np.arange(len(meas))
     if len(rows) > SAMPLE:
         rows = np.sort(np.random.default_rng(0).choice(rows, SAMPLE, replace=False))
@@ -113,7 +115,7 @@ def check(mset: MeasurementSet, meas, threshold: float = 5.0) -> tuple[float, fl
                                                                                   None, *ROUGH)),
                       "the nominal model registers to", rows)
     reach = mset.model.chain.reach
-    if not said and kept > FAR_FROM_MODEL * reach:
+    if far and not said and kept > FAR_FROM_MODEL * reach:
         said = [f"{meas.source.name}: the nominal model registers to {kept * 1e3:.4g} mm RMS, more than "
                 f"{FAR_FROM_MODEL:.0%} of the robot's reach ({reach * 1e3:.4g} mm), and none of the usual "
                 f"misreadings explains it: is this the robot's model, and are the rows read as written?"]
@@ -132,17 +134,27 @@ def explaining(mset: MeasurementSet, meas, given: float, rms_of, what: str, rows
 def preflight(s: MeasurementSet) -> tuple[str | None, list[str]]:
     """(what the nominal model's closed-form registration to a set's calibration rows reaches, or None without
     rows; what would explain the rows better) (:func:`check`): ``calib info``'s check of a set before any fit, and
-    ``calib import``'s of the set it writes. Rows any model registers to exactly give no figure."""
+    ``calib import``'s of the set it writes. Rows any model registers to exactly give no figure. The validation
+    rows are checked for the same misreadings on their own (registered in their own frame, whichever
+    ``[validation] frame`` says): the readings that explain them follow the calibration rows'; no "none
+    explains it" line (a few validation poses register less well alone: the UR5's 108 mm, where its
+    calibration rows reach 1.4)."""
+    found_v = []
+    if s.validation is not None and len(s.validation):
+        v = s.validation.subset(np.isin(s.validation.target, list(s.model.targets)))
+        alone = replace(s, calibration=v)
+        if len(v) and 3 * len(v) > 6 + 3 * len(alone.targets):
+            found_v = check(alone, v, far=False)[3]
     if s.calibration is None or not len(s.calibration):
-        return None, []
+        return None, found_v
     coords, params = 3 * len(s.calibration), 6 + 3 * len(s.targets)
     if coords <= params:  # any model registers to them exactly: no figure to give
         return (f"too few rows to check: {coords} coordinates for the registration's {params} parameters (the "
-                f"frame's 6, the targets' 3 each): any model fits them exactly"), []
+                f"frame's 6, the targets' 3 each): any model fits them exactly"), found_v
     every, kept, out, found = check(s, s.calibration)
     without = f"; {out} rows beyond 5 robust sigmas of it left out (every row: {every / s.L:.4g})" if out else ""
     weak = (f"; only {coords - params} coordinates beyond the registration's {params} parameters: the figure "
             f"flatters the model" if coords < 2 * params else "")
     return (f"the nominal model registers to {kept / s.L:.4g} {s.length_unit} RMS (the frame and the targets "
             f"fitted to the rows in closed form, the kinematics nominal: where a calibration starts{without}{weak})",
-            found)
+            found + found_v)

@@ -593,3 +593,40 @@ def test_info_checks_a_set_before_any_fit(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "warning: poses.csv: the joint columns q2 and q3 look swapped (read that way, the nominal model " \
            "registers to 0.312 mm RMS" in out, out
+
+
+def test_info_checks_the_validation_rows_for_the_same_misreadings(tmp_path, capsys):
+    """sweep 23B: validation.csv in m under mm, or with q2 and q3 swapped, passed calib info without a word (the
+    same in poses.csv is named); a validation file alone, without poses.csv, is checked too."""
+    root = Path(__file__).resolve().parents[1]
+
+    def edited(name, edit, drop_poses=False):
+        d = tmp_path / name
+        shutil.copytree(root / "data" / "aubo_i5", d, ignore=shutil.ignore_patterns("iso*"))
+        rows = list(csv.reader((d / "validation.csv").open()))
+        edit(rows[0], rows[1:])
+        with (d / "validation.csv").open("w", newline="") as f:
+            csv.writer(f).writerows(rows)
+        if drop_poses:
+            (d / "poses.csv").unlink()
+        return d
+
+    def metres(header, rows):
+        for r in rows:
+            for c in ("x", "y", "z"):
+                r[header.index(c)] = f"{float(r[header.index(c)]) / 1000:.9f}"
+
+    def swapped(header, rows):
+        i, j = header.index("q2"), header.index("q3")
+        for r in rows:
+            r[i], r[j] = r[j], r[i]
+
+    for d, words in ((edited("m", metres), "validation.csv: the positions look like m"),
+                     (edited("m_alone", metres, drop_poses=True), "validation.csv: the positions look like m"),
+                     (edited("swapped", swapped), "validation.csv: the joint columns q2 and q3 look swapped")):
+        capsys.readouterr()
+        assert main(["info", str(d)]) == 0
+        out = capsys.readouterr().out
+        assert f"warning: {words}" in out, out
+    assert main(["info", str(root / "data" / "aubo_i5")]) == 0
+    assert "warning" not in capsys.readouterr().out

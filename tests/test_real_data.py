@@ -103,6 +103,10 @@ def test_ur5_terminal_summary_gives_the_orientations_without_the_flagged_rows(tm
 
     folder = ur5_set(tmp_path / "split")
     capsys.readouterr()
+    # calib info checks the validation rows on their own: their 10 poses register alone to 108 mm (the
+    # calibration rows to 1.4), which is no misreading and says nothing
+    assert main(["info", str(folder)]) == 0
+    assert "warning" not in capsys.readouterr().out
     assert main(["identify", str(folder), "--out", str(tmp_path / "cal"), "--quiet"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert [line.split()[:4] for line in out if line.startswith("  without flagged")] == [
