@@ -27,8 +27,9 @@ bounded solver costs a Python-level iteration per seed: they go all at once thro
 Levenberg-Marquardt (:func:`_lm_batch`, one mapped evaluation per iteration), which ends most of them, at a
 solution or stalled at a local minimum above tolerance; the few it leaves undecided go on to the bounded solver.
 On 48 random poses of the UR5, AUBO-i5 and IRB 120, :func:`solve_ik_branches` found the same 244 branches as
-with the bounded solver from every seed, in 0.4 of the time. :func:`solve_ik_batch` takes the Gauss-Newton steps of many targets, each from its own seed,
-in one mapped evaluation per step, and hands the ones that do not converge to :func:`solve_ik`.
+with the bounded solver from every seed, in 0.4 of the time. :func:`solve_ik_batch` takes the Gauss-Newton steps
+of many targets, each from its own seed, in one mapped evaluation per step, and hands the ones that do not
+converge to :func:`solve_ik`.
 """
 
 from __future__ import annotations
@@ -246,9 +247,10 @@ def _lm_batch(fns: _PoseFunctions, seeds: np.ndarray, bounds, params: np.ndarray
               target: np.ndarray, rows: int, tol_pos: float, tol_rot: float):
     """Projected Levenberg-Marquardt from every seed (n, dof) at once towards one ``target`` (4, 4), one mapped
     evaluation of the pose functions per iteration: the step ``-(J^T J + lambda diag(J^T J))^-1 J^T e`` over the
-    joints not held on a limit their gradient presses them against (an active set), clipped to the limits, kept when it lowers |e|^2 (lambda / 3) and refused otherwise (lambda * 2), for
-    ``LM_ITERATIONS`` iterations. Restart seeds are far from the solution, where Gauss-Newton steps leave the limits
-    and scipy's bounded solver costs a Python-level iteration per seed; here n seeds cost about what one does.
+    joints not held on a limit their gradient presses them against (an active set), clipped to the limits, kept
+    when it lowers |e|^2 (lambda / 3) and refused otherwise (lambda * 2), for ``LM_ITERATIONS`` iterations.
+    Restart seeds are far from the solution, where Gauss-Newton steps leave the limits and scipy's bounded solver
+    costs a Python-level iteration per seed; here n seeds cost about what one does.
 
     Returns (q (n, dof), state (n,): 1 within tolerance, -1 stalled above it at a local minimum (or not finite),
     0 undecided (for the bounded solver), evaluations (n,))."""
@@ -374,6 +376,7 @@ class _Problem:
         return out
 
     def _batch(self, seeds: np.ndarray, enough=None) -> list[IKResult]:
+        """:func:`_lm_batch` of ``seeds``, then the bounded solver for the undecided (until ``enough``)."""
         if not len(seeds):
             return []
         q, state, used = _lm_batch(self.fns, seeds, self.bounds, self.params,
@@ -387,7 +390,6 @@ class _Problem:
             r = self.attempt(q[k])
             if r is not None:
                 out.append(replace(r, iterations=r.iterations + int(used[k])))
-        return out
         return out
 
 

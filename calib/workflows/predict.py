@@ -62,10 +62,9 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
 
 def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
     """The first value of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
-    translation; estimated or not) that is not ``model``'s, or an estimated compliance the model lacks (to 1 nm, 1 nrad: both
-    files hold the fit's numbers in full; a URDF placement's lengths and joint offset only, its rotations being
-    turns from an origin model.toml does not keep),
-    described; None if all agree."""
+    translation; estimated or not) that is not ``model``'s, or an estimated compliance the model lacks (to 1 nm,
+    1 nrad: both files hold the fit's numbers in full; a URDF placement's lengths and joint offset only, its
+    rotations being turns from an origin model.toml does not keep), described; None if all agree."""
     values = {f"{t}.{c}": v for t, p in model.targets.items() for c, v in zip("xyz", p[:3])}
     if model.measurement_to_base is not None:
         values |= {f"base.t{c}": v for c, v in zip("xyz", model.measurement_to_base[:3, 3])}
