@@ -305,12 +305,15 @@ def cmd_identify(args) -> int:
 def _identify(args, drawers) -> int:
     from calib.fileio import check_output, write_folder
     from calib.measurements import load_set
-    from calib.workflows.identify import calibrate, identification_files
+    from calib.workflows.identify import OUTLIER_THRESHOLD, calibrate, identification_files
 
+    if args.keep_outliers and args.outlier_threshold is not None:  # it would be ignored without a word
+        raise InputError("--outlier-threshold: --keep-outliers keeps every row, no threshold applies: one or the other")
+    threshold = OUTLIER_THRESHOLD if args.outlier_threshold is None else args.outlier_threshold
     s = load_set(args.set)
     out = Path(args.out) if args.out else s.path / "calibration"
     check_output(out, s.inputs, args.force)
-    result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=args.outlier_threshold,
+    result = calibrate(s, level=args.level, keep_outliers=args.keep_outliers, outlier_threshold=threshold,
                        command=_command_line(args), verbose=not args.quiet, select=args.select)
     files, warnings = identification_files(s, result, drawers)
     for w in warnings:
@@ -723,8 +726,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "parameters whose set predicts held-out poses best (cross-validation by pose), none every "
                         "identifiable one")
     s.add_argument("--keep-outliers", action="store_true", help="do not exclude outliers")
-    s.add_argument("--outlier-threshold", type=_float(), default=5.0,
-                   help="normalised residual (robust sigmas, at least 3) above which a row is an outlier")
+    s.add_argument("--outlier-threshold", type=_float(), default=None,
+                   help="normalised residual (robust sigmas, at least 3) above which a row is an outlier (default 5)")
     s.add_argument("--force", action="store_true", help=force)
     s.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 

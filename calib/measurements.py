@@ -357,6 +357,13 @@ def load_set(path, require_poses: bool = True) -> MeasurementSet:
         where = str(set_dir / "cell.toml")
         priors = _priors(ps, cell.get("priors"), L, A, where)
         bounds = _bounds(ps, cell.get("bounds"), L, A, where)
+    if "validation" in cell and validation is None:  # a lost validation file would go unnoticed
+        warnings.append(f"{set_dir / 'cell.toml'}: [validation] is given but the set has no validation.csv: "
+                        f"nothing is validated")
+    rows = [m for m in (calibration, validation) if m is not None]
+    if instrument.angle_sigma is not None and rows and all(m.quat is None for m in rows):
+        warnings.append(f"{set_dir / 'cell.toml'}: [instrument] angle_sigma is given, but no row has an "
+                        f"orientation (qw, qx, qy, qz) for it to weigh: it has no effect")
     vt = Table(cell.get("validation", {}), f"{set_dir / 'cell.toml'} [validation]")
     return MeasurementSet(set_dir, model, instrument, calibration, validation, cell, lu, au, warnings, priors,
                           bounds, vt.string("frame", "same", VALIDATION_CHOICES),

@@ -470,6 +470,8 @@ def cases() -> list[Case]:
             ("identify --outlier-threshold -1", (*I, "--outlier-threshold", "-1"), ("outlier-threshold",)),
             ("identify --outlier-threshold 0.01", (*I, "--outlier-threshold", "0.01"),
              ("outlier-threshold", "from 3")),
+            ("identify --keep-outliers --outlier-threshold 3", (*I, "--keep-outliers", "--outlier-threshold", "3"),
+             ("--outlier-threshold", "--keep-outliers", "one or the other")),
             ("identify --outlier-threshold 1e308", (*I, "--outlier-threshold", "1e308"),
              ("outlier-threshold", "to 1e+06", "--keep-outliers")),
             ("design --repeatability-mm 1e300", ("design", "aubo_i5", "{N}", "10", "--repeatability-mm", "1e300",

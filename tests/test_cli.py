@@ -630,3 +630,19 @@ def test_info_checks_the_validation_rows_for_the_same_misreadings(tmp_path, caps
         assert f"warning: {words}" in out, out
     assert main(["info", str(root / "data" / "aubo_i5")]) == 0
     assert "warning" not in capsys.readouterr().out
+
+
+def test_cell_keys_that_would_do_nothing_are_said_to(tmp_path, capsys):
+    """sweep 23C: [instrument] angle_sigma on a position-only set, and a [validation] section without a
+    validation.csv (a file lost), were kept without a word."""
+    root = Path(__file__).resolve().parents[1]
+    d = tmp_path / "set"
+    shutil.copytree(root / "data" / "aubo_i5", d, ignore=shutil.ignore_patterns("iso*"))
+    (d / "validation.csv").unlink()
+    text = (d / "cell.toml").read_text()
+    (d / "cell.toml").write_text(text.replace("[instrument]\n", "[instrument]\nangle_sigma = 0.005\n", 1)
+                                 + '\n[validation]\nframe = "refit"\n')
+    assert main(["info", str(d)]) == 0
+    out = capsys.readouterr().out
+    assert "angle_sigma is given, but no row has an orientation" in out, out
+    assert "[validation] is given but the set has no validation.csv" in out, out
