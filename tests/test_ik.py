@@ -302,3 +302,20 @@ def test_a_slide_whose_zero_offset_or_travel_the_reach_bound_lacks_is_never_call
         assert np.linalg.norm(T[:3, 3]) > chain.reach
         assert ik._beyond_reach(chain, parameter_values(chain), None, T) is None
         assert solve_ik(chain, T, np.array([0.5, -2.0, -2.0]), position_only=True).success
+
+
+def test_a_pose_the_batched_restarts_miss_is_still_found_from_the_seeds_themselves():
+    """sweep 23A: the LM's basins are not the bounded solver's: a reachable pose of an AUBO-i5 with a 0.25 / 0.1 /
+    0.6 m tool, reached by the seed-by-seed solver, ended every batched seed at a local minimum (35 mm); when
+    none reaches it, the seeds whose end points came nearest go to the bounded solver from their start."""
+    chain = chain_of("aubo_i5")
+    target = np.array([[0.058347075898982685, 0.28275381898470436, 0.9574162608727737, 0.016876538704179267],
+                       [-0.8658887649876926, 0.49162460919844686, -0.09242234739803404, 0.5854224991640464],
+                       [-0.49682216677814084, -0.8236234099878653, 0.27351821350292876, -0.25877282860984024],
+                       [0.0, 0.0, 0.0, 1.0]])
+    tool = np.array([[0.3623577544766736, 0.0, 0.9320390859672263, 0.25], [0.0, 1.0, 0.0, 0.1],
+                     [-0.9320390859672263, 0.0, 0.3623577544766736, 0.6], [0.0, 0.0, 0.0, 1.0]])
+    q_ref = np.array([2.281180522367169, -2.582027610411253, -1.551966561104322, -1.446867111356151,
+                      -2.815272234827201, 1.1476403912931792])
+    r = solve_ik(chain, target, q_ref, tool=tool)
+    assert r.success and np.allclose(fk(chain, r.q) @ tool, target, atol=1e-8)

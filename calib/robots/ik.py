@@ -25,9 +25,10 @@ limits by a fixed generator (reproducible); the converged solution nearest to ``
 space) is returned. Restart seeds start far from any solution, where Gauss-Newton steps leave the limits and the
 bounded solver costs a Python-level iteration per seed: they go all at once through a projected
 Levenberg-Marquardt (:func:`_lm_batch`, one mapped evaluation per iteration), which ends most of them, at a
-solution or stalled at a local minimum above tolerance; the few it leaves undecided go on to the bounded solver.
-On 48 random poses of the UR5, AUBO-i5 and IRB 120, :func:`solve_ik_branches` found the same 244 branches as
-with the bounded solver from every seed, in 0.4 of the time. :func:`solve_ik_batch` takes the Gauss-Newton steps
+solution or stalled at a local minimum above tolerance; the few it leaves undecided go on to the bounded solver,
+and when none reaches the pose, the seeds whose end points came nearest go to it from their start. On 48 random
+poses of the UR5, AUBO-i5 and IRB 120, :func:`solve_ik_branches` found the same 244 branches as with the bounded
+solver from every seed, in 0.4-0.6 of the time. :func:`solve_ik_batch` takes the Gauss-Newton steps
 of many targets, each from its own seed, in one mapped evaluation per step, and hands the ones that do not
 converge to :func:`solve_ik`.
 """
@@ -238,6 +239,9 @@ def _solve_from(evaluation: _Evaluation, seed, bounds, rows: int, tol_pos: float
 LM_ITERATIONS = 60
 #: Seeds solved at once when one solution is enough (a branch's: its nearest seeds usually reach it).
 _CHUNK = 8
+#: Seeds given to the bounded solver from their start when the batch reached no solution: those whose LM end
+#: point came nearest (the LM stalls short of some solutions on a joint limit the bounded solver reaches).
+_SECOND = 8
 #: A seed whose accepted step lowers the squared residual by less than this share of it has stalled at a
 #: local minimum (the residual above tolerance: a failure; scipy's ftol criterion).
 _STALL = 1e-10
@@ -364,33 +368,45 @@ class _Problem:
         """The end points of ``seeds`` (n, dof) not lost to a non-finite residual: by :func:`_lm_batch`, the ones
         it leaves undecided by :func:`_solve_from` from its end point. With ``enough`` (a predicate of an
         IKResult), in order until it holds for one found: the first seed alone by :func:`_solve_from` (the
-        nearest one of a branch usually reaches it), then ``_CHUNK`` seeds at a time."""
+        nearest one of a branch usually reaches it), then ``_CHUNK`` seeds at a time. When none reaches the
+        target, the ``_SECOND`` seeds whose end points came nearest go to :func:`_solve_from` from their start
+        (the LM's basins are not the bounded solver's: it stalls short of some solutions on a joint limit)."""
         seeds = np.asarray(seeds, dtype=float)
         if enough is None:
-            return self._batch(seeds)
-        out = [] if not len(seeds) or (r := self.attempt(seeds[0])) is None else [r]
-        for start in range(1, len(seeds), _CHUNK):
-            if any(enough(r) for r in out):
-                break
-            out += self._batch(seeds[start:start + _CHUNK], enough)
+            out, missed = self._batch(seeds)
+        else:
+            out, missed = ([] if not len(seeds) or (r := self.attempt(seeds[0])) is None else [r]), []
+            for start in range(1, len(seeds), _CHUNK):
+                if any(enough(r) for r in out):
+                    break
+                found, near = self._batch(seeds[start:start + _CHUNK], enough)
+                out, missed = out + found, missed + [(e, start + k) for e, k in near]
+        if not any(r.success for r in out):
+            for _, k in sorted(missed)[:_SECOND]:
+                if (r := self.attempt(seeds[k])) is not None:
+                    out.append(r)
+                    if r.success and (enough is None or enough(r)):
+                        break
         return out
 
-    def _batch(self, seeds: np.ndarray, enough=None) -> list[IKResult]:
-        """:func:`_lm_batch` of ``seeds``, then the bounded solver for the undecided (until ``enough``)."""
+    def _batch(self, seeds: np.ndarray, enough=None) -> tuple[list[IKResult], list[tuple[float, int]]]:
+        """:func:`_lm_batch` of ``seeds``, then the bounded solver for the undecided (until ``enough``): (the
+        results, (error sum, index) of the seeds that reached no solution)."""
         if not len(seeds):
-            return []
+            return [], []
         q, state, used = _lm_batch(self.fns, seeds, self.bounds, self.params,
                                    np.eye(4) if self.tool is None else self.tool, self.target, self.rows,
                                    self.tol_pos, self.tol_rot)
-        ended = [self.result(q[k], used[k]) for k in np.flatnonzero(state != 0) if np.all(np.isfinite(q[k]))]
-        out = [r for r in ended if np.isfinite(r.position_error_m) and np.isfinite(r.rotation_error_rad)]
+        ended = {k: self.result(q[k], used[k]) for k in np.flatnonzero(state != 0) if np.all(np.isfinite(q[k]))}
         for k in np.flatnonzero(state == 0):
-            if enough is not None and any(enough(r) for r in out):
+            if enough is not None and any(enough(r) for r in ended.values()):
                 break
             r = self.attempt(q[k])
             if r is not None:
-                out.append(replace(r, iterations=r.iterations + int(used[k])))
-        return out
+                ended[k] = replace(r, iterations=r.iterations + int(used[k]))
+        kept = {k: r for k, r in ended.items() if np.isfinite(r.position_error_m) and np.isfinite(r.rotation_error_rad)}
+        missed = [(r.position_error_m + r.rotation_error_rad, int(k)) for k, r in kept.items() if not r.success]
+        return list(kept.values()), missed
 
 
 def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = False, params=None,
