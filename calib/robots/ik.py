@@ -55,8 +55,8 @@ _UNBOUNDED_HALF_WIDTH = np.pi
 BRANCH_RESTARTS = 64
 #: Seeds tried at least for a chain with more joints than a pose has coordinates (TIAGo's 8 joints: 25 of 300
 #: random seeds reached a pose inside its limits; 8 restarts declared it out of reach; 15 to 34 of 300
-#: target-nearest seeds, with 1 of the first 64; the batched solve makes 256 cost less than 64 did one by one).
-REDUNDANT_RESTARTS = 256
+#: target-nearest seeds, 1 of the first 64, whose batched end point came nearest: the second chance finds it).
+REDUNDANT_RESTARTS = 64
 #: Restart seeds are the best of this many uniform draws per seed.
 _POOL = 32
 #: Damped Gauss-Newton steps tried from a seed before bounded least squares takes over.
