@@ -700,8 +700,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--validation", type=_int(0), default=50, help="validation poses (at most a million)")
     s.add_argument("--seed", type=_int(0), default=0, help="random seed; the same seed gives byte-identical files")
     s.add_argument("--samples", type=_int(1, 1000), default=1, help="readings of each target at each pose (a "
-                   "tracker's repeated readings at rest: the robot's jitter shared, the tracker noise their own; poses times "
-                   "targets times samples at most a million rows)")
+                   "tracker's repeated readings at rest: the robot's jitter shared, the tracker noise their own; "
+                   "poses times targets times samples at most a million rows)")
     s.add_argument("--preset", default="default", help="error sizes: 'default' (lengths 0.3 mm, angles 0.05 deg "
                    "1-sigma) or 'aubo_i5_paper' (ISO pose accuracy about 1 mm, mostly a TCP offset, over 0.3 mm of "
                    "geometric error; as in the reference paper); default: default")

@@ -349,6 +349,7 @@ def test_a_model_edited_where_the_parameter_rows_do_not_look_is_refused_its_sigm
 def test_a_target_option_the_model_lacks_is_named_as_the_option(tmp_path, capsys):
     """sweep 23B: --target T9 was reported as "j.csv: row 2: target 'T9' ...", a file without a target column."""
     (tmp_path / "j.csv").write_text("pose,q1,q2,q3,q4,q5,q6\nA,0,-30,60,0,45,0\n")
-    assert main(["predict", "aubo_i5", str(tmp_path / "j.csv"), "--target", "T9", "--out", str(tmp_path / "p.csv")]) == 2
+    assert main(["predict", "aubo_i5", str(tmp_path / "j.csv"), "--target", "T9", "--out",
+                 str(tmp_path / "p.csv")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "--target 'T9': not in the model's [targets]" in err and "j.csv" not in err, err
