@@ -18,6 +18,8 @@ def one_blas_thread(fn):
     """``fn`` run with BLAS limited to one thread (restored on return)."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
+        import scipy.linalg  # noqa: F401 - its own OpenBLAS, loaded now so that the limit covers it too (a library
+        # first loaded inside the call ran with every thread)
         with threadpool_limits(limits=1, user_api="blas"):
             return fn(*args, **kwargs)
     return wrapper

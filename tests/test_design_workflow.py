@@ -292,3 +292,22 @@ def test_the_python_design_checks_its_arguments_as_the_command_does(kwargs, word
     args = {"n": 10} | kwargs
     with pytest.raises(InputError, match=re.escape(words)):
         calib.design("aubo_i5", args.pop("n"), n_candidates=500, **args)
+
+
+def test_the_design_runs_with_one_blas_thread(monkeypatch):
+    """Reread of stop 27: the one-BLAS-thread decorator had slid onto a helper above design(), which then ran
+    with every BLAS thread (issue 14: they spin against a competing process on small matrices)."""
+    from threadpoolctl import threadpool_info
+
+    import calib.workflows.design as dw
+
+    seen = []
+    inner = dw._poorly_determined
+
+    def spy(*args):
+        seen.extend(p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas")
+        return inner(*args)
+
+    monkeypatch.setattr(dw, "_poorly_determined", spy)
+    dw.design("aubo_i5", 30, n_candidates=300)
+    assert seen and set(seen) == {1}, seen

@@ -296,7 +296,6 @@ class Design:
     model: RobotModel
 
 
-@one_blas_thread
 def _whole(v) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
 
@@ -317,6 +316,7 @@ def _check_arguments(n, n_candidates, seed, level, acceptance_deg, repeatability
         raise InputError(f"repeatability_mm: expected a number > 0 and <= 100 (mm), or None, got {repeatability_mm!r}")
 
 
+@one_blas_thread
 def design(source: str, n: int, criterion: str = "D", method: str = "exchange", n_candidates: int = 10000,
            cell_path: str | None = None, seed: int = 0, level: str = "geometric", task_poses: str | None = None,
            acceptance_deg: float = 30.0, command: str = "", collision: str | None = None,
