@@ -342,8 +342,8 @@ def _beyond_reach(chain: Chain, params: np.ndarray, tool, target: np.ndarray) ->
 class _Problem:
     """One IK problem: a chain at fixed parameters, tool and target, with its tolerances (see :func:`solve_ik`)."""
 
-    def __init__(self, chain: Chain, target, tool, params, position_only: bool, tol_pos: float, tol_rot: float,
-                 max_iter: int):
+    def __init__(self, chain: Chain, target, tool=None, params=None, position_only: bool = False,
+                 tol_pos: float = 1e-10, tol_rot: float = 1e-10, max_iter: int = 100):
         self.chain, self.position_only = chain, position_only
         self.fns = _pose_functions(chain)
         self.params = parameter_values(chain) if params is None else np.asarray(params, dtype=float)
@@ -492,8 +492,7 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
     options = {k: v for k, v in options.items() if k not in ("branch", "raise_on_failure", "restarts")}
     first = solve_ik(chain, target, q_ref, raise_on_failure=False, restarts=0, **options)
     found = [first] if first.success else []
-    problem = _Problem(chain, target, options.get("tool"), options.get("params"), options.get("position_only", False),
-                       *(options.get(k, v) for k, v in (("tol_pos", 1e-10), ("tol_rot", 1e-10), ("max_iter", 100))))
+    problem = _Problem(chain, target, **{k: v for k, v in options.items() if k not in ("label", "near")})
     q_ref = np.asarray(q_ref, dtype=float)
     found += [replace(r, q=unwrap(chain, r.q, q_ref))
               for r in problem.from_seeds(_restart_seeds(chain, q_ref, BRANCH_RESTARTS)) if r.success]

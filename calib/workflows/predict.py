@@ -96,12 +96,11 @@ CHECK_TOLERANCE = 1e-9
 
 
 def _check_joints(chain) -> np.ndarray:
-    """(CHECK_CONFIGURATIONS, dof) joint values (rad / m), a fixed draw within the limits (+-pi rad, +-1 m where
-    a limit is infinite)."""
-    turn = np.where(chain.is_revolute, np.pi, 1.0)
-    lo = np.where(np.isfinite(chain.lower), chain.lower, -turn)
-    hi = np.where(np.isfinite(chain.upper), chain.upper, turn)
-    return np.random.default_rng(0).uniform(lo, hi, (CHECK_CONFIGURATIONS, chain.dof))
+    """(CHECK_CONFIGURATIONS, dof) joint values (rad / m), a fixed draw within the limits
+    (:func:`identification.candidates.joint_box`)."""
+    from identification.candidates import joint_box
+
+    return np.random.default_rng(0).uniform(*joint_box(chain), (CHECK_CONFIGURATIONS, chain.dof))
 
 
 def model_check(model: RobotModel) -> dict:
