@@ -486,3 +486,55 @@ def test_a_command_moved_by_an_implausible_deflection_names_the_compliance():
     with pytest.raises(ReachError, match=r"moves j2 by .* deg of it the model's gravity deflection k \* tau: are its "
                                          r"compliances plausible\?"):
         compensate(soft, nominal, replace(t, q_ref=q))
+
+
+def test_commands_at_a_joint_limit_of_a_compliant_robot(tmp_path):
+    """A command a hair inside a joint limit whose gravity deflection points out of it: its effective joints lie
+    beyond the limit, which the IK solving for them must allow (the command's own limits are what the robot
+    keeps); the command is found again to 1e-9 rad. Beyond the limit by more than the hair, refused. The nominal
+    model, 1 mm off, reaches such a pose on the command's branch only beyond the limit: no nominal solution,
+    the command still found (it raised 'only on other branches')."""
+    truth = simulate_set("aubo_i5", tmp_path / "set", 10, 0, seed=4, preset="aubo_i5_paper", compliance=True).truth
+    nominal = load_model("aubo_i5")
+    tcp, tool = tcp_transform(truth, None)
+    rng = np.random.default_rng(1)
+    q, up = [], truth.chain.upper
+    while len(q) < 6:  # j2 and j3 a hair inside a limit, deflected outwards by their own gravity load
+        base = rng.uniform(-1.0, 1.0, 6)
+        base[4] = np.copysign(max(abs(base[4]), 0.3), base[4])  # away from the wrist singularity
+        for k in (1, 2):
+            for side in (1.0, -1.0):
+                qq = base.copy()
+                qq[k] = side * (up[k] - 1e-6)
+                if side * (effective_joints(truth, qq[None])[0, k] - qq[k]) > 1e-5:
+                    q.append(qq)
+    q = np.array(q[:6])
+    poses = fk(truth.chain, effective_joints(truth, q)) @ tool
+    targets = CartesianTargets([f"L{k}" for k in range(len(q))], poses, False, q_ref=q)
+    res = compensate(truth, nominal, targets)
+    np.testing.assert_allclose(res.q, q, atol=1e-9)
+    assert np.all(res.q <= up) and np.all(res.q >= truth.chain.lower) and res.residual_m.max() < 1e-9
+    assert not res.nominal_reached.all()  # the nominal model on the branch only beyond the limit
+    # the same poses, each reached by a command beyond its limit by 1e-4 rad: refused, naming the joint
+    for qq in q[:2]:
+        k = int(np.argmax(np.abs(qq) > up - 1e-5))
+        beyond = qq.copy()
+        beyond[k] = np.sign(qq[k]) * (up[k] + 1e-4)
+        pose = fk(truth.chain, effective_joints(truth, beyond[None])) @ tool
+        with pytest.raises(ReachError, match=rf"j{k + 1} beyond its limits once the compliance deflection"):
+            compensate(truth, nominal, CartesianTargets(["B"], pose, False, q_ref=qq[None]))
+
+
+def test_the_summary_of_targets_no_nominal_solution_reaches(tmp_path):
+    """Every target out of the nominal model's reach (only the calibrated one's): the summary says so (it raised
+    on the empty list of corrections)."""
+    from calib.workflows.compensate import summary
+
+    ur5 = load_model("ur5")
+    longer = replace(ur5, chain=with_parameters(ur5.chain, parameter_values(ur5.chain) * 1.01))
+    q = np.array([[0.3, -1.2, 0.05, -0.4, 0.5, 0.0]])  # the arm near stretched: 1 % longer, out of nominal reach
+    t = CartesianTargets(["far"], fk(longer.chain, q), False, q_ref=q)
+    res = compensate(longer, ur5, t, tcp="flange")
+    assert not res.nominal_reached.any()
+    lines = summary(res, longer, t)
+    assert "no target the nominal model reaches" in lines[1] and "1 target the nominal model does not reach" in lines[1]

@@ -426,9 +426,9 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     within it of ``q_ref`` counts as on the branch whatever its flags (:func:`solve_ik_batch`). Joints of more
     than one turn of travel come back at the value nearest to ``q_ref`` (the shortest move on the branch).
 
-    Raises :class:`ReachError` naming ``label`` when no seed reaches the tolerance, unless
-    ``raise_on_failure`` is False: the best attempt (smallest sum of position and rotation errors) is then
-    returned with success False.
+    Raises :class:`ReachError` naming ``label`` when no seed reaches the tolerance on the branch, unless
+    ``raise_on_failure`` is False: the best attempt (smallest sum of position and rotation errors; one that
+    reached the pose on another branch only where no attempt failed) is then returned with success False.
     """
     q_ref = np.asarray(q_ref, dtype=float)
     problem = _Problem(chain, target, tool, params, position_only, tol_pos, tol_rot, max_iter)
@@ -463,24 +463,25 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     if solved:
         return min(solved, key=lambda r: np.linalg.norm(r.q - q_ref))
     elsewhere = sorted({Branch(flag_tuple(chain, r.q), ()).label() for r in tried if r.success})
-    if elsewhere and branch is not None:
+    if elsewhere and branch is not None and raise_on_failure:
         raise ReachError(f"{label}: {chain.name} reaches it within its joint limits only on other branches "
                          f"(shoulder, elbow, wrist {', '.join(elsewhere)}), not on {Branch(tuple(branch), ()).label()}")
     if not tried:
         raise ReachError(f"{label}: the pose residual of {chain.name} is not finite at any of {1 + n} seeds")
-    best = min(tried, key=lambda r: r.position_error_m + (0.0 if position_only else r.rotation_error_rad))
-    if raise_on_failure:
-        what = "position" if position_only else "pose"
-        rotation = "" if position_only else f", rotation error {np.degrees(best.rotation_error_rad):.4g} deg"
-        held = best.position_error_m <= 1e-3 * chain.reach  # the position nearly reached: the orientation fails
-        few = ("" if position_only or chain.dof >= 6 or not held else
-               f"; {chain.dof} joints hold {chain.dof} of a pose's 6 coordinates: only the orientations their axes "
-               f"allow there can be reached")
-        raise ReachError(
-            f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
-            f"{best.position_error_m * 1e3:.4g} mm{rotation} (tolerances {tol_pos:.3g} m"
-            f"{'' if position_only else f', {tol_rot:.3g} rad'}; {1 + n} seeds){few}")
-    return best
+    off = [r for r in tried if not r.success]  # where every attempt landed on another branch, the best of those
+    best = min(off or tried, key=lambda r: r.position_error_m + (0.0 if position_only else r.rotation_error_rad))
+    if not raise_on_failure:
+        return replace(best, success=False)
+    what = "position" if position_only else "pose"
+    rotation = "" if position_only else f", rotation error {np.degrees(best.rotation_error_rad):.4g} deg"
+    held = best.position_error_m <= 1e-3 * chain.reach  # the position nearly reached: the orientation fails
+    few = ("" if position_only or chain.dof >= 6 or not held else
+           f"; {chain.dof} joints hold {chain.dof} of a pose's 6 coordinates: only the orientations their axes "
+           f"allow there can be reached")
+    raise ReachError(
+        f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
+        f"{best.position_error_m * 1e3:.4g} mm{rotation} (tolerances {tol_pos:.3g} m"
+        f"{'' if position_only else f', {tol_rot:.3g} rad'}; {1 + n} seeds){few}")
 
 
 def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
@@ -501,10 +502,7 @@ def solve_ik_branches(chain: Chain, target, q_ref, **options) -> list[IKResult]:
         for f in ((a, b, c) for a in (1, -1) for b in (1, -1) for c in (1, -1)):
             if any(same_flags(f, g) for g in seen):
                 continue
-            try:
-                r = solve_ik(chain, target, q_ref, raise_on_failure=False, branch=f, **options)
-            except ReachError:  # reachable on other branches only
-                continue
+            r = solve_ik(chain, target, q_ref, raise_on_failure=False, branch=f, **options)
             if r.success and same_flags(flag_tuple(chain, r.q), f):
                 found.append(r)
     best = {}

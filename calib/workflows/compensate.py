@@ -24,7 +24,7 @@ Angles a, b, c are the ISO 9283 convention of :mod:`calib.frames`: ``R = Rz(c) R
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -32,6 +32,7 @@ from calib.errors import InputError, ReachError
 from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flag_tuple, require_flags
+from calib.robots.chain import Chain
 from calib.robots.ik import solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
@@ -80,6 +81,19 @@ def _tcp_errors(T: np.ndarray, targets: np.ndarray) -> tuple[np.ndarray, np.ndar
     """(position error (n,) m, rotation angle (n,) rad) of TCP poses T (n, 4, 4) against targets (n, 4, 4)."""
     R = np.einsum("nji,njk->nik", targets[:, :3, :3], T[:, :3, :3])
     return np.linalg.norm(T[:, :3, 3] - targets[:, :3, 3], axis=1), np.linalg.norm(so3_log(R), axis=-1)
+
+
+def _deflected_limits(model: RobotModel, q: np.ndarray) -> Chain:
+    """The model's chain with each joint's limits widened by twice its largest gravity deflection ``|k * tau|``
+    at the joints ``q`` (n, dof), the starts of the IK: the effective joints ``q + k * tau`` it solves for lie
+    beyond the command's limits by the deflection where a command at a limit is deflected outwards (a correction
+    of a few degrees from the start changes tau by a few percent). The commands' own limits are checked after
+    (:func:`calib.robots.predict.commanded_joints`). The chain itself without compliances."""
+    if not model.compliance:
+        return model.chain
+    d = 2.0 * np.abs(effective_joints(model, q) - q).max(axis=0, initial=0.0)
+    return replace(model.chain, joints=tuple(replace(j, lower=j.lower - e, upper=j.upper + e)
+                                             for j, e in zip(model.chain.joints, d)))
 
 
 def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTargets, *, tcp: str | None = None,
@@ -138,7 +152,8 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     # the commands: every target at once, each from its nominal solution; one within max_correction of it is its
     # configuration, whatever the flags say a hair from a singularity surface
     limit = np.where(cal_chain.is_revolute, max_correction, max_correction_length)  # (dof,)
-    q_eff = solve_ik_batch(cal_chain, targets.poses, np.array(starts).reshape(n, cal_chain.dof), branches=wants,
+    starts = np.array(starts).reshape(n, cal_chain.dof)
+    q_eff = solve_ik_batch(_deflected_limits(calibrated, starts), targets.poses, starts, branches=wants,
                            labels=labels, near=np.where(np.array(solved, bool)[:, None], limit, -1.0), **options)
     q_eff = np.array([r.q for r in q_eff]).reshape(n, cal_chain.dof)
     q_out = commanded_joints(calibrated, q_eff, labels)
@@ -174,7 +189,8 @@ def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) 
     rev = model.chain.is_revolute
     change = np.abs(result.q - result.q_nominal)[result.nominal_reached]  # SI, the targets with a nominal solution
     parts = [f"{change[:, k].max() / f:.4g} {unit}" for k, f, unit in ((rev, A, model.angle_unit),
-                                                                       (~rev, L, model.length_unit)) if k.any()]
+                                                                       (~rev, L, model.length_unit))
+             if k.any() and len(change)]
     shift = np.linalg.norm(result.filtered[:, :3, 3] - targets.poses[:, :3, 3], axis=1)
     unreached = int(np.count_nonzero(~result.nominal_reached))
     largest = (f"largest joint correction from the nominal solution {' and '.join(parts)}"
