@@ -207,7 +207,12 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
     points' unit), the others angles."""
     header, body = _table(path)
     _column(path, header, "pose", "the configuration's label")
-    joints = {int(m.group(1)): (i, m.group(2)) for i, h in enumerate(header) if (m := JOINT.match(h))}
+    joints: dict[int, tuple[int, str]] = {}  # joint number -> (column, unit)
+    for i, h in enumerate(header):
+        if m := JOINT.match(h):
+            if (k := int(m.group(1))) in joints:  # q1_deg and q01_deg (or q1_rad): the last would win unsaid
+                raise InputError(f"{path}: columns {header[joints[k][0]]!r} and {h!r} are both joint {k}")
+            joints[k] = (i, m.group(2))
     if sorted(joints) != list(range(1, dof + 1)):
         raise InputError(f"{path}: expected joint columns q1_deg..q{dof}_deg (or _rad; a prismatic joint's _mm or "
                          f"_m), found {', '.join(header[i] for i, _ in joints.values()) or 'none'}")
@@ -216,10 +221,15 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
             kind = "prismatic: a length, _mm or _m" if k in prismatic else "revolute: an angle, _deg or _rad"
             raise InputError(f"{path}: column {header[i]}: joint {k} of the model is {kind}")
     angle = {u for k, (_, u) in joints.items() if k not in prismatic} or {"rad"}
-    points: dict[str, dict[str, tuple[int, str]]] = {}
+    points: dict[str, dict[str, tuple[int, str]]] = {}  # the point's number as written -> axis -> (column, unit)
+    seen: dict[tuple[int | None, str], str] = {}  # (point number, axis) -> its column: p1x_mm, p01x_mm, p1x_m
     for i, h in enumerate(header):
         if m := POINT.match(h):
-            points.setdefault(m.group(1), {})[m.group(2)] = (i, m.group(3))
+            k, a = m.group(1), m.group(2)
+            if (same := seen.setdefault((int(k) if k else None, a), h)) != h:
+                raise InputError(f"{path}: columns {same!r} and {h!r} are both "
+                                 f"{f'point {int(k)}' if k else 'the point'}'s {a}")
+            points.setdefault(k, {})[a] = (i, m.group(3))
     bad = [k for k, v in points.items() if set(v) != set("xyz")]
     if not points or bad:
         raise InputError(f"{path}: expected point columns p1x_mm,p1y_mm,p1z_mm,... (or px_mm,py_mm,pz_mm)")

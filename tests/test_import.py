@@ -153,6 +153,15 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
     assert s.instrument.kind == kind and list(s.model.targets) == ["P1", "P2", target]
 
 
+def _points_with(path, name, copy_of):
+    """_points, and a column ``name`` holding column ``copy_of``'s values plus 3 (another reading of it)."""
+    _points(path)
+    lines = path.read_text().splitlines()
+    k = lines[0].split(",").index(copy_of)
+    path.write_text("\n".join([lines[0] + "," + name]
+                              + [line + f",{float(line.split(',')[k]) + 3:.4f}" for line in lines[1:]]) + "\n")
+
+
 @pytest.mark.parametrize("make, args, words", [
     (lambda p: _points(p, unit="mm", angle="rad") or p.write_text(p.read_text().replace("p2z_mm", "p2z_m")), [],
      ["mixed units"]),
@@ -173,6 +182,15 @@ def test_names_with_quotes_and_line_breaks_survive_into_cell_toml(tmp_path):
     # an empty label became the pose "C" (sweep 17A; two of them one pose, "joint values that disagree")
     (lambda p: _points(p) or p.write_text(p.read_text().replace("\n3,", "\n,", 1)), ["--sigma", "0.05"],
      ["cal.csv: line 4, column pose: empty label"]),
+    # two columns of one joint or coordinate: the last was read silently (sweep 25B: q01_deg beside q1_deg)
+    (lambda p: _points_with(p, "q01_deg", "q1_deg"), ["--sigma", "0.05"],
+     ["cal.csv: columns 'q1_deg' and 'q01_deg' are both joint 1"]),
+    (lambda p: _points_with(p, "q2_rad", "q2_deg"), ["--sigma", "0.05"],
+     ["cal.csv: columns 'q2_deg' and 'q2_rad' are both joint 2"]),
+    (lambda p: _points_with(p, "p1x_m", "p1x_mm"), ["--sigma", "0.05"],
+     ["cal.csv: columns 'p1x_mm' and 'p1x_m' are both point 1's x"]),
+    (lambda p: _points_with(p, "p02y_mm", "p2y_mm"), ["--sigma", "0.05"],
+     ["cal.csv: columns 'p2y_mm' and 'p02y_mm' are both point 2's y"]),
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")
