@@ -94,6 +94,9 @@ def read_leica_tscan(path: Path) -> dict[int, list[dict[str, str]]]:
         elif "X=" in line:
             if current is None:
                 raise InputError(f"{path}: line {n}: a sample before the first 'Pos N' line")
+            if stray := SAMPLE.sub(" ", line).split():  # "X=3 160.4435" would be read as X=3, the rest dropped
+                hint = " (a number split by a space?)" if re.fullmatch(r"[-+.,\d]+", stray[0]) else ""
+                raise InputError(f"{path}: line {n}: {stray[0][:40]!r} is not KEY=VALUE{hint}")
             pairs = SAMPLE.findall(line)
             values = dict(pairs)
             if len(values) < len(pairs):

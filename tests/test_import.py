@@ -58,6 +58,11 @@ def test_leica_joints_file_with_trailing_empty_fields(tmp_path):
     (dict(extra_line="\nthe operator's note\n"), ["scan.txt: line 25", "neither a 'Pos N' line nor a sample"]),
     (dict(remark="\nCnt=1 X=1 Y=2 RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6", "sample without Z"]),
     (dict(remark="\nCnt=1 X=1 Y=2 Z=3 RotX=0 RotY=0 RotZ=0 X=9"), ["scan.txt: line 6", "X= given twice"]),
+    # a token not KEY=VALUE was dropped (sweep 25B: "X=3 160.4435", a thousands separator, read as X = 3 mm)
+    (dict(remark="\nCnt=1 X=3 160.4435 Y=2 Z=3 RotX=0 RotY=0 RotZ=0"),
+     ["scan.txt: line 6: '160.4435' is not KEY=VALUE (a number split by a space?)"]),
+    (dict(remark="\nCnt=1 X=1 Y=2 Z= -224  0.5991 RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6: '0.5991' is not"]),
+    (dict(remark="\nCnt=1 X=1 Y=2 Z=3 mm RotX=0 RotY=0 RotZ=0"), ["scan.txt: line 6: 'mm' is not KEY=VALUE"]),
 ])
 def test_leica_tscan_lines_that_do_not_match_are_named(tmp_path, capsys, edit, words):
     export, joints = _leica(tmp_path, **edit)
