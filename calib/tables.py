@@ -27,8 +27,8 @@ MAX_FIELD = 1 << 16  # characters in one field: a joint value or a label is far 
 def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     """Header and rows (strings) of a CSV file (UTF-8, with or without a byte-order mark), or of the first
     sheet of an .xlsx file. A row with more non-empty fields than the header (trailing empty ones are ignored),
-    an empty interior row, a duplicated or empty column name, a field over 64 K characters, a comment line or a
-    separator other than the comma is an error naming the row."""
+    an empty interior row, a duplicated or empty column name, a field over 64 K characters, a comment line (a data
+    row commented out with '#' too) or a separator other than the comma is an error naming the row."""
     path = Path(path)
     if path.is_dir():
         raise InputError(f"{path}: is a folder, expected a table file")
@@ -60,8 +60,9 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     if any(blank):
         raise InputError(f"{path}: row {blank.index(True) + 1}: empty row (delete it or fill it in)")
     filled = [sum(bool(c.strip()) for c in r) for r in rows]
-    for i, r in enumerate(rows):  # '#...' with fewer fields than the header (or than the next row): a comment
-        if r[0].lstrip().startswith("#") and filled[i] < (filled[1] if i == 0 and len(rows) > 1 else filled[0]):
+    for i, r in enumerate(rows):  # '#...': a comment, or a data row commented out with its fields (not a label
+        # '#5'); a header '#...' only with fewer fields than the next row ('#pose,q1,...' is a header, misnamed)
+        if r[0].lstrip().startswith("#") and (i > 0 or len(rows) > 1 and filled[0] < filled[1]):
             raise InputError(f"{path}: row {i + 1} is a comment ({r[0].strip()[:40]!r}...): a table holds a header and "
                              f"data rows only; remove the comment lines")
     header = [h.strip() for h in rows[0]]

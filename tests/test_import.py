@@ -196,6 +196,10 @@ def _points_with(path, name, copy_of):
      ["cal.csv: columns 'p1x_mm' and 'p1x_m' are both point 1's x"]),
     (lambda p: _points_with(p, "p02y_mm", "p2y_mm"), ["--sigma", "0.05"],
      ["cal.csv: columns 'p2y_mm' and 'p02y_mm' are both point 2's y"]),
+    # a row commented out with all its fields was imported as pose 'C#5' (sweep 25B): a comment line, as the
+    # shorter ones are (every table calib reads refuses them, naming the row)
+    (lambda p: _points(p) or p.write_text(p.read_text().replace("\n5,", "\n#5,", 1)), ["--sigma", "0.05"],
+     ["cal.csv: row 6 is a comment ('#5'", "remove the comment lines"]),
 ])
 def test_points_csv_errors(tmp_path, capsys, make, args, words):
     make(tmp_path / "cal.csv")
