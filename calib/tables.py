@@ -192,7 +192,8 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     """A hint for joint values (SI) outside the limits: ``"; ... look like degrees ..."`` when the file's angle
     unit is rad and every revolute value read as degrees is within the limits, else ``""``."""
     rev = chain.is_revolute
-    inside = (q[:, rev] * np.pi / 180 >= chain.lower[rev] - 1e-9) & (q[:, rev] * np.pi / 180 <= chain.upper[rev] + 1e-9)
+    deg = q[:, rev] * (np.pi / 180)  # the factor first: q * pi overflows for a value near the largest float
+    inside = (deg >= chain.lower[rev] - 1e-9) & (deg <= chain.upper[rev] + 1e-9)
     return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
 
 

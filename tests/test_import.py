@@ -73,6 +73,17 @@ def test_leica_tscan_lines_that_do_not_match_are_named(tmp_path, capsys, edit, w
     assert not (tmp_path / "set").exists()
 
 
+@pytest.mark.filterwarnings("error")  # a warning is a second line on stderr
+def test_leica_joint_value_near_the_largest_float_is_one_error_line(tmp_path, capsys):
+    # sweep 25B: 1e308 rad made numpy warn "overflow encountered in multiply" (the degrees hint) before the error
+    export, joints = _leica(tmp_path)
+    joints.write_text(joints.read_text().replace(f"3,{Q[2][0]},", "3,1e308,", 1))
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "ur5", "--out",
+                 str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert "column 'q1': 1e+308 is far outside the joint limits" in line, line
+
+
 def test_leica_tscan_pose_without_joints(tmp_path, capsys):
     export, joints = _leica(tmp_path)
     joints.write_text("\n".join(joints.read_text().splitlines()[:-1]) + "\n")  # pose 6 dropped
