@@ -18,8 +18,8 @@ from calib.inputs import Table, closest, present, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
-from calib.tables import (MAX_DISTANCE, check_limits, check_pose_joints, check_unique, degrees_hint, numeric_column,
-                          positions, radians_hint, read_joints, read_table, require_columns, text_column)
+from calib.tables import (MAX_DISTANCE, MAX_JOINT, check_limits, check_pose_joints, check_unique, degrees_hint,
+                          numeric_column, positions, radians_hint, read_joints, read_table, require_columns, text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
@@ -158,7 +158,6 @@ MIN_SIGMA = 1e-9  # m, and rad for angle_sigma: below 1 nm no instrument measure
 # arithmetic (sigma = 1e-300: an eigen-decomposition that did not converge, a traceback)
 MAX_SIGMA_PER_M = 0.01  # m/m
 MAX_ANGLE_SIGMA = 0.1  # rad
-MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
 
 
 def _copied_readings(pose: np.ndarray, xyz: np.ndarray, row: np.ndarray) -> str | None:

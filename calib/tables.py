@@ -188,13 +188,23 @@ def outside_limits(q: np.ndarray, chain: Chain, margin=0.0) -> tuple[int, int] |
     return tuple(map(int, np.argwhere(bad)[0])) if bad.any() else None
 
 
+MAX_JOINT = 100.0  # rad (16 turns) or m: a joint value beyond is not a reading
+
+
 def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     """A hint for joint values (SI) outside the limits: ``"; ... look like degrees ..."`` when the file's angle
-    unit is rad and every revolute value read as degrees is within the limits, else ``""``."""
+    unit is rad, every revolute value read as degrees is within the limits, and some read as radians is more than
+    a turn beyond them (a joint without limits: +-``MAX_JOINT``), else ``""``. The first alone holds for any
+    radians (as degrees they are near 0); a joint at its stop, or another robot's limits, is beyond by a fraction
+    of a turn."""
     rev = chain.is_revolute
-    deg = q[:, rev] * (np.pi / 180)  # the factor first: q * pi overflows for a value near the largest float
-    inside = (deg >= chain.lower[rev] - 1e-9) & (deg <= chain.upper[rev] + 1e-9)
-    return "; the joint values look like degrees, and the [units] angle is rad" if A == 1.0 and inside.all() else ""
+    if A != 1.0 or not rev.any():
+        return ""
+    v, lo, hi = q[:, rev], chain.lower[rev], chain.upper[rev]
+    deg = v * (np.pi / 180)  # the factor first: v * pi overflows for a value near the largest float
+    inside = (deg >= lo - 1e-9) & (deg <= hi + 1e-9)
+    far = (v < np.maximum(lo, -MAX_JOINT) - 2 * np.pi) | (v > np.minimum(hi, MAX_JOINT) + 2 * np.pi)
+    return "; the joint values look like degrees, and the [units] angle is rad" if inside.all() and far.any() else ""
 
 
 def radians_hint(q: np.ndarray, chain: Chain, A: float, rows: int = 2, unit: str = "the [units] angle") -> str:

@@ -84,6 +84,19 @@ def test_leica_joint_value_near_the_largest_float_is_one_error_line(tmp_path, ca
     assert "column 'q1': 1e+308 is far outside the joint limits" in line, line
 
 
+@pytest.mark.parametrize("q3, hint", [(1.3, False), (50.0, True)])
+def test_the_degrees_hint_only_for_values_far_beyond_the_limits(tmp_path, capsys, q3, hint):
+    # sweep 25B: radians a little beyond another robot's limits (the IRB 120's q3 <= 1.22) were said to "look like
+    # degrees"; 50 "rad", 50 deg within them, still do
+    export, joints = _leica(tmp_path)
+    joints.write_text(joints.read_text().replace(f"1,{Q[0][0]},{Q[0][1]},{Q[0][2]},", f"1,{Q[0][0]},{Q[0][1]},{q3},"))
+    assert main(["import", "leica-tscan", str(export), "--joints", str(joints), "--model", "abb_irb120", "--out",
+                 str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert f"column 'q3': {q3:g} is outside the joint limits [-1.91986, 1.22173]" in line, line
+    assert ("look like degrees" in line) == hint, line
+
+
 def test_leica_tscan_pose_without_joints(tmp_path, capsys):
     export, joints = _leica(tmp_path)
     joints.write_text("\n".join(joints.read_text().splitlines()[:-1]) + "\n")  # pose 6 dropped
