@@ -538,3 +538,19 @@ def test_the_summary_of_targets_no_nominal_solution_reaches(tmp_path):
     assert not res.nominal_reached.any()
     lines = summary(res, longer, t)
     assert "no target the nominal model reaches" in lines[1] and "1 target the nominal model does not reach" in lines[1]
+
+
+def test_position_targets_a_hair_from_a_singularity_keep_their_reference_configuration():
+    """Reference joints 0.01 deg from the UR5's wrist singularity: the flags flip with hundredths of a degree, and
+    the nominal solution was sought on the reference's 'branch' by restarts, far away (sweep 25C: 9 of 22
+    commands more than 30 deg from their references, up to 704 deg). A solution within the correction limit of
+    the target's own reference joints is its configuration."""
+    ur5 = load_model("ur5")
+    rng = np.random.default_rng(7)
+    cal = replace(ur5, chain=with_parameters(ur5.chain, parameter_values(ur5.chain)
+                                             + rng.normal(0.0, 2e-4, len(parameter_values(ur5.chain)))))
+    q = rng.uniform(-2.5, 2.5, (20, 6))
+    q[:, 4] = np.radians(0.01) * rng.choice([-1.0, 1.0], 20)
+    t = CartesianTargets([f"W{k}" for k in range(20)], fk(cal.chain, q), True, q_ref=q)
+    res = compensate(cal, ur5, t, tcp="flange")
+    assert np.degrees(np.abs(res.q - q)).max() < 5.0 and res.residual_m.max() < 1e-9

@@ -130,6 +130,11 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     options = {"tool": tool, "position_only": position_only, "tol_pos": tol_pos, "tol_rot": tol_rot}
     labels = [f"target {name!r}" if targets.source is None else f"{targets.source}: row {i + 2}, target {name!r}"
               for i, name in enumerate(targets.names)]
+    limit = np.where(cal_chain.is_revolute, max_correction, max_correction_length)  # (dof,)
+    # a target's own reference joints are its configuration: a solution that near them is on it, whatever the
+    # flags say a hair from a singularity surface (the UR5 0.01 deg from its wrist singularity: 9 of 22 commands
+    # more than 30 deg from their references, up to 704, on restarts' far solutions)
+    near = None if targets.q_ref is None else limit
     q_nom, starts, wants, solved = [], [], [], []  # the nominal solutions one after the other, each the next seed
     for i, (label, target) in enumerate(zip(labels, targets.poses)):
         seed = targets.q_ref[i] if targets.q_ref is not None else ref
@@ -139,7 +144,7 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
         elif targets.q_ref is not None:
             want = flag_tuple(nom_chain, targets.q_ref[i])
         nominal_solution = solve_ik(nom_chain, target, seed, raise_on_failure=False, branch=want, label=label,
-                                    **options)
+                                    near=near, **options)
         if fixed is None and want is None and i == 0 and nominal_solution.success:
             fixed = flag_tuple(nom_chain, nominal_solution.q)  # the whole list stays on the first target's branch
         q_nom.append(nominal_solution.q)
@@ -151,7 +156,6 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
     q_nom = np.array(q_nom).reshape(n, cal_chain.dof)
     # the commands: every target at once, each from its nominal solution; one within max_correction of it is its
     # configuration, whatever the flags say a hair from a singularity surface
-    limit = np.where(cal_chain.is_revolute, max_correction, max_correction_length)  # (dof,)
     starts = np.array(starts).reshape(n, cal_chain.dof)
     q_eff = solve_ik_batch(_deflected_limits(calibrated, starts), targets.poses, starts, branches=wants,
                            labels=labels, near=np.where(np.array(solved, bool)[:, None], limit, -1.0), **options)
