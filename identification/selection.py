@@ -184,24 +184,37 @@ def _cross_validation(sums: tuple, scale: np.ndarray, prior: np.ndarray, keep: n
     predicted with them. prior: (n,) the prior rows' information on each column (1 / sigma^2, 0 without).
 
     ``keep`` (K, n): K models at once, each estimating its columns of ``keep``, the others held (their steps
-    zero), from sums with a leading model axis (:func:`_held_at_nominal`): the results then have one too."""
+    zero), from sums with a leading model axis (:func:`_held_at_nominal`): the results then have one too. The
+    models are nested (each estimates the columns of the one before it, and more), and with their columns in the
+    order they enter, each model's system is a leading block of the largest: one Cholesky factor ``L`` per
+    system serves them all (the leading blocks of L and of L^-1 are the factor of the leading block and its
+    inverse), each model's step ``L_k^-T L_k^-1 g_k`` formed with L^-1's leading block."""
     A_f, g_f, c_f, n_f = sums  # A_f (F, n, n), g_f (..., F, n), c_f (..., F), n_f (F,)
     A_all, g_all = A_f.sum(axis=-3), g_f.sum(axis=-2)
     S = np.outer(scale, scale)
+    models = np.ones((1, len(scale)), bool) if keep is None else keep
+    first = np.where(models.any(axis=0), np.argmax(models, axis=0), len(models))  # the model each column enters
+    order = np.argsort(first, kind="stable")
+    lead = np.arange(len(scale)) < models.sum(axis=1)[:, None]  # (K, n) each model's columns, in that order
+    if not np.array_equal(models[:, order], lead):
+        raise ValueError("keep: nested models expected (each estimating the columns of the one before it, and more)")
 
-    def solve(A, g):  # A (..., n, n), g (..., n): the steps (..., n), SI
-        A_s, g_s = (A + np.diag(prior)) * S, g * scale
-        if keep is not None:  # a held column: a unit row and column, a zero right-hand side
-            mask = keep[:, None] if g.ndim == 3 else keep
-            A_s = A_s * (mask[..., :, None] & mask[..., None, :]) + np.eye(len(scale)) * ~mask[..., None, :]
-            g_s = g_s * mask
-        A_s = np.broadcast_to(A_s, g_s.shape[:-1] + A_s.shape[-2:])
+    def solve(A, g):  # A (..., n, n), g (K, ..., n) with ``keep``, else (..., n): the steps, g's shape, SI
+        A_s = ((A + np.diag(prior)) * S)[..., order[:, None], order]
+        g_s = (g * scale)[..., order]
+        G = np.moveaxis(g_s, 0, -1) if keep is not None else g_s[..., None]  # (..., n, K)
         try:
-            return -np.linalg.solve(A_s, g_s[..., None])[..., 0] * scale
-        except np.linalg.LinAlgError:  # a singular system among them: least squares, one at a time
-            flat = [-np.linalg.lstsq(a, b, rcond=None)[0] for a, b in zip(A_s.reshape(-1, *A_s.shape[-2:]),
-                                                                          g_s.reshape(-1, g_s.shape[-1]))]
-            return np.reshape(flat, g.shape) * scale
+            Li = np.linalg.inv(np.linalg.cholesky(A_s))
+            X = lead.T * (np.swapaxes(Li, -1, -2) @ (lead.T * (Li @ G)))  # a held column's step: 0
+        except np.linalg.LinAlgError:  # a singular system among them: least squares, one system and model at a time
+            A_s, X = np.broadcast_to(A_s, G.shape[:-2] + A_s.shape[-2:]), np.zeros(G.shape)
+            for i in np.ndindex(G.shape[:-2]):
+                for k, m in enumerate(lead.sum(axis=1)):
+                    X[i][:m, k] = np.linalg.lstsq(A_s[i][:m, :m], G[i][:m, k], rcond=None)[0]
+        X = np.moveaxis(X, -1, 0) if keep is not None else X[..., 0]
+        out = np.empty(X.shape)
+        out[..., order] = X
+        return -out * scale
 
     d = solve(A_all - A_f, g_all[..., None, :] - g_f)  # (..., F, n): each fold's parameters without its rows
     ss = np.maximum(c_f + 2 * np.einsum("...fi,...fi->...f", d, g_f)
