@@ -290,14 +290,19 @@ class Evaluation:
         G[:, 3:] = _skew(self.targets)
         return G
 
-    def normal_equations(self, cols, poses=None, each: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def normal_equations(self, cols, poses=None, each: bool = False, groups=None) -> tuple[np.ndarray, np.ndarray]:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
         ``L_j^T r_i`` over the pose's rows, ``sum_k F_k^T L_j^T T_j`` by target, ``sum_i T_j^T [T_j | r_i]``.
         poses: the distinct poses (indices, see ``Problem.pose``) whose rows are summed; None for all. each: the
-        equations of every pose of ``poses`` apart, stacks (P, n, n), (P, n) (leave-one-pose-out's folds). On
-        all poses, the columns of equations formed before on a superset of ``cols`` are taken from them (an
+        equations of every pose of ``poses`` apart, stacks (P, n, n), (P, n) (leave-one-pose-out's folds).
+        groups: instead of ``poses``, G nonempty arrays of poses, the equations of each group's rows apart, stacks
+        (G, n, n), (G, n) (k-fold cross-validation's folds), formed in one pass over their poses. On all poses,
+        the columns of equations formed before on a superset of ``cols`` are taken from them (an
         identifiability analysis, the fit's iterations and its covariance ask at the same state in turn)."""
+        if groups is not None:
+            starts = np.cumsum([0] + [len(poses) for poses in groups[:-1]])
+            return self._normal_equations(cols, np.concatenate(groups), starts=starts)
         if poses is None and not each:
             cols = np.array(cols, dtype=int)  # a copy: the key the equations are kept under is not the caller's
             cols.flags.writeable = False
@@ -313,9 +318,10 @@ class Evaluation:
         A, g = self._normal_equations(cols, poses, each)
         return (A, g) if each else (A[0], g[0])
 
-    def _normal_equations(self, cols, poses, each: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`normal_equations` formed anew, as stacks (P, n, n), (P, n): P = 1, the sum over the poses, or
-        with ``each`` one per pose."""
+    def _normal_equations(self, cols, poses, each: bool = False, starts=(0,)) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`normal_equations` formed anew, as stacks (P, n, n), (P, n): one per group of ``poses`` (indices,
+        None for all) that starts at ``starts`` (default one group: the sum over the poses), or with ``each`` one
+        per pose."""
         ps = self.problem.ps
         nt, td = len(ps.targets), ps.target_dim
         plan = self.problem._columns(cols)
@@ -335,9 +341,12 @@ class Evaluation:
         if each:  # every pose's own: F_k^T Y_k, its sums per target, ws^2 F_k per target
             Z, s = np.swapaxes(F, 1, 2) @ Y, S
             per = lambda k: S[:, :, k, None, None] * F[:, None]  # noqa: E731 - (P, n_targets, 6, n)
-        else:  # their sums: one product over every pose
-            Z, s = (F.reshape(6 * n_p, n).T @ Y.reshape(6 * n_p, n + 1))[None], S.sum(axis=0)[None]
-            per = lambda k: (S[:, :, k].T @ F.reshape(n_p, 6 * n)).reshape(1, nt, 6, n)  # noqa: E731
+        else:  # their sums by group: one product over every pose of a group
+            bounds = list(zip(starts, list(starts[1:]) + [n_p]))
+            Z = np.stack([F[a:b].reshape(6 * (b - a), n).T @ Y[a:b].reshape(6 * (b - a), n + 1) for a, b in bounds])
+            s = np.stack([S[a:b].sum(axis=0) for a, b in bounds])
+            per = lambda k: np.stack([S[a:b, :, k].T @ F[a:b].reshape(b - a, 6 * n)  # noqa: E731
+                                      for a, b in bounds]).reshape(len(bounds), nt, 6, n)
         P, m = len(Z), n + nt * td
         # in the order [twist columns, every target column], then the columns asked for
         A, g = np.zeros((P, m, m)), np.zeros((P, m))

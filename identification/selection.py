@@ -166,7 +166,7 @@ def _fold_sums(problem: Problem, state, weights: np.ndarray, cols: np.ndarray, f
     if all(len(poses) == 1 for poses, _ in folds):
         A, g = ev.normal_equations(cols, np.array([poses[0] for poses, _ in folds]), each=True)
     else:
-        A, g = (np.stack(x) for x in zip(*(ev.normal_equations(cols, poses) for poses, _ in folds)))
+        A, g = ev.normal_equations(cols, groups=[poses for poses, _ in folds])
     which = np.full(problem.m, -1)  # each row's fold
     for f, (_, mask) in enumerate(folds):
         which[mask] = f

@@ -279,6 +279,11 @@ def test_normal_equations_match_the_jacobian(name, target_dim):
             own = np.flatnonzero(np.repeat(pb.pose == pose, pb.n_res))
             np.testing.assert_allclose(A[k], Jc[own].T @ Jc[own], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ Jc).max())
             np.testing.assert_allclose(g[k], Jc[own].T @ r[own], rtol=1e-10, atol=1e-10 * np.abs(Jc.T @ r).max())
+        # groups of poses apart (k-fold's folds), in one pass: each group's sums over its poses, exactly
+        groups = [np.array([1, 4]), poses, np.array([2])]
+        A, g = ev.normal_equations(cols, groups=groups)
+        for k, group in enumerate(groups):
+            assert all(np.array_equal(a, b) for a, b in zip((A[k], g[k]), ev.normal_equations(cols, group)))
     # a registration's columns from an evaluation without the flange Jacobians: the base's twists formed from
     # the flange poses (Evaluation.twists), the same equations
     cols = np.r_[ps.base, targets]
