@@ -372,9 +372,10 @@ class Evaluation:
     def pose_information(self, cols, factor: np.ndarray) -> np.ndarray:
         """``sum_k factor_k K_k^T K_k`` ((n, n)) on the columns ``cols`` (n parameter indices), K_k the sum of the
         weighted Jacobian rows of pose k, for position rows only (a 6-DoF problem: :meth:`jacobian_rows`);
-        factor: (n_poses,). With ``c_kj`` the sum of the row weights ws of pose k's rows of target j, the rows'
-        rotation R_b R_k drops out of K_k^T K_k and ``K_k = [H_k^T F_k | c_kj I on target j]``, ``H_k = sum_j
-        c_kj Gamma_j``: sums per pose, as in :meth:`normal_equations`, without forming J."""
+        factor: (n_poses,), or (F, n_poses) for F such sums from one pass (then (F, n, n)). With ``c_kj`` the sum
+        of the row weights ws of pose k's rows of target j, the rows' rotation R_b R_k drops out of K_k^T K_k and
+        ``K_k = [H_k^T F_k | c_kj I on target j]``, ``H_k = sum_j c_kj Gamma_j``: sums per pose, as in
+        :meth:`normal_equations`, without forming J."""
         pb, ps = self.problem, self.problem.ps
         if pb.six_dof:
             raise ValueError("pose_information: position rows only")
@@ -386,14 +387,17 @@ class Evaluation:
         F = self.twists(plan.twist_source)
         n = F.shape[2]
         a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
-        fa = a * factor[:, None, None]
-        A = np.zeros((n + 3 * nt, n + 3 * nt))
-        A[:n, :n] = fa.reshape(3 * len(fa), n).T @ a.reshape(3 * len(a), n)  # n may be 0: targets only
-        A[:n, n:] = np.einsum("kj,kan->nja", c, fa).reshape(n, 3 * nt)
-        A[n:, :n] = A[:n, n:].T
-        A[n:, n:] = np.kron(c.T @ (c * factor[:, None]), np.eye(3))
-        A = A[np.ix_(plan.order, plan.order)]
-        return 0.5 * (A + A.T)
+        out = []
+        for f in np.reshape(factor, (-1, len(a))):
+            fa = a * f[:, None, None]
+            A = np.zeros((n + 3 * nt, n + 3 * nt))
+            A[:n, :n] = fa.reshape(3 * len(fa), n).T @ a.reshape(3 * len(a), n)  # n may be 0: targets only
+            A[:n, n:] = np.einsum("kj,kan->nja", c, fa).reshape(n, 3 * nt)
+            A[n:, :n] = A[:n, n:].T
+            A[n:, n:] = np.kron(c.T @ (c * f[:, None]), np.eye(3))
+            A = A[np.ix_(plan.order, plan.order)]
+            out.append(0.5 * (A + A.T))
+        return np.reshape(out, np.shape(factor)[:-1] + A.shape)
 
     def jacobian(self) -> np.ndarray:
         """(m * n_res, p) Jacobian of the weighted residuals w.r.t. the full parameter vector (read-only; kept

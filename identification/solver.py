@@ -274,8 +274,7 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
         Q, Qn = _pose_sums_by_rows(problem, ev, estimated, rows, starts, A)
     else:
         n_k = np.bincount(problem.pose[ev.weights > 0], minlength=problem.n_poses)
-        Q = ev.pose_information(estimated, np.ones(problem.n_poses))
-        Qn = ev.pose_information(estimated, 1.0 / np.maximum(n_k, 1))
+        Q, Qn = ev.pose_information(estimated, np.stack([np.ones(problem.n_poses), 1.0 / np.maximum(n_k, 1)]))
     AiQ, AiQn = np.linalg.solve(A, Q), np.linalg.solve(A, Qn)
     M = np.array([[n_w - k + np.trace(AiQn), np.trace((np.eye(k) - AiQn) @ AiQ)],
                   [m - k, m - np.trace(AiQ)]])
