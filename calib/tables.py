@@ -209,15 +209,18 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
 
 def radians_hint(q: np.ndarray, chain: Chain, A: float, rows: int = 2, unit: str = "the [units] angle") -> str:
     """A warning for joint values (SI) read in degrees that look like radians (every revolute value within
-    +-pi of the file's numbers, some of them above 0.5, over a range a calibration's poses never keep to), or
+    +-pi of the file's numbers, or within the joint's limits read as radians where those reach further, up to
+    +-2 pi: a UR5's +-360 deg; some of them above 0.5; over a range a calibration's poses never keep to), or
     ``""``; q (n, dof), n >= ``rows`` (one pose alone says little of a set; one reference pose is all there is);
     ``unit``: where the degrees were said."""
     rev = chain.is_revolute
     if A == 1.0 or not rev.any() or len(q) < rows:
         return ""
     v = np.abs(q[:, rev]) / A  # the file's numbers
-    return (f"every revolute joint value is within +-3.15: they look like radians, and {unit} is deg"
-            if v.max() <= np.pi + 1e-6 and v.max() > 0.5 else "")
+    reach = np.maximum(np.abs(chain.lower[rev]), np.abs(chain.upper[rev]))
+    bound = np.clip(np.where(np.isfinite(reach), reach, np.pi), np.pi, 2 * np.pi) + 1e-6  # rad, per joint
+    return (f"every revolute joint value is within +-{np.ceil(bound.max() * 100) / 100:.2f}: they look like radians, "
+            f"and {unit} is deg" if np.all(v <= bound) and v.max() > 0.5 else "")
 
 
 def check_unique(path: Path, labels: list[str], column: str) -> None:

@@ -577,3 +577,20 @@ def test_a_sigma_below_a_nanometre_is_refused(tmp_path, where):
     else:
         with_row_sigma(d, 4, "1e-300")
         expect_error(d, str(d / "poses.csv"), "row 4", "column 'sigma'", ">= 1e-06 (1 nm)")
+
+
+def test_the_radians_hint_reaches_as_far_as_the_joints_limits_read_as_radians():
+    """A UR5's joints turn +-360 deg: radians up to 2 pi, read as degrees, are as implausible a set as radians up
+    to pi (sweep 25C: 'calib predict' of radian joints up to 5.7 in a deg model said nothing); an AUBO-i5's
+    +-174 deg keeps the bound at pi; degrees never warned of."""
+    from calib.robots.model_file import load_model
+    from calib.tables import radians_hint
+
+    rng = np.random.default_rng(0)
+    ur5, aubo = load_model("ur5").chain, load_model("aubo_i5").chain
+    radians = rng.uniform(-6.2, 6.2, (20, 6))
+    A = math.pi / 180  # the numbers read as degrees
+    assert "within +-6.29: they look like radians" in radians_hint(radians * A, ur5, A)
+    assert radians_hint(np.degrees(radians) * A, ur5, A) == ""
+    assert radians_hint(radians * A, aubo, A) == ""  # beyond pi: degrees near 0 rather than radians beyond limits
+    assert "within +-3.15" in radians_hint(np.clip(radians, -3.0, 3.0) * A, aubo, A)
