@@ -635,6 +635,8 @@ def cmd_compensate(args) -> None:
     _warn_if_failed(model_file.parent / "result.json" if model_file else None)
     nominal = nominal_for(model, args.nominal)
     targets = read_cartesian_targets(Path(args.targets), model, frame=args.frame, margin=args.limit_margin)
+    for w in targets.warnings:
+        print(f"warning: {w}", file=sys.stderr)
     q_ref = None if args.q_ref is None else _joints(args.q_ref, model, "--q-ref")
     branch = None if args.config is None else parse_flags(args.config, "--config", model.chain)
     columns = "shoulder,elbow,wrist" if targets.config is not None else "q1..qN" if targets.q_ref is not None else None

@@ -24,8 +24,8 @@ from calib.inputs import closest
 from calib.frames import invert_transform, matrix_to_rpy, transform_from_xyz_rpy
 from calib.robots.branches import FLAG_NAMES, flag_columns
 from calib.robots.model import RobotModel
-from calib.tables import (check_pose_joints, check_unique, csv_rows, has_joint_columns, numeric_column, positions,
-                          read_joints, read_table, require_columns, text_column)
+from calib.tables import (check_pose_joints, check_unique, csv_rows, has_joint_columns, look_like_radians,
+                          numeric_column, positions, read_joints, read_table, require_columns, text_column)
 from calib.units import ANGLE, LENGTH, angle_factor, joint_factors, length_factor
 
 ORIENTATION = ("a", "b", "c")
@@ -138,6 +138,7 @@ class CartesianTargets:
     config: np.ndarray | None = None  # (n, 3) branch flags shoulder, elbow, wrist (+1 / -1), when given
     source: Path | None = None  # the file, when read from one (errors name its row)
     target: list[str] | None = None  # (n,) the target (TCP) each row is a position of, when a column says it
+    warnings: tuple[str, ...] = ()  # what looks wrong in the file without being an error
 
 
 def read_cartesian_targets(path, model: RobotModel, frame: str = "base", margin: float = 0.0) -> CartesianTargets:
@@ -197,7 +198,9 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base", margin:
             raise InputError(f"{path}: row {i + 2}, column {FLAG_NAMES[k]!r}: expected +1 or -1, got {config[i, k]:g}")
         config = config.astype(int)
     target = list(text_column(path, header, rows, "target")) if "target" in header else None
-    return CartesianTargets(names, poses, not present, q_ref, config, path, target)
+    warnings = ((f"{path}: every angle a, b, c is within +-3.15: they look like radians, and the model's angle unit "
+                 f"is deg",) if present and look_like_radians(abc, A) else ())
+    return CartesianTargets(names, poses, not present, q_ref, config, path, target, warnings)
 
 
 NEAR_BASE = 0.005  # of the robot's reach: a tool point this close to the base origin is inside the robot

@@ -207,6 +207,14 @@ def degrees_hint(q: np.ndarray, chain: Chain, A: float) -> str:
     return "; the joint values look like degrees, and the [units] angle is rad" if inside.all() and far.any() else ""
 
 
+def look_like_radians(angles: np.ndarray, A: float) -> bool:
+    """Whether orientation angles (SI, rad) read in degrees (``A``: rad per the file's unit) look like radians:
+    every one of the file's numbers within +-pi, some above 0.5 (a list of tool orientations that all keep
+    within 3 deg of the axes is rarer than one written in radians)."""
+    v = np.abs(np.asarray(angles, dtype=float)) / A
+    return A != 1.0 and v.size > 0 and 0.5 < v.max() <= np.pi + 1e-6
+
+
 def radians_hint(q: np.ndarray, chain: Chain, A: float, rows: int = 2, unit: str = "the [units] angle") -> str:
     """A warning for joint values (SI) read in degrees that look like radians (every revolute value within
     +-pi of the file's numbers, or within the joint's limits read as radians where those reach further, up to

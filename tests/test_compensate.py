@@ -554,3 +554,14 @@ def test_position_targets_a_hair_from_a_singularity_keep_their_reference_configu
     t = CartesianTargets([f"W{k}" for k in range(20)], fk(cal.chain, q), True, q_ref=q)
     res = compensate(cal, ur5, t, tcp="flange")
     assert np.degrees(np.abs(res.q - q)).max() < 5.0 and res.residual_m.max() < 1e-9
+
+
+def test_orientations_that_look_written_in_radians_are_warned_of(tmp_path):
+    """a = 3.14159 meant as pi, read as 3.14 deg under the model's deg, compensated without a word (sweep 25C)."""
+    from calib.pose_lists import read_cartesian_targets
+
+    ur5 = load_model("ur5")
+    (tmp_path / "rad.csv").write_text("name,x,y,z,a,b,c\nA,400,100,300,3.14159,0,0\nB,400,150,300,3.14159,0.3,0\n")
+    (tmp_path / "deg.csv").write_text("name,x,y,z,a,b,c\nA,400,100,300,180,0,0\nB,400,150,300,180,17,0\n")
+    assert any("they look like radians" in w for w in read_cartesian_targets(tmp_path / "rad.csv", ur5).warnings)
+    assert read_cartesian_targets(tmp_path / "deg.csv", ur5).warnings == ()

@@ -45,7 +45,7 @@ from calib.robots.branches import flag_columns, flag_tuple, flags, require_flags
 from calib.robots.ik import BRANCH_RESTARTS, solve_ik, solve_ik_branches
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, tcp_transform
-from calib.tables import radians_hint
+from calib.tables import look_like_radians, radians_hint
 from calib.units import angle_factor, length_factor
 
 #: The reference paper's pose pairs, used for the distance and path tests.
@@ -302,8 +302,7 @@ def unit_hints(model: RobotModel, orientation, tcp, q_ref) -> list[str]:
     under deg, a TCP in m under mm."""
     out = []
     A = angle_factor(model.angle_unit, "model units")
-    v = None if orientation is None else np.abs(np.asarray(orientation)) / A  # the option's numbers
-    if A != 1.0 and v is not None and 0.5 < v.max() <= np.pi + 1e-6:
+    if orientation is not None and look_like_radians(orientation, A):
         out.append("--orientation: every angle is within +-3.15: they look like radians, and the model's angle "
                    "unit is deg")
     if tcp is not None and model.length_unit == "mm" and 0 < np.linalg.norm(tcp) < 1e-3:

@@ -50,7 +50,7 @@ from calib.robots.branches import branch_changes
 from calib.robots.chain import FAR_FROM_MODEL
 from calib.robots.model import RobotModel
 from calib.robots.predict import predict_positions
-from calib.tables import radians_hint
+from calib.tables import look_like_radians, radians_hint
 from calib.units import ANGLE, angle_factor
 
 MM = 1e3
@@ -265,7 +265,7 @@ def _shortfalls(iso: IsoSet) -> list[str]:
                    f"over hours)")
     angles = [abc for _, abc in iso.commanded.values() if abc is not None]
     A = ANGLE[iso.angle_unit]
-    if angles and A != 1.0 and 0.5 < np.abs(np.array(angles) / A).max() <= np.pi + 1e-6:  # radians_hint's rule
+    if angles and look_like_radians(np.array(angles), A):
         out.append("commanded.csv: every commanded angle a, b, c is within +-3.15: they look like radians, and the "
                    "[units] angle is deg (the angle characteristics would then be 57 times too small)")
     locked = [name for name, (_, abc) in iso.commanded.items()
