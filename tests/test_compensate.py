@@ -565,3 +565,16 @@ def test_orientations_that_look_written_in_radians_are_warned_of(tmp_path):
     (tmp_path / "deg.csv").write_text("name,x,y,z,a,b,c\nA,400,100,300,180,0,0\nB,400,150,300,180,17,0\n")
     assert any("they look like radians" in w for w in read_cartesian_targets(tmp_path / "rad.csv", ur5).warnings)
     assert read_cartesian_targets(tmp_path / "deg.csv", ur5).warnings == ()
+
+
+def test_commands_that_hold_a_joint_at_its_limit_are_counted():
+    """A position target reached with a joint on its end stop (the IK clips to the limits): said per joint."""
+    from calib.workflows.compensate import summary
+
+    ur5 = load_model("ur5")
+    q = np.array([[0.3, -1.0, 1.2, -0.4, 0.8, 0.0], [0.2, -1.1, 1.0, -0.5, 0.9, 0.1]])
+    q[0, 1] = ur5.chain.lower[1]
+    t = CartesianTargets(["L", "F"], fk(ur5.chain, q), True, q_ref=q)
+    res = compensate(ur5, ur5, t, tcp="flange")
+    name = ur5.chain.joints[1].name
+    assert summary(res, ur5, t)[0].endswith(f"(position only); 1 command with {name} at its limit")

@@ -45,6 +45,7 @@ from calib.units import angle_factor, length_factor
 #: generous as 5 deg are a quarter of a metre from an axis).
 MAX_CORRECTION = np.radians(5.0)
 MAX_CORRECTION_LENGTH = 0.02
+LIMIT_TOL = 1e-9  # rad / m: a command this near a joint limit holds the joint there (the IK clips to the limits)
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,8 +204,12 @@ def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) 
     if unreached:
         largest += (f"; {unreached} target{'s' if unreached > 1 else ''} the nominal model does not reach (only the "
                     f"calibrated one: no nominal solution to compare, dq_max empty)")
+    c = model.chain
+    pinned = (np.abs(result.q - c.lower) <= LIMIT_TOL) | (np.abs(result.q - c.upper) <= LIMIT_TOL)  # (n, dof)
+    held = "".join(f"; {np.count_nonzero(pinned[:, k])} command{'s' if np.count_nonzero(pinned[:, k]) > 1 else ''} "
+                   f"with {c.joints[k].name} at its limit" for k in np.flatnonzero(pinned.any(axis=0)))
     return [f"TCP {result.tcp}; {len(result.names)} targets"
-            + (" (position only)" if result.position_only else " (position and orientation)"),
+            + (" (position only)" if result.position_only else " (position and orientation)") + held,
             f"{largest}; filtered targets shifted by up to {shift.max() * 1e3:.4g} mm",
             f"calibrated-model residual at the commands: max {result.residual_m.max() * 1e3:.3g} mm"
             + ("" if result.position_only else f", {np.degrees(result.residual_rad.max()):.3g} deg")]
