@@ -319,3 +319,13 @@ def test_a_pose_the_batched_restarts_miss_is_still_found_from_the_seeds_themselv
                       -2.815272234827201, 1.1476403912931792])
     r = solve_ik(chain, target, q_ref, tool=tool)
     assert r.success and np.allclose(fk(chain, r.q) @ tool, target, atol=1e-8)
+
+
+def test_a_pose_missed_with_no_joint_on_a_limit_does_not_blame_the_limits():
+    """Sweep 25C: a pose missed at a singularity or just out of the workspace was 'cannot reach ... within its
+    joint limits' with no limit involved; the message says which joints the best attempt pressed on a limit."""
+    ur5 = chain_of("ur5")
+    target = fk(ur5, np.zeros(6))
+    target[:3, 3] = [0.95, 0.0, 0.1]  # a hair beyond the stretched arm, the limits +-360 deg far away
+    with pytest.raises(ReachError, match=r"cannot reach the position \(no joint on a limit at the best attempt"):
+        solve_ik(ur5, target, np.zeros(6), position_only=True, label="edge")

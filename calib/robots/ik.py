@@ -478,8 +478,11 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     few = ("" if position_only or chain.dof >= 6 or not held else
            f"; {chain.dof} joints hold {chain.dof} of a pose's 6 coordinates: only the orientations their axes "
            f"allow there can be reached")
+    pressed = [j.name for j, v in zip(chain.joints, best.q) if min(abs(v - j.lower), abs(v - j.upper)) <= 1e-9]
+    where = (f"within its joint limits ({', '.join(pressed)} on a limit at the best attempt)" if pressed else
+             "(no joint on a limit at the best attempt: a singularity, or a pose out of the workspace?)")
     raise ReachError(
-        f"{label}: {chain.name} cannot reach the {what} within its joint limits: best position error "
+        f"{label}: {chain.name} cannot reach the {what} {where}: best position error "
         f"{best.position_error_m * 1e3:.4g} mm{rotation} (tolerances {tol_pos:.3g} m"
         f"{'' if position_only else f', {tol_rot:.3g} rad'}; {1 + n} seeds){few}")
 
