@@ -60,8 +60,9 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     if any(blank):
         raise InputError(f"{path}: row {blank.index(True) + 1}: empty row (delete it or fill it in)")
     filled = [sum(bool(c.strip()) for c in r) for r in rows]
-    for i, r in enumerate(rows):  # '#...': a comment, or a data row commented out with its fields (not a label
-        # '#5'); a header '#...' only with fewer fields than the next row ('#pose,q1,...' is a header, misnamed)
+    for i, r in enumerate(rows):  # '#...': a comment, a data row commented out with all its fields too (it was
+        # read as a label '#5'); a header '#...' only with fewer fields than the next row ('#pose,q1,...' is a
+        # header, misnamed)
         if r[0].lstrip().startswith("#") and (i > 0 or len(rows) > 1 and filled[0] < filled[1]):
             raise InputError(f"{path}: row {i + 1} is a comment ({r[0].strip()[:40]!r}...): a table holds a header and "
                              f"data rows only; remove the comment lines")

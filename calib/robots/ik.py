@@ -63,6 +63,8 @@ _POOL = 32
 NEWTON_ITERATIONS = 12
 #: Damping of the Gauss-Newton step (mu, relative to the largest diagonal entry of J J^T).
 _DAMPING = 1e-12
+#: A joint this near a limit (rad / m) is on it: the solves clip to the limits.
+ON_LIMIT = 1e-9
 
 
 @dataclass(frozen=True)
@@ -478,7 +480,7 @@ def solve_ik(chain: Chain, target, q_ref, *, tool=None, position_only: bool = Fa
     few = ("" if position_only or chain.dof >= 6 or not held else
            f"; {chain.dof} joints hold {chain.dof} of a pose's 6 coordinates: only the orientations their axes "
            f"allow there can be reached")
-    pressed = [j.name for j, v in zip(chain.joints, best.q) if min(abs(v - j.lower), abs(v - j.upper)) <= 1e-9]
+    pressed = [j.name for j, v in zip(chain.joints, best.q) if min(abs(v - j.lower), abs(v - j.upper)) <= ON_LIMIT]
     where = (f"within its joint limits ({', '.join(pressed)} on a limit at the best attempt)" if pressed else
              "(no joint on a limit at the best attempt: a singularity, or a pose out of the workspace?)")
     raise ReachError(

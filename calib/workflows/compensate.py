@@ -33,7 +33,7 @@ from calib.frames import so3_log
 from calib.pose_lists import CartesianTargets
 from calib.robots.branches import flag_tuple, require_flags
 from calib.robots.chain import Chain
-from calib.robots.ik import solve_ik, solve_ik_batch
+from calib.robots.ik import ON_LIMIT, solve_ik, solve_ik_batch
 from calib.robots.kinematics import fk
 from calib.robots.model import RobotModel
 from calib.robots.predict import commanded_joints, effective_joints, tcp_transform
@@ -45,7 +45,6 @@ from calib.units import angle_factor, length_factor
 #: generous as 5 deg are a quarter of a metre from an axis).
 MAX_CORRECTION = np.radians(5.0)
 MAX_CORRECTION_LENGTH = 0.02
-LIMIT_TOL = 1e-9  # rad / m: a command this near a joint limit holds the joint there (the IK clips to the limits)
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,8 +186,8 @@ def compensate(calibrated: RobotModel, nominal: RobotModel, targets: CartesianTa
 
 
 def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) -> list[str]:
-    """Lines for the console: TCP, count, largest joint correction, Cartesian shift of the filtered targets,
-    largest residual."""
+    """Lines for the console: TCP, count, the commands that hold a joint on a limit, largest joint correction,
+    Cartesian shift of the filtered targets, largest residual."""
     L = length_factor(model.length_unit, "model units")
     A = angle_factor(model.angle_unit, "model units")
     rev = model.chain.is_revolute
@@ -205,7 +204,7 @@ def summary(result: Compensation, model: RobotModel, targets: CartesianTargets) 
         largest += (f"; {unreached} target{'s' if unreached > 1 else ''} the nominal model does not reach (only the "
                     f"calibrated one: no nominal solution to compare, dq_max empty)")
     c = model.chain
-    pinned = (np.abs(result.q - c.lower) <= LIMIT_TOL) | (np.abs(result.q - c.upper) <= LIMIT_TOL)  # (n, dof)
+    pinned = (np.abs(result.q - c.lower) <= ON_LIMIT) | (np.abs(result.q - c.upper) <= ON_LIMIT)  # (n, dof)
     held = "".join(f"; {np.count_nonzero(pinned[:, k])} command{'s' if np.count_nonzero(pinned[:, k]) > 1 else ''} "
                    f"with {c.joints[k].name} at its limit" for k in np.flatnonzero(pinned.any(axis=0)))
     return [f"TCP {result.tcp}; {len(result.names)} targets"
