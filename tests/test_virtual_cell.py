@@ -197,3 +197,20 @@ def test_compliance_without_a_mass_model_names_the_option_and_model(tmp_path):
     with pytest.raises(InputError, match="--compliance: model ur5 has no mass model"):
         simulate_set("ur5", tmp_path / "s", 10, 0, 0, compliance=True)
     assert not (tmp_path / "s").exists()
+
+
+def test_the_bundled_set_is_what_the_readme_command_makes(tmp_path):
+    """data/aubo_i5 (its calibration set and ISO recordings) is the README's first command's output byte for byte
+    (sweep 25A: its truth.toml kept the centres of mass from before their correction to MDH frames); the
+    compensated re-run needs a calibration first and is left out."""
+    from calib.cli import main
+
+    bundled = Path(__file__).resolve().parents[1] / "data" / "aubo_i5"
+    out = tmp_path / "aubo_i5"
+    assert main(["simulate", "aubo_i5", "--out", str(out), "--poses", "100", "--validation", "50", "--seed", "0",
+                 "--preset", "aubo_i5_paper", "--iso", "--force"]) == 0
+    made = {k: v for k, v in files_of(out).items() if k != "README.md"}  # README.md names the output folder
+    kept = {k: v for k, v in files_of(bundled).items()
+            if k in made or not k.startswith(("iso_compensated", "calibration", "README.md"))}
+    assert made.keys() == kept.keys()
+    assert [k for k in made if made[k] != kept[k]] == []
