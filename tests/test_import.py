@@ -323,3 +323,22 @@ def test_points_csv_reads_a_prismatic_joint_in_its_own_length_unit(tmp_path, cap
                  "--out", str(tmp_path / "set2")]) == 2
     line = one_error_line(capsys.readouterr().err, "import")
     assert "column q3_rad: joint 3 of the model is prismatic" in line, line
+
+
+@pytest.mark.parametrize("args, edit, said", [
+    (["--sigma", "0.5"], None, "--sigma (1-sigma per coordinate, the input's length unit): expected a number"),
+    ([], "cm", "the positions were read in m and look like mm"),
+])
+def test_a_set_error_about_its_cell_toml_is_said_of_the_import_inputs(tmp_path, capsys, args, edit, said):
+    """Sweep 25B: an imported set's errors named a cell.toml [instrument] sigma or [units] length the user never
+    wrote (the import wrote them from --sigma and the format's unit)."""
+    _qualisys(tmp_path / "a.csv")
+    if edit == "cm":  # the markers' columns written in cm, where the format reads m
+        lines = (tmp_path / "a.csv").read_text().splitlines()
+        lines[1:] = [",".join(f"{float(v) * 100:.4f}" if i < 6 else v for i, v in enumerate(r.split(",")))
+                     for r in lines[1:]]
+        (tmp_path / "a.csv").write_text("\n".join(lines) + "\n")
+    assert main(["import", "qualisys-static", str(tmp_path / "a.csv"), "--model", "ur5", "--markers", "1,2",
+                 *args, "--out", str(tmp_path / "set")]) == 2
+    line = one_error_line(capsys.readouterr().err, "import")
+    assert said in line and "cell.toml" not in line

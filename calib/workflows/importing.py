@@ -19,6 +19,16 @@ KIND = {"leica-tscan": "Leica laser tracker (tscan export)", "qualisys-static": 
 
 OPTIONS = {"model": "--model", "base_link": "--base-link", "tip_link": "--tip-link", "joints": "--urdf-joints",
            "limit_margin": "--limit-margin"}  # the [robot] keys the options write
+# what a set's errors say of its cell.toml, said of the import's inputs and options, which wrote it
+SAID_OF_INPUTS = (
+    ("cell.toml [instrument] sigma:", "--sigma (1-sigma per coordinate, the input's length unit):"),
+    ('the length unit in cell.toml [units] looks wrong; try length = "mm"',
+     "the positions were read in m and look like mm (another unit in the input than its format or column names say?)"),
+    ('the length unit in cell.toml [units] looks wrong; try length = "m"',
+     "the positions were read in mm and look like m (another unit in the input than its format or column names say?)"),
+    ("and the [units] angle is rad", "and they were read as rad"),
+    ("and the [units] angle is deg", "and they were read as deg"),
+)
 
 
 @dataclass(frozen=True)
@@ -62,6 +72,8 @@ def _robot(o: ImportOptions) -> tuple[dict, object]:
             text = str(exc).replace(str(Path(tmp, "cell.toml")) + " ", "")
             for key, option in OPTIONS.items():
                 text = text.replace(f"[robot] {key}", option)
+            for said, meant in SAID_OF_INPUTS:
+                text = text.replace(said, meant)
             raise InputError(text.replace(tmp + "/", "")) from None
     return robot, model
 
@@ -140,11 +152,18 @@ def check_set(files: dict[str, str], out: Path, inputs=(), origins: dict[str, tu
                     return m.group(0) + (f" (from {rows[k]})" if 0 <= k < len(rows) else "")
 
                 text = text[:named.start()] + re.sub(r"\brow (\d+)", source, text[named.start():])
-            for key, option in OPTIONS.items():
-                text = text.replace(f"[robot] {key}", option)
             raise InputError(f"{sources}: the set made from it would not load (nothing written to {out}): "
-                             + text) from None
-        return replace(mset, path=out, warnings=[w.replace(tmp + "/", "").replace(tmp, str(out))
+                             + _said_of_inputs(text)) from None
+        return replace(mset, path=out, warnings=[_said_of_inputs(w.replace(tmp + "/", "").replace(tmp, str(out)))
                                                  for w in mset.warnings])
+
+
+def _said_of_inputs(text: str) -> str:
+    """A set's error or warning about its cell.toml, said of the import's options and inputs that wrote it."""
+    for key, option in OPTIONS.items():
+        text = text.replace(f"[robot] {key}", option)
+    for said, meant in SAID_OF_INPUTS:
+        text = text.replace(said, meant)
+    return text
 
 
