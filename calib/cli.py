@@ -357,6 +357,7 @@ def _print_iso_summary(iso: dict) -> None:
 
 def cmd_report(args) -> None:
     from calib.fileio import write_files
+    from calib.report.drawing import FigureError
     from calib.report.page import build, read_iso_json
     from calib.result import read_result
 
@@ -367,6 +368,10 @@ def cmd_report(args) -> None:
     except (TypeError, KeyError, ValueError, AttributeError) as exc:
         raise InputError(f"{out / 'result.json'}: a field the report reads is missing or not of the type calib "
                          f"identify writes ({type(exc).__name__}: {exc}): run calib identify again") from None
+    except FigureError as exc:  # the figures of a calib identify's values draw: a value edited beyond them
+        raise InputError(f"{out / 'result.json'}: figure {exc.name!r} cannot be drawn from its values "
+                         f"({exc.reason}): a value edited beyond what calib identify writes? run calib identify "
+                         f"again") from None
     write_files(out, files)
     print(f"wrote {out}/report.html, report.md and {sum(n.startswith('figures/') for n in files)} figures")
 

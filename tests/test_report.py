@@ -133,9 +133,11 @@ def test_calib_report_rebuilds_from_the_output_folder(out, tmp_path):
     lambda d: d["instrument"].__setitem__("sigma_per_m_mm", "x"),
     lambda d: d["statistics"].__setitem__("validation_sigma_mm", "0.008"),
     lambda d: d["selection"].pop("method") if d.get("selection") else d.__setitem__("selection", {"x": 1}),
+    lambda d: d["selection"]["path"][1].__setitem__("cv_se_mm", 1e308),  # a figure that cannot be drawn
 ])
 def test_a_hand_edited_result_json_is_a_one_line_error_not_a_traceback(out, tmp_path, capsys, edit):
-    # sweep 22B: fields of another type, or removed, crashed calib report (exit 1, a traceback) at 7 places
+    # sweep 22B: fields of another type, or removed, crashed calib report (exit 1, a traceback) at 7 places;
+    # sweep 25L: a value no figure can be drawn with (matplotlib's ValueError in the drawing worker) too
     import json
 
     copy = tmp_path / "cal"
@@ -317,10 +319,10 @@ def test_the_drawing_worker_ends_when_the_command_is_killed(tmp_path):
 
 
 def test_a_figure_that_fails_is_an_error_naming_it():
-    from calib.report.drawing import Drawers
+    from calib.report.drawing import Drawers, FigureError
 
     with Drawers(parallel=True) as workers:
-        with pytest.raises(RuntimeError, match="drawing figure 'bad' failed"):
+        with pytest.raises(FigureError, match="drawing figure 'bad' failed"):
             workers.render({"blank": ("empty", ()), "bad": ("histograms", (None, "x"))})
         assert workers.render({"blank": ("empty", ())})["blank"][:4] == b"\x89PNG"  # the workers carry on
 

@@ -22,6 +22,7 @@ import pickle
 import struct
 import threading
 import traceback
+import warnings
 from collections.abc import Callable
 
 from calib.errors import CalibError
@@ -44,7 +45,9 @@ def _figures():
 
 
 def _draw(function: str, args: tuple) -> bytes:
-    return getattr(_figures(), function)(*args)
+    with warnings.catch_warnings():  # matplotlib's RuntimeWarnings are no message of the command's (one line on
+        warnings.simplefilter("ignore")  # stderr for an error): a figure that cannot be drawn fails, and says why
+        return getattr(_figures(), function)(*args)
 
 
 def _forks_in_parallel() -> bool:
@@ -109,6 +112,16 @@ def _serve(conn, workers: int, parents) -> None:
         pass
 
 
+class FigureError(RuntimeError):
+    """A figure the drawing process failed to draw: ``name``, and ``reason`` (the error's last line); the message
+    holds the worker's whole traceback."""
+
+    def __init__(self, name: str, trace: str):
+        lines = trace.strip().splitlines()
+        self.name, self.reason = name, lines[-1] if lines else "no message"
+        super().__init__(f"drawing figure {name!r} failed:\n{trace}")
+
+
 class Drawers:
     """The figure workers of one command (``workers`` of them at drawing time, one before), started when made
     (or none where they cannot run in parallel); a context manager: left normally, the worker finishes; left
@@ -150,7 +163,7 @@ class Drawers:
             self._pending = None
             for k, name in enumerate(names):
                 if isinstance(drawn[k], str):
-                    raise RuntimeError(f"drawing figure {name!r} failed:\n{drawn[k]}")
+                    raise FigureError(name, drawn[k])
             return {name: drawn[k] for k, name in enumerate(names)}
         return collect
 
