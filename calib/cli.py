@@ -937,6 +937,12 @@ def _negative_values_attached(parser: argparse.ArgumentParser, argv: list[str]) 
     return out
 
 
+def _printable(text: str) -> str:
+    """``text`` with its control characters escaped (``\\x1b``, ``\\x0c``): an error quotes the input's own
+    words, and a terminal runs an escape sequence (one clearing the screen) or breaks the line at a form feed."""
+    return "".join(c if c.isprintable() or c == " " else repr(c)[1:-1] for c in text)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -945,7 +951,7 @@ def main(argv=None) -> int:
     try:
         return args.func(args) or 0
     except CalibError as exc:
-        print(f"calib {args.command}: error: {exc}", file=sys.stderr)
+        print(f"calib {args.command}: error: {_printable(str(exc))}", file=sys.stderr)
         return EXIT_INPUT
     except KeyboardInterrupt:
         print(f"calib {args.command}: interrupted; nothing written", file=sys.stderr)

@@ -646,3 +646,11 @@ def test_cell_keys_that_would_do_nothing_are_said_to(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "angle_sigma is given, but no row has an orientation" in out, out
     assert "[validation] is given but the set has no validation.csv" in out, out
+
+
+def test_control_characters_of_an_input_are_escaped_in_its_error(tmp_path, capsys):
+    """Sweep 25L: a header 'x<ESC>[2J<FF>q' was quoted raw: the terminal cleared its screen and broke the line."""
+    (tmp_path / "j.csv").write_text("x\x1b[2J\x0cq,q1\nP1,0\n")
+    assert main(["predict", "ur5", str(tmp_path / "j.csv"), "--out", str(tmp_path / "p.csv")]) == 2
+    line = one_error_line(capsys.readouterr().err, "predict")
+    assert "\x1b" not in line and "\x0c" not in line and "x\\x1b[2J\\x0cq" in line
