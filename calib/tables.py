@@ -119,9 +119,10 @@ def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: s
         out = np.array(texts, dtype=float)  # numpy parses the whole column at once; Python's float() names the row
     except ValueError:
         out = None
-    if out is None or not np.isfinite(out).all() or "_" in "".join(texts):  # numpy reads "1_000" as 1000
-        # one by one: the first bad value named; a column numpy does not parse whole but Python does value by
-        # value (a space character numpy does not strip) is those values
+    joined = "".join(texts)  # numpy reads "1_000" as 1000 and other scripts' digits ("１２") as numbers
+    if out is None or not np.isfinite(out).all() or "_" in joined or not joined.isascii():
+        # one by one, as number_text reads them: the first bad value named; a column numpy does not parse whole
+        # but Python does value by value (a space character numpy does not strip) is those values
         out = np.array([number_text(raw.strip(), f"{path}: row {i + 2}, column {name!r}")
                         for i, raw in enumerate(texts)], dtype=float)
     return out

@@ -594,3 +594,12 @@ def test_the_radians_hint_reaches_as_far_as_the_joints_limits_read_as_radians():
     assert radians_hint(np.degrees(radians) * A, ur5, A) == ""
     assert radians_hint(radians * A, aubo, A) == ""  # beyond pi: degrees near 0 rather than radians beyond limits
     assert "within +-3.15" in radians_hint(np.clip(radians, -3.0, 3.0) * A, aubo, A)
+
+
+def test_digits_of_other_scripts_are_refused_whatever_parses_the_column():
+    """Sweep 25L: numpy reads a whole column with full-width digits ('１４２.01'), so they passed where the values
+    read one by one are refused (inputs.number_text)."""
+    from calib.tables import numeric_column
+
+    with pytest.raises(InputError, match=r"x.csv: row 3, column 'q1': not a number: '１４２.01'"):
+        numeric_column(Path("x.csv"), ["q1"], [["1.5"], ["１４２.01"]], "q1")
