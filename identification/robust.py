@@ -38,7 +38,7 @@ from numpy.random import default_rng
 
 from calib.frames import NORM_MEDIAN, register_points, so3_log
 from identification.problem import Problem, State
-from identification.registration import alternate
+from identification.registration import MOMENTS, register, row_products
 from identification.start import flange_poses, initial_state, predicted_base_points
 
 TRIALS = 40  # random triples of rows
@@ -86,33 +86,38 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
             E[mine] -= (FRr[mine].reshape(-1, 3) @ tg[:, j].T).reshape(-1, 3, B)
         return np.sqrt(np.einsum("nib,nib->bn", E, E)) / d.sigma[rows]
 
-    # (trimmed costs (B,), the rows of least error whose shares reach h (B, k), their weights (B, k): 0 for the
-    # rows beyond a stack's own)
-    def trimmed(R, t, tg, rows, h):
-        E = error(R, t, tg, rows)
+    sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
+    products = row_products(FR[sub], Fp[sub], d.xyz[sub]).T  # (rows, MOMENTS): summed per stack, formed once
+    of_target = d.target[sub] == np.arange(nt)[:, None]  # (n_targets, rows)
+
+    # (trimmed costs (B,), the subsample's row weights (B, rows): the shares of the rows of least error whose
+    # shares reach h, 0 for the rows beyond a stack's own)
+    def trimmed(R, t, tg, h):
+        E = error(R, t, tg, sub)
         order = np.argsort(E, axis=1)
-        w = share[rows][order]
+        w = share[sub][order]
         w[np.cumsum(w, axis=1) - w >= h] = 0.0
         k = int(np.count_nonzero(w, axis=1).max())
-        w, e = w[:, :k], np.take_along_axis(E, order[:, :k], axis=1)
-        return (w * e * e).sum(axis=1), rows[order[:, :k]], w
+        e, kept = np.take_along_axis(E, order[:, :k], axis=1), np.zeros_like(E)
+        np.put_along_axis(kept, order, w, axis=1)  # the weights in the rows' order
+        return (w[:, :k] * e * e).sum(axis=1), kept
 
-    def concentrate(R, t, tg, rows, steps):  # (trimmed costs (B,), R, t, tg) after up to ``steps`` steps
-        h, live = coverage(rows), np.ones(len(R), bool)
+    def concentrate(R, t, tg, steps):  # (trimmed costs (B,), R, t, tg) after up to ``steps`` steps
+        h, live = coverage(sub), np.ones(len(R), bool)
         R, t, tg = R.copy(), t.copy(), tg.copy()
-        cost, kept, w = trimmed(R, t, tg, rows, h)
+        cost, w = trimmed(R, t, tg, h)
         for _ in range(steps):
-            held = kept[live]  # the rows each live stack keeps: initial_state's rounds on them
-            R[live], t[live], tg[live] = alternate(FR[held], Fp[held], d.xyz[held], d.target[held], tg[live],
-                                                   ROUNDS, weights=w[live])
-            new, best, w = trimmed(R, t, tg, rows, h)
+            # initial_state's rounds on the rows each live stack keeps: their products summed per target, one
+            # matrix product for every stack
+            S = ((w[live][:, None, :] * of_target).reshape(-1, len(sub)) @ products).reshape(-1, nt, MOMENTS)
+            R[live], t[live], tg[live] = register(S, tg[live], ROUNDS)
+            new, w = trimmed(R, t, tg, h)
             live &= cost - new > CONVERGED * cost / np.sqrt(2 * h)  # its fall is in the noise: converged
-            cost, kept = new, best
+            cost = new
             if not live.any():
                 break
         return cost, R, t, tg
 
-    sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     plain = initial_state(problem, state, np.isin(np.arange(problem.m), sub), flange=flange)  # the trials' rows
     points = predicted_base_points(problem, flange[sub], state.x, d.target[sub])
     triples = np.argpartition(rng.random((TRIALS, len(sub))), 2, axis=1)[:, :3]  # TRIALS uniform random triples
@@ -122,9 +127,9 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     if len(triples):
         T = np.concatenate([T, register_points(points[triples], d.xyz[sub[triples]])])
     tg = np.concatenate([targets(plain)[None], np.repeat(targets(state)[None], len(triples), axis=0)])
-    cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, sub, STEPS)
+    cost, R, t, tg = concentrate(T[:, :3, :3], T[:, :3, 3], tg, STEPS)
     top = np.argsort(cost, kind="stable")[:KEEP]
-    cost, R, t, tg = concentrate(R[top], t[top], tg[top], sub, MAX_STEPS)  # every row is judged by the best
+    cost, R, t, tg = concentrate(R[top], t[top], tg[top], MAX_STEPS)  # every row is judged by the best
     b = int(np.argmin(cost))
     tg_b = tg[b].copy()
     for j in range(nt):  # a target the subsample barely saw: placed by the median of its rows under that frame
