@@ -40,25 +40,24 @@ def _pivoted_qr_order(A: np.ndarray, norms0: np.ndarray, tol: float) -> tuple[li
     before any projection) are dropped.
     """
     R = A.copy()
-    visible = norms0 > ZERO * max(norms0.max(initial=0.0), 1e-300)
-    remaining = [j for j in range(A.shape[1]) if visible[j]]
-    dropped = [j for j in range(A.shape[1]) if not visible[j]]
+    live = norms0 > ZERO * max(norms0.max(initial=0.0), 1e-300)  # the columns neither taken nor dropped
+    dropped = np.flatnonzero(~live).tolist()
     kept = []
-    while remaining:
-        res = np.linalg.norm(R[:, remaining], axis=0)
-        low = res < tol * norms0[remaining]
+    while live.any():  # (masks over every column rather than lists of the remaining: fewer passes per step)
+        res = np.linalg.norm(R, axis=0)
+        low = live & (res < tol * norms0)
         if low.any():
-            dropped += [j for j, x in zip(remaining, low) if x]
-            remaining, res = [j for j, x in zip(remaining, low) if not x], res[~low]
-        if not remaining:
-            break
-        best = res.max()
-        pick = next(j for j, r in zip(remaining, res) if r >= best * (1 - TIE))
+            dropped += np.flatnonzero(low).tolist()
+            live &= ~low
+            if not live.any():
+                break
+        res = np.where(live, res, -np.inf)
+        pick = int(np.argmax(res >= res.max() * (1 - TIE)))  # the first within TIE of the largest
         v = R[:, pick] / np.linalg.norm(R[:, pick])
         for _ in range(2):
-            R -= np.outer(v, v @ R)
+            R -= v[:, None] * (v @ R)
         kept.append(pick)
-        remaining.remove(pick)
+        live[pick] = False
     return kept, sorted(dropped)
 
 
