@@ -276,7 +276,8 @@ class Evaluation:
                 X[:, 4] = self.wa * self.wa
                 X[:, 5:8] = self.wa[:, None] * r[:, 3:]
             S = pb._cell_sums(X)
-            S[:, :, 1:4] = S[:, :, 1:4] @ self.R_b @ self.R_f  # rows: (R_k^T R_b^T v)^T
+            # rows: (R_k^T R_b^T v)^T, the product with R_b one for every (pose, target)
+            S[:, :, 1:4] = (S[:, :, 1:4].reshape(-1, 3) @ self.R_b).reshape(pb.n_poses, -1, 3) @ self.R_f
             if pb.six_dof:
                 S[:, :, 5:8] = (S[:, :, None, 5:8] @ self.Rt.transpose(0, 2, 1))[:, :, 0]  # (Rt_j v)^T
             self._sums = S
@@ -494,10 +495,6 @@ class Problem:
         self._q, self._tau = flat(poses[:, :chain.dof]), flat(poses[:, chain.dof:])
         nt = len(ps.targets)
         self._cell = self.pose * nt + self.target  # (m,) each row's (pose, target)
-        self._by_cell = np.argsort(self._cell, kind="stable")  # rows grouped by (pose, target)
-        cells = self._cell[self._by_cell]
-        self._cell_starts = np.flatnonzero(np.diff(cells, prepend=-1))
-        self._cells_seen = cells[self._cell_starts]
         self.target_rows = [np.flatnonzero(self.target == j) for j in range(nt)]
         self._plans = {}
         self._cache = None
@@ -552,8 +549,8 @@ class Problem:
 
     def _cell_sums(self, X: np.ndarray) -> np.ndarray:
         """(n_poses, n_targets, d): sums of the row quantities X (m, d) over the rows of each (pose, target)."""
-        S = np.zeros((self.n_poses * len(self.ps.targets), X.shape[1]))
-        S[self._cells_seen] = np.add.reduceat(np.take(X, self._by_cell, axis=0), self._cell_starts, axis=0)
+        n = self.n_poses * len(self.ps.targets)  # (a column at a time, the rows added in their order)
+        S = np.stack([np.bincount(self._cell, x, minlength=n) for x in X.T], axis=-1)
         return S.reshape(self.n_poses, len(self.ps.targets), X.shape[1])
 
     def _flange(self, state: State, jacobian: bool):
