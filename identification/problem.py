@@ -253,12 +253,13 @@ class Evaluation:
         if self._F is not None or not np.all((source >= nk) & (source < nk + 6)):
             return np.take(self.F if poses is None else self.F[poses], source, axis=2)
         if self._base is None:  # every pose's, once per evaluation
-            Rt = np.swapaxes(self.R_f, 1, 2)
+            n, Rt = len(self.R_f), np.swapaxes(self.R_f, 1, 2)
             Wb = _rpy_rates(np.asarray(self.state.x, dtype=float)[self.problem.ps.base][3:])
-            self._base = np.zeros((len(Rt), 6, 6))
-            self._base[:, :3, :3] = Rt @ self.R_b.T
-            self._base[:, :3, 3:] = -Rt @ (_skew(self.p_f) @ Wb)
-            self._base[:, 3:, 3:] = Rt @ Wb
+            rows = Rt.reshape(3 * n, 3)  # every pose's R_k^T stacked: a product with one matrix is one product
+            self._base = np.zeros((n, 6, 6))
+            self._base[:, :3, :3] = (rows @ self.R_b.T).reshape(n, 3, 3)
+            self._base[:, :3, 3:] = -Rt @ (_skew(self.p_f).reshape(3 * n, 3) @ Wb).reshape(n, 3, 3)
+            self._base[:, 3:, 3:] = (rows @ Wb).reshape(n, 3, 3)
         return (self._base if poses is None else self._base[poses])[:, :, source - nk]
 
     def _cell_sums(self) -> np.ndarray:
@@ -629,7 +630,8 @@ class Problem:
         """Each row's target position c (m, 3) and, with ``rotations``, rotation B (m, 3, 3) in the robot base
         frame, from the flange rotations R (n_poses, 3, 3) and positions p (n_poses, 3): computed for each
         (pose, target), then taken for each row."""
-        C = p[:, None, :] + (R @ self._target_positions(state).T).transpose(0, 2, 1)
+        nt = len(self.ps.targets)  # R t_j of every pose and target: one product of the stacked rotations' rows
+        C = p[:, None, :] + (R.reshape(-1, 3) @ self._target_positions(state).T).reshape(-1, 3, nt).transpose(0, 2, 1)
         c = np.take(C.reshape(-1, 3), self._cell, axis=0)
         if not rotations:
             return c, None
