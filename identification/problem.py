@@ -38,10 +38,13 @@ def configurations(q: np.ndarray, revolute: np.ndarray) -> np.ndarray:
     x = np.asarray(q, dtype=float) / np.where(revolute, REPEAT_RAD, REPEAT_M)
     if len(x) < 2:
         return np.zeros(len(x), dtype=int)
-    order = np.lexsort(x.T)  # identical rows made one first
-    s = x[order]
-    exact = np.empty(len(x), dtype=int)
-    exact[order] = np.cumsum(np.r_[True, np.any(s[1:] != s[:-1], axis=1)]) - 1
+    if np.all(np.diff(np.sort(x[:, 0])) != 0):  # no value of a joint repeated: no row is another's copy
+        exact = np.arange(len(x))
+    else:  # identical rows made one first
+        order = np.lexsort(x.T)
+        s = x[order]
+        exact = np.empty(len(x), dtype=int)
+        exact[order] = np.cumsum(np.r_[True, np.any(s[1:] != s[:-1], axis=1)]) - 1
     _, first = np.unique(exact, return_index=True)  # each distinct posture's first row
     lead = np.arange(len(first))
     u = x[first]
