@@ -19,7 +19,8 @@ from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
                                      resolve_model_path)
 from calib.tables import (MAX_DISTANCE, MAX_JOINT, check_limits, check_pose_joints, check_unique, degrees_hint,
-                          numeric_column, positions, radians_hint, read_joints, read_table, require_columns, text_column)
+                          numeric_column, positions, radians_hint, read_joints, read_table, require_columns,
+                          text_column)
 from calib.units import ANGLE, LENGTH, joint_factors
 from identification.parameters import parameter_set
 from identification.problem import Data
