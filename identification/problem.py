@@ -38,7 +38,7 @@ def configurations(q: np.ndarray, revolute: np.ndarray) -> np.ndarray:
     x = np.asarray(q, dtype=float) / np.where(revolute, REPEAT_RAD, REPEAT_M)
     if len(x) < 2:
         return np.zeros(len(x), dtype=int)
-    if np.all(np.diff(np.sort(x[:, 0])) != 0):  # no value of a joint repeated: no row is another's copy
+    if np.all(np.diff(np.sort(x[:, 0])) != 0):  # no value of the first joint repeated: no row is another's copy
         exact = np.arange(len(x))
     else:  # identical rows made one first
         order = np.lexsort(x.T)
@@ -281,7 +281,8 @@ class Evaluation:
                 X[:, 5:8] = self.wa[:, None] * r[:, 3:]
             S = pb._cell_sums(X)
             # rows: (R_k^T R_b^T v)^T, the product with R_b one for every (pose, target)
-            S[:, :, 1:4] = (S[:, :, 1:4].reshape(-1, 3) @ self.R_b).reshape(pb.n_poses, -1, 3) @ self.R_f
+            nt = S.shape[1]
+            S[:, :, 1:4] = (S[:, :, 1:4].reshape(-1, 3) @ self.R_b).reshape(pb.n_poses, nt, 3) @ self.R_f
             if pb.six_dof:
                 S[:, :, 5:8] = (S[:, :, None, 5:8] @ self.Rt.transpose(0, 2, 1))[:, :, 0]  # (Rt_j v)^T
             self._sums = S
@@ -393,7 +394,7 @@ class Evaluation:
         n = F.shape[2]
         a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
         out = []
-        for f in np.reshape(factor, (-1, len(a))):
+        for f in np.atleast_2d(factor):  # (F, n_poses)
             fa = a * f[:, None, None]
             A = np.zeros((n + 3 * nt, n + 3 * nt))
             A[:n, :n] = fa.reshape(3 * len(fa), n).T @ a.reshape(3 * len(a), n)  # n may be 0: targets only

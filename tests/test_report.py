@@ -511,3 +511,21 @@ def test_the_registration_level_claims_no_improvement_and_a_selection_names_the_
     assert comp.selection is not None
     n = len(comp.selection["kept"]) + len(comp.selection["fixed"])
     assert f"of {n} kinematic and compliance parameters estimated" in build(comp)["report.md"]
+
+
+def test_a_figure_that_cannot_be_drawn_in_the_command_process_is_one_line_too(out, tmp_path, capsys, monkeypatch):
+    """Where the figures are drawn in the command's own process (one CPU, no fork), a figure that fails is the
+    same one-line error as from the workers (sweep 25N: matplotlib's exception came up raw there)."""
+    import json
+
+    import calib.report.drawing as drawing
+
+    monkeypatch.setattr(drawing, "_forks_in_parallel", lambda: False)
+    copy = tmp_path / "cal"
+    shutil.copytree(out, copy)
+    d = json.loads((copy / "result.json").read_text())
+    d["selection"]["path"][1]["cv_se_mm"] = 1e308
+    (copy / "result.json").write_text(json.dumps(d))
+    assert main(["report", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "figure 'selection' cannot be drawn" in err, err

@@ -44,10 +44,28 @@ def _figures():
             os.environ["MPLBACKEND"] = saved
 
 
+class FigureError(RuntimeError):
+    """A figure the drawing process failed to draw: ``name``, and ``reason`` (the error's last line); the message
+    holds the worker's whole traceback."""
+
+    def __init__(self, name: str, trace: str):
+        lines = trace.strip().splitlines()
+        self.name, self.reason = name, lines[-1] if lines else "no message"
+        super().__init__(f"drawing figure {name!r} failed:\n{trace}")
+
+
 def _draw(function: str, args: tuple) -> bytes:
     with warnings.catch_warnings():  # matplotlib's RuntimeWarnings are no message of the command's (one line on
         warnings.simplefilter("ignore")  # stderr for an error): a figure that cannot be drawn fails, and says why
         return getattr(_figures(), function)(*args)
+
+
+def _draw_here(name: str, job: tuple) -> bytes:
+    """:func:`_draw` in this process, a failure a :class:`FigureError` as from the workers."""
+    try:
+        return _draw(*job)
+    except Exception:  # noqa: BLE001 - whatever matplotlib raises: the figure named, the reason said
+        raise FigureError(name, traceback.format_exc()) from None
 
 
 def _forks_in_parallel() -> bool:
@@ -112,16 +130,6 @@ def _serve(conn, workers: int, parents) -> None:
         pass
 
 
-class FigureError(RuntimeError):
-    """A figure the drawing process failed to draw: ``name``, and ``reason`` (the error's last line); the message
-    holds the worker's whole traceback."""
-
-    def __init__(self, name: str, trace: str):
-        lines = trace.strip().splitlines()
-        self.name, self.reason = name, lines[-1] if lines else "no message"
-        super().__init__(f"drawing figure {name!r} failed:\n{trace}")
-
-
 class Drawers:
     """The figure workers of one command (``workers`` of them at drawing time, one before), started when made
     (or none where they cannot run in parallel); a context manager: left normally, the worker finishes; left
@@ -144,7 +152,7 @@ class Drawers:
         time), else drawn in this process when that function is called."""
         names = list(jobs)
         if self._process is None:
-            return lambda: {name: _draw(*jobs[name]) for name in names}
+            return lambda: {name: _draw_here(name, jobs[name]) for name in names}
         if self._pending is not None:
             raise RuntimeError("Drawers.submit: the figures submitted before were not collected")
         # sent by a thread: the pipe holds 64 KB, and a worker still loading matplotlib reads nothing yet
