@@ -529,3 +529,16 @@ def test_a_figure_that_cannot_be_drawn_in_the_command_process_is_one_line_too(ou
     assert main(["report", str(copy)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "figure 'selection' cannot be drawn" in err, err
+
+
+def test_the_drawing_worker_runs_below_the_command():
+    """The worker imports matplotlib while the command fits: niced, so that a busy machine's CPU goes to the fit
+    first (at the same priority the fit's solve_s doubled beside one competing process on 2 cores)."""
+    import os
+
+    from calib.report.drawing import NICE, Drawers
+
+    with Drawers(parallel=True) as workers:
+        workers.render({"blank": ("empty", ())})  # drawn: the worker is past its start
+        worker = os.getpriority(os.PRIO_PROCESS, workers._process.pid)
+    assert worker == min(os.getpriority(os.PRIO_PROCESS, 0) + NICE, 19)

@@ -2,7 +2,8 @@
 
 Drawing is most of a report's time, and importing matplotlib is most of a command's start-up. Where the
 platform forks and two CPUs are ours, :class:`Drawers` forks one worker when made: it imports matplotlib and
-draws a first figure (the fonts) on the CPU the command leaves free while the command reads its data and fits.
+draws a first figure (the fonts) on the CPU the command leaves free while the command reads its data and fits
+(at a lower priority, ``NICE``, so that on a busy machine it takes none of the fit's).
 When the figures are asked for, that warm worker forks the others, which start with matplotlib loaded, and
 they draw side by side, each taking the next figure as it finishes one, while the command goes on
 (:meth:`Drawers.submit`: it writes its other files meanwhile). (Two workers importing matplotlib
@@ -42,6 +43,13 @@ def _figures():
     finally:
         if saved is not None:
             os.environ["MPLBACKEND"] = saved
+
+
+#: The drawing worker's (and its forks') niceness above the command's: it imports matplotlib while the command
+#: fits, on the CPU the fit leaves free. With one competing CPU-bound process on 2 cores, 12 runs each, the fit's
+#: solve_s at 1 000 poses: 51-124 ms at the same priority, 45-100 at +5, 47-58 at +10, against 48-54 quiet; the
+#: price, the figures drawn after the fit slower there: the command 2.0-2.3 s, 2.5-2.6, 2.7-2.9 (quiet: 1.5-1.6).
+NICE = 10
 
 
 class FigureError(RuntimeError):
@@ -122,6 +130,7 @@ def _serve(conn, workers: int, parents) -> None:
     forks of itself) and sent back, until None, or until the command is gone (killed: ``parents``, its end of
     the pipe the fork copied, is closed here, so that its death ends the pipe)."""
     parents.close()
+    os.nice(NICE)  # below the fit it overlaps: on a busy machine the fit keeps its core
     _figures().empty()
     try:
         while (jobs := conn.recv()) is not None:
