@@ -17,8 +17,11 @@
      "outlier_threshold" (robust sigmas; null with --keep-outliers; absent before it was written),
      "instrument_sigma_mm" (the calibration rows' median sigma), "validation_sigma_mm" (the validation rows';
      null without them; absent before it was written), "pose_noise": null or {"within", "shared", "within_mm",
-     "shared_mm", "rows", "poses"} (sets with several rows per pose, targets or samples: the error the rows of a
-     pose share and the rest, unit weight and mm; the covariance then allows for the shared part)}, "solver":
+     "shared_mm", "rows", "poses", "joints_rad", "joints_deg" (absent before they were written)} (sets with several
+     rows per pose, targets or samples: the error the rows of a pose share and the rest, unit weight and mm; where
+     a pose's rows see several targets or orientations, the robot's joint jitter from pose to pose split off the
+     shared part, 1 sigma per revolute joint, 0 when none is found; the covariance then allows for the shared
+     part and the jitter)}, "solver":
      {"iterations",
      "status", "message", "cost_initial", "cost_final",
      "compiled", "before": {"iterations", "status", "cost_final"}}, "timing": {"build_s", "solve_s"},

@@ -4,11 +4,12 @@ noiseless hidden poses. Two questions:
 
 - ``--study covariance``: does the covariance describe the error of hidden poses? The RMS actual error over the
   RMS predicted by the covariance, for the covariance that allows for the error a pose's rows share
-  (identification.solver.PoseNoise, the default) and for ``sigma_hat^2 (J^T J)^-1`` (every row counted as
+  (identification.solver.PoseNoise, the default: a shift, the rows' own error and the joints' jitter), for the
+  same with the two-component split (shift and own) and for ``sigma_hat^2 (J^T J)^-1`` (every row counted as
   independent). 1.0 is a covariance that tells the truth; above 1, it claims too much.
 - ``--study gls``: would weighting the fit by that model help? The efficient fit whitens each pose's residuals:
-  the pose-mean part of its rows (variance s^2 + n_k t^2) is scaled by s / sqrt(s^2 + n_k t^2) against the rest
-  (variance s^2). That fit is made by Gauss-Newton steps on the whitened residuals from the default fit's
+  the pose-mean part of its rows (variance s^2 + n_k t^2, the two-component split) is scaled by
+  s / sqrt(s^2 + n_k t^2) against the rest (variance s^2). That fit is made by Gauss-Newton steps on the whitened residuals from the default fit's
   solution (with its s and t, on its estimated parameters); both fits are scored by the RMS error of the hidden
   poses (mm). A study, not the toolkit's fit.
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -34,6 +36,7 @@ from calib.virtual_cell import PRESETS, make_cell, measure, random_poses  # noqa
 from identification.flange import flange_functions  # noqa: E402
 from identification.parameters import free_mask, parameter_set  # noqa: E402
 from identification.problem import Data, Problem, State  # noqa: E402
+from identification import solver  # noqa: E402
 from identification.solver import identify  # noqa: E402
 
 
@@ -57,12 +60,26 @@ def hidden(cell, fit, pb, fun, seed: int) -> tuple[float, float]:
     return validation_errors(cell, fit, pb.ps, fun, 300, np.random.default_rng(seed + 1000))
 
 
-def covariance_ratios(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float]:
-    """(split, independent): RMS actual / RMS predicted error of hidden poses for one virtual calibration."""
+@contextmanager
+def two_components():
+    """The pose noise split into the shift and the rows' own error only (the joints' jitter not split off)."""
+    split, solver._joint_split = solver._joint_split, lambda *args: None
+    try:
+        yield
+    finally:
+        solver._joint_split = split
+
+
+def covariance_ratios(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float, float]:
+    """(three components, two, independent): RMS actual / RMS predicted error of hidden poses for one virtual
+    calibration, with its covariance (the joints' jitter split off where the rows allow), with the two-component
+    split alone (shift and own; the joint split switched off) and with every row independent."""
     cell, pb, fit = virtual_calibration(model_name, samples, jitter, seed, fun)
     A = pb.evaluate(fit.state, fit.weights).normal_equations(fit.estimated)[0]
     naive = replace(fit, cov=fit.sigma_hat ** 2 * np.linalg.inv(A))
-    return tuple(float(np.sqrt(a / p)) for a, p in (hidden(cell, f, pb, fun, seed) for f in (fit, naive)))
+    with two_components():
+        two = replace(fit, cov=solver.covariance(pb, fit.state, fit.estimated, fit.weights)[0])
+    return tuple(float(np.sqrt(a / p)) for a, p in (hidden(cell, f, pb, fun, seed) for f in (fit, two, naive)))
 
 
 def whitened(pb: Problem, state: State, est: np.ndarray, s: float, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -90,8 +107,9 @@ def gls(pb: Problem, fit, steps: int = 6) -> State:
 
 
 def gls_errors(model_name: str, samples: int, jitter: float, seed: int, fun) -> tuple[float, float]:
-    """(default, whitened): RMS error (mm) of the hidden poses."""
-    cell, pb, fit = virtual_calibration(model_name, samples, jitter, seed, fun, outlier_threshold=None)
+    """(default, whitened): RMS error (mm) of the hidden poses (the whitening by the two-component split)."""
+    with two_components():
+        cell, pb, fit = virtual_calibration(model_name, samples, jitter, seed, fun, outlier_threshold=None)
     return tuple(float(np.sqrt(hidden(cell, replace(fit, state=st), pb, fun, seed)[0]) * 1e3)
                  for st in (fit.state, gls(pb, fit)))
 
@@ -102,7 +120,7 @@ STUDIES = {  # study: (function, cases (readings per target, jitter rad), title,
                    "Pose noise: does the covariance describe hidden poses?",
                    "RMS actual / RMS predicted error (1.0: the covariance tells the truth; above 1 it claims "
                    "too much)",
-                   "allowing for the shared error | every row independent |", "pose_noise.md"),
+                   "shift, own and joints (the default) | shift and own | every row independent |", "pose_noise.md"),
     "gls": (gls_errors, [(1, 0.0), (1, 1e-5), (1, 6e-5), (5, 6e-5), (1, 2e-4), (5, 2e-4)],
             "Pose noise in the fit: whitened (feasible GLS) against the default fit", "RMS error (mm)",
             "default fit, mm | whitened fit, mm | whitened / default |", "pose_gls.md"),

@@ -21,6 +21,8 @@ import numpy as np
 
 from calib.errors import FitError
 from identification.identifiability import Identifiability, analyse
+from identification.joint_noise import CHUNK_POSES, JitterSums, jitter_columns, jitter_sums, moment_rows
+from identification.joint_noise import solve as joint_solve
 from identification.problem import Problem, State
 from identification.robust import robust_start, weighted_median
 from identification.start import initial_state
@@ -215,12 +217,15 @@ class PoseNoise:
     its targets with it), which more rows per pose do not average out; and ``within``, the rest (the
     instrument's noise, the parts of the pose's error that differ between its targets). The shared part is one
     vector per pose in the rows' residual frames: a translation for position rows; for 6-DoF rows of several
-    targets, whose orientation residuals are each in its target's frame, an approximation."""
+    targets, whose orientation residuals are each in its target's frame, an approximation. Where a pose's rows
+    see several targets or orientations, a third component may be split off the two: ``joints``, the robot's
+    joint jitter from pose to pose (:mod:`identification.joint_noise`), which moves each target its own way."""
 
     within: float
     shared: float
     rows: int  # the rows at poses with more than one
     poses: int
+    joints: float = 0.0  # rad: the joint jitter per revolute joint (identification.joint_noise), 0 when not split
 
 
 CHUNK_ROWS = 20000  # Jacobian rows formed at once for the pose groups' sums
@@ -252,9 +257,10 @@ def _pose_sums_by_rows(problem: Problem, ev, estimated: np.ndarray, rows: np.nda
 
 
 def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss: float, m: int):
-    """(PoseNoise, Q) when some pose has more than one row of nonzero weight, else (None, None); a pose here is a
+    """(PoseNoise, C) when some pose has more than one row of nonzero weight, else (None, None); a pose here is a
     configuration (:meth:`~identification.problem.Problem.pose_groups`: readings of a posture whose joints
-    differ by a hair share its error too).
+    differ by a hair share its error too). C = J^T V J: the covariance V of the errors the rows of a pose share,
+    as the estimates see it (``t^2 Q``, and ``+ tau^2 G`` with the joints' component, :func:`_joint_split`).
 
     Row errors ``e_i = u_k + eps_i`` in unit weight: u_k shared by the rows of pose k (variance t^2 per
     coordinate), eps_i their own (s^2). With K_k the sum of pose k's Jacobian rows, ``Q = sum_k K_k^T K_k`` and
@@ -284,11 +290,52 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
         return None, None
     if not (np.isfinite(s2) and np.isfinite(t2)) or M[1, 1] <= 0:
         return None, None
+    split = _joint_split(problem, ev, estimated, A, Q, Qn, M, np.array([W, rss]), rows, starts)
+    if split is not None:
+        (s2, t2, tau2), G = split
+        return (PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts), float(np.sqrt(tau2))),
+                t2 * Q + tau2 * G)
     if t2 < 0:  # no shared error: every coordinate its own
         s2, t2 = rss / (m - k), 0.0
     elif s2 < 0:  # all of it shared
         s2, t2 = 0.0, rss / M[1, 1]
-    return PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts)), Q
+    return PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts)), t2 * Q
+
+
+def _joint_split(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, Q: np.ndarray, Qn: np.ndarray,
+                 M: np.ndarray, y: np.ndarray, rows: np.ndarray, starts: np.ndarray):
+    """((s^2, t^2, tau^2), G) of the three-component split (:mod:`identification.joint_noise`) when the chain
+    has revolute joints, some pose's rows see two targets or orientations (else a joint's jitter is one more
+    shift) and the joint component comes out positive; None otherwise. M, y: the two-component moments (W,
+    RSS); rows, starts: :meth:`~identification.problem.Problem.pose_groups`."""
+    joints = jitter_columns(problem.chain)
+    t = problem.target[rows]
+    if not len(joints) or not (problem.six_dof or np.any(np.maximum.reduceat(t, starts) > np.minimum.reduceat(t, starts))):
+        return None
+    A_inv = np.linalg.inv(A)
+    if problem.six_dof or problem.merges_poses:
+        every, first = problem.pose_groups(ev.weights, single=True)
+        sums = jitter_sums(ev.jacobian_rows, ev.r.reshape(problem.m, problem.n_res), every, first, estimated,
+                           joints, problem.n_res, A_inv)
+    else:  # each configuration one pose: from the sums per (pose, target)
+        sums = _jitter_sums_of_cells(problem, ev, estimated, joints, A_inv)
+    M3 = moment_rows(sums, A, Q, Qn)
+    M3[:2, :2] = M
+    theta = joint_solve(M3, np.append(y, sums.form))
+    return None if theta is None else (theta, sums.G)
+
+
+def _jitter_sums_of_cells(problem: Problem, ev, estimated: np.ndarray, joints: np.ndarray,
+                          A_inv: np.ndarray) -> JitterSums:
+    """:class:`~identification.joint_noise.JitterSums` of a set of position rows from the sums per (pose, target)
+    (:meth:`~identification.problem.Evaluation.joint_blocks`), a chunk of poses at a time."""
+    n = np.bincount(problem.pose[ev.weights > 0], minlength=problem.n_poses).astype(float)
+    total = None
+    for lo in range(0, problem.n_poses, CHUNK_POSES):
+        at = slice(lo, lo + CHUNK_POSES)
+        part = JitterSums.of(*ev.joint_blocks(estimated, joints, at), n[at], A_inv)
+        total = part if total is None else total + part
+    return total
 
 
 def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=None,
@@ -299,9 +346,10 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     prior rows keep their stated sigmas: ``cov = (J_d^T J_d / sigma_hat^2 + J_p^T J_p)^-1``. When poses have
     several rows (targets, samples), the rows of a pose share its error, and counting them as independent makes
     the estimates look up to sqrt(rows per pose) times better than they are: the residuals are split
-    (:class:`PoseNoise`, s within, t shared) and the covariance is that of the least-squares estimate under that
-    error model, ``H^-1 (H + t^2 / s^4 Q) H^-1`` with ``H = J_d^T J_d / s^2 + J_p^T J_p`` (s^2 A^-1 + t^2 A^-1 Q
-    A^-1 without priors; rows given twice, s = 0, count once); ``pose_noise`` is None otherwise.
+    (:class:`PoseNoise`, s within, t shared, tau the joints') and the covariance is that of the least-squares
+    estimate under that error model, ``H^-1 (H + (t^2 Q + tau^2 G) / s^4) H^-1`` with ``H = J_d^T J_d / s^2 +
+    J_p^T J_p`` (s^2 A^-1 + A^-1 (t^2 Q + tau^2 G) A^-1 without priors; rows given twice, s = 0, count once);
+    ``pose_noise`` is None otherwise.
     """
     weights = problem.row_weights(weights)
     ev = problem.evaluate(state, weights, jacobian=problem.moves_joints(estimated))
@@ -313,14 +361,14 @@ def covariance(problem: Problem, state: State, estimated: np.ndarray, weights=No
     _, Jp = prior_rows(state.x, np.asarray(estimated, dtype=int), priors)
     P = Jp.T @ Jp
     try:
-        noise, Q = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
+        noise, C = _pose_noise(problem, ev, np.asarray(estimated, dtype=int), info, rss, m) if dof > 0 else (None, None)
         if noise is None:  # (A / s^2 + P)^-1 multiplied through by s^2: exact rows (s = 0) give 0, not NaN
             s2 = sigma_hat ** 2 if dof > 0 else 1.0
             cov = s2 * np.linalg.inv(info + s2 * P)
         else:  # H^-1 (...) H^-1 multiplied through by s^4: no division by s
             s2 = noise.within ** 2
             H_inv = np.linalg.inv(info + s2 * P)
-            cov = H_inv @ (s2 * info + s2 ** 2 * P + noise.shared ** 2 * Q) @ H_inv
+            cov = H_inv @ (s2 * info + s2 ** 2 * P + C) @ H_inv
             cov = 0.5 * (cov + cov.T)
     except np.linalg.LinAlgError:
         raise FitError("the information matrix of the estimated parameters is singular at the solution "

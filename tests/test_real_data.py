@@ -133,13 +133,15 @@ def test_ur5_held_out_poses(tmp_path):
 
     factor = verdict(r.headline, "validation", r.instrument["sigma_mm"], None, r.validation_without_flagged)[0]
     assert improvement_text(r, factor) == "1.00x better (validation, every row); 4.03x better without the flagged rows"
-    # the readings share 0.108 mm per pose that no covariance term describes: far fewer than 95 % of the
-    # validation errors inside the predicted bound, said (sweep 8; regression pin)
     # judged without pose 18's 6 rows, condemned as inconsistent measurements (sweep 24B: they counted)
     p = r.prediction
     assert p["consistent_rows"] == 35 and p["consistent_within_95"] > p["validation_within_95"]
-    assert any(f"only {p['consistent_within_95']:.0%} of the 35 validation errors (the 6 flagged as inconsistent "
-               f"measurements left out)" in x for x in r.reasons), r.reasons
+    # regression pin: 24 of those 35 errors inside the predicted 95 % bound, the robot's joint jitter allowed for
+    # (0.009 deg per joint; before, 18 of 35 and said: sweep 8); 5 of their 8 configurations, a share a correct
+    # uncertainty gives with p = 0.006, above COVERAGE_P: not said
+    assert p["consistent_within_95"] == pytest.approx(24 / 35)
+    assert r.statistics["pose_noise"]["joints_deg"] == pytest.approx(0.00898, abs=5e-5)  # regression pin
+    assert not any("inside the predicted 95 % bound" in x for x in r.reasons), r.reasons
 
 
 @pytest.fixture(scope="module")

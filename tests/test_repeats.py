@@ -45,7 +45,7 @@ def test_repeated_samples_predict_the_actual_error(model_name):
     rep = fit.pose_noise
     assert rep is not None and rep.poses == 40 and rep.rows == 40 * 3 * SAMPLES
     assert 0.85 < rep.within < 1.15  # the tracker's noise, as declared
-    assert rep.shared > 2.0  # the jitter the samples share
+    assert rep.shared > 2.0 or rep.joints > 0.5 * JITTER  # the jitter the samples share: a shift, or the joints'
     actual, predicted = validation_errors(cell, fit, ps, fun, 300, rng)
     assert 0.8 <= np.sqrt(actual / predicted) <= 1.25, np.sqrt(actual / predicted)
     # counted as independent rows (sigma_hat^2 (J^T J)^-1), the same fit claims to be much better than it is

@@ -323,6 +323,9 @@ def test_the_coverage_test_counts_poses_not_rows():
     assert coverage_warning(0.88, 300, 20) is None
     assert coverage_warning(0.88, 300, 300) is not None
     assert "only 44% of the 41 validation errors" in coverage_warning(0.44, 41, 14)
+    # the rows judged without those flagged as inconsistent measurements say so (sweep 24B)
+    assert "of the 35 validation errors (the 6 flagged as inconsistent measurements left out)" in \
+        coverage_warning(18 / 35, 35, 8, 6)
 
 
 def test_a_validation_recorded_anew_is_failed_with_the_way_to_say_so(base, tmp_path):

@@ -340,10 +340,13 @@ def build(result: CalibrationResult, iso: dict | None = None, png: dict | None =
              ["level", result.level], ["improvement factor", improvement_text(result, factor)]]
     noise = result.statistics.get("pose_noise")
     if noise:
+        jitter = noise.get("joints_deg") or 0.0  # absent from a result.json written before it was
+        joints = (f", and the robot's joints land {jitter:.2g} deg off from pose to pose (1 sigma per joint: "
+                  f"its repeatability, which moves each target its own way)" if jitter > 0 else "")
         facts.append(["noise", f"the rows of a pose share {noise['shared_mm']:.3g} mm of error (the robot's "
                       f"repeatability, errors the model lacks) and scatter {noise['within_mm']:.3g} mm about it "
-                      f"(1 sigma per coordinate, {noise['poses']} poses with several rows); the uncertainties allow "
-                      f"for both"])
+                      f"(1 sigma per coordinate, {noise['poses']} poses with several rows){joints}; the "
+                      f"uncertainties allow for {'all three' if joints else 'both'}"])
     h.append(_table(["", ""], facts, "facts"))
     header = ["set", "", "RMS mm", "mean mm", "p95 mm", "max mm", "n"]
     h.append(_table(header, summary_rows(result), "summary"))

@@ -27,7 +27,7 @@ from calib.report.drawing import Drawers
 from calib.result import (INCONSISTENT, MODEL_ERRS, MODEL_WORD, AngleStats, BeforeAfter, CalibrationResult, ErrorStats,
                           FlaggedRow, IdentifiabilitySummary,
                           ParameterRow, RowErrors, json_text, residuals_csv, result_json)
-from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN, with_parameters
+from calib.robots.chain import FAR_FROM_MODEL, FAR_FROM_MODEL_TURN, parameter_names, with_parameters
 from calib.robots.model import RobotModel
 from calib.robots.model_file import model_to_toml
 from calib.virtual_cell import COMPENSATED
@@ -36,6 +36,7 @@ from calib.workflows.iso import identification_iso
 from calib.workflows.predict import Covariance, accuracy_map, model_check, prediction_covariances
 from identification.flange import flange_functions
 from identification.identifiability import correlated_pairs, correlation
+from identification.joint_noise import jitter_columns
 from identification.observability import criteria
 from identification.parameters import LEVELS, ParameterSet, free_mask, parameter_set
 from identification.problem import Problem, State, configurations, repeat_shares
@@ -372,7 +373,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
                      _selection_json(selection), full, threshold)
     cov = Covariance(tuple(result.correlation_names), after.cov)
     if mset.validation is not None:
-        result = replace(result, prediction=_prediction_check(mset, result, cov, _noise_scale(after)))
+        jitter = 0.0 if after.pose_noise is None else after.pose_noise.joints
+        result = replace(result, prediction=_prediction_check(mset, result, cov, _noise_scale(after), jitter))
     first = targets[0]
     result = replace(result, accuracy_map=accuracy_map(
         calibrated, cov, np.unique(meas.q[meas.target == first], axis=0), first,
@@ -494,23 +496,31 @@ def _noise_scale(fit: Fit) -> float:
     return fit.sigma_hat
 
 
-def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, scale: float) -> dict:
+def _prediction_check(mset: MeasurementSet, result: CalibrationResult, cov: Covariance, scale: float,
+                      jitter: float = 0.0) -> dict:
     """The predicted uncertainty checked on the validation rows: the share of their errors inside the 95 %
     ellipsoid of the model's covariance plus the noise of a row (the declared sigma, times ``scale``
-    (:func:`_noise_scale`) where the fit says it is too small), and the predicted against the actual RMS error;
-    every row, and where some are flagged as inconsistent measurements (errors of the measurement, which no
-    model uncertainty is to describe), the share and the error of the others too."""
+    (:func:`_noise_scale`) where the fit says it is too small, and the robot's joint ``jitter``, rad per joint,
+    where the fit found one: :class:`identification.solver.PoseNoise`), and the predicted against the actual RMS
+    error; every row, and where some are flagged as inconsistent measurements (errors of the measurement, which
+    no model uncertainty is to describe), the share and the error of the others too."""
     val = mset.validation
     model = replace(result.model, targets={**mset.model.targets, **result.model.targets})
     C = prediction_covariances(model, cov, val.q, val.target)
+    jitter_cov = 0.0
+    if jitter > 0:  # a new measurement's joints land off by it: its targets move along the joints' directions
+        names = tuple(np.array(parameter_names(model.chain))[jitter_columns(model.chain)])
+        jitter_cov = prediction_covariances(model, Covariance(names, jitter ** 2 * np.eye(len(names))), val.q,
+                                            val.target)
     noise = val.sigma * max(1.0, scale if np.isfinite(scale) else 1.0)
     v = result.rows["validation"]
     err = v.after
-    inside = within_bound(err, C, noise)
+    inside = within_bound(err, C + jitter_cov, noise)
     rms = lambda e: float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))) * 1e3)  # noqa: E731
+    spread = np.einsum("mii->m", C + jitter_cov) + 3 * noise ** 2
     out = {"noise_sigma_mm": float(np.median(noise) * 1e3), "validation_within_95": float(inside.mean()),
            "validation_rows": int(len(err)),
-           "validation_predicted_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C) + 3 * noise ** 2)) * 1e3),
+           "validation_predicted_rms_mm": float(np.sqrt(np.mean(spread)) * 1e3),
            "validation_model_sigma_rms_mm": float(np.sqrt(np.mean(np.einsum("mii->m", C))) * 1e3),
            "validation_actual_rms_mm": rms(err)}
     ok = consistent_rows(result)
@@ -544,7 +554,8 @@ def _pose_noise_json(noise, sigma: np.ndarray) -> dict | None:
         return None
     s = float(np.median(sigma) * 1e3)
     return {"within": noise.within, "shared": noise.shared, "within_mm": noise.within * s,
-            "shared_mm": noise.shared * s, "rows": noise.rows, "poses": noise.poses}
+            "shared_mm": noise.shared * s, "rows": noise.rows, "poses": noise.poses,
+            "joints_rad": noise.joints, "joints_deg": float(np.degrees(noise.joints))}
 
 
 def _selection_json(sel) -> dict | None:

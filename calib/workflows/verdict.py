@@ -204,9 +204,12 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
         if noise is not None and noise.within <= SIGMA_HAT_WARN:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma, but the rows of a "
                     f"pose scatter only {noise.within:.3g} times it about their common error: the rest, "
-                    f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate, is shared by a "
-                    f"pose's rows (the robot's repeatability between poses, or errors the model lacks), and more "
-                    f"samples or targets per pose do not average it out; the uncertainties allow for it{AS_NOISE}")
+                    f"{noise.shared * np.median(problem.data.sigma) * 1e3:.3g} mm per coordinate"
+                    + (f" and the joints landing {np.degrees(noise.joints):.2g} deg off (1 sigma per joint)"
+                       if noise.joints > 0 else "")
+                    + f", is shared by a pose's rows (the robot's repeatability between poses, or errors the model "
+                    f"lacks), and more samples or targets per pose do not average it out; the uncertainties allow "
+                    f"for it{AS_NOISE}")
         else:
             text = (f"the residuals{channel} are {s:.3g} times the instrument's declared sigma: more than noise (the "
                     f"robot's repeatability, unmodelled errors, or too small a sigma); "
