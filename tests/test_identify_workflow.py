@@ -172,6 +172,16 @@ def test_few_poses_give_a_poorly_determined_model_not_a_failed_one(tmp_path):
     assert r.status == "warning" and any("fewer than 3 per parameter" in x for x in r.reasons), r.reasons
 
 
+def test_an_offsets_fit_left_above_the_noise_names_the_geometric_level_first(tmp_path):
+    # sweep 31B: an AUBO-i5 (a mass model) fitted at the offsets level to 24 times its sigma was pointed to the
+    # compliance level, two levels on, past the link errors that are there
+    simulate_set("aubo_i5", tmp_path / "s", 40, 10, seed=1)
+    r = calibrate(load_set(tmp_path / "s"), level="offsets")
+    assert r.status == "warning" and 3 < r.statistics["sigma_hat"] < 30
+    assert any("link lengths and twists (--level geometric) may be the unmodelled error" in x for x in r.reasons)
+    assert not any("--level compliance" in x for x in r.reasons), r.reasons
+
+
 def test_an_offsets_fit_of_a_robot_with_link_errors_names_the_level(tmp_path):
     # the default cell's link errors (0.3 mm) are beyond joint zeros: the offsets fit fails, and the first reason
     # is what a geometric fit of the same rows shows, not "is this the robot's data?" (sweep 3)

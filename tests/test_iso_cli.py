@@ -156,6 +156,10 @@ def test_model_gives_the_after_block(sim, tmp_path, capsys):
     assert main(["iso", str(s), "--model", str(sim / "truth.toml")]) == 0
     text = capsys.readouterr().out
     assert "after" in text and "before" in text
+    # sweep 31B: the measured before is in the recordings' frame, the after in the model's: said, with where to
+    # find a before scored in the after's frame
+    note = "before and after are in two frames"
+    assert f"note: {note}" in text and f"**Note**: {note}" in (s / "iso_results" / "iso.md").read_text()
     r = json.loads((s / "iso_results" / "iso.json").read_text())
     after = r["after"]
     assert set(after) == {"pose", "distance"}
@@ -178,6 +182,7 @@ def test_model_that_knows_only_the_nominal_robot_changes_nothing(sim, tmp_path):
     model.write_text(model_to_toml(replace(nominal, targets=targets)))
     s = copy_set(sim, tmp_path / "s")
     assert main(["iso", str(s), "--model", str(model)]) == 0
+    assert "two frames" not in (s / "iso_results" / "iso.md").read_text()  # one frame: the set's
     r = json.loads((s / "iso_results" / "iso.json").read_text())
     for name, row in r["after"]["pose"].items():
         assert row["AP_p"] == pytest.approx(r["pose"][name]["AP_p"], abs=1e-5)

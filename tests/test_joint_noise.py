@@ -145,3 +145,22 @@ def test_sums_per_cell_match_the_rows(drop_target, monkeypatch):
     for f in fields(JitterSums):
         a, b = getattr(by_rows, f.name), getattr(by_cells, f.name)
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9 * np.max(np.abs(a)))
+
+
+def test_a_declared_sigma_far_too_small_is_named_when_the_readings_of_a_pose_scatter(tmp_path):
+    # sweep 31B: a sigma declared 50 times too small failed the fit with "none of the usual mistakes explains
+    # the data ... is this the robot's data and model?", the rows of a pose scattering 47 times it about their
+    # common error (the instrument's own noise: no model moves it)
+    from calib.cli import main
+    from calib.measurements import load_set
+    from calib.workflows.identify import calibrate
+
+    sim = tmp_path / "sim"
+    assert main(["simulate", "ur5", "--out", str(sim), "--poses", "40", "--validation", "10", "--seed", "0"]) == 0
+    cell = (sim / "cell.toml").read_text()
+    lines = [line for line in cell.splitlines() if not line.startswith("sigma_per_m")]
+    (sim / "cell.toml").write_text("\n".join("sigma = 0.0002" if x.startswith("sigma =") else x for x in lines))
+    r = calibrate(load_set(sim), level="geometric", select="none")
+    assert r.status == "failed"
+    assert "is the declared sigma (0.0002 mm) too small? About 0.009" in r.reasons[0], r.reasons
+    assert "or a declared sigma far too small" in r.reasons[1]

@@ -355,6 +355,16 @@ def test_ur5_offsets_level_is_judged_on_its_positions_with_or_without_orientatio
     assert r.status == "failed" and any("this robot's errors are more than its zeros" in x for x in r.reasons)
 
 
+def test_ur5_offsets_level_diagnosis_leaves_out_the_rows_the_fit_excluded(tmp_path):
+    # sweep 31B: with every fourth pose held out, pose 18's six gross rows are calibration rows, excluded by the
+    # fit; the diagnosis fitted every row with them, found no geometric fit explaining the data (and said "as
+    # given, the nominal model registers to 112 mm") where one leaves 6.76 times the sigma
+    r = calibrate(load_set(ur5_set(tmp_path / "u", six_dof=False, every=4)), level="offsets")
+    assert r.status == "failed" and len(r.outliers) == 6
+    assert ("a geometric fit (link lengths and twists too; every row but the 6 the fit excluded, the positions "
+            "only) leaves 6.76 times the declared sigma") in r.reasons[0], r.reasons  # regression pin
+
+
 def test_predicting_a_validation_only_target_says_its_offset_is_not_in_the_covariance(tmp_path, capsys):
     # sweep 11: P4, fitted on test set 1 and now in model.toml, had a sigma leaving out its own offset's
     # uncertainty (0.096 mm, below P1's 0.103 at the same joints), without a word

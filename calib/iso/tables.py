@@ -183,6 +183,21 @@ def tcp_point(model: RobotModel, name: str | None, where: str) -> tuple[str, np.
     return "flange", np.zeros(3)
 
 
+MODEL_FRAME = "the model's [frames] measurement_to_base (its own, identified with its kinematics)"
+
+
+def mixed_frames(results: dict) -> str | None:
+    """The note that the measured "before" and the predicted "after" of ``results`` (iso.json content) are in two
+    frames, when they are and no before in the after's frame is given; None otherwise."""
+    info = results["info"]
+    if "after" not in results or "before_identified_frame" in results or info.get("after_frame") != MODEL_FRAME:
+        return None
+    return (f"before and after are in two frames: the measured before in the recordings' ({info['frame_source']}), "
+            f"the predicted after in the model's own identified measurement_to_base; their ratio counts the frame "
+            f"change too. calib identify of the set also scores the before in the nominal model's identified frame "
+            f"(iso.json before_identified_frame), the same way as the after")
+
+
 def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str, str]:
     """(n, 3) attained positions predicted after calibration (base frame, m), the TCP name used, and the frame
     the attained positions were taken to the base in."""
@@ -199,7 +214,7 @@ def predicted_after(iso: IsoSet, model: RobotModel) -> tuple[np.ndarray, str, st
     predicted = predict_positions(base_model, rec.q, ["__tcp__"] * len(rec.q))
     if iso.frame == "measurement" and model.measurement_to_base is not None:
         attained = apply_transform(invert_transform(model.measurement_to_base), rec.xyz_recorded)
-        frame = "the model's [frames] measurement_to_base (its own, identified with its kinematics)"
+        frame = MODEL_FRAME
     else:
         attained, frame = rec.xyz, f"the recordings' ({iso.frame_source})"
     rms = float(np.sqrt(np.mean(np.sum((attained - predicted) ** 2, axis=1))))
@@ -420,6 +435,8 @@ def format_text(results: dict) -> str:
     lines.append(f"ISO 9283 results of {info['set']} (lengths mm, angles deg; frame: {info['frame_source']})")
     if "after" in results:
         lines.append(f"after = {info['after']}; model {info['model']}, TCP {info['tcp']}")
+    if note := mixed_frames(results):
+        lines.append(f"note: {note}")
     if results.get("status"):
         lines.append(f"status: {results['status'].upper()}")
         lines += [f"  - {r}" for r in results["reasons"]]
@@ -440,6 +457,8 @@ def format_markdown(results: dict) -> str:
              f"frame: {info['frame_source']}."]
     if "after" in results:
         lines += ["", f"*after*: {info['after']} (model `{info['model']}`, TCP {info['tcp']})."]
+    if note := mixed_frames(results):
+        lines += ["", f"**Note**: {note}."]
     if results.get("status"):
         lines += ["", f"**Status: {results['status']}**", ""] + [f"- {r}" for r in results["reasons"]]
     for title, headers, sub, body in tables(results):

@@ -411,7 +411,8 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         s = verdict.worst_channel(fits)[0]
         explained = bool(np.isfinite(s) and s <= verdict.SIGMA_HAT_FAIL)
         angles = fits.get("orientations")
-        reasons = verdict.diagnose(mset, calibrated, level, explained, angles) + reasons  # the likely cause first
+        reasons = verdict.diagnose(mset, calibrated, level, explained, angles, after.weights > 0,
+                                   (s, after.pose_noise)) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
 

@@ -100,7 +100,7 @@ from calib.rigid_body import distance_steps
 from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import (MAX_OUTLIER_SHARE, REDUNDANCY, Fit, identifiability, identify,
+from identification.solver import (MAX_OUTLIER_SHARE, REDUNDANCY, Fit, PoseNoise, identifiability, identify,
                                    kept_rows_per_target)
 
 SIGMA_HAT_WARN = 3.0
@@ -196,9 +196,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                         f"declared sigma, the robot's inaccuracy against its nominal model (nothing is calibrated "
                         f"at this level)")
     elif not np.isfinite(s) or s > SIGMA_HAT_FAIL:
+        noisy = after.pose_noise is not None and after.pose_noise.within > SIGMA_HAT_FAIL  # diagnose() says more
         failed.append(f"the fit does not explain the data: the residuals{channel} are {s:.3g} times the "
                       f"instrument's declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or "
-                      f"column, not noise)")
+                      + ("column, or a declared sigma far too small)" if noisy else "column, not noise)"))
     elif s > SIGMA_HAT_WARN:
         noise = after.pose_noise
         if noise is not None and noise.within <= SIGMA_HAT_WARN:
@@ -215,7 +216,10 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                     f"robot's repeatability, unmodelled errors, or too small a sigma); "
                     + ("uncertainties are scaled by it" if noise is None else "the uncertainties allow for it")
                     + AS_NOISE)
-        if level in ("offsets", "geometric") and has_masses(mset.model):
+        if level == "offsets":  # the next level first: the joint zeros are seldom a robot's only error
+            text += ("; the offsets level estimates the joint zeros only: link lengths and twists (--level "
+                     "geometric) may be the unmodelled error")
+        elif level == "geometric" and has_masses(mset.model):
             text += "; the model has masses: joint compliance (--level compliance) may be the unmodelled error"
         warn.append(text)
     elif s < SIGMA_HAT_LOW:
@@ -646,16 +650,25 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
 
 
 def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
-             orientations: float | None = None) -> list[str]:
+             orientations: float | None = None, kept: np.ndarray | None = None,
+             fit: tuple[float, PoseNoise | None] | None = None) -> list[str]:
     """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`calib.misreadings.readings`)
     of the calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given
     (and less than a robot can be off its model), best first; the same for the validation rows with the calibrated
     ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
-    offsets level, the geometric level's fit when it explains the rows; else a line saying none explains it.
+    offsets level, the geometric level's fit when it explains the rows; where a pose's rows scatter about their
+    common error about as much as they miss the model, and far beyond the declared sigma, the sigma (that scatter
+    is the instrument's own noise, which no model moves); else a line saying none explains it.
     ``orientations``: the fit's orientation sigma_hat (6-DoF rows), for :func:`angle_sigma_hint` (before a misread
-    orientation is suggested).
+    orientation is suggested). kept: (n,) mask of the calibration rows the fit kept (None: every row): the rows it
+    excluded as outliers stay out of these fits too. fit: (sigma_hat, pose noise) of the failed fit.
     Nothing when the nominal model already registers to the noise (no misreading to find); only the misreadings when
     the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say where)."""
+    rows, left_out = "every row", ""
+    if kept is not None and not kept.all() and kept.any():
+        n = int(np.count_nonzero(~kept))
+        rows, left_out = f"every row but the {n} the fit excluded", f", the {n} rows the fit excluded left out"
+        mset = replace(mset, calibration=mset.calibration.subset(kept))
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
@@ -685,8 +698,16 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
         s = _level_sigma_hat(mset, "geometric")
         if s <= SIGMA_HAT_FAIL:
             return [f"the offsets level estimates the joint zeros only; a geometric fit (link lengths and twists "
-                    f"too; every row, the positions only) leaves {s:.3g} times the declared sigma: this robot's "
-                    f"errors are more than its zeros (--level geometric)"]
+                    f"too; {rows}, the positions only) leaves {s:.3g} times the declared sigma: this "
+                    f"robot's errors are more than its zeros (--level geometric)"]
+    if fit is not None and fit[1] is not None and fit[1].within > SIGMA_HAT_FAIL and \
+            fit[1].within >= fit[0] / np.sqrt(2):
+        within, sigma = fit[1].within, float(np.median(cal.sigma))
+        return [f"the rows of a pose scatter {within:.3g} times the declared sigma about their common error, about "
+                f"as much as they miss the model ({fit[0]:.3g} times): that scatter, among the readings of one "
+                f"pose (their shared error taken out), is the instrument's own noise, which no model moves; is the "
+                f"declared sigma "
+                f"({sigma * 1e3:.3g} mm) too small? About {within * sigma * 1e3:.3g} mm would fit"]
     return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns, a reversed "
-            f"joint) explains the data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS): "
-            f"are the rows in order, and is this the robot's data and model?"]
+            f"joint) explains the data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS"
+            f"{left_out}): are the rows in order, and is this the robot's data and model?"]
