@@ -62,17 +62,17 @@ class JitterSums:
            A_inv: np.ndarray) -> JitterSums:
         """The sums over a block of P poses from their X (P, nq, k), Y (P, nq, nq), K (P, d, k), Kq (P, d, nq)
         (the row sums in any frame of the pose's own: only K^T Kq enters), ``Jq_k^T r_k`` v (P, nq), rows n
-        (P,) (0 for a pose without rows of nonzero weight, whose sums are all 0) and A_inv (k, k)."""
+        (P,) (0 for a pose without rows of nonzero weight, whose sums are all 0) and A_inv (k, k); the traces
+        with A^-1 as ``tr(A^-1 sum_k B_k^T C_k) = sum(A^-1 * B^T C)`` of stacked products (C-ordered X and K)."""
         k = X.shape[2]
-        Xf = X.reshape(-1, k)
-        XA = (Xf @ A_inv).reshape(X.shape)
-        T = lambda Z: np.ascontiguousarray(np.swapaxes(Z, 1, 2))  # noqa: E731 - (strided stacks: slow matmul)
-        t = np.einsum("pqc,pcq->p", XA @ T(K), Kq)  # tr(X_k A^-1 K_k^T Kq_k)
+        Xf, Kf = X.reshape(-1, k), K.reshape(-1, k)
+        Z = Kq @ X  # (P, d, k)
+        t = np.sum((Kf @ A_inv).reshape(K.shape) * Z, axis=(1, 2))  # tr(X_k A^-1 K_k^T Kq_k)
         n1 = np.maximum(n, 1)
         kq2 = np.sum(Kq * Kq, axis=(1, 2))
         return cls(Xf.T @ Xf, float(np.einsum("pqq->", Y)), float(kq2.sum()), float(np.sum(Y * Y)),
                    float(np.sum(kq2 / n1)), float(np.sum(v * v)), float(t.sum()),
-                   float(np.einsum("pqr,prq->", XA @ T(X), Y)), float(np.sum(t / n1)))
+                   float(np.sum(A_inv * (Xf.T @ (Y @ X).reshape(-1, k)))), float(np.sum(t / n1)))
 
     def __add__(self, other: JitterSums) -> JitterSums:
         return JitterSums(*(getattr(self, f.name) + getattr(other, f.name) for f in fields(self)))
@@ -106,9 +106,9 @@ def jitter_sums(jacobian_rows, r: np.ndarray, rows: np.ndarray, starts: np.ndarr
         at = starts[a:b] - lo
         sum_rows = lambda X: np.add.reduceat(X, at, axis=0)  # noqa: E731 - per pose
         JqT = np.ascontiguousarray(np.swapaxes(Jq, 1, 2))
-        total += JitterSums.of(sum_rows(JqT @ J), sum_rows(JqT @ Jq),
-                               sum_rows(J), sum_rows(Jq), sum_rows(np.einsum("ica,ic->ia", Jq, rr)),
-                               np.diff(np.append(at, hi - lo)).astype(float), A_inv)
+        total += JitterSums.of(sum_rows(JqT @ J), sum_rows(JqT @ Jq), sum_rows(J), sum_rows(Jq),
+                               sum_rows(np.einsum("ica,ic->ia", Jq, rr)), np.diff(np.append(at, hi - lo)).astype(float),
+                               A_inv)
     return total
 
 

@@ -406,13 +406,14 @@ class Evaluation:
         return np.reshape(out, np.shape(factor)[:-1] + A.shape)
 
     def joint_blocks(self, cols, joints, poses: slice = slice(None)) -> tuple[np.ndarray, ...]:
-        """(X, Y, K, Kq, v) of the ``poses`` for position rows (:class:`identification.joint_noise.JitterSums`):
-        with J_k the pose's weighted Jacobian rows on the columns ``cols`` and Jq_k on the columns ``joints``
-        (kinematic parameter indices), ``X = Jq_k^T J_k`` (P, nq, n), ``Y = Jq_k^T Jq_k`` (P, nq, nq), the row
-        sums K (P, 3, n) and Kq (P, 3, nq) in the flange frame, and ``v = Jq_k^T r_k`` (P, nq); from the sums per
-        (pose, target), as :meth:`normal_equations`: ``X = Fq_k^T [N_k F_k | c2_kj Gamma_j on target j]``,
-        ``K = [H_k^T F_k | c_kj I on target j]``, ``H_k = sum_j c_kj Gamma_j``, ``v = Fq_k^T b_k`` (c, c2: the sums
-        of ws, ws^2 over the cell's rows)."""
+        """(X, Y, K, Kq, v) of the ``poses`` for position rows (:meth:`identification.joint_noise.JitterSums.of`):
+        with J_k the pose's weighted Jacobian rows on the columns ``cols`` (n) and Jq_k on the columns ``joints``
+        (nq kinematic parameter indices), ``X = Jq_k^T J_k`` (P, nq, n), ``Y = Jq_k^T Jq_k`` (P, nq, nq), the sums
+        of the pose's rows K (P, 3, n) of J and Kq (P, 3, nq) of Jq (flange frame), ``v = Jq_k^T r_k`` (P, nq).
+        From the sums per (pose, target), as :meth:`normal_equations`: with ``N_k = sum_j c2_kj Gamma_j
+        Gamma_j^T`` and ``H_k = sum_j c_kj Gamma_j`` (c, c2: the sums of ws, ws^2 over a cell's rows), ``X = (N
+        Fq)^T F`` and ``K = H^T F`` on the twist columns, ``c2_kj Fq^T Gamma_j`` and ``c_kj I`` on target j's,
+        ``v = Fq^T b_k``."""
         pb = self.problem
         nt = len(pb.ps.targets)
         plan, qplan = pb._columns(cols), pb._columns(joints)
@@ -420,22 +421,21 @@ class Evaluation:
         c = pb._cell_sums(self.ws[:, None])[poses, :, 0]
         n_p, G = len(S), self._gamma()
         N = (S[:, :, 0] @ (G @ G.transpose(0, 2, 1)).reshape(nt, 36)).reshape(n_p, 6, 6)
-        H = (c @ G.reshape(nt, 18)).reshape(n_p, 6, 3)
         b = S[:, :, 1:4].reshape(n_p, 3 * nt) @ G.transpose(0, 2, 1).reshape(3 * nt, 6)
         F, Fq = self.twists(plan.twist_source)[poses], self.twists(qplan.twist_source)[poses]
-        FqT = np.ascontiguousarray(np.swapaxes(Fq, 1, 2))  # (a strided stack makes matmul 10x slower)
         n, nq = len(plan.twist), Fq.shape[2]
-        X, K = np.zeros((n_p, nq, n + nt * 3)), np.zeros((n_p, 3, n + nt * 3))  # [twist columns, every target's]
-        X[:, :, :n] = FqT @ (N @ F)
-        X[:, :, n:] = ((FqT.reshape(n_p * nq, 6) @ G.transpose(1, 0, 2).reshape(6, 3 * nt)).reshape(n_p, nq, nt, 3)
-                       * S[:, None, :, 0, None]).reshape(n_p, nq, 3 * nt)
-        HT = np.ascontiguousarray(np.swapaxes(H, 1, 2))
-        K[:, :, :n] = HT @ F
+        NFqT = np.ascontiguousarray(np.swapaxes(N @ Fq, 1, 2))  # (a strided stack makes matmul 10x slower)
+        HT = np.ascontiguousarray(np.swapaxes((c @ G.reshape(nt, 18)).reshape(n_p, 6, 3), 1, 2))
+        X, K = np.empty((n_p, nq, n + 3 * nt)), np.empty((n_p, 3, n + 3 * nt))  # columns [twist, every target's]
+        np.matmul(NFqT, F, out=X[:, :, :n])
+        np.matmul(HT, F, out=K[:, :, :n])
+        FqG = np.swapaxes(Fq, 1, 2).reshape(n_p * nq, 6) @ G.transpose(1, 0, 2).reshape(6, 3 * nt)
+        X[:, :, n:] = (FqG.reshape(n_p, nq, nt, 3) * S[:, None, :, 0, None]).reshape(n_p, nq, 3 * nt)
         K[:, :, n:] = (c[:, None, :, None] * np.eye(3)[None, :, None, :]).reshape(n_p, 3, 3 * nt)
         keep = np.concatenate([np.arange(n), n + plan.target_source])[np.argsort(plan.order)]  # in cols' order
         if not np.array_equal(keep, np.arange(X.shape[2])):  # (the twist columns first, every target: as they are)
-            X, K = X[:, :, keep], K[:, :, keep]
-        return X, FqT @ N @ Fq, K, HT @ Fq, np.einsum("pqa,pa->pq", FqT, b)
+            X, K = np.ascontiguousarray(X[:, :, keep]), np.ascontiguousarray(K[:, :, keep])
+        return X, NFqT @ Fq, K, HT @ Fq, np.einsum("paq,pa->pq", Fq, b)
 
     def jacobian(self) -> np.ndarray:
         """(m * n_res, p) Jacobian of the weighted residuals w.r.t. the full parameter vector (read-only; kept
