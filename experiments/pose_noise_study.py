@@ -9,9 +9,9 @@ noiseless hidden poses. Two questions:
   independent). 1.0 is a covariance that tells the truth; above 1, it claims too much.
 - ``--study gls``: would weighting the fit by that model help? The efficient fit whitens each pose's residuals:
   the pose-mean part of its rows (variance s^2 + n_k t^2, the two-component split) is scaled by
-  s / sqrt(s^2 + n_k t^2) against the rest (variance s^2). That fit is made by Gauss-Newton steps on the whitened residuals from the default fit's
-  solution (with its s and t, on its estimated parameters); both fits are scored by the RMS error of the hidden
-  poses (mm). A study, not the toolkit's fit.
+  s / sqrt(s^2 + n_k t^2) against the rest (variance s^2). That fit is made by Gauss-Newton steps on the
+  whitened residuals from the default fit's solution (with its s and t, on its estimated parameters); both fits
+  are scored by the RMS error of the hidden poses (mm). A study, not the toolkit's fit.
 
     python experiments/pose_noise_study.py [--study covariance|gls] [--seeds 5] [--out FILE]
 """

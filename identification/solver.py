@@ -310,7 +310,8 @@ def _joint_split(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, Q: 
     RSS); rows, starts: :meth:`~identification.problem.Problem.pose_groups`."""
     joints = jitter_columns(problem.chain)
     t = problem.target[rows]
-    if not len(joints) or not (problem.six_dof or np.any(np.maximum.reduceat(t, starts) > np.minimum.reduceat(t, starts))):
+    several = problem.six_dof or np.any(np.maximum.reduceat(t, starts) > np.minimum.reduceat(t, starts))
+    if not len(joints) or not several:
         return None
     A_inv = np.linalg.inv(A)
     if problem.six_dof or problem.merges_poses:
