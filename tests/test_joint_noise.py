@@ -116,7 +116,9 @@ def test_the_jitter_in_result_json_and_the_report(tmp_path):
     result = json.loads((out / "result.json").read_text())
     noise = result["statistics"]["pose_noise"]
     assert 2e-6 < noise["joints_rad"] < 3e-5 and noise["joints_deg"] == pytest.approx(np.degrees(noise["joints_rad"]))
-    assert f"joints land {noise['joints_deg']:.2g} deg off from pose to pose" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert f"joints land {noise['joints_deg']:.2g} deg off from pose to pose" in report
+    assert f"mm per coordinate, and the joints' jitter, {noise['joints_deg']:.2g} deg per joint: " in report
     for key in ("joints_rad", "joints_deg"):
         del result["statistics"]["pose_noise"][key]
     (out / "result.json").write_text(json.dumps(result))

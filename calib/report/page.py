@@ -94,10 +94,12 @@ def prediction_text(result: CalibrationResult) -> str:
     but = (f" (without the {p['validation_rows'] - p['consistent_rows']} rows flagged as inconsistent measurements: "
            f"{p['consistent_actual_rms_mm']:.4g} mm RMS, {p['consistent_within_95']:.0%} of {p['consistent_rows']} "
            f"inside)" if "consistent_rows" in p else "")
+    jitter = ((result.statistics.get("pose_noise") or {}).get("joints_deg") or 0.0)
+    joints = f", and the joints' jitter, {jitter:.2g} deg per joint" if jitter > 0 else ""
     return (f"Predicted accuracy: the calibrated model's own 1-sigma uncertainty over the validation rows is "
             f"{p['validation_model_sigma_rms_mm']:.4g} mm RMS ({p['validation_predicted_rms_mm']:.4g} mm with the "
-            f"noise of a row, {p['noise_sigma_mm']:.3g} mm per coordinate: the declared sigma, or the fit's where "
-            f"larger, the instrument's noise and the error a pose's rows share, the robot's repeatability); the "
+            f"noise of a row, {p['noise_sigma_mm']:.3g} mm per coordinate{joints}: the declared sigma, or the fit's "
+            f"where larger, the instrument's noise and the error a pose's rows share, the robot's repeatability); the "
             f"actual error is {p['validation_actual_rms_mm']:.4g} mm RMS, and "
             f"{p['validation_within_95']:.0%} of the {p['validation_rows']} validation errors lie inside the "
             f"predicted 95 % bound{but} (95 % expected: fewer means errors the model's statistics do not describe, "
