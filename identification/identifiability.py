@@ -43,21 +43,26 @@ def _pivoted_qr_order(A: np.ndarray, norms0: np.ndarray, tol: float) -> tuple[li
     live = norms0 > ZERO * max(norms0.max(initial=0.0), 1e-300)  # the columns neither taken nor dropped
     dropped = np.flatnonzero(~live).tolist()
     kept = []
-    while live.any():  # (masks over every column rather than lists of the remaining: fewer passes per step)
-        res = np.linalg.norm(R, axis=0)
-        low = live & (res < tol * norms0)
+    floor = tol * norms0
+    left = int(np.count_nonzero(live))
+    while left:  # (masks over every column rather than lists of the remaining: fewer passes per step)
+        res = np.sqrt(np.add.reduce(R * R, axis=0))  # np.linalg.norm(R, axis=0) without its checks: the same values
+        low = live & (res < floor)
         if low.any():
             dropped += np.flatnonzero(low).tolist()
             live &= ~low
-            if not live.any():
+            left = int(np.count_nonzero(live))
+            if not left:
                 break
-        res = np.where(live, res, -np.inf)
+        res[~live] = -np.inf
         pick = int(np.argmax(res >= res.max() * (1 - TIE)))  # the first within TIE of the largest
-        v = R[:, pick] / np.linalg.norm(R[:, pick])
+        c = R[:, pick].copy()
+        v = c / np.sqrt(c.dot(c))  # np.linalg.norm of the column (a contiguous copy's dot product): the same value
         for _ in range(2):
             R -= v[:, None] * (v @ R)
         kept.append(pick)
         live[pick] = False
+        left -= 1
     return kept, sorted(dropped)
 
 

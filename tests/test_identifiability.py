@@ -7,7 +7,7 @@ import pytest
 
 from calib.robots.model_file import load_model
 from calib.virtual_cell import PRESETS, make_cell, measure, random_poses
-from identification.identifiability import TOLERANCE, analyse, correlated_pairs
+from identification.identifiability import TIE, TOLERANCE, ZERO, _pivoted_qr_order, analyse, correlated_pairs
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
 from identification.solver import identify
@@ -230,3 +230,39 @@ def test_one_target_near_the_last_axis_leaves_its_zero_to_the_target(tmp_path, l
     r = calibrate(load_set(f), level=level)
     assert "j6.theta" in {n for n, _ in r.identifiability.unidentifiable}
     assert r.identifiability.condition_number < 1e4  # 6.3e7 (offsets), 8.4e7 (geometric) before
+
+
+def _reference_order(A, norms0, tol):
+    """The greedy selection of :func:`_pivoted_qr_order` written with ``np.linalg.norm`` (its former form)."""
+    R = A.copy()
+    live = norms0 > ZERO * max(norms0.max(initial=0.0), 1e-300)
+    dropped, kept = np.flatnonzero(~live).tolist(), []
+    while live.any():
+        res = np.linalg.norm(R, axis=0)
+        low = live & (res < tol * norms0)
+        if low.any():
+            dropped += np.flatnonzero(low).tolist()
+            live &= ~low
+            if not live.any():
+                break
+        res = np.where(live, res, -np.inf)
+        pick = int(np.argmax(res >= res.max() * (1 - TIE)))
+        v = R[:, pick] / np.linalg.norm(R[:, pick])
+        for _ in range(2):
+            R -= v[:, None] * (v @ R)
+        kept.append(pick)
+        live[pick] = False
+    return kept, sorted(dropped)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_pivoted_qr_order_is_the_norm_based_selection(seed):
+    # the loop computes the column norms without np.linalg.norm's checks: the same picks and drops, ties and
+    # dependent columns included
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((12, 9))
+    A[:, 3] = A[:, 1]  # a tie, and a column the other one leaves nothing of
+    A[:, 5] = 2 * A[:, 0] - A[:, 2] + 1e-7 * rng.standard_normal(12)  # dependent to below the tolerance
+    A[:, 7] = 0.0  # no effect
+    norms0 = np.linalg.norm(A, axis=0)
+    assert _pivoted_qr_order(A, norms0, 1e-5) == _reference_order(A, norms0, 1e-5)
