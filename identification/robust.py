@@ -73,33 +73,39 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     FR, Fp, nt = flange[:, :3, :3], flange[:, :3, 3], len(ps.targets)
     targets = lambda st: np.stack([st.x[ps.target(i)][:3] for i in range(nt)])  # noqa: E731 - (nt, 3), m
 
-    def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows for B frames and target sets
+    def gathered(rows):  # what error() needs of the rows (indices), gathered once for every stack it judges
+        tr, FRr = d.target[rows], FR[rows]
+        mine = [np.flatnonzero(tr == j) for j in range(nt)]
+        return d.xyz[rows], Fp[rows][:, :, None], [(i, FRr[i].reshape(-1, 3)) for i in mine], d.sigma[rows]
+
+    def error(R, t, tg, rows):  # (B, rows) error norms / sigma of the rows (gathered()) for B frames and target sets
         # |R p + t - y| = |R^T (y - t) - p|, formed in the layout (row, coordinate, stack) so that every
         # product is one matrix product over the B stacks
-        B, tr = len(R), d.target[rows]
-        E = (d.xyz[rows] @ R.transpose(1, 2, 0).reshape(3, 3 * B)).reshape(len(rows), 3, B)  # R^T y
+        y, p_rows, by_target, sigma = rows
+        B = len(R)
+        E = (y @ R.transpose(1, 2, 0).reshape(3, 3 * B)).reshape(len(y), 3, B)  # R^T y
         E -= np.einsum("bki,bk->ib", R, t)
-        E -= Fp[rows][:, :, None]
-        FRr = FR[rows]
-        for j in range(nt):  # the rows of a target against its B positions: one product
-            mine = np.flatnonzero(tr == j)
-            E[mine] -= (FRr[mine].reshape(-1, 3) @ tg[:, j].T).reshape(-1, 3, B)
-        return np.sqrt(np.einsum("nib,nib->bn", E, E)) / d.sigma[rows]
+        E -= p_rows
+        for j, (mine, FRj) in enumerate(by_target):  # the rows of a target against its B positions: one product
+            E[mine] -= (FRj @ tg[:, j].T).reshape(-1, 3, B)
+        return np.sqrt(np.einsum("nib,nib->bn", E, E)) / sigma
 
     sub = np.sort(rng.choice(idx, SUBSET, replace=False)) if len(idx) > SUBSET else idx
     products = row_products(FR[sub], Fp[sub], d.xyz[sub]).T  # (rows, MOMENTS): summed per stack, formed once
     of_target = d.target[sub] == np.arange(nt)[:, None]  # (n_targets, rows)
+    sub_rows, sub_share = gathered(sub), share[sub]
 
     # (trimmed costs (B,), the subsample's row weights (B, rows): the shares of the rows of least error whose
     # shares reach h, 0 for the rows beyond a stack's own)
     def trimmed(R, t, tg, h):
-        E = error(R, t, tg, sub)
+        E = error(R, t, tg, sub_rows)
         order = np.argsort(E, axis=1)
-        w = share[sub][order]
+        w = sub_share[order]
         w[np.cumsum(w, axis=1) - w >= h] = 0.0
         k = int(np.count_nonzero(w, axis=1).max())
-        e, kept = np.take_along_axis(E, order[:, :k], axis=1), np.zeros_like(E)
-        np.put_along_axis(kept, order, w, axis=1)  # the weights in the rows' order
+        stack = np.arange(len(E))[:, None]
+        e, kept = E[stack, order[:, :k]], np.zeros_like(E)
+        kept[stack, order] = w  # the weights in the rows' order
         return (w[:, :k] * e * e).sum(axis=1), kept
 
     def concentrate(R, t, tg, steps):  # (trimmed costs (B,), R, t, tg) after up to ``steps`` steps
@@ -135,7 +141,7 @@ def robust_start(problem: Problem, state: State, weights, threshold: float) -> t
     for j in range(nt):  # a target the subsample barely saw: placed by the median of its rows under that frame
         if np.count_nonzero(d.target[sub] == j) < FEW and len(rows := idx[d.target[idx] == j]):
             tg_b[j] = np.median(np.einsum("nji,nj->ni", FR[rows], (d.xyz[rows] - t[b]) @ R[b] - Fp[rows]), axis=0)
-    e = error(R[b:b + 1], t[b:b + 1], tg_b[None], np.arange(problem.m))[0]
+    e = error(R[b:b + 1], t[b:b + 1], tg_b[None], gathered(np.arange(problem.m)))[0]
     sigma = weighted_median(e[idx], share[idx]) / NORM_MEDIAN
     keep = active & (e <= threshold * max(sigma, 1e-300))
     x = state.x.copy()
