@@ -67,16 +67,18 @@ def register(S: np.ndarray, tg: np.ndarray, rounds: int, tol: float = 0.0) -> tu
     # the sums as matrices of the rounds' products: with the targets (index pairs target, coordinate) and with R
     by_tg = s_FR.transpose(0, 2, 1, 3).reshape(B, 3, 3 * nt), s_FRy.transpose(0, 2, 4, 1, 3).reshape(B, 9, 3 * nt)
     by_R = s_FRy.transpose(0, 1, 3, 2, 4).reshape(B, 3 * nt, 9), s_FR.transpose(0, 1, 3, 2).reshape(B, 3 * nt, 3)
+    W3, seen = W[..., None], count[..., None] > 0  # loop-invariant: formed once
+    per = np.where(count > 0, count, 1.0)[..., None]
     for _ in range(rounds):
         v = tg.reshape(B, 3 * nt, 1)
         cp = (s_Fp + (by_tg[0] @ v)[..., 0]) / W
-        H = (s_Fpy + (by_tg[1] @ v).reshape(B, 3, 3)) / W[..., None] - cp[:, :, None] * cq[:, None, :]
+        H = (s_Fpy + (by_tg[1] @ v).reshape(B, 3, 3)) / W3 - cp[:, :, None] * cq[:, None, :]
         T = kabsch(H, cp, cq)
         R, t = T[:, :3, :3], T[:, :3, 3]
         # sum_i FR_i^T R^T (y_i - t) - FR_i^T Fp_i, per target
         moved = (by_R[0] @ np.swapaxes(R, 1, 2).reshape(B, 9, 1) - by_R[1] @ (t[:, None, :] @ R).reshape(B, 3, 1)
                  - s_FRtFp).reshape(B, nt, 3)
-        tg, last = np.where(count[..., None] > 0, moved / np.where(count > 0, count, 1.0)[..., None], tg), tg
+        tg, last = np.where(seen, moved / per, tg), tg
         if tol > 0 and np.abs(tg - last).max(initial=0.0) <= tol:
             break
     return R, t, tg
