@@ -65,13 +65,13 @@ def _visibility_order(A: np.ndarray, scale: np.ndarray, cand: np.ndarray) -> lis
     if len(kept):
         B = M[np.ix_(kept, rest)]
         S = S - B.T @ np.linalg.lstsq(M[np.ix_(kept, kept)], B, rcond=None)[0]
-    order, live = [], list(range(len(rest)))
-    while live:
-        j = live[int(np.argmax(np.diag(S)[live]))]
+    order, live, least = [], np.ones(len(rest), bool), 1e-12 * M.diagonal().max()
+    for _ in range(len(rest)):
+        j = int(np.argmax(np.where(live, np.diag(S), -np.inf)))  # the first largest of the candidates left
         order.append(int(rest[j]))
-        live.remove(j)
-        if S[j, j] > 1e-12 * M.diagonal().max():  # its part taken out of the others (one with no norm left,
-            S = S - np.outer(S[:, j], S[j]) / S[j, j]  # a rounding, takes nothing out)
+        live[j] = False
+        if S[j, j] > least:  # its part taken out of the others (one with no norm left, a rounding, takes nothing
+            S = S - np.outer(S[:, j], S[j]) / S[j, j]  # out)
     return order
 
 

@@ -15,6 +15,7 @@ from identification.selection import (
     _fold_sums,
     _folds,
     _held_at_nominal,
+    _visibility_order,
     _workspace_clusters,
 )
 from identification.solver import identify, levenberg_marquardt
@@ -207,3 +208,35 @@ def test_a_posture_read_again_is_held_out_with_its_repeats():
     assert pb.n_poses == 44 and len(folds) == 15
     assert sorted(int(mask.sum()) for _, mask in folds) == [1] * 14 + [30]
     assert sum(len(poses) for poses, _ in folds) == 44  # every pose in one fold
+
+
+def _reference_visibility_order(A, scale, cand):
+    """:func:`_visibility_order` with the candidates left as a list (its former form)."""
+    M = A * np.outer(scale, scale)
+    kept, rest = np.flatnonzero(~cand), np.flatnonzero(cand)
+    S = M[np.ix_(rest, rest)]
+    if len(kept):
+        B = M[np.ix_(kept, rest)]
+        S = S - B.T @ np.linalg.lstsq(M[np.ix_(kept, kept)], B, rcond=None)[0]
+    order, live = [], list(range(len(rest)))
+    while live:
+        j = live[int(np.argmax(np.diag(S)[live]))]
+        order.append(int(rest[j]))
+        live.remove(j)
+        if S[j, j] > 1e-12 * M.diagonal().max():
+            S = S - np.outer(S[:, j], S[j]) / S[j, j]
+    return order
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_visibility_order_is_the_list_based_one(seed):
+    # the candidates left are a mask: the same order, ties (equal columns) and a column with no norm left included
+    rng = np.random.default_rng(seed)
+    J = rng.standard_normal((30, 10))
+    J[:, 6] = J[:, 4]  # a tie until one of them is taken, then nothing left of the other
+    J[:, 8] = J[:, 0] + J[:, 1]  # a combination of an always-kept column and a candidate
+    cand = np.ones(10, bool)
+    cand[[0, 2]] = False
+    scale = rng.uniform(0.5, 2.0, 10)
+    A = J.T @ J
+    assert _visibility_order(A, scale, cand) == _reference_visibility_order(A, scale, cand)
