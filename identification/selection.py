@@ -65,7 +65,8 @@ def _visibility_order(A: np.ndarray, scale: np.ndarray, cand: np.ndarray) -> lis
     if len(kept):
         B = M[np.ix_(kept, rest)]
         S = S - B.T @ np.linalg.lstsq(M[np.ix_(kept, kept)], B, rcond=None)[0]
-    order, live, least = [], np.ones(len(rest), bool), 1e-12 * M.diagonal().max()
+    order, live = [], np.ones(len(rest), bool)
+    least = 1e-12 * M.diagonal().max() if len(rest) else 0.0  # the rounding a column's norm left can be
     for _ in range(len(rest)):
         j = int(np.argmax(np.where(live, np.diag(S), -np.inf)))  # the first largest of the candidates left
         order.append(int(rest[j]))

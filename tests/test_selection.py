@@ -240,3 +240,4 @@ def test_visibility_order_is_the_list_based_one(seed):
     scale = rng.uniform(0.5, 2.0, 10)
     A = J.T @ J
     assert _visibility_order(A, scale, cand) == _reference_visibility_order(A, scale, cand)
+    assert _visibility_order(A, scale, np.zeros(10, bool)) == []  # no candidate: nothing to order
