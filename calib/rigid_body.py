@@ -97,6 +97,37 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     return RigidBodyCheck(checked, inconsistent, tuple(pairs))
 
 
+def noise_ratio(pose, target, xyz, sigma) -> float | None:
+    """The instrument's noise in multiples of the declared ``sigma`` (m,), from what no kinematic model enters:
+    the readings of a target repeated at one pose (their median deviation from the cell's median, against the
+    declared sigma's, ``NORM_MEDIAN`` sigma sqrt(1 - 1/n)), else the distances between two targets of one pose
+    over the poses (their robust spread against two independent readings', sqrt(2) sigma; pairs of one tracked
+    body, ``DERIVED``, left out); the median over the cells or pairs. None when the rows hold neither."""
+    pose, target = np.asarray(pose).astype(str), np.asarray(target).astype(str)
+    xyz, sigma = np.asarray(xyz, float), np.asarray(sigma, float)
+    c = _cells(pose, target, xyz)
+    repeated = [rows for rows in c.groups if rows.shape[1] >= 2]
+    if repeated:
+        ratio = [np.linalg.norm(xyz[rows] - np.median(xyz[rows], axis=1, keepdims=True), axis=2)
+                 / (NORM_MEDIAN * sigma[rows] * np.sqrt(1.0 - 1.0 / rows.shape[1])) for rows in repeated]
+        return float(np.median(np.concatenate([r.ravel() for r in ratio])))
+    cell_sigma = np.zeros(len(c.centre))
+    cell_sigma[c.cell] = sigma
+    ratios = []
+    for a in range(len(c.names)):
+        for b in range(a + 1, len(c.names)):
+            both = (c.at[:, a] >= 0) & (c.at[:, b] >= 0)
+            if both.sum() < 3:
+                continue
+            ca, cb = c.at[both, a], c.at[both, b]
+            d = np.linalg.norm(c.centre[ca] - c.centre[cb], axis=1)
+            spread = 1.4826 * np.median(np.abs(d - np.median(d)))
+            floor = float(np.median(np.sqrt(cell_sigma[ca] ** 2 + cell_sigma[cb] ** 2)))
+            if spread >= DERIVED * floor:
+                ratios.append(spread / floor)
+    return float(np.median(ratios)) if ratios else None
+
+
 @dataclass(frozen=True)
 class DistanceStep:
     """A step in the distance between two targets over the recording: the pair, the first pose after it, the

@@ -421,3 +421,24 @@ def test_a_validation_configuration_read_wrongly_many_times_is_flagged():
                         np.zeros((m, 3)), np.full(m, 1e-5), np.arange(2, m + 2))
     flagged, note = validation_outliers(meas, 1e-5 * err, 5.0, np.ones(6, bool))
     assert np.flatnonzero(flagged).tolist() == list(range(30)) and note is None
+
+
+@pytest.mark.parametrize("samples", [1, 3])
+def test_the_readings_own_noise_without_a_model(samples):
+    # three targets on a tool at 200 random poses read with noise 5 times the declared sigma: the distances
+    # between them (one reading each) or a target's repeated readings (three) say 5; one target read once per
+    # pose holds neither: None
+    from scipy.spatial.transform import Rotation
+
+    from calib.rigid_body import noise_ratio
+
+    rng = np.random.default_rng(3)
+    tool = np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.08], [0.0, 0.06, 0.07]])
+    R, p = Rotation.random(200, random_state=4).as_matrix(), rng.uniform(-1, 1, (200, 3))
+    exact = np.einsum("kab,tb->kta", R, tool) + p[:, None]  # (poses, targets, 3)
+    xyz = np.repeat(exact.reshape(-1, 3), samples, axis=0)
+    pose = np.repeat(np.arange(200), 3 * samples).astype(str)
+    target = np.tile(np.repeat(["T1", "T2", "T3"], samples), 200)
+    sigma = np.full(len(xyz), 1e-5)
+    assert noise_ratio(pose, target, xyz + 5e-5 * rng.standard_normal(xyz.shape), sigma) == pytest.approx(5, rel=0.15)
+    assert noise_ratio(pose[::3 * samples], target[::3 * samples], xyz[::3 * samples], sigma[::3 * samples]) is None

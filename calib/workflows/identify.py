@@ -412,7 +412,7 @@ def calibrate(mset: MeasurementSet, level: str = "geometric", keep_outliers: boo
         explained = bool(np.isfinite(s) and s <= verdict.SIGMA_HAT_FAIL)
         angles = fits.get("orientations")
         reasons = verdict.diagnose(mset, calibrated, level, explained, angles, after.weights > 0,
-                                   (s, after.pose_noise)) + reasons  # the likely cause first
+                                   s) + reasons  # the likely cause first
     return replace(result, status=status, reasons=tuple(reasons))
 
 

@@ -96,11 +96,12 @@ from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
 from calib.units import ANGLE
 from identification.candidates import joint_box
+from calib import rigid_body
 from calib.rigid_body import distance_steps
 from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
-from identification.solver import (MAX_OUTLIER_SHARE, REDUNDANCY, Fit, PoseNoise, identifiability, identify,
+from identification.solver import (MAX_OUTLIER_SHARE, REDUNDANCY, Fit, identifiability, identify,
                                    kept_rows_per_target)
 
 SIGMA_HAT_WARN = 3.0
@@ -196,7 +197,7 @@ def assess(mset: MeasurementSet, level: str, problem: Problem, before: Fit, afte
                         f"declared sigma, the robot's inaccuracy against its nominal model (nothing is calibrated "
                         f"at this level)")
     elif not np.isfinite(s) or s > SIGMA_HAT_FAIL:
-        noisy = after.pose_noise is not None and after.pose_noise.within > SIGMA_HAT_FAIL  # diagnose() says more
+        noisy = sigma_hint(mset, s) is not None  # diagnose() says more
         failed.append(f"the fit does not explain the data: the residuals{channel} are {s:.3g} times the "
                       f"instrument's declared sigma (more than {SIGMA_HAT_FAIL:g} means a wrong model, unit or "
                       + ("column, or a declared sigma far too small)" if noisy else "column, not noise)"))
@@ -649,26 +650,39 @@ def _binomial_cdf(k: int, n: int, p: float) -> float:
     return 1.0 if k >= n else float(betainc(n - k, k + 1, 1.0 - p))
 
 
+def sigma_hint(mset: MeasurementSet, sigma_hat: float) -> str | None:
+    """The sentence asking whether the declared sigma is too small, when the calibration rows' own scatter by a
+    test no kinematic model enters (:func:`calib.rigid_body.noise_ratio`: a target's repeated readings, or the
+    distances between the targets of a pose) is more than ``SIGMA_HAT_WARN`` times it and at least half the
+    fit's ``sigma_hat``; None otherwise (a wrong model misses the rows, the readings still agree)."""
+    cal = mset.calibration
+    r = rigid_body.noise_ratio(cal.pose, cal.target, cal.xyz, cal.sigma)
+    if r is None or r <= SIGMA_HAT_WARN or r < sigma_hat / 2:
+        return None
+    sigma = float(np.median(cal.sigma))
+    repeated = len(set(zip(cal.pose.tolist(), cal.target.tolist()))) < len(cal)
+    what = ("a target's repeated readings at one pose scatter" if repeated
+            else "the distances between the targets of a pose scatter over the poses")
+    return (f"{cal.source.name}: {what} {r:.3g} times what the declared sigma gives (a test no robot model enters), "
+            f"about as much as the fit misses the model ({sigma_hat:.3g} times): is the declared sigma "
+            f"({sigma * 1e3:.3g} mm) too small? About {r * sigma * 1e3:.3g} mm would fit")
+
+
 def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
              orientations: float | None = None, kept: np.ndarray | None = None,
-             fit: tuple[float, PoseNoise | None] | None = None) -> list[str]:
+             sigma_hat: float | None = None) -> list[str]:
     """Plain-language causes of a failed fit at ``level``: each usual misreading (:func:`calib.misreadings.readings`)
     of the calibration rows whose registration-only fit leaves less than a tenth of the error of the rows as given
     (and less than a robot can be off its model), best first; the same for the validation rows with the calibrated
     ``model``; for a 6-DoF set, the positions' fit when it explains them and the orientations' does not; at the
-    offsets level, the geometric level's fit when it explains the rows; where a pose's rows scatter about their
-    common error about as much as they miss the model, and far beyond the declared sigma, the sigma (that scatter
-    is the instrument's own noise, which no model moves); else a line saying none explains it.
+    offsets level, the geometric level's fit when it explains the rows; where the readings scatter, by a test no
+    kinematic model enters, far beyond the declared sigma and about as much as the fit's residuals (its
+    ``sigma_hat``), the sigma (:func:`sigma_hint`); else a line saying none explains it.
     ``orientations``: the fit's orientation sigma_hat (6-DoF rows), for :func:`angle_sigma_hint` (before a misread
-    orientation is suggested). kept: (n,) mask of the calibration rows the fit kept (None: every row): the rows it
-    excluded as outliers stay out of these fits too. fit: (sigma_hat, pose noise) of the failed fit.
+    orientation is suggested). kept: (n,) mask of the calibration rows the fit kept (None: every row): the fits
+    that judge the model leave out the rows it excluded as outliers (a misreading is sought in every row).
     Nothing when the nominal model already registers to the noise (no misreading to find); only the misreadings when
     the fit ``explained`` its calibration rows (the failure is elsewhere: the reasons say where)."""
-    rows, left_out = "every row", ""
-    if kept is not None and not kept.all() and kept.any():
-        n = int(np.count_nonzero(~kept))
-        rows, left_out = f"every row but the {n} the fit excluded", f", the {n} rows the fit excluded left out"
-        mset = replace(mset, calibration=mset.calibration.subset(kept))
     cal = mset.calibration
     given = _registration_rms(mset, cal.q, cal.xyz)
     if given <= NOISE_FLOOR * np.sqrt(3) * float(np.median(cal.sigma)):
@@ -694,20 +708,20 @@ def diagnose(mset: MeasurementSet, model, level: str, explained: bool = False,
             return [f"{cal.source.name}: the positions alone fit at this level to {s:.3g} times the declared "
                     f"sigma, the orientations do not: are the probe's orientations read as written (quaternion "
                     f"order qw,qx,qy,qz, the angle unit, the probe's frame)?"]
+    rows, left_out, judged = "every row", "", mset
+    if kept is not None and not kept.all() and kept.any():
+        n = int(np.count_nonzero(~kept))
+        rows, left_out = f"every row but the {n} the fit excluded", f", the {n} rows the fit excluded left out"
+        judged = replace(mset, calibration=cal.subset(kept))
+        given = _registration_rms(judged, judged.calibration.q, judged.calibration.xyz)
     if level == "offsets":
-        s = _level_sigma_hat(mset, "geometric")
+        s = _level_sigma_hat(judged, "geometric")
         if s <= SIGMA_HAT_FAIL:
             return [f"the offsets level estimates the joint zeros only; a geometric fit (link lengths and twists "
                     f"too; {rows}, the positions only) leaves {s:.3g} times the declared sigma: this "
                     f"robot's errors are more than its zeros (--level geometric)"]
-    if fit is not None and fit[1] is not None and fit[1].within > SIGMA_HAT_FAIL and \
-            fit[1].within >= fit[0] / np.sqrt(2):
-        within, sigma = fit[1].within, float(np.median(cal.sigma))
-        return [f"the rows of a pose scatter {within:.3g} times the declared sigma about their common error, about "
-                f"as much as they miss the model ({fit[0]:.3g} times): that scatter, among the readings of one "
-                f"pose (their shared error taken out), is the instrument's own noise, which no model moves; is the "
-                f"declared sigma "
-                f"({sigma * 1e3:.3g} mm) too small? About {within * sigma * 1e3:.3g} mm would fit"]
+    if sigma_hat is not None and (hint := sigma_hint(mset, sigma_hat)):
+        return [hint]
     return [f"none of the usual mistakes (angle unit, length unit, swapped neighbouring joint columns, a reversed "
             f"joint) explains the data either (as given, the nominal model registers to {given * 1e3:.3g} mm RMS"
             f"{left_out}): are the rows in order, and is this the robot's data and model?"]
