@@ -117,12 +117,25 @@ def is_number(v) -> bool:
 
 
 def read_json(path, what: str):
-    """The content of a JSON file calib wrote (``what`` names it, :func:`read_text`): NaN, Infinity and numbers
-    beyond the float range refused, as calib never writes them; a one-line InputError."""
+    """The content of a JSON file calib wrote (``what`` names it, :func:`read_text`): NaN, Infinity, numbers
+    beyond the float range and a key twice in one object refused, as calib never writes them; a one-line
+    InputError."""
     try:
-        return json.loads(read_text(path, what), parse_constant=_not_finite, parse_float=_finite_float)
+        return json.loads(read_text(path, what), parse_constant=_not_finite, parse_float=_finite_float,
+                          object_pairs_hook=_unique_keys)
     except (json.JSONDecodeError, RecursionError, ValueError) as exc:
         raise InputError(f"{path}: not valid JSON: {exc}") from None
+
+
+def _unique_keys(pairs: list) -> dict:
+    """A JSON object from its (key, value) pairs; a key written twice refused (json would keep the last value
+    without a word; calib never writes a key twice)."""
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise ValueError(f"key {key!r} twice in one object")
+        seen.add(key)
+    return dict(pairs)
 
 
 def _not_finite(name: str):
