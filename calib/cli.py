@@ -355,6 +355,21 @@ def _print_iso_summary(iso: dict) -> None:
             print(f"ISO 9283 ({label}) {part.get('status', 'warning')}: {reason}")
 
 
+def _check_model_rows(folder: Path, result) -> None:
+    """InputError when the identification folder's model.toml (where there is one) does not hold result.json's
+    parameter values, as calib predict tests them (:func:`calib.workflows.predict.differing_estimate`): the
+    report would give the estimates of another fit than the model's, or values edited in one file."""
+    from calib.robots.model_file import load_model
+    from calib.workflows.predict import differing_estimate
+
+    if not (folder / "model.toml").is_file():
+        return
+    path = folder / "result.json"
+    if differs := differing_estimate([vars(p) for p in result.parameters], load_model(folder / "model.toml"), path):
+        raise InputError(f"{path}: parameters: {differs}: result.json and model.toml are not of one identification "
+                         f"(or one was edited)")
+
+
 def cmd_report(args) -> None:
     from calib.fileio import write_files
     from calib.report.drawing import FigureError
@@ -363,6 +378,7 @@ def cmd_report(args) -> None:
 
     out = Path(args.out)
     result, iso = read_result(out), read_iso_json(out / "iso.json")
+    _check_model_rows(out, result)
     try:  # result.json checked for the keys and types the report reads; a field edited beyond those: one line
         files = build(result, iso=iso)
     except (TypeError, KeyError, ValueError, AttributeError) as exc:

@@ -60,7 +60,7 @@ def prediction_covariances(model: RobotModel, cov: Covariance, q, targets) -> np
     return position_covariances(problem, state, idx, cov.matrix[np.ix_(keep, keep)])
 
 
-def _differing_estimate(parameters, model: RobotModel, path) -> str | None:
+def differing_estimate(parameters, model: RobotModel, path) -> str | None:
     """The first value of result.json's ``parameters`` rows (kinematic parameters, targets, instrument-to-base
     translation; estimated or not) that is not ``model``'s, or an estimated compliance the model lacks (to 1 nm,
     1 nrad: both files hold the fit's numbers in full; a URDF placement's lengths and joint offset only, its
@@ -166,7 +166,7 @@ def read_covariance(path, model: RobotModel) -> Covariance | None:
         raise InputError(f"{path}: an identification in the {robot.get('convention')!r} convention, this model is "
                          f"{chain.convention!r}: the covariance of another model (give the result.json written "
                          f"beside this model.toml)")
-    differs = _differing_estimate(d.get("parameters"), model, path)
+    differs = differing_estimate(d.get("parameters"), model, path)
     if differs is None and d.get("model_check") is not None:
         _check_model(d["model_check"], model, path)
     if differs is not None:
