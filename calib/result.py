@@ -63,16 +63,21 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from calib.errors import InputError
-from calib.inputs import closest, json_number, json_object, json_string, json_texts, number_text, read_json, read_text
+from calib.inputs import (closest, json_kind, json_number, json_object, json_string, json_texts, number_text, read_json,
+                          read_text)
+from calib.robots.chain import CONVENTIONS, FLANGE_PARAMETERS, JOINT_PARAMETERS, LENGTH_PARAMETERS
 from calib.robots.model import RobotModel
 from calib.tables import csv_rows, numeric_column
-from identification.parameters import LEVELS
+from calib.units import ANGLE, LENGTH
+from identification.parameters import BASE, LEVELS
 
 RESIDUAL_COLUMNS = ("set", "pose", "target", "row", "outlier", "ex_before", "ey_before", "ez_before",
                     "ex_after", "ey_after", "ez_after", "x_base", "y_base", "z_base")
@@ -341,18 +346,15 @@ def residuals_csv(result: CalibrationResult) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _stats(d, where: str, unit: str = "mm") -> ErrorStats | AngleStats:
-    keys = [f"{k}_{unit}" for k in ("rms", "mean", "max", "p95")] + ["n"]
-    json_object(d, where, dict.fromkeys(keys, json_number))
-    return (ErrorStats if unit == "mm" else AngleStats)(*(float(d[k]) for k in keys[:4]), int(d["n"]))
+def _stats(d: dict, unit: str = "mm") -> ErrorStats | AngleStats:
+    """An error block of result.json (checked: :data:`RESULT_REQUIRED`)."""
+    keys = [f"{k}_{unit}" for k in ("rms", "mean", "max", "p95")]
+    return (ErrorStats if unit == "mm" else AngleStats)(*(float(d[k]) for k in keys), int(d["n"]))
 
 
-def _pair(d, where: str, unit: str = "mm") -> BeforeAfter | None:
-    if d is None:
-        return None
-    if not isinstance(d, dict):
-        raise InputError(f"{where}: expected {{before, after}}")
-    return BeforeAfter(_stats(d.get("before"), f"{where}.before", unit), _stats(d.get("after"), f"{where}.after", unit))
+def _pair(d: dict | None, unit: str = "mm") -> BeforeAfter | None:
+    """A {before, after} pair of error blocks of result.json (checked), None for null."""
+    return None if d is None else BeforeAfter(_stats(d["before"], unit), _stats(d["after"], unit))
 
 
 def _float(v, default=np.nan) -> float:
@@ -402,65 +404,319 @@ def _accuracy_map(d, where: str) -> dict | None:
     return out
 
 
-RESULT_OBJECTS = {  # result.json's objects with the keys the report reads of them: {key: check}
-    "robot": {"name": json_string, "convention": json_string, "dof": json_number},
-    "instrument": {"kind": json_string, "sigma_mm": json_number},
-    "counts": dict.fromkeys(("calibration_poses", "calibration_rows", "validation_poses", "validation_rows"),
-                            json_number),
-    "provenance": {"command": json_string, "version": json_string, "inputs": json_object},
-    "prediction": dict.fromkeys(("validation_model_sigma_rms_mm", "validation_predicted_rms_mm", "noise_sigma_mm",
-                                 "validation_actual_rms_mm", "validation_within_95", "validation_rows"),
-                                json_number),
-    "validation_registration": {"frame": json_string, "targets": json_string},
-    "statistics": {}, "solver": {},
+Check = Callable[[object, str], None]  # a check of a JSON value: InputError naming ``where`` (the file and key path)
+
+
+def _bounds(lo: float, hi: float, above: bool) -> str:
+    """A range in words: "> 0", ">= 1", "from -1 to 1"."""
+    if lo > -math.inf and hi < math.inf:
+        return f" from {lo:g} to {hi:g}"
+    return f" {'>' if above else '>='} {lo:g}" if lo > -math.inf else f" <= {hi:g}" if hi < math.inf else ""
+
+
+def _number(lo: float = -math.inf, hi: float = math.inf, *, above: bool = False, null: bool = False) -> Check:
+    """A JSON number within [lo, hi] (``above``: > lo); ``null``: or null, as identify writes a value that is
+    not finite (an infinite condition number, a standard deviation not estimated)."""
+    def check(v, where: str) -> None:
+        json_number(v, where, null)
+        if v is not None and not ((v > lo if above else v >= lo) and v <= hi):
+            raise InputError(f"{where}: expected a number{_bounds(lo, hi, above)}, got {json_kind(v)}")
+    return check
+
+
+def _whole(lo: int = 0) -> Check:
+    """A JSON whole number >= lo (a count)."""
+    def check(v, where: str) -> None:
+        if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+            raise InputError(f"{where}: expected a whole number >= {lo}, got {json_kind(v)}")
+    return check
+
+
+def _choice(options) -> Check:
+    """A JSON text, one of ``options``."""
+    def check(v, where: str) -> None:
+        if json_string(v, where) not in options:
+            raise InputError(f"{where}: {v!r} is not one of {', '.join(options)}{closest(v, options)}")
+    return check
+
+
+def _list(item: Check, at_least: int = 0) -> Check:
+    """A JSON list of at least ``at_least`` values each passing ``item``."""
+    def check(v, where: str) -> None:
+        if not isinstance(v, list):
+            raise InputError(f"{where}: expected a list, got {json_kind(v)}")
+        if len(v) < at_least:
+            raise InputError(f"{where}: expected at least {at_least} {'entry' if at_least == 1 else 'entries'}, "
+                             f"got an empty list")
+        for i, x in enumerate(v):
+            item(x, f"{where}[{i}]")
+    return check
+
+
+def _object(keys: dict, optional: dict | None = None, *, null: bool = False, strict: bool = False,
+            top: bool = False) -> Check:
+    """A JSON object with ``keys`` {key: check} each present and ``optional`` ones where present passing their
+    checks; ``null``: or null; ``strict``: no other key (a key mistyped by hand would be ignored, its content
+    lost without a word); ``top``: the file's own object (its keys named "file: key", not "file.key")."""
+    optional = optional or {}
+
+    def check(v, where: str) -> None:
+        if v is None and null:
+            return
+        if not isinstance(v, dict):
+            raise InputError(f"{where}: expected an object, got {json_kind(v)}")
+        for key in v if strict else ():
+            if key not in keys and key not in optional:
+                raise InputError(f"{where}: unknown key {key!r}{closest(key, [*keys, *optional])}")
+        at = f"{where}: " if top else f"{where}."
+        for key, item in keys.items():
+            if key not in v:
+                raise InputError(f"{where}: missing key {key!r}")
+            item(v[key], at + key)
+        for key, item in optional.items():
+            if key in v:
+                item(v[key], at + key)
+    return check
+
+
+def _values(item: Check, null: bool = False) -> Check:
+    """A JSON object whose every value passes ``item`` (free keys: file names, index names); ``null``: or null."""
+    def check(v, where: str) -> None:
+        for key, x in ({} if v is None and null else json_object(v, where)).items():
+            item(x, f"{where}.{key}")
+    return check
+
+
+def _row(keys: dict, optional: dict | None = None) -> Check:
+    """A JSON list of rows: objects of ``keys`` (and ``optional``) and no other key."""
+    return _list(_object(keys, optional, strict=True))
+
+
+PARAMETER_UNITS = {**dict.fromkeys(LENGTH, "length"), **dict.fromkeys(ANGLE, "angle"), "rad/(N m)": "compliance",
+                   "m/N": "compliance"}  # the units identify writes a parameter row in: the set's, SI compliances
+PARAMETER_STATUSES = ("estimated", "unidentifiable", "not selected", "fixed")  # identify's _parameter_table
+_MM = _number(0)  # an error norm, a sigma that may be 0
+_SIGMA = _number(0, above=True)
+_ERRORS = {unit: _object({**{f"{k}_{unit}": _MM for k in ("rms", "mean", "max", "p95")}, "n": _whole()})
+           for unit in ("mm", "deg")}  # an error block
+_PAIR = {unit: _object({"before": check, "after": check}, null=True) for unit, check in _ERRORS.items()}
+_COND = _number(1, null=True)  # a condition number; null: infinite
+_CORR = _number(-1 - 1e-9, 1 + 1e-9, null=True)  # a correlation (its rounding allowed for); null: no uncertainty
+_FLAGGED = _row({"pose": json_string, "target": json_string, "row": _whole(1), "residual_mm": _MM},
+                {"kind": _choice(FLAG_KINDS)})
+_SAME = _choice(("same", "refit"))
+_PARAMETER = _object({"name": json_string, "unit": _choice(tuple(PARAMETER_UNITS)), "nominal": _number(null=True),
+                      "estimate": _number(), "std": _number(0, null=True), "status": _choice(PARAMETER_STATUSES)},
+                     strict=True)
+_POSE_NOISE = _object({**dict.fromkeys(("within", "shared", "within_mm", "shared_mm"), _MM), "rows": _whole(),
+                       "poses": _whole()}, dict.fromkeys(("joints_rad", "joints_deg"), _MM), null=True)
+
+#: result.json: the keys a file must have with their checks (the status among them: a failed fit's file with it
+#: deleted was read as a good one, sweep 12B), and those it may have (documented "absent before it was written",
+#: or left out where there is nothing to say): what ``calib report`` reads, checked before it reads it (the
+#: ``selection`` and ``accuracy_map`` blocks by their readers, :func:`_selection` and :func:`_accuracy_map`;
+#: ``solver`` and ``model_check`` it does not read: ``calib predict`` checks the latter).
+RESULT_REQUIRED = {
+    "level": _choice(LEVELS), "status": _choice(("ok", "warning", "failed")),
+    "robot": _object({"name": json_string, "convention": _choice(CONVENTIONS), "dof": _whole(1),
+                      "joints": json_texts}),
+    "instrument": _object({"kind": json_string, "sigma_mm": _SIGMA}, {"sigma_per_m_mm": _number(0)}),
+    "counts": _object(dict.fromkeys(("calibration_poses", "calibration_rows", "validation_poses", "validation_rows"),
+                                    _whole()), {"targets": json_texts}),
+    "calibration": _PAIR["mm"],
+    "parameters": _list(_PARAMETER, at_least=1),
+    "identifiability": _object({"rank": _whole(), "n_parameters": _whole(), "condition_number": _COND,
+                                "tolerance": _number(0),
+                                "unidentifiable": _row({"name": json_string, "reason": json_string}),
+                                "correlated": _row({"a": json_string, "b": json_string, "rho": _CORR})},
+                               {"estimated_condition_number": _COND}),
+    "correlation": _object({"names": json_texts, "matrix": _list(_list(_CORR))}),
+    "outliers": _FLAGGED,
+    "statistics": _object({}, {"sigma_hat": _number(0, null=True), "dof": _number(),
+                               "outlier_threshold": _number(0, above=True, null=True), "instrument_sigma_mm": _SIGMA,
+                               "validation_sigma_mm": _number(0, above=True, null=True), "pose_noise": _POSE_NOISE}),
+    "solver": _object({}),
+    "provenance": _object({"command": json_string, "version": json_string, "inputs": _values(json_string)},
+                          {"date": json_string}),
 }
-OPTIONAL_OBJECTS = ("prediction", "validation_registration")  # null when there are no validation rows
-RESULT_KEYS = ("accuracy_map", "calibration", "correlation", "counts", "covariance", "identifiability", "instrument",
-               "level", "model_check", "notes", "observability", "orientation", "outliers", "parameters", "prediction",
-               "provenance", "reasons", "robot", "selection", "set", "solver", "statistics", "status", "timing",
-               "validation", "validation_outliers", "validation_registration", "validation_without_flagged")
+RESULT_OPTIONAL = {
+    "reasons": json_texts, "notes": json_texts, "set": json_string,
+    "validation": _PAIR["mm"], "validation_without_flagged": _PAIR["mm"],
+    "validation_registration": _object({"frame": _SAME, "targets": _SAME}, {"fitted_targets": json_texts},
+                                       null=True),
+    "covariance": _object({"names": json_texts, "matrix": _list(_list(_number(null=True)))}, null=True),
+    "validation_outliers": _FLAGGED,
+    "prediction": _object({**dict.fromkeys(("validation_model_sigma_rms_mm", "validation_predicted_rms_mm",
+                                            "noise_sigma_mm", "validation_actual_rms_mm"), _MM),
+                           "validation_within_95": _number(0, 1), "validation_rows": _whole()},
+                          {"consistent_rows": _whole(), "consistent_within_95": _number(0, 1),
+                           "consistent_actual_rms_mm": _MM}, null=True),
+    "orientation": _object({}, dict.fromkeys(("calibration", "validation", "validation_without_flagged"),
+                                             _PAIR["deg"]), null=True, strict=True),
+    "timing": _object({}, dict.fromkeys(("build_s", "solve_s"), _number(0))),
+    "observability": _values(_number(null=True), null=True),
+    "selection": _object({}, null=True), "accuracy_map": _object({}, null=True), "model_check": _object({}, null=True),
+}
+RESULT_KEYS = tuple(sorted({**RESULT_REQUIRED, **RESULT_OPTIONAL}))
+
+
+def _kinds(suffix: str) -> tuple[str, ...]:
+    """The unit kinds of a parameter named ``*.suffix`` (a joint zero ``offset``: an angle, or a prismatic
+    joint's length)."""
+    if suffix == "k":
+        return ("compliance",)
+    if suffix == "offset":
+        return ("length", "angle")
+    return ("length",) if suffix in LENGTH_PARAMETERS or suffix in ("tx", "ty", "tz") else ("angle",)
+
+
+def parameter_kinds(robot: dict, targets) -> dict[str, tuple[str, ...]]:
+    """{name: its unit kinds} of every parameter a result.json of ``robot`` (its joints and convention) and
+    ``targets`` may list: each joint's, its compliance, the flange's, the measurement-to-base frame's, and each
+    target's position and rotation."""
+    names = [f"{j}.{p}" for j in robot["joints"] for p in (*JOINT_PARAMETERS[robot["convention"]], "k")]
+    names += [f"flange.{p}" for p in FLANGE_PARAMETERS] + list(BASE)
+    names += [f"{t}.{c}" for t in targets for c in ("x", "y", "z", "rx", "ry", "rz")]
+    return {n: _kinds(n.rpartition(".")[2]) for n in names}
+
+
+def _row_targets(d: dict) -> list[str]:
+    """The targets of result.json: counts.targets, or (a file without it) whatever the parameter rows name that
+    is not a joint, the flange or the frame."""
+    if "targets" in d["counts"]:
+        return d["counts"]["targets"]
+    named = dict.fromkeys(p["name"].rpartition(".")[0] for p in d["parameters"])
+    return [t for t in named if t not in (*d["robot"]["joints"], "flange", "base")]
+
+
+def _check_robot(d: dict, path: str) -> None:
+    """robot.joints, one name per joint (dof), each once."""
+    robot = d["robot"]
+    if len(robot["joints"]) != robot["dof"] or len(set(robot["joints"])) != robot["dof"]:
+        raise InputError(f"{path}: robot.joints: {len(robot['joints'])} names ({len(set(robot['joints']))} "
+                         f"different) for {robot['dof']} joints (robot.dof)")
+
+
+def _check_parameters(d: dict, path: str) -> None:
+    """Each parameter row named once, a parameter of the robot, in a unit of its kind."""
+    robot, targets = d["robot"], _row_targets(d)
+    kinds = parameter_kinds(robot, targets)
+    first = {}
+    for i, p in enumerate(d["parameters"]):
+        where, name = f"{path}: parameters[{i}]", p["name"]
+        if name in first:
+            raise InputError(f"{where}.name: {name!r} is the name of parameters[{first[name]}] too")
+        first[name] = i
+        if name not in kinds:
+            raise InputError(f"{where}.name: {name!r} is not a parameter of robot {robot['name']} (joints "
+                             f"{', '.join(robot['joints'])}; targets {', '.join(targets)}){closest(name, kinds)}")
+        if PARAMETER_UNITS[p["unit"]] not in kinds[name]:
+            raise InputError(f"{where}.unit: {p['unit']!r} is not a unit of {name} (a {' or '.join(kinds[name])})")
+
+
+ZERO_PARAMETERS = ("theta", "d", "offset")  # a joint's zero (the offsets level's parameters): DH angle, slide, URDF
+
+
+def _frees(level: str, suffix: str) -> bool:
+    """Whether ``level`` frees a joint's parameter ``*.suffix`` (:func:`identification.parameters.free_mask`,
+    read from the name: a joint zero at the offsets level, any at geometric, compliances at compliance)."""
+    rank = LEVELS.index(level)
+    return rank >= 3 if suffix == "k" else rank >= 2 or (rank == 1 and suffix in ZERO_PARAMETERS)
+
+
+def _check_level(d: dict, path: str) -> None:
+    """The level is the fit's: every joint parameter estimated is one it frees, and compliance rows are there
+    at the compliance level, and at it alone."""
+    level, joints = d["level"], set(d["robot"]["joints"]) | {"flange"}
+    compliance = [i for i, p in enumerate(d["parameters"]) if p["name"].endswith(".k")]
+    if (level == "compliance") != bool(compliance):
+        raise InputError(f"{path}: level: {level!r}, but parameters has " + (
+            "no compliance row" if not compliance else f"compliance rows (parameters[{compliance[0]}])"))
+    for i, p in enumerate(d["parameters"]):
+        joint, _, suffix = p["name"].rpartition(".")
+        if joint in joints and p["status"] == "estimated" and (joint == "flange" or not _frees(level, suffix)):
+            raise InputError(f"{path}: level: {level!r}, but parameters[{i}] {p['name']} is estimated, which that "
+                             f"level holds")
+
+
+def _check_matrices(d: dict, path: str) -> None:
+    """correlation (and covariance): a matrix n x n for its n names, the parameters estimated, each once."""
+    estimated = {p["name"]: i for i, p in enumerate(d["parameters"]) if p["status"] == "estimated"}
+    for key in ("correlation", "covariance"):
+        block = d.get(key)
+        if block is None:
+            continue
+        names, matrix, where = block["names"], block["matrix"], f"{path}: {key}"
+        if len(matrix) != len(names):
+            raise InputError(f"{where}.matrix: {len(matrix)} rows for its {len(names)} names")
+        for i, row in enumerate(matrix):
+            if len(row) != len(names):
+                raise InputError(f"{where}.matrix[{i}]: {len(row)} values for its {len(names)} names")
+        for i, name in enumerate(names):
+            if name not in estimated or name in names[:i]:
+                raise InputError(f"{where}.names[{i}]: {name!r} is " + (
+                    "there twice" if name in names[:i] else "not a parameter estimated (in parameters)"))
+        if missing := [n for n in estimated if n not in names]:
+            raise InputError(f"{where}.names: no {missing[0]!r}, estimated (parameters[{estimated[missing[0]]}])")
+
+
+def _check_references(d: dict, path: str) -> None:
+    """The parameters identifiability names are parameter rows; its rank at most its candidates."""
+    ident, names = d["identifiability"], {p["name"] for p in d["parameters"]}
+    if ident["rank"] > ident["n_parameters"]:
+        raise InputError(f"{path}: identifiability.rank: {ident['rank']}, more than its n_parameters "
+                         f"{ident['n_parameters']}")
+    refs = [(f"unidentifiable[{i}].name", u["name"]) for i, u in enumerate(ident["unidentifiable"])]
+    refs += [(f"correlated[{i}].{k}", c[k]) for i, c in enumerate(ident["correlated"]) for k in ("a", "b")]
+    for where, name in refs:
+        if name not in names:
+            raise InputError(f"{path}: identifiability.{where}: {name!r} is not a parameter (in parameters)")
+
+
+def _check_sets_counted(d: dict, path: str) -> None:
+    """The error figures of the calibration and validation rows present where counts has such rows (sweep 22B:
+    a calibration section deleted dropped its lines unsaid)."""
+    for name in SETS:
+        if d.get(name) is None and d["counts"][f"{name}_rows"] > 0:
+            raise InputError(f"{path}: {name}: missing, while counts has {d['counts'][f'{name}_rows']} {name} rows")
+
+
+#: What the parts of result.json must say of each other, checked in turn once each part is of its kind.
+RESULT_AGREEMENTS = (_check_robot, _check_parameters, _check_level, _check_matrices, _check_references,
+                     _check_sets_counted)
+
+
+def check_result_json(d, path: str = "result.json") -> None:
+    """InputError unless ``d`` is result.json content as calib identify writes it: no key it does not write,
+    every key it must have, each value of its type and range (:data:`RESULT_REQUIRED`,
+    :data:`RESULT_OPTIONAL`), the parts agreeing (:data:`RESULT_AGREEMENTS`); the message names ``path``, the
+    key path and the problem."""
+    if not isinstance(d, dict):
+        raise InputError(f"{path}: not a result.json written by calib identify (expected an object)")
+    _object(RESULT_REQUIRED, RESULT_OPTIONAL, strict=True, top=True)(d, path)
+    for agree in RESULT_AGREEMENTS:
+        agree(d, path)
 
 
 def result_from_json(d: dict, path: str = "result.json") -> CalibrationResult:
-    """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None)."""
-    if not isinstance(d, dict):
-        raise InputError(f"{path}: not a result.json written by calib identify (expected an object)")
-    for key in d:  # a key mistyped by hand would be ignored, its content lost without a word
-        if key not in RESULT_KEYS:
-            raise InputError(f"{path}: unknown key {key!r}{closest(key, RESULT_KEYS)}")
-    for key, fields in RESULT_OBJECTS.items():  # the parts a report reads, checked before it reads them
-        if key in OPTIONAL_OBJECTS and d.get(key) is None:
-            continue
-        json_object(d.get(key), f"{path}: {key}", fields)
-    for key in ("reasons", "notes"):
-        json_texts(d.get(key, []), f"{path}: {key}")
-    for name in ("calibration", "validation"):  # sweep 22B: a calibration section deleted dropped its lines unsaid
-        if d.get(name) is None and (d["counts"].get(f"{name}_rows") or 0) > 0:
-            raise InputError(f"{path}: {name}: missing, while counts has {d['counts'][f'{name}_rows']} {name} rows")
+    """A :class:`CalibrationResult` from ``result.json`` content (rows empty, models None), checked first
+    (:func:`check_result_json`)."""
+    check_result_json(d, path)
     try:
         ident = d["identifiability"]
         corr = d["correlation"]
         flagged = lambda rows: tuple(FlaggedRow(str(r["pose"]), str(r["target"]), int(r["row"]),
                                                 float(r["residual_mm"]), str(r.get("kind", MODEL_WORD)))
                                      for r in rows)
-        if "status" not in d:  # never taken for "ok": a failed fit's file with it deleted read as a good one
-            raise InputError(f"{path}: missing key 'status' (ok, warning or failed)")
-        status = d["status"]
-        if status not in ("ok", "warning", "failed"):
-            raise InputError(f"{path}: status {status!r} is not ok, warning or failed")
-        if d["level"] not in LEVELS:
-            raise InputError(f"{path}: level {d['level']!r} is not one of {', '.join(LEVELS)}")
         return CalibrationResult(
-            level=str(d["level"]), status=status, reasons=tuple(map(str, d.get("reasons", []))), robot=dict(d["robot"]), instrument=dict(d["instrument"]),
+            level=str(d["level"]), status=d["status"], reasons=tuple(map(str, d.get("reasons", []))), robot=dict(d["robot"]), instrument=dict(d["instrument"]),
             counts=dict(d["counts"]), set=str(d.get("set", "")),
-            calibration=_pair(d["calibration"], f"{path}: calibration"),
-            validation=_pair(d.get("validation"), f"{path}: validation"),
-            validation_without_flagged=_pair(d.get("validation_without_flagged"),
-                                             f"{path}: validation_without_flagged"),
+            calibration=_pair(d["calibration"]), validation=_pair(d.get("validation")),
+            validation_without_flagged=_pair(d.get("validation_without_flagged")),
             validation_registration=d.get("validation_registration"),
             covariance=d.get("covariance"), prediction=d.get("prediction"),
             orientation=None if d.get("orientation") is None else {
-                k: _pair(v, f"{path}: orientation.{k}", "deg") for k, v in d["orientation"].items() if v is not None},
+                k: _pair(v, "deg") for k, v in d["orientation"].items() if v is not None},
             notes=tuple(map(str, d.get("notes", []))),
             parameters=tuple(ParameterRow(str(p["name"]), str(p["unit"]), p["nominal"], float(p["estimate"]),
                                           p["std"], str(p["status"])) for p in d["parameters"]),
