@@ -291,6 +291,21 @@ def test_unknown_pose_and_missing_partner(sim, tmp_path, capsys):
     assert "cycle '1' has pose 'P1' but no 'P2' (distance pair P1-P2)" in err
 
 
+def test_a_distance_pair_listed_both_ways_is_refused_an_exact_repeat_is_one_pair(sim, scored, tmp_path, capsys):
+    # sweep 31A: P1-P2 and P2-P1 were two rows of the distance table and weighed that distance twice in the Avg
+    s = copy_set(sim, tmp_path / "s")
+    cell = (s / "cell.toml").read_text()
+    assert '["P1", "P2"], ' in cell
+    (s / "cell.toml").write_text(cell.replace('["P1", "P2"], ', '["P1", "P2"], ["P2", "P1"], '))
+    err = run_error(capsys, ["iso", str(s)])
+    assert "cell.toml [iso] distance_pairs" in err and "['P1', 'P2'] and ['P2', 'P1']" in err
+    assert "listed both ways" in err and not (s / "iso_results").exists()
+    (s / "cell.toml").write_text(cell.replace('["P1", "P2"], ', '["P1", "P2"], ["P1", "P2"], '))
+    assert main(["iso", str(s), "--out", str(tmp_path / "res")]) == 0
+    r = json.loads((tmp_path / "res" / "iso.json").read_text())
+    assert r["distance"] == scored[1]["distance"]
+
+
 def test_direction_column_gives_multidirectional_variation(sim, tmp_path, capsys):
     s = copy_set(sim, tmp_path / "s")
     rows = rows_of(s / "iso" / "pose.csv")

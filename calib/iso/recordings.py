@@ -19,7 +19,8 @@ Files (lengths and angles in the units of ``cell.toml``, times in s; only ``cell
   are in the instrument's frame: mapped to the base frame with the rigid registration of the points in
   ``iso/registration.csv`` when that file exists, as the reference paper does with 4 taught points, otherwise
   with ``[frames] measurement_to_base = {xyz, rpy}``). Commanded poses and paths are always in the base frame.
-- ``distance_pairs = [["P1", "P2"], ...]`` (default: every pair of commanded poses that were recorded);
+- ``distance_pairs = [["P1", "P2"], ...]`` (default: every pair of commanded poses that were recorded; a pair
+  listed both ways is refused);
   ``path_points`` (m, default 100); ``bands`` (mm, default ``[0.1, 0.5, 1.0]``); ``settle_window`` (s, default
   0.1); ``path_speed`` (commanded path speed, length unit / s; gives AV, RV, FV); ``tcp`` (the target of a
   calibrated model that is the TCP of the test, for ``calib iso --model``; default the model's first target).
@@ -122,6 +123,17 @@ def _table(path: Path, required) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
+def _no_reversed_pairs(pairs: list, where: str) -> None:
+    """Refuse a distance pair listed both ways (P1-P2 and P2-P1): the same distance, it would be two rows and
+    weigh twice in the average. An exact repeat is one pair (the tables collapse it)."""
+    seen = set()
+    for a, b in pairs:
+        if (b, a) in seen:
+            raise InputError(f"{where}: the pairs [{b!r}, {a!r}] and [{a!r}, {b!r}] are one distance listed both "
+                             f"ways; it would count twice in the average; keep one of them")
+        seen.add((a, b))
+
+
 def options(cell: dict, cell_path: Path, L: float, model: RobotModel) -> dict:
     """The ``[iso]`` options of a cell.toml (L: m per length unit), checked: keys, values, the tcp one of the
     model's targets."""
@@ -143,6 +155,7 @@ def options(cell: dict, cell_path: Path, L: float, model: RobotModel) -> dict:
             if a == b:
                 raise InputError(f"{t.key('distance_pairs')}: the pair [{a!r}, {b!r}] is one pose twice; a distance "
                                  f"needs two poses")
+        _no_reversed_pairs(pairs, t.key("distance_pairs"))
     speed = t.number("path_speed", 0.0, 0.0, 10.0 / L, low_open=True) if "path_speed" in t else None  # <= 10 m/s
     if "tcp" in t and t.string("tcp") not in model.targets:
         raise InputError(f"{cell_path} [iso] tcp: {t.string('tcp')!r} is not one of the [targets] "
