@@ -289,18 +289,40 @@ def odd_point(source: np.ndarray, target: np.ndarray, p: float = 1e-3,
     return k, float(np.linalg.norm(miss)), float(np.sqrt(np.sum(left ** 2) / (n - 1)))
 
 
-def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> float:
-    """Largest 1-sigma (rad) of the rotation of a rigid registration of n >= 3 points ``source`` (n, 3) with
-    ``residuals`` (n, 3) (any length unit, the same for both): the noise per coordinate estimated from the
-    residuals (3n - 6 degrees of freedom), at least ``noise_floor`` (points that fit exactly, typed or noise-free,
-    do not make a rotation exact), over the information of a small rotation of the centred points,
-    ``sum_i |p_i|^2 I - p_i p_i^T``, about its weakest axis (the points' line, when they nearly lie on one)."""
+def registration_rotation_sigmas(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> np.ndarray:
+    """The 1-sigma (rad) of the rotation of a rigid registration of n >= 3 points ``source`` (n, 3) with
+    ``residuals`` (n, 3) (any length unit, the same for both) about the principal axes of its information, largest
+    first: the noise per coordinate estimated from the residuals (3n - 6 degrees of freedom), at least
+    ``noise_floor`` (points that fit exactly, typed or noise-free, do not make a rotation exact), over the
+    information of a small rotation of the centred points, ``sum_i |p_i|^2 I - p_i p_i^T`` (its eigenvalue about
+    an axis: the points' sum of squared distances from that axis through their centre). The first is about the
+    weakest axis (the points' line, when they nearly lie on one), the last about the best-determined one."""
     p = source - source.mean(axis=0)
     info = np.sum(p * p) * np.eye(3) - p.T @ p
     dof = 3 * len(p) - 6
     s2 = max(float(np.sum(residuals ** 2)) / dof if dof > 0 else 0.0, noise_floor ** 2)
-    weakest = float(np.linalg.eigvalsh(info)[0])
-    return float(np.sqrt(s2 / weakest)) if weakest > 0 else float("inf")
+    eig = np.linalg.eigvalsh(info)  # ascending
+    with np.errstate(divide="ignore"):
+        return np.where(eig > 0, np.sqrt(s2 / np.where(eig > 0, eig, 1.0)), np.inf)
+
+
+def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise_floor: float = 0.0) -> float:
+    """Largest 1-sigma (rad) of the rotation of a rigid registration (see ``registration_rotation_sigmas``):
+    about its weakest axis (the points' line, when they nearly lie on one)."""
+    return float(registration_rotation_sigmas(source, residuals, noise_floor)[0])
+
+
+def left_out_misses(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each of n >= 4 paired points left out in turn: (n,) its distance from where the rigid registration of the
+    others puts it, (n,) those others' RMS residual (distance per point). Any length unit, the same for both
+    (n, 3) arrays; the others must not be collinear."""
+    n = len(source)
+    miss, rest = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        others = np.arange(n) != k
+        e = np.linalg.norm(apply_transform(register_points(source[others], target[others]), source) - target, axis=1)
+        miss[k], rest[k] = e[k], np.sqrt(np.mean(e[others] ** 2))
+    return miss, rest
 
 
 def register_points(source, target, weights=None) -> np.ndarray:

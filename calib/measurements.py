@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.errors import InputError
-from calib.frames import apply_transform, quat_to_matrix, register_points, registration_rotation_sigma
+from calib.frames import (apply_transform, left_out_misses, quat_to_matrix, register_points,
+                          registration_rotation_sigmas)
 from calib.inputs import Table, closest, present, read_toml, vector
 from calib.robots.model import RobotModel
 from calib.robots.model_file import (chain_from_urdf_spec, load_model, read_pose, read_targets, read_units,
@@ -494,10 +495,35 @@ def read_registration(path, L: float, unit_from: str = "--unit") -> tuple[list[s
                          f"{size(base) * 1e3:.4g} mm (RMS) from their centre, {res[worst] * 1e3:.4g} mm at point "
                          f"{labels[worst]!r} (row {worst + 2}): "
                          f"points swapped or mislabelled, or one frame mirrored?")
-    turn = registration_rotation_sigma(base, left, NOISE_FLOOR)
-    if turn > ROTATION_UNDETERMINED:
-        raise InputError(f"{path}: the points nearly lie on one line: the rotation about it is known to "
-                         f"{np.degrees(turn):.3g} deg (1 sigma, from the residuals, at least {NOISE_FLOOR * 1e3:g} mm "
-                         f"per coordinate), more than "
-                         f"{np.degrees(ROTATION_UNDETERMINED):g} deg: teach points farther off that line")
+    turns = registration_rotation_sigmas(base, left, NOISE_FLOOR)
+    if turns[0] > ROTATION_UNDETERMINED:
+        raise InputError(_undetermined_rotation(path, labels, base, meas, left, turns))
     return labels, base, meas
+
+
+def _undetermined_rotation(path, labels, base, meas, left, turns) -> str:
+    """Why a registration's rotation is known no better than ``ROTATION_UNDETERMINED``, told apart by its
+    1-sigma about its best-determined axis (turns: rad about the principal axes, weakest first, see
+    ``registration_rotation_sigmas``): within the limit, the points nearly lie on one line (spread off it as far
+    as along it, they would fix the rotation); beyond it, even that axis is lost: the residuals are too large for
+    any spread of points of this size (base, meas, left: (n, 3) m; the worst point named by leaving each out)."""
+    sigma = (f"{np.degrees(turns[0]):.3g} deg (1 sigma, from the residuals, at least {NOISE_FLOOR * 1e3:g} mm per "
+             f"coordinate), more than {np.degrees(ROTATION_UNDETERMINED):g} deg")
+    if turns[-1] <= ROTATION_UNDETERMINED:
+        return f"{path}: the points nearly lie on one line: the rotation about it is known to {sigma}: teach " \
+               f"points farther off that line"
+    c = base - base.mean(axis=0)
+    off_line = np.sqrt(np.sum(np.linalg.svd(c, compute_uv=False)[1:] ** 2) / len(base))  # RMS from their line
+    res = np.linalg.norm(left, axis=1)
+    worst = int(np.argmax(res))
+    text = (f"{path}: the rotation is known to {sigma}, the points being well spread ({off_line * 1e3:.4g} mm RMS "
+            f"off their line) but missing a rigid motion by {np.sqrt(np.mean(res ** 2)) * 1e3:.3g} mm RMS "
+            f"({3 * len(base) - 6} degrees of freedom), {res[worst] * 1e3:.3g} mm at point {labels[worst]!r} "
+            f"(row {worst + 2})")
+    if len(base) >= 4:
+        miss, rest = left_out_misses(base, meas)
+        k = int(np.argmin(rest))
+        text += (f"; left out in turn, the others fit best without {labels[k]!r} (row {k + 2}): to "
+                 f"{rest[k] * 1e3:.3g} mm RMS, and put it {miss[k] * 1e3:.3g} mm from where it was measured")
+    return text + (": residuals too large for points spread this far: a point taught or measured wrongly, or "
+                   "mislabelled? (measure it again, or teach the points farther apart)")

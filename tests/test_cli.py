@@ -415,6 +415,33 @@ def test_register_collinear_points(tmp_path, capsys):
     assert "nearly lie on one line" in line and "at least 0.01 mm per coordinate" in line
 
 
+def test_register_rotation_lost_to_large_residuals_names_them_not_a_line(tmp_path, capsys):
+    # sweep 31A: a regular tetrahedron (singular values 300/300/300 mm), one point 30 mm off, was "nearly on one
+    # line ... teach points farther off that line": the rotation was uncertain only for the 9 mm residuals
+    from scipy.spatial.transform import Rotation
+
+    base = np.array([[550.0, 150.0, 250.0], [550.0, -150.0, 550.0], [250.0, 150.0, 550.0], [250.0, -150.0, 250.0]])
+    meas = apply_transform(transform_from_xyz_rpy(XYZ, np.radians(RPY)), base)
+    meas[1] += [0.0, 18.0, 24.0]  # R2, 30 mm off
+    path = tmp_path / "outlier.csv"
+    write_csv(path, ["point", "x_base", "y_base", "z_base", "x", "y", "z"],
+              [[f"R{i + 1}", *(f"{v:.6f}" for v in (*b, *m))] for i, (b, m) in enumerate(zip(base, meas))])
+    assert main(["register", str(path)]) == 2
+    line = one_error_line(capsys.readouterr().err, "register")
+    # by hand: the best rotation of the centred points (scipy), its residuals; the information of a rotation about
+    # any axis is 2 x 300^2 mm^2 (centred points +-150 mm on each axis), the noise sum(res^2) / (3 x 4 - 6)
+    cb, cm = base - base.mean(axis=0), meas - meas.mean(axis=0)
+    rot, _ = Rotation.align_vectors(cm, cb)
+    res = np.linalg.norm(rot.apply(cb) - cm, axis=1)
+    turn = np.degrees(np.sqrt(np.sum(res ** 2) / 6 / (2 * 300.0 ** 2)))
+    assert 1.0 < turn < 1.1 and f"known to {turn:.3g} deg" in line
+    assert "one line" not in line and "well spread" in line and f"{np.sqrt(np.mean(res ** 2)):.3g} mm RMS" in line
+    assert f"{res.max():.3g} mm at point 'R{np.argmax(res) + 1}' (row {np.argmax(res) + 2})" in line
+    # the other three are the exact rigid motion: without R2 they fit to the file's rounding and put it 30 mm off
+    assert "without 'R2' (row 3)" in line and "put it 30 mm from where it was measured" in line
+    assert "measured wrongly" in line
+
+
 def _edited_points(tmp_path, edit):
     rows = read_csv(_points(tmp_path, 1e-3))
     edit(rows)
