@@ -60,16 +60,6 @@ def _checked(text: str, where: str) -> str:
     return text.strip()
 
 
-def _table(path: Path) -> tuple[list[str], list[list[str]]]:
-    """Header and rows of a CSV file (:func:`calib.tables.read_table`: duplicated columns, comment and blank
-    lines refused), every row with a field for every column (row numbers in errors: header = row 1)."""
-    header, body = read_table(path)
-    for i, r in enumerate(body):
-        if len(r) < len(header):
-            raise InputError(f"{path}: row {i + 2}: {len(r)} fields, the header has {len(header)}")
-    return header, body
-
-
 def _column(path: Path, header: list[str], name: str, what: str) -> int:
     if name not in header:
         raise InputError(f"{path}: no column {name!r} ({what}); columns: {', '.join(header)}")
@@ -180,7 +170,7 @@ def leica_tscan(export: Path, joints: Path, dof: int, probe_angles: str | None, 
 
 def qualisys_static(path: Path, joint_columns: list[str], markers: list[int], prefix: str) -> Rows:
     """Rows ``{prefix}NNN`` (file line order), one per posture and marker k (target Mk), m and rad."""
-    header, body = _table(path)
+    header, body = read_table(path)
     jc = [_column(path, header, j, "a joint of the model") for j in joint_columns]
     mc = {k: [_column(path, header, f"{a}{k}", f"marker {k}") for a in "xyz"] for k in markers}
     rows, origin = [], []
@@ -208,7 +198,7 @@ def points_csv(path: Path, dof: int, prefix: str, single_target: str | None = No
     """(rows, length unit, angle unit) of a wide points CSV: one row per configuration and point. prismatic: the
     numbers (from 1) of the prismatic joints, whose columns are lengths (``_mm`` or ``_m``, written in the
     points' unit), the others angles."""
-    header, body = _table(path)
+    header, body = read_table(path)
     _column(path, header, "pose", "the configuration's label")
     joints: dict[int, tuple[int, str]] = {}  # joint number -> (column, unit)
     for i, h in enumerate(header):

@@ -165,7 +165,7 @@ def read_cartesian_targets(path, model: RobotModel, frame: str = "base", margin:
     if present and len(present) != 3:
         raise InputError(f"{path}: orientation needs all of columns a, b, c (found {', '.join(present)})")
     k = header.index(label)
-    names = [r[k].strip() if k < len(r) else "" for r in rows]
+    names = [r[k].strip() for r in rows]
     for i, n in enumerate(names):
         if not n:
             raise InputError(f"{path}: row {i + 2}, column {label!r}: empty label")

@@ -75,7 +75,7 @@ from calib.inputs import (closest, json_kind, json_number, json_object, json_str
                           read_text)
 from calib.robots.chain import CONVENTIONS, FLANGE_PARAMETERS, JOINT_PARAMETERS, LENGTH_PARAMETERS
 from calib.robots.model import RobotModel
-from calib.tables import csv_rows, numeric_column
+from calib.tables import csv_rows, field_count_error, numeric_column
 from calib.units import ANGLE, LENGTH
 from identification.parameters import BASE, LEVELS
 
@@ -752,9 +752,11 @@ def read_residuals(path: Path) -> dict[str, RowErrors]:
     except csv.Error as exc:
         raise InputError(f"{path}: not a residuals.csv written by calib identify ({exc})") from None
     header, rows = (table[0], [r for r in table[1:] if r]) if table else ([], [])  # blank lines skipped
-    if not rows or set(RESIDUAL_COLUMNS) - set(header) or any(len(r) != len(header) for r in rows):
+    if not rows or set(RESIDUAL_COLUMNS) - set(header):
         raise InputError(f"{path}: not a residuals.csv written by calib identify (columns "
                          f"{', '.join(RESIDUAL_COLUMNS)})")
+    if (bad := next((i for i, r in enumerate(rows) if len(r) != len(header)), None)) is not None:
+        raise InputError(field_count_error(path, bad + 2, len(rows[bad]), len(header)))
     text = lambda name: np.array([r[header.index(name)] for r in rows], dtype=object)  # noqa: E731
     sets = text("set")
     unknown = sorted(set(sets) - set(SETS))

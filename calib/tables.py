@@ -26,7 +26,8 @@ MAX_FIELD = 1 << 16  # characters in one field: a joint value or a label is far 
 
 def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
     """Header and rows (strings) of a CSV file (UTF-8, with or without a byte-order mark), or of the first
-    sheet of an .xlsx file. A row with more non-empty fields than the header (trailing empty ones are ignored),
+    sheet of an .xlsx file (a sheet's row shorter than the header: its last cells empty). A CSV row with fewer
+    fields than the header, a row with more non-empty fields than the header (trailing empty ones are ignored),
     an empty interior row, a duplicated or empty column name, a field over 64 K characters, a comment line (a data
     row commented out with '#' too) or a separator other than the comma is an error naming the row."""
     path = Path(path)
@@ -79,11 +80,20 @@ def read_table(path: Path) -> tuple[list[str], list[list[str]]]:
         if h in seen:
             raise InputError(f"{path}: duplicated column {h!r}")
         seen.add(h)
+    if path.suffix == ".xlsx":  # a sheet's row ends at its last filled cell: the cells after it are empty
+        rows[1:] = [r + [""] * (len(header) - len(r)) for r in rows[1:]]
     for i, r in enumerate(rows[1:]):
-        if len(r) > len(header) and any(c.strip() for c in r[len(header):]):
-            raise InputError(f"{path}: row {i + 2}: {len(r)} fields, the header has {len(header)} (a comma too many, "
-                             f"or a decimal comma?)")
+        if len(r) < len(header) or len(r) > len(header) and any(c.strip() for c in r[len(header):]):
+            raise InputError(field_count_error(path, i + 2, len(r), len(header)))
     return header, rows[1:]
+
+
+def field_count_error(path: Path, row: int, fields: int, columns: int) -> str:
+    """The error of a table's row (its number in the file, header = row 1) with ``fields`` fields against the
+    header's ``columns``: the one message of every table reader, for a row too long and one too short."""
+    why = ("a comma too many, or a decimal comma?" if fields > columns else
+           "a field missing, or the row cut short? an empty value is an empty field between commas")
+    return f"{path}: row {row}: {fields} fields, the header has {columns} ({why})"
 
 
 def _xlsx_rows(path: Path) -> list[list[str]]:
@@ -105,11 +115,8 @@ def _xlsx_rows(path: Path) -> list[list[str]]:
 
 
 def _column(rows: list[list[str]], k: int) -> list[str]:
-    """Field k of every row ("" where a row is shorter)."""
-    try:
-        return list(map(itemgetter(k), rows))
-    except IndexError:  # a short row
-        return [r[k] if k < len(r) else "" for r in rows]
+    """Field k of every row (read_table gives every row a field for every column)."""
+    return list(map(itemgetter(k), rows))
 
 
 def numeric_column(path: Path, header: list[str], rows: list[list[str]], name: str) -> np.ndarray:

@@ -302,6 +302,8 @@ def test_predict_of_a_header_only_file_is_an_error(sim, cal, tmp_path, capsys):
     (["pose", "target", "q01", *(f"q{k}" for k in range(2, 7))], [["A", "T1", 0, 0, 0, 0, 0, 0]],
      ["column 'q01'", "without leading zeros"]),
     ([*(f"q{k}" for k in range(1, 7)), "target", "pose"], [[0, 0, 0, 0, 0, 0, "T1", "A"], [1, 2, 3, 4, 5, 6, "T1"]],
+     ["row 3: 7 fields, the header has 8"]),
+    ([*(f"q{k}" for k in range(1, 7)), "target", "pose"], [[0, 0, 0, 0, 0, 0, "T1", "A"], [1, 2, 3, 4, 5, 6, "T1", ""]],
      ["row 3, column 'pose': empty label"]),
     (["pose", "target", *(f"q{k}" for k in range(1, 7))], [["", "T1", 0, 0, 0, 0, 0, 0]],
      ["row 2, column 'pose': empty label"]),

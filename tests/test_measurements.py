@@ -208,6 +208,41 @@ def test_trailing_blank_lines_and_row_numbers(tmp_path):
     assert list(s.calibration.row[:3]) == [2, 3, 4] and s.calibration.row[-1] == 301
 
 
+@pytest.mark.parametrize("cut, fields, why", [
+    (4, 4, "a field missing, or the row cut short?"),  # sweep 31A: "row 4, column 'q3': not a number: ''"
+    (12, 12, "a comma too many"),
+])
+def test_a_row_short_or_long_of_the_header_is_named_by_its_field_count(tmp_path, cut, fields, why):
+    d = make_set(tmp_path)
+    rows = read_rows(d / "poses.csv")
+    assert len(rows[0]) == 11
+    rows[3] = (rows[3] + ["7"])[:cut]
+    write_rows(d / "poses.csv", rows)
+    expect_error(d, f"{d / 'poses.csv'}: row 4: {fields} fields, the header has 11 ({why}")
+
+
+def test_every_table_reader_refuses_a_short_row_and_reads_trailing_empty_fields(tmp_path):
+    base = np.array([[400.0, 0, 300], [0, 400, 300], [-300, -200, 500], [200, 100, 800]])
+    write_points(tmp_path / "pts.csv", base, base + 1000.0)
+    lines = (tmp_path / "pts.csv").read_text().splitlines()
+    (tmp_path / "pts.csv").write_text("\n".join(lines[:2] + [lines[2].rsplit(",", 1)[0]] + lines[3:]) + "\n")
+    with pytest.raises(InputError, match=r"pts.csv: row 3: 6 fields, the header has 7 \(a field missing"):
+        read_registration(tmp_path / "pts.csv", 1e-3)
+    (tmp_path / "pts.csv").write_text("\n".join(lines[:1] + [line + ",," for line in lines[1:]]) + "\n")  # Excel's
+    assert read_registration(tmp_path / "pts.csv", 1e-3)[0] == ["P1", "P2", "P3", "P4"]
+
+
+def test_an_xlsx_row_that_ends_early_has_empty_cells(tmp_path):
+    openpyxl = pytest.importorskip("openpyxl")
+    d = make_set(tmp_path, files=("cell.toml",))
+    rows = read_rows(SRC / "poses.csv")
+    wb = openpyxl.Workbook()
+    for i, r in enumerate(rows[:6]):
+        wb.active.append(r if i != 4 else r[:-1])  # row 5 ends at y: its z cell empty
+    wb.save(d / "poses.xlsx")
+    expect_error(d, str(d / "poses.xlsx"), "row 5", "column 'z'", "not a number")
+
+
 def with_row_sigma(d: Path, row: int, value: str) -> None:
     """poses.csv given a sigma column of 0.01, ``value`` at ``row`` (the file's numbering, header = 1)."""
     rows = read_rows(d / "poses.csv")
@@ -283,6 +318,7 @@ def test_a_missing_column_lists_a_long_header_shortly(tmp_path):
     lines = (d / "poses.csv").read_text().splitlines(True)
     extra = "".join(f",extra{k}_{'x' * 40}" for k in range(50))
     lines[0] = lines[0].replace("pose,", "p0se,").rstrip("\n") + extra + "\n"
+    lines[1:] = [line.rstrip("\n") + "," * 50 + "\n" for line in lines[1:]]  # the extra columns' empty fields
     (d / "poses.csv").write_text("".join(lines))
     msg = expect_error(d, "missing column 'pose'", "... 61 in all")
     assert len(msg) < 600
