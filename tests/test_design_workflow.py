@@ -368,3 +368,59 @@ def test_a_parameter_no_pose_set_sees_is_named_as_such(tmp_path, capsys):
                  str(tmp_path / "d")]) == 2
     err = capsys.readouterr().err
     assert "even all 1000 candidates leave" in err and "wrist3_joint.k is seen by no pose set" in err
+
+
+def _with_orientations(tmp_path: Path) -> Path:
+    """data/aubo_i5's cell.toml and poses.csv, the rows given a 6-DoF probe's orientations (qw..qz: the nominal
+    model's, in its base frame; the design reads them and leaves them out)."""
+    import shutil
+
+    from calib.frames import matrix_to_quat
+    from calib.robots.predict import predict_poses
+
+    d = tmp_path / "six"
+    d.mkdir()
+    shutil.copy(SET / "cell.toml", d / "cell.toml")
+    rows = list(csv.reader(io.StringIO((SET / "poses.csv").read_text())))
+    header, body = rows[0], rows[1:]
+    q = np.radians([[float(r[header.index(f"q{k}")]) for k in range(1, 7)] for r in body])
+    from calib.measurements import load_set
+
+    model = load_set(SET).model  # with the cell's targets
+    quat = matrix_to_quat(predict_poses(model, q, [r[header.index("target")] for r in body])[:, :3, :3])
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([header + ["qw", "qx", "qy", "qz"]]
+                                                    + [r + [f"{v:.12f}" for v in qt] for r, qt in zip(body, quat)])
+    (d / "poses.csv").write_text(buf.getvalue())
+    return d
+
+
+def test_a_6dof_probe_is_said_to_be_counted_by_its_positions_only(tmp_path, capsys):
+    # sweep 31A: a UR5 set imported with its probe's orientations designed to the position-only import's criteria
+    # to the last digit, without a word: the design counts positions only
+    six = _with_orientations(tmp_path)
+    args = ["--poses", "20", "--candidates", "600", "--method", "greedy"]
+    got = {}
+    for name, folder in (("positions", SET), ("six", six)):
+        assert main(["design", str(folder), *args, "--out", str(tmp_path / f"d_{name}")]) == 0
+        got[name] = (json.loads((tmp_path / f"d_{name}" / "design.json").read_text()), capsys.readouterr().err)
+    (pos, pos_err), (d, err) = got["positions"], got["six"]
+    assert not any("orientation" in w for w in pos["warnings"]) and "orientation" not in pos_err
+    note = f"{six / 'poses.csv'} reads the probe's orientations (qw..qz): the design counts the probe's positions only"
+    assert sum(w.startswith(note) for w in d["warnings"]) == 1, d["warnings"]
+    assert f"calib design: warning: {note}" in err
+    for key in ("chosen", "random", "measured"):  # the orientations are not counted: the same figures
+        assert d[key] == pos[key], key
+    assert set(pos) == set(d)  # the note is a warning: design.json keeps its keys
+
+    # a MODEL with a --cell whose target has an orientation (6 numbers)
+    (tmp_path / "cell6").mkdir()
+    cell = tmp_path / "cell6" / "cell.toml"
+    text = (SET / "cell.toml").read_text()
+    assert text.count("T1 = [") == 1
+    cell.write_text(re.sub(r"T1 = \[([^\]]*)\]", r"T1 = [\1, 0.0, 0.0, 90.0]", text))
+    assert main(["design", "aubo_i5", "--cell", str(cell), *args, "--out", str(tmp_path / "cell")]) == 0
+    warnings = json.loads((tmp_path / "cell" / "design.json").read_text())["warnings"]
+    note = f"--cell {cell} [targets] T1 has an orientation (6 numbers: a 6-DoF probe): the design counts"
+    assert sum(w.startswith(note) for w in warnings) == 1, warnings
+    assert note in capsys.readouterr().err

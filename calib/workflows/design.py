@@ -12,6 +12,9 @@ gets that default frame; design.json's ``targets_from`` says where each target's
 Writes ``poses.csv`` (pose,q1..qN in the model's units, in travel order), ``design.json`` (the criteria of
 the chosen poses, of a random set of the same size and, for a set, of the poses already measured) and
 ``design.png`` (the chosen target positions in the robot's base frame).
+
+The design is of position measurements: a 6-DoF probe's orientations (a set's qw..qz columns, targets written
+with 6 numbers) are not counted, which a warning says (on stderr and in design.json's ``warnings``).
 """
 
 from __future__ import annotations
@@ -68,7 +71,8 @@ class Cell:
     """What a design needs of the measurement cell (SI): the model with its targets and measurement frame,
     the instrument's sigma ``a + b * distance`` (m, m/m), the source of the frame, where each target's offset
     comes from (target -> "registered" on the set's rows, "model" the (calibrated) model file's, "cell.toml" as
-    written there, "default" the virtual tracker's T1..T3), the rows already measured."""
+    written there, "default" the virtual tracker's T1..T3), the rows already measured, and what gives the probe an
+    orientation the design does not count ("" when nothing does; see :func:`_orientations`)."""
 
     model: RobotModel
     sigma: float
@@ -76,6 +80,25 @@ class Cell:
     frame: str
     targets_from: dict
     measured: Measurements | None = None
+    orientations: str = ""
+
+
+def _orientations(targets: dict, where: str, rows: Measurements | None = None) -> str:
+    """What gives the probe an orientation, which the design (of position measurements) leaves out: the rows'
+    quaternion columns, else the targets of ``where`` written with 6 numbers (position and rpy); "" if none."""
+    if rows is not None and rows.quat is not None:
+        return f"{rows.source} reads the probe's orientations (qw..qz)"
+    six = [name for name, v in targets.items() if len(v) == 6]
+    if not six:
+        return ""
+    return (f"{where} [targets] {', '.join(six)} {'has' if len(six) == 1 else 'have'} an orientation (6 numbers: a "
+            f"6-DoF probe)")
+
+
+#: the warning (on stderr, and in design.json's warnings) of a cell whose probe has an orientation
+POSITIONS_ONLY = ("the design counts the probe's positions only, not its orientations: the criteria and predicted "
+                  "figures are those of position measurements and the poses are chosen for them (the orientations a "
+                  "calibration fits too can only add information)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,7 +172,7 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
         if model.measurement_to_base is None:
             model, frame = replace(model, measurement_to_base=DEFAULT_FRAME), "default (3 m from the instrument)"
         return Cell(model, s.instrument.sigma, s.instrument.sigma_per_m, frame, {t: origin for t in model.targets},
-                    s.calibration)
+                    s.calibration, _orientations(s.model.targets, str(path / "cell.toml"), s.calibration))
     model = load_model(source)
     own = model.measurement_to_base  # a calibrated model.toml's [frames]
     if cell:
@@ -164,12 +187,13 @@ def load_design_cell(source: str, cell: str | None = None) -> Cell:
                     else (f"{source} [frames]", own) if own is not None
                     else ("default (3 m from the instrument)", DEFAULT_FRAME))
         return Cell(replace(model, targets=targets, measurement_to_base=T), inst.sigma, inst.sigma_per_m, frame,
-                    {k: "model" if k in model.targets else "cell.toml" for k in targets})
+                    {k: "model" if k in model.targets else "cell.toml" for k in targets},
+                    orientations=_orientations(cmodel.targets, f"--cell {cell}") or _orientations(targets, source))
     tr = Tracker()
     if model.targets:  # a calibrated model: its targets and frame
         return Cell(replace(model, measurement_to_base=DEFAULT_FRAME if own is None else own), tr.a, tr.b,
                     "default (3 m from the instrument)" if own is None else f"{source} [frames]",
-                    {k: "model" for k in model.targets})
+                    {k: "model" for k in model.targets}, orientations=_orientations(model.targets, source))
     targets = {k: np.array(v, float) for k, v in DEFAULT_TARGETS.items()}
     return Cell(replace(model, targets=targets, measurement_to_base=DEFAULT_FRAME, compliance={}), tr.a, tr.b,
                 "default (3 m from the instrument)", {k: "default" for k in targets})
@@ -363,7 +387,7 @@ def design(source: str, n: int, criterion: str = "D", method: str = "exchange", 
         self_collision = load_self_collision(collision, names, collision_margin_mm * 1e-3, collision_packages,
                                              [not r for r in model.chain.is_revolute], model.chain)
     ws = cz.Workspace(acceptance=math.radians(acceptance_deg), collision=self_collision, **(workspace or {}))
-    warnings = []
+    warnings = [f"{cell.orientations}: {POSITIONS_ONLY}"] if cell.orientations else []
     if task_poses:
         task_q, task_src = read_task_poses(Path(task_poses), model), str(task_poses)
         if hint := radians_hint(task_q, model.chain, angle_factor(model.angle_unit, "model units"),
