@@ -315,11 +315,14 @@ def registration_rotation_sigma(source: np.ndarray, residuals: np.ndarray, noise
 def left_out_misses(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Each of n >= 4 paired points left out in turn: (n,) its distance from where the rigid registration of the
     others puts it, (n,) those others' RMS residual (distance per point). Any length unit, the same for both
-    (n, 3) arrays; the others must not be collinear."""
+    (n, 3) arrays. Others that lie on one line (to 1e-6 of their extent) do not place it: both inf there."""
     n = len(source)
-    miss, rest = np.zeros(n), np.zeros(n)
+    miss, rest = np.full(n, np.inf), np.full(n, np.inf)
     for k in range(n):
         others = np.arange(n) != k
+        c = source[others] - source[others].mean(axis=0)
+        if np.linalg.svd(c, compute_uv=False)[1] < 1e-6 * max(np.abs(c).max(), 1e-300):
+            continue
         e = np.linalg.norm(apply_transform(register_points(source[others], target[others]), source) - target, axis=1)
         miss[k], rest[k] = e[k], np.sqrt(np.mean(e[others] ** 2))
     return miss, rest

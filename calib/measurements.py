@@ -516,12 +516,12 @@ def _undetermined_rotation(path, labels, base, meas, left, turns) -> str:
     off_line = np.sqrt(np.sum(np.linalg.svd(c, compute_uv=False)[1:] ** 2) / len(base))  # RMS from their line
     res = np.linalg.norm(left, axis=1)
     worst = int(np.argmax(res))
-    text = (f"{path}: the rotation is known to {sigma}, the points being well spread ({off_line * 1e3:.4g} mm RMS "
-            f"off their line) but missing a rigid motion by {np.sqrt(np.mean(res ** 2)) * 1e3:.3g} mm RMS "
+    text = (f"{path}: the rotation is known to {sigma}, the points lying {off_line * 1e3:.4g} mm (RMS) off "
+            f"their line but missing a rigid motion by {np.sqrt(np.mean(res ** 2)) * 1e3:.3g} mm RMS "
             f"({3 * len(base) - 6} degrees of freedom), {res[worst] * 1e3:.3g} mm at point {labels[worst]!r} "
             f"(row {worst + 2})")
-    if len(base) >= 4:
-        miss, rest = left_out_misses(base, meas)
+    miss, rest = left_out_misses(base, meas) if len(base) >= 4 else (np.array([np.inf]),) * 2
+    if np.isfinite(rest).any():
         k = int(np.argmin(rest))
         text += (f"; left out in turn, the others fit best without {labels[k]!r} (row {k + 2}): to "
                  f"{rest[k] * 1e3:.3g} mm RMS, and put it {miss[k] * 1e3:.3g} mm from where it was measured")

@@ -437,7 +437,8 @@ def test_register_rotation_lost_to_large_residuals_names_them_not_a_line(tmp_pat
     res = np.linalg.norm(rot.apply(cb) - cm, axis=1)
     turn = np.degrees(np.sqrt(np.sum(res ** 2) / 6 / (2 * 300.0 ** 2)))
     assert 1.0 < turn < 1.1 and f"known to {turn:.3g} deg" in line
-    assert "one line" not in line and "well spread" in line and f"{np.sqrt(np.mean(res ** 2)):.3g} mm RMS" in line
+    off_line = np.sqrt(2 * 300.0 ** 2 / 4)  # RMS distance from the best line through the centre: 212 mm
+    assert "one line" not in line and f"lying {off_line:.4g} mm (RMS) off their line" in line and f"{np.sqrt(np.mean(res ** 2)):.3g} mm RMS" in line
     assert f"{res.max():.3g} mm at point 'R{np.argmax(res) + 1}' (row {np.argmax(res) + 2})" in line
     # the other three are the exact rigid motion: without R2 they fit to the file's rounding and put it 30 mm off
     assert "without 'R2' (row 3)" in line and "put it 30 mm from where it was measured" in line

@@ -401,3 +401,26 @@ def test_rotation_mean_ignores_a_minority_of_wrong_rotations():
     wrong[15:20] = [so3_exp(v) for v in rng.normal(0, 2, (5, 3))]  # and 10 % anywhere
     assert rotation_angle(rotation_mean(wrong).T @ M) < 1e-3
     assert np.allclose(rotation_angle(np.array([np.eye(3), so3_exp(np.array([0, 0, 0.5]))])), [0, 0.5])
+
+
+def test_left_out_misses_by_hand_and_others_on_a_line_place_nothing():
+    from calib.frames import left_out_misses
+
+    base = np.array([[0.0, 0, 0], [100, 0, 0], [200, 0, 0], [50, 80, 30], [120, -40, 90]])
+    meas = base + [10.0, -5.0, 2.0]  # a translation
+    meas[4] += [0.0, 3.0, 4.0]  # the last point 5 off
+    miss, rest = left_out_misses(base, meas)
+    assert miss[4] == pytest.approx(5.0, abs=1e-9) and rest[4] == pytest.approx(0.0, abs=1e-9)
+    assert np.all(rest[:4] > 0.1) and np.isfinite(rest).all()
+    miss, rest = left_out_misses(base[:4], meas[:4])  # without point 4 the first three lie on one line
+    assert np.isinf(miss[3]) and np.isinf(rest[3]) and np.isfinite(rest[:3]).all()
+
+
+def test_registration_rotation_sigmas_of_a_regular_tetrahedron_are_equal_by_hand():
+    from calib.frames import registration_rotation_sigmas
+
+    base = np.array([[1.0, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) * 0.15  # centred, +-0.15 m per axis
+    res = np.array([[1e-3, 0, 0], [0, -2e-3, 0], [0, 0, 1e-3], [-1e-3, 2e-3, -1e-3]])
+    s2 = np.sum(res ** 2) / (3 * 4 - 6)
+    info = 2 * 4 * 0.15 ** 2  # about any axis: the sum of squared distances from it, 4 points x 2 x 0.15^2
+    np.testing.assert_allclose(registration_rotation_sigmas(base, res), np.sqrt(s2 / info), rtol=1e-12)
