@@ -376,17 +376,23 @@ def _residual_cell(folder, column, value):
 DELETE = object()
 
 
-def _json_edit(folder, keys, value):
-    """result.json with the value at ``keys`` replaced, or deleted (``DELETE``) (sweep 7: 13 such edits gave
-    tracebacks)."""
-    d = json.loads((folder / "result.json").read_text())
+def set_json_value(d, keys, value) -> None:
+    """In the JSON content ``d``, the value at the path ``keys`` replaced by ``value`` (a callable: of the old
+    value), or deleted (``DELETE``)."""
     inner = d
     for k in keys[:-1]:
         inner = inner[k]
     if value is DELETE:
         del inner[keys[-1]]
     else:
-        inner[keys[-1]] = value
+        inner[keys[-1]] = value(inner[keys[-1]]) if callable(value) else value
+
+
+def _json_edit(folder, keys, value):
+    """result.json with the value at ``keys`` replaced, or deleted (``DELETE``) (sweep 7: 13 such edits gave
+    tracebacks)."""
+    d = json.loads((folder / "result.json").read_text())
+    set_json_value(d, keys, value)
     (folder / "result.json").write_text(json.dumps(d))
 
 

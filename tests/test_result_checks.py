@@ -15,8 +15,7 @@ from calib.errors import InputError
 from calib.result import result_from_json
 from calib.virtual_cell import simulate_set
 from tests.real_sets import dataset
-
-DELETE = object()
+from tests.test_report import DELETE, set_json_value
 
 
 @pytest.fixture(scope="module")
@@ -31,13 +30,7 @@ def _set(keys, value):
     """An edit of result.json's text: the value at the path ``keys`` replaced (or deleted: ``DELETE``)."""
     def edit(text: str) -> str:
         d = json.loads(text)
-        inner = d
-        for k in keys[:-1]:
-            inner = inner[k]
-        if value is DELETE:
-            del inner[keys[-1]]
-        else:
-            inner[keys[-1]] = value(inner[keys[-1]]) if callable(value) else value
+        set_json_value(d, keys, value)
         return json.dumps(d)
     return edit
 
