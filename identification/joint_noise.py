@@ -6,7 +6,8 @@ joint turns the targets about its axis, a shoulder joint moves them all nearly a
 of :func:`identification.solver._pose_noise` (a shift every row of a pose shares, and each row's own error)
 sees the part the targets share as a shift and the rest as each row's own noise; the fit averages a pose's
 rows as if that rest were independent, and the covariance claims more than the data hold (virtual cells,
-three targets, jitter 6e-5 rad: hidden-pose error 1.1-1.25 times the predicted RMS).
+three targets, jitter 6e-5 rad, 20 seeds: hidden-pose error 1.10-1.14 times the predicted RMS; with the joints
+split off 1.04-1.09; experiments/results/pose_noise.md).
 
 Here the row errors of pose k are ``e = Jq_k d_k + u_k + eps``: ``d_k`` the joint errors (variance tau^2 per
 revolute joint, rad; ``Jq_k`` the weighted rows' derivatives by the joint values, the columns of the joints'
@@ -45,7 +46,7 @@ class JitterSums:
     """Sums over the poses k of the weighted Jacobian rows ``J_k`` (estimated columns), their joint columns
     ``Jq_k``, their sums ``K_k = S_k J_k`` and ``Kq_k = S_k Jq_k`` over the pose's rows (S_k: per coordinate),
     ``X_k = Jq_k^T J_k``, ``Y_k = Jq_k^T Jq_k`` and the pose's rows n_k: what the moments of the joint component
-    need, the products with ``A^-1 = (J^T J)^-1`` taken per pose (small matrices) rather than formed (k, k)."""
+    need, the traces with ``A^-1 = (J^T J)^-1`` accumulated as numbers (:meth:`of`)."""
 
     G: np.ndarray  # sum X_k^T X_k: J^T Vq J, (k, k)
     trace_q: float  # tr(Vq) = sum |Jq_k|^2
