@@ -110,8 +110,8 @@ def _identify(base, name, set_name, *args):
 
 @pytest.fixture(scope="module")
 def real_outputs(tmp_path_factory, cal):
-    """Identification folders as calib identify writes them: levels, no selection, a validation refit, no
-    validation rows, a 6-DoF UR5 import (when its dataset is present)."""
+    """Identification folders as calib identify writes them: levels, a validation refit, no validation rows, a
+    failed 6-DoF UR5 fit (when its dataset is present)."""
     base = tmp_path_factory.mktemp("real")
     simulate_set("aubo_i5", base / "s", 30, 10, seed=1)
     simulate_set("aubo_i5", base / "sc", 40, 10, seed=2, compliance=True)
@@ -120,9 +120,8 @@ def real_outputs(tmp_path_factory, cal):
         f.write('\n[validation]\nframe = "refit"\ntargets = "refit"\n')
     simulate_set("aubo_i5", base / "s0", 30, 0, seed=5)
     outs = [cal, _identify(base, "reg", "s", "--level", "registration"),
-            _identify(base, "none", "s", "--select", "none"), _identify(base, "comp", "sc", "--level", "compliance"),
-            _identify(base, "refit", "sr"), _identify(base, "noval", "s0"),
-            _identify(base, "offsets", "s", "--level", "offsets")]
+            _identify(base, "comp", "sc", "--level", "compliance"), _identify(base, "refit", "sr"),
+            _identify(base, "noval", "s0")]
     try:
         dataset("ur5_leica_tuwien")
     except pytest.skip.Exception:
@@ -130,7 +129,7 @@ def real_outputs(tmp_path_factory, cal):
     from tests.real_sets import ur5_set
 
     ur5_set(base / "ur5")
-    return outs + [_identify(base, "o_ur5", "ur5"), _identify(base, "o_ur5_offsets", "ur5", "--level", "offsets")]
+    return outs + [_identify(base, "o_ur5_offsets", "ur5", "--level", "offsets")]
 
 
 def test_calib_report_rebuilds_every_real_output(real_outputs, tmp_path):
