@@ -113,17 +113,18 @@ def jitter_sums(jacobian_rows, r: np.ndarray, rows: np.ndarray, starts: np.ndarr
     return total
 
 
-def moment_rows(sums: JitterSums, A: np.ndarray, Q: np.ndarray, Qn: np.ndarray) -> np.ndarray:
+def moment_rows(sums: JitterSums, A_inv: np.ndarray, AiQ: np.ndarray, AiQn: np.ndarray) -> np.ndarray:
     """(3, 3): the expectations of the forms W, RSS and ``r^T Vq r`` (rows) per unit of the components s^2,
     t^2, tau^2 (columns) that the joint component adds to the two-component system (:func:`solve`): the column
-    of tau^2 in the first two rows, the whole third row (the first two columns of the first two rows zero). A:
-    J^T J, Q and Qn: the pose sums of :func:`identification.solver._pose_noise`. With ``M = I - J A^-1 J^T``,
-    ``E[r^T B r] = tr(B M V M) = tr(B V) - 2 tr(A^-1 J^T V B J) + tr(A^-1 J^T V J A^-1 J^T B J)``."""
-    AiG = np.linalg.solve(A, sums.G)
+    of tau^2 in the first two rows, the whole third row (the first two columns of the first two rows zero).
+    A_inv: (J^T J)^-1; AiQ, AiQn: ``A^-1 Q`` and ``A^-1 Qn`` of the pose sums of
+    :func:`identification.solver._pose_noise`. With ``M = I - J A^-1 J^T``, ``E[r^T B r] = tr(B M V M) = tr(B V)
+    - 2 tr(A^-1 J^T V B J) + tr(A^-1 J^T V J A^-1 J^T B J)``."""
+    AiG = A_inv @ sums.G
     tr_g = float(np.trace(AiG))
     rss_q = sums.trace_q - tr_g
-    W_q = (sums.trace_q - sums.trace_qw) - 2 * (tr_g - sums.a_wq) + tr_g - float(np.sum(AiG.T * np.linalg.solve(A, Qn)))
-    q_u = sums.trace_qu - 2 * sums.a_uq + float(np.sum(np.linalg.solve(A, Q).T * AiG))
+    W_q = (sums.trace_q - sums.trace_qw) - 2 * (tr_g - sums.a_wq) + tr_g - float(np.sum(AiG.T * AiQn))
+    q_u = sums.trace_qu - 2 * sums.a_uq + float(np.sum(AiQ.T * AiG))
     q_q = sums.trace_qq - 2 * sums.a_qq + float(np.sum(AiG.T * AiG))
     return np.array([[0.0, 0.0, W_q], [0.0, 0.0, rss_q], [rss_q, q_u, q_q]])
 

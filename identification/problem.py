@@ -296,6 +296,20 @@ class Evaluation:
         G[:, 3:] = _skew(self.targets)
         return G
 
+    def _position_factors(self, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N, b) of the position rows per pose from their cell sums S (P, n_targets, d) (:meth:`_cell_sums`):
+        ``N_k = sum_j ws^2 Gamma_j Gamma_j^T`` (P, 6, 6) and ``b_k = sum_j Gamma_j (ws rho)_kj`` (P, 6)."""
+        G, (n_p, nt) = self._gamma(), S.shape[:2]
+        N = (S[:, :, 0] @ (G @ G.transpose(0, 2, 1)).reshape(nt, 36)).reshape(n_p, 6, 6)
+        return N, S[:, :, 1:4].reshape(n_p, 3 * nt) @ G.transpose(0, 2, 1).reshape(3 * nt, 6)
+
+    def _row_sum_factors(self, poses=slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """(c, H) of the ``poses``: c (P, n_targets) the sums of the row weights ws of each (pose, target), ``H_k =
+        sum_j c_kj Gamma_j`` (P, 6, 3): the sum of a pose's weighted position rows is ``R_b R_k H_k^T`` of its
+        twists."""
+        c = self.problem._cell_sums(self.ws[:, None])[poses, :, 0]
+        return c, (c @ self._gamma().reshape(len(self.targets), 18)).reshape(len(c), 6, 3)
+
     def normal_equations(self, cols, poses=None, each: bool = False, groups=None) -> tuple[np.ndarray, np.ndarray]:
         """``(J^T J, J^T r)`` ((n, n), (n,)) of the Jacobian's columns ``cols`` (n parameter indices), without
         forming J: ``sum_k F_k^T [N_k F_k | b_k]`` with ``N_k``, ``b_k`` the sums of ``L_j^T L_j`` and
@@ -334,9 +348,7 @@ class Evaluation:
         S = self._cell_sums() if poses is None else self._cell_sums()[poses]
         n_p, n = len(S), len(plan.twist)
         G = self._gamma()  # L_j = ws Gamma_j^T on the position rows
-        # N_k = sum_j ws^2 Gamma_j Gamma_j^T (+ wa^2 on the rotation block), b_k = sum_j Gamma_j (ws rho)_kj (+ wa rho_w)
-        N = (S[:, :, 0] @ (G @ G.transpose(0, 2, 1)).reshape(nt, 36)).reshape(n_p, 6, 6)
-        b = S[:, :, 1:4].reshape(n_p, 3 * nt) @ G.transpose(0, 2, 1).reshape(3 * nt, 6)
+        N, b = self._position_factors(S)  # (+ wa^2 on the rotation block, + wa rho_w: the orientation rows')
         if td == 6:
             N[:, [3, 4, 5], [3, 4, 5]] += S[:, :, 4].sum(axis=1)[:, None]
             b[:, 3:] += S[:, :, 5:8].sum(axis=1)
@@ -387,9 +399,7 @@ class Evaluation:
             raise ValueError("pose_information: position rows only")
         nt = len(ps.targets)
         plan = pb._columns(cols)
-        c = pb._cell_sums(self.ws[:, None])[:, :, 0]  # (n_poses, n_targets)
-        G = self._gamma()
-        H = (c @ G.reshape(nt, 18)).reshape(-1, 6, 3)
+        c, H = self._row_sum_factors()
         F = self.twists(plan.twist_source)
         n = F.shape[2]
         a = np.swapaxes(H, 1, 2) @ F  # (n_poses, 3, n)
@@ -418,14 +428,12 @@ class Evaluation:
         nt = len(pb.ps.targets)
         plan, qplan = pb._columns(cols), pb._columns(joints)
         S = self._cell_sums()[poses]
-        c = pb._cell_sums(self.ws[:, None])[poses, :, 0]
+        (c, H), (N, b) = self._row_sum_factors(poses), self._position_factors(S)
         n_p, G = len(S), self._gamma()
-        N = (S[:, :, 0] @ (G @ G.transpose(0, 2, 1)).reshape(nt, 36)).reshape(n_p, 6, 6)
-        b = S[:, :, 1:4].reshape(n_p, 3 * nt) @ G.transpose(0, 2, 1).reshape(3 * nt, 6)
         F, Fq = self.twists(plan.twist_source)[poses], self.twists(qplan.twist_source)[poses]
         n, nq = len(plan.twist), Fq.shape[2]
         NFqT = np.ascontiguousarray(np.swapaxes(N @ Fq, 1, 2))  # (a strided stack makes matmul 10x slower)
-        HT = np.ascontiguousarray(np.swapaxes((c @ G.reshape(nt, 18)).reshape(n_p, 6, 3), 1, 2))
+        HT = np.ascontiguousarray(np.swapaxes(H, 1, 2))
         X, K = np.empty((n_p, nq, n + 3 * nt)), np.empty((n_p, 3, n + 3 * nt))  # columns [twist, every target's]
         np.matmul(NFqT, F, out=X[:, :, :n])
         np.matmul(HT, F, out=K[:, :, :n])

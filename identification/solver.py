@@ -290,7 +290,7 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
         return None, None
     if not (np.isfinite(s2) and np.isfinite(t2)) or M[1, 1] <= 0:
         return None, None
-    split = _joint_split(problem, ev, estimated, A, Q, Qn, M, np.array([W, rss]), rows, starts)
+    split = _joint_split(problem, ev, estimated, A, AiQ, AiQn, M, np.array([W, rss]), rows, starts)
     if split is not None:
         (s2, t2, tau2), G = split
         return (PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts), float(np.sqrt(tau2))),
@@ -302,12 +302,13 @@ def _pose_noise(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, rss:
     return PoseNoise(float(np.sqrt(s2)), float(np.sqrt(t2)), len(rows), len(starts)), t2 * Q
 
 
-def _joint_split(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, Q: np.ndarray, Qn: np.ndarray,
+def _joint_split(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, AiQ: np.ndarray, AiQn: np.ndarray,
                  M: np.ndarray, y: np.ndarray, rows: np.ndarray, starts: np.ndarray):
     """((s^2, t^2, tau^2), G) of the three-component split (:mod:`identification.joint_noise`) when the chain
     has revolute joints, some pose's rows see two targets or orientations (else a joint's jitter is one more
-    shift) and the joint component comes out positive; None otherwise. M, y: the two-component moments (W,
-    RSS); rows, starts: :meth:`~identification.problem.Problem.pose_groups`."""
+    shift) and the joint component comes out positive; None otherwise. AiQ, AiQn, M, y: the two-component
+    split's ``A^-1 Q``, ``A^-1 Qn`` and moments (W, RSS); rows, starts:
+    :meth:`~identification.problem.Problem.pose_groups`."""
     joints = jitter_columns(problem.chain)
     t = problem.target[rows]
     several = problem.six_dof or np.any(np.maximum.reduceat(t, starts) > np.minimum.reduceat(t, starts))
@@ -320,7 +321,7 @@ def _joint_split(problem: Problem, ev, estimated: np.ndarray, A: np.ndarray, Q: 
                            joints, problem.n_res, A_inv)
     else:  # each configuration one pose: from the sums per (pose, target)
         sums = _jitter_sums_of_cells(problem, ev, estimated, joints, A_inv)
-    M3 = moment_rows(sums, A, Q, Qn)
+    M3 = moment_rows(sums, A_inv, AiQ, AiQn)
     M3[:2, :2] = M
     theta = joint_solve(M3, np.append(y, sums.form))
     return None if theta is None else (theta, sums.G)
