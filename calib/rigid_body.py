@@ -63,27 +63,21 @@ def check(pose, target, xyz, sigma, R=None, angle_sigma: float | None = None,
     xyz, sigma = np.asarray(xyz, float), np.asarray(sigma, float)
     m = len(pose)
     c = _cells(pose, target, xyz)
-    names, cell, groups, centre, at = c.names, c.cell, c.groups, c.centre, c.at
-    cell_sigma = np.zeros(len(centre))
-    np.maximum.at(cell_sigma, cell, sigma)
+    names, cell, groups, centre = c.names, c.cell, c.groups, c.centre
+    cell_sigma = _cell_sigma(c, sigma)
     off, compared = np.zeros(m, int), np.zeros(m, int)
     measured = []  # (pair, rows, their deviations, floors, robust spread) of the pairs the test can judge
-    for a in range(len(names)):
-        for b in range(a + 1, len(names)):
-            both = (at[:, a] >= 0) & (at[:, b] >= 0)
-            if both.sum() < 3:  # a median needs a few poses
-                continue
-            ca, cb = at[both, a], at[both, b]
-            reference = np.median(np.linalg.norm(centre[ca] - centre[cb], axis=1))
-            other = np.full(len(centre), -1)  # each cell of a or b: the other target's cell at its pose
-            other[ca], other[cb] = cb, ca
-            rows = np.flatnonzero(other[cell] >= 0)
-            dev = np.abs(np.linalg.norm(xyz[rows] - centre[other[cell[rows]]], axis=1) - reference)
-            floor = np.sqrt(sigma[rows] ** 2 + cell_sigma[other[cell[rows]]] ** 2)
-            spread = 1.4826 * np.median(dev)
-            if spread < DERIVED * np.median(floor):
-                continue  # points of one tracked body, not two measurements: the test cannot fail, so says nothing
-            measured.append(((names[a], names[b]), rows, dev, floor, spread))
+    for a, b, ca, cb in _pairs(c):
+        reference = np.median(np.linalg.norm(centre[ca] - centre[cb], axis=1))
+        other = np.full(len(centre), -1)  # each cell of a or b: the other target's cell at its pose
+        other[ca], other[cb] = cb, ca
+        rows = np.flatnonzero(other[cell] >= 0)
+        dev = np.abs(np.linalg.norm(xyz[rows] - centre[other[cell[rows]]], axis=1) - reference)
+        floor = np.sqrt(sigma[rows] ** 2 + cell_sigma[other[cell[rows]]] ** 2)
+        spread = 1.4826 * np.median(dev)
+        if spread < DERIVED * np.median(floor):
+            continue  # points of one tracked body, not two measurements: the test cannot fail, so says nothing
+        measured.append(((names[a], names[b]), rows, dev, floor, spread))
     # a pair whose distance scatters far more than the steadiest pair's (and the noise's): one of its targets reads
     # wrongly in most rows, a faulty reflector (its rows then off in most of their pairs)
     steady = min((max(spread, float(np.median(floor))) for _, _, _, floor, spread in measured), default=0.0)
@@ -111,20 +105,14 @@ def noise_ratio(pose, target, xyz, sigma) -> float | None:
         ratio = [np.linalg.norm(xyz[rows] - np.median(xyz[rows], axis=1, keepdims=True), axis=2)
                  / (NORM_MEDIAN * sigma[rows] * np.sqrt(1.0 - 1.0 / rows.shape[1])) for rows in repeated]
         return float(np.median(np.concatenate([r.ravel() for r in ratio])))
-    cell_sigma = np.zeros(len(c.centre))
-    cell_sigma[c.cell] = sigma
+    cell_sigma = _cell_sigma(c, sigma)
     ratios = []
-    for a in range(len(c.names)):
-        for b in range(a + 1, len(c.names)):
-            both = (c.at[:, a] >= 0) & (c.at[:, b] >= 0)
-            if both.sum() < 3:
-                continue
-            ca, cb = c.at[both, a], c.at[both, b]
-            d = np.linalg.norm(c.centre[ca] - c.centre[cb], axis=1)
-            spread = 1.4826 * np.median(np.abs(d - np.median(d)))
-            floor = float(np.median(np.sqrt(cell_sigma[ca] ** 2 + cell_sigma[cb] ** 2)))
-            if spread >= DERIVED * floor:
-                ratios.append(spread / floor)
+    for _, _, ca, cb in _pairs(c):
+        d = np.linalg.norm(c.centre[ca] - c.centre[cb], axis=1)
+        spread = 1.4826 * np.median(np.abs(d - np.median(d)))
+        floor = float(np.median(np.sqrt(cell_sigma[ca] ** 2 + cell_sigma[cb] ** 2)))
+        if spread >= DERIVED * floor:
+            ratios.append(spread / floor)
     return float(np.median(ratios)) if ratios else None
 
 
@@ -193,6 +181,23 @@ def _cells(pose: np.ndarray, target: np.ndarray, xyz: np.ndarray) -> _Cells:
     at = np.full((len(poses), len(names)), -1)
     at[cells // len(names), cells % len(names)] = np.arange(len(cells))
     return _Cells(poses, names, pose_index, cell, groups, centre, at)
+
+
+def _cell_sigma(c: _Cells, sigma: np.ndarray) -> np.ndarray:
+    """(cells,) the largest coordinate sigma of each (pose, target) cell's rows."""
+    out = np.zeros(len(c.centre))
+    np.maximum.at(out, c.cell, sigma)
+    return out
+
+
+def _pairs(c: _Cells):
+    """(a, b, cells of a, cells of b) of every pair of targets measured together at 3 poses or more (a median
+    needs a few), the cells at those poses."""
+    for a in range(len(c.names)):
+        for b in range(a + 1, len(c.names)):
+            both = (c.at[:, a] >= 0) & (c.at[:, b] >= 0)
+            if both.sum() >= 3:
+                yield a, b, c.at[both, a], c.at[both, b]
 
 
 def _groups(cell: np.ndarray, n_cells: int) -> list[np.ndarray]:

@@ -96,8 +96,7 @@ from calib.result import BeforeAfter
 from calib.robots.chain import FAR_FROM_MODEL, LENGTH_CHANGE_FAIL, ZERO, parameter_roles
 from calib.units import ANGLE
 from identification.candidates import joint_box
-from calib import rigid_body
-from calib.rigid_body import distance_steps
+from calib.rigid_body import distance_steps, noise_ratio
 from identification.drift import Trend, order_step, per_pose, series_trend
 from identification.parameters import free_mask, parameter_set
 from identification.problem import Data, Problem, State
@@ -656,7 +655,7 @@ def sigma_hint(mset: MeasurementSet, sigma_hat: float) -> str | None:
     distances between the targets of a pose) is more than ``SIGMA_HAT_WARN`` times it and at least half the
     fit's ``sigma_hat``; None otherwise (a wrong model misses the rows, the readings still agree)."""
     cal = mset.calibration
-    r = rigid_body.noise_ratio(cal.pose, cal.target, cal.xyz, cal.sigma)
+    r = noise_ratio(cal.pose, cal.target, cal.xyz, cal.sigma)
     if r is None or r <= SIGMA_HAT_WARN or r < sigma_hat / 2:
         return None
     sigma = float(np.median(cal.sigma))
