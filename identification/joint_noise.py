@@ -79,7 +79,7 @@ class JitterSums:
         return JitterSums(*(getattr(self, f.name) + getattr(other, f.name) for f in fields(self)))
 
 
-def _chunks(bounds: np.ndarray, size: int) -> list[tuple[int, int]]:
+def pose_chunks(bounds: np.ndarray, size: int) -> list[tuple[int, int]]:
     """(a, b) ranges of the groups that start at ``bounds[:-1]`` (and end at ``bounds[1:]``), about ``size`` of
     their items each, whole groups."""
     cut = [0]
@@ -100,7 +100,7 @@ def jitter_sums(jacobian_rows, r: np.ndarray, rows: np.ndarray, starts: np.ndarr
     total = JitterSums.of(np.zeros((0, nq, k)), np.zeros((0, nq, nq)), np.zeros((0, n_res, k)),
                           np.zeros((0, n_res, nq)), np.zeros((0, nq)), np.zeros(0), A_inv)
     bounds = np.append(starts, len(rows))
-    for a, b in _chunks(bounds, CHUNK_ROWS):
+    for a, b in pose_chunks(bounds, CHUNK_ROWS):
         lo, hi = bounds[a], bounds[b]
         Jf = jacobian_rows(rows[lo:hi]).reshape(hi - lo, n_res, -1)
         J, Jq, rr = Jf[:, :, estimated], Jf[:, :, joints], r[rows[lo:hi]]

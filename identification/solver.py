@@ -21,7 +21,7 @@ import numpy as np
 
 from calib.errors import FitError
 from identification.identifiability import Identifiability, analyse
-from identification.joint_noise import CHUNK_POSES, JitterSums, jitter_columns, jitter_sums, moment_rows
+from identification.joint_noise import CHUNK_POSES, JitterSums, jitter_columns, jitter_sums, moment_rows, pose_chunks
 from identification.joint_noise import solve as joint_solve
 from identification.problem import Problem, State
 from identification.robust import robust_start, weighted_median
@@ -240,11 +240,7 @@ def _pose_sums_by_rows(problem: Problem, ev, estimated: np.ndarray, rows: np.nda
     counts = np.diff(np.append(starts, len(rows)))
     Q, Qn = A.copy(), A.copy()  # the single-row poses' K^T K are their rows' J^T J, in A already
     bounds = np.append(starts, len(rows))  # chunks of whole poses, about CHUNK_ROWS rows each
-    cut = [0]
-    for g in range(1, len(bounds)):
-        if bounds[g] - bounds[cut[-1]] >= CHUNK_ROWS or g == len(bounds) - 1:
-            cut.append(g)
-    for a, b in zip(cut[:-1], cut[1:]):
+    for a, b in pose_chunks(bounds, CHUNK_ROWS):
         lo, hi = bounds[a], bounds[b]
         J = ev.jacobian_rows(rows[lo:hi])[:, estimated].reshape(hi - lo, nr, k)
         K = np.add.reduceat(J, starts[a:b] - lo, axis=0)  # (poses, nr, k)
